@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Set up a fresh machine: a virtual environment in .venv with the project and
+# its test dependencies, plus the Debian packages the tests use.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python3 -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+# The CPU wheel first: a bare `torch` requirement could pull a multi-GB CUDA build.
+.venv/bin/pip install -q torch==2.13.0
+.venv/bin/pip install -q -e ".[dev,postgres,stats]"
+bash scripts/system-deps.sh

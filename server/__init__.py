@@ -1,0 +1,1 @@
+"""The live system: FastAPI server, study protocol runner, episode store, workers, CLI."""
