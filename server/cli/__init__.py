@@ -19,6 +19,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _root() -> None:
+    """ORBIT: offline-RL-bootstrapped adaptive gaze interfaces."""
+
+
 @app.command()
 def version() -> None:
     """Print the package version and the versions of the main libraries."""
