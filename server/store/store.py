@@ -1,0 +1,832 @@
+"""`EpisodeStore`: write episodes, calibrations and survey answers; read `TrajectoryDataset`s back.
+
+Any SQLAlchemy URL works; a bare path means a SQLite file (the default). For SQLite the
+store turns on WAL (readers never block the live writer), foreign keys, and real
+transactions: pysqlite's implicit transaction handling is switched off and the store
+emits BEGIN itself (BEGIN IMMEDIATE for writes, so two writers queue on the busy
+timeout instead of failing on a lock upgrade), as SQLAlchemy's SQLite notes advise.
+
+Writes are Core bulk statements inside one transaction per episode: the episode row
+and all its steps land together or not at all. Reads of steps are one ordered bulk
+select per chunk of episodes, decoded with `np.frombuffer`; no ORM object per step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Connection, Engine, create_engine, event, func, inspect, select, update
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DatabaseError, IntegrityError
+
+from interface.dataset import Episode, TrajectoryDataset
+from server.store.models import (
+    EPISODE_STATUSES,
+    PARTICIPANT_KINDS,
+    SCHEMA_VERSION,
+    Base,
+    Calibration,
+    CalibrationSample,
+    EpisodeRow,
+    Participant,
+    Session,
+    Step,
+    StoreInfo,
+    Study,
+    SurveyResponse,
+    utcnow,
+)
+
+F32 = np.dtype("<f4")
+"""On-disk dtype of every stored array (little-endian float32)."""
+
+RESERVED_META_KEYS = frozenset(
+    {"episode_id", "session_id", "participant_id", "phase", "status", "interface_kind",
+     "interface_version", "seed", "started_at", "ended_at"}
+)
+"""Episode.meta keys that the store fills from its own columns on load (not kept in meta JSON)."""
+
+_IDS_PER_QUERY = 2000
+"""Episode ids per bulk step select (well under SQLite's and PostgreSQL's bound-parameter limits)."""
+
+
+class StoreError(RuntimeError):
+    """The store refused an operation (bad input, unknown id, corrupt or foreign database)."""
+
+
+class SchemaVersionError(StoreError):
+    """The database was written by a different schema version than this code understands."""
+
+
+@dataclass
+class CalibrationRecord:
+    """A stored calibration: the fitted estimator params and the samples it was fitted on."""
+
+    id: int
+    session_id: int
+    interface_kind: str
+    params: dict
+    features: np.ndarray
+    """(N, D) float32, exactly as stored."""
+    targets_xy: np.ndarray | None
+    """(N, 2) float64 screen targets, or None when the samples had none."""
+    target_labels: np.ndarray | None
+    """(N,) int64 discrete target labels, or None when the samples had none."""
+    created_at: datetime
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def normalize_url(url_or_path: str | Path) -> str:
+    """A SQLAlchemy URL from a URL or a SQLite file path.
+
+    `postgresql://` / `postgres://` select psycopg 3 (the driver this project installs)
+    rather than SQLAlchemy's psycopg2 default.
+    """
+    s = str(url_or_path)
+    if "://" not in s:
+        path = Path(s).expanduser()
+        if path.is_dir():
+            raise StoreError(f"{path} is a directory; give a database file path or URL")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return f"sqlite:///{path}"
+    for prefix in ("postgresql://", "postgres://"):
+        if s.startswith(prefix):
+            return "postgresql+psycopg://" + s[len(prefix):]
+    return s
+
+
+def _f32_bytes(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(x)
+    if a.shape != shape:
+        raise StoreError(f"{name} has shape {a.shape}, expected {shape}")
+    return np.ascontiguousarray(a, dtype=F32)
+
+
+def _as_int_array(x: np.ndarray, name: str, n: int) -> np.ndarray:
+    a = np.asarray(x)
+    if a.shape != (n,):
+        raise StoreError(f"{name} has shape {a.shape}, expected ({n},)")
+    if a.dtype.kind not in "iub":
+        if a.dtype.kind == "f" and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
+            a = a.astype(np.int64)
+        else:
+            raise StoreError(f"{name} must hold integers, got dtype {a.dtype}")
+    return a.astype(np.int64)
+
+
+def _jsonable(obj: Any, what: str) -> Any:
+    """`obj` as plain JSON types (numpy scalars/arrays converted); a clear error otherwise."""
+
+    def convert(o: Any) -> Any:
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, Path):
+            return str(o)
+        if isinstance(o, datetime):
+            return o.isoformat()
+        raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
+
+    try:
+        return json.loads(json.dumps(obj, default=convert, allow_nan=False))
+    except (TypeError, ValueError) as e:
+        raise StoreError(f"{what} must be JSON-serialisable (finite numbers only): {e}") from e
+
+
+def _timestamp(value: Any, what: str) -> datetime | None:
+    """UTC datetime from a datetime, unix seconds or ISO string."""
+    if value is None:
+        return None
+    if isinstance(value, datetime):
+        return value if value.tzinfo else value.replace(tzinfo=timezone.utc)
+    if isinstance(value, (int, float, np.integer, np.floating)) and math.isfinite(float(value)):
+        return datetime.fromtimestamp(float(value), tz=timezone.utc)
+    if isinstance(value, str):
+        try:
+            return _timestamp(datetime.fromisoformat(value), what)
+        except ValueError:
+            pass
+    raise StoreError(f"{what} must be a datetime, unix seconds or ISO string, got {value!r}")
+
+
+def _utc(value: datetime | None) -> datetime | None:
+    """SQLite hands back naive datetimes; everything the store writes is UTC."""
+    if value is None:
+        return None
+    return value if value.tzinfo else value.replace(tzinfo=timezone.utc)
+
+
+def _iso(value: datetime | None) -> str | None:
+    v = _utc(value)
+    return v.isoformat() if v else None
+
+
+def _statuses(status: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    if status is None:
+        return None
+    out = (status,) if isinstance(status, str) else tuple(status)
+    bad = [s for s in out if s not in EPISODE_STATUSES]
+    if bad:
+        raise StoreError(f"unknown episode status {bad}; expected one of {EPISODE_STATUSES}")
+    return out
+
+
+# --------------------------------------------------------------------------- the store
+
+
+class EpisodeStore:
+    """The episode store. `EpisodeStore("runs/study.db")` or `EpisodeStore("postgresql://...")`.
+
+    Thread-safe (one SQLAlchemy engine, a connection per operation): the live server
+    writes while the fine-tune worker reads. Use as a context manager or call `close()`.
+    """
+
+    def __init__(self, url: str | Path, *, busy_timeout_s: float = 30.0, echo: bool = False):
+        self.url = normalize_url(url)
+        sa_url = make_url(self.url)
+        self.is_sqlite = sa_url.get_backend_name() == "sqlite"
+        kwargs: dict[str, Any] = {"echo": echo}
+        if self.is_sqlite:
+            kwargs["connect_args"] = {"timeout": busy_timeout_s, "check_same_thread": False}
+        try:
+            self.engine: Engine = create_engine(self.url, **kwargs)
+        except Exception as e:  # bad URL, missing driver
+            raise StoreError(f"cannot open store {self._safe_url()}: {e}") from e
+        if self.is_sqlite:
+            self._install_sqlite_hooks(self.engine)
+        try:
+            self._check_and_create_schema()
+        except DatabaseError as e:
+            self.engine.dispose()
+            raise StoreError(f"cannot open store {self._safe_url()}: {e.orig}") from e
+        except Exception:
+            self.engine.dispose()
+            raise
+
+    # ---- lifecycle
+
+    def _safe_url(self) -> str:
+        return make_url(self.url).render_as_string(hide_password=True)
+
+    def __repr__(self) -> str:
+        return f"EpisodeStore({self._safe_url()!r})"
+
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Checkpoint the SQLite WAL into the main file and release all connections."""
+        if self.is_sqlite:
+            try:
+                with self.engine.connect() as conn:
+                    conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+            except DatabaseError:
+                pass  # another process holds the WAL; it will checkpoint itself
+        self.engine.dispose()
+
+    @staticmethod
+    def _install_sqlite_hooks(engine: Engine) -> None:
+        @event.listens_for(engine, "connect")
+        def _on_connect(dbapi_conn: Any, _record: Any) -> None:
+            dbapi_conn.isolation_level = None  # the store emits BEGIN itself (see "begin")
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA journal_mode=WAL")
+            # NORMAL is safe with WAL (no corruption); a power cut may drop the last commits.
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _on_begin(conn: Connection) -> None:
+            write = conn.get_execution_options().get("orbit_write", False)
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
+
+    @contextmanager
+    def _write(self) -> Iterator[Connection]:
+        """One write transaction (committed on success, rolled back on any exception)."""
+        with self.engine.connect().execution_options(orbit_write=True) as conn:
+            with conn.begin():
+                yield conn
+
+    @contextmanager
+    def _read(self) -> Iterator[Connection]:
+        """One read transaction (a consistent snapshot in SQLite WAL)."""
+        with self.engine.connect() as conn:
+            with conn.begin():
+                yield conn
+
+    def _check_and_create_schema(self) -> None:
+        ours = set(Base.metadata.tables)
+        existing = set(inspect(self.engine).get_table_names())
+        if "store_info" in existing:
+            with self._read() as conn:
+                row = conn.execute(
+                    select(StoreInfo.value).where(StoreInfo.key == "schema_version")
+                ).scalar_one_or_none()
+            if row is None:
+                raise SchemaVersionError(f"{self._safe_url()}: store_info has no schema_version row")
+            version = int(row)
+            if version > SCHEMA_VERSION:
+                raise SchemaVersionError(
+                    f"{self._safe_url()} has store schema version {version}, newer than this "
+                    f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)"
+                )
+            if version < SCHEMA_VERSION:
+                raise SchemaVersionError(
+                    f"{self._safe_url()} has store schema version {version}, older than this "
+                    f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)"
+                )
+        elif existing & ours:
+            raise StoreError(
+                f"{self._safe_url()} has tables {sorted(existing & ours)} but no store_info: "
+                "not an ORBIT episode store (nothing was changed)"
+            )
+        Base.metadata.create_all(self.engine)
+        if "store_info" not in existing:
+            import importlib.metadata as md
+
+            try:
+                made_by = f"orbit-hmi {md.version('orbit-hmi')}"
+            except md.PackageNotFoundError:
+                made_by = "orbit-hmi"
+            with self._write() as conn:
+                conn.execute(
+                    StoreInfo.__table__.insert(),
+                    [{"key": "schema_version", "value": str(SCHEMA_VERSION)},
+                     {"key": "created_by", "value": made_by},
+                     {"key": "created_at", "value": utcnow().isoformat()}],
+                )
+
+    @property
+    def schema_version(self) -> int:
+        with self._read() as conn:
+            return int(conn.execute(
+                select(StoreInfo.value).where(StoreInfo.key == "schema_version")).scalar_one())
+
+    # ---- participants, studies, sessions
+
+    def add_participant(self, kind: str, label: str | None = None, meta: dict | None = None) -> int:
+        """A new participant (kind: simulated | recorded | human). Returns its id."""
+        if kind not in PARTICIPANT_KINDS:
+            raise StoreError(f"participant kind {kind!r} is not one of {PARTICIPANT_KINDS}")
+        with self._write() as conn:
+            res = conn.execute(Participant.__table__.insert().values(
+                kind=kind, label=label, meta=_jsonable(meta or {}, "participant meta"),
+                created_at=utcnow()))
+            return int(res.inserted_primary_key[0])
+
+    def get_or_add_participant(self, kind: str, label: str, meta: dict | None = None) -> int:
+        """The id of the participant with this kind and label, created if absent."""
+        with self._read() as conn:
+            pid = conn.execute(
+                select(Participant.id).where(Participant.kind == kind, Participant.label == label)
+                .order_by(Participant.id).limit(1)).scalar_one_or_none()
+        return int(pid) if pid is not None else self.add_participant(kind, label, meta)
+
+    def add_study(self, name: str, protocol: dict | None = None) -> int:
+        with self._write() as conn:
+            res = conn.execute(Study.__table__.insert().values(
+                name=name, protocol=_jsonable(protocol or {}, "study protocol"), created_at=utcnow()))
+            return int(res.inserted_primary_key[0])
+
+    def start_session(self, participant_id: int, phase: str, interface_kind: str,
+                      study_id: int | None = None, meta: dict | None = None) -> int:
+        """A new session (one participant, one interface, one phase). Returns its id."""
+        with self._write() as conn:
+            self._require(conn, Participant, participant_id, "participant")
+            if study_id is not None:
+                self._require(conn, Study, study_id, "study")
+            res = conn.execute(Session.__table__.insert().values(
+                participant_id=participant_id, study_id=study_id, phase=phase,
+                interface_kind=interface_kind, meta=_jsonable(meta or {}, "session meta"),
+                started_at=utcnow()))
+            return int(res.inserted_primary_key[0])
+
+    def end_session(self, session_id: int) -> None:
+        with self._write() as conn:
+            self._require(conn, Session, session_id, "session")
+            conn.execute(update(Session).where(Session.id == session_id).values(ended_at=utcnow()))
+
+    def get_session(self, session_id: int) -> dict:
+        with self._read() as conn:
+            row = conn.execute(select(Session.__table__).where(Session.id == session_id)).mappings().first()
+        if row is None:
+            raise StoreError(f"no session with id {session_id}")
+        out = dict(row)
+        out["started_at"], out["ended_at"] = _iso(out["started_at"]), _iso(out["ended_at"])
+        return out
+
+    @staticmethod
+    def _require(conn: Connection, model: type[Base], id_: int, what: str) -> None:
+        if conn.execute(select(model.id).where(model.id == id_)).first() is None:
+            raise StoreError(f"no {what} with id {id_}")
+
+    # ---- calibrations
+
+    def add_calibration(self, session_id: int, interface_kind: str, params: dict,
+                        features: np.ndarray, targets_xy: np.ndarray | None = None,
+                        target_labels: np.ndarray | None = None) -> int:
+        """Store a fitted estimator's params and its labelled samples (one transaction)."""
+        feats = np.asarray(features)
+        if feats.ndim != 2 or len(feats) == 0:
+            raise StoreError(f"calibration features must be (N>0, D), got shape {feats.shape}")
+        n, d = feats.shape
+        feats = _f32_bytes(feats, "calibration features", (n, d))
+        xy = None
+        if targets_xy is not None:
+            xy = np.asarray(targets_xy, dtype=np.float64)
+            if xy.shape != (n, 2):
+                raise StoreError(f"targets_xy has shape {xy.shape}, expected ({n}, 2)")
+        labels = None if target_labels is None else _as_int_array(target_labels, "target_labels", n)
+        if xy is None and labels is None:
+            raise StoreError("calibration samples need targets_xy or target_labels (or both)")
+        params_json = _jsonable(params, "calibration params")
+        raw = feats.tobytes()
+        k = 4 * d
+        rows = [{
+            "idx": i,
+            "target_label": None if labels is None else int(labels[i]),
+            "target_x": None if xy is None else float(xy[i, 0]),
+            "target_y": None if xy is None else float(xy[i, 1]),
+            "feature": raw[i * k:(i + 1) * k],
+        } for i in range(n)]
+        with self._write() as conn:
+            self._require(conn, Session, session_id, "session")
+            res = conn.execute(Calibration.__table__.insert().values(
+                session_id=session_id, interface_kind=interface_kind, params=params_json,
+                n_samples=n, feature_dim=d, created_at=utcnow()))
+            cid = int(res.inserted_primary_key[0])
+            for r in rows:
+                r["calibration_id"] = cid
+            conn.execute(CalibrationSample.__table__.insert(), rows)
+        return cid
+
+    def get_calibration(self, calibration_id: int) -> CalibrationRecord:
+        recs = self._calibrations(Calibration.id == calibration_id)
+        if not recs:
+            raise StoreError(f"no calibration with id {calibration_id}")
+        return recs[0]
+
+    def calibrations(self, session_id: int) -> list[CalibrationRecord]:
+        """All calibrations of a session, oldest first."""
+        return self._calibrations(Calibration.session_id == session_id)
+
+    def _calibrations(self, where: Any) -> list[CalibrationRecord]:
+        cs = CalibrationSample.__table__.c
+        out = []
+        with self._read() as conn:
+            heads = conn.execute(select(Calibration.__table__).where(where)
+                                 .order_by(Calibration.id)).mappings().all()
+            for h in heads:
+                rows = conn.execute(
+                    select(cs.target_label, cs.target_x, cs.target_y, cs.feature)
+                    .where(cs.calibration_id == h["id"]).order_by(cs.idx)).all()
+                labels, xs, ys, feats = zip(*rows, strict=True) if rows else ((), (), (), ())
+                features = np.frombuffer(b"".join(feats), F32).reshape(len(rows), h["feature_dim"])
+                out.append(CalibrationRecord(
+                    id=h["id"], session_id=h["session_id"], interface_kind=h["interface_kind"],
+                    params=h["params"], features=features.astype(np.float32),
+                    targets_xy=None if any(x is None for x in xs)
+                    else np.stack([np.array(xs, np.float64), np.array(ys, np.float64)], axis=1),
+                    target_labels=None if any(v is None for v in labels)
+                    else np.array(labels, np.int64),
+                    created_at=_utc(h["created_at"])))
+        return out
+
+    # ---- episodes: whole episodes (simulation, offline collection)
+
+    def add_episode(self, episode: Episode, session_id: int, *, status: str = "complete",
+                    interface_kind: str | None = None, interface_version: str | None = None,
+                    seed: int | None = None, started_at: Any = None, ended_at: Any = None) -> int:
+        """Write one episode and all its steps in one transaction. Returns the episode id.
+
+        interface_kind/version, seed, started_at and ended_at default to the same keys in
+        `episode.meta` (interface_kind then to the session's). Timestamps accept datetimes,
+        unix seconds or ISO strings.
+        """
+        if status not in ("complete", "aborted"):
+            raise StoreError(f"add_episode status must be 'complete' or 'aborted', got {status!r}")
+        meta = dict(episode.meta or {})
+        header, rows = self._episode_payload(episode, meta, seed)
+        started = _timestamp(started_at if started_at is not None else meta.get("started_at"),
+                             "started_at") or utcnow()
+        ended = _timestamp(ended_at if ended_at is not None else meta.get("ended_at"),
+                           "ended_at") or utcnow()
+        with self._write() as conn:
+            sess_kind = conn.execute(select(Session.interface_kind)
+                                     .where(Session.id == session_id)).scalar_one_or_none()
+            if sess_kind is None:
+                raise StoreError(f"no session with id {session_id}")
+            kind = interface_kind or meta.get("interface_kind") or sess_kind
+            version = interface_version if interface_version is not None \
+                else str(meta.get("interface_version", ""))
+            res = conn.execute(EpisodeRow.__table__.insert().values(
+                session_id=session_id, status=status, interface_kind=str(kind),
+                interface_version=version, started_at=started, ended_at=ended, **header))
+            eid = int(res.inserted_primary_key[0])
+            if rows:
+                for r in rows:
+                    r["episode_id"] = eid
+                conn.execute(Step.__table__.insert(), rows)
+        return eid
+
+    def add_episodes(self, episodes: Sequence[Episode], session_id: int, **kw: Any) -> list[int]:
+        """`add_episode` for each (one transaction each, so a failure keeps the earlier ones)."""
+        return [self.add_episode(e, session_id, **kw) for e in episodes]
+
+    def _episode_payload(self, episode: Episode, meta: dict, seed: int | None
+                         ) -> tuple[dict, list[dict]]:
+        """Validated episode-row values and step rows (without episode_id)."""
+        t = episode.length
+        states = np.asarray(episode.states)
+        commands = np.asarray(episode.commands)
+        if states.ndim != 2 or commands.ndim != 2:
+            raise StoreError(f"states/commands must be 2-D, got {states.shape} and {commands.shape}")
+        sd, cd = states.shape[1], commands.shape[1]
+        s = _f32_bytes(states, "states", (t, sd)).tobytes()
+        ns = _f32_bytes(episode.next_states, "next_states", (t, sd)).tobytes()
+        c = _f32_bytes(commands, "commands", (t, cd)).tobytes()
+        a = _as_int_array(episode.actions, "actions", t).tolist()
+        r = _f32_bytes(episode.rewards, "rewards", (t,)).astype(np.float64).tolist()
+        seed = seed if seed is not None else meta.get("seed")
+        header = {
+            "domain": str(episode.domain), "goal": int(episode.goal),
+            "success": bool(episode.success), "length": t, "state_dim": sd, "command_dim": cd,
+            "seed": None if seed is None else int(seed),
+            "meta": _jsonable({k: v for k, v in meta.items() if k not in RESERVED_META_KEYS},
+                              "episode meta"),
+        }
+        ks, kc = 4 * sd, 4 * cd
+        rows = [{"t": i, "state": s[i * ks:(i + 1) * ks], "next_state": ns[i * ks:(i + 1) * ks],
+                 "command": c[i * kc:(i + 1) * kc], "action": a[i], "reward": r[i]}
+                for i in range(t)]
+        return header, rows
+
+    # ---- episodes: step by step (the live server)
+
+    def open_episode(self, session_id: int, domain: str, goal: int, state_dim: int,
+                     command_dim: int, *, interface_kind: str | None = None,
+                     interface_version: str = "", seed: int | None = None,
+                     meta: dict | None = None) -> int:
+        """Start recording an episode (status "open"); add steps with `append_steps`."""
+        with self._write() as conn:
+            sess_kind = conn.execute(select(Session.interface_kind)
+                                     .where(Session.id == session_id)).scalar_one_or_none()
+            if sess_kind is None:
+                raise StoreError(f"no session with id {session_id}")
+            res = conn.execute(EpisodeRow.__table__.insert().values(
+                session_id=session_id, domain=domain, goal=int(goal),
+                interface_kind=interface_kind or sess_kind, interface_version=interface_version,
+                status="open", success=False, length=0, state_dim=int(state_dim),
+                command_dim=int(command_dim), seed=None if seed is None else int(seed),
+                meta=_jsonable(meta or {}, "episode meta"), started_at=utcnow()))
+            return int(res.inserted_primary_key[0])
+
+    def append_steps(self, episode_id: int, t0: int, states: np.ndarray, next_states: np.ndarray,
+                     commands: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+        """Append steps t0 .. t0+n-1 to an open episode (one transaction; n may be 1)."""
+        with self._write() as conn:
+            head = self._open_header(conn, episode_id)
+            n = len(np.asarray(actions))
+            sd, cd = head["state_dim"], head["command_dim"]
+            s = _f32_bytes(np.reshape(states, (n, -1)) if n else states, "states", (n, sd)).tobytes()
+            ns = _f32_bytes(np.reshape(next_states, (n, -1)) if n else next_states,
+                            "next_states", (n, sd)).tobytes()
+            c = _f32_bytes(np.reshape(commands, (n, -1)) if n else commands,
+                           "commands", (n, cd)).tobytes()
+            a = _as_int_array(actions, "actions", n).tolist()
+            r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
+            ks, kc = 4 * sd, 4 * cd
+            rows = [{"episode_id": episode_id, "t": t0 + i, "state": s[i * ks:(i + 1) * ks],
+                     "next_state": ns[i * ks:(i + 1) * ks], "command": c[i * kc:(i + 1) * kc],
+                     "action": a[i], "reward": r[i]} for i in range(n)]
+            if not rows:
+                return
+            try:
+                conn.execute(Step.__table__.insert(), rows)
+            except IntegrityError as e:
+                raise StoreError(f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap "
+                                 f"steps already stored") from e
+
+    def append_step(self, episode_id: int, t: int, state: np.ndarray, next_state: np.ndarray,
+                    command: np.ndarray, action: int, reward: float) -> None:
+        """Append one step to an open episode."""
+        self.append_steps(episode_id, t, np.asarray(state)[None], np.asarray(next_state)[None],
+                          np.asarray(command)[None], np.array([action]), np.array([reward]))
+
+    def finish_episode(self, episode_id: int, success: bool) -> int:
+        """Close an open episode as complete. Returns its length (the steps stored)."""
+        return self._close_episode(episode_id, "complete", success=bool(success))
+
+    def abort_episode(self, episode_id: int, reason: str | None = None) -> int:
+        """Close an open episode as aborted, keeping whatever steps it had. Returns its length."""
+        return self._close_episode(episode_id, "aborted", success=False, reason=reason)
+
+    def abort_open_episodes(self, reason: str = "left open (server stopped)") -> list[int]:
+        """Mark every still-open episode aborted (call on server start-up). Returns their ids."""
+        with self._read() as conn:
+            ids = conn.execute(select(EpisodeRow.id).where(EpisodeRow.status == "open")).scalars().all()
+        for eid in ids:
+            self._close_episode(eid, "aborted", success=False, reason=reason, must_be_open=False)
+        return [int(i) for i in ids]
+
+    def _open_header(self, conn: Connection, episode_id: int) -> Any:
+        head = conn.execute(select(EpisodeRow.status, EpisodeRow.state_dim, EpisodeRow.command_dim)
+                            .where(EpisodeRow.id == episode_id)).mappings().first()
+        if head is None:
+            raise StoreError(f"no episode with id {episode_id}")
+        if head["status"] != "open":
+            raise StoreError(f"episode {episode_id} is {head['status']}, not open")
+        return head
+
+    def _close_episode(self, episode_id: int, status: str, success: bool,
+                       reason: str | None = None, must_be_open: bool = True) -> int:
+        with self._write() as conn:
+            head = conn.execute(select(EpisodeRow.status, EpisodeRow.meta)
+                                .where(EpisodeRow.id == episode_id)).first()
+            if head is None:
+                raise StoreError(f"no episode with id {episode_id}")
+            if head.status != "open":
+                if must_be_open:
+                    raise StoreError(f"episode {episode_id} is {head.status}, not open")
+                return 0
+            n, t_max = conn.execute(select(func.count(), func.max(Step.t))
+                                    .where(Step.episode_id == episode_id)).one()
+            if n and t_max != n - 1:
+                raise StoreError(f"episode {episode_id} has {n} steps but t runs to {t_max}: "
+                                 "steps are missing; abort it instead")
+            meta = dict(head.meta or {})
+            if reason:
+                meta["abort_reason"] = reason
+            conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(
+                status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta))
+            return int(n)
+
+    # ---- reading
+
+    def _episode_headers(self, conn: Connection, *, domain: str | None = None,
+                         session_ids: Sequence[int] | None = None,
+                         participant_ids: Sequence[int] | None = None,
+                         status: str | Sequence[str] | None = "complete",
+                         phases: Sequence[str] | None = None,
+                         interface_kinds: Sequence[str] | None = None,
+                         episode_ids: Sequence[int] | None = None,
+                         after_id: int | None = None, limit: int | None = None) -> list[Any]:
+        e = EpisodeRow.__table__.c
+        s = Session.__table__.c
+        q = (select(e.id, e.session_id, s.participant_id, s.phase, e.domain, e.goal,
+                    e.interface_kind, e.interface_version, e.status, e.success, e.length,
+                    e.state_dim, e.command_dim, e.seed, e.meta, e.started_at, e.ended_at)
+             .join(Session.__table__, s.id == e.session_id))
+        statuses = _statuses(status)
+        if domain is not None:
+            q = q.where(e.domain == domain)
+        if statuses is not None:
+            q = q.where(e.status.in_(statuses))
+        if session_ids is not None:
+            q = q.where(e.session_id.in_([int(i) for i in session_ids]))
+        if participant_ids is not None:
+            q = q.where(s.participant_id.in_([int(i) for i in participant_ids]))
+        if phases is not None:
+            q = q.where(s.phase.in_(list(phases)))
+        if interface_kinds is not None:
+            q = q.where(e.interface_kind.in_(list(interface_kinds)))
+        if episode_ids is not None:
+            q = q.where(e.id.in_([int(i) for i in episode_ids]))
+        if after_id is not None:
+            q = q.where(e.id > after_id)
+        q = q.order_by(e.id)
+        if limit is not None:
+            if limit < 0:
+                raise StoreError(f"limit must be >= 0, got {limit}")
+            q = q.limit(int(limit))
+        return conn.execute(q).all()
+
+    @staticmethod
+    def _step_columns(conn: Connection, ids: Sequence[int]) -> tuple[list, ...]:
+        """(episode_id, t, state, next_state, command, action, reward) columns, ordered."""
+        st = Step.__table__.c
+        cols: tuple[list, ...] = ([], [], [], [], [], [], [])
+        for i in range(0, len(ids), _IDS_PER_QUERY):
+            chunk = list(ids[i:i + _IDS_PER_QUERY])
+            rows = conn.execute(
+                select(st.episode_id, st.t, st.state, st.next_state, st.command, st.action,
+                       st.reward).where(st.episode_id.in_(chunk)).order_by(st.episode_id, st.t)
+            ).all()
+            if rows:
+                for col, vals in zip(cols, zip(*rows, strict=True), strict=True):
+                    col.extend(vals)
+        return cols
+
+    @staticmethod
+    def _meta(h: Any) -> dict:
+        meta = dict(h.meta or {})
+        meta.update(episode_id=int(h.id), session_id=int(h.session_id),
+                    participant_id=int(h.participant_id), phase=h.phase, status=h.status,
+                    interface_kind=h.interface_kind, interface_version=h.interface_version,
+                    seed=h.seed, started_at=_iso(h.started_at), ended_at=_iso(h.ended_at))
+        return meta
+
+    def _fetch(self, conn: Connection, heads: Sequence[Any]) -> tuple[np.ndarray, np.ndarray,
+                                                                      tuple[list, ...]]:
+        """Bulk-read the steps of `heads`; returns (row -> episode index, t, columns) after
+        checking that each episode's steps are exactly t = 0..length-1."""
+        ids = [int(h.id) for h in heads]
+        cols = self._step_columns(conn, ids)
+        eid = np.asarray(cols[0], np.int64)
+        ts = np.asarray(cols[1], np.int64)
+        ep_index = np.searchsorted(np.asarray(ids, np.int64), eid)
+        counts = np.bincount(ep_index, minlength=len(ids)) if len(eid) else np.zeros(len(ids), int)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        if len(eid) and not np.array_equal(ts, np.arange(len(ts)) - starts[ep_index]):
+            bad = int(eid[np.flatnonzero(ts != np.arange(len(ts)) - starts[ep_index])[0]])
+            raise StoreError(f"episode {bad}: stored steps are not t = 0..length-1")
+        for h, n in zip(heads, counts, strict=True):
+            if h.status != "open" and int(n) != int(h.length):
+                raise StoreError(f"episode {h.id}: header says {h.length} steps, store has {n}")
+        return ep_index, ts, cols
+
+    def load_dataset(self, domain: str, session_ids: Sequence[int] | None = None,
+                     participant_ids: Sequence[int] | None = None,
+                     status: str | Sequence[str] | None = "complete",
+                     limit: int | None = None, *, phases: Sequence[str] | None = None,
+                     interface_kinds: Sequence[str] | None = None) -> TrajectoryDataset:
+        """Episodes of `domain` (filtered, oldest first) as padded arrays.
+
+        Values are exactly the float32 values stored. `status=None` takes every status;
+        the default takes complete episodes only (aborted ones are excluded). meta[i]
+        carries episode_id, session_id, participant_id, phase, interface kind/version...
+        """
+        with self._read() as conn:
+            heads = self._episode_headers(
+                conn, domain=domain, session_ids=session_ids, participant_ids=participant_ids,
+                status=status, phases=phases, interface_kinds=interface_kinds, limit=limit)
+            if not heads:
+                raise StoreError(f"no {status or 'stored'} episodes of domain {domain!r} "
+                                 f"match (sessions={session_ids}, participants={participant_ids}, "
+                                 f"phases={phases})")
+            dims = {(h.state_dim, h.command_dim) for h in heads}
+            if len(dims) != 1:
+                raise StoreError(f"domain {domain!r} episodes have mixed (state_dim, command_dim) "
+                                 f"{sorted(dims)}; filter them apart")
+            ep_index, ts, cols = self._fetch(conn, heads)
+        sd, cd = dims.pop()
+        n = len(heads)
+        lengths = np.bincount(ep_index, minlength=n).astype(np.int64) if len(ts) \
+            else np.zeros(n, np.int64)
+        t_max = int(lengths.max()) if n else 0
+        ds = TrajectoryDataset(
+            domain=domain,
+            states=np.zeros((n, t_max, sd), np.float32),
+            next_states=np.zeros((n, t_max, sd), np.float32),
+            commands=np.zeros((n, t_max, cd), np.float32),
+            actions=np.zeros((n, t_max), np.int64),
+            rewards=np.zeros((n, t_max), np.float32),
+            lengths=lengths,
+            success=np.array([bool(h.success) for h in heads], bool),
+            goals=np.array([int(h.goal) for h in heads], np.int64),
+            meta=[self._meta(h) for h in heads],
+        )
+        if len(ts):
+            ds.states[ep_index, ts] = np.frombuffer(b"".join(cols[2]), F32).reshape(-1, sd)
+            ds.next_states[ep_index, ts] = np.frombuffer(b"".join(cols[3]), F32).reshape(-1, sd)
+            ds.commands[ep_index, ts] = np.frombuffer(b"".join(cols[4]), F32).reshape(-1, cd)
+            ds.actions[ep_index, ts] = np.asarray(cols[5], np.int64)
+            ds.rewards[ep_index, ts] = np.asarray(cols[6], np.float64).astype(np.float32)
+        return ds
+
+    def iter_episodes(self, domain: str | None = None, session_ids: Sequence[int] | None = None,
+                      participant_ids: Sequence[int] | None = None,
+                      status: str | Sequence[str] | None = "complete", *,
+                      phases: Sequence[str] | None = None, chunk_size: int = 256
+                      ) -> Iterator[Episode]:
+        """Matching episodes one by one (oldest first), read `chunk_size` episodes per query."""
+        last = None
+        while True:
+            with self._read() as conn:
+                heads = self._episode_headers(
+                    conn, domain=domain, session_ids=session_ids, participant_ids=participant_ids,
+                    status=status, phases=phases, after_id=last, limit=chunk_size)
+                if not heads:
+                    return
+                ep_index, _, cols = self._fetch(conn, heads)
+            yield from self._decode(heads, ep_index, cols)
+            last = int(heads[-1].id)
+
+    def get_episode(self, episode_id: int) -> Episode:
+        """One episode (any status) by id."""
+        with self._read() as conn:
+            heads = self._episode_headers(conn, episode_ids=[episode_id], status=None)
+            if not heads:
+                raise StoreError(f"no episode with id {episode_id}")
+            ep_index, _, cols = self._fetch(conn, heads)
+        return next(self._decode(heads, ep_index, cols))
+
+    def _decode(self, heads: Sequence[Any], ep_index: np.ndarray, cols: tuple[list, ...]
+                ) -> Iterator[Episode]:
+        counts = np.bincount(ep_index, minlength=len(heads)) if len(ep_index) \
+            else np.zeros(len(heads), np.int64)
+        start = 0
+        for h, n in zip(heads, counts, strict=True):
+            sl = slice(start, start + int(n))
+            start += int(n)
+            sd, cd = int(h.state_dim), int(h.command_dim)
+            yield Episode(
+                domain=h.domain, goal=int(h.goal),
+                states=np.frombuffer(b"".join(cols[2][sl]), F32).reshape(-1, sd).astype(np.float32),
+                next_states=np.frombuffer(b"".join(cols[3][sl]), F32).reshape(-1, sd)
+                .astype(np.float32),
+                commands=np.frombuffer(b"".join(cols[4][sl]), F32).reshape(-1, cd)
+                .astype(np.float32),
+                actions=np.asarray(cols[5][sl], np.int64).reshape(-1),
+                rewards=np.asarray(cols[6][sl], np.float64).astype(np.float32).reshape(-1),
+                success=bool(h.success), meta=self._meta(h))
+
+    def episode_ids(self, domain: str | None = None, status: str | Sequence[str] | None = None,
+                    session_ids: Sequence[int] | None = None) -> list[int]:
+        with self._read() as conn:
+            return [int(h.id) for h in self._episode_headers(
+                conn, domain=domain, status=status, session_ids=session_ids)]
+
+    def counts(self) -> dict[str, int]:
+        """Rows per table."""
+        with self._read() as conn:
+            return {name: int(conn.execute(select(func.count()).select_from(table)).scalar_one())
+                    for name, table in Base.metadata.tables.items()}
+
+    # ---- surveys
+
+    def add_survey_response(self, session_id: int, item: str, value: float | None = None,
+                            text: str | None = None) -> int:
+        """One questionnaire answer (a Likert value, free text, or both)."""
+        if value is None and text is None:
+            raise StoreError(f"survey item {item!r}: give a value or a text")
+        if value is not None and not math.isfinite(float(value)):
+            raise StoreError(f"survey item {item!r}: value must be finite, got {value}")
+        with self._write() as conn:
+            self._require(conn, Session, session_id, "session")
+            res = conn.execute(SurveyResponse.__table__.insert().values(
+                session_id=session_id, item=item, value=None if value is None else float(value),
+                text=text, created_at=utcnow()))
+            return int(res.inserted_primary_key[0])
+
+    def survey_responses(self, session_id: int) -> list[dict]:
+        sr = SurveyResponse.__table__.c
+        with self._read() as conn:
+            rows = conn.execute(select(sr.id, sr.item, sr.value, sr.text, sr.created_at)
+                                .where(sr.session_id == session_id).order_by(sr.id)).mappings().all()
+        return [{**dict(r), "created_at": _iso(r["created_at"])} for r in rows]
