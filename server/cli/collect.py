@@ -1,9 +1,209 @@
-"""Subcommands of `orbit` (see server/cli/__init__.py)."""
+"""Subcommands of `orbit` (see server/cli/__init__.py): offline data collection.
+
+`orbit collect` reproduces the paper's offline data: K default directional interfaces,
+each calibrated with its own seed (seed + i), each recording M episodes with a
+simulated or recorded-gaze user, all written to the episode store (one store session
+per interface, with its calibration samples). The paper: 10 x 100 = 1K navigation
+episodes (about 98K steps), 20 x 100 for Lunar Lander.
+"""
 
 from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
 
 import typer
 
 
+@dataclass
+class CollectConfig:
+    """What `orbit collect` records."""
+
+    domain: str = "nav"
+    """Domain registry name (nav, pushing, lander)."""
+    db: str = "runs/offline.db"
+    """Episode store: a SQLite file path or any SQLAlchemy URL. Existing stores are appended to."""
+    interfaces: int = 10
+    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20 lander)."""
+    episodes_per_interface: int = 100
+    """Episodes recorded with each interface (paper: 100)."""
+    seed: int = 0
+    """Interface i uses seed + i for its calibration draws and its episodes."""
+    user: str = "simulated"
+    """"simulated" (the paper's command model) or "recorded" (real X2T gaze features)."""
+    participants: list[int] = field(default_factory=lambda: [0])
+    """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
+    simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
+    samples_per_direction: int = 10
+    """Calibration samples per screen direction (paper: 10 in simulation, 20 with people)."""
+    gaze_session: str = "offline"
+    """Recorded users only: which X2T recording session to replay (offline | default).
+    Offline collection uses the "offline" recording so that "default" stays unseen for evaluation."""
+    batch: int = 500
+    """Episodes rolled out in parallel per interface (numpy-batched domain and user)."""
+    phase: str = "offline"
+    """Session phase label written to the store."""
+
+
+def _make_user(cfg: CollectConfig, participant: int) -> tuple[Any, str]:
+    """The user for one interface, and the participant label the store files it under."""
+    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+
+    if cfg.user == "simulated":
+        user = SimulatedUser(cfg.domain, paper_command_config(cfg.domain, projection_seed=participant))
+        c = user.config
+        return user, f"sim-{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
+    if cfg.user == "recorded":
+        return (RecordedGazeUser(cfg.domain, participant, session=cfg.gaze_session),
+                f"x2t-P{participant}")
+    raise ValueError(f"--user must be 'simulated' or 'recorded', got {cfg.user!r}")
+
+
+def _calibrate(cfg: CollectConfig, user: Any, rng: Any) -> tuple[Any, Any, Any, Any]:
+    """Calibrate a directional interface, keeping the labelled samples for the store.
+
+    Same draws, in the same order, as `interface.directional.calibrate_estimator`, which
+    does not hand its samples back.
+    """
+    import numpy as np
+
+    from interface.directional import DirectionalInterface, GazeEstimator
+    from interface.users import CALIBRATION_DIRECTIONS
+
+    feats, labels = [], []
+    for d in range(len(CALIBRATION_DIRECTIONS)):
+        feats.append(user.calibration_commands(d, cfg.samples_per_direction, rng))
+        labels.append(np.full(cfg.samples_per_direction, d, np.int64))
+    x, k = np.concatenate(feats), np.concatenate(labels)
+    targets = CALIBRATION_DIRECTIONS[k]
+    return DirectionalInterface(cfg.domain, GazeEstimator().fit(x, targets)), x, targets, k
+
+
+def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
+    """Record the offline dataset into the store; returns the summary (also what --json prints)."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from interface.rollout import rollout, summarize
+    from server.store import EpisodeStore
+
+    if cfg.interfaces < 1 or cfg.episodes_per_interface < 1:
+        raise ValueError("--interfaces and --episodes-per-interface must be >= 1")
+    if not cfg.participants:
+        raise ValueError("give at least one --participant")
+    t_start = time.perf_counter()
+    rollout_s = write_s = 0.0
+    per_interface = []
+    all_episodes_summary: list[Any] = []
+    with EpisodeStore(cfg.db) as store:
+        before = store.counts()
+        bar = tqdm(total=cfg.interfaces * cfg.episodes_per_interface, unit="ep",
+                   desc=f"collect {cfg.domain}", disable=not progress, file=sys.stderr)
+        for i in range(cfg.interfaces):
+            seed_i = cfg.seed + i
+            participant = cfg.participants[i % len(cfg.participants)]
+            rng = np.random.default_rng(seed_i)
+            user, label = _make_user(cfg, participant)
+            interface, feats, targets, labels = _calibrate(cfg, user, rng)
+            t0 = time.perf_counter()
+            episodes = rollout(cfg.domain, interface, user, cfg.episodes_per_interface, rng,
+                               batch=cfg.batch, meta={"seed": seed_i, "interface_index": i})
+            t1 = time.perf_counter()
+            pid = store.get_or_add_participant(cfg.user, label, meta=user.describe())
+            sid = store.start_session(pid, cfg.phase, interface.kind, meta={
+                "seed": seed_i, "interface_index": i, "user": user.describe(),
+                "interface": {"kind": interface.kind, "version": interface.version},
+                "collect": asdict(cfg)})
+            cid = store.add_calibration(sid, interface.kind, interface.to_dict(), feats,
+                                        targets_xy=targets, target_labels=labels)
+            for ep in episodes:
+                store.add_episode(ep, sid)  # one transaction per episode
+                bar.update(1)
+            store.end_session(sid)
+            t2 = time.perf_counter()
+            rollout_s += t1 - t0
+            write_s += t2 - t1
+            s = summarize(episodes)
+            all_episodes_summary += [(e.success, e.length) for e in episodes]
+            per_interface.append({"index": i, "seed": seed_i, "participant": label,
+                                  "participant_id": pid, "session_id": sid,
+                                  "calibration_id": cid, "success_rate": s["success_rate"],
+                                  "mean_length": s["mean_length"]})
+            bar.set_postfix(success=f"{s['success_rate']:.2f}", length=f"{s['mean_length']:.0f}")
+        bar.close()
+        after = store.counts()
+        url, db_path = store.display_url, store.file_path
+    wall = time.perf_counter() - t_start
+    success = np.array([s for s, _ in all_episodes_summary], bool)
+    lengths = np.array([n for _, n in all_episodes_summary], np.int64)
+    summary: dict[str, Any] = {
+        "config": asdict(cfg),
+        "store": url,
+        "n_episodes": int(len(lengths)),
+        "n_steps": int(lengths.sum()),
+        "success_rate": float(success.mean()),
+        "mean_length": float(lengths.mean()),
+        "wall_time_s": round(wall, 3),
+        "rollout_time_s": round(rollout_s, 3),
+        "store_write_time_s": round(write_s, 3),
+        "episodes_written_per_s": round(len(lengths) / write_s, 1) if write_s else None,
+        "rows_added": {k: after[k] - before.get(k, 0) for k in after},
+        "rows_total": after,
+        "per_interface": per_interface,
+    }
+    if db_path is not None:  # after close(): the WAL is checkpointed into the file
+        summary["file_size_bytes"] = db_path.stat().st_size
+        summary["file_size_mb"] = round(db_path.stat().st_size / 2**20, 2)
+    return summary
+
+
+def collect(
+    domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
+    interfaces: int = typer.Option(10, help="Directional interfaces, each calibrated with seed + i."),
+    episodes_per_interface: int = typer.Option(100, help="Episodes per interface."),
+    db: str = typer.Option(..., help="Episode store: SQLite file path or SQLAlchemy URL (appended to)."),
+    seed: int = typer.Option(0, help="Base seed; interface i uses seed + i."),
+    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    participant: list[int] = typer.Option(
+        [0], help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
+                  "Cycled over the interfaces."),
+    samples_per_direction: int = typer.Option(10, help="Calibration samples per direction."),
+    gaze_session: str = typer.Option("offline", help="Recorded users: X2T session to replay."),
+    batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
+    out: Path | None = typer.Option(None, help="Also write the summary JSON to this file."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Record offline data: K calibrated directional interfaces x M episodes into the store."""
+    from server.store import StoreError
+
+    cfg = CollectConfig(domain=domain, db=db, interfaces=interfaces,
+                        episodes_per_interface=episodes_per_interface, seed=seed, user=user,
+                        participants=list(participant), samples_per_direction=samples_per_direction,
+                        gaze_session=gaze_session, batch=batch)
+    try:
+        summary = run_collection(cfg, progress=not as_json or sys.stderr.isatty())
+    except (ValueError, StoreError, FileNotFoundError) as e:
+        typer.echo(f"orbit collect: {e}", err=True)
+        raise typer.Exit(2) from e
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(summary, indent=2) + "\n")
+    if as_json:
+        typer.echo(json.dumps(summary, indent=2))
+    else:
+        typer.echo(
+            f"{summary['n_episodes']} {domain} episodes ({summary['n_steps']} steps) from "
+            f"{interfaces} interfaces -> {summary['store']}\n"
+            f"success {summary['success_rate']:.3f}, mean length {summary['mean_length']:.1f}; "
+            f"{summary['wall_time_s']:.1f} s wall ({summary['rollout_time_s']:.1f} s rollouts, "
+            f"{summary['store_write_time_s']:.1f} s store writes)"
+            + (f"; {summary['file_size_mb']} MiB" if "file_size_mb" in summary else ""))
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
+    app.command("collect")(collect)

@@ -219,6 +219,17 @@ class EpisodeStore:
     def _safe_url(self) -> str:
         return make_url(self.url).render_as_string(hide_password=True)
 
+    @property
+    def display_url(self) -> str:
+        """The URL with any password masked (for logs and result files)."""
+        return self._safe_url()
+
+    @property
+    def file_path(self) -> Path | None:
+        """The SQLite database file, or None for a server database or in-memory SQLite."""
+        db = make_url(self.url).database
+        return Path(db) if self.is_sqlite and db and db != ":memory:" else None
+
     def __repr__(self) -> str:
         return f"EpisodeStore({self._safe_url()!r})"
 
