@@ -91,10 +91,19 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     from interface.rollout import rollout, summarize
     from server.store import EpisodeStore
 
+    from interface.domains import DOMAINS
+
+    if cfg.domain not in DOMAINS:
+        raise ValueError(f"unknown domain {cfg.domain!r}; known: {sorted(DOMAINS)}")
     if cfg.interfaces < 1 or cfg.episodes_per_interface < 1:
         raise ValueError("--interfaces and --episodes-per-interface must be >= 1")
+    if cfg.samples_per_direction < 1:
+        raise ValueError("--samples-per-direction must be >= 1")
     if not cfg.participants:
         raise ValueError("give at least one --participant")
+    # Build every user before touching the store, so bad input (unknown user kind, missing
+    # gaze recordings) fails before anything is written. Users are reset per rollout.
+    users = {p: _make_user(cfg, p) for p in dict.fromkeys(cfg.participants)}
     t_start = time.perf_counter()
     rollout_s = write_s = 0.0
     per_interface = []
@@ -107,7 +116,7 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             seed_i = cfg.seed + i
             participant = cfg.participants[i % len(cfg.participants)]
             rng = np.random.default_rng(seed_i)
-            user, label = _make_user(cfg, participant)
+            user, label = users[participant]
             interface, feats, targets, labels = _calibrate(cfg, user, rng)
             t0 = time.perf_counter()
             episodes = rollout(cfg.domain, interface, user, cfg.episodes_per_interface, rng,

@@ -489,10 +489,7 @@ class EpisodeStore:
                 session_id=session_id, status=status, interface_kind=str(kind),
                 interface_version=version, started_at=started, ended_at=ended, **header))
             eid = int(res.inserted_primary_key[0])
-            if rows:
-                for r in rows:
-                    r["episode_id"] = eid
-                conn.execute(Step.__table__.insert(), rows)
+            self._insert_steps(conn, eid, rows)
         return eid
 
     def add_episodes(self, episodes: Sequence[Episode], session_id: int, **kw: Any) -> list[int]:
@@ -500,7 +497,7 @@ class EpisodeStore:
         return [self.add_episode(e, session_id, **kw) for e in episodes]
 
     def _episode_payload(self, episode: Episode, meta: dict, seed: int | None
-                         ) -> tuple[dict, list[dict]]:
+                         ) -> tuple[dict, list[tuple]]:
         """Validated episode-row values and step rows (without episode_id)."""
         t = episode.length
         states = np.asarray(episode.states)
@@ -522,10 +519,30 @@ class EpisodeStore:
                               "episode meta"),
         }
         ks, kc = 4 * sd, 4 * cd
-        rows = [{"t": i, "state": s[i * ks:(i + 1) * ks], "next_state": ns[i * ks:(i + 1) * ks],
-                 "command": c[i * kc:(i + 1) * kc], "action": a[i], "reward": r[i]}
-                for i in range(t)]
+        rows = [(i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks], c[i * kc:(i + 1) * kc],
+                 a[i], r[i]) for i in range(t)]
         return header, rows
+
+    _STEP_COLUMNS = ("episode_id", "t", "state", "next_state", "command", "action", "reward")
+
+    def _insert_steps(self, conn: Connection, episode_id: int, rows: Sequence[tuple]) -> None:
+        """Bulk-insert (t, state, next_state, command, action, reward) rows of one episode.
+
+        SQLite and psycopg take one driver-level executemany of plain tuples (the column
+        types need no conversion: bytes, int, float); that halves the write time against
+        Core's per-row parameter processing. Other backends go through Core.
+        """
+        if not rows:
+            return
+        params = [(episode_id, *r) for r in rows]
+        mark = {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
+        if mark is None:
+            conn.execute(Step.__table__.insert(),
+                         [dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params])
+            return
+        sql = (f"INSERT INTO steps ({', '.join(self._STEP_COLUMNS)}) "
+               f"VALUES ({', '.join([mark] * len(self._STEP_COLUMNS))})")
+        conn.exec_driver_sql(sql, params)
 
     # ---- episodes: step by step (the live server)
 
@@ -562,13 +579,10 @@ class EpisodeStore:
             a = _as_int_array(actions, "actions", n).tolist()
             r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
             ks, kc = 4 * sd, 4 * cd
-            rows = [{"episode_id": episode_id, "t": t0 + i, "state": s[i * ks:(i + 1) * ks],
-                     "next_state": ns[i * ks:(i + 1) * ks], "command": c[i * kc:(i + 1) * kc],
-                     "action": a[i], "reward": r[i]} for i in range(n)]
-            if not rows:
-                return
+            rows = [(t0 + i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks],
+                     c[i * kc:(i + 1) * kc], a[i], r[i]) for i in range(n)]
             try:
-                conn.execute(Step.__table__.insert(), rows)
+                self._insert_steps(conn, episode_id, rows)
             except IntegrityError as e:
                 raise StoreError(f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap "
                                  f"steps already stored") from e
