@@ -88,10 +88,9 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     import numpy as np
     from tqdm import tqdm
 
+    from interface.domains import DOMAINS
     from interface.rollout import rollout, summarize
     from server.store import EpisodeStore
-
-    from interface.domains import DOMAINS
 
     if cfg.domain not in DOMAINS:
         raise ValueError(f"unknown domain {cfg.domain!r}; known: {sorted(DOMAINS)}")
