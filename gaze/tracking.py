@@ -1,0 +1,357 @@
+"""Face and eye localisation with OpenCV's bundled Haar cascades, tracked between frames.
+
+Cost is what matters here: on one core a full-frame Haar face search takes several
+milliseconds even on a downscaled frame, far more than decoding a 640x480 JPEG. So
+the tracker runs the cascades rarely and follows the face in between by template
+matching, which is also what makes the eye positions stable enough for gaze:
+
+* **acquire** (no track, or track lost): Haar face search on the frame downscaled to
+  ``detect_width``, then a re-detection in a small window at a finer scale for an
+  accurate box; the Haar eye cascade is run once on the face to find both eyes.
+  The eye centres are stored relative to the face box ("anchors"), and a template
+  of the eye band (both eyes and brows) is cut at a canonical scale.
+* **track** (every frame): match the eye-band template in a window around the last
+  position (normalised cross-correlation, sub-pixel peak). The template is fixed for
+  the track, so the position does not drift; it is the face's anatomy (lids, brows,
+  eye corners, nose bridge), not the moving iris, that dominates the match.
+* **verify** (every ``verify_every`` frames): Haar face re-detection near the tracked
+  box confirms there still is a face, and smooths the face size. A failed match or
+  repeated failed verification drops the track; the next frame re-acquires.
+
+Why not run the Haar eye cascade every frame: its box follows the iris (about 60% of
+an iris shift on the test photo), which would cancel most of the gaze signal in the
+eye crops. Anchors from the face's anatomy do not.
+
+Conventions: boxes are (x, y, w, h) floats in frame pixels; faces are square (Haar
+boxes are). ``eyes[0]`` is the subject's **left** eye and ``eyes[1]`` the subject's
+right eye, as in iTracker/dlib; in an unmirrored webcam image the subject's left eye
+is on the image's right (larger x). Head roll is not compensated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+Box = tuple[float, float, float, float]
+Point = tuple[float, float]
+
+# Anthropometric fall-back eye centres in face-box units (u right, v down) for a Haar
+# frontal-face box, used when the eye cascade misses an eye at acquisition.
+# Measured on the astronaut photo: (0.747, 0.366) and (0.253, 0.356).
+DEFAULT_EYE_ANCHORS: tuple[Point, Point] = ((0.70, 0.38), (0.30, 0.38))
+
+# The eye band used for tracking, in face-box units.
+_BAND_U = (0.10, 0.90)
+_BAND_V = (0.20, 0.56)
+# Half-axes (face widths) of the region masked out around each eye when matching the band.
+_IRIS_MASK = (0.10, 0.055)
+
+
+@dataclass
+class TrackerConfig:
+    """Detection / tracking settings (defaults tuned for 640x480 webcam frames)."""
+
+    face_cascade: str = "haarcascade_frontalface_default.xml"
+    """Face cascade file in cv2.data.haarcascades (``default`` is the fastest of the frontal ones)."""
+    eye_cascade: str = "haarcascade_eye.xml"
+    """Eye cascade file in cv2.data.haarcascades."""
+    detect_width: int = 192
+    """Width the frame is downscaled to for the full-frame face search. The cascade window
+    is 24 px, so the smallest face found is 24/192 = 1/8 of the frame width (80 px at 640)."""
+    detect_scale_factor: float = 1.2
+    """Pyramid step of the full-frame search (coarse: the box is refined afterwards)."""
+    refine_face_px: float = 64.0
+    """Re-detection window resolution: the face is resampled to about this width."""
+    refine_scale_factor: float = 1.1
+    """Pyramid step of the re-detection (fine: it sets the face size)."""
+    verify_every: int = 30
+    """Run the Haar face check every this many tracked frames (0 = never)."""
+    max_failed_verifications: int = 2
+    """Drop the track after this many consecutive failed face checks."""
+    canonical_px: int = 64
+    """Face width (px) at which the eye-band template is cut and matched."""
+    search_margin: float = 0.25
+    """How far (face widths) the template is searched around the last position: the largest
+    head movement between two frames that is followed without re-detection."""
+    min_match_score: float = 0.5
+    """Normalised cross-correlation below which the track is considered lost."""
+    size_smoothing: float = 0.3
+    """Weight of a new Haar face size in the running face-size estimate."""
+    rebuild_size_change: float = 0.12
+    """Re-cut the template when the face size changed by more than this fraction."""
+    eye_face_px: int = 112
+    """Face width at which the eye cascade runs (its window is 20 px)."""
+    min_neighbors: int = 3
+    """minNeighbors of the Haar searches."""
+
+
+@dataclass(frozen=True)
+class FaceObservation:
+    """Where the face and eyes are in one frame."""
+
+    box: Box
+    """Face box (x, y, w, h), frame pixels."""
+    eyes: tuple[Point, Point]
+    """Centres of the subject's left and right eye, frame pixels."""
+    eyes_detected: int
+    """How many eyes the eye cascade found when this track's anchors were set (0-2)."""
+    match_score: float
+    """Template match score of this frame (1.0 on the acquiring frame)."""
+    event: str
+    """'acquired', 'tracked' or 'verified': what the tracker did on this frame."""
+
+
+@lru_cache(maxsize=8)
+def load_cascade(name: str) -> cv2.CascadeClassifier:
+    """Load a cascade that ships with opencv-python (cv2.data.haarcascades)."""
+    path = cv2.data.haarcascades + name
+    cascade = cv2.CascadeClassifier(path)
+    if cascade.empty():
+        raise FileNotFoundError(f"OpenCV Haar cascade not found or unreadable: {path}")
+    return cascade
+
+
+def _affine_to(box: Box, out_px: float, u0: float = 0.0, v0: float = 0.0) -> np.ndarray:
+    """Affine map from frame pixels to a canonical face image where the face is ``out_px``
+    wide and face-box point (u0, v0) maps to the origin."""
+    x, y, w, _ = box
+    k = out_px / w
+    return np.array([[k, 0.0, -k * (x + u0 * w)], [0.0, k, -k * (y + v0 * w)]], dtype=np.float64)
+
+
+class Pyramid:
+    """A grey frame with lazily built 1/2, 1/4, ... levels (INTER_AREA), so that resampling a
+    face to a small canonical size averages pixels instead of aliasing (warpAffine does not)."""
+
+    def __init__(self, gray: np.ndarray):
+        self.levels = [gray]
+
+    def level(self, i: int) -> np.ndarray:
+        while len(self.levels) <= i:
+            top = self.levels[-1]
+            h, w = top.shape[:2]
+            if min(h, w) < 16:
+                break
+            self.levels.append(cv2.resize(top, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+        return self.levels[min(i, len(self.levels) - 1)]
+
+    def warp(self, affine: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+        """cv2.warpAffine of the frame (affine maps frame px -> output px), from the coarsest
+        level that still has at least the output's resolution."""
+        k = float(np.hypot(affine[0, 0], affine[1, 0]))
+        lvl = 0
+        while k * 2 ** (lvl + 1) <= 1.0 and lvl < 4:
+            lvl += 1
+        img = self.level(lvl)
+        lvl = len(self.levels) - 1 if img is self.levels[-1] else lvl
+        if lvl > 0:
+            # level pixel i covers frame pixels [i*s, (i+1)*s): frame x = s * x_l + (s - 1) / 2
+            s = float(2**lvl)
+            to_frame = np.array([[s, 0.0, (s - 1) / 2], [0.0, s, (s - 1) / 2], [0.0, 0.0, 1.0]])
+            affine = affine @ to_frame
+        return cv2.warpAffine(img, affine, size, flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_REPLICATE)
+
+
+def subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
+    """(x, y, value) of the maximum of a correlation map, refined by a parabola fit."""
+    _, max_val, _, (mx, my) = cv2.minMaxLoc(res)
+    fx, fy = float(mx), float(my)
+    h, w = res.shape
+    if 0 < mx < w - 1:
+        left, mid, right = res[my, mx - 1], res[my, mx], res[my, mx + 1]
+        den = left - 2 * mid + right
+        if den < 0:
+            fx += float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
+    if 0 < my < h - 1:
+        up, mid, down = res[my - 1, mx], res[my, mx], res[my + 1, mx]
+        den = up - 2 * mid + down
+        if den < 0:
+            fy += float(np.clip(0.5 * (up - down) / den, -0.5, 0.5))
+    return fx, fy, float(max_val)
+
+
+class FaceTracker:
+    """Stateful face/eye tracker for one camera stream (one participant). Cheap to create."""
+
+    def __init__(self, config: TrackerConfig | None = None):
+        self.config = config or TrackerConfig()
+        self._face = load_cascade(self.config.face_cascade)
+        self._eye = load_cascade(self.config.eye_cascade)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the current track (next frame does a full search)."""
+        self._box: Box | None = None
+        self._anchors: tuple[Point, Point] = DEFAULT_EYE_ANCHORS
+        self._eyes_detected = 0
+        self._template: np.ndarray | None = None
+        self._mask: np.ndarray | None = None
+        self._template_w = 0.0
+        self._since_verify = 0
+        self._failed_verifications = 0
+
+    @property
+    def tracking(self) -> bool:
+        return self._box is not None
+
+    # ------------------------------------------------------------------ public
+    def update(self, frame: np.ndarray | Pyramid) -> FaceObservation | None:
+        """Locate the face in this frame ((H, W) uint8 or its Pyramid); None when there is no face."""
+        gray = frame if isinstance(frame, Pyramid) else Pyramid(frame)
+        if self._box is not None:
+            obs = self._track(gray)
+            if obs is not None:
+                return obs
+            self.reset()
+        return self._acquire(gray)
+
+    # ------------------------------------------------------------------ stages
+    def _acquire(self, gray: Pyramid) -> FaceObservation | None:
+        cfg = self.config
+        height, width = gray.levels[0].shape
+        k = min(1.0, cfg.detect_width / width)
+        small = cv2.resize(gray.level(int(np.log2(1 / k)) if k < 1 else 0),
+                           (round(width * k), round(height * k)), interpolation=cv2.INTER_AREA)
+        faces = self._face.detectMultiScale(
+            small, scaleFactor=cfg.detect_scale_factor, minNeighbors=cfg.min_neighbors,
+            minSize=(24, 24),
+        )
+        if len(faces) == 0:
+            return None
+        fx, fy, fw, fh = max(faces, key=lambda f: f[2] * f[3])  # the largest face: the participant
+        coarse: Box = (fx / k, fy / k, fw / k, fh / k)
+        box = self._redetect(gray, coarse) or coarse
+        self._box = box
+        self._anchors, self._eyes_detected = self._find_eyes(gray, box)
+        self._cut_template(gray, box)
+        self._since_verify = 0
+        self._failed_verifications = 0
+        return self._observation(1.0, "acquired")
+
+    def _track(self, gray: Pyramid) -> FaceObservation | None:
+        cfg = self.config
+        assert self._box is not None and self._template is not None
+        box = self._box
+        c = cfg.canonical_px
+        margin = cfg.search_margin * c
+        th, tw = self._template.shape
+        # Search window: the template's region grown by the margin, in canonical pixels.
+        affine = _affine_to(box, c, _BAND_U[0], _BAND_V[0])
+        affine[:, 2] += margin
+        window = gray.warp(affine, (int(tw + 2 * margin), int(th + 2 * margin)))
+        res = cv2.matchTemplate(window, self._template, cv2.TM_CCOEFF_NORMED, mask=self._mask)
+        res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
+        px, py, score = subpixel_peak(res)
+        if not np.isfinite(score) or score < cfg.min_match_score:
+            return None
+        scale = box[2] / c
+        box = (box[0] + (px - margin) * scale, box[1] + (py - margin) * scale, box[2], box[3])
+        self._box = box
+        event = "tracked"
+        self._since_verify += 1
+        if cfg.verify_every and self._since_verify >= cfg.verify_every:
+            self._since_verify = 0
+            if not self._verify(gray):
+                return None if self._box is None else self._observation(score, "tracked")
+            event = "verified"
+        return self._observation(score, event)
+
+    def _verify(self, gray: Pyramid) -> bool:
+        """Haar check near the tracked box; smooths the face size. False = track dropped."""
+        cfg = self.config
+        assert self._box is not None
+        found = self._redetect(gray, self._box)
+        if found is None:
+            self._failed_verifications += 1
+            if self._failed_verifications >= cfg.max_failed_verifications:
+                self.reset()
+                return False
+            return True
+        self._failed_verifications = 0
+        x, y, w, _ = self._box
+        cx, cy = x + w / 2, y + w / 2
+        hx, hy, hw, _ = found
+        if np.hypot(hx + hw / 2 - cx, hy + hw / 2 - cy) > 0.2 * w:
+            # Template and detector disagree: trust the detector, start a fresh track.
+            self.reset()
+            return False
+        # Keep the tracked centre (precise), take a smoothed size from the detector.
+        new_w = (1 - cfg.size_smoothing) * w + cfg.size_smoothing * hw
+        self._box = (cx - new_w / 2, cy - new_w / 2, new_w, new_w)
+        if abs(new_w / self._template_w - 1) > cfg.rebuild_size_change:
+            self._cut_template(gray, self._box)
+        return True
+
+    def _redetect(self, gray: Pyramid, box: Box) -> Box | None:
+        """Haar face search in a window around ``box``, at a resolution where the face is
+        ``refine_face_px`` wide; returns the box closest in size/position, or None."""
+        cfg = self.config
+        r = cfg.refine_face_px
+        pad = 0.35  # window = box grown by this many face widths on each side
+        affine = _affine_to(box, r, -pad, -pad)
+        side = int(round(r * (1 + 2 * pad)))
+        window = gray.warp(affine, (side, side))
+        faces = self._face.detectMultiScale(
+            window, scaleFactor=cfg.refine_scale_factor, minNeighbors=cfg.min_neighbors,
+            minSize=(int(r * 0.75), int(r * 0.75)), maxSize=(int(r * 1.33), int(r * 1.33)),
+        )
+        if len(faces) == 0:
+            return None
+        centre = r * (0.5 + pad)
+        fx, fy, fw, _ = min(faces, key=lambda f: abs(f[0] + f[2] / 2 - centre) + abs(f[1] + f[3] / 2 - centre))
+        k = box[2] / r
+        x0, y0 = box[0] - pad * box[2], box[1] - pad * box[2]
+        return (x0 + fx * k, y0 + fy * k, fw * k, fw * k)
+
+    def _find_eyes(self, gray: Pyramid, box: Box) -> tuple[tuple[Point, Point], int]:
+        """Eye cascade on the upper face; anchors in face-box units, and how many were found."""
+        cfg = self.config
+        e = cfg.eye_face_px
+        face = gray.warp(_affine_to(box, e), (e, int(e * 0.62)))
+        anchors = list(DEFAULT_EYE_ANCHORS)
+        found = 0
+        for i, (u_exp, v_exp) in enumerate(DEFAULT_EYE_ANCHORS):
+            x0 = 0 if u_exp < 0.5 else e // 2 - int(0.05 * e)
+            half = face[:, x0 : x0 + int(0.55 * e)]
+            eyes = self._eye.detectMultiScale(
+                half, scaleFactor=1.1, minNeighbors=cfg.min_neighbors,
+                minSize=(max(20, int(0.16 * e)),) * 2, maxSize=(int(0.42 * e),) * 2,
+            )
+            best, best_d = None, 0.15  # reject detections far from where an eye can be
+            for ex, ey, ew, eh in eyes:
+                u = (x0 + ex + ew / 2) / e
+                v = (ey + eh / 2) / e
+                d = float(np.hypot(u - u_exp, v - v_exp))
+                if d < best_d:
+                    best, best_d = (u, v), d
+            if best is not None:
+                anchors[i] = best
+                found += 1
+        return (anchors[0], anchors[1]), found
+
+    def _cut_template(self, gray: Pyramid, box: Box) -> None:
+        c = self.config.canonical_px
+        size = (int(round((_BAND_U[1] - _BAND_U[0]) * c)), int(round((_BAND_V[1] - _BAND_V[0]) * c)))
+        self._template = gray.warp(_affine_to(box, c, _BAND_U[0], _BAND_V[0]), size)
+        self._template_w = box[2]
+        # Mask out the eye openings around the anchors: the irises move with gaze, and a match
+        # that included them would follow the iris (~30% of its shift on the test photo),
+        # cancelling gaze signal. Lids' outer parts, eye corners, brows and nose bridge remain.
+        mask = np.full(self._template.shape, 255, dtype=np.uint8)
+        for u, v in self._anchors:
+            centre = (int(round((u - _BAND_U[0]) * c)), int(round((v - _BAND_V[0]) * c)))
+            axes = (int(round(_IRIS_MASK[0] * c)), int(round(_IRIS_MASK[1] * c)))
+            cv2.ellipse(mask, centre, axes, 0, 0, 360, 0, thickness=-1)
+        self._mask = mask
+
+    def _observation(self, score: float, event: str) -> FaceObservation:
+        assert self._box is not None
+        x, y, w, _ = self._box
+        eyes = tuple((x + u * w, y + v * w) for u, v in self._anchors)
+        return FaceObservation(box=self._box, eyes=eyes, eyes_detected=self._eyes_detected,
+                               match_score=score, event=event)
