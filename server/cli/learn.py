@@ -1,9 +1,156 @@
-"""Subcommands of `orbit` (see server/cli/__init__.py)."""
+"""Subcommands of `orbit` (see server/cli/__init__.py): ORBIT learning.
+
+    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|paper]
+    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user simulated|recorded
+    orbit ablate   --domain nav --scale quick --seeds 3 --out results/ablation_quick
+
+Training itself lives in interface/orbit; these commands parse arguments, read the store
+and write result files.
+"""
 
 from __future__ import annotations
 
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
 import typer
+
+ABLATION_ORDER = ["directional", "bc", "filtered_bc", "vanilla_iql", "orbit", "no_nda", "no_vib",
+                  "no_history_encoder", "partial_traj_embedding", "end_to_end_encoder",
+                  "offline_500", "offline_100", "no_pretraining"]
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, n))
+
+
+def _command_line() -> str:
+    return "orbit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def _load_offline(db: str, domain: str, participants: list[int] | None = None):
+    from server.store import EpisodeStore
+
+    with EpisodeStore(db) as store:
+        kw = {}
+        if participants:
+            kw["participant_ids"] = participants
+        data = store.load_dataset(domain, **kw)
+    if data.n_episodes == 0:
+        raise ValueError(f"the store {db} has no complete {domain} episodes")
+    return data
+
+
+def pretrain_cmd(
+    db: str = typer.Option(..., help="Episode store (SQLite path or SQLAlchemy URL) with the offline data."),
+    domain: str = typer.Option("nav", help="nav | pushing | lander."),
+    out: Path = typer.Option(..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."),
+    variant: str = typer.Option("orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."),
+    scale: str = typer.Option("quick", help="quick (CPU budget) | paper (appendix step counts) | tiny."),
+    seed: int = typer.Option(0, help="Seed for initialisation and sampling."),
+    threads: int = typer.Option(1, help="torch CPU threads."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
+    from interface.orbit import make_config, pretrain
+
+    _threads(threads)
+    try:
+        cfg = make_config(domain, variant, scale)
+        cfg.extra["command"] = _command_line()
+        data = _load_offline(db, domain)
+        if variant in ("offline_500", "offline_100"):
+            data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
+        t0 = time.perf_counter()
+        agent = pretrain(data, cfg, seed, log_path=out.with_suffix(".jsonl"),
+                         progress=sys.stderr.isatty())
+    except ValueError as e:
+        typer.echo(f"orbit pretrain: {e}", err=True)
+        raise typer.Exit(2) from e
+    agent.meta["db"] = db
+    agent.save(out)
+    summary = {"checkpoint": str(out), "log": str(out.with_suffix(".jsonl")), "domain": domain,
+               "variant": variant, "scale": scale, "seed": seed, "episodes": data.n_episodes,
+               "steps": data.n_steps, "train_s": round(time.perf_counter() - t0, 1)}
+    typer.echo(json.dumps(summary, indent=2) if as_json else
+               f"trained {variant} on {data.n_episodes} {domain} episodes in {summary['train_s']} s -> {out}")
+
+
+def finetune_cmd(
+    ckpt: Path = typer.Option(..., help="Pretrained checkpoint."),
+    db: str = typer.Option(..., help="Episode store holding the offline data (50/50 batches, trust region)."),
+    episodes: int = typer.Option(200, help="Online episodes."),
+    user: str = typer.Option("simulated", help="simulated | recorded."),
+    participant: int = typer.Option(0, help="Recorded: X2T participant 0..7; simulated: projection seed."),
+    gaze_session: str = typer.Option("default", help="Recorded: X2T session replayed online."),
+    seed: int = typer.Option(0, help="Seed."),
+    out: Path = typer.Option(None, help="Learning-curve JSON (default: beside the checkpoint)."),
+    save: Path = typer.Option(None, help="Also save the fine-tuned agent here."),
+    threads: int = typer.Option(1, help="torch CPU threads."),
+) -> None:
+    """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
+    from interface.orbit import FineTuner, OrbitAgent
+    from interface.orbit.agent import CheckpointError
+    from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
+
+    _threads(threads)
+    try:
+        agent = OrbitAgent.load(ckpt)
+        domain = agent.cfg.domain
+        offline = _load_offline(db, domain)
+        u = make_user(domain, user, participant, gaze_session)
+        tuner = FineTuner(agent, offline, seed=seed)
+    except (CheckpointError, ValueError, FileNotFoundError) as e:
+        typer.echo(f"orbit finetune: {e}", err=True)
+        raise typer.Exit(2) from e
+    curve = run_online(agent, tuner, domain, u, episodes, seed, progress=sys.stderr.isatty())
+    directional = evaluate_directional(domain, u, 500, seed)
+    res = {"command": _command_line(), "checkpoint": str(ckpt), "user": u.describe(),
+           "episodes": episodes, "curve": curve,
+           "success_smoothed_20": smooth([c["success"] for c in curve]),
+           "success_first50": sum(c["success"] for c in curve[:50]) / max(1, min(50, len(curve))),
+           "success_last50": sum(c["success"] for c in curve[-50:]) / max(1, min(50, len(curve))),
+           "directional_same_user": directional,
+           "mean_update_s": sum(c["update_s"] for c in curve) / max(1, len(curve))}
+    out = out or ckpt.with_name(ckpt.stem + "_finetune.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2) + "\n")
+    if save:
+        tuner.agent.save(save)
+    typer.echo(f"fine-tuned {episodes} episodes: success first50 {res['success_first50']:.2f}, last50 "
+               f"{res['success_last50']:.2f} (directional {directional['success_rate']:.2f}) -> {out}")
+
+
+def ablate_cmd(
+    domain: str = typer.Option("nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."),
+    scale: str = typer.Option("quick", help="quick | paper | tiny."),
+    seeds: int = typer.Option(3, help="Seeds (each with its own offline dataset)."),
+    out: Path = typer.Option(..., help="Output folder (ablation.json, ablation.md, logs/)."),
+    variants: str = typer.Option("", help="Comma-separated subset (default: all for nav; directional,orbit for lander)."),
+    episodes: int = typer.Option(500, help="Evaluation episodes per seed."),
+    threads: int = typer.Option(1, help="torch CPU threads."),
+) -> None:
+    """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
+    from interface.orbit.experiments import run_ablation
+
+    _threads(threads)
+    vs = [v for v in variants.split(",") if v] or (ABLATION_ORDER if domain == "nav" else ["directional", "orbit"])
+    bad = [v for v in vs if v not in ABLATION_ORDER]
+    if bad:
+        typer.echo(f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True)
+        raise typer.Exit(2)
+    res = run_ablation(domain, scale, seeds, out, vs, episodes, _command_line(), progress=sys.stderr.isatty())
+    typer.echo((out / "ablation.md").read_text())
+    typer.echo(f"wall {res['wall_s']} s -> {out}")
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
+    app.command("pretrain")(pretrain_cmd)
+    app.command("finetune")(finetune_cmd)
+    app.command("ablate")(ablate_cmd)

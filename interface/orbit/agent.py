@@ -1,0 +1,217 @@
+"""OrbitAgent: the trained networks, self-describing checkpoints, and the batched Interface."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import importlib.metadata as md
+import io
+import threading
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from interface.orbit.config import OrbitConfig
+from interface.orbit.networks import (
+    Discriminator,
+    HistoryEncoder,
+    Policy,
+    QNetwork,
+    RewardDecoder,
+    TrajectoryEncoder,
+    VNetwork,
+    value_cond_dim,
+)
+
+CHECKPOINT_FORMAT = "orbit-checkpoint"
+CHECKPOINT_VERSION = 1
+
+POLICY_MODULES = ("policy", "hist_encoder")
+"""What the live interface needs (and what FineTuner swaps in atomically)."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt, or not an ORBIT checkpoint."""
+
+
+def _versions() -> dict[str, str]:
+    out = {"torch": torch.__version__, "numpy": np.__version__}
+    try:
+        out["orbit-hmi"] = md.version("orbit-hmi")
+    except md.PackageNotFoundError:
+        out["orbit-hmi"] = "unknown"
+    return out
+
+
+def uses_history_encoder(cfg: OrbitConfig) -> bool:
+    return cfg.variant not in ("vanilla_iql", "no_history_encoder")
+
+
+def uses_trajectory_encoder(cfg: OrbitConfig) -> bool:
+    return cfg.variant not in ("vanilla_iql", "bc", "filtered_bc")
+
+
+class OrbitAgent(nn.Module):
+    """All networks of one ORBIT run (which ones exist depends on the variant)."""
+
+    def __init__(self, cfg: OrbitConfig):
+        super().__init__()
+        self.cfg = cfg
+        cond = value_cond_dim(cfg)
+        if uses_trajectory_encoder(cfg):
+            self.traj_encoder = TrajectoryEncoder(cfg)
+            self.decoder = RewardDecoder(cfg)
+        if cfg.use_discriminator:
+            self.discriminator = Discriminator(cfg)
+        if cfg.variant not in ("bc", "filtered_bc"):
+            self.q = QNetwork(cfg, cond)
+            self.q_target = copy.deepcopy(self.q).requires_grad_(False)
+            self.v = VNetwork(cfg, cond)
+        if uses_history_encoder(cfg):
+            self.hist_encoder = HistoryEncoder(cfg)
+        self.policy = Policy(cfg, cond)
+        self.meta: dict = {}
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict:  # locks cannot be copied (deepcopy, pickling)
+        state = self.__dict__.copy()
+        state.pop("_lock", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        self._lock = threading.Lock()
+
+    # ---- checkpoints
+    def checkpoint(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "domain": self.cfg.domain,
+            "variant": self.cfg.variant,
+            "config": self.cfg.to_dict(),
+            "versions": _versions(),
+            "meta": self.meta,
+            "state_dict": {k: v.detach().cpu().clone() for k, v in self.state_dict().items()},
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically (temp file + rename) so a crash never leaves half a checkpoint."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.checkpoint(), tmp)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> OrbitAgent:
+        path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint not found: {path}")
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # torch raises several types for truncated/garbage files
+            raise CheckpointError(f"{path} is not a readable torch checkpoint ({type(e).__name__}: {e})") from e
+        return cls.from_checkpoint(ck, source=str(path))
+
+    @classmethod
+    def from_checkpoint(cls, ck: dict, source: str = "<memory>") -> OrbitAgent:
+        if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+            raise CheckpointError(f"{source} is not an ORBIT checkpoint (no format={CHECKPOINT_FORMAT!r})")
+        if ck.get("format_version") != CHECKPOINT_VERSION:
+            raise CheckpointError(f"{source}: checkpoint format version {ck.get('format_version')} "
+                                  f"is not supported (expected {CHECKPOINT_VERSION})")
+        try:
+            cfg = OrbitConfig.from_dict(ck["config"])
+            agent = cls(cfg)
+            agent.load_state_dict(ck["state_dict"], strict=True)
+        except (KeyError, ValueError, RuntimeError, TypeError) as e:
+            raise CheckpointError(f"{source}: checkpoint does not match its config ({e})") from e
+        agent.meta = dict(ck.get("meta", {}))
+        return agent.eval()
+
+    def fingerprint(self) -> str:
+        """Short hash of the policy weights (the interface `version`)."""
+        buf = io.BytesIO()
+        torch.save(self.policy_state_dict(), buf)
+        return hashlib.sha1(buf.getvalue()).hexdigest()[:12]
+
+    # ---- policy weights for the live server's atomic swap
+    def policy_state_dict(self) -> dict[str, torch.Tensor]:
+        """Deep copy of the weights the interface acts with (policy + history encoder)."""
+        with self._lock:
+            return {k: v.detach().clone() for k, v in self.state_dict().items()
+                    if k.split(".")[0] in POLICY_MODULES or k.startswith("traj_encoder.")
+                    and self.cfg.variant == "no_history_encoder"}
+
+    def load_policy_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
+        """Swap in new acting weights under a lock (act() holds the same lock)."""
+        with self._lock:
+            missing = self.load_state_dict(sd, strict=False)
+            if missing.unexpected_keys:
+                raise ValueError(f"unexpected keys in policy state dict: {missing.unexpected_keys}")
+
+    def as_interface(self) -> OrbitInterface:
+        return OrbitInterface(self)
+
+
+class OrbitInterface:
+    """Batched Interface (CONTRACTS): reset(n), act(states (n,sd), commands (n,cd)) -> (n,) int64.
+
+    Keeps each episode's sliding window of the last `history_window` (s, x) for e_eta (or the
+    GRU state for the no-history-encoder ablation). Thread-safe against weight swaps.
+    """
+
+    def __init__(self, agent: OrbitAgent):
+        self.agent = agent
+        self.cfg = agent.cfg
+        self.kind = "orbit" if self.cfg.variant == "orbit" else f"orbit:{self.cfg.variant}"
+        self.version = agent.fingerprint()
+        self.n = 0
+
+    def reset(self, n: int) -> None:
+        c = self.cfg
+        self.n = n
+        self.count = torch.zeros(n, dtype=torch.int64)
+        self.win_s = torch.zeros(n, c.history_window, c.state_dim)
+        self.win_x = torch.zeros(n, c.history_window, c.command_dim)
+        self.h = None
+
+    def load_policy_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
+        """Atomic swap between episodes (or even mid-episode: act() takes the same lock)."""
+        self.agent.load_policy_state_dict(sd)
+        self.version = self.agent.fingerprint()
+
+    @torch.no_grad()
+    def act(self, states: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        s = torch.as_tensor(np.asarray(states), dtype=torch.float32).reshape(self.n, -1)
+        x = torch.as_tensor(np.asarray(commands), dtype=torch.float32).reshape(self.n, -1)
+        a = self.agent
+        with a._lock:
+            was_training = a.training
+            a.eval()
+            try:
+                if self.cfg.variant == "vanilla_iql":
+                    cond = x
+                elif self.cfg.variant == "no_history_encoder":
+                    mu, _, self.h = a.traj_encoder(s[:, None], x[:, None], torch.zeros(self.n, 1), self.h)
+                    cond = mu[:, 0]
+                else:
+                    self.win_s = torch.roll(self.win_s, -1, 1)
+                    self.win_x = torch.roll(self.win_x, -1, 1)
+                    self.win_s[:, -1], self.win_x[:, -1] = s, x
+                    self.count += 1
+                    W = self.cfg.history_window
+                    mask = torch.arange(W)[None, :] >= (W - self.count.clamp(max=W))[:, None]
+                    cond, _ = a.hist_encoder(self.win_s, self.win_x, mask)
+                logits = a.policy(s, cond)
+                if self.cfg.greedy:
+                    act = logits.argmax(-1)
+                else:
+                    act = torch.distributions.Categorical(logits=logits).sample()
+            finally:
+                a.train(was_training)
+        return act.numpy().astype(np.int64)

@@ -1,0 +1,211 @@
+"""ORBIT hyperparameters: one dataclass, one preset per domain (paper appendix A-B).
+
+Every field has a docstring; where the paper is silent the docstring says so and
+names the choice made here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+VARIANTS = (
+    "orbit",
+    "bc",
+    "filtered_bc",
+    "vanilla_iql",
+    "no_nda",
+    "no_vib",
+    "no_history_encoder",
+    "partial_traj_embedding",
+    "end_to_end_encoder",
+    "offline_500",
+    "offline_100",
+    "no_pretraining",
+)
+"""Every `--variant` (the directional baseline is not a learned agent; see experiments.py)."""
+
+SCALES = ("tiny", "quick", "paper")
+
+
+@dataclass
+class OrbitConfig:
+    """Everything that defines one ORBIT (or baseline) training run."""
+
+    domain: str = "nav"
+    """Domain registry name ("nav", "pushing", "lander")."""
+    variant: str = "orbit"
+    """Which algorithm/ablation (see VARIANTS)."""
+    state_dim: int = 2
+    """Environment state size."""
+    n_actions: int = 4
+    """Number of discrete actions (nav: 4 unit directions)."""
+    command_dim: int = 128
+    """User command size (128-D gaze features)."""
+
+    # --- trajectory encoder e_phi and reward decoder d_psi (Sec. II-A, App. B)
+    latent_dim: int = 2
+    """k: size of the intent latent z (2 nav/pushing, 1 lander)."""
+    traj_embed_hidden: int = 64
+    """Width of the Linear+ReLU applied to (s_t, x_t) before the GRU."""
+    traj_gru_hidden: int = 64
+    """GRU width (64 nav, 512 pushing/lander)."""
+    traj_dropout: float = 0.0
+    """Dropout after the first ReLU of e_phi (0.5 pushing/lander, none nav)."""
+    decoder_hidden: int = 32
+    """Reward decoder: 2 hidden layers of this width."""
+    beta1: float = 0.005
+    """VIB weight on e_phi (0.005 nav, 0.05 pushing, 0.001 lander; 0.05 in the Q8 ablation)."""
+    rpe_weighting: str = "thirds"
+    """"thirds": mean(pos), mean(neg), mean(NDA) weighted 1/3 each (nav).
+    "halves": 1/2 pos, 1/6 neg, 1/6 NDA, 1/6 NDA on states whose reward was +1
+    (lander/pushing; the paper lists the fourth term without its weight; 1/6 is our reading)."""
+    use_nda: bool = True
+    """Negative data augmentation (off in the Q4 ablation and during fine-tuning)."""
+    rpe_pairs_per_step: int = 2
+    """Sampled t' per (trajectory, t) for the negative and NDA terms; 0 = all pairs (exact).
+    Positive terms are always computed exactly. The estimate of each mean is unbiased."""
+    use_discriminator: bool = False
+    """Success/failure latent discriminator (pushing only, App. C)."""
+    discriminator_weight: float = 0.5
+    """Weight on both discriminator terms (App. C)."""
+    encoder_batch: int = 16
+    """Sequences per trajectory-encoder step."""
+
+    # --- values (IQL)
+    value_hidden: int = 64
+    """Q and V: 2 hidden layers of this width (64 nav, 256 pushing/lander)."""
+    value_dropout: float = 0.01
+    """Dropout in Q and V."""
+    value_sigmoid: bool = False
+    """Sigmoid value head (lander, whose rewards are 0/1)."""
+    reward_scheme: str = "neg"
+    """"neg": -1 per step, 0 on the success step (nav/pushing); "binary": 1 on success (lander)."""
+    gamma: float = 0.99
+    """Discount (paper silent; IQL's default)."""
+    expectile: float = 0.8
+    """IQL expectile tau."""
+    target_tau: float = 0.005
+    """Soft update rate of the target Q."""
+    timeout_bootstraps: bool = True
+    """True: a failed episode that ran out of time bootstraps V(s_T) (nav/pushing have no
+    failure terminal). False: every episode end is terminal (lander crashes/lands)."""
+
+    # --- history encoder e_eta and policy (Sec. II-B, App. A)
+    history_window: int = 30
+    """Sliding window of past (s, x) the history encoder sees (30 nav, 50 pushing, 200 lander)."""
+    hist_hidden: int = 64
+    """First hidden layer of each history-encoder factor network."""
+    hist_hidden2: int = 64
+    """Second hidden layer (512 pushing/lander)."""
+    policy_hidden: int = 64
+    """Policy: 2 hidden layers of this width (64 nav, 256 pushing/lander)."""
+    policy_dropout: float = 0.1
+    """Dropout in the policy."""
+    beta2: float = 1.0 / 3.0
+    """AWR inverse temperature: weights exp(beta2 * A) (1/3 nav, 0.5 pushing, 0.02 lander)."""
+    beta3: float = 0.01
+    """VIB weight on e_eta (0.01 nav ablations and lander, 0.1 nav user study, 0.02 pushing)."""
+    awr_clip: float = 100.0
+    """Clip of exp(beta2 * A) (IQL's value)."""
+    greedy: bool = True
+    """Act with argmax of the policy at run time (paper silent)."""
+
+    # --- optimisation
+    lr: float = 3e-4
+    """Adam learning rate (cosine for encoders/policy offline, constant for values)."""
+    batch_size: int = 256
+    """Transitions per value / policy step."""
+    encoder_steps: int = 50_000
+    """Trajectory-encoder (and history-encoder) steps (50K nav, 100K pushing)."""
+    value_steps: int = 200_000
+    """IQL steps (200K nav, 300K pushing)."""
+    policy_steps: int = 200_000
+    """Policy steps (200K nav). The history encoder trains jointly for the first
+    `encoder_steps` of them (the appendix gives e_eta 50K steps and pi 200K); after that
+    its embeddings are cached and only the policy head trains."""
+
+    # --- online fine-tuning (Alg. 1 lines 4-17)
+    finetune_n: int = 20
+    """n: encoder + value steps per episode."""
+    finetune_m: int = 20
+    """m: policy + history-encoder steps per episode."""
+    beta4: float = 1.0
+    """Trust-region weight KL(e_phi_bar || e_phi) on offline data."""
+    finetune_pool: int = 64
+    """Trajectories per half (offline/online) whose embeddings are refreshed for the m policy steps."""
+    online_from_scratch: bool = False
+    """Q10: online RL without offline pretraining (NDA on, decoder trained, beta4 = 0)."""
+    online_steps_cap: int = 200
+    """Q10: gradient steps per episode = min(previous episode length, this cap) (CPU budget)."""
+    online_episodes: int = 500
+    """Q10: number of online episodes."""
+
+    log_every: int = 500
+    """Write a loss line to the JSONL log every this many steps."""
+    extra: dict = field(default_factory=dict)
+    """Free-form notes stored in the checkpoint (scale name, command line...)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> OrbitConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown OrbitConfig fields in checkpoint: {sorted(unknown)}")
+        return cls(**d)
+
+
+DOMAIN_PRESETS: dict[str, dict] = {
+    "nav": dict(state_dim=2, n_actions=4, latent_dim=2, history_window=30, beta1=0.005,
+                beta2=1.0 / 3.0, beta3=0.01, reward_scheme="neg", rpe_weighting="thirds"),
+    "pushing": dict(state_dim=4, n_actions=8, latent_dim=2, traj_gru_hidden=512, traj_dropout=0.5,
+                    history_window=50, hist_hidden2=512, value_hidden=256, policy_hidden=256,
+                    beta1=0.05, beta2=0.5, beta3=0.02, reward_scheme="neg", rpe_weighting="halves",
+                    use_discriminator=True, encoder_steps=100_000, value_steps=300_000,
+                    policy_steps=300_000),
+    "lander": dict(state_dim=8, n_actions=4, latent_dim=1, traj_gru_hidden=512, traj_dropout=0.5,
+                   history_window=200, hist_hidden2=512, value_hidden=256, policy_hidden=256,
+                   beta1=0.001, beta2=0.02, beta3=0.01, reward_scheme="binary", value_sigmoid=True,
+                   rpe_weighting="halves", timeout_bootstraps=False),
+}
+
+SCALE_STEPS: dict[str, dict] = {
+    # paper: appendix B (the domain preset may raise these, e.g. pushing)
+    "paper": {},
+    # CPU budget (2 shared cores): about 10x fewer steps. Documented in results files.
+    "quick": dict(encoder_steps=4_000, value_steps=15_000, policy_steps=15_000, log_every=250),
+    # unit tests
+    "tiny": dict(encoder_steps=60, value_steps=120, policy_steps=120, log_every=20, batch_size=64,
+                 encoder_batch=8),
+}
+
+VARIANT_OVERRIDES: dict[str, dict] = {
+    "no_nda": dict(use_nda=False),
+    "no_vib": dict(beta1=0.0, beta3=0.0),
+    "end_to_end_encoder": dict(beta1=0.05),  # App. B: beta1 = 0.05 for Q8
+    "no_pretraining": dict(online_from_scratch=True, beta4=0.0),
+}
+
+
+def make_config(domain: str = "nav", variant: str = "orbit", scale: str = "paper", **overrides) -> OrbitConfig:
+    """The preset for (domain, variant, scale), then explicit overrides."""
+    if domain not in DOMAIN_PRESETS:
+        raise ValueError(f"unknown domain {domain!r}; expected one of {sorted(DOMAIN_PRESETS)}")
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; expected one of {list(SCALES)}")
+    kw: dict = dict(domain=domain, variant=variant)
+    kw.update(DOMAIN_PRESETS[domain])
+    steps = dict(SCALE_STEPS[scale])
+    if scale == "paper":
+        steps = {}
+    kw.update(steps)
+    kw.update(VARIANT_OVERRIDES.get(variant, {}))
+    kw.update(overrides)
+    kw.setdefault("extra", {})
+    kw["extra"] = dict(kw["extra"], scale=scale)
+    return OrbitConfig(**kw)

@@ -1,0 +1,240 @@
+"""The paper's simulation experiments: offline data, evaluation, fine-tuning curves, Table I/II.
+
+Everything here composes the foundation's rollout/users/directional code with ORBIT; the
+CLI (server/cli/learn.py) only parses arguments and writes files.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from interface.dataset import TrajectoryDataset
+from interface.orbit.agent import OrbitAgent
+from interface.orbit.config import OrbitConfig, make_config
+from interface.orbit.finetune import FineTuner
+from interface.orbit.pretrain import pretrain
+
+PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
+    # variant: (success mean, success std, length mean, length std), Table I
+    "directional": (79.9, 5.8, 98, 8),
+    "bc": (72.5, 0.3, 117, 1),
+    "filtered_bc": (90.0, 0.2, 95, 1),
+    "vanilla_iql": (28.5, 0.3, 147, 1),
+    "orbit": (95.2, 1.0, 66, 2),
+    "no_nda": (29.7, 1.3, 146, 2),
+    "no_vib": (35.9, 3.9, 139, 4),
+    "no_history_encoder": (68.9, 1.9, 95, 4),
+    "partial_traj_embedding": (66.9, 3.8, 106, 4),
+    "end_to_end_encoder": (27.9, 0.6, 148, 1),
+    "offline_500": (89.5, 2.1, 77, 3),
+    "offline_100": (69.3, 11.7, 103, 11),
+    "no_pretraining": (17.9, 0.3, 176, 1),
+}
+ROW_NAMES = {
+    "directional": "Directional Interface (Baseline)",
+    "bc": "Behavior Cloning (Baseline) (Q1)",
+    "filtered_bc": "Filtered Behavior Cloning (Baseline) (Q2)",
+    "vanilla_iql": "Vanilla IQL (Baseline) (Q3)",
+    "orbit": "**ORBIT (Ours)**",
+    "no_nda": "ORBIT w/o NDA (Q4)",
+    "no_vib": "ORBIT w/o VIB (Q5)",
+    "no_history_encoder": "ORBIT w/o Separate History Encoder (Q6)",
+    "partial_traj_embedding": "ORBIT w/ Partial Trajectory Embedding (Q7)",
+    "end_to_end_encoder": "ORBIT w/ End-to-End Trajectory Encoder (Q8)",
+    "offline_500": "ORBIT w/ 500 Offline Trajectories (Q9)",
+    "offline_100": "ORBIT w/ 100 Offline Trajectories (Q9)",
+    "no_pretraining": "ORBIT w/o Offline Pre-Training (Q10)",
+}
+PAPER_TABLE_II_LANDER = {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
+
+OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
+"""Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
+
+
+def make_user(domain: str, user: str = "simulated", participant: int = 0, session: str = "default"):
+    """Simulated user (projection seed = participant) or a recorded X2T participant."""
+    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+
+    if user == "simulated":
+        return SimulatedUser(domain, paper_command_config(domain, projection_seed=participant))
+    if user == "recorded":
+        return RecordedGazeUser(domain, participant, session=session)
+    raise ValueError(f"user must be 'simulated' or 'recorded', got {user!r}")
+
+
+def collect_offline(domain: str, users: list[Any], n_interfaces: int, episodes_per: int,
+                    seed: int) -> TrajectoryDataset:
+    """The paper's offline data: n_interfaces directional interfaces (seed + i), episodes_per each.
+
+    Same recipe as `orbit collect` (which writes to the store); here straight to memory for
+    the experiments that need a fresh dataset per seed."""
+    from interface.directional import DirectionalInterface
+    from interface.rollout import rollout
+
+    eps = []
+    for i in range(n_interfaces):
+        rng = np.random.default_rng(seed * 1000 + i)
+        user = users[i % len(users)]
+        di = DirectionalInterface.calibrate(domain, user, rng)
+        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": seed * 1000 + i})
+    return TrajectoryDataset.from_episodes(eps, t_max=200)
+
+
+def evaluate_interface(domain: str, interface: Any, user: Any, episodes: int, seed: int) -> dict:
+    from interface.rollout import evaluate
+
+    t0 = time.perf_counter()
+    out = evaluate(domain, interface, user, episodes, np.random.default_rng(10_000 + seed))
+    out["wall_s"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def evaluate_directional(domain: str, user: Any, episodes: int, seed: int) -> dict:
+    """A freshly calibrated directional interface (10 samples per direction, as in simulation)."""
+    from interface.directional import DirectionalInterface
+
+    rng = np.random.default_rng(20_000 + seed)
+    return evaluate_interface(domain, DirectionalInterface.calibrate(domain, user, rng), user, episodes, seed)
+
+
+def run_online(agent: OrbitAgent, tuner: FineTuner, domain: str, user: Any, episodes: int, seed: int,
+               steps_fn: Callable[[int], tuple[int, int]] | None = None,
+               progress: bool = True) -> list[dict]:
+    """The live loop in simulation: one episode with the current policy, update, swap weights."""
+    from tqdm import tqdm
+
+    from interface.rollout import rollout
+
+    live = agent.as_interface()  # the acting copy; the tuner trains its own
+    rng = np.random.default_rng(30_000 + seed)
+    curve = []
+    prev_len = None
+    for k in tqdm(range(episodes), desc="online", disable=not progress, mininterval=2):
+        ep = rollout(domain, live, user, 1, rng)[0]
+        n, m = steps_fn(prev_len or ep.length) if steps_fn else (None, None)
+        logs = tuner.update(ep, n, m)
+        live.load_policy_state_dict(tuner.policy_state_dict())
+        prev_len = ep.length
+        curve.append({"episode": k, "success": bool(ep.success), "length": ep.length,
+                      "update_s": round(logs["update_s"], 4)})
+    return curve
+
+
+def online_from_scratch(cfg: OrbitConfig, domain: str, user: Any, episodes: int, seed: int,
+                        progress: bool = True) -> tuple[OrbitAgent, list[dict]]:
+    """Q10: online RL with no offline data (NDA on, decoder trained, beta4 = 0); gradient steps
+    per episode = length of the previous episode, capped at cfg.online_steps_cap (CPU budget)."""
+    torch.manual_seed(seed)
+    agent = OrbitAgent(cfg).eval()
+    tuner = FineTuner(agent, None, cfg, seed=seed)
+    cap = cfg.online_steps_cap
+
+    def steps(prev_len: int) -> tuple[int, int]:
+        k = min(prev_len, cap)
+        return k, k
+
+    curve = run_online(agent, tuner, domain, user, episodes, seed, steps, progress)
+    trained = tuner.agent
+    trained.eval()
+    return trained, curve
+
+
+def smooth(xs: list[float], window: int = 20) -> list[float]:
+    a = np.asarray(xs, float)
+    c = np.cumsum(np.insert(a, 0, 0.0))
+    out = [(c[i + 1] - c[max(0, i + 1 - window)]) / (i + 1 - max(0, i + 1 - window)) for i in range(len(a))]
+    return [round(float(v), 4) for v in out]
+
+
+# ---------------------------------------------------------------- Table I
+def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: int,
+                  log_dir: Path | None, progress: bool, datasets: dict) -> dict:
+    """Train one (variant, seed) and evaluate it on `episodes` simulated episodes."""
+    user = make_user(domain, "simulated", 0)
+    if variant == "directional":
+        return evaluate_directional(domain, user, episodes, seed)
+    if seed not in datasets:
+        datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
+    data = datasets[seed]
+    cfg = make_config(domain, variant, scale)
+    t0 = time.perf_counter()
+    if variant == "no_pretraining":
+        agent, curve = online_from_scratch(cfg, domain, user, cfg.online_episodes, seed, progress)
+        extra = {"online_success_last100": float(np.mean([c["success"] for c in curve[-100:]]))}
+    else:
+        if variant in ("offline_500", "offline_100"):
+            n = int(variant.split("_")[1])
+            idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
+            data = data.subset(np.sort(idx))
+        log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
+        agent = pretrain(data, cfg, seed, log_path=log, progress=progress)
+        extra = {}
+    train_s = time.perf_counter() - t0
+    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
+    res.update(train_s=round(train_s, 1), dataset_success_rate=float(data.success.mean()),
+               dataset_episodes=int(data.n_episodes), **extra)
+    return res
+
+
+def aggregate(rows: dict[str, list[dict]]) -> dict[str, dict]:
+    out = {}
+    for v, cells in rows.items():
+        s = np.array([c["success_rate"] for c in cells]) * 100
+        ln = np.array([c["mean_length"] for c in cells])
+        out[v] = {"success_mean": float(s.mean()), "success_std": float(s.std()),
+                  "length_mean": float(ln.mean()), "length_std": float(ln.std()),
+                  "n_seeds": len(cells), "per_seed": cells}
+    return out
+
+
+def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: str) -> str:
+    lines = [f"# {title}", "", header_note, "",
+             "| | Success rate (ours) | Episode length (ours) | Success rate (paper) | Episode length (paper) |",
+             "|---|---|---|---|---|"]
+    for v, a in agg.items():
+        p = paper.get(v)
+        ps = f"{p[0]:.1f} ± {p[1]:.1f}" if p else "-"
+        pl = f"{p[2]:.0f} ± {p[3]:.0f}" if p and len(p) > 2 else "-"
+        lines.append(f"| {ROW_NAMES.get(v, v)} | {a['success_mean']:.1f} ± {a['success_std']:.1f} | "
+                     f"{a['length_mean']:.0f} ± {a['length_std']:.0f} | {ps} | {pl} |")
+    return "\n".join(lines) + "\n"
+
+
+def run_ablation(domain: str, scale: str, seeds: int, out: Path, variants: list[str],
+                 episodes: int = 500, command: str = "", progress: bool = True) -> dict:
+    """Table I (nav) or Table II's lander column: every variant x seeds -> JSON + Markdown.
+
+    Results are written after every cell, so an interrupted run keeps what it finished."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows: dict[str, list[dict]] = {}
+    datasets: dict[int, TrajectoryDataset] = {}
+    paper = PAPER_TABLE_I if domain == "nav" else {k: (*v, 0, 0)[:2] for k, v in PAPER_TABLE_II_LANDER.items()}
+    t0 = time.time()
+    result: dict = {}
+    for seed in range(seeds):
+        for v in variants:
+            cell = ablation_cell(v, domain, scale, seed, episodes, out / "logs", progress, datasets)
+            cell["seed"] = seed
+            rows.setdefault(v, []).append(cell)
+            agg = aggregate(rows)
+            result = {"command": command, "domain": domain, "scale": scale, "seeds_done": seed + 1,
+                      "seeds": seeds, "eval_episodes": episodes, "wall_s": round(time.time() - t0, 1),
+                      "config_steps": {k: getattr(make_config(domain, "orbit", scale), k)
+                                       for k in ("encoder_steps", "value_steps", "policy_steps")},
+                      "results": agg, "paper": paper}
+            (out / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
+            note = (f"Command: `{command}`  \nScale: {scale} "
+                    f"({result['config_steps']}); simulated commands (sigma, lag from the paper); "
+                    f"{episodes} evaluation episodes per seed; seeds finished: {seed + 1}/{seeds}; "
+                    f"wall {result['wall_s']:.0f} s on a shared 2-core CPU.")
+            title = "Table I: ablations, simulated navigation" if domain == "nav" else \
+                f"Table II: {domain}, simulated commands"
+            (out / "ablation.md").write_text(table_markdown(agg, paper, title, note))
+    return result

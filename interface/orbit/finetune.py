@@ -1,0 +1,211 @@
+"""Online fine-tuning, Alg. 1 lines 4-17, as an object the live server drives between episodes.
+
+    ft = FineTuner(agent, offline_dataset)        # copies the agent; lines 4-5
+    losses = ft.update(episode)                   # lines 7-17 (n + m gradient steps)
+    interface.load_policy_state_dict(ft.policy_state_dict())   # atomic swap
+
+`update` may run on a worker thread: it only touches the FineTuner's own copy of the
+networks (under its own lock) and publishes a fresh policy state dict when it is done,
+so the interface that is acting never sees half-updated weights.
+
+Choices the paper leaves open (documented here):
+* Value steps reuse the trajectories of the encoder mini-batch (8 offline + 8 online), with
+  z_tau from the encoder just updated (detached), and draw half the 256 transitions from
+  each side; that keeps the 50/50 mix without a second GRU pass per step.
+* For the m policy steps the embeddings of a pool of `finetune_pool` offline trajectories
+  and the `finetune_pool` most recent online ones are refreshed once per update.
+* Learning rates are constant (user-study appendix: "a constant learning rate of 3e-4").
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import threading
+import time
+
+import torch
+
+from interface.dataset import Episode, TrajectoryDataset
+from interface.orbit import losses as L
+from interface.orbit.agent import OrbitAgent, uses_history_encoder, uses_trajectory_encoder
+from interface.orbit.config import OrbitConfig
+from interface.orbit.data import TrajectoryTensors, merge
+from interface.orbit.pretrain import (
+    ValueConditioning,
+    advantage_weights,
+    encoder_loss,
+    full_embedding,
+    iql_losses,
+    policy_step_loss,
+    soft_update,
+)
+
+
+def half_and_half(n: int, n_offline: int, n_online: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices for a mini-batch of n: n//2 offline and n - n//2 online (with replacement).
+
+    Without offline data (Q10) the whole batch is online."""
+    if n_offline == 0:
+        return torch.zeros(0, dtype=torch.int64), torch.randint(0, n_online, (n,), generator=gen)
+    k = n // 2
+    return (torch.randint(0, n_offline, (k,), generator=gen),
+            torch.randint(0, n_online, (n - k,), generator=gen))
+
+
+class FineTuner:
+    """Alg. 1's online loop for one user. Thread-safe; `update` serialises on a lock."""
+
+    def __init__(self, agent: OrbitAgent, offline_dataset: TrajectoryDataset | None,
+                 config: OrbitConfig | None = None, seed: int = 0):
+        cfg = config or agent.cfg
+        if not (uses_trajectory_encoder(cfg) and uses_history_encoder(cfg)):
+            raise ValueError(f"fine-tuning is defined for ORBIT variants with both encoders, not {cfg.variant!r}")
+        scratch = cfg.online_from_scratch
+        # Fine-tuning removes NDA (Sec. II-C); Q10 keeps it (App. B).
+        self.cfg = dataclasses.replace(cfg, use_nda=scratch and cfg.use_nda)
+        self.agent = copy.deepcopy(agent).train()
+        self.frozen_encoder = copy.deepcopy(agent.traj_encoder).eval().requires_grad_(False)
+        if not scratch:
+            self.agent.decoder.requires_grad_(False)  # frozen decoder d_psi
+        self.offline = TrajectoryTensors.from_dataset(offline_dataset, self.cfg) if offline_dataset is not None else None
+        if self.offline is None and not scratch:
+            raise ValueError("fine-tuning needs the offline dataset (50/50 batches, trust region)")
+        self.online_episodes: list[Episode] = []
+        self.online: TrajectoryTensors | None = None
+        self.t_max = self.offline.t_max if self.offline is not None else 200
+        self.gen = torch.Generator().manual_seed(seed)
+        a = self.agent
+        enc_params = list(a.traj_encoder.parameters()) + (list(a.decoder.parameters()) if scratch else [])
+        self.enc_opt = torch.optim.Adam(enc_params, lr=self.cfg.lr)
+        self.v_opt = torch.optim.Adam(a.v.parameters(), lr=self.cfg.lr)
+        self.q_opt = torch.optim.Adam(a.q.parameters(), lr=self.cfg.lr)
+        self.pi_opt = torch.optim.Adam(list(a.policy.parameters()) + list(a.hist_encoder.parameters()), lr=self.cfg.lr)
+        self._lock = threading.Lock()
+        self._policy_sd = a.policy_state_dict()
+        self.n_updates = 0
+
+    @property
+    def n_offline(self) -> int:
+        return self.offline.n if self.offline is not None else 0
+
+    def policy_state_dict(self) -> dict[str, torch.Tensor]:
+        """The latest published acting weights (a private copy; safe to load anywhere)."""
+        return {k: v.clone() for k, v in self._policy_sd.items()}
+
+    def update(self, episode: Episode, n_steps: int | None = None, m_steps: int | None = None) -> dict:
+        """Add one finished episode and take n encoder/value steps and m policy steps."""
+        if episode.length == 0:
+            raise ValueError("cannot fine-tune on an empty episode")
+        if episode.states.shape[1] != self.cfg.state_dim or episode.commands.shape[1] != self.cfg.command_dim:
+            raise ValueError("episode dimensions do not match the agent")
+        with self._lock:
+            t0 = time.perf_counter()
+            self.online_episodes.append(episode)
+            new = TrajectoryTensors.from_episodes([episode], self.cfg, t_max=self.t_max)
+            self.online = new if self.online is None else merge(self.online, new)
+            logs = self._steps(n_steps if n_steps is not None else self.cfg.finetune_n,
+                               m_steps if m_steps is not None else self.cfg.finetune_m)
+            self._policy_sd = self.agent.policy_state_dict()
+            self.n_updates += 1
+            logs["update_s"] = time.perf_counter() - t0
+            logs["n_online"] = len(self.online_episodes)
+            return logs
+
+    # ------------------------------------------------------------------
+    def _batch(self, n: int) -> tuple[TrajectoryTensors, int]:
+        """A mini-batch of trajectories: first `k` offline, the rest online."""
+        off, on = half_and_half(n, self.n_offline, self.online.n, self.gen)
+        parts = []
+        if len(off):
+            parts.append(self.offline.subset(off))
+        parts.append(self.online.subset(on))
+        batch = parts[0] if len(parts) == 1 else merge(*parts)
+        return batch, len(off)
+
+    def _steps(self, n: int, m: int) -> dict:
+        cfg, a, gen = self.cfg, self.agent, self.gen
+        logs: dict[str, float] = {}
+        a.train()
+        # ---- lines 8-12: n steps on e_phi (RPE + VIB + TR) and IQL
+        for _ in range(n):
+            batch, k = self._batch(cfg.encoder_batch)
+            use_nda = cfg.use_nda and batch.n >= 2
+            loss, enc_logs, _, _ = encoder_loss(a, batch, cfg, gen, use_nda)
+            if cfg.beta4 > 0 and k > 0:
+                off = batch.subset(torch.arange(k))
+                mu, std, _ = a.traj_encoder(off.states, off.commands, off.labels)
+                with torch.no_grad():
+                    mu_bar, std_bar, _ = self.frozen_encoder(off.states, off.commands, off.labels)
+                valid = torch.arange(off.t_max)[None, :] < off.lengths[:, None]
+                tr = L.trust_region_loss(mu_bar, std_bar, mu, std, valid)
+                loss = loss + cfg.beta4 * tr
+                enc_logs["trust_region"] = tr.item()
+            self.enc_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.enc_opt.step()
+            logs.update(enc_logs, encoder_loss=loss.item())
+
+            with torch.no_grad():
+                mu, _, _ = a.traj_encoder(batch.states, batch.commands, batch.labels)
+            z_tau = full_embedding(mu, batch.lengths)
+            b, t = self._transitions(batch, k, cfg.batch_size)
+            lv, lq = iql_losses(a, batch, b, t, z_tau[b], z_tau[b], cfg)
+            self.v_opt.zero_grad(set_to_none=True)
+            lv.backward()
+            self.v_opt.step()
+            self.q_opt.zero_grad(set_to_none=True)
+            lq.backward()
+            self.q_opt.step()
+            soft_update(a.q_target, a.q, cfg.target_tau)
+            logs.update(loss_v=lv.item(), loss_q=lq.item())
+
+        # ---- lines 13-16: m steps on pi and e_eta
+        if m > 0:
+            pool, k = self._policy_pool()
+            with torch.no_grad():
+                was = a.training
+                a.eval()
+                mu, _, _ = a.traj_encoder(pool.states, pool.commands, pool.labels)
+                a.train(was)
+            cond = ValueConditioning("full", full_embedding(mu, pool.lengths), pool.lengths)
+            weights = advantage_weights(a, pool, cond, cfg)  # (M,) over pool's real steps
+            offline_steps = pool.flat_b < k
+            idx_off = offline_steps.nonzero().squeeze(1)
+            idx_on = (~offline_steps).nonzero().squeeze(1)
+            for _ in range(m):
+                half = cfg.batch_size // 2 if len(idx_off) else 0
+                sel = [idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]]
+                if half:
+                    sel.append(idx_off[torch.randint(0, len(idx_off), (half,), generator=gen)])
+                i = torch.cat(sel)
+                loss, pol_logs = policy_step_loss(a, pool, pool.flat_b[i], pool.flat_t[i], weights[i], cfg)
+                self.pi_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.pi_opt.step()
+                logs.update(pol_logs, policy_loss=loss.item())
+            logs["mean_weight"] = weights.mean().item()
+        a.eval()
+        return logs
+
+    def _transitions(self, batch: TrajectoryTensors, k: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """n steps from batch: half from its first k (offline) trajectories, half from the rest."""
+        is_off = batch.flat_b < k
+        idx_off, idx_on = is_off.nonzero().squeeze(1), (~is_off).nonzero().squeeze(1)
+        half = n // 2 if len(idx_off) else 0
+        sel = [idx_on[torch.randint(0, len(idx_on), (n - half,), generator=self.gen)]]
+        if half:
+            sel.append(idx_off[torch.randint(0, len(idx_off), (half,), generator=self.gen)])
+        i = torch.cat(sel)
+        return batch.flat_b[i], batch.flat_t[i]
+
+    def _policy_pool(self) -> tuple[TrajectoryTensors, int]:
+        P = self.cfg.finetune_pool
+        on = torch.arange(max(0, self.online.n - P), self.online.n)
+        parts, k = [], 0
+        if self.n_offline:
+            off = torch.randint(0, self.n_offline, (P,), generator=self.gen)
+            parts.append(self.offline.subset(off))
+            k = P
+        parts.append(self.online.subset(on))
+        return (parts[0] if len(parts) == 1 else merge(*parts)), k

@@ -1,0 +1,359 @@
+"""Offline pretraining, Alg. 1 lines 1-3, top to bottom (plus the baselines and ablations).
+
+Stage 1  e_phi, d_psi  <- RPE + NDA + beta1 VIB         (train_trajectory_encoder)
+Stage 2  Q, V          <- IQL on (s, a; e_phi(tau))      (train_values)
+Stage 3  pi, e_eta     <- AWR + beta3 VIB                (train_policy)
+
+Variants change one thing each (see config.VARIANTS); they are dispatched in `pretrain`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from interface.dataset import TrajectoryDataset
+from interface.orbit import losses as L
+from interface.orbit.agent import OrbitAgent, uses_history_encoder
+from interface.orbit.config import OrbitConfig
+from interface.orbit.data import TrajectoryTensors
+
+
+class JsonlLogger:
+    """Appends one JSON object per line (losses every `log_every` steps); None path = no file."""
+
+    def __init__(self, path: str | Path | None):
+        self.path = Path(path) if path else None
+        self.t0 = time.time()
+        if self.path:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text("")
+
+    def log(self, stage: str, step: int, **values: float) -> None:
+        if not self.path:
+            return
+        rec = {"stage": stage, "step": step, "time_s": round(time.time() - self.t0, 2)}
+        rec.update({k: float(v) for k, v in values.items()})
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def cosine(total: int) -> Callable[[int], float]:
+    """LambdaLR factor: cosine from 1 to 0 over `total` steps (then stays at 0)."""
+    return lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
+
+
+def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+# ---------------------------------------------------------------- stage 1
+def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, gen: torch.Generator,
+                 use_nda: bool) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+    """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask."""
+    mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels)
+    z = mu + std * torch.randn(mu.shape, generator=gen)
+    valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
+    terms = L.rpe_pair_terms(agent.decoder, z, batch.next_states, batch.labels, batch.lengths,
+                             use_nda, cfg.rpe_pairs_per_step, gen)
+    rpe = L.combine_rpe_terms(terms, cfg.rpe_weighting)
+    vib = L.vib_loss(mu, std, valid)
+    loss = rpe + cfg.beta1 * vib
+    logs = {f"rpe_{k}": v.item() for k, v in terms.items()}
+    logs["vib"] = vib.item()
+    return loss, logs, z, valid
+
+
+def train_trajectory_encoder(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
+                             gen: torch.Generator, log: JsonlLogger, progress: bool = True) -> None:
+    params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
+    opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(cfg.encoder_steps))
+    if cfg.use_discriminator:
+        d_opt = torch.optim.Adam(agent.discriminator.parameters(), lr=cfg.lr, fused=True)
+    agent.train()
+    for step in tqdm(range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2):
+        batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
+        loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
+        if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
+            succ = batch.success[:, None].expand_as(valid)[valid]
+            d_loss = cfg.discriminator_weight * L.discriminator_loss(
+                agent.discriminator(z.detach()[valid]), succ)
+            d_opt.zero_grad(set_to_none=True)
+            d_loss.backward()
+            d_opt.step()
+            conf = L.encoder_confusion_loss(agent.discriminator(z[valid]), succ)
+            loss = loss + cfg.discriminator_weight * conf
+            logs.update(disc=d_loss.item(), confusion=conf.item())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+            log.log("encoder", step, loss=loss.item(), **logs)
+
+
+@torch.no_grad()
+def embed_trajectories(agent: OrbitAgent, data: TrajectoryTensors, zero_rewards: bool = False,
+                       chunk: int = 256) -> torch.Tensor:
+    """Mean embedding e_phi(z_t | tau_{0:t}) at every step: (N, T, k) (eval mode, no dropout)."""
+    was = agent.training
+    agent.eval()
+    out = []
+    for i in range(0, data.n, chunk):
+        sl = slice(i, i + chunk)
+        r = torch.zeros_like(data.labels[sl]) if zero_rewards else data.labels[sl]
+        mu, _, _ = agent.traj_encoder(data.states[sl], data.commands[sl], r)
+        out.append(mu)
+    agent.train(was)
+    return torch.cat(out)
+
+
+def full_embedding(per_step: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """e_phi(tau): the mean embedding after the last real step, (N, k)."""
+    return per_step[torch.arange(len(lengths)), (lengths - 1).clamp_min(0)]
+
+
+class ValueConditioning:
+    """What Q and V see besides s for step (b, t), and for s_{t+1}."""
+
+    def __init__(self, kind: str, table: torch.Tensor, lengths: torch.Tensor):
+        self.kind, self.table, self.lengths = kind, table, lengths
+
+    def __call__(self, b: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.kind == "full":  # (N,k): one embedding per trajectory
+            c = self.table[b]
+            return c, c
+        tn = torch.minimum(t + 1, self.lengths[b] - 1)  # per-step (N,T,.) table
+        return self.table[b, t], self.table[b, tn]
+
+
+def value_conditioning(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig) -> ValueConditioning:
+    if cfg.variant == "vanilla_iql":
+        return ValueConditioning("per_step", data.commands, data.lengths)
+    per_step = embed_trajectories(agent, data)
+    if cfg.variant == "partial_traj_embedding":
+        return ValueConditioning("per_step", per_step, data.lengths)
+    return ValueConditioning("full", full_embedding(per_step, data.lengths), data.lengths)
+
+
+# ---------------------------------------------------------------- stage 2
+def iql_losses(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: torch.Tensor,
+               c: torch.Tensor, cn: torch.Tensor, cfg: OrbitConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """L_V (expectile of target Q) and L_Q (target r + gamma V(s')) on steps (b, t)."""
+    s, a = data.states[b, t], data.actions[b, t]
+    with torch.no_grad():
+        q1t, q2t = agent.q_target(s, c.detach())
+        q_tgt = torch.minimum(q1t, q2t).gather(1, a[:, None]).squeeze(1)
+    lv = L.expectile_loss(q_tgt, agent.v(s, c), cfg.expectile)
+    with torch.no_grad():
+        v_next = agent.v(data.next_states[b, t], cn.detach())
+    q1, q2 = agent.q(s, c)
+    lq = L.q_loss(q1.gather(1, a[:, None]).squeeze(1), q2.gather(1, a[:, None]).squeeze(1),
+                  data.value_rewards[b, t], v_next, data.terminals[b, t], cfg.gamma)
+    return lv, lq
+
+
+def train_values(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditioning, cfg: OrbitConfig,
+                 gen: torch.Generator, log: JsonlLogger, steps: int, progress: bool = True,
+                 start_step: int = 0) -> None:
+    v_opt = torch.optim.Adam(agent.v.parameters(), lr=cfg.lr, fused=True)  # constant lr (IQL)
+    q_opt = torch.optim.Adam(agent.q.parameters(), lr=cfg.lr, fused=True)
+    agent.train()
+    for step in tqdm(range(steps), desc="IQL Q/V", disable=not progress, mininterval=2):
+        b, t = data.sample_steps(cfg.batch_size, gen)
+        c, cn = cond(b, t)
+        lv, lq = iql_losses(agent, data, b, t, c, cn, cfg)
+        v_opt.zero_grad(set_to_none=True)
+        lv.backward()
+        v_opt.step()
+        q_opt.zero_grad(set_to_none=True)
+        lq.backward()
+        q_opt.step()
+        soft_update(agent.q_target, agent.q, cfg.target_tau)
+        if step % cfg.log_every == 0 or step == steps - 1:
+            log.log("values", start_step + step, loss_v=lv.item(), loss_q=lq.item())
+
+
+def train_encoder_end_to_end(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
+                             gen: torch.Generator, log: JsonlLogger, progress: bool = True) -> None:
+    """Q8: e_phi trained on L_Q + L_V (+ beta1 VIB) instead of reward prediction."""
+    enc_opt = torch.optim.Adam(agent.traj_encoder.parameters(), lr=cfg.lr, fused=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(enc_opt, cosine(cfg.encoder_steps))
+    val_opt = torch.optim.Adam(list(agent.q.parameters()) + list(agent.v.parameters()), lr=cfg.lr, fused=True)
+    agent.train()
+    for step in tqdm(range(cfg.encoder_steps), desc="e_phi end-to-end", disable=not progress, mininterval=2):
+        batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
+        mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels)
+        valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
+        z_tau = full_embedding(mu, batch.lengths)
+        i = torch.randint(0, batch.n_steps, (cfg.batch_size,), generator=gen)
+        b, t = batch.flat_b[i], batch.flat_t[i]
+        lv, lq = iql_losses(agent, batch, b, t, z_tau[b], z_tau[b], cfg)
+        vib = L.vib_loss(mu, std, valid)
+        loss = lv + lq + cfg.beta1 * vib
+        enc_opt.zero_grad(set_to_none=True)
+        val_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        enc_opt.step()
+        val_opt.step()
+        sched.step()
+        soft_update(agent.q_target, agent.q, cfg.target_tau)
+        if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+            log.log("encoder_e2e", step, loss_v=lv.item(), loss_q=lq.item(), vib=vib.item())
+
+
+# ---------------------------------------------------------------- stage 3
+@torch.no_grad()
+def advantage_weights(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditioning | None,
+                      cfg: OrbitConfig, chunk: int = 8192) -> torch.Tensor:
+    """exp(beta2 * A) clipped, for every real step: (M,) aligned with data.flat_b/flat_t.
+
+    BC baselines (cond None) weight every step 1.
+    """
+    if cond is None:
+        return torch.ones(data.n_steps)
+    was = agent.training
+    agent.eval()
+    out = []
+    for i in range(0, data.n_steps, chunk):
+        b, t = data.flat_b[i:i + chunk], data.flat_t[i:i + chunk]
+        c, _ = cond(b, t)
+        s, a = data.states[b, t], data.actions[b, t]
+        q1, q2 = agent.q_target(s, c)
+        adv = torch.minimum(q1, q2).gather(1, a[:, None]).squeeze(1) - agent.v(s, c)
+        out.append(L.awr_weights(adv, cfg.beta2, cfg.awr_clip))
+    agent.train(was)
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def history_embeddings(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
+                       chunk: int = 4096) -> torch.Tensor:
+    """e_eta mean for every real step, (M, k). Factors are per-step, so compute them once per
+    step and combine over windows by gathering (W times cheaper than re-running the MLP)."""
+    was = agent.training
+    agent.eval()
+    mu, std = agent.hist_encoder.factors(data.states, data.commands)  # (N,T,k)
+    out = []
+    W = cfg.history_window
+    offs = torch.arange(-W + 1, 1)
+    for i in range(0, data.n_steps, chunk):
+        b, t = data.flat_b[i:i + chunk], data.flat_t[i:i + chunk]
+        idx = t[:, None] + offs[None, :]
+        mask = idx >= 0
+        idx = idx.clamp_min(0)
+        bb = b[:, None].expand_as(idx)
+        m, _ = agent.hist_encoder.combine(mu[bb, idx], std[bb, idx], mask)
+        out.append(m)
+    agent.train(was)
+    return torch.cat(out)
+
+
+def policy_step_loss(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: torch.Tensor,
+                     weights: torch.Tensor, cfg: OrbitConfig, cached_cond: torch.Tensor | None = None
+                     ) -> tuple[torch.Tensor, dict]:
+    """AWR loss (+ beta3 VIB on e_eta) on steps (b, t); cached_cond skips the history encoder."""
+    s, a = data.states[b, t], data.actions[b, t]
+    logs = {}
+    if cached_cond is not None:
+        cond, vib = cached_cond, torch.zeros(())
+    elif cfg.variant == "vanilla_iql":
+        cond, vib = data.commands[b, t], torch.zeros(())
+    else:
+        ws, wx, mask = data.windows(b, t, cfg.history_window)
+        cond, std = agent.hist_encoder(ws, wx, mask)
+        vib = L.gaussian_kl_standard(cond, std).mean()
+        logs["vib_eta"] = vib.item()
+    bc = L.awr_loss(agent.policy(s, cond), a, weights)
+    logs["awr"] = bc.item()
+    return bc + cfg.beta3 * vib, logs
+
+
+def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tensor, cfg: OrbitConfig,
+                 gen: torch.Generator, log: JsonlLogger, progress: bool = True,
+                 zero_reward_cond: torch.Tensor | None = None) -> None:
+    """pi (and e_eta for its first `encoder_steps` steps) on advantage-weighted BC.
+
+    `weights` is (M,) over data's real steps. zero_reward_cond (M,k): Q6's frozen e_phi
+    embeddings of the history with rewards zeroed, instead of e_eta.
+    """
+    use_hist = uses_history_encoder(cfg)
+    groups = [{"params": list(agent.policy.parameters())}]
+    lambdas = [cosine(cfg.policy_steps)]
+    hist_steps = min(cfg.encoder_steps, cfg.policy_steps) if use_hist else 0
+    if use_hist:
+        groups.append({"params": list(agent.hist_encoder.parameters())})
+        lambdas.append(cosine(hist_steps))
+    opt = torch.optim.Adam(groups, lr=cfg.lr, fused=True)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambdas)
+    cache = zero_reward_cond
+    agent.train()
+    for step in tqdm(range(cfg.policy_steps), desc="pi/e_eta", disable=not progress, mininterval=2):
+        if use_hist and step == hist_steps:  # e_eta is done: freeze it and cache its embeddings
+            agent.hist_encoder.requires_grad_(False)
+            cache = history_embeddings(agent, data, cfg)
+        i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen)
+        b, t = data.flat_b[i], data.flat_t[i]
+        loss, logs = policy_step_loss(agent, data, b, t, weights[i], cfg,
+                                      None if cache is None else cache[i])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % cfg.log_every == 0 or step == cfg.policy_steps - 1:
+            log.log("policy", step, loss=loss.item(), **logs)
+    if use_hist:
+        agent.hist_encoder.requires_grad_(True)
+
+
+# ---------------------------------------------------------------- the whole thing
+def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
+             log_path: str | Path | None = None, progress: bool = True) -> OrbitAgent:
+    """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode)."""
+    cfg = config
+    if cfg.variant == "no_pretraining":
+        raise ValueError("variant no_pretraining has no offline stage: use orbit.finetune.online_from_scratch")
+    if dataset.domain != cfg.domain:
+        raise ValueError(f"dataset is for domain {dataset.domain!r}, config for {cfg.domain!r}")
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    log = JsonlLogger(log_path)
+    if cfg.variant == "filtered_bc":
+        keep = [i for i in range(dataset.n_episodes) if dataset.success[i]]
+        if not keep:
+            raise ValueError("filtered BC needs at least one successful episode")
+        dataset = dataset.subset(keep)
+    data = TrajectoryTensors.from_dataset(dataset, cfg)
+    agent = OrbitAgent(cfg)
+    t0 = time.time()
+
+    if cfg.variant in ("bc", "filtered_bc"):
+        weights = advantage_weights(agent, data, None, cfg)
+        train_policy(agent, data, weights, cfg, gen, log, progress)
+    else:
+        if cfg.variant == "end_to_end_encoder":
+            train_encoder_end_to_end(agent, data, cfg, gen, log, progress)
+        elif cfg.variant != "vanilla_iql":
+            train_trajectory_encoder(agent, data, cfg, gen, log, progress)
+        cond = value_conditioning(agent, data, cfg)
+        remaining = cfg.value_steps - (cfg.encoder_steps if cfg.variant == "end_to_end_encoder" else 0)
+        train_values(agent, data, cond, cfg, gen, log, max(remaining, 0), progress)
+        weights = advantage_weights(agent, data, cond, cfg)
+        zero_r = None
+        if cfg.variant == "no_history_encoder":
+            per_step = embed_trajectories(agent, data, zero_rewards=True)
+            zero_r = per_step[data.flat_b, data.flat_t]
+        train_policy(agent, data, weights, cfg, gen, log, progress, zero_reward_cond=zero_r)
+    agent.meta = {"seed": seed, "n_episodes": dataset.n_episodes, "n_steps": dataset.n_steps,
+                  "train_time_s": round(time.time() - t0, 1),
+                  "dataset_success_rate": float(dataset.success.mean())}
+    log.log("done", 0, train_time_s=time.time() - t0)
+    return agent.eval()
