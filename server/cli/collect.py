@@ -212,6 +212,114 @@ def collect(
             + (f"; {summary['file_size_mb']} MiB" if "file_size_mb" in summary else ""))
 
 
+# --------------------------------------------------------------------------------------
+# `orbit evaluate` (foundation): evaluate an interface with a simulated or recorded user.
+# Kept apart from `collect` above. Interfaces come from `build_interface`, so other
+# interface kinds (e.g. ORBIT checkpoints via --ckpt) plug in without touching the loop.
+# --------------------------------------------------------------------------------------
+
+
+def build_eval_user(domain: str, user: str, seed: int, participant: int | None = None,
+                    gaze_session: str = "default", gaze_root: Path | None = None) -> Any:
+    """The user to evaluate with. Simulated: the paper's command model, projection seed =
+    participant if given, else the evaluation seed (one seed = one simulated person).
+    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
+    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+
+    if user == "simulated":
+        proj = seed if participant is None else participant
+        return SimulatedUser(domain, paper_command_config(domain, projection_seed=proj))
+    if user == "recorded":
+        return RecordedGazeUser(domain, 0 if participant is None else participant,
+                                root=gaze_root, session=gaze_session)
+    raise ValueError(f"--user must be 'simulated' or 'recorded', got {user!r}")
+
+
+def build_interface(kind: str, domain: str, user: Any, rng: Any,
+                    samples_per_direction: int, **options: Any) -> Any:
+    """An interface of `kind` for `domain` (calibrated on `user` where the kind needs it)."""
+    if kind == "directional":
+        from interface.directional import DirectionalInterface
+
+        return DirectionalInterface.calibrate(domain, user, rng, samples_per_direction)
+    raise ValueError(f"unknown --interface {kind!r} (known: directional)")
+
+
+def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[int],
+                   user: str = "simulated", participant: int | None = None,
+                   samples_per_direction: int | None = None, gaze_session: str = "default",
+                   gaze_root: Path | None = None, batch: int = 500,
+                   **interface_options: Any) -> dict[str, Any]:
+    """Evaluate one interface kind over several seeds; per seed a fresh user (simulated:
+    new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds."""
+    import numpy as np
+
+    from interface.domains import DOMAINS
+    from interface.rollout import evaluate
+
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
+    if episodes < 1 or not seeds:
+        raise ValueError("--episodes must be >= 1 and at least one --seed is needed")
+    if samples_per_direction is None:  # paper: 10 in simulation, 20 with people
+        samples_per_direction = 20 if user == "recorded" else 10
+    t0 = time.perf_counter()
+    per_seed = []
+    for seed in seeds:
+        calib_ss, rollout_ss = np.random.SeedSequence(seed).spawn(2)
+        u = build_eval_user(domain, user, seed, participant, gaze_session, gaze_root)
+        iface = build_interface(interface_kind, domain, u, np.random.default_rng(calib_ss),
+                                samples_per_direction, **interface_options)
+        res = evaluate(domain, iface, u, episodes, np.random.default_rng(rollout_ss), batch=batch)
+        per_seed.append({"seed": seed, "user": u.describe(), **res})
+    sr = np.array([r["success_rate"] for r in per_seed])
+    ml = np.array([r["mean_length"] for r in per_seed])
+    return {
+        "interface": interface_kind, "domain": domain, "user": user, "participant": participant,
+        "episodes_per_seed": episodes, "seeds": list(seeds),
+        "samples_per_direction": samples_per_direction,
+        "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
+        "mean_length": float(ml.mean()), "mean_length_std": float(ml.std()),
+        "per_seed": per_seed, "wall_time_s": round(time.perf_counter() - t0, 3),
+    }
+
+
+def evaluate_cmd(
+    interface: str = typer.Option("directional", help="Interface kind: directional."),
+    domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
+    episodes: int = typer.Option(500, help="Episodes per seed."),
+    seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
+    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    participant: int | None = typer.Option(
+        None, help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
+                   "(default: the evaluation seed)."),
+    samples_per_direction: int | None = typer.Option(
+        None, help="Calibration samples per direction (default 10 simulated, 20 recorded)."),
+    gaze_session: str = typer.Option("default", help="Recorded users: X2T session to replay."),
+    batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
+    out: Path | None = typer.Option(None, help="Also write the result JSON to this file."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Evaluate an interface: success rate and mean episode length (timeouts count 200)."""
+    try:
+        res = run_evaluation(domain, interface, episodes, list(seed), user, participant,
+                             samples_per_direction, gaze_session, batch=batch)
+    except (ValueError, FileNotFoundError) as e:
+        typer.echo(f"orbit evaluate: {e}", err=True)
+        raise typer.Exit(2) from e
+    res["command"] = " ".join(["orbit", *sys.argv[1:]]) if sys.argv else "orbit evaluate"
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2) + "\n")
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+    else:
+        typer.echo(f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
+                   f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
+                   f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
     app.command("collect")(collect)
+    app.command("evaluate")(evaluate_cmd)
