@@ -54,6 +54,9 @@ RESERVED_META_KEYS = frozenset(
 )
 """Episode.meta keys that the store fills from its own columns on load (not kept in meta JSON)."""
 
+_INSERT_EPISODE = EpisodeRow.__table__.insert()
+"""Built once: executing one statement object with parameters skips per-call .values() coercion."""
+
 _IDS_PER_QUERY = 2000
 """Episode ids per bulk step select (well under SQLite's and PostgreSQL's bound-parameter limits)."""
 
@@ -485,7 +488,7 @@ class EpisodeStore:
             kind = interface_kind or meta.get("interface_kind") or sess_kind
             version = interface_version if interface_version is not None \
                 else str(meta.get("interface_version", ""))
-            res = conn.execute(EpisodeRow.__table__.insert().values(
+            res = conn.execute(_INSERT_EPISODE, dict(
                 session_id=session_id, status=status, interface_kind=str(kind),
                 interface_version=version, started_at=started, ended_at=ended, **header))
             eid = int(res.inserted_primary_key[0])
