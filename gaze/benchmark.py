@@ -1,0 +1,187 @@
+"""Per-frame latency of the gaze pipeline on one core, against the JPEG-decode floor.
+
+Used by ``orbit gaze bench`` and ``benchmarks/bench_gaze.py``. The frames are a realistic
+640x480 webcam sequence made from the astronaut photo (:mod:`gaze.testing`): the head
+drifts slowly (+-40 px, +-5% size), the gaze jumps between targets, sensor noise is added
+and every frame is JPEG-encoded (quality 85) beforehand, so the timed loop is exactly
+what the server does with a browser frame: ``pipeline.process(jpeg_bytes)``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class BenchConfig:
+    """What to measure."""
+
+    frames: int = 300
+    """Frames in the timed sequence (10 s of 30 fps video)."""
+    warmup: int = 5
+    """Frames processed before timing (the first one acquires the face)."""
+    featurizer: str = "appearance"
+    """Featurizer name (itracker needs ``checkpoint`` unless ``random_itracker``)."""
+    checkpoint: str | None = None
+    """iTracker checkpoint path."""
+    random_itracker: bool = False
+    """Use seeded random iTracker weights (timing only)."""
+    quality: int = 85
+    """JPEG quality of the frames."""
+    seed: int = 0
+    """Seed of head motion, gaze targets and noise."""
+    acquire_frames: int = 20
+    """Frames timed with a fresh pipeline each (full detection, no tracking)."""
+
+
+def make_sequence(n: int, seed: int = 0, quality: int = 85) -> list[bytes]:
+    """n JPEG frames of a webcam session: slow head drift, gaze jumps every ~10 frames."""
+    from gaze import testing
+
+    rng = np.random.default_rng(seed)
+    frames = []
+    gaze = (0.0, 0.0)
+    for i in range(n):
+        if i % 10 == 0:
+            gaze = tuple(rng.uniform(-1, 1, 2))
+        frames.append(testing.jpeg(
+            quality=quality, dx=40 * np.sin(i / 30) + rng.normal(0, 0.5),
+            dy=15 * np.sin(i / 47) + rng.normal(0, 0.5), scale=1 + 0.05 * np.sin(i / 60),
+            gaze=gaze, noise=3.0, seed=seed * 100_003 + i,
+        ))
+    return frames
+
+
+def _pct(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=np.float64)
+    return {"p50": round(float(np.percentile(a, 50)), 4), "p95": round(float(np.percentile(a, 95)), 4),
+            "p99": round(float(np.percentile(a, 99)), 4), "mean": round(float(a.mean()), 4),
+            "max": round(float(a.max()), 4)}
+
+
+def _featurizer(cfg: BenchConfig):
+    from gaze import make_featurizer
+
+    if cfg.featurizer == "itracker" and cfg.random_itracker:
+        import torch
+
+        from gaze.itracker import ITrackerFeaturizer, ITrackerModel
+
+        torch.manual_seed(cfg.seed)
+        return ITrackerFeaturizer(model=ITrackerModel())
+    kw = {"checkpoint": cfg.checkpoint} if cfg.featurizer == "itracker" else {}
+    return make_featurizer(cfg.featurizer, **kw)
+
+
+def run_benchmark(cfg: BenchConfig | None = None) -> dict:
+    """Time decode-only and the full pipeline on the same frames; one thread everywhere."""
+    from gaze import GazePipeline
+
+    cfg = cfg or BenchConfig()
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    featurizer = _featurizer(cfg)
+    frames = make_sequence(cfg.frames + cfg.warmup, cfg.seed, cfg.quality)
+    bufs = [np.frombuffer(f, dtype=np.uint8) for f in frames]
+
+    def decode_pass() -> list[float]:
+        out = []
+        for b in bufs[cfg.warmup:]:
+            t0 = time.perf_counter()
+            img = cv2.imdecode(b, cv2.IMREAD_COLOR)
+            out.append((time.perf_counter() - t0) * 1e3)
+            assert img is not None
+        return out
+
+    decode_ms = decode_pass()
+    pipe = GazePipeline(featurizer=featurizer)
+    for f in frames[: cfg.warmup]:
+        pipe.process(f)
+    total_ms, stages, events, statuses = [], {"decode": [], "detect": [], "featurize": []}, {}, {}
+    for f in frames[cfg.warmup:]:
+        t0 = time.perf_counter()
+        r = pipe.process(f)
+        total_ms.append((time.perf_counter() - t0) * 1e3)
+        statuses[r.status] = statuses.get(r.status, 0) + 1
+        if r.ok:
+            events[r.event] = events.get(r.event, 0) + 1
+            for k in stages:
+                stages[k].append(r.timings[k])
+    decode_ms_again = decode_pass()  # the floor before and after: load on a shared machine drifts
+    decode_all = decode_ms + decode_ms_again
+
+    acquire_ms = []
+    for f in frames[: cfg.acquire_frames]:
+        fresh = GazePipeline(featurizer=featurizer)
+        t0 = time.perf_counter()
+        fresh.process(f)
+        acquire_ms.append((time.perf_counter() - t0) * 1e3)
+    from gaze import testing
+
+    no_face = testing.encode_jpeg(testing.blank_frame(110), cfg.quality)
+    no_face_ms = []
+    for _ in range(cfg.acquire_frames):
+        t0 = time.perf_counter()
+        pipe.process(no_face)
+        no_face_ms.append((time.perf_counter() - t0) * 1e3)
+
+    pipeline = _pct(total_ms)
+    floor = _pct(decode_all)
+    result = {
+        "config": asdict(cfg),
+        "frame": {"width": 640, "height": 480, "mean_jpeg_bytes": int(np.mean([len(f) for f in frames]))},
+        "threads": {"opencv": cv2.getNumThreads(), "torch": _torch_threads()},
+        "machine": {"cpu": _cpu_name(), "cores": os.cpu_count(), "loadavg_1min": _loadavg(),
+                    "python": platform.python_version(), "opencv": cv2.__version__},
+        "decode_only_ms": floor,
+        "pipeline_ms": pipeline,
+        "pipeline_stage_ms": {k: _pct(v) for k, v in stages.items() if v},
+        "ratio_to_decode": {"p50": round(pipeline["p50"] / floor["p50"], 3),
+                            "p95": round(pipeline["p95"] / floor["p95"], 3)},
+        "statuses": statuses,
+        "tracker_events": events,
+        "acquire_ms": _pct(acquire_ms),
+        "no_face_ms": _pct(no_face_ms),
+        "targets": {"p95_under_10ms": pipeline["p95"] < 10.0,
+                    "p50_at_most_4x_decode": pipeline["p50"] <= 4 * floor["p50"],
+                    "p95_at_most_4x_decode": pipeline["p95"] <= 4 * floor["p95"]},
+    }
+    return result
+
+
+def _torch_threads() -> int | None:
+    try:
+        import torch
+
+        return torch.get_num_threads()
+    except ImportError:  # pragma: no cover
+        return None
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _loadavg() -> float | None:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:  # pragma: no cover
+        return None
