@@ -148,7 +148,15 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     wall = time.perf_counter() - t_start
     success = np.array([s for s, _ in all_episodes_summary], bool)
     lengths = np.array([n for _, n in all_episodes_summary], np.int64)
+    import importlib.metadata as md
+    import platform
+
+    import sqlalchemy
+
     summary: dict[str, Any] = {
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "versions": {"orbit-hmi": md.version("orbit-hmi"), "numpy": np.__version__,
+                     "sqlalchemy": sqlalchemy.__version__, "python": platform.python_version()},
         "config": asdict(cfg),
         "store": url,
         "n_episodes": int(len(lengths)),
@@ -242,7 +250,14 @@ def build_interface(kind: str, domain: str, user: Any, rng: Any,
         from interface.directional import DirectionalInterface
 
         return DirectionalInterface.calibrate(domain, user, rng, samples_per_direction)
-    raise ValueError(f"unknown --interface {kind!r} (known: directional)")
+    if kind == "orbit":  # ORBIT helper: a trained checkpoint (--ckpt), any variant
+        from interface.orbit import OrbitAgent
+
+        agent = OrbitAgent.load(options["ckpt"])
+        if agent.cfg.domain != domain:
+            raise ValueError(f"checkpoint is for domain {agent.cfg.domain!r}, not {domain!r}")
+        return agent.as_interface()
+    raise ValueError(f"unknown --interface {kind!r} (known: directional, orbit)")
 
 
 def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[int],
@@ -299,12 +314,32 @@ def evaluate_cmd(
     batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
     out: Path | None = typer.Option(None, help="Also write the result JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    ckpt: Path | None = typer.Option(
+        None, help="ORBIT checkpoint to evaluate (implies --interface orbit and its domain; a "
+                   "simulated user then defaults to projection seed 0, the collect default)."),
 ) -> None:
     """Evaluate an interface: success rate and mean episode length (timeouts count 200)."""
+    from interface.orbit.agent import CheckpointError
+
+    opts: dict[str, Any] = {}
+    if ckpt is not None:
+        import torch
+
+        from interface.orbit import OrbitAgent
+
+        torch.set_num_threads(1)
+        try:
+            domain = OrbitAgent.load(ckpt).cfg.domain
+        except CheckpointError as e:
+            typer.echo(f"orbit evaluate: {e}", err=True)
+            raise typer.Exit(2) from e
+        interface, opts["ckpt"] = "orbit", ckpt
+        if participant is None and user == "simulated":
+            participant = 0
     try:
         res = run_evaluation(domain, interface, episodes, list(seed), user, participant,
-                             samples_per_direction, gaze_session, batch=batch)
-    except (ValueError, FileNotFoundError) as e:
+                             samples_per_direction, gaze_session, batch=batch, **opts)
+    except (ValueError, FileNotFoundError, CheckpointError) as e:
         typer.echo(f"orbit evaluate: {e}", err=True)
         raise typer.Exit(2) from e
     res["command"] = " ".join(["orbit", *sys.argv[1:]]) if sys.argv else "orbit evaluate"
