@@ -77,7 +77,9 @@ def bench(url: str, n_episodes: int, steps: int, repeats: int) -> dict:
     load_s, iter_s = statistics.median(load_times), statistics.median(iter_times)
     total_steps = n_episodes * steps
     return {
-        "store": url.split("?")[0], "episodes": n_episodes, "steps_per_episode": steps,
+        "store": url.split("?")[0] if "://" in url else "sqlite file " + Path(url).name,
+        "load_average_1min": round(os.getloadavg()[0], 2),  # the machine is shared: context
+        "episodes": n_episodes, "steps_per_episode": steps,
         "write_s": round(write_s, 3),
         "episodes_written_per_s": round(n_episodes / write_s, 1),
         "steps_written_per_s": round(total_steps / write_s),
