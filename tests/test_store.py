@@ -368,3 +368,24 @@ def test_postgres_urls_select_psycopg3():
     assert normalize_url("postgresql://u@h:5/db") == "postgresql+psycopg://u@h:5/db"
     assert normalize_url("postgres://u@h/db") == "postgresql+psycopg://u@h/db"
     assert normalize_url("sqlite:///x.db") == "sqlite:///x.db"
+
+
+def test_simultaneous_first_open_creates_the_schema_once(store_url):
+    stores: list[EpisodeStore] = []
+    errors: list[BaseException] = []
+
+    def open_store() -> None:
+        try:
+            stores.append(EpisodeStore(store_url))
+        except BaseException as e:  # report in the main thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=open_store) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert stores[0].counts()["store_info"] == 3
+    for s in stores:
+        s.close()

@@ -23,7 +23,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Engine, create_engine, event, func, inspect, select, update
+from sqlalchemy import (
+    Connection,
+    Engine,
+    create_engine,
+    event,
+    func,
+    inspect,
+    select,
+    text,
+    update,
+)
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DatabaseError, IntegrityError
 
@@ -56,6 +66,9 @@ RESERVED_META_KEYS = frozenset(
 
 _INSERT_EPISODE = EpisodeRow.__table__.insert()
 """Built once: executing one statement object with parameters skips per-call .values() coercion."""
+
+_SCHEMA_LOCK_KEY = 0x4F52424954
+"""PostgreSQL advisory lock held while creating the schema (concurrent first opens)."""
 
 _IDS_PER_QUERY = 2000
 """Episode ids per bulk step select (well under SQLite's and PostgreSQL's bound-parameter limits)."""
@@ -284,46 +297,60 @@ class EpisodeStore:
                 yield conn
 
     def _check_and_create_schema(self) -> None:
-        ours = set(Base.metadata.tables)
-        existing = set(inspect(self.engine).get_table_names())
-        if "store_info" in existing:
-            with self._read() as conn:
-                row = conn.execute(
-                    select(StoreInfo.value).where(StoreInfo.key == "schema_version")
-                ).scalar_one_or_none()
-            if row is None:
-                raise SchemaVersionError(f"{self._safe_url()}: store_info has no schema_version row")
-            version = int(row)
-            if version > SCHEMA_VERSION:
-                raise SchemaVersionError(
-                    f"{self._safe_url()} has store schema version {version}, newer than this "
-                    f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)"
-                )
-            if version < SCHEMA_VERSION:
-                raise SchemaVersionError(
-                    f"{self._safe_url()} has store schema version {version}, older than this "
-                    f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)"
-                )
-        elif existing & ours:
-            raise StoreError(
-                f"{self._safe_url()} has tables {sorted(existing & ours)} but no store_info: "
-                "not an ORBIT episode store (nothing was changed)"
-            )
-        Base.metadata.create_all(self.engine)
-        if "store_info" not in existing:
-            import importlib.metadata as md
+        """Check an existing store's schema version, or create the schema on first open.
 
-            try:
-                made_by = f"orbit-hmi {md.version('orbit-hmi')}"
-            except md.PackageNotFoundError:
-                made_by = "orbit-hmi"
-            with self._write() as conn:
+        An up-to-date store is only read. Creation runs in one write transaction (DDL is
+        transactional in SQLite and PostgreSQL) that re-checks first, so two processes
+        opening a new file at once do not both create it.
+        """
+        with self._read() as conn:
+            if self._has_current_schema(conn) and not (
+                    set(Base.metadata.tables) - set(inspect(conn).get_table_names())):
+                return
+        with self._write() as conn:
+            if conn.dialect.name == "postgresql":  # SQLite's BEGIN IMMEDIATE already serialises
+                conn.execute(text("select pg_advisory_xact_lock(:key)"), {"key": _SCHEMA_LOCK_KEY})
+            created = not self._has_current_schema(conn)
+            Base.metadata.create_all(conn)  # only the missing tables
+            if created:
+                import importlib.metadata as md
+
+                try:
+                    made_by = f"orbit-hmi {md.version('orbit-hmi')}"
+                except md.PackageNotFoundError:
+                    made_by = "orbit-hmi"
                 conn.execute(
                     StoreInfo.__table__.insert(),
                     [{"key": "schema_version", "value": str(SCHEMA_VERSION)},
                      {"key": "created_by", "value": made_by},
                      {"key": "created_at", "value": utcnow().isoformat()}],
                 )
+
+    def _has_current_schema(self, conn: Connection) -> bool:
+        """True for a store of this schema version, False for an empty database; raises for
+        a newer/older store or a database holding other tables under our names."""
+        existing = set(inspect(conn).get_table_names())
+        if "store_info" not in existing:
+            clash = existing & set(Base.metadata.tables)
+            if clash:
+                raise StoreError(
+                    f"{self._safe_url()} has tables {sorted(clash)} but no store_info: "
+                    "not an ORBIT episode store (nothing was changed)")
+            return False
+        row = conn.execute(select(StoreInfo.value).where(StoreInfo.key == "schema_version")
+                           ).scalar_one_or_none()
+        if row is None:
+            raise SchemaVersionError(f"{self._safe_url()}: store_info has no schema_version row")
+        version = int(row)
+        if version > SCHEMA_VERSION:
+            raise SchemaVersionError(
+                f"{self._safe_url()} has store schema version {version}, newer than this "
+                f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)")
+        if version < SCHEMA_VERSION:
+            raise SchemaVersionError(
+                f"{self._safe_url()} has store schema version {version}, older than this "
+                f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)")
+        return True
 
     @property
     def schema_version(self) -> int:
