@@ -36,11 +36,12 @@ def test_collect_stores_exactly_what_was_rolled_out(store_url):
     summary = run_collection(cfg, progress=False)
     assert summary["n_episodes"] == 15
     assert summary["rows_added"]["sessions"] == 3 and summary["rows_added"]["calibrations"] == 3
-    assert summary["rows_added"]["calibration_samples"] == 3 * 4 * cfg.samples_per_direction
+    assert summary["config"]["samples_per_direction"] == 10  # the paper's, in simulation
+    assert summary["rows_added"]["calibration_samples"] == 3 * 4 * 10
     assert summary["rows_added"]["steps"] == summary["n_steps"]
     assert [p["seed"] for p in summary["per_interface"]] == [5, 6, 7]
 
-    want_eps, want_cal = regenerate(cfg)
+    want_eps, want_cal = regenerate(CollectConfig(**summary["config"]))
     want = TrajectoryDataset.from_episodes(want_eps)
     with EpisodeStore(store_url) as store:
         got = store.load_dataset("nav")
@@ -99,6 +100,7 @@ def test_collect_with_recorded_gaze_users(tmp_path):
                         episodes_per_interface=3, user="recorded", participants=[2, 5])
     summary = run_collection(cfg, progress=False)
     assert [p["participant"] for p in summary["per_interface"]] == ["x2t-P2", "x2t-P5"]
+    assert summary["rows_added"]["calibration_samples"] == 2 * 4 * 20  # 20 per target with people
     with EpisodeStore(cfg.db) as store:
         ds = store.load_dataset("nav")
         assert ds.n_episodes == 6

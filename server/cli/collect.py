@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -38,8 +38,9 @@ class CollectConfig:
     participants: list[int] = field(default_factory=lambda: [0])
     """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
-    samples_per_direction: int = 10
-    """Calibration samples per screen direction (paper: 10 in simulation, 20 with people)."""
+    samples_per_direction: int | None = None
+    """Calibration samples per screen direction; None = the paper's 10 for simulated users,
+    20 for recorded people (X2T recorded 20 per target)."""
     gaze_session: str = "offline"
     """Recorded users only: which X2T recording session to replay (offline | default).
     Offline collection uses the "offline" recording so that "default" stays unseen for evaluation."""
@@ -96,6 +97,8 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         raise ValueError(f"unknown domain {cfg.domain!r}; known: {sorted(DOMAINS)}")
     if cfg.interfaces < 1 or cfg.episodes_per_interface < 1:
         raise ValueError("--interfaces and --episodes-per-interface must be >= 1")
+    if cfg.samples_per_direction is None:
+        cfg = replace(cfg, samples_per_direction=20 if cfg.user == "recorded" else 10)
     if cfg.samples_per_direction < 1:
         raise ValueError("--samples-per-direction must be >= 1")
     if not cfg.participants:
@@ -187,7 +190,8 @@ def collect(
     participant: list[int] = typer.Option(
         [0], help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
                   "Cycled over the interfaces."),
-    samples_per_direction: int = typer.Option(10, help="Calibration samples per direction."),
+    samples_per_direction: int | None = typer.Option(
+        None, help="Calibration samples per direction (default: 10 simulated, 20 recorded)."),
     gaze_session: str = typer.Option("offline", help="Recorded users: X2T session to replay."),
     batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
     out: Path | None = typer.Option(None, help="Also write the summary JSON to this file."),
