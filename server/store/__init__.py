@@ -1,4 +1,19 @@
-"""The episode store: one SQLAlchemy schema for live sessions, simulated collection and training."""
+"""The episode store: one SQLAlchemy schema for live sessions, simulated collection and training.
+
+    from server.store import EpisodeStore
+
+    with EpisodeStore("runs/study.db") as store:          # or "postgresql://user@host/db"
+        pid = store.add_participant("human")              # simulated | recorded | human
+        sid = store.start_session(pid, phase="A", interface_kind="orbit")
+        store.add_calibration(sid, "directional", estimator.to_dict(), feats, xy, labels)
+        eid = store.add_episode(episode, sid)             # episode row + all steps: one transaction
+        data = store.load_dataset("nav", session_ids=[sid])  # TrajectoryDataset, exact float32
+
+Step by step (the live server): `open_episode` -> `append_step(s)` -> `finish_episode` or
+`abort_episode` (aborted episodes keep their steps; `load_dataset` skips them unless
+`status="aborted"` or `status=None`); `abort_open_episodes()` on start-up closes leftovers.
+Schema: server/store/models.py. Figures: benchmarks/bench_store.py, results/collect/.
+"""
 
 from server.store.models import SCHEMA_VERSION
 from server.store.store import (
