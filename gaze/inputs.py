@@ -38,14 +38,19 @@ def _square_affine(centre: Point, side: float, out: int) -> np.ndarray:
     return np.array([[k, 0.0, out / 2 - k * cx], [0.0, k, out / 2 - k * cy]], dtype=np.float64)
 
 
+def _matlab_round(v: float) -> int:
+    """MATLAB's round (halves away from zero), as in faceGridFromFaceRect.m; Python rounds to even."""
+    return int(np.sign(v) * np.floor(abs(v) + 0.5))
+
+
 def face_grid(box: Box, frame_size: tuple[int, int], grid: int = GRID_SIZE) -> np.ndarray:
     """(grid, grid) float32 mask, 1 where the face is (GazeCapture's faceGridFromFaceRect)."""
     width, height = frame_size
     sx, sy = grid / width, grid / height
-    x_lo = int(round(box[0] * sx))
-    y_lo = int(round(box[1] * sy))
-    w = int(round(box[2] * sx))
-    h = int(round(box[3] * sy))
+    x_lo = _matlab_round(box[0] * sx)
+    y_lo = _matlab_round(box[1] * sy)
+    w = _matlab_round(box[2] * sx)
+    h = _matlab_round(box[3] * sy)
     out = np.zeros((grid, grid), dtype=np.float32)
     x0, x1 = max(0, x_lo), min(grid, x_lo + w)
     y0, y1 = max(0, y_lo), min(grid, y_lo + h)

@@ -46,6 +46,19 @@ BACKGROUND_BGR = (96, 104, 110)
 """Colour of the 'wall' where the shifted photo does not cover the canvas."""
 
 
+_BANK_SIGMA = 32.0
+
+
+@lru_cache(maxsize=1)
+def _noise_bank() -> np.ndarray:
+    """(1024, 1280, 3) uint8 of 128 + 32 * N(0, 1) (clipped at 4 sigma), fixed seed."""
+    rng = np.random.default_rng(20160627)  # CVPR 2016, iTracker's year
+    normal = rng.standard_normal((1024, 1280, 3), dtype=np.float32)
+    bank = np.clip(128.0 + _BANK_SIGMA * normal, 0, 255).astype(np.uint8)
+    bank.setflags(write=False)
+    return bank
+
+
 @lru_cache(maxsize=1)
 def _astronaut_bgr() -> np.ndarray:
     from skimage import data  # scikit-image ships the photo; imported lazily (dev extra)
@@ -114,9 +127,15 @@ def face_frame(
         borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND_BGR,
     )
     if noise > 0:
+        # Gaussian grain from a fixed bank (offset chosen by the seed): one saturating C pass,
+        # ~10x cheaper than drawing 921,600 normals per frame, and deterministic.
+        bank = _noise_bank()
         rng = np.random.default_rng(seed)
-        noisy = frame.astype(np.float32) + rng.normal(0.0, noise, frame.shape).astype(np.float32)
-        frame = np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+        oy = int(rng.integers(0, bank.shape[0] - height + 1))
+        ox = int(rng.integers(0, bank.shape[1] - width + 1))
+        grain = bank[oy : oy + height, ox : ox + width]
+        beta = float(noise) / _BANK_SIGMA
+        frame = cv2.addWeighted(frame, 1.0, grain, beta, -128.0 * beta)
     return frame
 
 

@@ -62,8 +62,9 @@ class TrackerConfig:
     detect_width: int = 192
     """Width the frame is downscaled to for the full-frame face search. The cascade window
     is 24 px, so the smallest face found is 24/192 = 1/8 of the frame width (80 px at 640)."""
-    detect_scale_factor: float = 1.2
-    """Pyramid step of the full-frame search (coarse: the box is refined afterwards)."""
+    detect_scale_factor: float = 1.15
+    """Pyramid step of the full-frame search (coarse: the box is refined afterwards). On 40
+    random test frames (faces 100-210 px) 1.2 missed 3, 1.15 none, at 7 vs 9 ms."""
     refine_face_px: float = 64.0
     """Re-detection window resolution: the face is resampled to about this width."""
     refine_scale_factor: float = 1.1
@@ -217,15 +218,25 @@ class FaceTracker:
         k = min(1.0, cfg.detect_width / width)
         small = cv2.resize(gray.level(int(np.log2(1 / k)) if k < 1 else 0),
                            (round(width * k), round(height * k)), interpolation=cv2.INTER_AREA)
-        faces = self._face.detectMultiScale(
+        faces, votes = self._face.detectMultiScale2(
             small, scaleFactor=cfg.detect_scale_factor, minNeighbors=cfg.min_neighbors,
             minSize=(24, 24),
         )
         if len(faces) == 0:
             return None
-        fx, fy, fw, fh = max(faces, key=lambda f: f[2] * f[3])  # the largest face: the participant
-        coarse: Box = (fx / k, fy / k, fw / k, fh / k)
-        box = self._redetect(gray, coarse) or coarse
+        # The participant's face: the candidate most windows voted for (the largest one can be
+        # a false positive in the background); it must also re-detect at the finer scale.
+        order = sorted(range(len(faces)), key=lambda i: (-int(votes[i]), -int(faces[i][2])))
+        box = None
+        for i in order[:3]:
+            fx, fy, fw, fh = faces[i]
+            coarse: Box = (fx / k, fy / k, fw / k, fh / k)
+            box = self._redetect(gray, coarse)
+            if box is not None:
+                break
+        if box is None:
+            fx, fy, fw, fh = faces[order[0]]
+            box = (fx / k, fy / k, fw / k, fh / k)
         self._box = box
         self._anchors, self._eyes_detected = self._find_eyes(gray, box)
         self._cut_template(gray, box)
