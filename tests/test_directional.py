@@ -56,8 +56,8 @@ def test_direction_is_the_dominant_axis():
     assert direction_of(pos).tolist() == [0, 1, 2, 3]
 
 
-@pytest.mark.parametrize("domain,expected", [("nav", [0, 1, 2, 3]),
-])
+@pytest.mark.parametrize("domain,expected", [("nav", [0, 1, 2, 3]), ("pushing", [0, 2, 4, 6]),
+                                             ("lander", [3, 2, 1, 0])])
 def test_noise_free_simulated_user_is_decoded_perfectly(domain, expected):
     from interface.users import CommandModelConfig
     user = SimulatedUser(domain, CommandModelConfig(sigma=0.0, lag_prob=0.0, projection_seed=2))

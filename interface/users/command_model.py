@@ -15,11 +15,13 @@ import numpy as np
 PAPER_COMMAND_DEFAULTS: dict[str, tuple[float, float]] = {
     "nav": (1.0, 0.75),
     "lander": (0.25, 0.25),
-    # The paper has no simulated pushing user (it used one person's webcam). We use the
-    # navigation values, since pushing is the same kind of 2-D gaze-steering task.
-    "pushing": (1.0, 0.75),
+    # Not from the paper: it has no simulated pushing user (one person's webcam gave the
+    # commands). With the navigation values (1, 0.75) the directional interface loses the
+    # puck almost always (about 4 % success); sigma 0.7, lag 0.5 puts simulated directional
+    # pushing near the paper's webcam directional result (57.9 %). See results/directional/.
+    "pushing": (0.7, 0.5),
 }
-"""domain -> (sigma, lag_prob) from the paper's appendix."""
+"""domain -> (sigma, lag_prob): the paper's appendix for nav and lander; our choice for pushing."""
 
 
 @dataclass
