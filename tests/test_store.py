@@ -307,6 +307,7 @@ def test_sqlite_wal_and_foreign_keys(tmp_path):
     with store.engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
     sid = store.start_session(store.add_participant("human"), "A", "orbit")
     store.add_episode(make_episode(np.random.default_rng(8), 4), sid)
     assert (tmp_path / "wal.db-wal").exists()

@@ -208,7 +208,14 @@ class EpisodeStore:
     writes while the fine-tune worker reads. Use as a context manager or call `close()`.
     """
 
-    def __init__(self, url: str | Path, *, busy_timeout_s: float = 30.0, echo: bool = False):
+    def __init__(self, url: str | Path, *, busy_timeout_s: float = 30.0,
+                 sqlite_synchronous: str = "NORMAL", echo: bool = False):
+        """busy_timeout_s: how long a SQLite writer waits for another writer's lock.
+        sqlite_synchronous: NORMAL (default) is safe with WAL, never corrupts, and survives
+        process crashes; only an OS crash or power cut may lose the last commits. FULL
+        syncs every commit (slower) for the most valuable data."""
+        if sqlite_synchronous.upper() not in ("NORMAL", "FULL"):
+            raise StoreError(f"sqlite_synchronous must be NORMAL or FULL, got {sqlite_synchronous!r}")
         self.url = normalize_url(url)
         sa_url = make_url(self.url)
         self.is_sqlite = sa_url.get_backend_name() == "sqlite"
@@ -220,7 +227,7 @@ class EpisodeStore:
         except Exception as e:  # bad URL, missing driver
             raise StoreError(f"cannot open store {self._safe_url()}: {e}") from e
         if self.is_sqlite:
-            self._install_sqlite_hooks(self.engine)
+            self._install_sqlite_hooks(self.engine, sqlite_synchronous.upper())
         try:
             self._check_and_create_schema()
         except DatabaseError as e:
@@ -266,15 +273,14 @@ class EpisodeStore:
         self.engine.dispose()
 
     @staticmethod
-    def _install_sqlite_hooks(engine: Engine) -> None:
+    def _install_sqlite_hooks(engine: Engine, synchronous: str) -> None:
         @event.listens_for(engine, "connect")
         def _on_connect(dbapi_conn: Any, _record: Any) -> None:
             dbapi_conn.isolation_level = None  # the store emits BEGIN itself (see "begin")
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute("PRAGMA journal_mode=WAL")
-            # NORMAL is safe with WAL (no corruption); a power cut may drop the last commits.
-            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.execute(f"PRAGMA synchronous={synchronous}")
             cur.close()
 
         @event.listens_for(engine, "begin")
