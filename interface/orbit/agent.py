@@ -37,7 +37,7 @@ class CheckpointError(RuntimeError):
 
 
 def _versions() -> dict[str, str]:
-    out = {"torch": torch.__version__, "numpy": np.__version__}
+    out = {"torch": str(torch.__version__), "numpy": str(np.__version__)}
     try:
         out["orbit-hmi"] = md.version("orbit-hmi")
     except md.PackageNotFoundError:
@@ -154,8 +154,8 @@ class OrbitAgent(nn.Module):
             if missing.unexpected_keys:
                 raise ValueError(f"unexpected keys in policy state dict: {missing.unexpected_keys}")
 
-    def as_interface(self) -> OrbitInterface:
-        return OrbitInterface(self)
+    def as_interface(self, seed: int = 0) -> OrbitInterface:
+        return OrbitInterface(self, seed)
 
 
 class OrbitInterface:
@@ -165,8 +165,9 @@ class OrbitInterface:
     GRU state for the no-history-encoder ablation). Thread-safe against weight swaps.
     """
 
-    def __init__(self, agent: OrbitAgent):
+    def __init__(self, agent: OrbitAgent, seed: int = 0):
         self.agent = agent
+        self.gen = torch.Generator().manual_seed(seed)  # action sampling: same seed, same actions
         self.cfg = agent.cfg
         self.kind = "orbit" if self.cfg.variant == "orbit" else f"orbit:{self.cfg.variant}"
         self.version = agent.fingerprint()
@@ -211,7 +212,7 @@ class OrbitInterface:
                 if self.cfg.greedy:
                     act = logits.argmax(-1)
                 else:
-                    act = torch.distributions.Categorical(logits=logits).sample()
+                    act = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
             finally:
                 a.train(was_training)
         return act.numpy().astype(np.int64)

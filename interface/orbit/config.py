@@ -108,8 +108,10 @@ class OrbitConfig:
     """VIB weight on e_eta (0.01 nav ablations and lander, 0.1 nav user study, 0.02 pushing)."""
     awr_clip: float = 100.0
     """Clip of exp(beta2 * A) (IQL's value)."""
-    greedy: bool = True
-    """Act with argmax of the policy at run time (paper silent)."""
+    greedy: bool = False
+    """Act with the policy's argmax instead of sampling. Paper silent; sampling is the default
+    because a greedy history-conditioned policy gets stuck on walls (nav BC: 4.6% greedy vs
+    48.8% sampled in our smoke run), and the paper's BC (72.5%) matches a sampled policy."""
 
     # --- optimisation
     lr: float = 3e-4

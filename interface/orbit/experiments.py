@@ -154,6 +154,10 @@ def smooth(xs: list[float], window: int = 20) -> list[float]:
 
 
 # ---------------------------------------------------------------- Table I
+ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
+"""Variants whose stage 1 is ORBIT's exactly: they reuse ORBIT's trained e_phi of the same seed."""
+
+
 def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: int,
                   log_dir: Path | None, progress: bool, datasets: dict) -> dict:
     """Train one (variant, seed) and evaluate it on `episodes` simulated episodes."""
@@ -174,8 +178,11 @@ def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: in
             idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
             data = data.subset(np.sort(idx))
         log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
-        agent = pretrain(data, cfg, seed, log_path=log, progress=progress)
-        extra = {}
+        shared = datasets.get(("orbit_agent", seed)) if variant in ENCODER_SHARING else None
+        agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
+        extra = {"encoder_shared_with_orbit": shared is not None}
+        if variant == "orbit":
+            datasets[("orbit_agent", seed)] = agent
     train_s = time.perf_counter() - t0
     res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
     res.update(train_s=round(train_s, 1), dataset_success_rate=float(data.success.mean()),
@@ -238,3 +245,64 @@ def run_ablation(domain: str, scale: str, seeds: int, out: Path, variants: list[
                 f"Table II: {domain}, simulated commands"
             (out / "ablation.md").write_text(table_markdown(agg, paper, title, note))
     return result
+
+
+# ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)
+def run_recorded(target: int, train_participants: list[int], out: Path, scale: str = "quick",
+                 interfaces: int = 12, episodes_per: int = 100, online_episodes: int = 200,
+                 seed: int = 0, command: str = "", progress: bool = True) -> dict:
+    """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
+    fine-tune online for `online_episodes` with participant `target` (its "default" session),
+    against that person's own calibrated directional interface (20 samples per direction)."""
+    from interface.directional import DirectionalInterface
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
+    data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
+    cfg = make_config("nav", "orbit", scale)
+    agent = pretrain(data, cfg, seed, log_path=out / "pretrain.jsonl", progress=progress)
+    agent.save(out / "pretrained.pt")
+    user = make_user("nav", "recorded", target, session="default")
+    rng = np.random.default_rng(40_000 + seed)
+    directional = evaluate_interface("nav", DirectionalInterface.calibrate("nav", user, rng, 20),
+                                     user, 500, seed)
+    offline_only = evaluate_interface("nav", agent.as_interface(), user, 500, seed)
+    tuner = FineTuner(agent, data, seed=seed)
+    curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
+    tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
+    succ = [c["success"] for c in curve]
+    res = {"command": command, "scale": scale, "target_participant": target,
+           "train_participants": train_participants, "offline_episodes": data.n_episodes,
+           "offline_success_rate": float(data.success.mean()),
+           "directional_target": directional, "orbit_pretrained_target": offline_only,
+           "orbit_finetuned_target_eval": tuned,
+           "online_success_first50": float(np.mean(succ[:50])), "online_success_last50": float(np.mean(succ[-50:])),
+           "online_curve": curve, "online_success_smoothed_20": smooth(succ),
+           "mean_update_s": float(np.mean([c["update_s"] for c in curve])),
+           "wall_s": round(time.time() - t0, 1)}
+    (out / "recorded.json").write_text(json.dumps(res, indent=2) + "\n")
+    plot_curve(res, out / "learning_curve.png")
+    return res
+
+
+def plot_curve(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ys = res["online_success_smoothed_20"]
+    ax.plot(range(1, len(ys) + 1), ys, label="ORBIT, online fine-tuning (20-episode mean)")
+    ax.axhline(res["directional_target"]["success_rate"], color="k", ls="--",
+               label="directional interface (same person)")
+    ax.set_xlabel("online episode")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"Recorded gaze, participant {res['target_participant']} (pretrained on "
+                 f"{res['train_participants']})", fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -316,8 +316,12 @@ def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tens
 
 # ---------------------------------------------------------------- the whole thing
 def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
-             log_path: str | Path | None = None, progress: bool = True) -> OrbitAgent:
-    """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode)."""
+             log_path: str | Path | None = None, progress: bool = True,
+             encoder_from: OrbitAgent | None = None) -> OrbitAgent:
+    """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode).
+
+    encoder_from: reuse that agent's trained e_phi and d_psi and skip stage 1 (Q6 and Q7 change
+    only stages 2-3, so the ablation trains ORBIT's encoder once per seed and shares it)."""
     cfg = config
     if cfg.variant == "no_pretraining":
         raise ValueError("variant no_pretraining has no offline stage: use orbit.finetune.online_from_scratch")
@@ -341,6 +345,10 @@ def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
     else:
         if cfg.variant == "end_to_end_encoder":
             train_encoder_end_to_end(agent, data, cfg, gen, log, progress)
+        elif encoder_from is not None:
+            agent.traj_encoder.load_state_dict(encoder_from.traj_encoder.state_dict())
+            agent.decoder.load_state_dict(encoder_from.decoder.state_dict())
+            log.log("encoder_reused", 0)
         elif cfg.variant != "vanilla_iql":
             train_trajectory_encoder(agent, data, cfg, gen, log, progress)
         cond = value_conditioning(agent, data, cfg)

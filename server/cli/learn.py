@@ -149,8 +149,35 @@ def ablate_cmd(
     typer.echo(f"wall {res['wall_s']} s -> {out}")
 
 
+def recorded_cmd(
+    target: int = typer.Option(5, help="X2T participant fine-tuned online (its 'default' session)."),
+    train: str = typer.Option("0,1,2,3,4,6,7", help="Participants whose 'offline' session is the offline data."),
+    scale: str = typer.Option("quick", help="quick | paper | tiny."),
+    interfaces: int = typer.Option(12, help="Directional interfaces for the offline data (paper: 12 x 100)."),
+    episodes: int = typer.Option(200, help="Online fine-tuning episodes."),
+    seed: int = typer.Option(0, help="Seed."),
+    out: Path = typer.Option(Path("results/recorded"), help="Output folder."),
+    threads: int = typer.Option(1, help="torch CPU threads."),
+) -> None:
+    """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
+    from interface.orbit.experiments import run_recorded
+
+    _threads(threads)
+    people = [int(p) for p in train.split(",") if p.strip()]
+    if target in people or not people:
+        typer.echo("orbit recorded: --target must not be among --train (and --train is needed)", err=True)
+        raise typer.Exit(2)
+    res = run_recorded(target, people, out, scale, interfaces, 100, episodes, seed, _command_line(),
+                       progress=sys.stderr.isatty())
+    typer.echo(f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
+               f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
+               f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
+               f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f} -> {out}")
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
     app.command("pretrain")(pretrain_cmd)
     app.command("finetune")(finetune_cmd)
     app.command("ablate")(ablate_cmd)
+    app.command("recorded")(recorded_cmd)
