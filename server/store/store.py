@@ -719,15 +719,18 @@ class EpisodeStore:
 
     @staticmethod
     def _step_columns(conn: Connection, ids: Sequence[int]) -> tuple[list, ...]:
-        """(episode_id, t, state, next_state, command, action, reward) columns, ordered."""
-        st = Step.__table__.c
+        """(episode_id, t, state, next_state, command, action, reward) columns, ordered.
+
+        Plain driver SQL: the columns need no type conversion (the drivers hand back bytes,
+        int and float), and skipping SQLAlchemy's per-value result processing halves the
+        load time of 100K steps. The ids are integers from our own query, inlined as literals.
+        """
         cols: tuple[list, ...] = ([], [], [], [], [], [], [])
         for i in range(0, len(ids), _IDS_PER_QUERY):
-            chunk = list(ids[i:i + _IDS_PER_QUERY])
-            rows = conn.execute(
-                select(st.episode_id, st.t, st.state, st.next_state, st.command, st.action,
-                       st.reward).where(st.episode_id.in_(chunk)).order_by(st.episode_id, st.t)
-            ).all()
+            chunk = ", ".join(str(int(x)) for x in ids[i:i + _IDS_PER_QUERY])
+            rows = conn.exec_driver_sql(
+                "SELECT episode_id, t, state, next_state, command, action, reward FROM steps "
+                f"WHERE episode_id IN ({chunk}) ORDER BY episode_id, t").all()
             if rows:
                 for col, vals in zip(cols, zip(*rows, strict=True), strict=True):
                     col.extend(vals)
