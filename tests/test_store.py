@@ -156,6 +156,9 @@ def test_aborted_episodes_are_kept_but_not_loaded_by_default(store, session_id):
                           int(live.actions[t]), float(live.rewards[t]))
     store.append_steps(eid, 3, live.states[3:], live.next_states[3:], live.commands[3:],
                        live.actions[3:], live.rewards[3:])
+    in_progress = store.get_episode(eid)
+    assert in_progress.meta["status"] == "open" and in_progress.length == 5
+    assert store.load_dataset("nav", status="open").lengths.tolist() == [5]
     assert store.abort_episode(eid, reason="participant closed the tab") == 5
 
     default = store.load_dataset("nav")
