@@ -71,7 +71,7 @@ _SCHEMA_LOCK_KEY = 0x4F52424954
 """PostgreSQL advisory lock held while creating the schema (concurrent first opens)."""
 
 _IDS_PER_QUERY = 2000
-"""Episode ids per bulk step select (well under SQLite's and PostgreSQL's bound-parameter limits)."""
+"""Episode ids per bulk step select (inlined as integer literals; keeps each statement short)."""
 
 
 class StoreError(RuntimeError):
