@@ -95,31 +95,30 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
     frames = make_sequence(cfg.frames + cfg.warmup, cfg.seed, cfg.quality)
     bufs = [np.frombuffer(f, dtype=np.uint8) for f in frames]
 
-    def decode_pass() -> list[float]:
-        out = []
-        for b in bufs[cfg.warmup:]:
-            t0 = time.perf_counter()
-            img = cv2.imdecode(b, cv2.IMREAD_COLOR)
-            out.append((time.perf_counter() - t0) * 1e3)
-            assert img is not None
-        return out
-
-    decode_ms = decode_pass()
     pipe = GazePipeline(featurizer=featurizer)
     for f in frames[: cfg.warmup]:
         pipe.process(f)
-    total_ms, stages, events, statuses = [], {"decode": [], "detect": [], "featurize": []}, {}, {}
-    for f in frames[cfg.warmup:]:
-        t0 = time.perf_counter()
+    # Decode-only and the pipeline alternate frame by frame, so both see the same load (the
+    # machine may be shared). Wall time is the latency; thread CPU time shows what is ours.
+    decode_ms, decode_cpu, total_ms, total_cpu = [], [], [], []
+    stages, events, statuses = {"decode": [], "detect": [], "featurize": []}, {}, {}
+    for f, b in zip(frames[cfg.warmup:], bufs[cfg.warmup:], strict=True):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        img = cv2.imdecode(b, cv2.IMREAD_COLOR)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        assert img is not None
         r = pipe.process(f)
-        total_ms.append((time.perf_counter() - t0) * 1e3)
+        t2, c2 = time.perf_counter(), time.thread_time()
+        decode_ms.append((t1 - t0) * 1e3)
+        decode_cpu.append((c1 - c0) * 1e3)
+        total_ms.append((t2 - t1) * 1e3)
+        total_cpu.append((c2 - c1) * 1e3)
         statuses[r.status] = statuses.get(r.status, 0) + 1
         if r.ok:
             events[r.event] = events.get(r.event, 0) + 1
             for k in stages:
                 stages[k].append(r.timings[k])
-    decode_ms_again = decode_pass()  # the floor before and after: load on a shared machine drifts
-    decode_all = decode_ms + decode_ms_again
+    decode_all = decode_ms
 
     acquire_ms = []
     for f in frames[: cfg.acquire_frames]:
@@ -127,14 +126,14 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
         t0 = time.perf_counter()
         fresh.process(f)
         acquire_ms.append((time.perf_counter() - t0) * 1e3)
-    from gaze import testing
-
-    no_face = testing.encode_jpeg(testing.blank_frame(110), cfg.quality)
+    # A frame without a face costs a full-frame search every time: time it on a real scene.
+    no_face = _no_face_jpeg(cfg.quality)
     no_face_ms = []
     for _ in range(cfg.acquire_frames):
         t0 = time.perf_counter()
-        pipe.process(no_face)
+        r = pipe.process(no_face)
         no_face_ms.append((time.perf_counter() - t0) * 1e3)
+        assert r.status == "no_face", r.status
 
     pipeline = _pct(total_ms)
     floor = _pct(decode_all)
@@ -146,6 +145,8 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
                     "python": platform.python_version(), "opencv": cv2.__version__},
         "decode_only_ms": floor,
         "pipeline_ms": pipeline,
+        "decode_only_cpu_ms": _pct(decode_cpu),
+        "pipeline_cpu_ms": _pct(total_cpu),
         "pipeline_stage_ms": {k: _pct(v) for k, v in stages.items() if v},
         "ratio_to_decode": {"p50": round(pipeline["p50"] / floor["p50"], 3),
                             "p95": round(pipeline["p95"] / floor["p95"], 3)},
@@ -155,9 +156,54 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
         "no_face_ms": _pct(no_face_ms),
         "targets": {"p95_under_10ms": pipeline["p95"] < 10.0,
                     "p50_at_most_4x_decode": pipeline["p50"] <= 4 * floor["p50"],
-                    "p95_at_most_4x_decode": pipeline["p95"] <= 4 * floor["p95"]},
+                    "p95_at_most_4x_decode": pipeline["p95"] <= 4 * floor["p95"],
+                    "p95_at_most_4x_decode_p50": pipeline["p95"] <= 4 * floor["p50"]},
     }
     return result
+
+
+def _no_face_jpeg(quality: int) -> bytes:
+    from skimage import data
+
+    from gaze import testing
+
+    scene = cv2.resize(np.ascontiguousarray(data.coffee()[:, :, ::-1]), (640, 480), interpolation=cv2.INTER_AREA)
+    return testing.encode_jpeg(scene, quality)
+
+
+def signal_probe(frames: int = 400, seed: int = 0) -> dict:
+    """How much gaze the appearance features carry: a participant holding still (head jitter
+    2 px, 1% size; sensor noise 3; JPEG 85) looks at random points; only the irises move. A
+    ridge map (the directional interface's GazeEstimator) fitted on the first half of the
+    frames is evaluated on the second half: R^2 of the 2-D gaze, and 4-direction accuracy."""
+    from gaze import GazePipeline, testing
+    from gaze.featurizers import EYE_TERMS, HEAD_TERMS
+    from interface.directional import GazeEstimator
+
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(seed)
+    pipe = GazePipeline()
+    feats, gazes = [], []
+    for i in range(frames):
+        gaze = rng.uniform(-1, 1, 2)
+        r = pipe.process(testing.jpeg(dx=rng.normal(0, 2), dy=rng.normal(0, 2), scale=1 + rng.normal(0, 0.01),
+                                      gaze=tuple(gaze), noise=3.0, seed=seed * 100_003 + i))
+        if r.ok:
+            feats.append(r.features)
+            gazes.append(gaze)
+    x, g = np.asarray(feats), np.asarray(gazes)
+    n = len(x) // 2
+    out = {"frames": frames, "frames_with_face": len(x), "train": n, "test": len(x) - n, "seed": seed}
+    for name, cols in (("all_128", slice(0, 128)), ("eye_terms_0_103", EYE_TERMS), ("head_terms_104_127", HEAD_TERMS)):
+        est = GazeEstimator().fit(x[:n, cols], g[:n])
+        pred = est.predict(x[n:, cols])
+        r2 = 1 - ((pred - g[n:]) ** 2).sum(0) / ((g[n:] - g[n:].mean(0)) ** 2).sum(0)
+        # 4 directions: the dominant axis of the true and the estimated gaze
+        true_dir = np.where(np.abs(g[n:, 0]) > np.abs(g[n:, 1]), np.sign(g[n:, 0]) + 1, np.sign(g[n:, 1]) + 5)
+        pred_dir = np.where(np.abs(pred[:, 0]) > np.abs(pred[:, 1]), np.sign(pred[:, 0]) + 1, np.sign(pred[:, 1]) + 5)
+        out[name] = {"r2_x": round(float(r2[0]), 4), "r2_y": round(float(r2[1]), 4),
+                     "direction_accuracy": round(float((true_dir == pred_dir).mean()), 4)}
+    return out
 
 
 def _torch_threads() -> int | None:

@@ -139,6 +139,13 @@ def face_frame(
     return frame
 
 
+def image_gaze(screen_direction: tuple[float, float], magnitude: float = 0.8) -> tuple[float, float]:
+    """The ``gaze`` argument of :func:`face_frame` for a person looking toward a screen
+    direction (x to the person's right, y up, the directional interface's convention), seen
+    by an unmirrored webcam: their right is the image's left, and up is image y < 0."""
+    return (-magnitude * float(screen_direction[0]), -magnitude * float(screen_direction[1]))
+
+
 def face_box_expected(
     dx: float = 0.0, dy: float = 0.0, scale: float = 1.0, size: tuple[int, int] = FRAME_SIZE
 ) -> tuple[float, float, float, float]:

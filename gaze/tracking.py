@@ -88,6 +88,8 @@ class TrackerConfig:
     """Face width at which the eye cascade runs (its window is 20 px)."""
     min_neighbors: int = 3
     """minNeighbors of the Haar searches."""
+    anchor_memory: int = 20
+    """Eye anchors are the running mean of the eye cascade over about this many acquisitions."""
 
 
 @dataclass(frozen=True)
@@ -186,10 +188,17 @@ class FaceTracker:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the current track (next frame does a full search)."""
-        self._box: Box | None = None
+        """Forget the face entirely (e.g. a new participant): track and learnt eye anchors."""
+        # Running sums of the eye cascade's anchors over this stream's acquisitions.
+        self._anchor_sum = np.zeros((2, 2))
+        self._anchor_count = np.zeros(2)
         self._anchors: tuple[Point, Point] = DEFAULT_EYE_ANCHORS
         self._eyes_detected = 0
+        self._drop_track()
+
+    def _drop_track(self) -> None:
+        """Lose the track (next frame does a full search) but keep the learnt eye anchors."""
+        self._box: Box | None = None
         self._template: np.ndarray | None = None
         self._mask: np.ndarray | None = None
         self._template_w = 0.0
@@ -200,6 +209,11 @@ class FaceTracker:
     def tracking(self) -> bool:
         return self._box is not None
 
+    @property
+    def anchor_samples(self) -> tuple[int, int]:
+        """How many eye-cascade detections the current eye anchors average (left, right eye)."""
+        return int(self._anchor_count[0]), int(self._anchor_count[1])
+
     # ------------------------------------------------------------------ public
     def update(self, frame: np.ndarray | Pyramid) -> FaceObservation | None:
         """Locate the face in this frame ((H, W) uint8 or its Pyramid); None when there is no face."""
@@ -208,7 +222,7 @@ class FaceTracker:
             obs = self._track(gray)
             if obs is not None:
                 return obs
-            self.reset()
+            self._drop_track()
         return self._acquire(gray)
 
     # ------------------------------------------------------------------ stages
@@ -238,7 +252,8 @@ class FaceTracker:
             fx, fy, fw, fh = faces[order[0]]
             box = (fx / k, fy / k, fw / k, fh / k)
         self._box = box
-        self._anchors, self._eyes_detected = self._find_eyes(gray, box)
+        found, self._eyes_detected = self._find_eyes(gray, box)
+        self._update_anchors(found)
         self._cut_template(gray, box)
         self._since_verify = 0
         self._failed_verifications = 0
@@ -280,7 +295,7 @@ class FaceTracker:
         if found is None:
             self._failed_verifications += 1
             if self._failed_verifications >= cfg.max_failed_verifications:
-                self.reset()
+                self._drop_track()
                 return False
             return True
         self._failed_verifications = 0
@@ -289,7 +304,7 @@ class FaceTracker:
         hx, hy, hw, _ = found
         if np.hypot(hx + hw / 2 - cx, hy + hw / 2 - cy) > 0.2 * w:
             # Template and detector disagree: trust the detector, start a fresh track.
-            self.reset()
+            self._drop_track()
             return False
         # Keep the tracked centre (precise), take a smoothed size from the detector.
         new_w = (1 - cfg.size_smoothing) * w + cfg.size_smoothing * hw
@@ -319,12 +334,13 @@ class FaceTracker:
         x0, y0 = box[0] - pad * box[2], box[1] - pad * box[2]
         return (x0 + fx * k, y0 + fy * k, fw * k, fw * k)
 
-    def _find_eyes(self, gray: Pyramid, box: Box) -> tuple[tuple[Point, Point], int]:
-        """Eye cascade on the upper face; anchors in face-box units, and how many were found."""
+    def _find_eyes(self, gray: Pyramid, box: Box) -> tuple[list[Point | None], int]:
+        """Eye cascade on the upper face: each eye's centre in face-box units (None if not
+        found), and how many were found."""
         cfg = self.config
         e = cfg.eye_face_px
         face = gray.warp(_affine_to(box, e), (e, int(e * 0.62)))
-        anchors = list(DEFAULT_EYE_ANCHORS)
+        anchors: list[Point | None] = [None, None]
         found = 0
         for i, (u_exp, v_exp) in enumerate(DEFAULT_EYE_ANCHORS):
             x0 = 0 if u_exp < 0.5 else e // 2 - int(0.05 * e)
@@ -343,7 +359,27 @@ class FaceTracker:
             if best is not None:
                 anchors[i] = best
                 found += 1
-        return (anchors[0], anchors[1]), found
+        return anchors, found
+
+    def _update_anchors(self, found: list[Point | None]) -> None:
+        """Average each eye's anchor over the acquisitions of this stream (at most the last
+        ``anchor_memory``, as a running mean). One detection's box follows the iris by ~60%
+        of its shift, so a single acquisition would tie the eye crops to the gaze of that
+        moment; the mean over acquisitions at different gazes does much less so."""
+        cap = self.config.anchor_memory
+        anchors = []
+        for i, point in enumerate(found):
+            if point is not None:
+                if self._anchor_count[i] >= cap:  # running mean over about the last `cap`
+                    self._anchor_sum[i] *= (cap - 1) / cap
+                    self._anchor_count[i] = cap - 1
+                self._anchor_sum[i] += point
+                self._anchor_count[i] += 1
+            if self._anchor_count[i] > 0:
+                anchors.append(tuple(self._anchor_sum[i] / self._anchor_count[i]))
+            else:
+                anchors.append(DEFAULT_EYE_ANCHORS[i])
+        self._anchors = (anchors[0], anchors[1])
 
     def _cut_template(self, gray: Pyramid, box: Box) -> None:
         c = self.config.canonical_px

@@ -142,3 +142,17 @@ def test_make_featurizer_names():
         make_featurizer("nope")
     with pytest.raises(ValueError, match="checkpoint"):
         make_featurizer("itracker")
+
+
+def test_eye_anchors_survive_a_lost_track_and_reset_forgets_them():
+    pipe = GazePipeline()
+    assert pipe.process(testing.jpeg(gaze=(-1, 0))).ok
+    assert pipe.process(testing.encode_jpeg(testing.blank_frame())).status == "no_face"
+    back = pipe.process(testing.jpeg(gaze=(1, 0), dx=30))
+    assert back.ok and back.event == "acquired"
+    # Averaged over both acquisitions (at opposite gazes), not re-learnt from the last one.
+    assert pipe.tracker.anchor_samples == (2, 2)
+    for found, true in zip(back.eyes, true_eyes(dx=30), strict=True):
+        assert abs(found[0] - true[0]) < 4.0
+    pipe.reset()
+    assert pipe.tracker.anchor_samples == (0, 0) and not pipe.tracker.tracking

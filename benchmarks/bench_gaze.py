@@ -1,0 +1,63 @@
+"""Gaze pipeline latency on one core (and how much gaze its features carry).
+
+    .venv/bin/python benchmarks/bench_gaze.py [--frames 300] [--no-signal] [--itracker-random]
+
+Writes results/gaze/bench.json: JPEG decode + detect/track + featurize of 640x480 webcam-like
+frames, p50/p95 per frame with cv2.setNumThreads(1) and torch 1 thread, next to cv2.imdecode
+alone on the same frames (the floor). Targets: p95 < 10 ms and at most 4x the decode time.
+With the signal probe (default) also results/gaze/signal.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gaze.benchmark import BenchConfig, run_benchmark, signal_probe  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "gaze")
+    ap.add_argument("--no-signal", action="store_true", help="skip the gaze-signal probe")
+    ap.add_argument("--itracker-random", action="store_true",
+                    help="also time the itracker featurizer (seeded random weights)")
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/bench_gaze.py " + " ".join(sys.argv[1:])
+
+    result = run_benchmark(BenchConfig(frames=args.frames))
+    result["command"] = command.strip()
+    if args.itracker_random:
+        it = run_benchmark(BenchConfig(frames=min(args.frames, 60), featurizer="itracker",
+                                       random_itracker=True, acquire_frames=5))
+        result["itracker_random_weights"] = {k: it[k] for k in ("pipeline_ms", "pipeline_stage_ms",
+                                                                "decode_only_ms", "ratio_to_decode")}
+    (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
+    p, d = result["pipeline_ms"], result["decode_only_ms"]
+    print(f"pipeline p50 {p['p50']:.3f} ms p95 {p['p95']:.3f} ms | imdecode p50 {d['p50']:.3f} ms "
+          f"p95 {d['p95']:.3f} ms | ratio p50 {result['ratio_to_decode']['p50']:.2f}x "
+          f"p95 {result['ratio_to_decode']['p95']:.2f}x | {result['targets']}")
+    for stage, v in result["pipeline_stage_ms"].items():
+        print(f"  {stage:<10} p50 {v['p50']:.3f} ms p95 {v['p95']:.3f} ms")
+    print(f"  acquire p50 {result['acquire_ms']['p50']:.2f} ms, no-face p50 {result['no_face_ms']['p50']:.2f} ms")
+    if "itracker_random_weights" in result:
+        q = result["itracker_random_weights"]["pipeline_ms"]
+        print(f"itracker (random weights) p50 {q['p50']:.2f} ms p95 {q['p95']:.2f} ms")
+    if not args.no_signal:
+        sig = signal_probe()
+        sig["command"] = command.strip()
+        (args.out / "signal.json").write_text(json.dumps(sig, indent=2) + "\n")
+        print("signal probe (held-out):", {k: v for k, v in sig.items() if isinstance(v, dict)})
+
+
+if __name__ == "__main__":
+    main()
