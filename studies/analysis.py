@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -278,7 +279,9 @@ def survey_table(study: StudyData) -> list[SurveyRow]:
                     [{"subject": s, "interface": DIRECTIONAL, "value": d} for s, d, _ in paired]
                     + [{"subject": s, "interface": ORBIT, "value": o} for s, _, o in paired]
                 )
-                res = pg.rm_anova(data=df, dv="value", within="interface", subject="subject")
+                with warnings.catch_warnings():  # pingouin's own pandas deprecations
+                    warnings.filterwarnings("ignore", message=".*inplace.*")
+                    res = pg.rm_anova(data=df, dv="value", within="interface", subject="subject")
                 pcol = "p_unc" if "p_unc" in res.columns else "p-unc"
                 f_val, p_val = float(res["F"].iloc[0]), float(res[pcol].iloc[0])
         rows.append(SurveyRow(item=item, means=means, n=len(paired), f=f_val, p=p_val))

@@ -50,6 +50,36 @@ def analyze(
                    f"{len(res['survey'])} survey items)")
 
 
+def _parse_overrides(items: list[str]) -> dict:
+    """KEY=VALUE strings -> OrbitConfig overrides, each value coerced to the field's type."""
+    import dataclasses
+
+    from interface.orbit.config import OrbitConfig
+
+    fields = {f.name: f for f in dataclasses.fields(OrbitConfig)}
+    defaults = OrbitConfig()
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or key not in fields:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY an OrbitConfig field")
+        current = getattr(defaults, key)
+        if isinstance(current, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(f"--set {key}: expected true/false, got {raw!r}")
+            out[key] = raw.lower() in ("true", "1")
+        elif isinstance(current, int):
+            out[key] = int(raw)
+        elif isinstance(current, float):
+            out[key] = float(raw)
+        elif isinstance(current, str):
+            out[key] = raw
+        else:
+            raise ValueError(f"--set {key}: field of type {type(current).__name__} cannot be set here")
+    return out
+
+
 def simulate_study(
     db: str = typer.Option(..., "--db", help="Episode store URL or SQLite path (created if absent)."),
     participants: int = typer.Option(4, help="Study participants (recorded-gaze users)."),
@@ -63,6 +93,8 @@ def simulate_study(
     encoder_steps: int | None = typer.Option(None, help="Override the preset's encoder steps."),
     value_steps: int | None = typer.Option(None, help="Override the preset's value steps."),
     policy_steps: int | None = typer.Option(None, help="Override the preset's policy steps."),
+    orbit_set: list[str] = typer.Option(
+        [], "--set", help="Any other OrbitConfig field, KEY=VALUE (repeatable), e.g. --set batch_size=128."),
     no_finetune: bool = typer.Option(False, "--no-finetune", help="Freeze the pretrained policy in phase B."),
     study_name: str = typer.Option("simulated_user_study", help="Study name in the store."),
     seed: int = typer.Option(0, help="Seed of everything random."),
@@ -78,6 +110,10 @@ def simulate_study(
     torch.set_num_threads(1)
     overrides = {k: v for k, v in (("encoder_steps", encoder_steps), ("value_steps", value_steps),
                                    ("policy_steps", policy_steps)) if v is not None}
+    try:
+        overrides.update(_parse_overrides(orbit_set))
+    except ValueError as e:
+        _fail(str(e))
     try:
         cfg = SimulationConfig(
             participants=participants, episodes_a=episodes_a, episodes_b=episodes_b,
