@@ -13,6 +13,7 @@ returns ``status="invalid_frame"`` with a reason for input that is not a usable 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -102,13 +103,21 @@ class GazePipeline:
             raise TypeError("featurizer_kwargs only apply when featurizer is given by name")
         self.featurizer = featurizer
         self.tracker = FaceTracker(self.config.tracker)
+        # The tracker is stateful: concurrent calls on one pipeline are serialised (one
+        # participant's frames are a sequence anyway). Different pipelines run in parallel.
+        self._lock = threading.Lock()
 
     def reset(self) -> None:
         """Forget the tracked face (e.g. between participants or after a camera switch)."""
-        self.tracker.reset()
+        with self._lock:
+            self.tracker.reset()
 
     def process(self, frame: bytes | bytearray | memoryview | np.ndarray) -> GazeResult:
-        """Features of one frame: JPEG/PNG bytes or a BGR (or grey) uint8 array."""
+        """Features of one frame: JPEG/PNG bytes or a BGR (or grey) uint8 array. Never raises."""
+        with self._lock:
+            return self._process(frame)
+
+    def _process(self, frame: bytes | bytearray | memoryview | np.ndarray) -> GazeResult:
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         try:

@@ -30,8 +30,8 @@ is on the image's right (larger x). Head roll is not compensated.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
-from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -108,13 +108,26 @@ class FaceObservation:
     """'acquired', 'tracked' or 'verified': what the tracker did on this frame."""
 
 
-@lru_cache(maxsize=8)
+_per_thread = threading.local()
+
+
 def load_cascade(name: str) -> cv2.CascadeClassifier:
-    """Load a cascade that ships with opencv-python (cv2.data.haarcascades)."""
-    path = cv2.data.haarcascades + name
-    cascade = cv2.CascadeClassifier(path)
-    if cascade.empty():
-        raise FileNotFoundError(f"OpenCV Haar cascade not found or unreadable: {path}")
+    """A cascade that ships with opencv-python (cv2.data.haarcascades), loaded once per thread.
+
+    Loading takes ~30 ms, so cascades are shared between trackers; but one CascadeClassifier
+    must not run detectMultiScale in two threads at once (the server may process several
+    participants' frames in a thread pool), hence one copy per thread.
+    """
+    cache = getattr(_per_thread, "cascades", None)
+    if cache is None:
+        cache = _per_thread.cascades = {}
+    cascade = cache.get(name)
+    if cascade is None:
+        path = cv2.data.haarcascades + name
+        cascade = cv2.CascadeClassifier(path)
+        if cascade.empty():
+            raise FileNotFoundError(f"OpenCV Haar cascade not found or unreadable: {path}")
+        cache[name] = cascade
     return cascade
 
 
@@ -183,9 +196,17 @@ class FaceTracker:
 
     def __init__(self, config: TrackerConfig | None = None):
         self.config = config or TrackerConfig()
-        self._face = load_cascade(self.config.face_cascade)
-        self._eye = load_cascade(self.config.eye_cascade)
+        load_cascade(self.config.face_cascade)  # fail early on a bad cascade name
+        load_cascade(self.config.eye_cascade)
         self.reset()
+
+    @property
+    def _face(self) -> cv2.CascadeClassifier:
+        return load_cascade(self.config.face_cascade)
+
+    @property
+    def _eye(self) -> cv2.CascadeClassifier:
+        return load_cascade(self.config.eye_cascade)
 
     def reset(self) -> None:
         """Forget the face entirely (e.g. a new participant): track and learnt eye anchors."""

@@ -156,3 +156,20 @@ def test_eye_anchors_survive_a_lost_track_and_reset_forgets_them():
         assert abs(found[0] - true[0]) < 4.0
     pipe.reset()
     assert pipe.tracker.anchor_samples == (0, 0) and not pipe.tracker.tracking
+
+
+def test_pipelines_in_parallel_threads_match_sequential_results():
+    from concurrent.futures import ThreadPoolExecutor
+
+    sessions = [[testing.jpeg(dx=10 * s + i, gaze=(0.3 * s - 0.5, 0), noise=2.0, seed=i) for i in range(6)]
+                for s in range(4)]
+
+    def run(frames):
+        pipe = GazePipeline()
+        return np.array([pipe.process(f).features for f in frames])
+
+    expected = [run(frames) for frames in sessions]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        got = list(pool.map(run, sessions))
+    for e, g in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(e, g)
