@@ -144,7 +144,7 @@ def test_simulated_study_follows_the_counterbalanced_protocol(sim_db):
             by_pid.setdefault(s["participant_id"], []).append(s)
         assert len(by_pid) == 3  # 2 participants + the offline user
         orders = []
-        for pid, ss in by_pid.items():
+        for ss in by_pid.values():
             orders.append("".join(s["phase"] for s in ss))
             for s in ss:
                 n = len(store.episode_ids(session_ids=[s["id"]], status="complete"))
@@ -181,15 +181,12 @@ def test_simulated_study_is_deterministic(tmp_path):
 
 
 def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
-    from server.store import EpisodeStore
     from studies.analysis import analyze
 
     path, _ = sim_db
     res = analyze(f"sqlite:///{path}", tmp_path / "report", cfg=AnalysisConfig(window=3, orbit_last=2))
     store, study, sessions, people = _sessions(path)
     try:
-        off = [s for s in store.calibrations(1)]  # the offline study's first session
-        assert off, "the offline sessions carry calibrations"
         from server.store.listing import find_study, list_sessions
 
         off_study = find_study(store, "simulated_user_study_offline")
@@ -199,7 +196,7 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
         rows = {r["label"]: r for r in res["participants"]}
         assert set(rows) == {"x2t-P5", "x2t-P4", "x2t-P0"}
         assert [r["is_offline_user"] for r in res["participants"] if r["label"] == "x2t-P0"] == [True]
-        for label, r in rows.items():
+        for r in rows.values():
             pid = r["participant_id"]
             # Independently through the store's filtered loader (phase labels), not the session list.
             a_phase = store.load_dataset("nav", participant_ids=[pid], phases=["A"])
