@@ -61,7 +61,11 @@ def _noise_bank() -> np.ndarray:
 
 @lru_cache(maxsize=1)
 def _astronaut_bgr() -> np.ndarray:
-    from skimage import data  # scikit-image ships the photo; imported lazily (dev extra)
+    try:
+        from skimage import data  # scikit-image ships the photo; imported lazily (dev extra)
+    except ImportError as exc:  # pragma: no cover - dev extra installed in tests
+        raise ImportError("gaze.testing needs scikit-image for its face photo: "
+                          "pip install 'orbit-hmi[dev]'") from exc
 
     rgb = data.astronaut()
     bgr = np.ascontiguousarray(rgb[:, :, ::-1])

@@ -78,8 +78,10 @@ class TrackerConfig:
     search_margin: float = 0.25
     """How far (face widths) the template is searched around the last position: the largest
     head movement between two frames that is followed without re-detection."""
-    min_match_score: float = 0.5
-    """Normalised cross-correlation below which the track is considered lost."""
+    min_match_score: float = 0.75
+    """Normalised cross-correlation below which the track is considered lost. Measured: a
+    moving face (+-10% size, any gaze, noise, JPEG 70) scores >= 0.89; after the face has
+    left, 25 skimage scenes score <= 0.68 at the old position (0.29 for a plain wall)."""
     size_smoothing: float = 0.3
     """Weight of a new Haar face size in the running face-size estimate."""
     rebuild_size_change: float = 0.12

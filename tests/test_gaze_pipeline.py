@@ -173,3 +173,20 @@ def test_pipelines_in_parallel_threads_match_sequential_results():
         got = list(pool.map(run, sessions))
     for e, g in zip(expected, got, strict=True):
         np.testing.assert_array_equal(e, g)
+
+
+@pytest.mark.parametrize("scene", ["coffee", "moon", "immunohistochemistry", "covered"])
+def test_face_leaving_gives_no_face_at_once(scene):
+    # The tracker must not keep "tracking" the background once the face is gone.
+    pipe = GazePipeline()
+    assert pipe.process(testing.jpeg()).ok
+    if scene == "covered":
+        img = testing.face_frame()
+        cv2.rectangle(img, (220, 140), (420, 340), testing.BACKGROUND_BGR, -1)
+    else:
+        from skimage import data
+
+        rgb = getattr(data, scene)()
+        rgb = np.stack([rgb] * 3, -1) if rgb.ndim == 2 else rgb[:, :, :3]
+        img = cv2.resize(np.ascontiguousarray(rgb[:, :, ::-1]), (640, 480))
+    assert pipe.process(testing.encode_jpeg(img)).status == "no_face"
