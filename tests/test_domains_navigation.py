@@ -12,10 +12,12 @@ from interface.domains.navigation import (
     NAV_ACTIONS,
     STEP_LENGTH,
     WALL_RADIUS,
+    WALL_SEGMENTS,
     BatchNavigation,
     distance_to_walls,
     intended_velocity,
     move,
+    room_of,
 )
 
 RIGHT, UP, LEFT, DOWN = 0, 1, 2, 3
@@ -66,21 +68,34 @@ def test_moves_slide_along_walls_and_border():
     assert p[0, 0] == pytest.approx(0.2 + STEP_LENGTH / np.sqrt(2))
 
 
+def _crosses_a_wall(a, b):
+    """(n,) True where the straight move a -> b intersects a wall segment's centre line."""
+    def orient(p, q, r):
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+    hit = np.zeros(len(a), bool)
+    for x1, y1, x2, y2 in WALL_SEGMENTS:
+        c, d = np.array([x1, y1]), np.array([x2, y2])
+        hit |= (orient(a, b, c) * orient(a, b, d) < 0) & (orient(c, d, a) * orient(c, d, b) < 0)
+    return hit
+
+
 def test_random_walks_never_enter_or_cross_walls():
     rng = np.random.default_rng(0)
     env = make_batch_domain("nav", 300, n_directions=8, max_steps=400)
     prev = env.reset(rng).astype(np.float64)
+    crossings = 0
     for _ in range(400):
         env.step(rng.integers(0, 8, size=300))
         p = env.positions
         assert (distance_to_walls(p) >= WALL_RADIUS - 1e-9).all()
         assert (np.abs(p) <= ARENA_HALF + 1e-12).all()
-        for axis in (0, 1):  # a crossing of x = 0 (y = 0) must happen inside a door
-            crossed = np.sign(p[:, axis]) * np.sign(prev[:, axis]) < 0
-            other = np.abs(p[crossed, 1 - axis])
-            assert ((other > 0.2) & (other < 0.4)).all()
+        # room changes happen (through the doors) but no move jumps through a wall
+        assert not _crosses_a_wall(prev, p).any()
+        crossings += int((room_of(p) != room_of(prev)).sum())
         env.done[:] = False  # keep walking (goal hits would otherwise freeze episodes)
         prev = p.copy()
+    assert crossings > 50
 
 
 def test_starts_are_in_free_space_and_not_at_the_goal():

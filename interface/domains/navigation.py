@@ -19,8 +19,10 @@ removes the outward component only).
 Choices the paper does not make (DESIGN.md asks us to pick them so that the
 simulated directional interface, sigma = 1, lag 0.75, 10 calibration samples
 per direction, lands near the paper's 79.9 % success and 98 mean steps; Table II):
-- STEP_LENGTH = 0.05 and SUCCESS_RADIUS = 0.06 (see results/directional/README.md and
-  `nav_directional.json` for the measurement made with these values).
+- STEP_LENGTH = 0.06 and SUCCESS_RADIUS = 0.1: the cell of a sweep (step 0.025..0.06 x
+  radius 0.05..0.1, 500 episodes x 10 seeds each, results/directional/nav_tuning.json)
+  closest to the paper in units of its std over seeds (5.8 points, 8 steps): 81.2 %
+  and 97.6 steps. With seeds 0-2 (results/directional/nav_directional.json): 82.5 %, 95 steps.
 - Goals are the four outer room corners inset by GOAL_INSET = 0.1, i.e. (+-0.5, +-0.5),
   so that the success disc lies fully inside the room.
 - Starts are uniform over free space (rejection sampling), excluding points
@@ -52,9 +54,9 @@ GOALS = np.array(
     [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=np.float64
 ) * (ARENA_HALF - GOAL_INSET)
 """(4, 2) goal positions, indexed like the rooms (quadrants counter-clockwise from top right)."""
-STEP_LENGTH = 0.05
+STEP_LENGTH = 0.06
 """Distance one action moves the agent (tuned, see module docstring)."""
-SUCCESS_RADIUS = 0.06
+SUCCESS_RADIUS = 0.1
 """The goal is reached when the agent is within this distance of it (tuned)."""
 MAX_STEPS = 200
 

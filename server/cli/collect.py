@@ -268,6 +268,7 @@ def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[
                    user: str = "simulated", participant: int | None = None,
                    samples_per_direction: int | None = None, gaze_session: str = "default",
                    gaze_root: Path | None = None, batch: int = 500,
+                   domain_kw: dict[str, Any] | None = None,
                    **interface_options: Any) -> dict[str, Any]:
     """Evaluate one interface kind over several seeds; per seed a fresh user (simulated:
     new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds."""
@@ -289,14 +290,15 @@ def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[
         u = build_eval_user(domain, user, seed, participant, gaze_session, gaze_root)
         iface = build_interface(interface_kind, domain, u, np.random.default_rng(calib_ss),
                                 samples_per_direction, **interface_options)
-        res = evaluate(domain, iface, u, episodes, np.random.default_rng(rollout_ss), batch=batch)
+        res = evaluate(domain, iface, u, episodes, np.random.default_rng(rollout_ss), batch=batch,
+                       domain_kw=domain_kw)
         per_seed.append({"seed": seed, "user": u.describe(), **res})
     sr = np.array([r["success_rate"] for r in per_seed])
     ml = np.array([r["mean_length"] for r in per_seed])
     return {
         "interface": interface_kind, "domain": domain, "user": user, "participant": participant,
         "episodes_per_seed": episodes, "seeds": list(seeds),
-        "samples_per_direction": samples_per_direction,
+        "samples_per_direction": samples_per_direction, "domain_kw": domain_kw or {},
         "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
         "mean_length": float(ml.mean()), "mean_length_std": float(ml.std()),
         "per_seed": per_seed, "wall_time_s": round(time.perf_counter() - t0, 3),
