@@ -1,0 +1,164 @@
+"""ORBIT training end to end on tiny configs: checkpoints, fine-tuning invariants, learning."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from interface.orbit import CheckpointError, FineTuner, OrbitAgent, make_config, pretrain
+from interface.orbit.experiments import collect_offline, evaluate_interface, make_user
+from interface.orbit.finetune import half_and_half
+
+
+@pytest.fixture(scope="module")
+def nav_data():
+    user = make_user("nav", "simulated", 0)
+    return collect_offline("nav", [user], n_interfaces=2, episodes_per=40, seed=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_agent(nav_data):
+    cfg = make_config("nav", "orbit", "tiny")
+    return pretrain(nav_data, cfg, seed=0, progress=False)
+
+
+def test_checkpoint_round_trip(tiny_agent, tmp_path):
+    path = tiny_agent.save(tmp_path / "a.pt")
+    back = OrbitAgent.load(path)
+    assert back.cfg == tiny_agent.cfg
+    sd1, sd2 = tiny_agent.state_dict(), back.state_dict()
+    assert sd1.keys() == sd2.keys()
+    assert all(torch.equal(sd1[k], sd2[k]) for k in sd1)
+    ck = torch.load(path, weights_only=True)
+    assert ck["domain"] == "nav" and ck["variant"] == "orbit" and "torch" in ck["versions"]
+    # same actions on the same inputs
+    rng = np.random.default_rng(0)
+    s, x = rng.normal(size=(5, 2)).astype(np.float32), rng.random((5, 128)).astype(np.float32)
+    i1, i2 = tiny_agent.as_interface(), back.as_interface()
+    i1.reset(5)
+    i2.reset(5)
+    for _ in range(3):
+        assert np.array_equal(i1.act(s, x), i2.act(s, x))
+
+
+def test_bad_checkpoints_give_clear_errors(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        OrbitAgent.load(tmp_path / "missing.pt")
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00not a checkpoint" * 10)
+    with pytest.raises(CheckpointError, match="not a readable"):
+        OrbitAgent.load(junk)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="not an ORBIT checkpoint"):
+        OrbitAgent.load(other)
+
+
+def test_truncated_checkpoint(tiny_agent, tmp_path):
+    path = tiny_agent.save(tmp_path / "a.pt")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError):
+        OrbitAgent.load(path)
+
+
+def test_half_and_half_mix():
+    g = torch.Generator().manual_seed(0)
+    off, on = half_and_half(16, 100, 3, g)
+    assert len(off) == 8 and len(on) == 8
+    assert off.max() < 100 and on.max() < 3
+    off, on = half_and_half(16, 0, 3, g)  # Q10: no offline data
+    assert len(off) == 0 and len(on) == 16
+
+
+def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
+    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    ft.update(nav_data.episode(0), n_steps=1, m_steps=0)
+    batch, k = ft._batch(16)
+    assert k == 8 and batch.n == 16
+    b, _ = ft._transitions(batch, k, 256)
+    assert int((b < k).sum()) == 128  # transitions: exactly half from the offline trajectories
+
+
+def test_finetune_freezes_decoder_and_updates_policy(tiny_agent, nav_data):
+    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    dec0 = {k: v.clone() for k, v in ft.agent.decoder.state_dict().items()}
+    bar0 = {k: v.clone() for k, v in ft.frozen_encoder.state_dict().items()}
+    enc0 = {k: v.clone() for k, v in ft.agent.traj_encoder.state_dict().items()}
+    pol0 = ft.policy_state_dict()
+    logs = ft.update(nav_data.episode(1), n_steps=3, m_steps=3)
+    assert "trust_region" in logs and "rpe_nda" not in logs  # no NDA while fine-tuning
+    assert all(torch.equal(dec0[k], v) for k, v in ft.agent.decoder.state_dict().items())
+    assert all(torch.equal(bar0[k], v) for k, v in ft.frozen_encoder.state_dict().items())
+    assert any(not torch.equal(enc0[k], v) for k, v in ft.agent.traj_encoder.state_dict().items())
+    pol1 = ft.policy_state_dict()
+    assert pol0.keys() == pol1.keys()
+    assert any(not torch.equal(pol0[k], pol1[k]) for k in pol0)
+    # the caller's agent is untouched (the tuner trains its own copy)
+    assert all(torch.equal(v, tiny_agent.state_dict()[k]) for k, v in pol0.items())
+
+
+def test_finetune_from_worker_thread_and_swap(tiny_agent, nav_data):
+    ft = FineTuner(tiny_agent, nav_data, seed=1)
+    live = OrbitAgent.from_checkpoint(tiny_agent.checkpoint()).as_interface()
+    v0 = live.version
+    errors = []
+
+    def work():
+        try:
+            ft.update(nav_data.episode(2), n_steps=2, m_steps=2)
+        except Exception as e:  # pragma: no cover - reported below
+            errors.append(e)
+
+    th = threading.Thread(target=work)
+    th.start()
+    live.reset(1)
+    while th.is_alive():  # the interface keeps acting while the worker trains
+        live.act(np.zeros((1, 2), np.float32), np.zeros((1, 128), np.float32))
+    th.join()
+    assert not errors
+    live.load_policy_state_dict(ft.policy_state_dict())
+    assert live.version != v0
+
+
+def test_online_from_scratch_trains_decoder(nav_data):
+    from interface.orbit.experiments import online_from_scratch
+
+    cfg = make_config("nav", "no_pretraining", "tiny", online_steps_cap=2, batch_size=32)
+    agent, curve = online_from_scratch(cfg, "nav", make_user("nav"), episodes=3, seed=0, progress=False)
+    assert len(curve) == 3 and all(0 < c["length"] <= 200 for c in curve)
+
+
+@pytest.mark.parametrize("variant", ["bc", "vanilla_iql", "no_history_encoder",
+                                     "partial_traj_embedding", "end_to_end_encoder"])
+def test_variants_train_and_act(variant, nav_data):
+    cfg = make_config("nav", variant, "tiny", encoder_steps=10, value_steps=20, policy_steps=20)
+    agent = pretrain(nav_data, cfg, seed=0, progress=False)
+    res = evaluate_interface("nav", agent.as_interface(), make_user("nav"), 10, seed=0)
+    assert res["n_episodes"] == 10
+
+
+def test_short_training_beats_chance(nav_data):
+    """Filtered BC with e_eta, a few hundred steps: far above a uniformly random interface."""
+
+    class RandomInterface:
+        kind, version = "random", "1"
+
+        def __init__(self):
+            self.rng = np.random.default_rng(0)
+
+        def reset(self, n):
+            self.n = n
+
+        def act(self, states, commands):
+            return self.rng.integers(0, 4, self.n)
+
+    user = make_user("nav")
+    chance = evaluate_interface("nav", RandomInterface(), user, 200, seed=3)["success_rate"]
+    cfg = make_config("nav", "filtered_bc", "tiny", encoder_steps=1000, policy_steps=1000, lr=1e-3)
+    agent = pretrain(nav_data, cfg, seed=0, progress=False)
+    got = evaluate_interface("nav", agent.as_interface(), user, 200, seed=3)["success_rate"]
+    assert got > chance + 0.2, (got, chance)
