@@ -148,9 +148,11 @@ def _survey(store, session_id: int, items: tuple[str, ...], free_text: tuple[str
         store.add_survey_response(session_id, question, text=SIMULATED_NOTE)
 
 
-def simulate_study(db_url: str, cfg: SimulationConfig,
-                   log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the whole simulated study into the store at db_url; returns a summary dict."""
+def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None] = print,
+                   command: str | None = None) -> dict[str, Any]:
+    """Run the whole simulated study into the store at db_url; returns a summary dict.
+
+    command: the command line that ran it, kept in the study's protocol record for the report."""
     import torch
 
     from interface.orbit.config import make_config
@@ -211,6 +213,7 @@ def simulate_study(db_url: str, cfg: SimulationConfig,
         sim = {k: v for k, v in asdict(cfg).items() if k not in ("gaze_root", "checkpoint_dir")}
         study_id = store.add_study(cfg.study_name, protocol={
             **proto.model_dump(mode="json"), "simulated": True, "simulation": sim,
+            "simulation_command": command, "pretrain_s": round(pretrain_s, 1),
             "offline_study_id": off_study, "offline_user": f"x2t-P{cfg.offline_user}"})
         people = [(p, False) for p in cfg.x2t_participants[: cfg.participants]]
         if cfg.include_offline_user:

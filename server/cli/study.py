@@ -40,7 +40,11 @@ def analyze(
         _fail(f"no database at {db!r} (give an existing SQLite file or a URL)")
     cfg = AnalysisConfig(window=window, orbit_last=orbit_last, heatmap_goal=heatmap_goal)
     try:
-        res = run(db, out, study=study, cfg=cfg)
+        command = f"orbit analyze --db {db} --out {out}" + (f" --study {study}" if study else "") + \
+            "".join(f" --{k.replace('_', '-')} {v}" for k, v in (
+                ("window", window), ("orbit_last", orbit_last), ("heatmap_goal", heatmap_goal))
+                if v != {"window": 10, "orbit_last": 50, "heatmap_goal": 0}[k])
+        res = run(db, out, study=study, cfg=cfg, command=command)
     except (StoreError, ValueError) as e:
         _fail(str(e))
     if as_json:
@@ -124,9 +128,11 @@ def simulate_study(
     except ValueError as e:
         _fail(str(e))
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if as_json else \
-        (lambda m: typer.echo(m))
+        (lambda m: print(m, flush=True))
     try:
-        summary = run(db, cfg, log=log)
+        # The shell command line, when run as `orbit ...` (not under a test runner).
+        command = "orbit " + " ".join(sys.argv[1:]) if Path(sys.argv[0]).name == "orbit" else None
+        summary = run(db, cfg, log=log, command=command)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
     if as_json:
