@@ -178,10 +178,13 @@ SCALE_STEPS: dict[str, dict] = {
     # paper: appendix B (the domain preset may raise these, e.g. pushing)
     "paper": {},
     # CPU budget (2 shared cores): about 10x fewer steps. Documented in results files.
-    "quick": dict(encoder_steps=4_000, value_steps=15_000, policy_steps=15_000, log_every=250),
+    # Q10 online-from-scratch: 200 episodes, at most 10 gradient steps per episode (paper: 500
+    # episodes, steps = previous episode length).
+    "quick": dict(encoder_steps=4_000, value_steps=15_000, policy_steps=15_000, log_every=250,
+                  online_episodes=200, online_steps_cap=10),
     # unit tests
     "tiny": dict(encoder_steps=60, value_steps=120, policy_steps=120, log_every=20, batch_size=64,
-                 encoder_batch=8),
+                 encoder_batch=8, online_episodes=4, online_steps_cap=2, finetune_n=3, finetune_m=3),
 }
 
 VARIANT_OVERRIDES: dict[str, dict] = {

@@ -159,7 +159,8 @@ ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
 
 
 def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: int,
-                  log_dir: Path | None, progress: bool, datasets: dict) -> dict:
+                  log_dir: Path | None, progress: bool, datasets: dict,
+                  ckpt_dir: Path | None = None) -> dict:
     """Train one (variant, seed) and evaluate it on `episodes` simulated episodes."""
     user = make_user(domain, "simulated", 0)
     if variant == "directional":
@@ -178,11 +179,15 @@ def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: in
             idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
             data = data.subset(np.sort(idx))
         log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
-        shared = datasets.get(("orbit_agent", seed)) if variant in ENCODER_SHARING else None
+        orbit_ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
+        shared = None
+        if variant in ENCODER_SHARING and orbit_ckpt is not None and orbit_ckpt.exists():
+            shared = OrbitAgent.load(orbit_ckpt)
         agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
         extra = {"encoder_shared_with_orbit": shared is not None}
-        if variant == "orbit":
-            datasets[("orbit_agent", seed)] = agent
+    if ckpt_dir is not None:
+        agent.meta.update(variant=variant, scale=scale)
+        agent.save(ckpt_dir / f"{variant}_seed{seed}.pt")
     train_s = time.perf_counter() - t0
     res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
     res.update(train_s=round(train_s, 1), dataset_success_rate=float(data.success.mean()),
@@ -214,37 +219,59 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
     return "\n".join(lines) + "\n"
 
 
-def run_ablation(domain: str, scale: str, seeds: int, out: Path, variants: list[str],
-                 episodes: int = 500, command: str = "", progress: bool = True) -> dict:
-    """Table I (nav) or Table II's lander column: every variant x seeds -> JSON + Markdown.
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{id(text)}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
-    Results are written after every cell, so an interrupted run keeps what it finished."""
-    out.mkdir(parents=True, exist_ok=True)
+
+def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str], episodes: int,
+                         command: str) -> dict:
+    """Aggregate every finished cell under out/cells into ablation.json and ablation.md.
+
+    Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
+    file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    datasets: dict[int, TrajectoryDataset] = {}
-    paper = PAPER_TABLE_I if domain == "nav" else {k: (*v, 0, 0)[:2] for k, v in PAPER_TABLE_II_LANDER.items()}
-    t0 = time.time()
-    result: dict = {}
-    for seed in range(seeds):
-        for v in variants:
-            cell = ablation_cell(v, domain, scale, seed, episodes, out / "logs", progress, datasets)
-            cell["seed"] = seed
-            rows.setdefault(v, []).append(cell)
-            agg = aggregate(rows)
-            result = {"command": command, "domain": domain, "scale": scale, "seeds_done": seed + 1,
-                      "seeds": seeds, "eval_episodes": episodes, "wall_s": round(time.time() - t0, 1),
-                      "config_steps": {k: getattr(make_config(domain, "orbit", scale), k)
-                                       for k in ("encoder_steps", "value_steps", "policy_steps")},
-                      "results": agg, "paper": paper}
-            (out / "ablation.json").write_text(json.dumps(result, indent=2) + "\n")
-            note = (f"Command: `{command}`  \nScale: {scale} "
-                    f"({result['config_steps']}); simulated commands (sigma, lag from the paper); "
-                    f"{episodes} evaluation episodes per seed; seeds finished: {seed + 1}/{seeds}; "
-                    f"wall {result['wall_s']:.0f} s on a shared 2-core CPU.")
-            title = "Table I: ablations, simulated navigation" if domain == "nav" else \
-                f"Table II: {domain}, simulated commands"
-            (out / "ablation.md").write_text(table_markdown(agg, paper, title, note))
+    for v in variants:
+        for f in sorted((out / "cells").glob(f"{v}_seed*.json")):
+            rows.setdefault(v, []).append(json.loads(f.read_text()))
+    agg = aggregate(rows)
+    paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
+    steps = {k: getattr(make_config(domain, "orbit", scale), k)
+             for k in ("encoder_steps", "value_steps", "policy_steps")}
+    result = {"command": command, "domain": domain, "scale": scale, "config_steps": steps,
+              "eval_episodes": episodes, "results": agg, "paper": paper}
+    _write_atomic(out / "ablation.json", json.dumps(result, indent=2) + "\n")
+    seeds = sorted({c["seed"] for cells in rows.values() for c in cells})
+    note = (f"Command: `{command}`  \nScale: {scale} ({steps}); simulated commands (the paper's "
+            f"sigma and lag); {episodes} evaluation episodes per seed; seeds {seeds} "
+            f"(mean ± std over the seeds finished); training on a shared 2-core CPU.")
+    title = "Table I: ablations, simulated navigation" if domain == "nav" else \
+        f"Table II: {domain}, simulated commands"
+    _write_atomic(out / "ablation.md", table_markdown(agg, paper, title, note))
     return result
+
+
+def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants: list[str],
+                 episodes: int = 500, command: str = "", progress: bool = True) -> dict:
+    """Table I (nav) or Table II's lander column: every variant x seed -> JSON + Markdown.
+
+    Each finished cell is written to out/cells/<variant>_seed<k>.json at once, so an
+    interrupted run keeps what it finished, and a rerun skips finished cells."""
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    datasets: dict = {}
+    result: dict = {}
+    for seed in seeds:
+        for v in variants:
+            cell_path = out / "cells" / f"{v}_seed{seed}.json"
+            if cell_path.exists():
+                continue
+            cell = ablation_cell(v, domain, scale, seed, episodes, out / "logs", progress, datasets,
+                                 ckpt_dir=out / "ckpt")
+            cell.update(seed=seed, command=command)
+            _write_atomic(cell_path, json.dumps(cell, indent=2) + "\n")
+            result = write_ablation_table(out, domain, scale, variants, episodes, command)
+    return result or write_ablation_table(out, domain, scale, variants, episodes, command)
 
 
 # ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)

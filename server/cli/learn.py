@@ -129,7 +129,9 @@ def finetune_cmd(
 def ablate_cmd(
     domain: str = typer.Option("nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."),
     scale: str = typer.Option("quick", help="quick | paper | tiny."),
-    seeds: int = typer.Option(3, help="Seeds (each with its own offline dataset)."),
+    seeds: int = typer.Option(3, help="Seeds 0..seeds-1 (each with its own offline dataset)."),
+    only_seed: list[int] = typer.Option([], help="Repeatable: run just these seeds (parallel processes "
+                                                  "may share --out; the table merges every finished cell)."),
     out: Path = typer.Option(..., help="Output folder (ablation.json, ablation.md, logs/)."),
     variants: str = typer.Option("", help="Comma-separated subset (default: all for nav; directional,orbit for lander)."),
     episodes: int = typer.Option(500, help="Evaluation episodes per seed."),
@@ -144,9 +146,11 @@ def ablate_cmd(
     if bad:
         typer.echo(f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True)
         raise typer.Exit(2)
-    res = run_ablation(domain, scale, seeds, out, vs, episodes, _command_line(), progress=sys.stderr.isatty())
+    seed_list = list(only_seed) or list(range(seeds))
+    t0 = time.perf_counter()
+    run_ablation(domain, scale, seed_list, out, vs, episodes, _command_line(), progress=sys.stderr.isatty())
     typer.echo((out / "ablation.md").read_text())
-    typer.echo(f"wall {res['wall_s']} s -> {out}")
+    typer.echo(f"wall {time.perf_counter() - t0:.0f} s -> {out}")
 
 
 def recorded_cmd(
