@@ -84,6 +84,10 @@ class TrackerConfig:
     left, 25 skimage scenes score <= 0.68 at the old position (0.29 for a plain wall)."""
     size_smoothing: float = 0.3
     """Weight of a new Haar face size in the running face-size estimate."""
+    scale_step: float = 0.04
+    """Relative size step of the per-frame scale search (0 = size only from the Haar checks)."""
+    scale_gain: float = 0.5
+    """Damping of the per-frame size update (fraction of the parabola-vertex step taken)."""
     rebuild_size_change: float = 0.12
     """Re-cut the template when the face size changed by more than this fraction."""
     eye_face_px: int = 112
@@ -224,9 +228,13 @@ class FaceTracker:
         self._box: Box | None = None
         self._template: np.ndarray | None = None
         self._mask: np.ndarray | None = None
+        self._template_half: np.ndarray | None = None
+        self._mask_half: np.ndarray | None = None
         self._template_w = 0.0
         self._since_verify = 0
         self._failed_verifications = 0
+        self._scale_flip = True
+        self._scale_scores: list[float | None] = [None, None]
 
     @property
     def tracking(self) -> bool:
@@ -282,24 +290,41 @@ class FaceTracker:
         self._failed_verifications = 0
         return self._observation(1.0, "acquired")
 
-    def _track(self, gray: Pyramid) -> FaceObservation | None:
-        cfg = self.config
-        assert self._box is not None and self._template is not None
-        box = self._box
-        c = cfg.canonical_px
-        margin = cfg.search_margin * c
-        th, tw = self._template.shape
+    def _match(self, gray: Pyramid, box: Box, margin: float, coarse: bool = False) -> tuple[Box, float]:
+        """Find the eye-band template within ``margin`` canonical pixels of ``box`` (whose width
+        sets the scale): the box moved to the best match, and its normalised cross-correlation.
+        ``coarse`` matches at half the canonical resolution (4x fewer pixels, 4x fewer shifts)."""
+        c = self.config.canonical_px / (2 if coarse else 1)
+        template, mask = (self._template_half, self._mask_half) if coarse else (self._template, self._mask)
+        assert template is not None
+        th, tw = template.shape
         # Search window: the template's region grown by the margin, in canonical pixels.
         affine = _affine_to(box, c, _BAND_U[0], _BAND_V[0])
         affine[:, 2] += margin
         window = gray.warp(affine, (int(tw + 2 * margin), int(th + 2 * margin)))
-        res = cv2.matchTemplate(window, self._template, cv2.TM_CCOEFF_NORMED, mask=self._mask)
+        res = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED, mask=mask)
         res = np.nan_to_num(res, nan=-1.0, posinf=-1.0, neginf=-1.0)
         px, py, score = subpixel_peak(res)
+        k = box[2] / c
+        return (box[0] + (px - margin) * k, box[1] + (py - margin) * k, box[2], box[3]), score
+
+    def _locate(self, gray: Pyramid, box: Box) -> tuple[Box, float]:
+        """Coarse-to-fine template search: the whole ``search_margin`` at half resolution, then
+        +-3 px at full canonical resolution around the coarse peak."""
+        half_margin = float(round(self.config.search_margin * self.config.canonical_px / 2))
+        box, score = self._match(gray, box, half_margin, coarse=True)
+        if not np.isfinite(score) or score < self.config.min_match_score - 0.1:
+            return box, score
+        return self._match(gray, box, 3.0)
+
+    def _track(self, gray: Pyramid) -> FaceObservation | None:
+        cfg = self.config
+        assert self._box is not None
+        box, score = self._locate(gray, self._box)
         if not np.isfinite(score) or score < cfg.min_match_score:
             return None
-        scale = box[2] / c
-        box = (box[0] + (px - margin) * scale, box[1] + (py - margin) * scale, box[2], box[3])
+        if cfg.scale_step > 0:
+            box = self._track_scale(gray, box, score)
         self._box = box
         event = "tracked"
         self._since_verify += 1
@@ -308,7 +333,32 @@ class FaceTracker:
             if not self._verify(gray):
                 return None if self._box is None else self._observation(score, "tracked")
             event = "verified"
+        elif abs(self._box[2] / self._template_w - 1) > cfg.rebuild_size_change:
+            self._cut_template(gray, self._box)
         return self._observation(score, event)
+
+    def _track_scale(self, gray: Pyramid, box: Box, score: float) -> Box:
+        """Follow the face size between Haar checks: each frame also tries the template one
+        ``scale_step`` larger or smaller (alternating) and keeps a parabola fit of the three
+        latest scores over log-size; the size moves a damped step toward its vertex."""
+        cfg = self.config
+        sign = 1.0 if self._scale_flip else -1.0
+        self._scale_flip = not self._scale_flip
+        x, y, w, _ = box
+        w_alt = w * (1 + sign * cfg.scale_step)
+        cx, cy = x + w / 2, y + w / 2
+        _, alt_score = self._match(gray, (cx - w_alt / 2, cy - w_alt / 2, w_alt, w_alt), 2.0)
+        self._scale_scores[1 if sign > 0 else 0] = alt_score
+        lo, hi = self._scale_scores
+        if lo is None or hi is None:
+            return box
+        den = lo - 2 * score + hi
+        if den >= 0:  # not a maximum: step toward the better side
+            vertex = 0.5 if hi > lo else -0.5
+        else:
+            vertex = float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
+        new_w = w * (1 + cfg.scale_step) ** (cfg.scale_gain * vertex)
+        return (cx - new_w / 2, cy - new_w / 2, new_w, new_w)
 
     def _verify(self, gray: Pyramid) -> bool:
         """Haar check near the tracked box; smooths the face size. False = track dropped."""
@@ -418,6 +468,9 @@ class FaceTracker:
             axes = (int(round(_IRIS_MASK[0] * c)), int(round(_IRIS_MASK[1] * c)))
             cv2.ellipse(mask, centre, axes, 0, 0, 360, 0, thickness=-1)
         self._mask = mask
+        half = (max(8, size[0] // 2), max(4, size[1] // 2))
+        self._template_half = cv2.resize(self._template, half, interpolation=cv2.INTER_AREA)
+        self._mask_half = cv2.resize(mask, half, interpolation=cv2.INTER_NEAREST)
 
     def _observation(self, score: float, event: str) -> FaceObservation:
         assert self._box is not None

@@ -68,3 +68,35 @@ def test_calibrate_features_and_errors():
         calibrate_frames([b"", b"x"], direction_targets([0, 1]))
     with pytest.raises(ValueError, match="frames but"):
         calibrate_frames([testing.jpeg()], direction_targets([0, 1]))
+
+
+@pytest.mark.parametrize("change", ["darker", "closer", "farther", "moved"])
+def test_eye_terms_still_decode_after_lighting_or_head_changes(change):
+    # Calibrate at one pose and light, then keep going with the same pipeline after the light
+    # dims or the person drifts closer/farther/sideways. The eye-in-head terms (0-103) are
+    # normalised by the face size and histogram-equalised, so they still decode.
+    from gaze.featurizers import EYE_TERMS
+
+    rng = np.random.default_rng(5)
+    pipe = GazePipeline()
+    calib_dirs = np.repeat(np.arange(4), 20)
+    feats = np.array([pipe.process(f).features for f in _frames(calib_dirs, rng, 0)])
+    est = calibrate_features(feats[:, EYE_TERMS], direction_targets(calib_dirs)).estimator
+    end = {"darker": dict(gain=0.55), "closer": dict(scale=1.2), "farther": dict(scale=0.85),
+           "moved": dict(dx=100.0, dy=-40.0)}[change]
+    drift, test = 20, 40
+    correct = []
+    for i in range(drift + test):
+        t = min(1.0, i / drift)
+        d = int(rng.integers(4))
+        frame = testing.face_frame(gaze=testing.image_gaze(direction_targets([d])[0]),
+                                   dx=t * end.get("dx", 0.0) + rng.normal(0, 2),
+                                   dy=t * end.get("dy", 0.0) + rng.normal(0, 2),
+                                   scale=1 + t * (end.get("scale", 1.0) - 1), noise=3.0, seed=500 + i)
+        gain = 1 + t * (end.get("gain", 1.0) - 1)
+        frame = np.clip(frame.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        r = pipe.process(testing.encode_jpeg(frame))
+        assert r.ok
+        if i >= drift:
+            correct.append(direction_of(est.predict(r.features[EYE_TERMS][None]))[0] == d)
+    assert np.mean(correct) >= 0.9, np.mean(correct)

@@ -190,3 +190,13 @@ def test_face_leaving_gives_no_face_at_once(scene):
         rgb = np.stack([rgb] * 3, -1) if rgb.ndim == 2 else rgb[:, :, :3]
         img = cv2.resize(np.ascontiguousarray(rgb[:, :, ::-1]), (640, 480))
     assert pipe.process(testing.encode_jpeg(img)).status == "no_face"
+
+
+def test_tracker_follows_the_face_size_between_haar_checks():
+    # Leaning toward the camera: +25% face size over 25 frames, fewer than one Haar check.
+    pipe = GazePipeline()
+    start = pipe.process(testing.jpeg(scale=1.0, noise=2.0)).face_box[2]
+    for i in range(1, 26):
+        r = pipe.process(testing.jpeg(scale=1.0 + 0.01 * i, noise=2.0, seed=i))
+        assert r.ok and r.event == "tracked"
+    assert r.face_box[2] / start == pytest.approx(1.25, rel=0.05)
