@@ -1,0 +1,71 @@
+"""The study server: `create_app(settings)` builds the FastAPI app (tests call it directly).
+
+    /                         -> experimenter page (web/experimenter.html)
+    /p/<secret>               -> participant page for one participant link
+    /ws/participant/<secret>  -> that participant's WebSocket (server/live/protocol.py)
+    /api/...                  -> experimenter REST API (token), /api/health (open)
+    /static/...               -> web/ (plain HTML/JS/CSS, no build step)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+
+from server.live.context import LiveContext
+from server.live.jobs import JobRunner
+from server.live.protocol import PROTOCOL_VERSION
+from server.live.registry import LiveRegistry
+from server.routers import experimenter, participant
+from server.settings import Settings
+
+WEB_DIR = Path(__file__).resolve().parents[1] / "web"
+log = logging.getLogger("orbit.server")
+
+
+def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = None) -> FastAPI:
+    """The app. `pipeline_factory` builds one gaze pipeline per frame thread (default:
+    gaze.GazePipeline(featurizer=settings.featurizer))."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            import torch
+
+            torch.set_num_threads(settings.torch_threads)
+        except ImportError:  # pragma: no cover - torch is a hard dependency
+            pass
+        ctx = LiveContext(settings, pipeline_factory)
+        app.state.ctx = ctx
+        app.state.registry = LiveRegistry(ctx)
+        app.state.jobs = JobRunner(settings.runs_dir)
+        # Episodes left "open" by a crashed server are kept, marked aborted.
+        ctx.store.abort_open_episodes()
+        try:
+            yield
+        finally:
+            await app.state.registry.drain()
+            app.state.jobs.stop_all()
+            ctx.close()
+
+    app = FastAPI(title="ORBIT study server", version="0.1.0", lifespan=lifespan)
+    app.include_router(participant.router)
+    app.include_router(experimenter.router)
+
+    @app.get("/api/health", tags=["meta"])
+    async def health() -> dict:
+        return {"ok": True, "protocol_version": PROTOCOL_VERSION, "control_hz": settings.control_hz}
+
+    @app.get("/", include_in_schema=False)
+    async def experimenter_page() -> FileResponse:
+        return FileResponse(WEB_DIR / "experimenter.html", headers={"Cache-Control": "no-store"})
+
+    app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
+    return app

@@ -1,0 +1,80 @@
+"""Calibration of the directional interface: look at each target in turn, N frames each.
+
+Paper (Sec. 4): "asking the user to look at the left, right, top, and bottom portions of
+the screen one by one, recording 20 webcam images for each location, and training a 2D
+gaze position estimator". Frames only count once `settle_s` has passed after a target
+appears (time for the eyes to get there); frames without a face do not count.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Screen positions in [-1, 1]^2 (x right, y up) and the NAV_ACTIONS index of each target
+# (0 right, 1 up, 2 left, 3 down), which is also the action the directional interface
+# takes when the estimated gaze falls on that side.
+TARGET_POSITIONS: dict[str, tuple[float, float]] = {
+    "right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0), "bottom": (0.0, -1.0),
+}
+TARGET_LABELS: dict[str, int] = {"right": 0, "top": 1, "left": 2, "bottom": 3}
+
+
+@dataclass
+class CalibrationRun:
+    """An in-progress calibration: which target is shown and the samples collected so far."""
+
+    directions: tuple[str, ...]
+    frames_per_target: int
+    settle_s: float
+    index: int = 0
+    """Which target (into `directions`) is being shown."""
+    shown_at: float = field(default_factory=time.monotonic)
+    features: list[np.ndarray] = field(default_factory=list)
+    labels: list[int] = field(default_factory=list)
+    positions: list[tuple[float, float]] = field(default_factory=list)
+    collected_for_target: int = 0
+
+    @property
+    def direction(self) -> str:
+        return self.directions[self.index]
+
+    @property
+    def finished(self) -> bool:
+        return self.index >= len(self.directions)
+
+    def target_message(self) -> dict:
+        return {
+            "direction": self.direction, "position": list(TARGET_POSITIONS[self.direction]),
+            "index": self.index, "of": len(self.directions), "frames": self.frames_per_target,
+            "settle_s": self.settle_s,
+        }
+
+    def offer(self, features: np.ndarray, received_at: float) -> bool:
+        """Add one face frame's features if the current target is collecting; True if used."""
+        if self.finished or received_at < self.shown_at + self.settle_s:
+            return False
+        self.features.append(np.asarray(features, np.float32).copy())
+        self.labels.append(TARGET_LABELS[self.direction])
+        self.positions.append(TARGET_POSITIONS[self.direction])
+        self.collected_for_target += 1
+        return True
+
+    def target_complete(self) -> bool:
+        return self.collected_for_target >= self.frames_per_target
+
+    def advance(self, now: float | None = None) -> None:
+        """Show the next target; `now` is the session clock (replay gives its own)."""
+        self.index += 1
+        self.collected_for_target = 0
+        self.shown_at = time.monotonic() if now is None else now
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(features (N, 128), positions (N, 2), labels (N,))."""
+        return (
+            np.stack(self.features).astype(np.float32),
+            np.asarray(self.positions, np.float32),
+            np.asarray(self.labels, np.int64),
+        )

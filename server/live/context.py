@@ -1,0 +1,84 @@
+"""Shared machinery of all live sessions: settings, store, thread pools, gaze pipelines.
+
+Thread pools, and what runs where (the event loop itself only moves messages):
+
+- ``frames``   (settings.frame_workers threads): JPEG decode + gaze featurisation;
+- ``control``  (1 thread): interface.act + environment step of every control tick;
+- ``db``       (1 thread): store reads/writes (serialised: SQLite has one writer anyway);
+- ``finetune`` (settings.finetune_workers threads): ORBIT fine-tuning updates and
+  loading checkpoints / offline data.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, TypeVar
+
+from interface.dataset import TrajectoryDataset
+from server.live.frames import PipelineFactory
+from server.live.records import StudyRecords
+from server.settings import Settings
+from server.store import EpisodeStore
+
+log = logging.getLogger("orbit.server")
+T = TypeVar("T")
+
+
+class LiveContext:
+    """Everything sessions share. Built by `create_app`, closed on shutdown."""
+
+    def __init__(self, settings: Settings, pipeline_factory: Callable[[], Any] | None = None) -> None:
+        self.settings = settings
+        self.store = EpisodeStore(settings.db_url)
+        self.records = StudyRecords(self.store)
+        self.frames_pool = ThreadPoolExecutor(settings.frame_workers, thread_name_prefix="orbit-frames")
+        self.control_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-control")
+        self.db_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-db")
+        self.finetune_pool = ThreadPoolExecutor(settings.finetune_workers, thread_name_prefix="orbit-finetune")
+        self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
+        self._offline_cache: dict[str, TrajectoryDataset] = {}
+        self._offline_lock = threading.Lock()
+        self.study_checkpoints: dict[int, Path] = {}
+        """study id -> checkpoint set by a finished pretraining job (overrides settings.ckpt)."""
+
+    async def db(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run a blocking store call on the db thread."""
+        return await asyncio.get_running_loop().run_in_executor(self.db_pool, fn, *args)
+
+    def participant_dir(self, study_id: int, code: str) -> Path:
+        return self.settings.runs_dir / f"study-{study_id}" / f"participant-{code}"
+
+    def base_checkpoint(self, study_id: int) -> Path:
+        ck = self.study_checkpoints.get(study_id) or self.settings.ckpt
+        if ck is None:
+            default = self.settings.runs_dir / f"study-{study_id}" / "pretrained.pt"
+            if default.is_file():
+                return default
+            raise FileNotFoundError(
+                "no ORBIT checkpoint for this study: start the server with --ckpt PATH or run "
+                "pretraining from the experimenter page first")
+        return Path(ck)
+
+    def offline_dataset(self, study_name: str | None) -> TrajectoryDataset | None:
+        """Offline data for fine-tuning's 50/50 batches: the named study's complete episodes."""
+        if not study_name:
+            return None
+        with self._offline_lock:
+            if study_name not in self._offline_cache:
+                study = self.records.study_by_name(study_name)
+                if study is None:
+                    raise LookupError(f"offline study {study_name!r} is not in this database")
+                sids = [s["session_id"] for p in self.records.participants(study["id"])
+                        for s in self.records.session_summaries(p.participant_id)]
+                self._offline_cache[study_name] = self.store.load_dataset("nav", session_ids=sids)
+            return self._offline_cache[study_name]
+
+    def close(self) -> None:
+        for pool in (self.frames_pool, self.control_pool, self.finetune_pool, self.db_pool):
+            pool.shutdown(wait=True, cancel_futures=True)
+        self.store.close()

@@ -1,0 +1,103 @@
+"""One live episode: the environment, the interface driving it, and the steps so far."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from interface.dataset import Episode
+from interface.domains import make_domain
+
+
+@dataclass
+class EpisodeRun:
+    """Steps of the running episode; `step` is called from the control thread only."""
+
+    domain_name: str
+    interface: Any
+    seed: int
+    block_index: int
+    episode_index: int
+    """0-based index among the block's episodes (complete ones so far)."""
+    max_steps: int
+    meta: dict = field(default_factory=dict)
+    started_wall: float = field(default_factory=time.time)
+    states: list[np.ndarray] = field(default_factory=list)
+    next_states: list[np.ndarray] = field(default_factory=list)
+    commands: list[np.ndarray] = field(default_factory=list)
+    actions: list[int] = field(default_factory=list)
+    env_success: bool = False
+    done: bool = False
+    paused: bool = False
+    paused_ticks: int = 0
+    tick_ms: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.env = make_domain(self.domain_name)
+        self.env.max_steps = self.max_steps
+        if hasattr(self.env, "batch"):
+            self.env.batch.max_steps = self.max_steps
+        self.state = self.env.reset(np.random.default_rng(self.seed))
+        self.interface.reset(1)
+
+    @property
+    def goal(self) -> int:
+        return int(self.env.goal)
+
+    def scene(self) -> dict[str, Any]:
+        return self.env.render_state()
+
+    def step(self, features: np.ndarray) -> tuple[int, bool]:
+        """Act on the newest features and advance the environment. Returns (action, done)."""
+        t0 = time.perf_counter()
+        cmd = np.asarray(features, np.float32).reshape(1, -1)
+        action = int(self.interface.act(self.state[None].astype(np.float32), cmd)[0])
+        result = self.env.step(action)
+        self.states.append(self.state.astype(np.float32))
+        self.next_states.append(np.asarray(result.state, np.float32))
+        self.commands.append(cmd[0].copy())
+        self.actions.append(action)
+        self.state = np.asarray(result.state, np.float32)
+        self.env_success = self.env_success or bool(result.success)
+        self.done = bool(result.done)
+        self.tick_ms.append((time.perf_counter() - t0) * 1000.0)
+        return action, self.done
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+    def to_episode(self, success: bool, extra_meta: dict | None = None) -> Episode:
+        """The Episode to store; reward 1.0 on the last step when successful (dataset convention)."""
+        t = self.length
+        rewards = np.zeros(t, np.float32)
+        if success and t:
+            rewards[-1] = 1.0
+        sd = int(np.asarray(self.state).shape[-1])
+        cd = int(self.commands[0].shape[-1]) if self.commands else 128
+        return Episode(
+            domain=self.domain_name,
+            goal=self.goal,
+            states=np.stack(self.states) if t else np.zeros((0, sd), np.float32),
+            next_states=np.stack(self.next_states) if t else np.zeros((0, sd), np.float32),
+            commands=np.stack(self.commands) if t else np.zeros((0, cd), np.float32),
+            actions=np.asarray(self.actions, np.int64),
+            rewards=rewards,
+            success=bool(success),
+            meta={
+                **self.meta,
+                "seed": self.seed,
+                "block": self.block_index,
+                "episode_index": self.episode_index,
+                "env_success": self.env_success,
+                "paused_ticks": self.paused_ticks,
+                "interface_kind": getattr(self.interface, "kind", "unknown"),
+                "interface_version": str(getattr(self.interface, "version", "")),
+                "started_at": self.started_wall,
+                "ended_at": time.time(),
+                **(extra_meta or {}),
+            },
+        )

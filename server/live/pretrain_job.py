@@ -1,0 +1,51 @@
+"""Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain -> checkpoint.
+
+    python -m server.live.pretrain_job --db sqlite:///orbit.db --study offline_collection --out ck.pt
+
+Reads the named study's complete episodes straight from the live database.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--db", required=True, help="SQLAlchemy URL of the episode store")
+    ap.add_argument("--study", required=True, help="name of the study whose episodes are the offline data")
+    ap.add_argument("--out", required=True, help="checkpoint path to write")
+    ap.add_argument("--scale", default="paper", help="interface.orbit.config scale preset")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+
+    import torch
+
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+    from server.live.records import StudyRecords
+    from server.store import EpisodeStore
+
+    torch.set_num_threads(1)
+    with EpisodeStore(a.db) as store:
+        records = StudyRecords(store)
+        study = records.study_by_name(a.study)
+        if study is None:
+            print(f"error: no study named {a.study!r} in {a.db}", file=sys.stderr)
+            return 2
+        sids = [s["session_id"] for p in records.participants(study["id"])
+                for s in records.session_summaries(p.participant_id)]
+        data = store.load_dataset("nav", session_ids=sids)
+    print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
+    cfg = make_config("nav", "orbit", a.scale)
+    agent = pretrain(data, cfg, seed=a.seed, progress=False)
+    agent.meta = {**agent.meta, "source_study": a.study, "db": a.db}
+    agent.save(a.out)
+    print(json.dumps({"checkpoint": a.out}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

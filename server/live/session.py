@@ -1,0 +1,567 @@
+"""One participant's live session: the protocol walk, frames, calibration, episodes.
+
+A `LiveSession` exists per registered participant while the server runs; a WebSocket
+connection attaches to it (`run`). Where the participant stands in the protocol is
+never kept only in memory: `refresh` rebuilds it from the store (which blocks have
+sessions, how many complete episodes, calibrations and survey answers each has), so a
+reconnecting link, or a restarted server, resumes at the right place. An episode that
+is interrupted (disconnect, server stop) is stored as aborted and run again.
+
+Concurrency: the receive loop never waits for a frame to be featurised (it hands the
+frame to the FrameIntake and goes back to reading), the control loop ticks at a fixed
+rate on the newest features, and all messages to the browser go through one sender
+task (a WebSocket must not be written from two tasks at once).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from interface.directional import DirectionalInterface, GazeEstimator
+from server.live.calibration import CalibrationRun
+from server.live.context import LiveContext
+from server.live.episode import EpisodeRun
+from server.live.finetune import ParticipantPolicy, UpdateRecord
+from server.live.frames import FrameIntake, FrameOutcome
+from server.live.protocol import (
+    BadMessage,
+    Calibrate,
+    Clock,
+    Hello,
+    Ping,
+    Reward,
+    Start,
+    Survey,
+    Tick,
+    parse_client_message,
+    server_message,
+)
+from server.live.records import BlockProgress, ParticipantRef
+from server.recording.clock import make_clock
+from server.recording.recorder import open_recorder
+from studies.protocol import Block, Protocol
+
+log = logging.getLogger("orbit.server.session")
+
+
+@dataclass
+class Position:
+    """Where the participant is in the plan."""
+
+    stage: str
+    """calibrate | ready | episode | calibrating | survey | done"""
+    block: Block | None
+    progress: BlockProgress | None
+
+    def describe(self, protocol: Protocol, plan: list[Block]) -> dict[str, Any]:
+        out: dict[str, Any] = {"stage": self.stage, "blocks": len(plan)}
+        if self.block is not None:
+            ph = self.block.phase
+            out.update(block=self.block.index, phase=ph.id, phase_title=ph.title or ph.id,
+                       interface=ph.interface, session_index=self.block.session_index,
+                       sessions=ph.sessions, episodes=ph.episodes, instructions=ph.instructions,
+                       finetune=ph.finetune)
+        if self.progress is not None:
+            out.update(episodes_done=self.progress.complete, successes=self.progress.successes)
+        if self.stage == "survey":
+            out["survey"] = {"phase": self.block.phase.id, "likert": list(protocol.survey.likert),
+                             "scale": protocol.survey.scale, "text": list(protocol.survey.free_text)}
+        out["reward_mode"] = protocol.rewards.mode
+        out["reward_key"] = protocol.rewards.key
+        return out
+
+
+class LiveSession:
+    """The live state of one participant (survives reconnects while the server runs)."""
+
+    def __init__(self, ctx: LiveContext, ref: ParticipantRef, protocol: Protocol) -> None:
+        self.ctx = ctx
+        self.ref = ref
+        self.protocol = protocol
+        self.plan = protocol.plan(ref.order)
+        self.position = Position("calibrate", None, None)
+        self.intake = FrameIntake(ctx.pipelines.new(), ctx.frames_pool, ctx.settings.max_frame_bytes)
+        self.calibration: CalibrationRun | None = None
+        self.episode: EpisodeRun | None = None
+        self.policy: ParticipantPolicy | None = None
+        self._directional: tuple[int, DirectionalInterface] | None = None
+        self._ws: WebSocket | None = None
+        self._outbox: asyncio.Queue | None = None
+        self._conn_done: asyncio.Event | None = None
+        self._lock = asyncio.Lock()
+        """Serialises stage transitions (episode end, calibration end, survey, start)."""
+        self.connected_since: float | None = None
+        self.errors_sent = 0
+        self.finetune_failures = 0
+        self.tick_ms: list[float] = []
+        # Deterministic replay (server/recording): the clock is the wall's, or the client's in
+        # control_clock = "client" mode; the recorder (opt-in raw frames) is None by default.
+        self.clock = make_clock(getattr(ctx.settings, "control_clock", "wall"))
+        self.recorder = open_recorder(ctx, ref, protocol)
+
+    # ---- connection lifecycle --------------------------------------------------------------
+    async def run(self, ws: WebSocket) -> None:
+        """Serve one WebSocket connection until it closes. A newer connection replaces this one."""
+        if self._ws is not None:
+            await self._replace_connection()
+        done = asyncio.Event()
+        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(), done
+        self.connected_since = time.time()
+        if self.recorder is not None:
+            self.recorder.connected(self.clock())
+        sender = asyncio.create_task(self._sender(ws, self._outbox))
+        ticker = asyncio.create_task(self._control_loop())
+        try:
+            await self.refresh()
+            self.send("welcome", participant=self.ref.code, study_id=self.ref.study_id,
+                      protocol={"name": self.protocol.name, "title": self.protocol.title,
+                                "total_episodes": self.protocol.total_episodes},
+                      order=list(self.ref.order), control_hz=self.ctx.settings.control_hz,
+                      inter_episode_s=self.ctx.settings.inter_episode_s,
+                      calibration=self.protocol.calibration.model_dump())
+            self.send_progress()
+            await self._receive_loop(ws)
+        finally:
+            ticker.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await ticker
+            await self._abort_running("participant disconnected")
+            self.calibration = None
+            if self.recorder is not None:
+                self.recorder.disconnected(self.clock())
+            if self._outbox is not None:
+                self._outbox.put_nowait(None)
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(sender, 2.0)
+            if self._ws is ws:
+                self._ws, self._outbox, self.connected_since = None, None, None
+            done.set()
+
+    async def _replace_connection(self) -> None:
+        old, done = self._ws, self._conn_done
+        self.send("error", code="replaced", message="this session was opened elsewhere")
+        with contextlib.suppress(Exception):
+            await old.close(code=4000, reason="replaced by a newer connection")
+        if done is not None:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(done.wait(), 5.0)
+
+    async def _receive_loop(self, ws: WebSocket) -> None:
+        while True:
+            try:
+                msg = await ws.receive()
+            except (WebSocketDisconnect, RuntimeError):
+                return
+            if msg["type"] == "websocket.disconnect":
+                return
+            data, text = msg.get("bytes"), msg.get("text")
+            if data is not None:
+                task = self._on_frame(data)
+                if task is not None and self.clock.client:
+                    await task  # client clock: one frame at a time, in order (replay)
+            elif text is not None:
+                await self._on_text(text)
+
+    async def _sender(self, ws: WebSocket, box: asyncio.Queue) -> None:
+        while True:
+            item = await box.get()
+            if item is None:
+                return
+            try:
+                await ws.send_json(item)
+            except Exception:  # the socket is gone; the receive loop will notice
+                return
+
+    def send(self, kind: str, **fields: Any) -> None:
+        if self._outbox is not None:
+            msg = server_message(kind, **fields)
+            if self.recorder is not None:
+                self.recorder.sent(self.clock(), msg)
+            self._outbox.put_nowait(msg)
+
+    def send_error(self, code: str, message: str) -> None:
+        self.errors_sent += 1
+        self.send("error", code=code, message=message)
+
+    def send_progress(self) -> None:
+        self.send("progress", **self.position.describe(self.protocol, self.plan))
+
+    # ---- where are we? ---------------------------------------------------------------------
+    async def refresh(self) -> Position:
+        """Recompute the position from the store (resumable by construction)."""
+        progress = await self.ctx.db(self.ctx.records.progress, self.ref, self.plan)
+        latest_cal = await self.ctx.db(self.ctx.records.latest_calibration_id, self.ref.participant_id)
+        pos = Position("done", None, None)
+        for block, prog in zip(self.plan, progress, strict=True):
+            if prog.complete < block.phase.episodes:
+                has_cal = prog.has_calibration if block.fresh_calibration else latest_cal is not None
+                stage = "calibrate" if block.needs_calibration and not has_cal else "ready"
+                pos = Position(stage, block, prog)
+                break
+            if block.survey_after and not prog.has_survey:
+                pos = Position("survey", block, prog)
+                break
+        if self.episode is not None:
+            pos.stage = "episode"
+        elif self.calibration is not None:
+            pos.stage = "calibrating"
+        self.position = pos
+        return pos
+
+    # ---- incoming messages -------------------------------------------------------------------
+    async def _on_text(self, text: str) -> None:
+        t_received = self.clock()
+        try:
+            msg = parse_client_message(text)
+        except BadMessage as e:
+            self.send_error(e.code, str(e))
+            return
+        if isinstance(msg, Clock | Tick):
+            await self._client_clock_message(msg)
+            return
+        try:
+            if isinstance(msg, Hello):
+                self.send_progress()
+            elif isinstance(msg, Ping):
+                self.send("pong", t=msg.t, server_time=time.time())
+            elif isinstance(msg, Calibrate):
+                await self._start_calibration()
+            elif isinstance(msg, Start):
+                await self._start_episode()
+            elif isinstance(msg, Reward):
+                await self._user_reward()
+            elif isinstance(msg, Survey):
+                await self._survey(msg)
+        except BadMessage as e:
+            self.send_error(e.code, str(e))
+        except Exception as e:  # never let one message kill the session; say what happened
+            log.exception("participant %s: %s failed", self.ref.code, type(msg).__name__)
+            self.send_error("server_error", f"{type(e).__name__}: {e}")
+        finally:
+            if self.recorder is not None:  # written when its effect is done (replay order)
+                self.recorder.text(t_received, text)
+
+    async def _client_clock_message(self, msg: Clock | Tick) -> None:
+        """control_clock = "client" (replay): the client sets the time and asks for ticks."""
+        if not self.clock.client:
+            self.send_error("wrong_mode", f"{msg.type!r} messages need a server started with "
+                            "control_clock = 'client' (deterministic replay)")
+            return
+        self.clock.set(msg.t, getattr(msg, "done", None))
+        if isinstance(msg, Tick) and self.episode is not None:
+            try:
+                await self._tick(self.episode)
+            except Exception as e:
+                log.exception("control tick failed for %s", self.ref.code)
+                self.send_error("server_error", f"control step failed: {type(e).__name__}: {e}")
+                await self._abort_running(f"control step failed: {e}")
+
+    def _on_frame(self, data: bytes) -> asyncio.Future | None:
+        received_at = self.clock()
+        seq, fut, outcome = self.intake.try_start(data)
+        if outcome is not None:
+            if self.recorder is not None:
+                self.recorder.frame_skipped(seq, received_at, outcome.status, len(data))
+            self._ack(outcome)
+            return None
+        return asyncio.ensure_future(self._finish_frame(seq, fut, received_at, data))
+
+    async def _finish_frame(self, seq: int, fut: asyncio.Future, received_at: float, data: bytes) -> None:
+        out = await self.intake.finish(seq, fut, received_at)
+        done_at = self.clock.frame_done()
+        if self.recorder is not None:
+            self.recorder.frame(seq, received_at, done_at, data, out.status, out.features)
+        # Calibration messages (next target) go out before the ack, so a page that sends its
+        # next frame on the ack already shows the new target.
+        if out.status == "ok" and self.calibration is not None:
+            await self._calibration_frame(out.features, received_at, done_at)
+        self._ack(out)
+
+    def _ack(self, out: FrameOutcome) -> None:
+        self.send("frame_ack", seq=out.seq, status=out.status, reason=out.reason, ms=round(out.ms, 2))
+
+    # ---- calibration ---------------------------------------------------------------------------
+    async def _start_calibration(self) -> None:
+        async with self._lock:
+            await self.refresh()
+            if self.position.stage in ("episode", "calibrating"):
+                raise BadMessage("wrong_stage", f"cannot calibrate during stage {self.position.stage!r}")
+            if self.position.block is None:
+                raise BadMessage("wrong_stage", "the protocol is finished; nothing to calibrate")
+            spec = self.protocol.calibration
+            self.calibration = CalibrationRun(spec.directions, spec.frames_per_target, spec.settle_s,
+                                              shown_at=self.clock())
+            self.position.stage = "calibrating"
+            self.send_progress()
+            self.send("calibration_target", **self.calibration.target_message())
+
+    async def _calibration_frame(self, features: np.ndarray, received_at: float, done_at: float) -> None:
+        run = self.calibration
+        if run is None or not run.offer(features, received_at):
+            return
+        self.send("calibration_progress", direction=run.direction, collected=run.collected_for_target,
+                  needed=run.frames_per_target)
+        if not run.target_complete():
+            return
+        run.advance(done_at)
+        if not run.finished:
+            self.send("calibration_target", **run.target_message())
+            return
+        async with self._lock:
+            if self.calibration is not run:
+                return
+            self.calibration = None
+            await self._finish_calibration(run)
+
+    async def _finish_calibration(self, run: CalibrationRun) -> None:
+        feats, positions, labels = run.arrays()
+        estimator = GazeEstimator().fit(feats, positions)
+        iface = DirectionalInterface(self.protocol.domain, estimator)
+        from interface.directional import direction_of
+
+        train_acc = float(np.mean(direction_of(estimator.predict(feats)) == labels))
+        block = self.position.block
+        sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
+        cal_id = await self.ctx.db(
+            self.ctx.store.add_calibration, sid, "directional", iface.to_dict(), feats, positions, labels)
+        self._directional = (cal_id, iface)
+        self.send("calibration_done", calibration_id=cal_id, n_samples=len(feats),
+                  train_accuracy=round(train_acc, 4))
+        await self.refresh()
+        self.send_progress()
+
+    # ---- episodes ------------------------------------------------------------------------------
+    async def _interface_for(self, block: Block) -> Any:
+        ph = block.phase
+        if ph.interface == "directional":
+            cal_id = await self.ctx.db(self.ctx.records.latest_calibration_id, self.ref.participant_id)
+            if cal_id is None:
+                raise BadMessage("needs_calibration", "calibrate first")
+            if self._directional is None or self._directional[0] != cal_id:
+                rec = await self.ctx.db(self.ctx.store.get_calibration, cal_id)
+                self._directional = (cal_id, DirectionalInterface.from_dict(rec.params))
+            return self._directional[1]
+        if self.policy is None:
+            self.send("loading", what="ORBIT policy")
+            self.policy = await asyncio.get_running_loop().run_in_executor(
+                self.ctx.finetune_pool, self._load_policy, block)
+        return self.policy.interface_for_next_episode()
+
+    def _load_policy(self, block: Block) -> ParticipantPolicy:
+        """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
+        finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
+        offline = self.ctx.offline_dataset(self.protocol.offline_study) if finetune else None
+        if finetune and offline is None and self.ctx.settings.offline_npz is not None:
+            from interface.dataset import TrajectoryDataset
+
+            offline = TrajectoryDataset.load_npz(str(self.ctx.settings.offline_npz))
+        online = []
+        if finetune:
+            sids = [s["session_id"] for s in self.ctx.records.session_summaries(self.ref.participant_id)
+                    if s["interface"] == "orbit"]
+            if sids:
+                online = list(self.ctx.store.iter_episodes("nav", session_ids=sids))
+        return ParticipantPolicy(
+            base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
+            participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt",
+            offline_data=offline, finetune=finetune, executor=self.ctx.finetune_pool,
+            online_history=online,
+        )
+
+    async def _start_episode(self) -> None:
+        async with self._lock:
+            await self.refresh()
+            pos = self.position
+            if pos.stage != "ready":
+                hint = {"calibrate": "calibrate first", "survey": "answer the survey first",
+                        "done": "the protocol is finished"}.get(pos.stage, "")
+                raise BadMessage("wrong_stage", f"cannot start an episode during stage {pos.stage!r}"
+                                 + (f": {hint}" if hint else ""))
+            block = pos.block
+            iface = await self._interface_for(block)
+            await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
+            attempt = pos.progress.attempts
+            seed = int(np.random.SeedSequence(
+                [self.protocol.seed, zlib.crc32(self.ref.code.encode()), block.index, attempt]).generate_state(1)[0])
+            run = EpisodeRun(
+                domain_name=self.protocol.domain, interface=iface, seed=seed, block_index=block.index,
+                episode_index=pos.progress.complete, max_steps=self.protocol.max_steps,
+                meta={"participant": self.ref.code, "phase": block.phase.id, "attempt": attempt,
+                      "control_hz": self.ctx.settings.control_hz, "reward_mode": self.protocol.rewards.mode,
+                      "calibration_id": self._directional[0] if self._directional else None},
+            )
+            self.episode = run
+            self.position.stage = "episode"
+            self.send("episode_start", episode=run.episode_index, of=block.phase.episodes,
+                      phase=block.phase.id, interface=getattr(iface, "kind", block.phase.interface),
+                      policy_version=str(getattr(iface, "version", "")), scene=run.scene())
+
+    async def _user_reward(self) -> None:
+        if self.protocol.rewards.mode != "key":
+            raise BadMessage("wrong_stage", "this protocol uses automatic rewards (goal reached)")
+        run = self.episode
+        if run is None:
+            raise BadMessage("wrong_stage", "no episode is running")
+        if run.length == 0:
+            raise BadMessage("wrong_stage", "the episode has no steps yet")
+        await self._end_episode(run, "complete", success=True)
+
+    async def _abort_running(self, reason: str) -> None:
+        run = self.episode
+        if run is not None:
+            await self._end_episode(run, "aborted", success=False, reason=reason)
+
+    async def _end_episode(self, run: EpisodeRun, status: str, success: bool, reason: str = "") -> None:
+        async with self._lock:
+            if self.episode is not run:
+                return  # already ended (e.g. reward key and goal in the same tick)
+            self.episode = None
+            dropped = self.intake.stats.dropped
+            extra = {"frames_dropped_total": dropped}
+            if reason:
+                extra["abort_reason"] = reason
+            episode = run.to_episode(success, extra)
+            block = self.plan[run.block_index]
+            sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
+            try:
+                episode_id = await self.ctx.db(lambda: self.ctx.store.add_episode(episode, sid, status=status))
+            except Exception as e:
+                log.exception("could not store episode of %s", self.ref.code)
+                self.send_error("store_error", f"the episode could not be saved: {e}")
+                episode_id = None
+            await self.refresh()
+            prog = self.position.progress
+            self.send("episode_end", episode=run.episode_index, status=status, success=bool(success),
+                      steps=run.length, episode_id=episode_id,
+                      successes=prog.successes if prog and self.position.block is block else None)
+            if status == "complete" and block.phase.finetune and self.policy is not None and run.length:
+                fut = self.policy.submit(episode)
+                if fut is not None:
+                    fut.add_done_callback(self._update_done)
+            self.send_progress()
+
+    def _update_done(self, fut: asyncio.Future) -> None:
+        if fut.cancelled():
+            return
+        exc = fut.exception()
+        rec: UpdateRecord | None = None if exc else fut.result()
+        if rec is None or not rec.ok:
+            self.finetune_failures += 1
+            self.send("policy", ok=False, error=str(exc) if exc else rec.error,
+                      updates=self.policy.updates_done if self.policy else 0)
+            return
+        self.send("policy", ok=True, updates=rec.index, seconds=round(rec.seconds, 3),
+                  losses={k: round(v, 5) for k, v in rec.losses.items()})
+
+    # ---- control loop ---------------------------------------------------------------------------
+    async def _control_loop(self) -> None:
+        if self.clock.client:
+            return  # the client sends the ticks (deterministic replay)
+        period = 1.0 / self.ctx.settings.control_hz
+        loop = asyncio.get_running_loop()
+        next_tick = loop.time() + period
+        while True:
+            await asyncio.sleep(max(0.0, next_tick - loop.time()))
+            next_tick += period
+            if loop.time() - next_tick > period:  # fell behind (e.g. suspended): skip, do not burst
+                next_tick = loop.time() + period
+            run = self.episode
+            if run is None:
+                continue
+            try:
+                await self._tick(run)
+            except Exception as e:
+                log.exception("control tick failed for %s", self.ref.code)
+                self.send_error("server_error", f"control step failed: {type(e).__name__}: {e}")
+                await self._abort_running(f"control step failed: {e}")
+
+    async def _tick(self, run: EpisodeRun) -> None:
+        if self.recorder is not None:
+            self.recorder.tick(self.clock())
+        if run.done:
+            return  # its end is being written
+        feats = self.intake.latest
+        stale = feats is None or self.intake.age(self.clock()) > self.ctx.settings.stale_features_s
+        if stale:
+            run.paused_ticks += 1
+            if not run.paused:
+                run.paused = True
+                self.send("paused", reason="face not found: centre your face in the camera view"
+                          if self.intake.latest_status == "no_face" else "waiting for camera frames")
+            return
+        if run.paused:
+            run.paused = False
+            self.send("resumed")
+        t0 = time.perf_counter()
+        action, done = await asyncio.get_running_loop().run_in_executor(self.ctx.control_pool, run.step, feats)
+        self.tick_ms.append((time.perf_counter() - t0) * 1000.0)
+        if len(self.tick_ms) > 600:
+            del self.tick_ms[:300]
+        if self.episode is not run:
+            return
+        self.send("state", t=run.length, agent=[float(v) for v in run.state[:2]], action=action)
+        if done:
+            auto = self.protocol.rewards.mode == "auto"
+            await self._end_episode(run, "complete", success=run.env_success if auto else False)
+
+    # ---- survey ---------------------------------------------------------------------------------
+    async def _survey(self, msg: Survey) -> None:
+        async with self._lock:
+            await self.refresh()
+            pos = self.position
+            if pos.stage != "survey":
+                raise BadMessage("wrong_stage", f"no survey is due (stage {pos.stage!r})")
+            if msg.phase != pos.block.phase.id:
+                raise BadMessage("bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}")
+            spec = self.protocol.survey
+            if len(msg.likert) != len(spec.likert):
+                raise BadMessage("bad_fields", f"expected {len(spec.likert)} Likert answers, got {len(msg.likert)}")
+            if any(v > spec.scale for v in msg.likert):
+                raise BadMessage("bad_fields", f"Likert answers must be 1..{spec.scale}")
+            if len(msg.text) != len(spec.free_text):
+                raise BadMessage("bad_fields", f"expected {len(spec.free_text)} text answers, got {len(msg.text)}")
+            sid = pos.progress.session_id
+
+            def write() -> None:
+                for item, value in zip(spec.likert, msg.likert, strict=True):
+                    self.ctx.store.add_survey_response(sid, item[:128], value=float(value))
+                for item, text in zip(spec.free_text, msg.text, strict=True):
+                    self.ctx.store.add_survey_response(sid, item[:128], text=text)
+                self.ctx.store.end_session(sid)
+
+            await self.ctx.db(write)
+            self.send("survey_saved", phase=msg.phase)
+            await self.refresh()
+            self.send_progress()
+
+    # ---- experimenter view ------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        pos = self.position
+        ticks = np.asarray(self.tick_ms[-300:], float)
+        out: dict[str, Any] = {
+            "participant_id": self.ref.participant_id, "code": self.ref.code, "study_id": self.ref.study_id,
+            "connected": self._ws is not None, "stage": pos.stage,
+            "phase": pos.block.phase.id if pos.block else None,
+            "block": pos.block.index if pos.block else None,
+            "episodes_done": pos.progress.complete if pos.progress else None,
+            "episodes": pos.block.phase.episodes if pos.block else None,
+            "successes": pos.progress.successes if pos.progress else None,
+            "current_episode_steps": self.episode.length if self.episode else None,
+            "frames": self.intake.stats.summary(),
+            "tick_p95_ms": round(float(np.percentile(ticks, 95)), 3) if len(ticks) else None,
+            "errors_sent": self.errors_sent,
+        }
+        if self.policy is not None:
+            out["policy"] = {"version": self.policy.version, "updates": self.policy.updates_done,
+                             "busy": self.policy.busy, "failures": self.finetune_failures,
+                             "resumed_from": self.policy.resumed_from}
+        return out

@@ -1,0 +1,1 @@
+"""HTTP and WebSocket routes (small routers; pydantic models at the edges)."""

@@ -1,0 +1,156 @@
+"""Experimenter REST API (every route needs the start-up token)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.responses import Response
+from pydantic import BaseModel, Field
+
+from server.auth import get_ctx, require_experimenter
+from server.live.context import LiveContext
+from server.routers.export import export_study_zip
+from studies.protocol import ProtocolError, available_protocols, load_protocol, parse_protocol
+
+router = APIRouter(prefix="/api", tags=["experimenter"], dependencies=[Depends(require_experimenter)])
+
+
+# ---- models at the edge -------------------------------------------------------------------------
+class StudyCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=128)
+    """Study name (e.g. "user_study_2026")."""
+    protocol: str | dict[str, Any]
+    """A protocol name from studies/protocols, or a whole protocol document."""
+
+
+class ParticipantCreate(BaseModel):
+    code: str = Field(pattern=r"^[A-Za-z0-9_-]{1,32}$")
+    """An opaque participant id such as "P07" (never a name)."""
+
+
+class PretrainRequest(BaseModel):
+    source_study: str | None = None
+    """Study whose episodes are the offline data (default: the protocol's offline_study)."""
+    scale: str = Field("paper", pattern=r"^(tiny|quick|paper)$")
+    seed: int = 0
+
+
+# ---- protocols -------------------------------------------------------------------------------------
+@router.get("/protocols")
+async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
+    out = []
+    for name in available_protocols(ctx.settings.protocol_dir):
+        try:
+            p = load_protocol(name, ctx.settings.protocol_dir)
+        except ProtocolError as e:
+            out.append({"name": name, "error": str(e)})
+            continue
+        out.append({"name": p.name, "title": p.title, "description": p.description,
+                    "phases": [{"id": ph.id, "interface": ph.interface, "episodes": ph.episodes,
+                                "sessions": ph.sessions, "finetune": ph.finetune} for ph in p.phases],
+                    "counterbalance": p.counterbalance, "total_episodes": p.total_episodes})
+    return out
+
+
+# ---- studies ------------------------------------------------------------------------------------------
+@router.post("/studies", status_code=201)
+async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
+    try:
+        if isinstance(body.protocol, str):
+            proto = load_protocol(body.protocol, ctx.settings.protocol_dir)
+        else:
+            proto = parse_protocol(body.protocol, source="posted protocol")
+    except ProtocolError as e:
+        raise HTTPException(422, detail=str(e)) from None
+    if await ctx.db(ctx.records.study_by_name, body.name) is not None:
+        raise HTTPException(409, detail=f"a study named {body.name!r} exists already")
+    sid = await ctx.db(ctx.records.create_study, body.name, proto)
+    return {"id": sid, "name": body.name, "protocol": proto.name}
+
+
+@router.get("/studies")
+async def list_studies(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
+    studies = await ctx.db(ctx.records.studies)
+    out = []
+    for s in studies:
+        parts = await ctx.db(ctx.records.participants, s["id"])
+        out.append({"id": s["id"], "name": s["name"], "protocol": s["protocol"].get("name"),
+                    "created_at": s["created_at"], "participants": len(parts)})
+    return out
+
+
+async def _study_or_404(ctx: LiveContext, study_id: int) -> dict:
+    s = await ctx.db(ctx.records.study, study_id)
+    if s is None:
+        raise HTTPException(404, detail=f"no study with id {study_id}")
+    return s
+
+
+@router.get("/studies/{study_id}")
+async def get_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> dict:
+    s = await _study_or_404(ctx, study_id)
+    proto = await ctx.db(ctx.records.study_protocol, study_id)
+    parts = await ctx.db(ctx.records.participants, study_id)
+    rows = []
+    for p in parts:
+        prog = await ctx.db(ctx.records.progress, p, proto.plan(p.order))
+        rows.append({"participant_id": p.participant_id, "code": p.code, "index": p.index,
+                     "order": list(p.order), "episodes_done": sum(b.complete for b in prog),
+                     "successes": sum(b.successes for b in prog), "total_episodes": proto.total_episodes})
+    return {"id": s["id"], "name": s["name"], "protocol": s["protocol"], "participants": rows}
+
+
+@router.post("/studies/{study_id}/participants", status_code=201)
+async def register_participant(study_id: int, body: ParticipantCreate, request: Request,
+                               ctx: LiveContext = Depends(get_ctx)) -> dict:
+    await _study_or_404(ctx, study_id)
+    proto = await ctx.db(ctx.records.study_protocol, study_id)
+    try:
+        ref, secret = await ctx.db(ctx.records.register_participant, study_id, body.code, proto)
+    except ValueError as e:
+        raise HTTPException(409, detail=str(e)) from None
+    base = str(request.base_url).rstrip("/")
+    return {"participant_id": ref.participant_id, "code": ref.code, "index": ref.index,
+            "order": list(ref.order), "secret": secret, "link": f"{base}/p/{secret}"}
+
+
+# ---- live sessions, jobs, exports ------------------------------------------------------------------------
+@router.get("/live")
+async def live_sessions(request: Request, study_id: int | None = None) -> list[dict]:
+    return request.app.state.registry.snapshots(study_id)
+
+
+@router.post("/studies/{study_id}/pretrain", status_code=202)
+async def start_pretraining(study_id: int, body: PretrainRequest, request: Request,
+                            ctx: LiveContext = Depends(get_ctx)) -> dict:
+    await _study_or_404(ctx, study_id)
+    proto = await ctx.db(ctx.records.study_protocol, study_id)
+    source = body.source_study or proto.offline_study
+    if not source:
+        raise HTTPException(422, detail="no source_study given and the protocol names no offline_study")
+    if await ctx.db(ctx.records.study_by_name, source) is None:
+        raise HTTPException(422, detail=f"no study named {source!r} in this database")
+    out = ctx.settings.runs_dir / f"study-{study_id}" / "pretrained.pt"
+    try:
+        job = request.app.state.jobs.start_pretrain(study_id, ctx.store.url, source, Path(out),
+                                                    body.scale, body.seed)
+    except RuntimeError as e:
+        raise HTTPException(409, detail=str(e)) from None
+    return job.summary()
+
+
+@router.get("/jobs")
+async def list_jobs(request: Request) -> list[dict]:
+    return [j.summary() for j in request.app.state.jobs.jobs.values()]
+
+
+@router.get("/studies/{study_id}/export")
+async def export_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> Response:
+    s = await _study_or_404(ctx, study_id)
+    data = await ctx.db(export_study_zip, ctx, study_id)
+    safe = re.sub(r"[^A-Za-z0-9_-]+", "_", s["name"])
+    return Response(data, media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="{safe}-export.zip"'})

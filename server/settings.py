@@ -1,0 +1,79 @@
+"""Server settings: one dataclass, filled by `orbit serve` flags or by tests."""
+
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from studies.protocol import PROTOCOL_DIR
+
+DEFAULT_CONTROL_HZ = 5.5
+"""Control-loop rate. The paper's episodes take ~18 s for ~98 steps (Sec. 4, Table II), i.e.
+~5.4 steps/s; 5.5 Hz (182 ms per step) reproduces that pace. The frame rate (browser, ~15 fps)
+is independent: each tick acts on the newest features."""
+
+
+@dataclass
+class Settings:
+    """Everything the live server needs to start. Defaults suit a single lab machine."""
+
+    db_url: str = "sqlite:///orbit.db"
+    """SQLAlchemy URL of the episode store (SQLite file by default; PostgreSQL works too)."""
+    host: str = "127.0.0.1"
+    """Interface to bind (loopback by default: participants use the lab machine's browser)."""
+    port: int = 8000
+    """TCP port."""
+    token: str = field(default_factory=lambda: secrets.token_urlsafe(18))
+    """Experimenter token: required (Bearer header or ?token=) by every /api/ experimenter route."""
+    ckpt: Path | None = None
+    """Pretrained ORBIT checkpoint for orbit phases, unless a study has its own (pretrain job)."""
+    offline_npz: Path | None = None
+    """Offline dataset (TrajectoryDataset.save_npz) for fine-tuning, when the protocol's
+    `offline_study` is not in this database."""
+    runs_dir: Path = Path("runs/server")
+    """Per-participant fine-tuned checkpoints, pretraining jobs and exports go under here."""
+    protocol_dir: Path = PROTOCOL_DIR
+    """Where protocol files are looked up by name."""
+    control_hz: float = DEFAULT_CONTROL_HZ
+    """Fixed control-loop rate (steps per second), decoupled from the frame rate."""
+    featurizer: str = "appearance"
+    """gaze featurizer name (gaze.make_featurizer)."""
+    frame_workers: int = 2
+    """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's cores)."""
+    finetune_workers: int = 1
+    """Threads that run ORBIT fine-tuning updates (one at a time keeps frames responsive)."""
+    stale_features_s: float = 1.0
+    """The agent pauses (and the page says "face not found") when the newest usable features are
+    older than this. The paper does not say what happens when tracking drops; pausing avoids
+    logging steps driven by a frame of the past."""
+    max_frame_bytes: int = 2_000_000
+    """Larger binary messages are rejected (a 640x480 JPEG is ~30-80 KB)."""
+    inter_episode_s: float = 1.5
+    """The page shows the episode result this long before asking for the next episode."""
+    torch_threads: int = 1
+    """torch intra-op threads in the server process (2 shared cores: more only oversubscribes)."""
+    control_clock: str = "wall"
+    """wall: the control loop ticks at control_hz by itself (live). client: the client sets the
+    time and sends the ticks, frames are processed in order (deterministic replay, `orbit replay`)."""
+    record_frames: bool = False
+    """Record every session's raw JPEG frames + timing (server/recording; personal data, opt-in;
+    a protocol can also ask for it with record_frames = true)."""
+    recordings_dir: Path | None = None
+    """Where recordings go (default runs_dir/recordings)."""
+
+    def __post_init__(self) -> None:
+        if self.control_hz <= 0 or self.control_hz > 60:
+            raise ValueError(f"control_hz must be in (0, 60], got {self.control_hz}")
+        if not self.token or len(self.token) < 8:
+            raise ValueError("the experimenter token must have at least 8 characters")
+        if self.control_clock not in ("wall", "client"):
+            raise ValueError(f"control_clock must be 'wall' or 'client', got {self.control_clock!r}")
+        if self.recordings_dir is not None:
+            self.recordings_dir = Path(self.recordings_dir)
+        self.runs_dir = Path(self.runs_dir)
+        self.protocol_dir = Path(self.protocol_dir)
+        if self.ckpt is not None:
+            self.ckpt = Path(self.ckpt)
+        if self.offline_npz is not None:
+            self.offline_npz = Path(self.offline_npz)

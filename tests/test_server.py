@@ -1,0 +1,233 @@
+"""The study server end to end: FastAPI TestClient over the participant WebSocket, real JPEG
+frames of a real face photo (gaze.testing), the real gaze pipeline, a real SQLite file.
+
+Covers a full calibration, a directional episode, an ORBIT phase-B episode followed by a
+fine-tuning update (and its checkpoint), the survey, resuming a link after a reconnect,
+malformed messages, auth, and the rows that land in SQLite.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from gaze import testing as frames
+from interface.directional import DirectionalInterface
+from interface.orbit.config import make_config
+from interface.orbit.pretrain import pretrain
+from interface.rollout import rollout
+from interface.users.command_model import CommandModelConfig
+from interface.users.simulated import SimulatedUser
+from server.app import create_app
+from server.settings import Settings
+from server.store import EpisodeStore
+
+torch.set_num_threads(1)
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+# Where the irises go (image x right, y down) when the participant looks at each target.
+GAZE_FOR = {"left": (-1.0, 0.0), "right": (1.0, 0.0), "top": (0.0, -1.0), "bottom": (0.0, 1.0)}
+
+
+def tiny_protocol(**over) -> dict:
+    """The user_study shape with tiny counts: 1 directional + 1 ORBIT fine-tuned episode."""
+    proto = {
+        "name": "tiny_study", "domain": "nav", "seed": 7, "max_steps": 12,
+        "calibrate_at_start": True, "counterbalance": False, "offline_study": "offline",
+        "calibration": {"frames_per_target": 3, "settle_s": 0.0},
+        "phases": [
+            {"id": "A", "interface": "directional", "episodes": 1, "survey": True},
+            {"id": "B", "interface": "orbit", "episodes": 1, "finetune": True, "calibrate": "never",
+             "survey": True},
+        ],
+    }
+    proto.update(over)
+    return proto
+
+
+@pytest.fixture(scope="module")
+def jpegs() -> dict[str, bytes]:
+    """One real webcam-like JPEG per gaze direction (slight head offset, sensor noise)."""
+    return {d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i) for i, (d, g) in enumerate(GAZE_FOR.items())}
+
+
+@pytest.fixture(scope="module")
+def offline_assets(tmp_path_factory) -> tuple[Path, list]:
+    """A tiny pretrained ORBIT checkpoint and the offline episodes it was trained on."""
+    rng = np.random.default_rng(0)
+    user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
+    iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
+    episodes = rollout("nav", iface, user, 8, rng)
+    from interface.dataset import TrajectoryDataset
+
+    cfg = make_config("nav", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4)
+    agent = pretrain(TrajectoryDataset.from_episodes(episodes), cfg, seed=0, progress=False)
+    ck = tmp_path_factory.mktemp("ckpt") / "pretrained.pt"
+    agent.save(ck)
+    return ck, episodes
+
+
+def make_client(tmp_path: Path, ckpt: Path | None, **settings) -> TestClient:
+    s = Settings(db_url=f"sqlite:///{tmp_path / 'study.db'}", token=TOKEN, runs_dir=tmp_path / "runs",
+                 ckpt=ckpt, control_hz=40.0, **settings)
+    return TestClient(create_app(s))
+
+
+def seed_offline_study(db: Path, episodes: list) -> None:
+    """The expert's offline data, stored the way a live offline_collection study stores it."""
+    with EpisodeStore(f"sqlite:///{db}") as store:
+        from server.live.records import StudyRecords
+        from studies.protocol import load_protocol
+
+        rec = StudyRecords(store)
+        proto = load_protocol("offline_collection")
+        sid = store.add_study("offline", proto.model_dump(mode="json"))
+        ref, _ = rec.register_participant(sid, "expert", proto)
+        session = rec.ensure_block_session(ref, proto.plan(ref.order)[0])
+        store.add_episodes(episodes, session)
+
+
+class Participant:
+    """Drives one participant WebSocket like the page does: one frame in flight."""
+
+    def __init__(self, ws, jpegs: dict[str, bytes]) -> None:
+        self.ws, self.jpegs, self.log = ws, jpegs, []
+        self.pending: list[dict] = []  # received, not yet consumed by until()
+
+    def recv(self) -> dict:
+        msg = self.ws.receive_json()
+        self.log.append(msg)
+        self.pending.append(msg)
+        return msg
+
+    def until(self, kind: str, limit: int = 2000) -> dict:
+        """The next unconsumed message of `kind` (earlier unconsumed messages are skipped)."""
+        for _ in range(limit):
+            for i, msg in enumerate(self.pending):
+                if msg["type"] == kind:
+                    del self.pending[: i + 1]
+                    return msg
+            self.recv()
+        raise AssertionError(f"no {kind!r} message; last: {self.log[-5:]}")
+
+    def frame(self, direction: str) -> list[dict]:
+        """Send one frame and read until its ack; returns every message seen on the way."""
+        self.ws.send_bytes(self.jpegs[direction])
+        seen = []
+        while True:
+            msg = self.recv()
+            seen.append(msg)
+            if msg["type"] == "frame_ack":
+                return seen
+
+    def stream_until(self, kind: str, direction_of, limit: int = 3000) -> dict:
+        """Stream frames (direction chosen per frame) until a message of `kind` arrives."""
+        for _ in range(limit):
+            if any(m["type"] == kind for m in self.frame(direction_of())):
+                return self.until(kind)
+        raise AssertionError(f"streamed {limit} frames without a {kind!r} message")
+
+    def calibrate(self) -> dict:
+        self.ws.send_json({"type": "calibrate"})
+        target = self.until("calibration_target")["direction"]
+        for _ in range(500):
+            for msg in self.frame(target):
+                if msg["type"] == "calibration_target":
+                    target = msg["direction"]
+                elif msg["type"] == "calibration_done":
+                    return self.until("calibration_done")
+        raise AssertionError("calibration did not finish")
+
+
+def register(client: TestClient, protocol: dict, code: str = "P01") -> dict:
+    r = client.post("/api/studies", json={"name": "tiny", "protocol": protocol}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    r = client.post(f"/api/studies/{r.json()['id']}/participants", json={"code": code}, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
+    ckpt, offline = offline_assets
+    seed_offline_study(tmp_path / "study.db", offline)
+    with make_client(tmp_path, ckpt) as client:
+        p = register(client, tiny_protocol())
+        assert p["order"] == ["A", "B"] and p["link"].endswith(f"/p/{p['secret']}")
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            welcome = part.until("welcome")
+            assert welcome["v"] == 1 and welcome["participant"] == "P01"
+            assert part.until("progress")["stage"] == "calibrate"
+
+            # 1. calibration: 4 targets x 3 face frames
+            done = part.calibrate()
+            assert done["n_samples"] == 12
+            assert done["train_accuracy"] == 1.0  # 4 distinct gazes are separable by the ridge map
+            assert part.until("progress")["stage"] == "ready"
+
+            # 2. one directional episode, looking right all the time
+            ws.send_json({"type": "start"})
+            start = part.until("episode_start")
+            assert start["interface"] == "directional" and start["scene"]["walls"]
+            end = part.stream_until("episode_end", lambda: "right")
+            assert end["status"] == "complete" and 1 <= end["steps"] <= 12
+            states = [m for m in part.log if m["type"] == "state"]
+            assert {m["action"] for m in states} == {0}, "looking right must drive action 0 (right)"
+            prog = part.until("progress")
+            assert prog["stage"] == "survey" and len(prog["survey"]["likert"]) == 8
+
+            # survey after phase A (Table III items + strategy text)
+            ws.send_json({"type": "survey", "phase": "A", "likert": [4, 5, 3, 4, 2, 5, 1, 6],
+                          "text": ["looked at the edges"]})
+            assert part.until("survey_saved")["phase"] == "A"
+            prog = part.until("progress")
+            assert prog["stage"] == "ready" and prog["phase"] == "B"
+
+            # 3. a phase-B ORBIT episode, then a fine-tuning update in the worker
+            ws.send_json({"type": "start"})
+            start = part.until("episode_start")
+            assert start["interface"] == "orbit"
+            version0 = start["policy_version"]
+            end = part.stream_until("episode_end", lambda: "top")
+            assert end["status"] == "complete"
+            upd = part.stream_until("policy", lambda: "top")
+            assert upd["ok"] is True and upd["updates"] == 1, upd
+            assert all(np.isfinite(v) for v in upd["losses"].values())
+            ws.send_json({"type": "survey", "phase": "B", "likert": [5, 4, 4, 5, 6, 5, 2, 5],
+                          "text": ["looked at the goal"]})
+            part.until("survey_saved")
+            assert part.until("progress")["stage"] == "done"
+        ck = tmp_path / "runs" / "study-2" / "participant-P01" / "orbit_latest.pt"
+        assert ck.is_file(), "the fine-tuned policy must be checkpointed after the update"
+        from interface.orbit.agent import OrbitAgent
+
+        tuned = OrbitAgent.load(ck)
+        assert tuned.meta["finetune_updates"] == 1 and tuned.fingerprint() != version0
+
+    # The rows in the SQLite file (read with plain sqlite3, not through our code).
+    con = sqlite3.connect(tmp_path / "study.db")
+    q = lambda sql: con.execute(sql).fetchall()  # noqa: E731
+    sessions = q("SELECT s.id, s.phase, s.interface_kind FROM sessions s JOIN participants p "
+                 "ON p.id = s.participant_id WHERE p.label = 'P01' ORDER BY s.id")
+    assert [(ph, kind) for _, ph, kind in sessions] == [("A", "directional"), ("B", "orbit")]
+    (cal_n,), = q("SELECT COUNT(*) FROM calibration_samples cs JOIN calibrations c ON c.id = cs.calibration_id "
+                  f"WHERE c.session_id = {sessions[0][0]}")
+    assert cal_n == 12
+    eps = q("SELECT e.session_id, e.status, e.length, e.interface_kind, "
+            "(SELECT COUNT(*) FROM steps st WHERE st.episode_id = e.id) FROM episodes e "
+            f"WHERE e.session_id IN ({sessions[0][0]}, {sessions[1][0]}) ORDER BY e.id")
+    assert [(e[1], e[3]) for e in eps] == [("complete", "directional"), ("complete", "orbit")]
+    assert all(e[2] == e[4] and e[2] >= 1 for e in eps), "every step of every episode is stored"
+    (n_survey,), = q("SELECT COUNT(*) FROM survey_responses")
+    assert n_survey == 2 * 9
+    (strategy,), = q("SELECT text FROM survey_responses WHERE item LIKE 'Please describe%' ORDER BY id LIMIT 1")
+    assert strategy == "looked at the edges"
+    # each step's command is the 128-D float32 gaze feature
+    (blob,), = q("SELECT command FROM steps LIMIT 1")
+    assert len(blob) == 4 * 128
