@@ -4,7 +4,9 @@ Definitions follow Krafka et al. 2016 ("Eye Tracking for Everyone") and the Gaze
 code (``code/faceGridFromFaceRect.m``, ``code/generateCrops.m``, ``pytorch/ITrackerData.py``):
 
 * face crop: the (square) face-detector box, cropped with repeated edges where it leaves
-  the frame, resized to 224x224, RGB.
+  the frame, resized to 224x224, RGB. Our detector is OpenCV's Haar cascade; GazeCapture
+  used the iOS detector and X2T dlib's, whose boxes are framed somewhat differently, so
+  GazeCapture weights see a slightly different face crop than they were trained on.
 * eye crops: a square box around each eye, resized to 224x224, RGB. GazeCapture used the
   iOS detector's eye boxes and X2T (the pipeline the ORBIT study used) a box of 5/3 x the
   dlib eye-landmark width; we have no landmarks, so the box is ``eye_box_fraction`` (0.3)

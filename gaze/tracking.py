@@ -11,16 +11,23 @@ matching, which is also what makes the eye positions stable enough for gaze:
   The eye centres are stored relative to the face box ("anchors"), and a template
   of the eye band (both eyes and brows) is cut at a canonical scale.
 * **track** (every frame): match the eye-band template in a window around the last
-  position (normalised cross-correlation, sub-pixel peak). The template is fixed for
-  the track, so the position does not drift; it is the face's anatomy (lids, brows,
-  eye corners, nose bridge), not the moving iris, that dominates the match.
+  position (normalised cross-correlation, coarse-to-fine, sub-pixel peak), with the
+  eye openings masked out so that the face's anatomy (lids, brows, eye corners, nose
+  bridge), not the moving iris, is what is matched. The template is fixed for the track
+  (re-cut only after a >12% size change), so the position does not drift. The face size
+  is followed too: each frame the template is also tried 4% larger or smaller
+  (alternating) and the size moves toward the best of the three latest scores.
 * **verify** (every ``verify_every`` frames): Haar face re-detection near the tracked
-  box confirms there still is a face, and smooths the face size. A failed match or
-  repeated failed verification drops the track; the next frame re-acquires.
+  box confirms there still is a face and corrects the face size. A match score below
+  ``min_match_score`` (e.g. the face left the frame) or repeated failed verification
+  drops the track; the same frame then goes through a full search. There is no periodic
+  full-frame search while the track holds: it costs 10-20 ms, and a new larger face
+  elsewhere in the frame is not the participant.
 
 Why not run the Haar eye cascade every frame: its box follows the iris (about 60% of
 an iris shift on the test photo), which would cancel most of the gaze signal in the
-eye crops. Anchors from the face's anatomy do not.
+eye crops. Anchors from the face's anatomy do not; and since one acquisition's eye boxes
+still carry that frame's gaze, the anchors are averaged over the stream's acquisitions.
 
 Conventions: boxes are (x, y, w, h) floats in frame pixels; faces are square (Haar
 boxes are). ``eyes[0]`` is the subject's **left** eye and ``eyes[1]`` the subject's
