@@ -187,6 +187,11 @@ SCALE_STEPS: dict[str, dict] = {
                  encoder_batch=8, online_episodes=4, online_steps_cap=2, finetune_n=3, finetune_m=3),
 }
 
+DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
+    # Lander networks are 8x wider (GRU 512, window 200): fewer steps fit the CPU budget.
+    ("lander", "quick"): dict(encoder_steps=400, value_steps=6_000, policy_steps=6_000),
+}
+
 VARIANT_OVERRIDES: dict[str, dict] = {
     "no_nda": dict(use_nda=False),
     "no_vib": dict(beta1=0.0, beta3=0.0),
@@ -209,6 +214,7 @@ def make_config(domain: str = "nav", variant: str = "orbit", scale: str = "paper
     if scale == "paper":
         steps = {}
     kw.update(steps)
+    kw.update(DOMAIN_SCALE_STEPS.get((domain, scale), {}))
     kw.update(VARIANT_OVERRIDES.get(variant, {}))
     kw.update(overrides)
     kw.setdefault("extra", {})

@@ -208,14 +208,14 @@ def aggregate(rows: dict[str, list[dict]]) -> dict[str, dict]:
 
 def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: str) -> str:
     lines = [f"# {title}", "", header_note, "",
-             "| | Success rate (ours) | Episode length (ours) | Success rate (paper) | Episode length (paper) |",
-             "|---|---|---|---|---|"]
+             "| | Success rate (ours) | Episode length (ours) | seeds | Success rate (paper) | Episode length (paper) |",
+             "|---|---|---|---|---|---|"]
     for v, a in agg.items():
         p = paper.get(v)
         ps = f"{p[0]:.1f} ± {p[1]:.1f}" if p else "-"
         pl = f"{p[2]:.0f} ± {p[3]:.0f}" if p and len(p) > 2 else "-"
         lines.append(f"| {ROW_NAMES.get(v, v)} | {a['success_mean']:.1f} ± {a['success_std']:.1f} | "
-                     f"{a['length_mean']:.0f} ± {a['length_std']:.0f} | {ps} | {pl} |")
+                     f"{a['length_mean']:.0f} ± {a['length_std']:.0f} | {a['n_seeds']} | {ps} | {pl} |")
     return "\n".join(lines) + "\n"
 
 

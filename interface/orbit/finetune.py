@@ -102,7 +102,8 @@ class FineTuner:
         with self._lock:
             t0 = time.perf_counter()
             self.online_episodes.append(episode)
-            new = TrajectoryTensors.from_episodes([episode], self.cfg, t_max=self.t_max)
+            # online episodes may be longer than every offline one (offline t_max < max_steps)
+            new = TrajectoryTensors.from_episodes([episode], self.cfg, t_max=max(self.t_max, episode.length))
             self.online = new if self.online is None else merge(self.online, new)
             logs = self._steps(n_steps if n_steps is not None else self.cfg.finetune_n,
                                m_steps if m_steps is not None else self.cfg.finetune_m)
@@ -131,14 +132,13 @@ class FineTuner:
         for _ in range(n):
             batch, k = self._batch(cfg.encoder_batch)
             use_nda = cfg.use_nda and batch.n >= 2
-            loss, enc_logs, _, _ = encoder_loss(a, batch, cfg, gen, use_nda)
-            if cfg.beta4 > 0 and k > 0:
-                off = batch.subset(torch.arange(k))
-                mu, std, _ = a.traj_encoder(off.states, off.commands, off.labels)
+            loss, enc_logs, _, valid = encoder_loss(a, batch, cfg, gen, use_nda)
+            mu, std = enc_logs.pop("_mu"), enc_logs.pop("_std")
+            if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
                 with torch.no_grad():
-                    mu_bar, std_bar, _ = self.frozen_encoder(off.states, off.commands, off.labels)
-                valid = torch.arange(off.t_max)[None, :] < off.lengths[:, None]
-                tr = L.trust_region_loss(mu_bar, std_bar, mu, std, valid)
+                    mu_bar, std_bar, _ = self.frozen_encoder(batch.states[:k], batch.commands[:k],
+                                                             batch.labels[:k])
+                tr = L.trust_region_loss(mu_bar, std_bar, mu[:k], std[:k], valid[:k])
                 loss = loss + cfg.beta4 * tr
                 enc_logs["trust_region"] = tr.item()
             self.enc_opt.zero_grad(set_to_none=True)
@@ -146,9 +146,9 @@ class FineTuner:
             self.enc_opt.step()
             logs.update(enc_logs, encoder_loss=loss.item())
 
-            with torch.no_grad():
-                mu, _, _ = a.traj_encoder(batch.states, batch.commands, batch.labels)
-            z_tau = full_embedding(mu, batch.lengths)
+            # IQL on z_tau of the same trajectories (this step's forward pass, detached: one
+            # encoder update stale, which saves a second GRU pass per step)
+            z_tau = full_embedding(mu.detach(), batch.lengths)
             b, t = self._transitions(batch, k, cfg.batch_size)
             lv, lq = iql_losses(a, batch, b, t, z_tau[b], z_tau[b], cfg)
             self.v_opt.zero_grad(set_to_none=True)

@@ -57,7 +57,8 @@ def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) ->
 # ---------------------------------------------------------------- stage 1
 def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, gen: torch.Generator,
                  use_nda: bool) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
-    """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask."""
+    """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask
+    (logs["_mu"], logs["_std"] carry the posterior for callers that need it)."""
     mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels)
     z = mu + std * torch.randn(mu.shape, generator=gen)
     valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
@@ -68,6 +69,7 @@ def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, 
     loss = rpe + cfg.beta1 * vib
     logs = {f"rpe_{k}": v.item() for k, v in terms.items()}
     logs["vib"] = vib.item()
+    logs["_mu"], logs["_std"] = mu, std
     return loss, logs, z, valid
 
 
@@ -82,6 +84,7 @@ def train_trajectory_encoder(agent: OrbitAgent, data: TrajectoryTensors, cfg: Or
     for step in tqdm(range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2):
         batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
         loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
+        del logs["_mu"], logs["_std"]
         if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
             succ = batch.success[:, None].expand_as(valid)[valid]
             d_loss = cfg.discriminator_weight * L.discriminator_loss(
