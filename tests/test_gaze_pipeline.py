@@ -200,3 +200,21 @@ def test_tracker_follows_the_face_size_between_haar_checks():
         r = pipe.process(testing.jpeg(scale=1.0 + 0.01 * i, noise=2.0, seed=i))
         assert r.ok and r.event == "tracked"
     assert r.face_box[2] / start == pytest.approx(1.25, rel=0.05)
+
+
+def test_detection_on_many_real_faces_and_non_faces():
+    # skimage's LFW subset: 100 real faces (different people) and 100 non-face patches, 25x25
+    # grey, upscaled to a 200 px face in a webcam-sized frame. Every 2nd one keeps this quick.
+    from skimage import data
+
+    patches = data.lfw_subset()
+    def found(patch):  # noqa: E306
+        frame = np.full((480, 640), 105, np.uint8)
+        frame[140:340, 220:420] = cv2.resize((patch * 255).astype(np.uint8), (200, 200),
+                                             interpolation=cv2.INTER_CUBIC)
+        return GazePipeline().process(testing.encode_jpeg(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))).ok
+
+    faces = [found(p) for p in patches[:100:2]]
+    non_faces = [found(p) for p in patches[100::2]]
+    assert np.mean(faces) >= 0.9, np.mean(faces)
+    assert np.mean(non_faces) <= 0.04, np.mean(non_faces)
