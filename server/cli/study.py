@@ -181,8 +181,47 @@ def monitor(
         mon.stop()
 
 
+def replay(
+    recording: Path = typer.Argument(..., help="A session recording (*.orbitrec, docs/recording.md)."),
+    against: str | None = typer.Option(
+        None, "--against", help="URL of a running server started with --control-clock client "
+        "(default: an in-process server on a fresh temporary SQLite database)."),
+    token: str | None = typer.Option(None, "--token", help="That server's experimenter token."),
+    speed: str = typer.Option("max", "--speed", help="recorded: keep the recorded pacing; max: as fast as possible."),
+    ckpt: Path | None = typer.Option(None, "--ckpt", help="ORBIT checkpoint (recordings with ORBIT phases)."),
+    max_mismatches: int = typer.Option(50, help="List at most this many mismatches."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+    out: Path | None = typer.Option(None, "--out", help="Also write the JSON report here."),
+) -> None:
+    """Play a recorded session back through the real server path; exit 1 if anything differs."""
+    from server.recording.format import RecordingError
+    from server.recording.replay import replay as run
+
+    if speed not in ("recorded", "max"):
+        _fail(f"--speed must be 'recorded' or 'max', got {speed!r}")
+    try:
+        res = run(recording, against=against, token=token, speed=speed, ckpt=ckpt, max_mismatches=max_mismatches)
+    except (RecordingError, ValueError, RuntimeError, OSError) as e:
+        _fail(str(e))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=1))
+    if as_json:
+        typer.echo(json.dumps(res, indent=1))
+    else:
+        m = res["messages"]
+        typer.echo(f"{'MATCH' if res['match'] else 'MISMATCH'}: {m['steps_replayed']}/{m['steps_expected']} steps, "
+                   f"{m['mismatch_count']} message mismatches"
+                   + (f", {res['store']['mismatch_count']} stored-row mismatches" if res["store"] else ""))
+        for x in m["mismatches"] + (res["store"]["mismatches"] if res["store"] else []):
+            typer.echo(f"  {x['where']}: {x['what']} expected={x['expected']} got={x['got']}")
+    if not res["match"]:
+        raise typer.Exit(code=1)
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
     app.command("analyze")(analyze)
     app.command("simulate-study")(simulate_study)
     app.command("monitor")(monitor)
+    app.command("replay")(replay)

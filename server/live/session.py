@@ -112,6 +112,8 @@ class LiveSession:
     async def run(self, ws: WebSocket) -> None:
         """Serve one WebSocket connection until it closes. A newer connection replaces this one."""
         if self._ws is not None:
+            if self.recorder is not None:
+                self.recorder.disconnected(self.clock())
             await self._replace_connection()
         done = asyncio.Event()
         self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(), done
@@ -131,13 +133,13 @@ class LiveSession:
             self.send_progress()
             await self._receive_loop(ws)
         finally:
+            if self.recorder is not None:  # what follows (the abort) reaches no one
+                self.recorder.disconnected(self.clock())
             ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await ticker
             await self._abort_running("participant disconnected")
             self.calibration = None
-            if self.recorder is not None:
-                self.recorder.disconnected(self.clock())
             if self._outbox is not None:
                 self._outbox.put_nowait(None)
             with contextlib.suppress(Exception):
