@@ -124,14 +124,18 @@ class OrbitConfig:
     """IQL steps (200K nav, 300K pushing)."""
     policy_steps: int = 200_000
     """Policy steps (200K nav). The history encoder trains jointly for the first
-    `encoder_steps` of them (the appendix gives e_eta 50K steps and pi 200K); after that
-    its embeddings are cached and only the policy head trains."""
+    `history_encoder_steps` of them (the appendix gives e_eta 50K steps and pi 200K); after
+    that its embeddings are cached and only the policy head trains."""
+    history_encoder_steps: int | None = None
+    """Joint e_eta + pi steps; None = encoder_steps (the paper's 50K)."""
 
     # --- online fine-tuning (Alg. 1 lines 4-17)
     finetune_n: int = 20
     """n: encoder + value steps per episode."""
     finetune_m: int = 20
     """m: policy + history-encoder steps per episode."""
+    finetune_lr: float = 3e-4
+    """Constant Adam learning rate online (user-study appendix: 3e-4)."""
     beta4: float = 1.0
     """Trust-region weight KL(e_phi_bar || e_phi) on offline data."""
     finetune_pool: int = 64
@@ -180,7 +184,10 @@ SCALE_STEPS: dict[str, dict] = {
     # CPU budget (2 shared cores): about 10x fewer steps. Documented in results files.
     # Q10 online-from-scratch: 200 episodes, at most 10 gradient steps per episode (paper: 500
     # episodes, steps = previous episode length).
-    "quick": dict(encoder_steps=4_000, value_steps=15_000, policy_steps=15_000, log_every=250,
+    # lr 1e-3 (paper 3e-4): with ~2% of the paper's encoder steps, 3e-4 left the reward
+    # decoder unable to tell matched from permuted latents after 1.5K steps; 1e-3 did by 1K.
+    "quick": dict(encoder_steps=1_000, value_steps=6_000, policy_steps=6_000,
+                  history_encoder_steps=3_000, lr=1e-3, log_every=250,
                   online_episodes=200, online_steps_cap=10),
     # unit tests
     "tiny": dict(encoder_steps=60, value_steps=120, policy_steps=120, log_every=20, batch_size=64,
@@ -189,7 +196,8 @@ SCALE_STEPS: dict[str, dict] = {
 
 DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
     # Lander networks are 8x wider (GRU 512, window 200): fewer steps fit the CPU budget.
-    ("lander", "quick"): dict(encoder_steps=400, value_steps=6_000, policy_steps=6_000),
+    ("lander", "quick"): dict(encoder_steps=400, value_steps=6_000, policy_steps=6_000,
+                              history_encoder_steps=400),
 }
 
 VARIANT_OVERRIDES: dict[str, dict] = {

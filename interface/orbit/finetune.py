@@ -77,10 +77,10 @@ class FineTuner:
         self.gen = torch.Generator().manual_seed(seed)
         a = self.agent
         enc_params = list(a.traj_encoder.parameters()) + (list(a.decoder.parameters()) if scratch else [])
-        self.enc_opt = torch.optim.Adam(enc_params, lr=self.cfg.lr)
-        self.v_opt = torch.optim.Adam(a.v.parameters(), lr=self.cfg.lr)
-        self.q_opt = torch.optim.Adam(a.q.parameters(), lr=self.cfg.lr)
-        self.pi_opt = torch.optim.Adam(list(a.policy.parameters()) + list(a.hist_encoder.parameters()), lr=self.cfg.lr)
+        self.enc_opt = torch.optim.Adam(enc_params, lr=self.cfg.finetune_lr)
+        self.v_opt = torch.optim.Adam(a.v.parameters(), lr=self.cfg.finetune_lr)
+        self.q_opt = torch.optim.Adam(a.q.parameters(), lr=self.cfg.finetune_lr)
+        self.pi_opt = torch.optim.Adam(list(a.policy.parameters()) + list(a.hist_encoder.parameters()), lr=self.cfg.finetune_lr)
         self._lock = threading.Lock()
         self._policy_sd = a.policy_state_dict()
         self.n_updates = 0

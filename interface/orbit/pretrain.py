@@ -291,7 +291,8 @@ def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tens
     use_hist = uses_history_encoder(cfg)
     groups = [{"params": list(agent.policy.parameters())}]
     lambdas = [cosine(cfg.policy_steps)]
-    hist_steps = min(cfg.encoder_steps, cfg.policy_steps) if use_hist else 0
+    joint = cfg.encoder_steps if cfg.history_encoder_steps is None else cfg.history_encoder_steps
+    hist_steps = min(joint, cfg.policy_steps) if use_hist else 0
     if use_hist:
         groups.append({"params": list(agent.hist_encoder.parameters())})
         lambdas.append(cosine(hist_steps))
