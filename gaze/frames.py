@@ -109,10 +109,12 @@ def decode_frame(data: bytes | bytearray | memoryview | np.ndarray, want_color: 
         size = jpeg_size(data)
         if size is None:
             raise InvalidFrame("JPEG header has no frame size (corrupt or truncated JPEG)")
-        # Browsers always write the end-of-image marker; libjpeg would otherwise silently
-        # fill the missing rows with grey and we would featurize half a face.
-        if data.rstrip(b"\x00")[-2:] != b"\xff\xd9":
-            raise InvalidFrame("truncated JPEG (no end-of-image marker)")
+        # A complete JPEG has its end-of-image marker after the last start-of-scan (inside
+        # scan data 0xFF is always stuffed, so neither marker can appear there by chance;
+        # trailing bytes some cameras append after EOI are fine). A truncated one would be
+        # decoded by libjpeg with the missing rows filled grey: half a face, featurized.
+        if data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda") or b"\xff\xda" not in data:
+            raise InvalidFrame("truncated JPEG (no end-of-image marker after the last scan)")
         width, height = size
         _check_size(width, height, limits)
         if width * height > limits.max_header_pixels:

@@ -135,3 +135,14 @@ def test_png_and_grey_arrays_work(face_jpeg):
     assert GazePipeline().process(png).status == "ok"
     assert GazePipeline().process(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)).status == "ok"
     assert GazePipeline().process(cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA)).status == "ok"
+
+
+def test_jpeg_with_bytes_after_the_end_marker_is_accepted(face_jpeg):
+    # Some cameras append data after EOI; that is a complete image, not a truncated one.
+    assert GazePipeline().process(face_jpeg + b"\x00\x00TRAILER" * 10).status == "ok"
+    # Progressive JPEGs (several scans) are checked after their last scan.
+    prog = cv2.imencode(".jpg", testing.face_frame(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    assert GazePipeline().process(prog).status == "ok"
+    cut = prog[: int(len(prog) * 0.8)]
+    r = GazePipeline().process(cut)
+    assert r.status == "invalid_frame" and "truncated" in r.reason
