@@ -60,6 +60,9 @@ class Segment:
     inputs: list[dict[str, Any]] = field(default_factory=list)
     expected: list[dict[str, Any]] = field(default_factory=list)
     after_close: list[dict[str, Any]] = field(default_factory=list)
+    trailing: list[dict[str, Any]] = field(default_factory=list)
+    """Frames received before the disconnect whose processing ended after it: they still moved
+    the face tracker, so the replay sends them too (after comparing what was received)."""
     """Messages sent after the disconnect (e.g. the aborted episode's end): nobody received them."""
 
 
@@ -80,6 +83,8 @@ def split_segments(rec: Recording) -> list[Segment]:
             (cur.after_close if closed else cur.expected).append(ev["msg"])
         elif k in ("frame", "text", "tick") and not closed:
             cur.inputs.append(ev)
+        elif k == "frame":
+            cur.trailing.append(ev)
     return segs
 
 
@@ -264,13 +269,18 @@ async def _play(rec: Recording, base_url: str, token: str, speed: str, study_nam
                     await client.send_json({"type": "tick", "t": ev["t"]})
                     sent["ticks"] += 1
             await client.flush()
+            received = len(client.log)
+            for ev in seg.trailing:
+                await client.send_json({"type": "clock", "t": ev["t"], "done": ev["done"]})
+                await client.frame(rec.frame_bytes(ev))
+                sent["frames"] += 1
             wrong = [m for m in client.log if m.get("type") == "error" and m.get("code") == "wrong_mode"]
             if wrong:
                 raise RuntimeError(f"the server at {base_url} does not run control_clock = 'client': "
                                    f"{wrong[0]['message']}")
         finally:
             await client.close()
-        logs.append(client.log)
+        logs.append(client.log[:received])
     return {"participant": reg, "logs": logs, "segments": segments, "sent": sent}
 
 
