@@ -5,7 +5,7 @@
 #
 # The default database is SQLite in the /data volume. For many participants at
 # once, run several containers against one PostgreSQL (see docs/deploy.md):
-#   docker run -e ORBIT_DB_URL=postgresql+psycopg://orbit:secret@db/orbit ... orbit-hmi
+#   docker run ... orbit-hmi --host 0.0.0.0 --port 8000 --db postgresql://orbit:secret@db/orbit --runs-dir /data/runs
 
 # ---- build stage: a virtual environment with CPU-only torch and the project ----
 FROM python:3.11-slim AS build
@@ -43,10 +43,7 @@ FROM python:3.11-slim
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    OMP_NUM_THREADS=1 \
-    ORBIT_DB_URL=sqlite:////data/orbit.db \
-    ORBIT_HOST=0.0.0.0 \
-    ORBIT_PORT=8000
+    OMP_NUM_THREADS=1
 
 COPY --from=build /opt/venv /opt/venv
 
@@ -64,10 +61,11 @@ VOLUME ["/data"]
 EXPOSE 8000
 
 # /healthz is the server's liveness endpoint (server/app.py). Python's urllib
-# keeps curl out of the image.
+# keeps curl out of the image. The probe assumes the server listens on port 8000.
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
-    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + os.environ.get('ORBIT_PORT', '8000') + '/healthz', timeout=4).read()"]
+    CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).read()"]
 
-# `orbit serve` reads ORBIT_DB_URL / ORBIT_HOST / ORBIT_PORT; extra arguments
-# given to `docker run` go to `orbit serve`.
+# Arguments given to `docker run IMAGE ...` replace CMD (give the whole list, keep
+# --host 0.0.0.0 --port 8000); ORBIT_TOKEN sets the experimenter token.
 ENTRYPOINT ["orbit", "serve"]
+CMD ["--host", "0.0.0.0", "--port", "8000", "--db", "sqlite:////data/orbit.db", "--runs-dir", "/data/runs"]

@@ -60,6 +60,7 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
     app.include_router(experimenter.router)
 
     @app.get("/api/health", tags=["meta"])
+    @app.get("/healthz", tags=["meta"])  # liveness probe of the Docker HEALTHCHECK (docs/deploy.md)
     async def health() -> dict:
         return {"ok": True, "protocol_version": PROTOCOL_VERSION, "control_hz": settings.control_hz}
 

@@ -476,6 +476,7 @@ def _draw_navigation(ax, goal: int | None) -> None:
         ax.plot([x1, x2], [y1, y2], color="k", lw=4, solid_capstyle="round")
     for i, (gx, gy) in enumerate(nav.GOALS):
         if i == goal:
+            ax.add_patch(Circle((gx, gy), nav.SUCCESS_RADIUS, fill=False, ls="-", color="#2ca02c"))
             ax.plot(gx, gy, marker="*", ms=18, color="#2ca02c", mec="k", mew=0.8, zorder=5)
         else:
             ax.add_patch(Circle((gx, gy), nav.SUCCESS_RADIUS, fill=False, ls=":", color="0.4"))
@@ -518,7 +519,7 @@ def plot_heatmaps(study: StudyData, results: StudyResults, path: Path, dpi: int 
         _draw_navigation(ax, cfg.heatmap_goal)
         which = "" if kind == DIRECTIONAL else f", last {cfg.orbit_last} episodes"
         ax.set_title(f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes, "
-                     f"{results.heatmap_counts[kind]} distinct-step positions", fontsize=9)
+                     f"{results.heatmap_counts[kind]} positions (repeats removed)", fontsize=9)
     fig.colorbar(im, ax=axes[1:], shrink=0.8, label="visits (repeated states removed)")
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
@@ -748,7 +749,7 @@ def load_study(store, study: str | int | None = None) -> StudyData:
     return StudyData(
         name=info["name"], domain=domain, participants=participants,
         reference_features=reference, reference_label=reference_label,
-        items=tuple(survey.get("likert", ())),
+        items=tuple(i[:128] for i in survey.get("likert", ())),  # stored cut to 128 characters
         simulated=bool(proto.get("simulated")) or (bool(participants)
                                                    and all(p.simulated for p in participants)),
         notes=notes,

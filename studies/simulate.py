@@ -141,11 +141,12 @@ def _calibrate(store, session_id: int, user, rng: np.random.Generator, samples: 
 
 def _survey(store, session_id: int, items: tuple[str, ...], free_text: tuple[str, ...], kind: str,
             success: np.ndarray, rng: np.random.Generator) -> None:
+    # Items are stored cut to the column's 128 characters, as the live server does.
     for item in items:
-        store.add_survey_response(session_id, item, value=simulated_likert(item, kind, success, rng),
-                                  text=SIMULATED_NOTE)
+        store.add_survey_response(session_id, item[:128],
+                                  value=simulated_likert(item, kind, success, rng), text=SIMULATED_NOTE)
     for question in free_text:
-        store.add_survey_response(session_id, question, text=SIMULATED_NOTE)
+        store.add_survey_response(session_id, question[:128], text=SIMULATED_NOTE)
 
 
 def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None] = print,

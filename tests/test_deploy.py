@@ -7,10 +7,15 @@ Docker itself cannot run on this machine, so the container is not built here.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import signal
+import socket
 import subprocess
 import sys
+import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -60,16 +65,82 @@ def test_dockerfile_has_the_promised_properties():
     volumes = [a for w, a in final if w == "VOLUME"]
     assert volumes and "/data" in volumes[0]
     assert [a for w, a in final if w == "EXPOSE"] == ["8000"]
-    env = " ".join(a for w, a in final if w == "ENV")
-    assert "ORBIT_DB_URL=sqlite:////data/orbit.db" in env
     health = [a for w, a in final if w == "HEALTHCHECK"]
     assert len(health) == 1 and "/healthz" in health[0]
-    entry = [a for w, a in final if w == "ENTRYPOINT"]
-    assert entry and json.loads(entry[0])[:2] == ["orbit", "serve"]
+    argv = _entry_command(final)
+    assert argv[:2] == ["orbit", "serve"]
+    opts = dict(zip(argv[2::2], argv[3::2], strict=True))
+    assert opts["--host"] == "0.0.0.0" and opts["--port"] == "8000"
+    # The store and the per-participant checkpoints live in the volume.
+    assert opts["--db"] == "sqlite:////data/orbit.db" and opts["--runs-dir"].startswith("/data/")
     # CPU torch, pinned: a bare torch requirement would pull a multi-GB CUDA build.
     text = DOCKERFILE.read_text()
     assert "ARG TORCH_VERSION=2.13.0" in text and "whl/cpu" in text
     assert '"torch==${TORCH_VERSION}" --index-url' in text
+
+
+def _entry_command(final: list[tuple[str, str]]) -> list[str]:
+    entry = [json.loads(a) for w, a in final if w == "ENTRYPOINT"]
+    cmd = [json.loads(a) for w, a in final if w == "CMD"]
+    assert entry, "no exec-form ENTRYPOINT"
+    return entry[-1] + (cmd[-1] if cmd else [])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_images_entry_command_serves_healthz_outside_docker(tmp_path):
+    """Run ENTRYPOINT + CMD with the image's ENV, on loopback, /data -> tmp_path; probe; stop."""
+    final = _final_stage(_instructions(DOCKERFILE.read_text()))
+    argv = _entry_command(final)
+    port = _free_port()
+    data = str(tmp_path)
+    opts = dict(zip(argv[2::2], argv[3::2], strict=True))
+    opts.update({"--host": "127.0.0.1", "--port": str(port)})
+    for k in ("--db", "--runs-dir"):
+        opts[k] = opts[k].replace("/data", data, 1)
+    exe = str(Path(sys.executable).with_name(argv[0]))
+    cmd = [exe, argv[1]] + [x for kv in opts.items() for x in kv]
+    env = dict(os.environ)
+    for w, a in final:
+        if w == "ENV":
+            for k, v in re.findall(r"(\w+)=(\S+)", a):
+                if k != "PATH":
+                    env[k] = v
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=tmp_path)
+    try:
+        body, deadline = None, time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
+                    body = json.loads(r.read())
+                    break
+            except OSError:
+                time.sleep(0.5)
+        assert proc.poll() is None, proc.stdout.read()
+        assert body is not None and body["ok"] is True
+        # The HEALTHCHECK's own command, pointed at this port, succeeds.
+        probe = json.loads(re.search(r"CMD\s+(\[.*\])", [a for w, a in final if w == "HEALTHCHECK"][0])
+                           .group(1))
+        assert probe[0] == "python"
+        res = subprocess.run([sys.executable] + [p.replace(":8000/", f":{port}/") for p in probe[1:]],
+                             capture_output=True, text=True, timeout=30)
+        assert res.returncode == 0, res.stderr
+        assert (tmp_path / "orbit.db").is_file()  # the store was created where the volume would be
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    # Stopped: nothing listens any more.
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2)
 
 
 def test_dockerignore_keeps_local_state_out_but_not_the_sources():
