@@ -1,0 +1,145 @@
+"""Screenshots of the participant and experimenter pages from a real headless Chromium.
+
+    .venv/bin/python docs/screenshots/make_screenshots.py [--out docs/screenshots]
+
+Starts the real server (uvicorn, loopback, a temporary SQLite file), registers a
+participant, and opens their link in Debian's /usr/bin/chromium through Playwright. The
+browser's fake camera plays a Y4M video made from gaze.testing's real face photo (the
+irises move left/right/up/down every 2 s), so the frames that reach the server are real
+webcam-like JPEGs from the browser's own capture path; the page really calibrates and
+really drives the agent. Nothing on the pages is mocked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+TOKEN = "screenshot-token-0123"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--use-fake-ui-for-media-stream",
+                 "--use-fake-device-for-media-stream"]
+
+
+def write_face_y4m(path: Path, fps: int = 10, seconds_per_gaze: float = 2.0) -> None:
+    """A 640x480 I420 Y4M clip of the face photo looking left, right, up, down in turn."""
+    from gaze import testing
+
+    gazes = [(-1.0, 0.0), (1.0, 0.0), (0.0, -1.0), (0.0, 1.0)]
+    with open(path, "wb") as f:
+        f.write(f"YUV4MPEG2 W640 H480 F{fps}:1 Ip A1:1 C420jpeg\n".encode())
+        for k, g in enumerate(gazes):
+            for i in range(int(fps * seconds_per_gaze)):
+                bgr = testing.face_frame(dx=6 * np.sin(i / 5), dy=-10, gaze=g, noise=1.5, seed=100 * k + i)
+                f.write(b"FRAME\n")
+                f.write(cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420).tobytes())
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(db: Path, runs: Path, port: int):
+    import uvicorn
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    app = create_app(Settings(db_url=f"sqlite:///{db}", token=TOKEN, runs_dir=runs, port=port))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    for _ in range(100):
+        if server.started:
+            return server, thread
+        time.sleep(0.1)
+    raise RuntimeError("server did not start")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "screenshots")
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        video = tmp / "face.y4m"
+        write_face_y4m(video)
+        port = free_port()
+        server, thread = start_server(tmp / "study.db", tmp / "runs", port)
+        base = f"http://127.0.0.1:{port}"
+        h = {"Authorization": f"Bearer {TOKEN}"}
+        api = httpx.Client(base_url=base, headers=h, timeout=30)
+        api.post("/api/studies", json={"name": "offline_expert", "protocol": "offline_collection"}).raise_for_status()
+        study = api.post("/api/studies", json={"name": "pilot_2026", "protocol": "user_study"}).json()
+        links = [api.post(f"/api/studies/{study['id']}/participants", json={"code": c}).json() for c in ("P01", "P02")]
+        # A short demo protocol so the survey after a phase can be reached in seconds.
+        demo = {"name": "survey_demo", "max_steps": 15, "calibration": {"frames_per_target": 8, "settle_s": 0.5},
+                "phases": [{"id": "A", "title": "Phase A", "interface": "directional", "episodes": 1}]}
+        sdemo = api.post("/api/studies", json={"name": "survey_demo", "protocol": demo}).json()
+        demo_link = api.post(f"/api/studies/{sdemo['id']}/participants", json={"code": "D01"}).json()
+
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
+                                         args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"])
+            ctx = browser.new_context(viewport={"width": 1280, "height": 860}, permissions=["camera"])
+            page = ctx.new_page()
+            page.goto(links[0]["link"])
+            page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
+            page.wait_for_function("document.querySelector('#camStats').textContent.includes('frames')", timeout=20_000)
+            page.click("#btnCalibrate")
+            page.wait_for_function("document.querySelector('#calibWhich').textContent.includes('target 2')", timeout=30_000)
+            time.sleep(0.8)  # let the dot finish its move and a few frames count
+            page.screenshot(path=str(a.out / "participant_calibration.png"))
+            page.wait_for_selector("#calib.hidden", state="attached", timeout=60_000)
+            page.wait_for_selector("#btnStart:not([disabled])", timeout=20_000)
+            page.click("#btnStart")
+            page.wait_for_function("document.querySelector('#banner').textContent.includes('Episode')", timeout=20_000)
+            time.sleep(6.0)  # ~33 control steps at 5.5 Hz
+            page.screenshot(path=str(a.out / "participant_episode.png"))
+
+            exp = browser.new_context(viewport={"width": 1280, "height": 860}).new_page()  # own window
+            exp.goto(f"{base}/#token={TOKEN}")
+            exp.wait_for_function("document.querySelectorAll('#studies tbody button').length == 3", timeout=20_000)
+            exp.locator("#studies tbody button").nth(1).click()  # open pilot_2026
+            exp.wait_for_function("document.querySelector('#live tbody').textContent.includes('P01')", timeout=20_000)
+            time.sleep(2.5)
+            exp.screenshot(path=str(a.out / "experimenter.png"), full_page=True)
+
+            demo_page = browser.new_context(viewport={"width": 1280, "height": 860},
+                                            permissions=["camera"]).new_page()
+            demo_page.goto(demo_link["link"])
+            demo_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
+            demo_page.click("#btnCalibrate")
+            demo_page.wait_for_selector("#btnStart:not([disabled])", timeout=60_000)
+            demo_page.click("#btnStart")
+            demo_page.wait_for_selector("#survey[open]", timeout=60_000)
+            demo_page.locator("#likertTable input[value='5']").first.check()
+            demo_page.screenshot(path=str(a.out / "participant_survey.png"))
+            browser.close()
+        snap = api.get("/api/live").json()
+        print({s["code"]: (s["stage"], s["frames"]) for s in snap})
+        server.should_exit = True
+        thread.join(10)
+    for f in sorted(a.out.glob("*.png")):
+        print(f)
+
+
+if __name__ == "__main__":
+    main()
