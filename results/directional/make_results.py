@@ -27,6 +27,25 @@ def save(name: str, command: str, res: dict) -> dict:
     return res
 
 
+def time_nav_rollout() -> tuple[float, int]:
+    """Best-of-3 wall time of one 500-episode batched nav rollout (calibration excluded)."""
+    import numpy as np
+
+    from interface.directional import DirectionalInterface
+    from interface.rollout import rollout
+    from interface.users import SimulatedUser
+
+    user = SimulatedUser("nav")
+    iface = DirectionalInterface.calibrate("nav", user, np.random.default_rng(0))
+    best, steps = float("inf"), 0
+    for _ in range(3):
+        t = time.perf_counter()
+        eps = rollout("nav", iface, user, 500, np.random.default_rng(0))
+        best = min(best, time.perf_counter() - t)
+        steps = sum(e.length for e in eps)
+    return best, steps
+
+
 def main() -> None:
     t0 = time.time()
     seeds = " ".join(f"--seed {s}" for s in SEEDS)
@@ -77,6 +96,8 @@ def main() -> None:
     if (best["step_length"], best["success_radius"]) != (STEP_LENGTH, SUCCESS_RADIUS):
         print(f"WARNING: best sweep cell {best} differs from the constants in navigation.py", flush=True)
 
+    rollout_s, rollout_steps = time_nav_rollout()
+
     def row(label: str, r: dict, paper: str) -> str:
         return (f"| {label} | {100 * r['success_rate']:.1f} ± {100 * r['success_rate_std']:.1f} | "
                 f"{r['mean_length']:.1f} ± {r['mean_length_std']:.1f} | {paper} |")
@@ -109,9 +130,9 @@ def main() -> None:
         f"{best['success_radius']} ({100 * best['success_rate']:.1f} %, {best['mean_length']:.1f} steps over 10 seeds); "
         f"in code: step {STEP_LENGTH}, radius {SUCCESS_RADIUS}.",
         "",
-        f"Total wall time {time.time() - t0:.0f} s on the shared 2-core machine; "
-        f"500 nav episodes took {nav['per_seed'] and nav['wall_time_s'] / len(SEEDS):.2f} s per seed "
-        "(calibration + rollout).",
+        f"Speed: one batched rollout of 500 nav episodes ({rollout_steps} steps) takes "
+        f"{rollout_s:.2f} s (best of 3, after warm-up; shared 2-core machine). "
+        f"Total wall time of this script {time.time() - t0:.0f} s.",
         "",
     ]
     (OUT / "RESULTS.md").write_text("\n".join(lines))
