@@ -256,3 +256,59 @@ def test_simulate_study_cli_rejects_bad_input_before_writing(tmp_path):
     res = CliRunner().invoke(app, ["simulate-study", "--db", str(db), "--set", "no_such_field=1"])
     assert res.exit_code == 2 and "OrbitConfig field" in res.output
     assert not db.exists()
+
+
+def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
+    """The loader and the listings on SQLite and PostgreSQL: which sessions belong to the study,
+    phase order, calibrations, survey answers and the offline user's reference features."""
+    from interface.directional import DirectionalInterface
+    from interface.rollout import rollout
+    from interface.users import RecordedGazeUser
+    from studies.analysis import compute_results, load_study
+
+    rng = np.random.default_rng(0)
+    expert = store.add_participant("recorded", "expert")
+    off = store.add_study("offline_x", {"domain": "nav"})
+    sid = store.start_session(expert, "offline", "directional", study_id=off)
+    ref = rng.normal(size=(8, 128)).astype(np.float32)
+    store.add_calibration(sid, "directional", {}, ref, target_labels=np.arange(8) % 4)
+    study = store.add_study("hand_built", {"domain": "nav", "offline_study": "offline_x",
+                                           "survey": {"likert": ["q1", "q2"]}})
+    other = store.add_study("unrelated", {"domain": "nav"})
+    user = RecordedGazeUser("nav", 3, session="default")
+    itf = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=5)
+    want = {}
+    for k, order in enumerate(("AB", "BA")):
+        pid = store.add_participant("human", f"P{k}")
+        cal = rng.normal(size=(4, 128)).astype(np.float32) + k
+        for phase in order:
+            kind = {"A": "directional", "B": "orbit"}[phase]
+            s = store.start_session(pid, phase, kind, study_id=study)
+            if phase == order[0]:
+                store.add_calibration(s, "directional", {}, cal, target_labels=np.arange(4))
+            eps = rollout("nav", itf, user, 3 + k, rng)
+            for e in eps:
+                e.meta["interface_kind"] = kind
+            store.add_episodes(eps, s)
+            for item, v in (("q1", 2 + k), ("q2", 5)):
+                store.add_survey_response(s, item, value=v + (phase == "B"))
+            want[(k, kind)] = [e.success for e in eps]
+        want[(k, "cal")] = cal
+        store.add_episodes(rollout("nav", itf, user, 2, rng),
+                           store.start_session(pid, "A", "directional", study_id=other))
+    data = load_study(store, "hand_built")
+    assert [p.label for p in data.participants] == ["P0", "P1"]
+    assert [p.order for p in data.participants] == [("A", "B"), ("B", "A")]
+    np.testing.assert_array_equal(data.reference_features, ref)
+    assert data.items == ("q1", "q2") and not data.simulated
+    for k, p in enumerate(data.participants):
+        for kind in ("directional", "orbit"):
+            assert [e.success for e in p.episodes[kind]] == want[(k, kind)]
+        np.testing.assert_array_equal(p.calibration_features, want[(k, "cal")])
+        assert p.survey == {"directional": {"q1": 2 + k, "q2": 5}, "orbit": {"q1": 3 + k, "q2": 6}}
+    res = compute_results(data, AnalysisConfig(window=2))
+    dist = [r.command_distance for r in res.participants]
+    for k in range(2):
+        assert dist[k] == pytest.approx(float(np.linalg.norm(want[(k, "cal")].mean(0) - ref.mean(0))), rel=1e-5)
+    q1 = res.survey[0]
+    assert q1.means == {"directional": 2.5, "orbit": 3.5} and q1.n == 2 and np.isnan(q1.p)
