@@ -27,13 +27,17 @@ class Interface(Protocol):
 
 
 def rollout(domain_name: str, interface: Interface, user: Any, n_episodes: int,
-            rng: np.random.Generator, goals: np.ndarray | None = None, batch: int = 500,
+            rng: np.random.Generator | int, goals: np.ndarray | None = None, batch: int = 500,
             meta: dict[str, Any] | None = None, domain_kw: dict[str, Any] | None = None) -> list[Episode]:
     """Run n_episodes (in parallel chunks of `batch`) and return them as Episodes.
 
+    rng: a Generator, or an int seed (then recorded as meta["seed"]).
     goals: (n_episodes,) goal per episode, or None to draw them from rng.
     meta: extra provenance merged into every Episode.meta (e.g. {"seed": 3}).
     """
+    seed = None
+    if isinstance(rng, (int, np.integer)):
+        seed, rng = int(rng), np.random.default_rng(int(rng))
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     if batch < 1:
@@ -44,7 +48,7 @@ def rollout(domain_name: str, interface: Interface, user: Any, n_episodes: int,
             raise ValueError(f"goals has {len(goals)} entries, expected {n_episodes}")
     base_meta = {"interface_kind": getattr(interface, "kind", type(interface).__name__),
                  "interface_version": str(getattr(interface, "version", "")),
-                 "user": user.describe() if hasattr(user, "describe") else {}}
+                 "user": user.describe() if hasattr(user, "describe") else {}, "seed": seed}
     base_meta.update(meta or {})
     episodes: list[Episode] = []
     for start in range(0, n_episodes, batch):
@@ -105,7 +109,7 @@ def summarize(episodes: list[Episode]) -> dict[str, Any]:
 
 
 def evaluate(domain_name: str, interface: Interface, user: Any, n_episodes: int,
-             rng: np.random.Generator, goals: np.ndarray | None = None, batch: int = 500,
+             rng: np.random.Generator | int, goals: np.ndarray | None = None, batch: int = 500,
              domain_kw: dict[str, Any] | None = None) -> dict[str, Any]:
     """dict(success_rate, mean_length, n_episodes, mean_length_successful)."""
     return summarize(rollout(domain_name, interface, user, n_episodes, rng, goals, batch,

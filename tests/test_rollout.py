@@ -55,6 +55,12 @@ def test_rollout_is_deterministic_and_respects_goals():
         assert np.array_equal(a.states, b.states) and np.array_equal(a.commands, b.commands)
         assert np.array_equal(a.actions, b.actions)
     assert [e.goal for e in outs[0]] == [i % 4 for i in range(30)]
+    iface, user = directional(1)
+    by_seed = rollout("nav", iface, user, 5, 11)
+    iface, user = directional(1)
+    by_rng = rollout("nav", iface, user, 5, np.random.default_rng(11))
+    assert by_seed[0].meta["seed"] == 11 and by_rng[0].meta["seed"] is None
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(by_seed, by_rng, strict=True))
 
 
 def test_directional_beats_random_and_clean_commands_beat_noisy():
