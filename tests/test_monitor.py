@@ -209,3 +209,19 @@ def test_monitor_renders_in_headless_chromium(nav_store, tmp_path):
     dark = np.all(np.abs(scene_part - [70, 70, 80]) < 40, axis=-1).mean()
     assert dark > 0.002, f"no wall pixels in the canvas ({dark:.4f})"
     assert scene_part.std() > 10
+
+
+def test_command_projection_switches_between_3d_and_2d(nav_store):
+    from server.monitor.app import Monitor, MonitorConfig
+
+    mon = Monitor(MonitorConfig(db_url=str(nav_store), port=0, poll_s=60.0), feed=LiveFeed()).start()
+    try:
+        pts3 = mon.server.scene._handle_from_node_name["/commands/points"].points.copy()
+        assert np.ptp(pts3[:, 2]) > 0.1
+        mon._pca_dims.value = "2-D"  # what the GUI dropdown does
+        mon._draw_commands()
+        pts2 = mon.server.scene._handle_from_node_name["/commands/points"].points
+        assert np.ptp(pts2[:, 2]) == pytest.approx(0.0, abs=1e-3)
+        assert "PCA to 2-D" in mon._command_note.content
+    finally:
+        mon.stop()

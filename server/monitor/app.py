@@ -198,6 +198,7 @@ class Monitor:
         with gui.add_folder("Latents & commands"):
             self._latent_colour = gui.add_dropdown("latents coloured by", ("goal", "success"),
                                                    initial_value="goal")
+            self._pca_dims = gui.add_dropdown("command PCA", ("3-D", "2-D"), initial_value="3-D")
             self._latent_note = gui.add_markdown("")
             self._command_note = gui.add_markdown("")
         self._refresh_button = gui.add_button("Refresh now")
@@ -208,6 +209,7 @@ class Monitor:
         for handle in (self._colour_by, self._n_draw, self._time_height):
             handle.on_update(lambda _e: self._with_lock(self._draw_history))
         self._latent_colour.on_update(lambda _e: self._with_lock(self._draw_latents))
+        self._pca_dims.on_update(lambda _e: self._with_lock(self._draw_commands))
         self._refresh_button.on_click(lambda _e: self.refresh())
 
     def _with_lock(self, fn) -> None:
@@ -234,7 +236,7 @@ class Monitor:
         sc.add_label("/arena/title", "four-rooms navigation: stored + live trajectories",
                      position=(0.0, h + 0.1, PANEL_HALF), anchor="bottom-center")
         for name, offset, text in (("latents", LATENT_OFFSET, "trajectory-encoder latents e_phi(tau)"),
-                                   ("commands", COMMAND_OFFSET, "commands x_t (128-D), PCA to 3-D")):
+                                   ("commands", COMMAND_OFFSET, "commands x_t (128-D), PCA")):
             sc.add_box(f"/{name}/frame", color=(150, 150, 150), dimensions=(2 * PANEL_HALF,) * 3,
                        wireframe=True, position=tuple(float(v) for v in offset))
             sc.add_label(f"/{name}/title", text, anchor="bottom-center",
@@ -318,12 +320,13 @@ class Monitor:
         if len(x) < 4:
             self._command_note.content = "*Not enough commands for a projection yet.*"
             return
-        proj, ratio = scene.pca(x, 3)
-        pts = scene.fit_into_cube(proj, PANEL_HALF * 0.9) + COMMAND_OFFSET
+        dims = 2 if str(self._pca_dims.value) == "2-D" else 3
+        proj, ratio = scene.pca(x, dims)
+        pts = scene.fit_into_cube(proj, PANEL_HALF * 0.9) + COMMAND_OFFSET  # 2-D: the z = 0 plane
         cols = scene.GOAL_COLOURS[g % len(scene.GOAL_COLOURS)]
         self.server.scene.add_point_cloud("/commands/points", points=pts, colors=cols,
                                           point_size=0.015, point_shape="circle")
-        self._command_note.content = (f"Commands: {len(x)} of the stored x_t, PCA explained variance "
+        self._command_note.content = (f"Commands: {len(x)} of the stored x_t, PCA to {dims}-D, explained variance "
                                       + ", ".join(f"{r:.0%}" for r in ratio) + "; colour = intended goal.")
 
     def _draw_plots(self) -> None:
