@@ -123,6 +123,8 @@ def parse_client_message(text: str) -> Hello | Calibrate | Start | Reward | Surv
         raw = json.loads(text)
     except json.JSONDecodeError as e:
         raise BadMessage("bad_json", f"message is not JSON: {e.msg} at position {e.pos}") from None
+    except RecursionError:  # e.g. "[[[[..." 50k deep: json's C scanner recurses (found by fuzzing)
+        raise BadMessage("bad_json", "message is nested too deeply to be a protocol message") from None
     if not isinstance(raw, dict):
         raise BadMessage("bad_message", "message must be a JSON object with a 'type'")
     if "v" in raw and raw["v"] != PROTOCOL_VERSION:
