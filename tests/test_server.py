@@ -8,7 +8,11 @@ malformed messages, auth, and the rows that land in SQLite.
 
 from __future__ import annotations
 
+import io
+import json
 import sqlite3
+import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -231,3 +235,157 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
     # each step's command is the 128-D float32 gaze feature
     (blob,), = q("SELECT command FROM steps LIMIT 1")
     assert len(blob) == 4 * 128
+
+
+def calibrated_client(tmp_path, jpegs, protocol=None, ckpt=None, **settings):
+    """A client, a registered participant and an open, calibrated WebSocket (context managers)."""
+    client = make_client(tmp_path, ckpt, **settings)
+    client.__enter__()
+    p = register(client, protocol or tiny_protocol(phases=[
+        {"id": "A", "interface": "directional", "episodes": 2, "survey": False}]))
+    return client, p
+
+
+def test_reconnect_resumes_and_keeps_interrupted_episode_as_aborted(tmp_path, jpegs):
+    client, p = calibrated_client(tmp_path, jpegs)
+    try:
+        url = f"/ws/participant/{p['secret']}"
+        with client.websocket_connect(url) as ws:
+            part = Participant(ws, jpegs)
+            part.calibrate()
+            ws.send_json({"type": "start"})
+            part.until("episode_start")
+            for _ in range(3):  # a few steps, then the browser goes away mid-episode
+                part.stream_until("state", lambda: "left")
+        with client.websocket_connect(url) as ws:  # the same link again
+            part = Participant(ws, jpegs)
+            prog = part.until("progress")
+            # resumes in block A with nothing lost: calibration kept, no complete episode yet
+            assert prog["stage"] == "ready" and prog["phase"] == "A" and prog["episodes_done"] == 0
+            ws.send_json({"type": "start"})
+            start = part.until("episode_start")
+            assert start["episode"] == 0
+            assert part.stream_until("episode_end", lambda: "bottom")["status"] == "complete"
+            assert part.until("progress")["episodes_done"] == 1
+    finally:
+        client.__exit__(None, None, None)
+    con = sqlite3.connect(tmp_path / "study.db")
+    rows = con.execute("SELECT status, length, seed, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) "
+                       "FROM episodes e ORDER BY id").fetchall()
+    assert [r[0] for r in rows] == ["aborted", "complete"]
+    assert rows[0][1] >= 3 and rows[0][1] == rows[0][3], "the aborted episode keeps the steps it had"
+    assert rows[0][2] != rows[1][2], "a re-run episode gets a fresh seed (attempt index)"
+    (n_cal,), = con.execute("SELECT COUNT(*) FROM calibrations").fetchall()
+    assert n_cal == 1
+
+
+def test_malformed_messages_get_clear_errors_and_the_session_survives(tmp_path, jpegs):
+    client, p = calibrated_client(tmp_path, jpegs)
+    try:
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            part.until("progress")
+            cases = [
+                ("not json at all", "bad_json"),
+                ("[1, 2]", "bad_message"),
+                ('{"type": "launch"}', "unknown_type"),
+                ('{"type": "survey", "phase": "A"}', "bad_fields"),
+                ('{"type": "start", "v": 99}', "bad_version"),
+                ('{"type": "start"}', "wrong_stage"),          # not calibrated yet
+                ('{"type": "survey", "phase": "A", "likert": [1], "text": []}', "wrong_stage"),
+                ('{"type": "reward"}', "wrong_stage"),          # automatic rewards
+            ]
+            for text, code in cases:
+                ws.send_text(text)
+                err = part.until("error")
+                assert err["code"] == code, (text, err)
+                assert err["message"]
+            ws.send_bytes(b"\xff\xd8 this is not a jpeg")
+            ack = part.until("frame_ack")
+            assert ack["status"] == "invalid_frame" and ack["reason"]
+            ws.send_bytes(frames.encode_jpeg(frames.blank_frame()))
+            assert part.until("frame_ack")["status"] == "no_face"
+            ws.send_json({"type": "ping", "t": 42})
+            assert part.until("pong")["t"] == 42  # still alive and answering
+            done = part.calibrate()
+            assert done["n_samples"] == 12
+    finally:
+        client.__exit__(None, None, None)
+
+
+def test_no_face_pauses_the_agent_and_logs_no_steps(tmp_path, jpegs):
+    client, p = calibrated_client(tmp_path, jpegs, stale_features_s=0.2)
+    jpegs = {**jpegs, "none": frames.encode_jpeg(frames.blank_frame())}
+    try:
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            part.calibrate()
+            ws.send_json({"type": "start"})
+            part.until("episode_start")
+            paused = part.stream_until("paused", lambda: "none")
+            assert "face" in paused["reason"]
+            n_states = sum(m["type"] == "state" for m in part.log)
+            time.sleep(0.3)
+            part.frame("none")
+            assert sum(m["type"] == "state" for m in part.log) == n_states, "no steps while the face is lost"
+            part.stream_until("resumed", lambda: "right")
+    finally:
+        client.__exit__(None, None, None)
+
+
+def test_auth_token_and_participant_links(tmp_path):
+    with make_client(tmp_path, None) as client:
+        assert client.get("/api/health").json()["ok"] is True
+        assert client.get("/api/studies").status_code == 401
+        assert client.get("/api/studies", headers={"Authorization": "Bearer wrong-token-xx"}).status_code == 401
+        assert client.get(f"/api/studies?token={TOKEN}").status_code == 200
+        p = register(client, tiny_protocol())
+        # the participant secret is no experimenter token
+        assert client.get("/api/studies", headers={"Authorization": f"Bearer {p['secret']}"}).status_code == 401
+        assert client.get(f"/api/participant/{p['secret']}").json()["code"] == "P01"
+        assert client.get("/api/participant/not-a-secret").status_code == 404
+        assert client.get(f"/p/{p['secret']}").status_code == 200
+        with client.websocket_connect("/ws/participant/not-a-secret") as ws:
+            msg = ws.receive_json()
+            assert msg["type"] == "error" and msg["code"] == "unknown_link"
+        # duplicate participant codes and bad protocols are refused with reasons
+        sid = client.get("/api/studies", headers=AUTH).json()[0]["id"]
+        r = client.post(f"/api/studies/{sid}/participants", json={"code": "P01"}, headers=AUTH)
+        assert r.status_code == 409 and "already registered" in r.json()["detail"]
+        r = client.post("/api/studies", json={"name": "bad", "protocol": tiny_protocol(max_steps=-1)}, headers=AUTH)
+        assert r.status_code == 422 and "max_steps" in r.json()["detail"]
+        # counterbalancing: the second participant of a counterbalanced study gets B then A
+        r = client.post("/api/studies", json={"name": "cb", "protocol": "user_study"}, headers=AUTH).json()
+        orders = [client.post(f"/api/studies/{r['id']}/participants", json={"code": c}, headers=AUTH).json()["order"]
+                  for c in ("P1", "P2", "P3")]
+        assert orders == [["A", "B"], ["B", "A"], ["A", "B"]]
+        assert {x["name"] for x in client.get("/api/protocols", headers=AUTH).json()} >= {"user_study", "offline_collection"}
+
+
+def test_export_contains_every_row(tmp_path, jpegs):
+    client, p = calibrated_client(tmp_path, jpegs)
+    try:
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            part.calibrate()
+            ws.send_json({"type": "start"})
+            part.until("episode_start")
+            end = part.stream_until("episode_end", lambda: "left")
+        sid = client.get("/api/studies", headers=AUTH).json()[0]["id"]
+        live = client.get("/api/live", headers=AUTH).json()
+        assert live[0]["code"] == "P01" and live[0]["frames"]["ok"] > 12 and live[0]["episodes_done"] == 1
+        r = client.get(f"/api/studies/{sid}/export", headers=AUTH)
+        assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    finally:
+        client.__exit__(None, None, None)
+    z = zipfile.ZipFile(io.BytesIO(r.content))
+    assert set(z.namelist()) >= {"study.json", "episodes.csv", "steps.csv", "surveys.csv", "episodes.npz",
+                                 "calibrations.npz"}
+    summary = json.loads(z.read("study.json"))
+    assert summary["participants"][0]["code"] == "P01" and summary["counts"]["steps"] == end["steps"]
+    steps = z.read("steps.csv").decode().strip().splitlines()
+    assert len(steps) == 1 + end["steps"] and len(steps[1].split(",")) == 8 + 128
+    npz = np.load(io.BytesIO(z.read("episodes.npz")))
+    assert int(npz["lengths"][0]) == end["steps"]
+    cal = np.load(io.BytesIO(z.read("calibrations.npz")))
+    assert next(v for k, v in cal.items() if k.endswith("_features")).shape == (12, 128)

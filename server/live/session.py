@@ -100,6 +100,7 @@ class LiveSession:
         self._lock = asyncio.Lock()
         """Serialises stage transitions (episode end, calibration end, survey, start)."""
         self.connected_since: float | None = None
+        self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
         self.finetune_failures = 0
         self.tick_ms: list[float] = []
@@ -111,6 +112,8 @@ class LiveSession:
     # ---- connection lifecycle --------------------------------------------------------------
     async def run(self, ws: WebSocket) -> None:
         """Serve one WebSocket connection until it closes. A newer connection replaces this one."""
+        if self._cleanup is not None and not self._cleanup.done():
+            await asyncio.shield(self._cleanup)  # the previous connection is still writing its abort
         if self._ws is not None:
             if self.recorder is not None:
                 self.recorder.disconnected(self.clock())
@@ -135,6 +138,15 @@ class LiveSession:
         finally:
             if self.recorder is not None:  # what follows (the abort) reaches no one
                 self.recorder.disconnected(self.clock())
+            # Shielded: even when this handler is cancelled (server shutdown, a test client
+            # tearing down), the interrupted episode is still written as aborted.
+            cleanup = asyncio.ensure_future(self._close_connection(ws, ticker, sender, done))
+            self._cleanup = cleanup
+            await asyncio.shield(cleanup)
+
+    async def _close_connection(self, ws: WebSocket, ticker: asyncio.Task, sender: asyncio.Task,
+                                done: asyncio.Event) -> None:
+        try:
             ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await ticker
@@ -144,6 +156,7 @@ class LiveSession:
                 self._outbox.put_nowait(None)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(sender, 2.0)
+        finally:
             if self._ws is ws:
                 self._ws, self._outbox, self.connected_since = None, None, None
             done.set()
