@@ -233,7 +233,8 @@ def steps_check(log: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[s
             "missing_episodes": missing, "episodes_with_wrong_steps": wrong}
 
 
-def fuzz(n_messages: int, seed: int = 0, big_every: int = 1000, log: Any = print) -> dict[str, Any]:
+def fuzz(n_messages: int, seed: int = 0, big_every: int = 1000, min_good_episodes: int = 2,
+         log: Any = print) -> dict[str, Any]:
     """Fuzz an in-process server (real uvicorn, real sockets, same ws size limit as `orbit serve`)."""
     from server.recording.serving import ServerThread
     from server.settings import Settings
@@ -244,7 +245,8 @@ def fuzz(n_messages: int, seed: int = 0, big_every: int = 1000, log: Any = print
         settings = Settings(db_url=f"sqlite:///{db}", token=token, port=0, runs_dir=Path(tmp) / "runs",
                             inter_episode_s=0.0)
         with ServerThread(settings) as srv:
-            res = asyncio.run(fuzz_async(srv.base_url, token, n_messages, seed, big_every, log=log))
+            res = asyncio.run(fuzz_async(srv.base_url, token, n_messages, seed, big_every,
+                                         min_good_episodes=min_good_episodes, log=log))
             import httpx
 
             alive = httpx.get(srv.base_url + "/api/health", timeout=5).status_code == 200

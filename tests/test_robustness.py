@@ -1,0 +1,150 @@
+"""The live path under bad input, disconnects, kill -9 and broken checkpoints.
+
+Real uvicorn servers on loopback (in-process thread, or `orbit serve` as a child process
+for kill -9), real sockets, real JPEG face frames (gaze.testing), real SQLite files read
+back with plain sqlite3. Small versions of benchmarks/robustness.py's full drills.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from server.recording.client import (
+    GazeActor,
+    ParticipantClient,
+    ScriptedParticipant,
+    add_participant,
+    register_participant,
+    ws_url,
+)
+from server.recording.robustness import disconnects, drill_protocol, fuzz
+from server.recording.serving import ServerThread
+from server.settings import Settings
+
+torch.set_num_threads(1)
+
+
+def test_fuzz_every_bad_message_answered_and_good_participant_loses_nothing():
+    res = fuzz(400, seed=1, big_every=200, min_good_episodes=2, log=lambda m: None)
+    assert res["server_alive"] and res["integrity_check"] == "ok"
+    assert res["unanswered"] == {}, res["examples"]
+    assert sum(res["answered"].values()) >= 390
+    # every kind of bad input got its own clear error code or invalid_frame ack
+    codes = {k: set(v) for k, v in res["answers"].items()}
+    assert codes["deep_json"] >= {"bad_json"} and codes["unknown_type"] >= {"unknown_type"}
+    assert codes["random_bytes"] == {"invalid_frame"} and codes["truncated_jpeg"] == {"invalid_frame"}
+    assert "exceeds limit" in res["examples"]["big_frame_close"]
+    assert res["big_frames"]["closed_with"] == {"1009": res["big_frames"]["sent"]} and res["big_frames"]["sent"] >= 2
+    assert res["big_frames"]["reconnected"] == res["big_frames"]["sent"]
+    # the fuzzed session goes on (a whole episode afterwards); the neighbour saw no error, lost no step
+    assert [e["status"] for e in res["fuzzed_session_after"]["episodes"]] == ["complete"]
+    assert res["good"]["errors"] == [] and res["good"]["episodes_seen"] >= 2
+    g = res["good_participant"]
+    assert res["lost_steps"] == 0 and g["missing_episodes"] == [] and g["episodes_with_wrong_steps"] == []
+    assert g["steps_played"] == g["steps_stored"] > 0
+
+
+def test_disconnects_and_kill9_restart_keep_every_episode_once(tmp_path):
+    res = disconnects(n_disconnects=6, n_kills=1, seed=3, workdir=tmp_path, log=lambda m: None)
+    assert res["kill9_restarts"] == 1 and res["forced_disconnects"] == 6
+    assert res["integrity_after_each_kill"] == ["ok"] and res["integrity_final"] == "ok"
+    assert res["duplicates"] == [] and res["complete_episode_indices_contiguous"]
+    seen = res["completed_seen_by_participant"]
+    assert seen["missing_episodes"] == [] and seen["episodes_with_wrong_steps"] == []
+    assert res["episodes_complete_stored"] >= seen["episodes_completed_seen"] >= 1
+    assert res["episodes_aborted_stored"] >= 1, "a connection dropped mid-episode stores it as aborted"
+    assert res["resume_checks"]["wrong"] == [] and res["resume_checks"]["ok"] >= 5
+    assert res["calibrations_stored"] == 1, "the calibration survived kill -9 and was not asked again"
+
+
+def _orbit_protocol() -> dict:
+    return {"name": "orbit_only", "domain": "nav", "seed": 3, "max_steps": 10, "calibrate_at_start": False,
+            "phases": [{"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never", "survey": False}]}
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    from interface.dataset import TrajectoryDataset
+    from interface.directional import DirectionalInterface
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+    from interface.rollout import rollout
+    from interface.users.command_model import CommandModelConfig
+    from interface.users.simulated import SimulatedUser
+
+    rng = np.random.default_rng(0)
+    user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
+    iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
+    cfg = make_config("nav", "orbit", "tiny", encoder_steps=2, value_steps=2, policy_steps=2)
+    agent = pretrain(TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)), cfg, seed=0, progress=False)
+    path = tmp_path_factory.mktemp("ck") / "pretrained.pt"
+    agent.save(path)
+    return path
+
+
+@pytest.mark.parametrize("case", ["missing", "corrupt_base", "corrupt_participant"])
+def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x80\x02 not a torch file" + bytes(300))
+    ckpt = {"missing": None, "corrupt_base": garbage, "corrupt_participant": tiny_ckpt}[case]
+    token = secrets.token_urlsafe(18)
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 's.db'}", token=token, port=0, runs_dir=tmp_path / "runs",
+                        ckpt=ckpt, control_hz=20.0, inter_episode_s=0.0)
+
+    async def scenario(base: str) -> tuple[dict, list, list]:
+        orbit = await register_participant(base, token, "orbit", _orbit_protocol(), "O1")
+        if case == "corrupt_participant":
+            d = tmp_path / "runs" / f"study-{orbit['study_id']}" / "participant-O1"
+            d.mkdir(parents=True)
+            (d / "orbit_latest.pt").write_bytes(garbage.read_bytes()[:50])
+        direc = await register_participant(base, token, "dir", drill_protocol(episodes=1), "D1")
+        a = await ParticipantClient(ws_url(base, orbit["secret"])).connect()
+        b = await ParticipantClient(ws_url(base, direc["secret"])).connect()
+        good = asyncio.create_task(ScriptedParticipant(b, GazeActor(), fps=20).run(max_episodes=1))
+        await a.wait_type("progress")
+        n0 = len(a.log)
+        await a.send_json({"type": "start"})
+        _, err = await a.wait_type("error", n0, 60)
+        await a.send_json({"type": "hello"})  # the session is still there and says where it is
+        _, prog = await a.wait_type("progress", n0, 30)
+        stats = await asyncio.wait_for(good, 120)
+        await a.close()
+        await b.close()
+        return {"error": err, "progress": prog}, stats.episodes, stats.errors
+
+    with ServerThread(settings) as srv:
+        out, episodes, errors = asyncio.run(scenario(srv.base_url))
+    msg = out["error"]["message"]
+    if case == "missing":
+        assert "no ORBIT checkpoint" in msg and "--ckpt" in msg
+    elif case == "corrupt_base":
+        assert str(garbage) in msg and "not a readable torch checkpoint" in msg
+    else:
+        assert "orbit_latest.pt" in msg and "not a readable torch checkpoint" in msg
+    assert out["progress"]["stage"] == "ready"
+    assert [e["status"] for e in episodes] == ["complete"] and errors == []
+
+
+def test_clock_messages_refused_by_a_live_server(tmp_path):
+    token = secrets.token_urlsafe(18)
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 's.db'}", token=token, port=0, runs_dir=tmp_path / "runs")
+
+    async def go(base: str) -> dict:
+        reg = await register_participant(base, token, "s", drill_protocol(), "C1")
+        c = await ParticipantClient(ws_url(base, reg["secret"])).connect()
+        await c.wait_type("progress")
+        await c.send_json({"type": "tick", "t": 5.0})
+        _, err = await c.wait_type("error")
+        other = await add_participant(base, token, reg["study_id"], "C2")
+        await c.close()
+        return {"err": err, "other": other}
+
+    with ServerThread(settings) as srv:
+        out = asyncio.run(go(srv.base_url))
+    assert out["err"]["code"] == "wrong_mode" and "control_clock" in out["err"]["message"]
