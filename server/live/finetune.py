@@ -10,8 +10,9 @@ event loop keeps serving frames. Two copies of the agent exist:
 When an update finishes with finite losses and finite weights, its policy weights are
 staged; the next episode swaps them in (`OrbitAgent.load_policy_state_dict`, under the
 agent's lock), so an episode is always driven by one policy and the swap is atomic. A
-failed or NaN update is logged, the training agent is rolled back to the last good
-weights, and the acting policy keeps the last good ones.
+failed or NaN update is logged, the acting policy keeps the last good weights, and the
+fine-tuner is rebuilt from them without the offending episode (otherwise that episode
+would stay in its online buffer and poison every later update).
 
 After every good update the training agent is checkpointed (atomic file replace) to the
 participant's own path, so a server restart resumes from the newest fine-tuned policy.
@@ -20,6 +21,7 @@ participant's own path, so a server restart resumes from the newest fine-tuned p
 from __future__ import annotations
 
 import asyncio
+import copy
 import logging
 import math
 import time
@@ -27,6 +29,8 @@ from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from interface.dataset import Episode, TrajectoryDataset
 
@@ -61,16 +65,12 @@ def _weights_finite(agent: Any) -> bool:
         return all(bool(torch.isfinite(p).all()) for p in agent.state_dict().values() if p.is_floating_point())
 
 
-def _reset_optimisers(finetuner: Any) -> None:
-    import torch
-
-    for value in vars(finetuner).values():
-        if isinstance(value, torch.optim.Optimizer):
-            value.state.clear()
-
-
 def _copy_state(agent: Any) -> dict:
     return {k: v.detach().clone() for k, v in agent.state_dict().items()}
+
+
+def _episode_finite(episode: Episode) -> bool:
+    return all(bool(np.all(np.isfinite(getattr(episode, k)))) for k in ("states", "next_states", "commands", "rewards"))
 
 
 class ParticipantPolicy:
@@ -89,28 +89,42 @@ class ParticipantPolicy:
 
         self.participant_checkpoint = Path(participant_checkpoint)
         resumed = self.participant_checkpoint.is_file()
-        source = self.participant_checkpoint if resumed else Path(base_checkpoint)
-        self.acting = OrbitAgent.load(source)
-        self.resumed_from = str(source) if resumed else None
+        self._base = OrbitAgent.load(base_checkpoint)
+        self.acting = OrbitAgent.load(self.participant_checkpoint) if resumed else copy.deepcopy(self._base)
+        self.resumed_from = str(self.participant_checkpoint) if resumed else None
         self.interface = self.acting.as_interface()
         self.updates_done = int(self.acting.meta.get("finetune_updates", 0)) if resumed else 0
         self.history: list[UpdateRecord] = []
         self._executor = executor
+        self._offline = offline_data
+        self._online: list[Episode] = [e for e in (online_history or []) if e.length and _episode_finite(e)]
+        """Episodes the fine-tuner has trained on (a restart rebuilds the buffer from the store)."""
         self._staged: dict | None = None
         self._chain: asyncio.Future | None = None
         self.finetuner = None
         if finetune:
-            from interface.orbit.finetune import FineTuner
-
             if offline_data is None:
                 raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
-            # FineTuner trains its own deep copy; the acting agent is only written by the swap.
-            self.finetuner = FineTuner(self.acting, offline_data, self.acting.cfg)
-            # A restarted server rebuilds the online buffer from the store (the episodes are
-            # there) without re-running their updates: the checkpoint already contains them.
-            for ep in online_history or []:
-                self._add_online(ep)
-            self._last_good = _copy_state(self.finetuner.agent)
+            self._last_good = _copy_state(self.acting)
+            self.finetuner = self._new_finetuner(self._last_good)
+
+    def _new_finetuner(self, state: dict) -> Any:
+        """A FineTuner anchored on the *pretrained* agent (its frozen e_phi is the trust region's
+        reference, Alg. 1), carrying the weights `state` and the online buffer `self._online`.
+
+        Used at start (state = pretrained or the participant's checkpoint) and after a failed
+        update: rebuilding drops the offending episode from the online buffer and the optimiser
+        moments that may hold its NaN, through the FineTuner's public API only.
+        """
+        from interface.orbit.finetune import FineTuner
+
+        ft = FineTuner(self._base, self._offline, self._base.cfg)
+        ft.agent.load_state_dict(state)
+        # FineTuner has no "add without training" call; an update with zero steps adds the
+        # episode to its online buffer and changes no weight.
+        for ep in self._online:
+            ft.update(ep, n_steps=0, m_steps=0)
+        return ft
 
     # ---- used by the live session -----------------------------------------------------
     def interface_for_next_episode(self) -> Any:
@@ -148,18 +162,14 @@ class ParticipantPolicy:
             await asyncio.shield(self._chain)
 
     # ---- worker thread ----------------------------------------------------------------
-    def _add_online(self, episode: Episode) -> None:
-        # FineTuner has no "add without training" call; an update with zero steps adds the
-        # episode to its online buffer and changes no weight.
-        if episode.length:
-            self.finetuner.update(episode, n_steps=0, m_steps=0)
-
     def _update_blocking(self, episode: Episode) -> UpdateRecord:
         assert self.finetuner is not None
         index = self.updates_done + 1
         t0 = time.perf_counter()
         agent = self.finetuner.agent
         try:
+            if not _episode_finite(episode):
+                raise FloatingPointError("non-finite values in the episode (states/commands/rewards)")
             losses = _finite_losses(self.finetuner.update(episode))
             bad = [k for k, v in losses.items() if not math.isfinite(v)]
             if bad:
@@ -167,15 +177,18 @@ class ParticipantPolicy:
             if not _weights_finite(agent):
                 raise FloatingPointError("non-finite weights after the update")
         except Exception as e:
-            # Keep the last good policy: roll the training agent back (and forget optimiser
-            # moments that may hold the NaN), stage nothing.
-            agent.load_state_dict(self._last_good)
-            _reset_optimisers(self.finetuner)
+            # Keep the last good policy: stage nothing, and rebuild the fine-tuner from the last
+            # good weights without this episode (it stays in the store, like every episode).
+            try:
+                self.finetuner = self._new_finetuner(self._last_good)
+            except Exception as e2:  # pragma: no cover - rebuilding from good weights
+                log.error("could not rebuild the fine-tuner: %s", e2)
             rec = UpdateRecord(index, False, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}")
             log.warning("fine-tuning update %d failed, keeping the last good policy: %s", index, rec.error)
             self.history.append(rec)
             return rec
         sd = self.finetuner.policy_state_dict()
+        self._online.append(episode)
         self._last_good = _copy_state(agent)
         self.updates_done = index
         agent.meta = {**agent.meta, "finetune_updates": index}

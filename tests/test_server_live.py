@@ -1,0 +1,118 @@
+"""Live-session parts on their own: the fine-tuning worker's failure path and atomic swap,
+and frame dropping (one frame in work, later ones dropped, not queued)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+import torch
+
+from gaze import GazePipeline
+from gaze import testing as frames
+from interface.dataset import TrajectoryDataset
+from interface.directional import DirectionalInterface
+from interface.orbit.agent import OrbitAgent
+from interface.orbit.config import make_config
+from interface.orbit.pretrain import pretrain
+from interface.rollout import rollout
+from interface.users.command_model import CommandModelConfig
+from interface.users.simulated import SimulatedUser
+from server.live.finetune import ParticipantPolicy
+from server.live.frames import FrameIntake
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def agent_and_data(tmp_path_factory):
+    rng = np.random.default_rng(1)
+    user = SimulatedUser("nav", CommandModelConfig(projection_seed=5))
+    iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
+    episodes = rollout("nav", iface, user, 8, rng)
+    data = TrajectoryDataset.from_episodes(episodes)
+    cfg = make_config("nav", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4)
+    ck = tmp_path_factory.mktemp("ck") / "base.pt"
+    pretrain(data, cfg, seed=0, progress=False).save(ck)
+    return ck, data, episodes
+
+
+def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tmp_path, agent_and_data):
+    ck, data, episodes = agent_and_data
+    pool = ThreadPoolExecutor(1)
+    part_ck = tmp_path / "p" / "orbit_latest.pt"
+
+    async def scenario():
+        pol = ParticipantPolicy(ck, part_ck, data, finetune=True, executor=pool)
+        v0 = pol.interface_for_next_episode().version
+        # A NaN command (e.g. a corrupt feature) makes the real update produce NaN.
+        bad = episodes[0]
+        bad = type(bad)(**{**bad.__dict__, "commands": np.full_like(bad.commands, np.nan)})
+        rec = await pol.submit(bad)
+        assert not rec.ok and "non-finite" in rec.error
+        assert pol.updates_done == 0 and not part_ck.exists(), "nothing checkpointed from a failed update"
+        assert pol.interface_for_next_episode().version == v0, "the acting policy is unchanged"
+        w = pol.finetuner.agent.state_dict()
+        assert all(torch.isfinite(t).all() for t in w.values() if t.is_floating_point()), "rolled back"
+        # Finite but absurd features (1e30) make the real update itself overflow to NaN.
+        huge = type(bad)(**{**bad.__dict__, "commands": np.full_like(bad.commands, 1e30)})
+        rec = await pol.submit(huge)
+        assert not rec.ok and "non-finite" in rec.error, rec
+        assert pol.interface_for_next_episode().version == v0 and pol.updates_done == 0
+        # A good update afterwards works: the fine-tuner was rebuilt without the bad episode.
+        mid_episode = pol.interface  # an episode in progress keeps its policy until the next start
+        rec = await pol.submit(episodes[1])
+        assert rec.ok, rec.error
+        assert mid_episode.version == v0, "no swap in the middle of an episode"
+        v1 = pol.interface_for_next_episode().version
+        assert v1 != v0 and pol.updates_done == 1
+        return v1
+
+    v1 = asyncio.run(scenario())
+    assert OrbitAgent.load(part_ck).meta["finetune_updates"] == 1
+    # A restart resumes from the participant's checkpoint, not the base one.
+    resumed = ParticipantPolicy(ck, part_ck, data, finetune=True, executor=pool, online_history=episodes[1:2])
+    assert resumed.resumed_from == str(part_ck) and resumed.updates_done == 1
+    assert resumed.interface_for_next_episode().version == v1
+    assert len(resumed.finetuner.online_episodes) == 1
+    pool.shutdown()
+
+
+class GatedPipeline:
+    """The real gaze pipeline, held at a gate so a frame is still 'in work' when the next arrives."""
+
+    def __init__(self) -> None:
+        self.inner = GazePipeline(featurizer="appearance")
+        self.gate = threading.Event()
+
+    def process(self, data):
+        self.gate.wait(5)
+        return self.inner.process(data)
+
+
+def test_frames_arriving_during_processing_are_dropped_not_queued():
+    pipe = GatedPipeline()
+    pool = ThreadPoolExecutor(2)
+    jpeg = frames.jpeg(gaze=(0.5, 0.0))
+
+    async def scenario():
+        intake = FrameIntake(pipe, pool, max_bytes=1_000_000)
+        seq1, fut, out = intake.try_start(jpeg)
+        assert fut is not None and out is None
+        outcomes = [intake.try_start(jpeg)[2] for _ in range(3)]
+        assert [o.status for o in outcomes] == ["dropped"] * 3
+        pipe.gate.set()
+        first = await intake.finish(seq1, fut, 0.0)
+        assert first.status == "ok" and first.features.shape == (128,)
+        big = intake.try_start(b"\xff" * 2_000_000)[2]
+        assert big.status == "invalid_frame" and "exceeds" in big.reason
+        seq, fut, out = intake.try_start(jpeg)  # free again after the first finished
+        assert out is None and (await intake.finish(seq, fut, 0.0)).status == "ok"
+        return intake.stats
+
+    stats = asyncio.run(scenario())
+    assert (stats.received, stats.dropped, stats.ok, stats.invalid) == (6, 3, 2, 1)
+    pool.shutdown()
