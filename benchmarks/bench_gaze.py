@@ -26,7 +26,7 @@ from gaze.benchmark import BenchConfig, run_benchmark, signal_probe  # noqa: E40
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--repeats", type=int, default=3, help="replays; per-frame minimum is reported")
+    ap.add_argument("--repeats", type=int, default=5, help="replays; per-frame minimum is reported")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "gaze")
     ap.add_argument("--no-signal", action="store_true", help="skip the gaze-signal probe")
     ap.add_argument("--itracker-random", action="store_true",
