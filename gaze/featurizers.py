@@ -89,6 +89,10 @@ class AppearanceConfig:
     ~30% of the patch is above 0.7: iris, pupil, lashes)."""
     blob_sigma: float = 2.0
     """Blur (patch px) before taking the darkest point: about an iris radius."""
+    head_terms: bool = True
+    """Fill indices 104-127 with head position (iTracker feeds the face grid too). False
+    zeroes them: a linear estimator calibrated at one head pose then cannot be thrown off by
+    the face size/position terms when the person later leans in or out."""
 
 
 class AppearanceFeaturizer(Featurizer):
@@ -133,7 +137,7 @@ class AppearanceFeaturizer(Featurizer):
             out[grid_slice] = grid
             pupils.append(pupil)
         out[PUPIL_TERMS] = np.concatenate(pupils)
-        out[HEAD_TERMS] = head_terms(inputs)
+        out[HEAD_TERMS] = head_terms(inputs) if cfg.head_terms else 0.0
         return np.clip(out, 0.0, 1.0, out=out)
 
 

@@ -218,3 +218,11 @@ def test_detection_on_many_real_faces_and_non_faces():
     non_faces = [found(p) for p in patches[100::2]]
     assert np.mean(faces) >= 0.9, np.mean(faces)
     assert np.mean(non_faces) <= 0.04, np.mean(non_faces)
+
+
+def test_head_terms_can_be_switched_off():
+    frame = testing.jpeg(dx=50)
+    with_head = GazePipeline().process(frame).features
+    without = GazePipeline(featurizer="appearance", head_terms=False).process(frame).features
+    assert (without[HEAD_TERMS] == 0).all() and with_head[HEAD_TERMS].any()
+    np.testing.assert_array_equal(without[:104], with_head[:104])
