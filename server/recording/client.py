@@ -105,14 +105,22 @@ class ParticipantClient:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._reader, 5.0)
 
+    async def _send(self, data: str | bytes) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            await self.ws.send(data)
+        except ConnectionClosed as e:  # one exception type for "the socket is gone"
+            raise ConnectionError(f"socket closed: {e}") from e
+
     async def send_json(self, obj: dict[str, Any]) -> None:
-        await self.ws.send(json.dumps(obj))
+        await self._send(json.dumps(obj))
 
     async def send_text(self, text: str) -> None:
-        await self.ws.send(text)
+        await self._send(text)
 
     async def send_bytes(self, data: bytes) -> None:
-        await self.ws.send(data)
+        await self._send(data)
 
     async def wait_for(self, pred: Any, start: int = 0, timeout: float = 30.0) -> tuple[int, dict]:
         """Index and message of the first message at or after `start` with pred(msg) true."""
