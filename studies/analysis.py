@@ -70,8 +70,9 @@ class AnalysisConfig:
     """ORBIT episodes (the last ones of fine-tuning) used in Fig. 4b/4c and the Fig. 5 heatmap."""
     heatmap_goal: int = 0
     """Goal whose pursuit Fig. 5b-c shows (navigation goal 0 = top-right corner, as in the paper)."""
-    heatmap_bins: int = 40
-    """Bins per axis of the occupancy heatmap."""
+    heatmap_bins: int = 24
+    """Bins per axis of the occupancy heatmap (24 over the 1.2-wide arena: a bin is 0.05, about one
+    navigation step, so consecutive positions fall in neighbouring bins)."""
     dpi: int = 130
     """Resolution of the PNG figures."""
 
@@ -497,7 +498,7 @@ def plot_heatmaps(study: StudyData, results: StudyResults, path: Path, dpi: int 
     cfg = results.config
     h = nav.ARENA_HALF
     edges = np.linspace(-h, h, cfg.heatmap_bins + 1)
-    fig, axes = plt.subplots(1, 3, figsize=(11.5, 4.0))
+    fig, axes = plt.subplots(1, 3, figsize=(12.5, 4.2), layout="constrained")
     ax = axes[0]
     _draw_navigation(ax, None)
     for i, (gx, gy) in enumerate(nav.GOALS):
@@ -511,16 +512,20 @@ def plot_heatmaps(study: StudyData, results: StudyResults, path: Path, dpi: int 
         pos = visited_positions(heatmap_episodes(study, kind, cfg))
         hists[kind], _, _ = np.histogram2d(pos[:, 0], pos[:, 1], bins=[edges, edges]) if len(pos) \
             else (np.zeros((cfg.heatmap_bins, cfg.heatmap_bins)), None, None)
+    from matplotlib.colors import PowerNorm
+
     vmax = max(1.0, max(float(np.percentile(hh[hh > 0], 99)) if (hh > 0).any() else 1.0
                         for hh in hists.values()))
+    # One colour scale for both panels (comparable), square-root so sparse visits stay visible.
+    norm = PowerNorm(gamma=0.5, vmin=0, vmax=vmax)
     for ax, kind, tag in ((axes[1], DIRECTIONAL, "(b)"), (axes[2], ORBIT, "(c)")):
         hh = np.ma.masked_equal(hists[kind], 0)
-        im = ax.pcolormesh(edges, edges, hh.T, cmap="Blues", vmin=0, vmax=vmax, shading="flat")
+        im = ax.pcolormesh(edges, edges, hh.T, cmap="Blues", norm=norm, shading="flat")
         _draw_navigation(ax, cfg.heatmap_goal)
         which = "" if kind == DIRECTIONAL else f", last {cfg.orbit_last} episodes"
-        ax.set_title(f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes, "
-                     f"{results.heatmap_counts[kind]} positions (repeats removed)", fontsize=9)
-    fig.colorbar(im, ax=axes[1:], shrink=0.8, label="visits (repeated states removed)")
+        ax.set_title(f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes to "
+                     f"goal {cfg.heatmap_goal}, {results.heatmap_counts[kind]} positions", fontsize=9)
+    fig.colorbar(im, ax=axes[1:], shrink=0.8, label="visits per bin (repeated states removed; sqrt scale)")
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
 
@@ -575,8 +580,10 @@ def render_markdown(study: StudyData, results: StudyResults, command: str | None
     for kind in INTERFACES:
         c = results.curves[kind]
         if len(c.mean):
-            lines.append(f"- {INTERFACE_LABELS[kind]}: {len(c.mean)} episodes; final windowed mean "
-                         f"{_fmt(float(c.mean[-1]))} [{_fmt(float(c.low[-1]))}, {_fmt(float(c.high[-1]))}]")
+            lines.append(f"- {INTERFACE_LABELS[kind]}: {len(c.mean)} episodes; success rate over the last "
+                         f"{cfg.window} episodes, mean across participants {_fmt(float(c.mean[-1]))} "
+                         f"(band {_fmt(float(np.clip(c.low[-1], 0, 1)))} to "
+                         f"{_fmt(float(np.clip(c.high[-1], 0, 1)))})")
     lines += ["", "## Fig. 4b / 4c: per participant", "",
               f"![Fig. 4b]({FIGURES['scatter']})", f"![Fig. 4c]({FIGURES['distance']})", "",
               "| participant | order | directional episodes | directional success | ORBIT episodes "
