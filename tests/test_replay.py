@@ -152,3 +152,22 @@ def test_raw_frames_are_not_recorded_by_default(tmp_path):
     rec.close()
     ctx2 = SimpleNamespace(settings=Settings(runs_dir=tmp_path, token="x" * 12, record_frames=True))
     assert open_recorder(ctx2, ref, proto) is not None
+
+
+def test_replay_against_a_running_server(tmp_path):
+    """`orbit replay --against URL` drives an `orbit serve --control-clock client` child process;
+    a wall-clock server is refused with a clear message."""
+    import secrets
+
+    from server.recording.serving import ServerProcess
+
+    token = secrets.token_urlsafe(18)
+    fixture = FIXTURES / "replay_directional.orbitrec"
+    with ServerProcess(tmp_path / "a.db", tmp_path / "runs", token, extra=["--control-clock", "client"]) as srv:
+        report = replay(fixture, against=srv.base_url, token=token)
+    assert report["match"], _explain(report)
+    assert report["store"] is None and report["messages"]["steps_replayed"] == report["messages"]["steps_expected"]
+    with ServerProcess(tmp_path / "b.db", tmp_path / "runs", token) as srv:
+        r = subprocess.run([str(Path(sys.executable).with_name("orbit")), "replay", str(fixture), "--against",
+                            srv.base_url, "--token", token], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "control_clock" in r.stderr, r.stderr[-2000:]

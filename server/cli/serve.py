@@ -26,6 +26,10 @@ def register(app: typer.Typer) -> None:
         control_hz: float = typer.Option(DEFAULT_CONTROL_HZ, "--control-hz", help="Control-loop rate (steps/s)."),
         featurizer: str = typer.Option("appearance", "--featurizer", help="gaze featurizer (appearance | itracker)."),
         log_level: str = typer.Option("info", "--log-level"),
+        control_clock: str = typer.Option("wall", "--control-clock",
+                                          help="wall (live) | client (deterministic replay: `orbit replay --against`)."),
+        record_frames: bool = typer.Option(False, "--record-frames",
+                                           help="Record every session's raw JPEG frames (personal data; docs/recording.md)."),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -38,7 +42,8 @@ def register(app: typer.Typer) -> None:
         kw = {} if token is None else {"token": token}
         try:
             settings = Settings(db_url=db, host=host, port=port, ckpt=ckpt, offline_npz=offline_npz,
-                                runs_dir=runs_dir, control_hz=control_hz, featurizer=featurizer, **kw)
+                                runs_dir=runs_dir, control_hz=control_hz, featurizer=featurizer,
+                                control_clock=control_clock, record_frames=record_frames, **kw)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
         typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")

@@ -38,6 +38,9 @@ IGNORED_KINDS = frozenset({"policy", "loading", "pong", "frame_ack"})
 """Not compared: fine-tuning results arrive whenever the worker finishes (wall time)."""
 IGNORED_FIELDS = frozenset({"_rx", "v", "ms", "server_time", "episode_id", "calibration_id", "study_id"})
 """Database ids and timings differ between databases and machines by design."""
+WELCOME_SETTINGS = ("control_hz", "inter_episode_s")
+"""Server settings the welcome reports that do not change a client-clocked session's steps
+(the replay sends the ticks; the page alone waits between episodes): a difference is a warning."""
 FLOAT_TOL = 1e-6
 FEATURE_TOL = 1e-4
 
@@ -117,7 +120,15 @@ def expected_episodes(rec: Recording) -> list[dict[str, Any]]:
 
 
 def _norm(msg: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in msg.items() if k not in IGNORED_FIELDS}
+    skip = IGNORED_FIELDS | (set(WELCOME_SETTINGS) if msg.get("type") == "welcome" else set())
+    return {k: v for k, v in msg.items() if k not in skip}
+
+
+def settings_differences(expected: list[dict], got: list[dict]) -> list[str]:
+    e = next((m for m in expected if m.get("type") == "welcome"), {})
+    g = next((m for m in got if m.get("type") == "welcome"), {})
+    return [f"server setting {k}: recorded {e.get(k)!r}, replay server {g.get(k)!r} (does not change the steps)"
+            for k in WELCOME_SETTINGS if e and g and e.get(k) != g.get(k)]
 
 
 def _diff(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
@@ -334,6 +345,7 @@ def replay(path: str | Path, against: str | None = None, token: str | None = Non
     n_exp = n_got = 0
     for i, (seg, log) in enumerate(zip(played["segments"], played["logs"], strict=True)):
         found, count = compare_messages(seg.expected, log, i, max_mismatches - len(mismatches))
+        warnings += [w for w in settings_differences(seg.expected, log) if w not in warnings]
         mismatches += found
         total += count
         n_exp += sum(m.get("type") not in IGNORED_KINDS for m in seg.expected)
