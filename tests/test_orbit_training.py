@@ -162,3 +162,23 @@ def test_short_training_beats_chance(nav_data):
     agent = pretrain(nav_data, cfg, seed=0, progress=False)
     got = evaluate_interface("nav", agent.as_interface(), user, 200, seed=3)["success_rate"]
     assert got > chance + 0.2, (got, chance)
+
+
+def test_prefix_sum_history_posterior_matches_windows(nav_data):
+    """The trajectory-batched e_eta (prefix sums) gives the same posteriors as explicit windows."""
+    from interface.orbit.data import TrajectoryTensors
+    from interface.orbit.pretrain import history_posteriors_prefix
+
+    cfg = make_config("nav", "orbit", "tiny")
+    agent = OrbitAgent(cfg).eval()
+    data = TrajectoryTensors.from_dataset(nav_data, cfg)
+    traj = torch.tensor([0, 3, 5])
+    for window in (3, 30, 250):
+        mu, std = history_posteriors_prefix(agent, data, traj, window)
+        for r, b in enumerate(traj.tolist()):
+            t = torch.arange(int(data.lengths[b]))
+            ws, wx, mask = data.windows(torch.full_like(t, b), t, window)
+            with torch.no_grad():
+                m2, s2 = agent.hist_encoder(ws, wx, mask)
+            assert torch.allclose(mu[r, : len(t)].detach(), m2, atol=1e-4)
+            assert torch.allclose(std[r, : len(t)].detach(), s2, atol=1e-4)

@@ -98,6 +98,12 @@ class OrbitConfig:
     """First hidden layer of each history-encoder factor network."""
     hist_hidden2: int = 64
     """Second hidden layer (512 pushing/lander)."""
+    policy_batch_trajectories: int = 0
+    """0: policy batches are `batch_size` steps drawn uniformly (e_eta evaluated on each step's
+    window). k > 0: draw k trajectories with probability proportional to their length and
+    batch_size/k steps uniformly within each (still uniform over steps), evaluate e_eta's
+    per-step factors once per trajectory and form every window from prefix sums: W times
+    fewer factor evaluations (lander: W = 200)."""
     policy_hidden: int = 64
     """Policy: 2 hidden layers of this width (64 nav, 256 pushing/lander)."""
     policy_dropout: float = 0.1
@@ -175,7 +181,7 @@ DOMAIN_PRESETS: dict[str, dict] = {
     "lander": dict(state_dim=8, n_actions=4, latent_dim=1, traj_gru_hidden=512, traj_dropout=0.5,
                    history_window=200, hist_hidden2=512, value_hidden=256, policy_hidden=256,
                    beta1=0.001, beta2=0.02, beta3=0.01, reward_scheme="binary", value_sigmoid=True,
-                   rpe_weighting="halves", timeout_bootstraps=False),
+                   rpe_weighting="halves", timeout_bootstraps=False, policy_batch_trajectories=16),
 }
 
 SCALE_STEPS: dict[str, dict] = {

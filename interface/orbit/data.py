@@ -27,6 +27,15 @@ class TrajectoryTensors:
     flat_t: torch.Tensor  # (M,) time index of every real step
 
     @property
+    def flat_index(self) -> torch.Tensor:
+        """(N,T) position of step (b, t) in flat_b/flat_t (-1 on padding)."""
+        if getattr(self, "_flat_index", None) is None:
+            idx = torch.full(self.labels.shape, -1, dtype=torch.int64)
+            idx[self.flat_b, self.flat_t] = torch.arange(self.n_steps)
+            self._flat_index = idx
+        return self._flat_index
+
+    @property
     def n(self) -> int:
         return int(self.lengths.shape[0])
 

@@ -232,7 +232,8 @@ def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str]
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    for v in variants:
+    order = list(PAPER_TABLE_I)  # the paper's row order, whatever order the cells ran in
+    for v in sorted(variants, key=lambda v: order.index(v) if v in order else len(order)):
         for f in sorted((out / "cells").glob(f"{v}_seed*.json")):
             rows.setdefault(v, []).append(json.loads(f.read_text()))
     agg = aggregate(rows)

@@ -280,6 +280,35 @@ def policy_step_loss(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor
     return bc + cfg.beta3 * vib, logs
 
 
+def history_posteriors_prefix(agent: OrbitAgent, data: TrajectoryTensors, traj: torch.Tensor,
+                              window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """e_eta's posterior at every step of trajectories `traj`: (n, T, k) mean and std.
+
+    The product of Gaussians over [t-W+1, t] is a sum of precisions and precision-weighted
+    means, so each window is a difference of two prefix sums (same numbers as combine())."""
+    T = int(data.lengths[traj].max())
+    mu, std = agent.hist_encoder.factors(data.states[traj, :T], data.commands[traj, :T])
+    valid = (torch.arange(T)[None, :] < data.lengths[traj][:, None]).unsqueeze(-1).to(mu.dtype)
+    prec = valid / std.pow(2)
+    cp, cpm = prec.cumsum(1), (prec * mu).cumsum(1)
+    if window < T:
+        cp = cp - torch.nn.functional.pad(cp, (0, 0, window, 0))[:, :T]
+        cpm = cpm - torch.nn.functional.pad(cpm, (0, 0, window, 0))[:, :T]
+    total = cp.clamp_min(1e-8)
+    return cpm / total, total.rsqrt()
+
+
+def sample_steps_by_trajectory(data: TrajectoryTensors, n_traj: int, n_steps: int,
+                               gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n_traj trajectories (prob. proportional to length), n_steps // n_traj steps uniformly in each:
+    every real step is equally likely. Returns traj (n_traj,), row (S,) into traj, t (S,)."""
+    traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
+    per = max(1, n_steps // n_traj)
+    t = (torch.rand(n_traj, per, generator=gen) * data.lengths[traj][:, None]).long()
+    row = torch.arange(n_traj)[:, None].expand(-1, per)
+    return traj, row.reshape(-1), t.reshape(-1)
+
+
 def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tensor, cfg: OrbitConfig,
                  gen: torch.Generator, log: JsonlLogger, progress: bool = True,
                  zero_reward_cond: torch.Tensor | None = None) -> None:
@@ -304,10 +333,21 @@ def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tens
         if use_hist and step == hist_steps:  # e_eta is done: freeze it and cache its embeddings
             agent.hist_encoder.requires_grad_(False)
             cache = history_embeddings(agent, data, cfg)
-        i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen)
-        b, t = data.flat_b[i], data.flat_t[i]
-        loss, logs = policy_step_loss(agent, data, b, t, weights[i], cfg,
-                                      None if cache is None else cache[i])
+        if cache is None and use_hist and cfg.policy_batch_trajectories > 0:
+            traj, row, t = sample_steps_by_trajectory(data, cfg.policy_batch_trajectories,
+                                                      cfg.batch_size, gen)
+            mu, std = history_posteriors_prefix(agent, data, traj, cfg.history_window)
+            b = traj[row]
+            cond = mu[row, t]
+            vib = L.gaussian_kl_standard(cond, std[row, t]).mean()
+            bc = L.awr_loss(agent.policy(data.states[b, t], cond), data.actions[b, t],
+                            weights[data.flat_index[b, t]])
+            loss, logs = bc + cfg.beta3 * vib, {"awr": bc.item(), "vib_eta": vib.item()}
+        else:
+            i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen)
+            b, t = data.flat_b[i], data.flat_t[i]
+            loss, logs = policy_step_loss(agent, data, b, t, weights[i], cfg,
+                                          None if cache is None else cache[i])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
