@@ -43,9 +43,9 @@ from server.monitor.feed import LIVE_FEED, FeedSnapshot, LiveFeed
 
 log = logging.getLogger(__name__)
 
-LATENT_OFFSET = np.array([1.6, 0.0, 0.0], np.float32)
+LATENT_OFFSET = np.array([1.45, 0.0, 0.0], np.float32)
 """Centre of the latent panel (right of the arena)."""
-COMMAND_OFFSET = np.array([-1.6, 0.0, 0.0], np.float32)
+COMMAND_OFFSET = np.array([-1.45, 0.0, 0.0], np.float32)
 """Centre of the command-projection panel (left of the arena)."""
 PANEL_HALF = 0.55
 """Half-size of each side panel's cube."""
@@ -114,8 +114,8 @@ class Monitor:
         self.server.scene.set_up_direction("+z")
         cam = self.server.initial_camera
         # Aimed right of the arena's centre: the GUI panel covers the right of the canvas.
-        cam.position = (0.35, -2.25, 2.45)
-        cam.look_at = (0.35, 0.05, 0.0)
+        cam.position = (0.5, -2.45, 2.45)
+        cam.look_at = (0.5, 0.1, 0.0)
         self._build_gui()
         self._draw_static()
         self.refresh()

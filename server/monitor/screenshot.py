@@ -49,3 +49,71 @@ def capture(url: str, path: str | Path, width: int = 1600, height: int = 1000, s
         finally:
             browser.close()
     return {"path": str(out), "canvas": (info["w"], info["h"]), "webgl": bool(info["webgl"])}
+
+
+def drive_live_episodes(feed, ckpt: str | Path, participant: int = 3, episodes: int = 3,
+                        seed: int = 0) -> list[dict]:
+    """Feed the monitor the way the live server does: step ORBIT episodes one control tick at a
+    time (a recorded-gaze user, the checkpoint's policy) and push every state into `feed`.
+
+    Episodes run in parallel (one feed session each) so the screenshot shows several live
+    tracks; latency is the measured time of the interface's `act` per tick.
+    """
+    import time as _time
+
+    import numpy as np
+
+    from interface.domains import make_batch_domain
+    from interface.orbit.agent import OrbitAgent
+    from interface.users import RecordedGazeUser
+
+    rng = np.random.default_rng(seed)
+    itf = OrbitAgent.load(ckpt).as_interface()
+    user = RecordedGazeUser("nav", participant, session="default")
+    env = make_batch_domain("nav", episodes)
+    states = env.reset(rng, np.arange(episodes) % env.n_goals)
+    user.reset(env.goals, rng)
+    itf.reset(episodes)
+    for i in range(episodes):
+        feed.push(f"demo-{i}", states[i], t=0, goal=int(env.goals[i]))
+    for t in range(1, env.max_steps + 1):
+        if env.done.all():
+            break
+        t0 = _time.perf_counter()
+        actions = itf.act(states, user.command(states))
+        ms = 1000.0 * (_time.perf_counter() - t0)
+        was_done = env.done.copy()
+        states, success, done = env.step(actions)
+        for i in np.flatnonzero(~was_done):
+            feed.push(f"demo-{i}", states[i], t=t, goal=int(env.goals[i]), latency_ms=ms,
+                      done=bool(done[i]), success=bool(env.succeeded[i]))
+    return [{"goal": int(env.goals[i]), "steps": int(env.steps[i]), "success": bool(env.succeeded[i])}
+            for i in range(episodes)]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """python -m server.monitor.screenshot --db URL --ckpt PT --out PNG: monitor + live demo + PNG."""
+    import argparse
+
+    from server.monitor.app import Monitor, MonitorConfig
+    from server.monitor.feed import LiveFeed
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--db", required=True)
+    ap.add_argument("--ckpt", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--participant", type=int, default=3, help="X2T recording for the live episodes")
+    ap.add_argument("--live-episodes", type=int, default=3)
+    args = ap.parse_args(argv)
+    feed = LiveFeed()
+    mon = Monitor(MonitorConfig(db_url=args.db, port=0, ckpt=Path(args.ckpt)), feed=feed).start()
+    try:
+        live = drive_live_episodes(feed, args.ckpt, args.participant, args.live_episodes)
+        info = capture(f"http://127.0.0.1:{mon.port}/", args.out, width=1600, height=1250)
+    finally:
+        mon.stop()
+    print({"live_episodes": live, **info})
+
+
+if __name__ == "__main__":
+    main()
