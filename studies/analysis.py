@@ -587,7 +587,7 @@ def render_markdown(study: StudyData, results: StudyResults, command: str | None
     lines += ["", "## Fig. 4b / 4c: per participant", "",
               f"![Fig. 4b]({FIGURES['scatter']})", f"![Fig. 4c]({FIGURES['distance']})", "",
               "| participant | order | directional episodes | directional success | ORBIT episodes "
-              f"| ORBIT success (last {cfg.orbit_last}) | ORBIT success (all) | improvement "
+              f"| ORBIT success (last {cfg.orbit_last}, or all if fewer) | ORBIT success (all) | improvement "
               "| command distance |",
               "|---|---|---|---|---|---|---|---|---|"]
     for r in results.participants:
@@ -680,13 +680,20 @@ def _kind(interface_kind: str) -> str:
 def load_study(store, study: str | int | None = None) -> StudyData:
     """A study's participants, episodes, calibrations and survey answers, via the store's API.
 
-    study: a study id or name (default: the newest study). The offline user is found
+    study: a study id or name (default: the newest study with both directional and ORBIT
+    sessions, else the newest study). The offline user is found
     through the protocol's `offline_study` (name) or `offline_study_id`: their
     calibration features are Fig. 4c's reference, and if they also took part in
     this study they are marked `is_offline_user`.
     """
-    from server.store.listing import find_study, list_participants, list_sessions
+    from server.store.listing import find_study, list_participants, list_sessions, list_studies
 
+    if study is None:  # the newest study that compares both interfaces (not an offline collection)
+        for cand in reversed(list_studies(store)):
+            kinds = {_kind(s["interface_kind"]) for s in list_sessions(store, cand["id"])}
+            if {DIRECTIONAL, ORBIT} <= kinds:
+                study = cand["id"]
+                break
     info = find_study(store, study)
     proto = info["protocol"] or {}
     domain = str(proto.get("domain", "nav"))

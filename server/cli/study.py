@@ -23,7 +23,7 @@ def _fail(msg: str) -> None:
 def analyze(
     db: str = typer.Option(..., "--db", help="Episode store URL or SQLite path."),
     out: Path = typer.Option(..., "--out", help="Directory for report.md, results.json and the PNG figures."),
-    study: str | None = typer.Option(None, "--study", help="Study name or id (default: the newest study)."),
+    study: str | None = typer.Option(None, "--study", help="Study name or id (default: the newest study with directional and ORBIT sessions)."),
     window: int = typer.Option(10, help="Trailing window (episodes) of the success curves (Fig. 4a)."),
     orbit_last: int = typer.Option(50, help="ORBIT episodes (the last ones) for Fig. 4b/4c and Fig. 5."),
     heatmap_goal: int = typer.Option(0, help="Goal shown in the Fig. 5 heatmaps (0 = top right)."),
