@@ -297,6 +297,8 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
         store.add_episodes(rollout("nav", itf, user, 2, rng),
                            store.start_session(pid, "A", "directional", study_id=other))
     data = load_study(store, "hand_built")
+    # Default: the newest study with both interfaces ("unrelated" is newer but directional only).
+    assert load_study(store).name == "hand_built"
     assert [p.label for p in data.participants] == ["P0", "P1"]
     assert [p.order for p in data.participants] == [("A", "B"), ("B", "A")]
     np.testing.assert_array_equal(data.reference_features, ref)
