@@ -314,6 +314,8 @@ class StudyResults:
     heatmap_episodes: dict[str, int]
     correlation_distance_improvement: float
     """Pearson r between command distance and improvement across main participants (nan if < 3)."""
+    update_s: dict[str, float] = field(default_factory=dict)
+    """Fine-tuning update wall time (median, p90, n) when the episodes record it (meta "update_s")."""
 
 
 def heatmap_episodes(study: StudyData, kind: str, cfg: AnalysisConfig) -> list[Episode]:
@@ -352,6 +354,10 @@ def compute_results(study: StudyData, cfg: AnalysisConfig | None = None) -> Stud
         if np.ptp(x) > 0 and np.ptp(y) > 0:
             corr = float(np.corrcoef(x, y)[0, 1])
     heat = {k: heatmap_episodes(study, k, cfg) for k in INTERFACES}
+    upd = np.array([float(e.meta["update_s"]) for p in study.participants for e in p.episodes.get(ORBIT, [])
+                    if e.meta.get("update_s") is not None])
+    update_s = {"median": float(np.median(upd)), "p90": float(np.percentile(upd, 90)),
+                "n": int(len(upd))} if len(upd) else {}
     return StudyResults(
         config=cfg,
         curves=curves,
@@ -360,6 +366,7 @@ def compute_results(study: StudyData, cfg: AnalysisConfig | None = None) -> Stud
         heatmap_counts={k: len(visited_positions(v)) for k, v in heat.items()},
         heatmap_episodes={k: len(v) for k, v in heat.items()},
         correlation_distance_improvement=corr,
+        update_s=update_s,
     )
 
 
@@ -573,6 +580,10 @@ def render_markdown(study: StudyData, results: StudyResults, command: str | None
     ]
     for k, v in study.notes.items():
         lines.append(f"- {k}: {v}")
+    if results.update_s:
+        u = results.update_s
+        lines.append(f"- ORBIT fine-tuning update (Alg. 1, one per episode): median {u['median']:.2f} s, "
+                     f"90th percentile {u['p90']:.2f} s wall time over {u['n']} updates")
     lines += ["", "## Fig. 4a: success rate per episode", "",
               f"![Fig. 4a]({FIGURES['success']})", "",
               "Mean across participants of each participant's trailing success rate, with a "
@@ -643,6 +654,7 @@ def results_dict(study: StudyData, results: StudyResults) -> dict[str, Any]:
         "heatmap_episodes": results.heatmap_episodes,
         "heatmap_positions": results.heatmap_counts,
         "correlation_distance_improvement": results.correlation_distance_improvement,
+        "finetune_update_s": results.update_s,
         "figures": FIGURES,
     })
 

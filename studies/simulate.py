@@ -277,10 +277,14 @@ def _orbit_phase(store, session_id: int, agent, offline, n_episodes: int, user,
     interface = acting.as_interface()
     out = []
     for k in range(n_episodes):
+        t0 = time.perf_counter()
         ep = rollout("nav", interface, user, 1, rng, meta={**meta, "finetune_episode": k})[0]
-        store.add_episode(ep, session_id)
+        ep.meta["rollout_s"] = round(time.perf_counter() - t0, 4)
         if tuner is not None:
-            tuner.update(ep)
+            # Updated before it is stored (the live server stores first) so the episode's row
+            # can carry the wall time of the update it fed; the data are the same either way.
+            ep.meta["update_s"] = round(float(tuner.update(ep)["update_s"]), 4)
             interface.load_policy_state_dict(tuner.policy_state_dict())
+        store.add_episode(ep, session_id)
         out.append(ep)
     return out

@@ -214,6 +214,7 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
         assert len(res["curves"][DIRECTIONAL]["mean"]) == TINY["episodes_a"]
         assert len(res["curves"][ORBIT]["offline_user"]) == TINY["episodes_b"]
         assert [s["n"] for s in res["survey"]] == [2] * 8
+        assert res["finetune_update_s"]["n"] == 3 * TINY["episodes_b"]  # one update per ORBIT episode
     finally:
         store.close()
     out = tmp_path / "report"
