@@ -358,16 +358,23 @@ class Monitor:
             self._success_plot.data = data
             self._success_plot.series = tuple(series)
         if not self.feed.snapshot().latencies_ms:
+            # Stored timing: wall time per step of live-recorded episodes, else (simulated
+            # studies) the fine-tuning update time each ORBIT episode records.
             lat = [scene.step_duration_ms(e) for e in self.episodes]
-            pairs = [(i + 1.0, v) for i, v in enumerate(lat) if v is not None]
+            pairs = [(i + 1.0, v) for i, v in enumerate(lat) if v]
+            label = "stored wall time per step (ms)"
+            if not pairs:
+                pairs = [(i + 1.0, 1000.0 * float(e.meta["update_s"])) for i, e in enumerate(self.episodes)
+                         if e.meta.get("update_s") is not None]
+                label = "fine-tuning update per episode (ms)"
             if pairs:
-                self._draw_latency(np.array(pairs, np.float64), live=False)
+                self._draw_latency(np.array(pairs, np.float64), live=False, label=label)
 
-    def _draw_latency(self, pairs: np.ndarray, live: bool) -> None:
+    def _draw_latency(self, pairs: np.ndarray, live: bool, label: str = "") -> None:
         from viser import uplot
 
         data = (pairs[:, 0].astype(np.float64), pairs[:, 1].astype(np.float64))
-        label = "live step latency (ms)" if live else "stored wall time per step (ms)"
+        label = "live step latency: interface act (ms)" if live else label
         series = (uplot.Series(label="s since start" if live else "episode"),
                   uplot.Series(label=label, stroke="rgb(31, 119, 180)", width=1.5))
         if self._latency_plot is None:
