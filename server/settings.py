@@ -41,8 +41,18 @@ class Settings:
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
     """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's cores)."""
+    inline_ticks: bool = True
+    """Run each control tick (interface.act + env step, ~0.1-1 ms) on the event loop instead of
+    the control thread (measured in benchmarks/bench_server.py)."""
     finetune_workers: int = 1
-    """Threads that run ORBIT fine-tuning updates (one at a time keeps frames responsive)."""
+    """Threads that wait on ORBIT fine-tuning updates and load policies."""
+    finetune_process: bool = True
+    """Run fine-tuning in a separate low-priority process (no GIL shared with the frame loop);
+    False runs it in a thread of this process (simpler to debug, but slows frames; see the bench)."""
+    finetune_priority: str = "idle"
+    """That process's CPU priority: "idle" (Linux SCHED_IDLE: it only gets cores the live loop
+    leaves free) or a nice value like "10" (when other CPU jobs share the machine and would
+    starve an idle-priority worker)."""
     stale_features_s: float = 1.0
     """The agent pauses (and the page says "face not found") when the newest usable features are
     older than this. The paper does not say what happens when tracking drops; pausing avoids

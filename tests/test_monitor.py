@@ -225,3 +225,44 @@ def test_command_projection_switches_between_3d_and_2d(nav_store):
         assert "PCA to 2-D" in mon._command_note.content
     finally:
         mon.stop()
+
+
+def test_pushing_latents_coloured_by_success_for_the_discriminator_diagnostic(tmp_path):
+    """Another domain: no arena, but the latent panel embeds the episodes with a pushing
+    checkpoint's encoder and colours them by success (green) / failure (red)."""
+    import torch
+
+    from interface.dataset import TrajectoryDataset
+    from interface.directional import DirectionalInterface
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+    from interface.rollout import rollout
+    from interface.users import SimulatedUser, paper_command_config
+    from server.monitor.app import Monitor, MonitorConfig
+    from server.store import EpisodeStore
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    user = SimulatedUser("pushing", paper_command_config("pushing", projection_seed=0))
+    eps = rollout("pushing", DirectionalInterface.calibrate("pushing", user, rng), user, 6, rng)
+    agent = pretrain(TrajectoryDataset.from_episodes(eps),
+                     make_config("pushing", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4),
+                     seed=0, progress=False)
+    agent.save(tmp_path / "push.pt")
+    with EpisodeStore(tmp_path / "p.db") as store:
+        sid = store.start_session(store.add_participant("simulated", "sim"), "offline", "directional")
+        store.add_episodes(eps, sid)
+    mon = Monitor(MonitorConfig(db_url=str(tmp_path / "p.db"), port=0, ckpt=tmp_path / "push.pt",
+                                domain="pushing", poll_s=60.0), feed=LiveFeed()).start()
+    try:
+        nodes = mon.server.scene._handle_from_node_name
+        assert "/arena/walls/0" not in nodes and "/arena/history" not in nodes
+        mon._latent_colour.value = "success"
+        mon._draw_latents()
+        cols = nodes["/latents/points"].colors
+        want = np.where(np.array([e.success for e in eps])[:, None], scene.SUCCESS_COLOUR, scene.FAILURE_COLOUR)
+        np.testing.assert_array_equal(cols, want)
+    finally:
+        mon.stop()
+    with pytest.raises(ValueError, match="domain"):  # a pushing checkpoint on navigation episodes
+        Monitor(MonitorConfig(db_url=str(tmp_path / "p.db"), port=0, ckpt=tmp_path / "push.pt"))

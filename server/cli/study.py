@@ -147,6 +147,8 @@ def monitor(
     host: str = typer.Option("127.0.0.1", help="Interface to bind."),
     ckpt: Path | None = typer.Option(None, help="ORBIT checkpoint: embed episodes with its trajectory encoder."),
     max_episodes: int = typer.Option(400, help="Most recent episodes kept in memory."),
+    domain: str = typer.Option("nav", help="Domain whose episodes to show (the 3-D arena is navigation's; "
+                               "other domains get latents, commands and plots)."),
     seconds: float | None = typer.Option(None, help="Stop after this many seconds (default: run until Ctrl-C)."),
     screenshot: Path | None = typer.Option(
         None, help="Save a PNG of the monitor from headless Chromium (/usr/bin/chromium), then exit."),
@@ -158,7 +160,11 @@ def monitor(
         _fail(f"checkpoint {ckpt} not found")
     if not ("://" in db or Path(db).is_file()):
         _fail(f"no database at {db!r} (give an existing SQLite file or a URL)")
-    mon = Monitor(MonitorConfig(db_url=db, host=host, port=port, ckpt=ckpt, max_episodes=max_episodes))
+    try:
+        mon = Monitor(MonitorConfig(db_url=db, host=host, port=port, ckpt=ckpt, max_episodes=max_episodes,
+                                    domain=domain))
+    except ValueError as e:  # checkpoint of another domain
+        _fail(str(e))
     mon.start()
     typer.echo(f"monitor on http://{host}:{mon.port}  ({len(mon.episodes)} episodes loaded)")
     if screenshot is not None:

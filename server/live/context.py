@@ -5,21 +5,21 @@ Thread pools, and what runs where (the event loop itself only moves messages):
 - ``frames``   (settings.frame_workers threads): JPEG decode + gaze featurisation;
 - ``control``  (1 thread): interface.act + environment step of every control tick;
 - ``db``       (1 thread): store reads/writes (serialised: SQLite has one writer anyway);
-- ``finetune`` (settings.finetune_workers threads): ORBIT fine-tuning updates and
-  loading checkpoints / offline data.
+- ``finetune`` (settings.finetune_workers threads): waiting on ORBIT fine-tuning updates
+  (done in a separate nice'd process by default, see server/live/finetune.py) and loading
+  policies.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
-import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from interface.dataset import TrajectoryDataset
+from server.live.finetune import OfflineSource, ProcessWorker, ThreadWorker
 from server.live.frames import PipelineFactory
 from server.live.records import StudyRecords
 from server.settings import Settings
@@ -41,8 +41,8 @@ class LiveContext:
         self.db_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-db")
         self.finetune_pool = ThreadPoolExecutor(settings.finetune_workers, thread_name_prefix="orbit-finetune")
         self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
-        self._offline_cache: dict[str, TrajectoryDataset] = {}
-        self._offline_lock = threading.Lock()
+        self.finetune_worker = (ProcessWorker(settings.finetune_priority) if settings.finetune_process
+                                else ThreadWorker())
         self.study_checkpoints: dict[int, Path] = {}
         """study id -> checkpoint set by a finished pretraining job (overrides settings.ckpt)."""
 
@@ -64,21 +64,17 @@ class LiveContext:
                 "pretraining from the experimenter page first")
         return Path(ck)
 
-    def offline_dataset(self, study_name: str | None) -> TrajectoryDataset | None:
-        """Offline data for fine-tuning's 50/50 batches: the named study's complete episodes."""
-        if not study_name:
-            return None
-        with self._offline_lock:
-            if study_name not in self._offline_cache:
-                study = self.records.study_by_name(study_name)
-                if study is None:
-                    raise LookupError(f"offline study {study_name!r} is not in this database")
-                sids = [s["session_id"] for p in self.records.participants(study["id"])
-                        for s in self.records.session_summaries(p.participant_id)]
-                self._offline_cache[study_name] = self.store.load_dataset("nav", session_ids=sids)
-            return self._offline_cache[study_name]
+    def offline_source(self, study_name: str | None) -> OfflineSource | None:
+        """Where the fine-tuning worker finds the offline data for 50/50 batches: the named
+        study's complete episodes in this store, else settings.offline_npz."""
+        if study_name and self.records.study_by_name(study_name) is not None:
+            return OfflineSource(db_url=self.store.url, study=study_name)
+        if self.settings.offline_npz is not None:
+            return OfflineSource(npz=str(self.settings.offline_npz))
+        return None
 
     def close(self) -> None:
         for pool in (self.frames_pool, self.control_pool, self.finetune_pool, self.db_pool):
             pool.shutdown(wait=True, cancel_futures=True)
+        self.finetune_worker.close()
         self.store.close()

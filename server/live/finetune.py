@@ -1,29 +1,38 @@
 """One participant's ORBIT policy: acting copy, fine-tuning copy, atomic swap, checkpoints.
 
 Alg. 1 of the paper: after every online episode, n = m = 20 gradient steps (the
-FineTuner in interface/orbit does them). Here that runs in a worker thread so the
-event loop keeps serving frames. Two copies of the agent exist:
+FineTuner in interface/orbit does them). Two copies of the agent exist:
 
-- the *acting* agent, whose interface drives the participant's episodes; and
-- the *training* agent inside the FineTuner, which the worker updates.
+- the *acting* agent, in the server process, whose interface drives the episodes; and
+- the *training* agent inside the FineTuner, in a fine-tuning worker.
 
-When an update finishes with finite losses and finite weights, its policy weights are
-staged; the next episode swaps them in (`OrbitAgent.load_policy_state_dict`, under the
-agent's lock), so an episode is always driven by one policy and the swap is atomic. A
-failed or NaN update is logged, the acting policy keeps the last good weights, and the
-fine-tuner is rebuilt from them without the offending episode (otherwise that episode
-would stay in its online buffer and poison every later update).
+The worker is by default a separate, `nice`d process (`ProcessWorker`): gradient steps
+are many small torch ops that hold the GIL between them, and in a thread beside the
+frame loop they made the frame p95 several times worse on 2 cores (benchmarks/
+bench_server.py); a process shares no GIL and yields the CPU to the live loop. An
+in-process thread worker (`ThreadWorker`) does the same work for tests and tools.
+
+When an update finishes with finite losses and finite weights, its policy weights come
+back and are staged; the next episode swaps them in (`OrbitAgent.load_policy_state_dict`,
+under the agent's lock), so an episode is always driven by one policy and the swap is
+atomic. A failed or NaN update is logged, the acting policy keeps the last good weights,
+and the fine-tuner is rebuilt from them without the offending episode (otherwise that
+episode would stay in its online buffer and poison every later update).
 
 After every good update the training agent is checkpointed (atomic file replace) to the
-participant's own path, so a server restart resumes from the newest fine-tuned policy.
+participant's own path, so a server restart resumes from the newest fine-tuned policy
+(the FineTuner is anchored on the pretrained agent again, and its online buffer is
+rebuilt from the episodes in the store).
 """
 
 from __future__ import annotations
 
 import asyncio
-import copy
 import logging
 import math
+import multiprocessing as mp
+import os
+import threading
 import time
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
@@ -46,6 +55,36 @@ class UpdateRecord:
     seconds: float
     losses: dict[str, float] = field(default_factory=dict)
     error: str = ""
+
+
+@dataclass(frozen=True)
+class OfflineSource:
+    """Where a worker gets the offline dataset: given directly, or loaded by the worker itself
+    (a study's episodes from the store, or an .npz), so 100 MB never cross a pipe."""
+
+    dataset: TrajectoryDataset | None = None
+    db_url: str | None = None
+    study: str | None = None
+    npz: str | None = None
+
+    def load(self) -> TrajectoryDataset:
+        if self.dataset is not None:
+            return self.dataset
+        if self.npz:
+            return TrajectoryDataset.load_npz(self.npz)
+        if self.db_url and self.study:
+            from server.live.records import StudyRecords
+            from server.store import EpisodeStore
+
+            with EpisodeStore(self.db_url) as store:
+                rec = StudyRecords(store)
+                study = rec.study_by_name(self.study)
+                if study is None:
+                    raise LookupError(f"offline study {self.study!r} is not in {self.db_url}")
+                sids = [s["session_id"] for p in rec.participants(study["id"])
+                        for s in rec.session_summaries(p.participant_id)]
+                return store.load_dataset("nav", session_ids=sids)
+        raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
 
 
 def _finite_losses(losses: dict[str, Any]) -> dict[str, float]:
@@ -73,40 +112,24 @@ def _episode_finite(episode: Episode) -> bool:
     return all(bool(np.all(np.isfinite(getattr(episode, k)))) for k in ("states", "next_states", "commands", "rewards"))
 
 
-class ParticipantPolicy:
-    """The ORBIT policy one participant uses in orbit phases, fine-tuned between episodes."""
+# ---------------------------------------------------------------------------------- training side
+class TrainerCore:
+    """The fine-tuning half of one participant's policy (lives in a worker)."""
 
-    def __init__(
-        self,
-        base_checkpoint: Path,
-        participant_checkpoint: Path,
-        offline_data: TrajectoryDataset | None,
-        finetune: bool,
-        executor: Executor,
-        online_history: list[Episode] | None = None,
-    ) -> None:
+    def __init__(self, base_checkpoint: str | Path, participant_checkpoint: str | Path,
+                 offline: TrajectoryDataset, online_history: list[Episode] | None = None) -> None:
         from interface.orbit.agent import OrbitAgent
 
         self.participant_checkpoint = Path(participant_checkpoint)
-        resumed = self.participant_checkpoint.is_file()
         self._base = OrbitAgent.load(base_checkpoint)
-        self.acting = OrbitAgent.load(self.participant_checkpoint) if resumed else copy.deepcopy(self._base)
-        self.resumed_from = str(self.participant_checkpoint) if resumed else None
-        self.interface = self.acting.as_interface()
-        self.updates_done = int(self.acting.meta.get("finetune_updates", 0)) if resumed else 0
-        self.history: list[UpdateRecord] = []
-        self._executor = executor
-        self._offline = offline_data
+        resumed = self.participant_checkpoint.is_file()
+        start = OrbitAgent.load(self.participant_checkpoint) if resumed else self._base
+        self.updates_done = int(start.meta.get("finetune_updates", 0)) if resumed else 0
+        self._offline = offline
         self._online: list[Episode] = [e for e in (online_history or []) if e.length and _episode_finite(e)]
         """Episodes the fine-tuner has trained on (a restart rebuilds the buffer from the store)."""
-        self._staged: dict | None = None
-        self._chain: asyncio.Future | None = None
-        self.finetuner = None
-        if finetune:
-            if offline_data is None:
-                raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
-            self._last_good = _copy_state(self.acting)
-            self.finetuner = self._new_finetuner(self._last_good)
+        self._last_good = _copy_state(start)
+        self.finetuner = self._new_finetuner(self._last_good)
 
     def _new_finetuner(self, state: dict) -> Any:
         """A FineTuner anchored on the *pretrained* agent (its frozen e_phi is the trust region's
@@ -126,7 +149,210 @@ class ParticipantPolicy:
             ft.update(ep, n_steps=0, m_steps=0)
         return ft
 
-    # ---- used by the live session -----------------------------------------------------
+    @property
+    def n_online(self) -> int:
+        return len(self.finetuner.online_episodes)
+
+    def update(self, episode: Episode) -> dict[str, Any]:
+        """One Alg. 1 update. Returns {ok, index, seconds, losses, error, policy_state_dict}."""
+        index = self.updates_done + 1
+        t0 = time.perf_counter()
+        agent = self.finetuner.agent
+        try:
+            if not _episode_finite(episode):
+                raise FloatingPointError("non-finite values in the episode (states/commands/rewards)")
+            losses = _finite_losses(self.finetuner.update(episode))
+            bad = [k for k, v in losses.items() if not math.isfinite(v)]
+            if bad:
+                raise FloatingPointError(f"non-finite losses: {', '.join(bad)}")
+            if not _weights_finite(agent):
+                raise FloatingPointError("non-finite weights after the update")
+        except Exception as e:
+            # Keep the last good policy: send nothing back, and rebuild the fine-tuner from the
+            # last good weights without this episode (it stays in the store, like every episode).
+            error = f"{type(e).__name__}: {e}"
+            try:
+                self.finetuner = self._new_finetuner(self._last_good)
+            except Exception as e2:  # pragma: no cover - rebuilding from good weights
+                error += f"; rebuilding the fine-tuner failed too: {e2}"
+            log.warning("fine-tuning update %d failed, keeping the last good policy: %s", index, error)
+            return {"ok": False, "index": index, "seconds": time.perf_counter() - t0, "losses": {},
+                    "error": error, "policy_state_dict": None}
+        sd = self.finetuner.policy_state_dict()
+        self._online.append(episode)
+        self._last_good = _copy_state(agent)
+        self.updates_done = index
+        agent.meta = {**agent.meta, "finetune_updates": index}
+        try:
+            agent.save(self.participant_checkpoint)
+        except Exception as e:  # the update still counts; the next one tries to save again
+            log.error("could not checkpoint %s: %s", self.participant_checkpoint, e)
+        return {"ok": True, "index": index, "seconds": time.perf_counter() - t0, "losses": losses,
+                "error": "", "policy_state_dict": sd}
+
+
+def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
+    source: OfflineSource = spec["offline"]
+    key = (source.db_url, source.study, source.npz, id(source.dataset))
+    if key not in offline_cache:
+        offline_cache[key] = source.load()
+    return TrainerCore(spec["base_checkpoint"], spec["participant_checkpoint"], offline_cache[key],
+                       spec.get("online_history"))
+
+
+class ThreadWorker:
+    """Runs TrainerCores in the calling thread (the server calls it from its fine-tune pool)."""
+
+    def __init__(self) -> None:
+        self._trainers: dict[str, TrainerCore] = {}
+        self._offline: dict = {}
+        self._lock = threading.Lock()
+
+    def init(self, key: str, spec: dict[str, Any]) -> dict[str, Any]:
+        with self._lock:
+            t = self._trainers[key] = _init_trainer(spec, self._offline)
+            return {"updates_done": t.updates_done, "n_online": t.n_online}
+
+    def update(self, key: str, episode: Episode) -> dict[str, Any]:
+        with self._lock:
+            return self._trainers[key].update(episode)
+
+    def close(self) -> None:
+        self._trainers.clear()
+
+
+def _lower_priority(policy: str) -> None:
+    """Make this process yield the CPU to the live loop: SCHED_IDLE (runs only when a core is
+    otherwise idle, preempted at once by any normal thread) or a nice value."""
+    try:
+        if policy == "idle" and hasattr(os, "sched_setscheduler"):
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        else:
+            os.nice(int(policy))
+    except (OSError, ValueError):
+        pass
+
+
+def _worker_main(conn: Any, priority: str) -> None:
+    """The fine-tuning process: serve init/update requests until 'close' or EOF."""
+    _lower_priority(priority)
+    import torch
+
+    torch.set_num_threads(1)
+    worker = ThreadWorker()
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        op = msg[0]
+        if op == "close":
+            return
+        try:
+            result = worker.init(msg[1], msg[2]) if op == "init" else worker.update(msg[1], msg[2])
+            conn.send(("ok", result))
+        except Exception as e:
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+class ProcessWorker:
+    """TrainerCores in one low-priority child process (spawned on first use); blocking calls,
+    one at a time. `priority`: "idle" (SCHED_IDLE, default) or a nice value such as "10"."""
+
+    def __init__(self, priority: str = "idle") -> None:
+        self._priority = priority
+        self._conn = None
+        self._proc = None
+        self._lock = threading.Lock()
+
+    def _call(self, *msg: Any) -> Any:
+        with self._lock:
+            if self._proc is None or not self._proc.is_alive():
+                ctx = mp.get_context("spawn")  # fork is unsafe in a threaded server
+                parent, child = ctx.Pipe()
+                self._proc = ctx.Process(target=_worker_main, args=(child, self._priority), daemon=True,
+                                         name="orbit-finetune-worker")
+                self._proc.start()
+                child.close()
+                self._conn = parent
+            try:
+                self._conn.send(msg)
+                status, result = self._conn.recv()
+            except (EOFError, OSError) as e:
+                self._proc = None  # it died; the next call starts a fresh one (state is re-inited)
+                raise RuntimeError(f"the fine-tuning worker process died ({e})") from e
+        if status != "ok":
+            raise RuntimeError(result)
+        return result
+
+    def init(self, key: str, spec: dict[str, Any]) -> dict[str, Any]:
+        return self._call("init", key, spec)
+
+    def update(self, key: str, episode: Episode) -> dict[str, Any]:
+        return self._call("update", key, episode)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._proc is not None and self._proc.is_alive():
+                try:
+                    self._conn.send(("close",))
+                except OSError:
+                    pass
+                self._proc.join(5)
+                if self._proc.is_alive():
+                    self._proc.terminate()
+            self._proc = None
+
+
+# ---------------------------------------------------------------------------------- acting side
+class ParticipantPolicy:
+    """The ORBIT policy one participant uses in orbit phases, fine-tuned between episodes.
+
+    Blocking constructor (loads checkpoints; the worker loads the offline data): call it
+    from a thread.
+    """
+
+    def __init__(
+        self,
+        base_checkpoint: Path,
+        participant_checkpoint: Path,
+        offline: OfflineSource | TrajectoryDataset | None,
+        finetune: bool,
+        executor: Executor,
+        online_history: list[Episode] | None = None,
+        worker: ThreadWorker | ProcessWorker | None = None,
+        key: str | None = None,
+    ) -> None:
+        from interface.orbit.agent import OrbitAgent
+
+        self.participant_checkpoint = Path(participant_checkpoint)
+        resumed = self.participant_checkpoint.is_file()
+        self.acting = OrbitAgent.load(self.participant_checkpoint if resumed else base_checkpoint)
+        self.resumed_from = str(self.participant_checkpoint) if resumed else None
+        self.interface = self.acting.as_interface()
+        self.updates_done = int(self.acting.meta.get("finetune_updates", 0)) if resumed else 0
+        self.history: list[UpdateRecord] = []
+        self._executor = executor
+        self._staged: dict | None = None
+        self._chain: asyncio.Future | None = None
+        self.worker = None
+        self.key = key or str(self.participant_checkpoint)
+        if finetune:
+            if offline is None:
+                raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
+            if isinstance(offline, TrajectoryDataset):
+                offline = OfflineSource(dataset=offline)
+            self.worker = worker or ThreadWorker()
+            info = self.worker.init(self.key, {
+                "base_checkpoint": str(base_checkpoint), "participant_checkpoint": str(self.participant_checkpoint),
+                "offline": offline, "online_history": list(online_history or []),
+            })
+            self.n_online = int(info["n_online"])
+
+    @property
+    def finetune(self) -> bool:
+        return self.worker is not None
+
     def interface_for_next_episode(self) -> Any:
         """The interface for the next episode, with the newest finished update swapped in."""
         staged, self._staged = self._staged, None
@@ -143,8 +369,8 @@ class ParticipantPolicy:
         return self._chain is not None and not self._chain.done()
 
     def submit(self, episode: Episode) -> asyncio.Future | None:
-        """Queue one update on `episode` after any running one; returns its future."""
-        if self.finetuner is None:
+        """Queue one update on `episode` after any running one; returns its future (UpdateRecord)."""
+        if self.worker is None:
             return None
         loop = asyncio.get_running_loop()
         prev = self._chain
@@ -152,7 +378,18 @@ class ParticipantPolicy:
         async def run() -> UpdateRecord:
             if prev is not None:
                 await asyncio.shield(prev)
-            return await loop.run_in_executor(self._executor, self._update_blocking, episode)
+            try:
+                res = await loop.run_in_executor(self._executor, self.worker.update, self.key, episode)
+            except Exception as e:  # the worker itself failed (e.g. its process died)
+                res = {"ok": False, "index": self.updates_done + 1, "seconds": 0.0, "losses": {},
+                       "error": f"{type(e).__name__}: {e}", "policy_state_dict": None}
+            rec = UpdateRecord(int(res["index"]), bool(res["ok"]), float(res["seconds"]),
+                               dict(res["losses"]), str(res["error"]))
+            if rec.ok:
+                self._staged = res["policy_state_dict"]
+                self.updates_done = rec.index
+            self.history.append(rec)
+            return rec
 
         self._chain = asyncio.ensure_future(run())
         return self._chain
@@ -160,43 +397,3 @@ class ParticipantPolicy:
     async def drain(self) -> None:
         if self._chain is not None:
             await asyncio.shield(self._chain)
-
-    # ---- worker thread ----------------------------------------------------------------
-    def _update_blocking(self, episode: Episode) -> UpdateRecord:
-        assert self.finetuner is not None
-        index = self.updates_done + 1
-        t0 = time.perf_counter()
-        agent = self.finetuner.agent
-        try:
-            if not _episode_finite(episode):
-                raise FloatingPointError("non-finite values in the episode (states/commands/rewards)")
-            losses = _finite_losses(self.finetuner.update(episode))
-            bad = [k for k, v in losses.items() if not math.isfinite(v)]
-            if bad:
-                raise FloatingPointError(f"non-finite losses: {', '.join(bad)}")
-            if not _weights_finite(agent):
-                raise FloatingPointError("non-finite weights after the update")
-        except Exception as e:
-            # Keep the last good policy: stage nothing, and rebuild the fine-tuner from the last
-            # good weights without this episode (it stays in the store, like every episode).
-            try:
-                self.finetuner = self._new_finetuner(self._last_good)
-            except Exception as e2:  # pragma: no cover - rebuilding from good weights
-                log.error("could not rebuild the fine-tuner: %s", e2)
-            rec = UpdateRecord(index, False, time.perf_counter() - t0, error=f"{type(e).__name__}: {e}")
-            log.warning("fine-tuning update %d failed, keeping the last good policy: %s", index, rec.error)
-            self.history.append(rec)
-            return rec
-        sd = self.finetuner.policy_state_dict()
-        self._online.append(episode)
-        self._last_good = _copy_state(agent)
-        self.updates_done = index
-        agent.meta = {**agent.meta, "finetune_updates": index}
-        try:
-            agent.save(self.participant_checkpoint)
-        except Exception as e:  # the update still counts; the next one tries to save again
-            log.error("could not checkpoint %s: %s", self.participant_checkpoint, e)
-        self._staged = sd
-        rec = UpdateRecord(index, True, time.perf_counter() - t0, losses)
-        self.history.append(rec)
-        return rec

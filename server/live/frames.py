@@ -112,6 +112,8 @@ class FrameIntake:
         """(128,) float32 features of the newest frame that had a face."""
         self.latest_at: float = -1e9
         """Monotonic time that frame was received."""
+        self.latest_ms: float = 0.0
+        """Server time (receive -> features) of that frame."""
         self.latest_status: str = "none"
         """Status of the newest processed frame (ok | no_face | invalid_frame)."""
 
@@ -165,6 +167,7 @@ class FrameIntake:
             self.stats.ok += 1
             self.latest = feats
             self.latest_at = received_at
+            self.latest_ms = ms
             return FrameOutcome(seq, "ok", "", ms, feats)
         if status == "no_face":
             self.stats.no_face += 1

@@ -104,6 +104,8 @@ class LiveSession:
         self.errors_sent = 0
         self.finetune_failures = 0
         self.tick_ms: list[float] = []
+        self.action_ms: list[float] = []
+        """Per action: receive -> features of the frame used, plus the tick's act + step."""
         # Deterministic replay (server/recording): the clock is the wall's, or the client's in
         # control_clock = "client" mode; the recorder (opt-in raw frames) is None by default.
         self.clock = make_clock(getattr(ctx.settings, "control_clock", "wall"))
@@ -374,11 +376,7 @@ class LiveSession:
     def _load_policy(self, block: Block) -> ParticipantPolicy:
         """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
         finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
-        offline = self.ctx.offline_dataset(self.protocol.offline_study) if finetune else None
-        if finetune and offline is None and self.ctx.settings.offline_npz is not None:
-            from interface.dataset import TrajectoryDataset
-
-            offline = TrajectoryDataset.load_npz(str(self.ctx.settings.offline_npz))
+        offline = self.ctx.offline_source(self.protocol.offline_study) if finetune else None
         online = []
         if finetune:
             sids = [s["session_id"] for s in self.ctx.records.session_summaries(self.ref.participant_id)
@@ -388,8 +386,9 @@ class LiveSession:
         return ParticipantPolicy(
             base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
             participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt",
-            offline_data=offline, finetune=finetune, executor=self.ctx.finetune_pool,
-            online_history=online,
+            offline=offline, finetune=finetune, executor=self.ctx.finetune_pool,
+            online_history=online, worker=self.ctx.finetune_worker,
+            key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
         )
 
     async def _start_episode(self) -> None:
@@ -504,7 +503,7 @@ class LiveSession:
             self.recorder.tick(self.clock())
         if run.done:
             return  # its end is being written
-        feats = self.intake.latest
+        feats, frame_ms = self.intake.latest, self.intake.latest_ms
         stale = feats is None or self.intake.age(self.clock()) > self.ctx.settings.stale_features_s
         if stale:
             run.paused_ticks += 1
@@ -517,10 +516,20 @@ class LiveSession:
             run.paused = False
             self.send("resumed")
         t0 = time.perf_counter()
-        action, done = await asyncio.get_running_loop().run_in_executor(self.ctx.control_pool, run.step, feats)
-        self.tick_ms.append((time.perf_counter() - t0) * 1000.0)
+        if self.ctx.settings.inline_ticks:
+            # act + step take ~0.1 ms (directional) to ~1 ms (ORBIT, small MLPs): cheaper inline
+            # than a thread hop, which under CPU contention waits for a scheduler wake-up.
+            action, done = run.step(feats)
+        else:
+            action, done = await asyncio.get_running_loop().run_in_executor(self.ctx.control_pool, run.step, feats)
+        tick_ms = (time.perf_counter() - t0) * 1000.0
+        self.tick_ms.append(tick_ms)
+        # Server time from the bytes of the frame behind this action to the action itself
+        # (the wait for the fixed-rate tick in between is by design and not counted).
+        self.action_ms.append(frame_ms + tick_ms)
         if len(self.tick_ms) > 600:
             del self.tick_ms[:300]
+            del self.action_ms[:300]
         if self.episode is not run:
             return
         self.send("state", t=run.length, agent=[float(v) for v in run.state[:2]], action=action)

@@ -85,15 +85,15 @@ class Monitor:
 
         self.cfg = cfg
         self.feed = feed if feed is not None else LIVE_FEED
-        self.store = EpisodeStore(cfg.db_url)
         self.agent = None
-        if cfg.ckpt is not None:
+        if cfg.ckpt is not None:  # checked before the store is opened: a bad one leaks nothing
             from interface.orbit.agent import OrbitAgent
 
             self.agent = OrbitAgent.load(cfg.ckpt)
             if self.agent.cfg.domain != cfg.domain:
                 raise ValueError(f"checkpoint {cfg.ckpt} is for domain {self.agent.cfg.domain!r}, "
                                  f"the monitor shows {cfg.domain!r}")
+        self.store = EpisodeStore(cfg.db_url)
         self.episodes: list[Episode] = []
         self._last_id = 0
         self._latents: np.ndarray | None = None
@@ -219,6 +219,13 @@ class Monitor:
     # ---- drawing
     def _draw_static(self) -> None:
         sc = self.server.scene
+        if self.cfg.domain != "nav":
+            # Other domains (e.g. pushing, for the discriminator diagnostic): latents,
+            # commands and plots only.
+            sc.add_label("/arena/title", f"domain {self.cfg.domain!r}: no arena view",
+                         position=(0.0, 0.0, 0.0), anchor="center-center")
+            self._draw_panels()
+            return
         h = nav.ARENA_HALF
         sc.add_box("/arena/floor", color=(245, 245, 240), dimensions=(2 * h, 2 * h, 0.004),
                    position=(0.0, 0.0, -0.003), cast_shadow=False)
@@ -235,6 +242,10 @@ class Monitor:
                        position=(float(dx), float(dy), 0.0), cast_shadow=False)
         sc.add_label("/arena/title", "four-rooms navigation: stored + live trajectories",
                      position=(0.0, h + 0.1, PANEL_HALF), anchor="bottom-center")
+        self._draw_panels()
+
+    def _draw_panels(self) -> None:
+        sc = self.server.scene
         for name, offset, text in (("latents", LATENT_OFFSET, "trajectory-encoder latents e_phi(tau)"),
                                    ("commands", COMMAND_OFFSET, "commands x_t (128-D), PCA")):
             sc.add_box(f"/{name}/frame", color=(150, 150, 150), dimensions=(2 * PANEL_HALF,) * 3,
@@ -243,6 +254,8 @@ class Monitor:
                          position=tuple(float(v) for v in offset + [0, PANEL_HALF, PANEL_HALF]))
 
     def _draw_history(self) -> None:
+        if self.cfg.domain != "nav":
+            return
         n = int(self._n_draw.value)
         eps = self.episodes[-n:] if n > 0 else []
         pts, cols = scene.trajectories_segments(
@@ -256,6 +269,8 @@ class Monitor:
             self.server.scene.remove_by_name("/arena/history")
 
     def _draw_live(self, force: bool = False) -> None:
+        if self.cfg.domain != "nav":
+            return
         snap: FeedSnapshot = self.feed.snapshot()
         if not force and snap.version == self._feed_version:
             return
