@@ -171,3 +171,13 @@ def test_replay_against_a_running_server(tmp_path):
         r = subprocess.run([str(Path(sys.executable).with_name("orbit")), "replay", str(fixture), "--against",
                             srv.base_url, "--token", token], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "control_clock" in r.stderr, r.stderr[-2000:]
+
+
+def test_replay_at_recorded_speed_matches_too():
+    """--speed recorded keeps the original pacing (real-time load on the server); same steps."""
+    path = FIXTURES / "replay_directional.orbitrec"
+    rec = read_recording(path)
+    span = max(e["t"] for e in rec.events) - min(e["t"] for e in rec.events)
+    report = replay(path, speed="recorded")
+    assert report["match"], _explain(report)
+    assert report["seconds"] >= 0.8 * span
