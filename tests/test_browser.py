@@ -90,7 +90,7 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     write_y4m(video)
     db = tmp_path / "study.db"
     token = secrets.token_urlsafe(18)
-    srv = ServerProcess(db, tmp_path / "runs", token, log_path=tmp_path / "server.log")
+    srv = ServerProcess(db, tmp_path / "runs", token, log_path=tmp_path / "server.log", extra=["--record-frames"])
     with srv:
         api = httpx.Client(base_url=srv.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
         study = api.post("/api/studies", json={"name": "browser", "protocol": protocol()})
@@ -166,3 +166,12 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
                       con.execute("SELECT feature FROM calibration_samples ORDER BY idx")])
     acc = float(np.mean(direction_of(iface.estimator.predict(feats)) == labels))
     assert acc >= 0.75, f"calibration labels do not follow the video's gaze (train accuracy {acc})"
+
+    # The browser session was recorded (--record-frames): it replays exactly, step by step.
+    from server.recording.replay import replay
+
+    (recording,) = sorted((tmp_path / "runs" / "recordings").rglob("*.orbitrec"))
+    report = replay(recording)
+    bad = report["messages"]["mismatches"] + report["store"]["mismatches"]
+    assert report["match"], f"the browser session does not replay exactly: {bad[:5]}"
+    assert report["store"]["steps_stored"] == eps[0][1] and report["store"]["calibrations_stored"] == 1
