@@ -153,3 +153,22 @@ def test_dockerignore_keeps_local_state_out_but_not_the_sources():
     for src in copied:
         assert src not in ignored, f"{src} is copied but ignored"
         assert (ROOT / src).exists(), f"COPY source {src} missing from the repository"
+
+
+def test_the_non_editable_install_the_image_uses_carries_every_runtime_file(tmp_path):
+    """The image runs from `pip install .` (no /src at run time): the wheel must hold every tracked
+    module of the packages, the static web pages and the shipped study protocols."""
+    import zipfile
+
+    res = subprocess.run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation",
+                          "-q", "-w", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    (whl,) = tmp_path.glob("orbit_hmi-*.whl")
+    names = set(zipfile.ZipFile(whl).namelist())
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    packages = ("server", "gaze", "interface", "web", "studies")
+    needed = [t for t in tracked if t.split("/")[0] in packages
+              and (t.endswith(".py") or t.startswith("web/") or t.startswith("studies/protocols/"))]
+    assert any(t.startswith("web/") and t.endswith(".html") for t in needed)
+    missing = [t for t in needed if t not in names]
+    assert not missing, f"not in the wheel (so not in the image): {missing}"
