@@ -25,7 +25,7 @@ VARIANTS = (
 )
 """Every `--variant` (the directional baseline is not a learned agent; see experiments.py)."""
 
-SCALES = ("tiny", "quick", "paper")
+SCALES = ("tiny", "quick", "medium", "paper")
 
 
 @dataclass
@@ -195,6 +195,10 @@ SCALE_STEPS: dict[str, dict] = {
     "quick": dict(encoder_steps=1_000, value_steps=6_000, policy_steps=6_000,
                   history_encoder_steps=3_000, lr=1e-3, log_every=250,
                   online_episodes=200, online_steps_cap=10),
+    # ~4x quick (one ORBIT run in ~30 min on the shared CPU): 8% / 10% / 10% of the paper.
+    "medium": dict(encoder_steps=4_000, value_steps=20_000, policy_steps=20_000,
+                   history_encoder_steps=6_000, lr=1e-3, log_every=500, policy_batch_trajectories=16,
+                   online_episodes=200, online_steps_cap=10),
     # unit tests
     "tiny": dict(encoder_steps=60, value_steps=120, policy_steps=120, log_every=20, batch_size=64,
                  encoder_batch=8, online_episodes=4, online_steps_cap=2, finetune_n=3, finetune_m=3),

@@ -128,7 +128,7 @@ def finetune_cmd(
 
 def ablate_cmd(
     domain: str = typer.Option("nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."),
-    scale: str = typer.Option("quick", help="quick | paper | tiny."),
+    scale: str = typer.Option("quick", help="quick | medium | paper | tiny."),
     seeds: int = typer.Option(3, help="Seeds 0..seeds-1 (each with its own offline dataset)."),
     only_seed: list[int] = typer.Option([], help="Repeatable: run just these seeds (parallel processes "
                                                   "may share --out; the table merges every finished cell)."),
@@ -156,7 +156,7 @@ def ablate_cmd(
 def recorded_cmd(
     target: int = typer.Option(5, help="X2T participant fine-tuned online (its 'default' session)."),
     train: str = typer.Option("0,1,2,3,4,6,7", help="Participants whose 'offline' session is the offline data."),
-    scale: str = typer.Option("quick", help="quick | paper | tiny."),
+    scale: str = typer.Option("quick", help="quick | medium | paper | tiny."),
     interfaces: int = typer.Option(12, help="Directional interfaces for the offline data (paper: 12 x 100)."),
     episodes: int = typer.Option(200, help="Online fine-tuning episodes."),
     seed: int = typer.Option(0, help="Seed."),
