@@ -251,7 +251,7 @@ class LiveSession:
             elif isinstance(msg, Ping):
                 self.send("pong", t=msg.t, server_time=time.time())
             elif isinstance(msg, Calibrate):
-                await self._start_calibration()
+                await self._start_calibration(t_received)
             elif isinstance(msg, Start):
                 await self._start_episode()
             elif isinstance(msg, Reward):
@@ -307,7 +307,7 @@ class LiveSession:
         self.send("frame_ack", seq=out.seq, status=out.status, reason=out.reason, ms=round(out.ms, 2))
 
     # ---- calibration ---------------------------------------------------------------------------
-    async def _start_calibration(self) -> None:
+    async def _start_calibration(self, requested_at: float | None = None) -> None:
         async with self._lock:
             await self.refresh()
             if self.position.stage in ("episode", "calibrating"):
@@ -315,8 +315,10 @@ class LiveSession:
             if self.position.block is None:
                 raise BadMessage("wrong_stage", "the protocol is finished; nothing to calibrate")
             spec = self.protocol.calibration
+            # Settle time counts from the request's arrival (the target shows a DB round trip,
+            # ~ms, later): the recorded arrival time then makes a replay exact (server/recording).
             self.calibration = CalibrationRun(spec.directions, spec.frames_per_target, spec.settle_s,
-                                              shown_at=self.clock())
+                                              shown_at=self.clock() if requested_at is None else requested_at)
             self.position.stage = "calibrating"
             self.send_progress()
             self.send("calibration_target", **self.calibration.target_message())
