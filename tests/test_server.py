@@ -389,3 +389,52 @@ def test_export_contains_every_row(tmp_path, jpegs):
     assert int(npz["lengths"][0]) == end["steps"]
     cal = np.load(io.BytesIO(z.read("calibrations.npz")))
     assert next(v for k, v in cal.items() if k.endswith("_features")).shape == (12, 128)
+
+
+def test_key_press_rewards_end_the_episode_with_the_users_label(tmp_path, jpegs):
+    proto = tiny_protocol(rewards={"mode": "key", "key": " "}, max_steps=200,
+                          phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}])
+    client, p = calibrated_client(tmp_path, jpegs, protocol=proto)
+    try:
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            part.calibrate()
+            assert part.until("progress")["reward_mode"] == "key"
+            ws.send_json({"type": "start"})
+            part.until("episode_start")
+            for _ in range(4):
+                part.stream_until("state", lambda: "top")
+            ws.send_json({"type": "reward"})  # the participant presses the key: "that was it"
+            end = part.until("episode_end")
+            assert end["success"] is True and end["status"] == "complete" and end["steps"] >= 4
+            assert part.until("progress")["stage"] == "done"
+    finally:
+        client.__exit__(None, None, None)
+    con = sqlite3.connect(tmp_path / "study.db")
+    (eid, success, length), = con.execute("SELECT id, success, length FROM episodes").fetchall()
+    rewards = [r for (r,) in con.execute(f"SELECT reward FROM steps WHERE episode_id = {eid} ORDER BY t")]
+    assert success == 1 and rewards[-1] == 1.0 and sum(rewards) == 1.0 and len(rewards) == length
+
+
+@pytest.mark.slow
+def test_pretraining_job_from_the_api_writes_the_study_checkpoint(tmp_path, offline_assets):
+    _, offline = offline_assets
+    seed_offline_study(tmp_path / "study.db", offline)
+    with make_client(tmp_path, None) as client:
+        sid = client.post("/api/studies", json={"name": "us", "protocol": tiny_protocol()}, headers=AUTH).json()["id"]
+        r = client.post(f"/api/studies/{sid}/pretrain", json={"scale": "tiny"}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        assert client.post(f"/api/studies/{sid}/pretrain", json={"scale": "tiny"}, headers=AUTH).status_code == 409
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            job = client.get("/api/jobs", headers=AUTH).json()[0]
+            if job["status"] != "running":
+                break
+            time.sleep(1.0)
+        assert job["status"] == "done", job["log_tail"]
+        ck = Path(job["out"])
+        from interface.orbit.agent import OrbitAgent
+
+        agent = OrbitAgent.load(ck)
+        assert agent.meta["source_study"] == "offline" and agent.meta["n_episodes"] == len(offline)
+        assert client.app.state.ctx.base_checkpoint(sid) == ck  # orbit phases of the study use it

@@ -21,7 +21,7 @@ from interface.orbit.pretrain import pretrain
 from interface.rollout import rollout
 from interface.users.command_model import CommandModelConfig
 from interface.users.simulated import SimulatedUser
-from server.live.finetune import ParticipantPolicy
+from server.live.finetune import OfflineSource, ParticipantPolicy, ProcessWorker
 from server.live.frames import FrameIntake
 
 torch.set_num_threads(1)
@@ -41,6 +41,8 @@ def agent_and_data(tmp_path_factory):
 
 
 def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tmp_path, agent_and_data):
+    """In-process worker (ThreadWorker) so the test can look inside; the server e2e test uses
+    the default process worker."""
     ck, data, episodes = agent_and_data
     pool = ThreadPoolExecutor(1)
     part_ck = tmp_path / "p" / "orbit_latest.pt"
@@ -55,7 +57,7 @@ def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tm
         assert not rec.ok and "non-finite" in rec.error
         assert pol.updates_done == 0 and not part_ck.exists(), "nothing checkpointed from a failed update"
         assert pol.interface_for_next_episode().version == v0, "the acting policy is unchanged"
-        w = pol.finetuner.agent.state_dict()
+        w = pol.worker._trainers[pol.key].finetuner.agent.state_dict()
         assert all(torch.isfinite(t).all() for t in w.values() if t.is_floating_point()), "rolled back"
         # Finite but absurd features (1e30) make the real update itself overflow to NaN.
         huge = type(bad)(**{**bad.__dict__, "commands": np.full_like(bad.commands, 1e30)})
@@ -77,7 +79,7 @@ def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tm
     resumed = ParticipantPolicy(ck, part_ck, data, finetune=True, executor=pool, online_history=episodes[1:2])
     assert resumed.resumed_from == str(part_ck) and resumed.updates_done == 1
     assert resumed.interface_for_next_episode().version == v1
-    assert len(resumed.finetuner.online_episodes) == 1
+    assert resumed.n_online == 1
     pool.shutdown()
 
 
@@ -116,3 +118,25 @@ def test_frames_arriving_during_processing_are_dropped_not_queued():
     stats = asyncio.run(scenario())
     assert (stats.received, stats.dropped, stats.ok, stats.invalid) == (6, 3, 2, 1)
     pool.shutdown()
+
+
+def test_process_worker_updates_and_checkpoints(tmp_path, agent_and_data):
+    """The default worker: a separate nice'd process loading the offline data itself (npz)."""
+    ck, data, episodes = agent_and_data
+    npz = tmp_path / "offline.npz"
+    data.save_npz(str(npz))
+    pool = ThreadPoolExecutor(1)
+    worker = ProcessWorker()
+    try:
+        async def scenario():
+            pol = ParticipantPolicy(ck, tmp_path / "p.pt", OfflineSource(npz=str(npz)), finetune=True,
+                                    executor=pool, worker=worker, key="p")
+            v0 = pol.interface_for_next_episode().version
+            rec = await pol.submit(episodes[2])
+            assert rec.ok and rec.index == 1 and np.isfinite(list(rec.losses.values())).all(), rec
+            assert pol.interface_for_next_episode().version != v0
+        asyncio.run(scenario())
+        assert OrbitAgent.load(tmp_path / "p.pt").meta["finetune_updates"] == 1
+    finally:
+        worker.close()
+        pool.shutdown()

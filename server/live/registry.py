@@ -33,8 +33,13 @@ class LiveRegistry:
     def snapshots(self, study_id: int | None = None) -> list[dict[str, Any]]:
         return [s.snapshot() for s in self._sessions.values() if study_id is None or s.ref.study_id == study_id]
 
-    async def drain(self) -> None:
-        """Wait for running fine-tuning updates (shutdown)."""
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        """Shutdown: let closing connections write their aborted episodes, and running
+        fine-tuning updates finish, before the pools and the store close."""
         for s in list(self._sessions.values()):
-            if s.policy is not None:
-                await s.policy.drain()
+            for fut in (s._cleanup, s.policy._chain if s.policy is not None else None):
+                if fut is not None and not fut.done():
+                    try:
+                        await asyncio.wait_for(asyncio.shield(fut), timeout_s)
+                    except Exception:  # noqa: BLE001 - best effort at shutdown
+                        pass
