@@ -181,3 +181,33 @@ def test_replay_at_recorded_speed_matches_too():
     report = replay(path, speed="recorded")
     assert report["match"], _explain(report)
     assert report["seconds"] >= 0.8 * span
+
+
+def test_orbit_phase_replays_exactly(tmp_path):
+    """An ORBIT-policy phase (sampled actions from a seeded interface, no fine-tuning) is as
+    deterministic as the directional one given the same checkpoint."""
+    import numpy as np
+
+    from interface.dataset import TrajectoryDataset
+    from interface.directional import DirectionalInterface
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+    from interface.rollout import rollout
+    from interface.users.command_model import CommandModelConfig
+    from interface.users.simulated import SimulatedUser
+
+    rng = np.random.default_rng(0)
+    user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
+    iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
+    cfg = make_config("nav", "orbit", "tiny", encoder_steps=2, value_steps=2, policy_steps=2)
+    agent = pretrain(TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)), cfg, seed=0, progress=False)
+    ckpt = tmp_path / "pretrained.pt"
+    agent.save(ckpt)
+    proto = tiny_protocol(max_steps=15, calibrate_at_start=False, survey={"likert": ["ok"], "free_text": []},
+                          phases=[{"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never",
+                                   "survey": False}])
+    info = record_scripted_session(tmp_path / "orbit.orbitrec", proto, ckpt=ckpt)
+    assert len(info["episodes"]) == 2
+    report = replay(info["path"], ckpt=ckpt)
+    assert report["match"], _explain(report)
+    assert report["store"]["steps_stored"] == report["store"]["steps_expected"] >= 2

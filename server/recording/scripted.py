@@ -68,7 +68,7 @@ async def _drive(base_url: str, token: str, protocol: dict, fps: float, disconne
 
 def record_scripted_session(out: Path, protocol: dict | None = None, fps: float = 15.0,
                             disconnect_at_step: int | None = None, away_every: int = 0,
-                            control_hz: float = 8.0) -> dict[str, Any]:
+                            control_hz: float = 8.0, ckpt: Path | None = None) -> dict[str, Any]:
     """Run a wall-clock server with frame recording on, drive one scripted participant through
     `protocol`, and move the recording to `out`."""
     from server.recording.serving import ServerThread
@@ -79,7 +79,8 @@ def record_scripted_session(out: Path, protocol: dict | None = None, fps: float 
         root = Path(tmp)
         token = secrets.token_urlsafe(18)
         settings = Settings(db_url=f"sqlite:///{root / 'live.db'}", token=token, port=0, runs_dir=root / "runs",
-                            control_hz=control_hz, recordings_dir=root / "rec", inter_episode_s=0.0)
+                            control_hz=control_hz, recordings_dir=root / "rec", inter_episode_s=0.0,
+                            ckpt=ckpt)
         with ServerThread(settings) as srv:
             summary = asyncio.run(_drive(srv.base_url, token, protocol, fps, disconnect_at_step, away_every))
         files = sorted((root / "rec").rglob("*.orbitrec"))
