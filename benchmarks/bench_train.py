@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import torch
@@ -101,6 +102,7 @@ def main() -> None:
     del L
     print(json.dumps({
         "domain": args.domain, "threads": args.threads,
+        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "offline_data": {"episodes": data.n_episodes, "steps": data.n_steps, "collect_s": round(collect_s, 2)},
         "steps_per_s": {"trajectory_encoder (batch 16 seq)": round(r_enc, 1),
                         "iql_values (batch 256)": round(r_val, 1),
