@@ -148,3 +148,45 @@ def test_clock_messages_refused_by_a_live_server(tmp_path):
     with ServerThread(settings) as srv:
         out = asyncio.run(go(srv.base_url))
     assert out["err"]["code"] == "wrong_mode" and "control_clock" in out["err"]["message"]
+
+
+def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
+    """SIGINT (Ctrl-C, docker stop) while an episode runs: it is written as aborted before the
+    store closes; after a restart the same link resumes and the episode is played again."""
+    import signal
+
+    from server.recording.robustness import stored_episodes
+    from server.recording.serving import ServerProcess
+
+    token = secrets.token_urlsafe(18)
+    db = tmp_path / "g.db"
+    srv = ServerProcess(db, tmp_path / "runs", token, log_path=tmp_path / "server.log")
+    srv.start()
+
+    async def play_then_stop() -> dict:
+        reg = await register_participant(srv.base_url, token, "g", drill_protocol(max_steps=200), "G1")
+        c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
+        task = asyncio.create_task(ScriptedParticipant(c, GazeActor(), fps=15).run())
+        await c.wait_for(lambda m: m.get("type") == "state" and m.get("t", 0) >= 5, timeout=60)
+        srv.proc.send_signal(signal.SIGINT)
+        with pytest.raises(ConnectionError):
+            await asyncio.wait_for(task, 30)
+        return reg
+
+    try:
+        reg = asyncio.run(play_then_stop())
+        assert srv.proc.wait(30) == 0
+        rows = stored_episodes(db, "G1")
+        assert [r["status"] for r in rows] == ["aborted"] and rows[0]["length"] == rows[0]["steps_rows"] >= 5
+        srv.start()
+
+        async def resume() -> list:
+            c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
+            _, prog = await c.wait_type("progress")
+            await c.close()
+            return prog
+
+        prog = asyncio.run(resume())
+        assert prog["stage"] == "ready" and prog["episodes_done"] == 0, prog
+    finally:
+        srv.stop()
