@@ -119,6 +119,12 @@ def test_bad_recordings_give_clear_errors(tmp_path):
     cut.write_bytes(good[: len(good) // 2])
     rec = read_recording(cut)
     assert rec.truncated and rec.events, "a file cut mid-record (kill -9) keeps its complete records"
+    # ... and replays: the steps up to the cut match, the episode the dead server never stored is no mismatch
+    cut_mid_episode = tmp_path / "cut70.orbitrec"
+    cut_mid_episode.write_bytes(good[: int(len(good) * 0.7)])
+    report = replay(cut_mid_episode)
+    assert report["match"] and report["messages"]["steps_replayed"] > 0, _explain(report)
+    assert any("server killed" in w for w in report["warnings"])
     (tmp_path / "junk.orbitrec").write_bytes(b"not a recording")
     with pytest.raises(RecordingError, match="bad magic"):
         read_recording(tmp_path / "junk.orbitrec")

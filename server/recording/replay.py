@@ -188,8 +188,11 @@ def compare_messages(expected: list[dict], got: list[dict], segment: int, limit:
     return out, total
 
 
-def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit: int) -> dict[str, Any]:
-    """The replay's stored episodes (status, length, actions, commands) vs the recording's."""
+def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit: int,
+                  killed: bool = False) -> dict[str, Any]:
+    """The replay's stored episodes (status, length, actions, commands) vs the recording's.
+    `killed`: the original server died mid-session (no final disconnect), so the episode it was
+    running was never stored; the replay's aborted copy of it is not a mismatch."""
     from server.store import EpisodeStore
     from server.store.listing import list_participants, list_sessions
 
@@ -201,6 +204,8 @@ def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit:
         ids = store.episode_ids(session_ids=sids, status=("complete", "aborted")) if sids else []
         stored = [(i, store.get_episode(i)) for i in sorted(ids)]
         n_cal = sum(len(store.calibrations(s)) for s in sids)
+    if killed and len(stored) == len(expected) + 1 and stored[-1][1].meta.get("status") == "aborted":
+        stored = stored[:-1]
     for k in range(max(len(stored), len(expected))):
         if k >= len(stored) or k >= len(expected):
             total += 1
@@ -330,8 +335,11 @@ def replay(path: str | Path, against: str | None = None, token: str | None = Non
         try:
             with ServerThread(settings) as srv:
                 played = asyncio.run(_play(rec, srv.base_url, token, speed, study_name))
+            # The server died during the last connection if no disconnect follows its connect.
+            marks = [e["kind"] for e in rec.events if e["kind"] in ("connect", "disconnect")]
+            killed = bool(marks) and marks[-1] == "connect"
             store_report = compare_store(db_url, rec.header["participant"]["code"], expected_episodes(rec),
-                                         max_mismatches)
+                                         max_mismatches, killed=killed)
         finally:
             tmp.cleanup()
         target = "in-process server, fresh temporary SQLite database"
