@@ -147,6 +147,9 @@ def main() -> None:
     ap.add_argument("--participants", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--finetune-in-thread", action="store_true",
                     help="fine-tune in a thread of the server process (the slower alternative, for comparison)")
+    ap.add_argument("--client-nice", type=int, default=10,
+                    help="nice value of the simulated participants' process: they stand in for browsers on "
+                         "other machines, so they should not take CPU from the server being measured")
     ap.add_argument("--finetune-priority", default="idle", help='"idle" (SCHED_IDLE) or a nice value')
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "server" / "bench.json")
     a = ap.parse_args()
@@ -225,7 +228,8 @@ def main() -> None:
         warm = 8.0  # child start-up, calibration and first episodes before the first window
         kinds = [False, True] * rounds if with_finetune else [False] * rounds
         total = warm + len(kinds) * (a.seconds + 1.5) + 2
-        child = subprocess.Popen([sys.executable, __file__, "--child", json.dumps(urls), str(total)],
+        nice = ["/usr/bin/nice", "-n", str(a.client_nice)] if a.client_nice and Path("/usr/bin/nice").exists() else []
+        child = subprocess.Popen([*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total)],
                                  stdout=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
         time.sleep(warm)
         sessions = [app.state.registry.get(p["participant_id"]) for p in links]
@@ -305,6 +309,7 @@ def main() -> None:
                     "loadavg_at_end": os.getloadavg(), "note": "2 cores shared with other engineers' jobs"},
         "settings": {"control_hz": settings.control_hz, "frame_workers": settings.frame_workers,
                      "finetune_process": settings.finetune_process, "finetune_priority": settings.finetune_priority, "inline_ticks": settings.inline_ticks,
+                     "client_process_nice": a.client_nice,
                      "featurizer": settings.featurizer, "frame": "640x480 JPEG q85", "client_fps_cap": FPS},
         "orbit_act_ms": {"p50": pct(act_ms, 50), "p95": pct(act_ms, 95)},
         "scenarios": results,
