@@ -158,7 +158,8 @@ def test_short_training_beats_chance(nav_data):
 
     user = make_user("nav")
     chance = evaluate_interface("nav", RandomInterface(), user, 200, seed=3)["success_rate"]
-    cfg = make_config("nav", "filtered_bc", "tiny", encoder_steps=1000, policy_steps=1000, lr=1e-3)
+    cfg = make_config("nav", "filtered_bc", "tiny", encoder_steps=800, policy_steps=800, lr=1e-3,
+                      policy_batch_trajectories=8)
     agent = pretrain(nav_data, cfg, seed=0, progress=False)
     got = evaluate_interface("nav", agent.as_interface(), user, 200, seed=3)["success_rate"]
     assert got > chance + 0.2, (got, chance)
