@@ -183,3 +183,19 @@ def test_prefix_sum_history_posterior_matches_windows(nav_data):
                 m2, s2 = agent.hist_encoder(ws, wx, mask)
             assert torch.allclose(mu[r, : len(t)].detach(), m2, atol=1e-4)
             assert torch.allclose(std[r, : len(t)].detach(), s2, atol=1e-4)
+
+
+def test_pushing_pretrain_uses_discriminator(tmp_path):
+    """Pushing preset: halves weighting, NDA on positives, success/failure discriminator (App. C)."""
+    import json
+
+    user = make_user("pushing", "simulated", 0)
+    data = collect_offline("pushing", [user], n_interfaces=1, episodes_per=12, seed=0)
+    cfg = make_config("pushing", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4,
+                      log_every=1, traj_gru_hidden=32, hist_hidden2=32)
+    assert cfg.use_discriminator and cfg.rpe_weighting == "halves" and cfg.n_actions == 8
+    agent = pretrain(data, cfg, seed=0, log_path=tmp_path / "log.jsonl", progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
+    enc = [r for r in recs if r["stage"] == "encoder"]
+    assert enc and all("disc" in r and "confusion" in r for r in enc)
+    assert hasattr(agent, "discriminator")
