@@ -69,7 +69,17 @@ def _parse_overrides(items: list[str]) -> dict:
         if not sep or key not in fields:
             raise ValueError(f"--set {item!r}: expected KEY=VALUE with KEY an OrbitConfig field")
         current = getattr(defaults, key)
-        if isinstance(current, bool):
+        if current is None:  # an optional field (e.g. `int | None`): its annotation says the type
+            kind = str(fields[key].type)
+            if raw.lower() == "none":
+                out[key] = None
+            elif "int" in kind:
+                out[key] = int(raw)
+            elif "float" in kind:
+                out[key] = float(raw)
+            else:
+                raise ValueError(f"--set {key}: optional field of type {kind} cannot be set here")
+        elif isinstance(current, bool):
             if raw.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(f"--set {key}: expected true/false, got {raw!r}")
             out[key] = raw.lower() in ("true", "1")
