@@ -315,3 +315,14 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
         assert dist[k] == pytest.approx(float(np.linalg.norm(want[(k, "cal")].mean(0) - ref.mean(0))), rel=1e-5)
     q1 = res.survey[0]
     assert q1.means == {"directional": 2.5, "orbit": 3.5} and q1.n == 2 and np.isnan(q1.p)
+
+
+def test_simulate_study_set_overrides_are_typed_like_the_config_fields():
+    from server.cli.study import _parse_overrides
+
+    got = _parse_overrides(["batch_size=128", "lr=1e-3", "greedy=true", "history_encoder_steps=1250"])
+    assert got == {"batch_size": 128, "lr": 1e-3, "greedy": True, "history_encoder_steps": 1250}
+    assert _parse_overrides(["history_encoder_steps=none"]) == {"history_encoder_steps": None}
+    for bad in (["batch_size"], ["nope=1"], ["greedy=maybe"], ["batch_size=1.5"]):
+        with pytest.raises(ValueError):
+            _parse_overrides(bad)
