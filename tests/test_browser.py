@@ -165,6 +165,7 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     feats = np.stack([np.frombuffer(r[0], np.float32) for r in
                       con.execute("SELECT feature FROM calibration_samples ORDER BY idx")])
     acc = float(np.mean(direction_of(iface.estimator.predict(feats)) == labels))
+    print(f"browser calibration: train accuracy {acc:.2f} over {len(labels)} samples")
     assert acc >= 0.75, f"calibration labels do not follow the video's gaze (train accuracy {acc})"
 
     # The browser session was recorded (--record-frames): it replays exactly, step by step.
