@@ -163,28 +163,54 @@ def _where(ctx: dict[str, Any], msg: dict[str, Any]) -> str:
     return f"{k} (episode {ctx.get('episode', '-')})"
 
 
+def _signature(m: dict[str, Any]) -> tuple:
+    """What must line up between two message streams (the rest is compared field by field)."""
+    k = m.get("type")
+    if k == "state":
+        return (k, m.get("t"))
+    if k in ("episode_start", "episode_end"):
+        return (k, m.get("episode"))
+    if k == "calibration_target":
+        return (k, m.get("direction"))
+    if k in ("progress", "error"):
+        return (k, m.get("stage", m.get("code")))
+    return (k,)
+
+
 def compare_messages(expected: list[dict], got: list[dict], segment: int, limit: int) -> tuple[list[Mismatch], int]:
+    """Align the two streams (difflib on message signatures, so one extra or missing message
+    does not shift every later one), then compare aligned messages field by field."""
+    import difflib
+
     exp = [_norm(m) for m in expected if m.get("type") not in IGNORED_KINDS]
     rep = [_norm(m) for m in got if m.get("type") not in IGNORED_KINDS]
     out: list[Mismatch] = []
     total = 0
     ctx: dict[str, Any] = {}
-    for i in range(max(len(exp), len(rep))):
-        e = exp[i] if i < len(exp) else None
-        g = rep[i] if i < len(rep) else None
-        where = f"connection {segment} message {i}: " + _where(ctx, e or g or {})
-        if e is None or g is None:
-            total += 1
-            if len(out) < limit:
-                out.append(Mismatch(where, "missing in replay" if g is None else "extra in replay",
-                                    e, g))
-            continue
-        diffs = _diff(e, g)
-        if diffs:
-            total += 1
-            if len(out) < limit:
-                out.append(Mismatch(where, ", ".join(p or "message" for p, _, _ in diffs[:6]),
-                                    {p: x for p, x, _ in diffs[:6]}, {p: y for p, _, y in diffs[:6]}))
+
+    def note(i: int, m: Mismatch) -> None:
+        nonlocal total
+        total += 1
+        if len(out) < limit:
+            out.append(m)
+
+    def where(i: int, msg: dict) -> str:
+        return f"connection {segment} message {i}: " + _where(ctx, msg)
+
+    sm = difflib.SequenceMatcher(None, [_signature(m) for m in exp], [_signature(m) for m in rep], autojunk=False)
+    for op, i1, i2, j1, j2 in sm.get_opcodes():
+        pairs = list(zip(range(i1, i2), range(j1, j2), strict=False)) if op in ("equal", "replace") else []
+        for i, j in pairs:
+            diffs = _diff(exp[i], rep[j])
+            w = where(i, exp[i])
+            if diffs:
+                note(i, Mismatch(w, ", ".join(p or "message" for p, _, _ in diffs[:6]),
+                                 {p: x for p, x, _ in diffs[:6]}, {p: y for p, _, y in diffs[:6]}))
+        for i in range(i1 + len(pairs), i2):
+            note(i, Mismatch(where(i, exp[i]), "missing in replay", exp[i], None))
+        for j in range(j1 + len(pairs), j2):
+            note(j, Mismatch(f"connection {segment} replay message {j}: " + _where(ctx, rep[j]),
+                             "extra in replay", None, rep[j]))
     return out, total
 
 
