@@ -217,3 +217,19 @@ def test_orbit_phase_replays_exactly(tmp_path):
     report = replay(info["path"], ckpt=ckpt)
     assert report["match"], _explain(report)
     assert report["store"]["steps_stored"] == report["store"]["steps_expected"] >= 2
+
+
+def test_message_comparison_aligns_and_names_the_step():
+    from server.recording.replay import compare_messages
+
+    states = [{"type": "state", "t": t, "agent": [0.1 * t, 0.0], "action": 0} for t in range(1, 6)]
+    exp = [{"type": "episode_start", "episode": 0}, *states, {"type": "episode_end", "episode": 0, "steps": 5}]
+    got = [dict(m) for m in exp]
+    got.insert(3, {"type": "paused", "reason": "face not found"})       # one extra message
+    got[5] = {**got[5], "action": 2}                                     # step 4 acted differently
+    found, total = compare_messages(exp, got, 0, 50)
+    assert total == 2
+    assert found[0].what == "extra in replay" or found[1].what == "extra in replay"
+    step = next(m for m in found if m.what == "action")
+    assert step.where.endswith("episode 0 step 4") and (step.expected, step.got) == ({"action": 0}, {"action": 2})
+    assert compare_messages(exp, [dict(m) for m in exp], 0, 50) == ([], 0)
