@@ -529,7 +529,9 @@ def plot_heatmaps(study: StudyData, results: StudyResults, path: Path, dpi: int 
         hh = np.ma.masked_equal(hists[kind], 0)
         im = ax.pcolormesh(edges, edges, hh.T, cmap="Blues", norm=norm, shading="flat")
         _draw_navigation(ax, cfg.heatmap_goal)
-        which = "" if kind == DIRECTIONAL else f", last {cfg.orbit_last} episodes"
+        n_used = max((min(cfg.orbit_last, len(p.episodes.get(ORBIT, []))) for p in study.main_participants),
+                     default=0)
+        which = "" if kind == DIRECTIONAL else f", last {n_used} episodes each"
         ax.set_title(f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes to "
                      f"goal {cfg.heatmap_goal}, {results.heatmap_counts[kind]} positions", fontsize=9)
     fig.colorbar(im, ax=axes[1:], shrink=0.8, label="visits per bin (repeated states removed; sqrt scale)")
