@@ -190,3 +190,63 @@ def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
         assert prog["stage"] == "ready" and prog["episodes_done"] == 0, prog
     finally:
         srv.stop()
+
+
+def test_reconnect_resumes_at_the_right_place_of_a_multi_phase_protocol(tmp_path):
+    """Drop the connection during calibration, mid-episode, at the survey and in phase 2: each
+    reconnect with the same link lands where the store says the participant is."""
+    token = secrets.token_urlsafe(18)
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 'm.db'}", token=token, port=0, runs_dir=tmp_path / "runs",
+                        control_hz=20.0, inter_episode_s=0.0)
+    proto = {"name": "two_phases", "domain": "nav", "seed": 8, "max_steps": 12, "calibrate_at_start": True,
+             "calibration": {"frames_per_target": 4, "settle_s": 0.1},
+             "survey": {"likert": ["I felt in control"], "free_text": []},
+             "phases": [{"id": "A", "interface": "directional", "episodes": 2, "survey": True},
+                        {"id": "B", "interface": "directional", "episodes": 1, "calibrate": "each_session",
+                         "survey": False}]}
+    actor = GazeActor()
+
+    async def go(base: str) -> list[dict]:
+        reg = await register_participant(base, token, "multi", proto, "M1")
+        url = ws_url(base, reg["secret"])
+        seen = []
+
+        async def connect() -> tuple[ParticipantClient, dict]:
+            c = await ParticipantClient(url).connect()
+            _, prog = await c.wait_type("progress")
+            seen.append({k: prog.get(k) for k in ("stage", "phase", "block", "episodes_done")})
+            return c, prog
+
+        async def drop_when(c: ParticipantClient, pred) -> None:
+            await ScriptedParticipant(c, actor, fps=20).run(stop_on=pred)
+            await c.abort()
+
+        c, _ = await connect()                                   # calibrate, drop mid-calibration
+        await drop_when(c, lambda m: m.get("type") == "calibration_target" and m.get("index") == 2)
+        c, _ = await connect()                                   # calibrate again, drop mid-episode 1
+        await drop_when(c, lambda m: m.get("type") == "state" and m.get("t") == 3)
+        c, _ = await connect()                                   # episode 1 again; drop at the survey
+        await drop_when(c, lambda m: m.get("type") == "progress" and m.get("stage") == "survey")
+        c, _ = await connect()                                   # the survey; then B needs its own calibration
+        await drop_when(c, lambda m: m.get("type") == "progress" and m.get("phase") == "B")
+        c, _ = await connect()
+        await ScriptedParticipant(c, actor, fps=20).run()        # finish the protocol
+        await c.close()
+        c, _ = await connect()
+        await c.close()
+        return seen
+
+    with ServerThread(settings) as srv:
+        seen = asyncio.run(go(srv.base_url))
+    assert seen == [
+        {"stage": "calibrate", "phase": "A", "block": 0, "episodes_done": 0},
+        {"stage": "calibrate", "phase": "A", "block": 0, "episodes_done": 0},   # half a calibration is none
+        {"stage": "ready", "phase": "A", "block": 0, "episodes_done": 0},       # the dropped episode runs again
+        {"stage": "survey", "phase": "A", "block": 0, "episodes_done": 2},
+        {"stage": "calibrate", "phase": "B", "block": 1, "episodes_done": 0},
+        {"stage": "done", "phase": None, "block": None, "episodes_done": None},
+    ], seen
+    from server.recording.robustness import stored_episodes
+
+    rows = stored_episodes(tmp_path / "m.db", "M1")
+    assert [r["status"] for r in rows].count("complete") == 3 and [r["status"] for r in rows].count("aborted") == 1

@@ -229,10 +229,15 @@ class ScriptedParticipant:
         self.survey: dict | None = None
         self.in_episode = False
         self._episode_frames = 0
+        self.stop_on: Any = None
+        """Optional predicate on each server message: stop (before acting on it) when true."""
+        self.stopped_on: dict | None = None
 
     def _absorb(self) -> None:
         """Read the messages that arrived since last time and update what we know."""
         for m in self.c.log[self._cursor:]:
+            if self.stop_on is not None and self.stopped_on is None and self.stop_on(m):
+                self.stopped_on = m
             k = m.get("type")
             if k == "progress":
                 self.stage = m["stage"]
@@ -261,7 +266,7 @@ class ScriptedParticipant:
     async def _next_action(self) -> bool:
         """Send the control message the current stage asks for; False when the protocol is done."""
         self._absorb()
-        if self.stage == "done":
+        if self.stage == "done" or self.stopped_on is not None:
             return False
         if self.stage == "?":
             self.stage = "asking?"
@@ -289,8 +294,10 @@ class ScriptedParticipant:
         return self.look
 
     async def run(self, max_episodes: int | None = None, deadline: float | None = None,
-                  stop: asyncio.Event | None = None) -> RunStats:
-        """Stream frames until the protocol is done, `max_episodes` ended, the deadline, or stop."""
+                  stop: asyncio.Event | None = None, stop_on: Any = None) -> RunStats:
+        """Stream frames until the protocol is done, `max_episodes` ended, the deadline, stop,
+        or a server message for which stop_on(message) is true (nothing is sent after it)."""
+        self.stop_on = stop_on
         await self.c.wait_type("progress")
         period = 1.0 / self.fps if self.fps > 0 else 0.0
         next_t = time.monotonic()
