@@ -233,18 +233,22 @@ def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str]
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
     order = list(PAPER_TABLE_I)  # the paper's row order, whatever order the cells ran in
-    for v in sorted(variants, key=lambda v: order.index(v) if v in order else len(order)):
+    present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
+    for v in sorted(present | set(variants), key=lambda v: order.index(v) if v in order else len(order)):
         for f in sorted((out / "cells").glob(f"{v}_seed*.json")):
             rows.setdefault(v, []).append(json.loads(f.read_text()))
+    commands = sorted({c.get("command", "") for cells in rows.values() for c in cells} - {""})
+    command = "; ".join(commands) or command
     agg = aggregate(rows)
     paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
     steps = {k: getattr(make_config(domain, "orbit", scale), k)
              for k in ("encoder_steps", "value_steps", "policy_steps")}
-    result = {"command": command, "domain": domain, "scale": scale, "config_steps": steps,
+    result = {"command": command, "commands": commands, "domain": domain, "scale": scale, "config_steps": steps,
               "eval_episodes": episodes, "results": agg, "paper": paper}
     _write_atomic(out / "ablation.json", json.dumps(result, indent=2) + "\n")
     seeds = sorted({c["seed"] for cells in rows.values() for c in cells})
-    note = (f"Command: `{command}`  \nScale: {scale} ({steps}); simulated commands (the paper's "
+    note = ("Commands (one process per line, sharing this folder):  \n"
+            + "".join(f"`{c}`  \n" for c in commands) + f"Scale: {scale} ({steps}); simulated commands (the paper's "
             f"sigma and lag); {episodes} evaluation episodes per seed; seeds {seeds} "
             f"(mean ± std over the seeds finished); training on a shared 2-core CPU.")
     title = "Table I: ablations, simulated navigation" if domain == "nav" else \

@@ -136,6 +136,7 @@ def ablate_cmd(
     variants: str = typer.Option("", help="Comma-separated subset (default: all for nav; directional,orbit for lander)."),
     episodes: int = typer.Option(500, help="Evaluation episodes per seed."),
     threads: int = typer.Option(1, help="torch CPU threads."),
+    table_only: bool = typer.Option(False, help="Only rebuild ablation.md/json from the finished cells."),
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
@@ -146,6 +147,12 @@ def ablate_cmd(
     if bad:
         typer.echo(f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True)
         raise typer.Exit(2)
+    if table_only:
+        from interface.orbit.experiments import write_ablation_table
+
+        write_ablation_table(out, domain, scale, vs, episodes, "")
+        typer.echo((out / "ablation.md").read_text())
+        return
     seed_list = list(only_seed) or list(range(seeds))
     t0 = time.perf_counter()
     run_ablation(domain, scale, seed_list, out, vs, episodes, _command_line(), progress=sys.stderr.isatty())
