@@ -58,7 +58,11 @@ class Settings:
     older than this. The paper does not say what happens when tracking drops; pausing avoids
     logging steps driven by a frame of the past."""
     max_frame_bytes: int = 2_000_000
-    """Larger binary messages are rejected (a 640x480 JPEG is ~30-80 KB)."""
+    """Larger frames are answered with an in-band `invalid_frame` ack naming the limit, and the
+    session goes on (a 640x480 JPEG is ~30-80 KB)."""
+    max_message_bytes: int = 32 * 1024 * 1024
+    """WebSocket transport limit (uvicorn ws_max_size). Messages up to this size arrive and get the
+    in-band error above; only larger ones make the connection close with code 1009."""
     inter_episode_s: float = 1.5
     """The page shows the episode result this long before asking for the next episode."""
     torch_threads: int = 1

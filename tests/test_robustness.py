@@ -39,9 +39,10 @@ def test_fuzz_every_bad_message_answered_and_good_participant_loses_nothing():
     codes = {k: set(v) for k, v in res["answers"].items()}
     assert codes["deep_json"] >= {"bad_json"} and codes["unknown_type"] >= {"unknown_type"}
     assert codes["random_bytes"] == {"invalid_frame"} and codes["truncated_jpeg"] == {"invalid_frame"}
-    assert "exceeds limit" in res["examples"]["big_frame_close"]
-    assert res["big_frames"]["closed_with"] == {"1009": res["big_frames"]["sent"]} and res["big_frames"]["sent"] >= 2
-    assert res["big_frames"]["reconnected"] == res["big_frames"]["sent"]
+    # a 20 MB frame gets an in-band error naming the limit; the connection stays open
+    assert "exceeds 2000000" in res["examples"]["big_frame_ack"]
+    assert res["big_frames"]["outcome"] == {"ack:invalid_frame": res["big_frames"]["sent"]} and res["big_frames"]["sent"] >= 2
+    assert res["big_frames"]["reconnected"] == 0
     # the fuzzed session goes on (a whole episode afterwards); the neighbour saw no error, lost no step
     assert [e["status"] for e in res["fuzzed_session_after"]["episodes"]] == ["complete"]
     assert res["good"]["errors"] == [] and res["good"]["episodes_seen"] >= 2

@@ -48,4 +48,4 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(str(e)) from None
         typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")
         typer.echo(f"experimenter token: {settings.token}")
-        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, ws_max_size=settings.max_frame_bytes + 1024)
+        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, ws_max_size=settings.max_message_bytes)

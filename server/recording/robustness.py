@@ -105,7 +105,7 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
     answered: Counter = Counter()
     unanswered: Counter = Counter()
     answers: dict[str, Counter] = {}
-    big = {"sent": 0, "closed_with": Counter(), "reconnected": 0}
+    big = {"sent": 0, "outcome": Counter(), "reconnected": 0}
     examples: dict[str, str] = {}
     t0 = time.monotonic()
     sent = 0
@@ -117,13 +117,14 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
             good_task.result()  # the good participant failed: raise its error
         if big_every and sent and sent % big_every == 0:
             big["sent"] += 1
+            n0 = len(bad.log)
             try:
                 await bad.send_bytes(b"\xff\xd8" + bytes(BIG_FRAME_BYTES))
-            except Exception as e:  # noqa: BLE001 - the server closes with 1009 and a reason
+            except Exception as e:  # noqa: BLE001 - over max_message_bytes the server closes with 1009
                 examples.setdefault("big_frame_close", str(e)[:300])
-            try:
-                await asyncio.wait_for(bad.closed.wait(), 30)
-                big["closed_with"][str(bad.close_code)] += 1
+            try:  # under max_message_bytes: an in-band invalid_frame ack, the connection stays open
+                await asyncio.wait_for(bad.closed.wait(), 2)
+                big["outcome"]["close:" + str(bad.close_code)] += 1
             except asyncio.TimeoutError:
                 pass
             if bad.closed.is_set():
@@ -131,8 +132,9 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
                 await bad.wait_type("progress")
                 big["reconnected"] += 1
             else:
-                _, ack = await bad.wait_type("frame_ack", 0, 30)
-                big["closed_with"]["ack:" + ack["status"]] += 1
+                _, ack = await bad.wait_type("frame_ack", n0, 30)
+                big["outcome"]["ack:" + ack["status"]] += 1
+                examples.setdefault("big_frame_ack", str(ack.get("reason", ""))[:300])
             sent += 1
             continue
         if rng.random() < 0.1:
@@ -179,7 +181,7 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
     await bad.close()
     return {"messages": sent, "fuzz_seconds": round(fuzz_s, 2), "answered": dict(answered),
             "unanswered": dict(unanswered), "answers": {k: dict(v) for k, v in answers.items()},
-            "examples": examples, "big_frames": {"sent": big["sent"], "closed_with": dict(big["closed_with"]),
+            "examples": examples, "big_frames": {"sent": big["sent"], "outcome": dict(big["outcome"]),
                                                  "reconnected": big["reconnected"]},
             "fuzzed_session_after": {"stage": prog.get("stage"),
                                      "episodes": [{k: e.get(k) for k in ("status", "steps", "success")}

@@ -54,7 +54,7 @@ class ServerThread:
         self.base_url = f"http://127.0.0.1:{settings.port}"
         cfg = uvicorn.Config(create_app(settings, pipeline_factory), host="127.0.0.1", port=settings.port,
                              log_level="warning", lifespan="on",
-                             ws_max_size=settings.max_frame_bytes + 1024)  # as `orbit serve`
+                             ws_max_size=settings.max_message_bytes)  # as `orbit serve`
         self.server = uvicorn.Server(cfg)
         self._thread = threading.Thread(target=self.server.run, name="orbit-server", daemon=True)
 
