@@ -34,6 +34,12 @@ class EpisodeRun:
     paused: bool = False
     paused_ticks: int = 0
     tick_ms: list[float] = field(default_factory=list)
+    episode_id: int | None = None
+    """Its row in the store, opened (status "open") when the episode starts."""
+    steps_queued: int = 0
+    """Steps handed to the db thread so far (event loop only)."""
+    steps_stored: int = 0
+    """Steps committed to the store (db thread only; the end writes steps_stored..length)."""
 
     def __post_init__(self) -> None:
         self.env = make_domain(self.domain_name)
@@ -69,6 +75,17 @@ class EpisodeRun:
     @property
     def length(self) -> int:
         return len(self.actions)
+
+    def step_rows(self, t0: int, t1: int) -> tuple[np.ndarray, ...]:
+        """(states, next_states, commands, actions, rewards) of steps t0..t1-1 for the store;
+        rewards are 0 here (the final reward is set when the episode ends)."""
+        sd = int(np.asarray(self.state).shape[-1])
+        cd = int(self.commands[0].shape[-1]) if self.commands else 128
+        n = t1 - t0
+        return (np.stack(self.states[t0:t1]) if n else np.zeros((0, sd), np.float32),
+                np.stack(self.next_states[t0:t1]) if n else np.zeros((0, sd), np.float32),
+                np.stack(self.commands[t0:t1]) if n else np.zeros((0, cd), np.float32),
+                np.asarray(self.actions[t0:t1], np.int64), np.zeros(n, np.float32))
 
     def to_episode(self, success: bool, extra_meta: dict | None = None) -> Episode:
         """The Episode to store; reward 1.0 on the last step when successful (dataset convention)."""

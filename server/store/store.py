@@ -604,24 +604,29 @@ class EpisodeStore:
                      commands: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
         """Append steps t0 .. t0+n-1 to an open episode (one transaction; n may be 1)."""
         with self._write() as conn:
-            head = self._open_header(conn, episode_id)
-            n = len(np.asarray(actions))
-            sd, cd = head["state_dim"], head["command_dim"]
-            s = _f32_bytes(np.reshape(states, (n, -1)) if n else states, "states", (n, sd)).tobytes()
-            ns = _f32_bytes(np.reshape(next_states, (n, -1)) if n else next_states,
-                            "next_states", (n, sd)).tobytes()
-            c = _f32_bytes(np.reshape(commands, (n, -1)) if n else commands,
-                           "commands", (n, cd)).tobytes()
-            a = _as_int_array(actions, "actions", n).tolist()
-            r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
-            ks, kc = 4 * sd, 4 * cd
-            rows = [(t0 + i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks],
-                     c[i * kc:(i + 1) * kc], a[i], r[i]) for i in range(n)]
-            try:
-                self._insert_steps(conn, episode_id, rows)
-            except IntegrityError as e:
-                raise StoreError(f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap "
-                                 f"steps already stored") from e
+            self._append_rows(conn, episode_id, t0, states, next_states, commands, actions, rewards)
+
+    def _append_rows(self, conn: Connection, episode_id: int, t0: int, states: np.ndarray,
+                     next_states: np.ndarray, commands: np.ndarray, actions: np.ndarray,
+                     rewards: np.ndarray) -> None:
+        head = self._open_header(conn, episode_id)
+        n = len(np.asarray(actions))
+        sd, cd = head["state_dim"], head["command_dim"]
+        s = _f32_bytes(np.reshape(states, (n, -1)) if n else states, "states", (n, sd)).tobytes()
+        ns = _f32_bytes(np.reshape(next_states, (n, -1)) if n else next_states,
+                        "next_states", (n, sd)).tobytes()
+        c = _f32_bytes(np.reshape(commands, (n, -1)) if n else commands,
+                       "commands", (n, cd)).tobytes()
+        a = _as_int_array(actions, "actions", n).tolist()
+        r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
+        ks, kc = 4 * sd, 4 * cd
+        rows = [(t0 + i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks],
+                 c[i * kc:(i + 1) * kc], a[i], r[i]) for i in range(n)]
+        try:
+            self._insert_steps(conn, episode_id, rows)
+        except IntegrityError as e:
+            raise StoreError(f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap "
+                             f"steps already stored") from e
 
     def append_step(self, episode_id: int, t: int, state: np.ndarray, next_state: np.ndarray,
                     command: np.ndarray, action: int, reward: float) -> None:
@@ -636,6 +641,31 @@ class EpisodeStore:
     def abort_episode(self, episode_id: int, reason: str | None = None) -> int:
         """Close an open episode as aborted, keeping whatever steps it had. Returns its length."""
         return self._close_episode(episode_id, "aborted", success=False, reason=reason)
+
+    def end_episode(self, episode_id: int, status: str, success: bool, *, t0: int = 0,
+                    tail: tuple[np.ndarray, ...] | None = None, meta: dict | None = None,
+                    last_reward: float | None = None) -> int:
+        """Close an open episode in ONE transaction (the live server's episode end).
+
+        `tail` = (states, next_states, commands, actions, rewards) of the steps t0.. not yet
+        appended; `last_reward` overwrites the reward of the episode's last step (the live
+        server learns success only at the end, after that step may already be stored);
+        `meta` replaces the episode's meta (reserved keys dropped). Returns the length.
+        """
+        if status not in ("complete", "aborted"):
+            raise StoreError(f"end_episode status must be 'complete' or 'aborted', got {status!r}")
+        with self._write() as conn:
+            if tail is not None and len(np.asarray(tail[3])):
+                self._append_rows(conn, episode_id, t0, *tail)
+            if meta is not None:
+                clean = _jsonable({k: v for k, v in meta.items() if k not in RESERVED_META_KEYS},
+                                  "episode meta")
+                conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(meta=clean))
+            n = self._close_in(conn, episode_id, status, bool(success), reason=meta and meta.get("abort_reason"))
+            if last_reward is not None and n:
+                conn.execute(update(Step).where(Step.episode_id == episode_id, Step.t == n - 1)
+                             .values(reward=float(last_reward)))
+            return n
 
     def abort_open_episodes(self, reason: str = "left open (server stopped)") -> list[int]:
         """Mark every still-open episode aborted (call on server start-up). Returns their ids."""
@@ -657,25 +687,29 @@ class EpisodeStore:
     def _close_episode(self, episode_id: int, status: str, success: bool,
                        reason: str | None = None, must_be_open: bool = True) -> int:
         with self._write() as conn:
-            head = conn.execute(select(EpisodeRow.status, EpisodeRow.meta)
-                                .where(EpisodeRow.id == episode_id)).first()
-            if head is None:
-                raise StoreError(f"no episode with id {episode_id}")
-            if head.status != "open":
-                if must_be_open:
-                    raise StoreError(f"episode {episode_id} is {head.status}, not open")
-                return 0
-            n, t_max = conn.execute(select(func.count(), func.max(Step.t))
-                                    .where(Step.episode_id == episode_id)).one()
-            if n and t_max != n - 1:
-                raise StoreError(f"episode {episode_id} has {n} steps but t runs to {t_max}: "
-                                 "steps are missing; abort it instead")
-            meta = dict(head.meta or {})
-            if reason:
-                meta["abort_reason"] = reason
-            conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(
-                status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta))
-            return int(n)
+            return self._close_in(conn, episode_id, status, success, reason, must_be_open)
+
+    def _close_in(self, conn: Connection, episode_id: int, status: str, success: bool,
+                  reason: str | None = None, must_be_open: bool = True) -> int:
+        head = conn.execute(select(EpisodeRow.status, EpisodeRow.meta)
+                            .where(EpisodeRow.id == episode_id)).first()
+        if head is None:
+            raise StoreError(f"no episode with id {episode_id}")
+        if head.status != "open":
+            if must_be_open:
+                raise StoreError(f"episode {episode_id} is {head.status}, not open")
+            return 0
+        n, t_max = conn.execute(select(func.count(), func.max(Step.t))
+                                .where(Step.episode_id == episode_id)).one()
+        if n and t_max != n - 1:
+            raise StoreError(f"episode {episode_id} has {n} steps but t runs to {t_max}: "
+                             "steps are missing; abort it instead")
+        meta = dict(head.meta or {})
+        if reason:
+            meta["abort_reason"] = reason
+        conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(
+            status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta))
+        return int(n)
 
     # ---- reading
 
