@@ -63,7 +63,7 @@ def main() -> None:
         res["pass"] = bool(not res["duplicates"] and not seen["missing_episodes"]
                            and not seen["episodes_with_wrong_steps"] and res["integrity_final"] == "ok"
                            and all(x == "ok" for x in res["integrity_after_each_kill"])
-                           and not res["resume_checks"]["wrong"])
+                           and not res["resume_checks"]["wrong"] and res["killed_episodes_kept_as_aborted"])
     info["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
     out = {"drill": a.drill, "command": " ".join(["python", *sys.argv]), "config": cfg, "machine": info,
            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)), "result": res}

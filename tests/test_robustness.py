@@ -62,6 +62,8 @@ def test_disconnects_and_kill9_restart_keep_every_episode_once(tmp_path):
     assert res["episodes_aborted_stored"] >= 1, "a connection dropped mid-episode stores it as aborted"
     assert res["resume_checks"]["wrong"] == [] and res["resume_checks"]["ok"] >= 5
     assert res["calibrations_stored"] == 1, "the calibration survived kill -9 and was not asked again"
+    assert res["killed_episodes_kept_as_aborted"], res["killed_episodes"]
+    assert len(res["killed_episodes"]) == 1
 
 
 def _orbit_protocol() -> dict:
@@ -182,6 +184,67 @@ def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
         srv.start()
 
         async def resume() -> list:
+            c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
+            _, prog = await c.wait_type("progress")
+            await c.close()
+            return prog
+
+        prog = asyncio.run(resume())
+        assert prog["stage"] == "ready" and prog["episodes_done"] == 0, prog
+    finally:
+        srv.stop()
+
+
+def test_kill9_mid_episode_keeps_the_episode_as_aborted_with_its_steps(tmp_path):
+    """kill -9 while an episode runs: its row was opened at the start and its steps appended as
+    they happened, so the SQLite file already holds them (status "open"); the restarted server
+    marks it aborted, keeping the steps; the participant resumes and plays it again with the
+    next attempt's seed; the dataset (complete only) does not include it."""
+    from server.recording.robustness import stored_episodes
+    from server.recording.serving import ServerProcess
+    from server.store import EpisodeStore, StoreError
+
+    token = secrets.token_urlsafe(18)
+    db = tmp_path / "k.db"
+    srv = ServerProcess(db, tmp_path / "runs", token, log_path=tmp_path / "server.log")
+    srv.start()
+
+    async def play_then_kill() -> tuple[dict, list[dict]]:
+        reg = await register_participant(srv.base_url, token, "k", drill_protocol(max_steps=200), "K1")
+        c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
+        task = asyncio.create_task(ScriptedParticipant(c, GazeActor(), fps=15).run())
+        await c.wait_for(lambda m: m.get("type") == "state" and m.get("t", 0) >= 6, timeout=60)
+        srv.kill9()
+        with pytest.raises((ConnectionError, OSError)):
+            await asyncio.wait_for(task, 30)
+        return reg, list(c.log)
+
+    try:
+        reg, log = asyncio.run(play_then_kill())
+        start = max(i for i, m in enumerate(log) if m.get("type") == "episode_start")
+        seen = [m for m in log[start:] if m.get("type") == "state"]
+        rows = stored_episodes(db, "K1")
+        assert [r["status"] for r in rows] == ["open"], rows  # on disk before any restart
+        # At most the step whose write was in flight at the kill is missing.
+        assert rows[0]["steps_rows"] >= len(seen) - 1 >= 5, (rows, len(seen))
+        srv.start()
+        rows = stored_episodes(db, "K1")
+        assert [r["status"] for r in rows] == ["aborted"], rows
+        assert rows[0]["length"] == rows[0]["steps_rows"] >= len(seen) - 1
+        with EpisodeStore(f"sqlite:///{db}") as store:
+            ep = store.get_episode(rows[0]["id"])
+            assert ep.meta["abort_reason"].startswith("left open") and ep.meta["attempt"] == 0
+            assert ep.meta["episode_index"] == 0 and ep.meta["block"] == 0
+            # The stored steps are the ones the participant saw: agent position after each step.
+            n = min(len(seen), ep.length)
+            np.testing.assert_allclose(ep.next_states[:n, :2], [m["agent"] for m in seen[:n]], atol=1e-6)
+            assert [int(a) for a in ep.actions[:n]] == [m["action"] for m in seen[:n]]
+            assert not ep.rewards.any() and not ep.success
+            with pytest.raises(StoreError, match="no complete episodes"):
+                store.load_dataset("nav")  # the default (complete) leaves it out
+            assert store.load_dataset("nav", status=None).lengths.tolist() == [ep.length]
+
+        async def resume() -> tuple[dict, dict]:
             c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
             _, prog = await c.wait_type("progress")
             await c.close()

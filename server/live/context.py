@@ -43,6 +43,9 @@ class LiveContext:
         self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
         self.finetune_worker = (ProcessWorker(settings.finetune_priority) if settings.finetune_process
                                 else ThreadWorker())
+        self.live_feed: Any = None
+        """The viser monitor's LiveFeed when `orbit serve --monitor-port` runs one (else None):
+        sessions push every live state into it."""
         self.study_checkpoints: dict[int, Path] = {}
         """study id -> checkpoint set by a finished pretraining job (overrides settings.ckpt)."""
 

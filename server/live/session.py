@@ -7,6 +7,13 @@ sessions, how many complete episodes, calibrations and survey answers each has),
 reconnecting link, or a restarted server, resumes at the right place. An episode that
 is interrupted (disconnect, server stop) is stored as aborted and run again.
 
+Crash safety: an episode's row is opened (status "open") when it starts, every step is
+appended as it happens (one small transaction per control tick, on the db thread: the
+tick only queues it), and the end writes the last steps, the final reward, meta and
+status in one transaction. After a kill -9 the server's start-up marks the episodes left
+open as aborted (store.abort_open_episodes), keeping their steps: at most the step of the
+tick being written is lost.
+
 Concurrency: the receive loop never waits for a frame to be featurised (it hands the
 frame to the FrameIntake and goes back to reading), the control loop ticks at a fixed
 rate on the newest features, and all messages to the browser go through one sender
@@ -26,6 +33,7 @@ from typing import Any
 import numpy as np
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from gaze.featurizers import FEATURE_DIM
 from interface.directional import DirectionalInterface, GazeEstimator
 from server.live.calibration import CalibrationRun
 from server.live.context import LiveContext
@@ -404,7 +412,11 @@ class LiveSession:
                                  + (f": {hint}" if hint else ""))
             block = pos.block
             iface = await self._interface_for(block)
-            await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
+            sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
+            # Attempts = complete + aborted + open rows of the block, counted before this
+            # episode's own row is opened: the same number (and so the same seed) as when
+            # episodes were written only at their end. An episode a crash left open is kept
+            # (aborted) and counts as an attempt, so the retry gets a fresh seed.
             attempt = pos.progress.attempts
             seed = int(np.random.SeedSequence(
                 [self.protocol.seed, zlib.crc32(self.ref.code.encode()), block.index, attempt]).generate_state(1)[0])
@@ -415,11 +427,53 @@ class LiveSession:
                       "control_hz": self.ctx.settings.control_hz, "reward_mode": self.protocol.rewards.mode,
                       "calibration_id": self._directional[0] if self._directional else None},
             )
+            run.episode_id = await self.ctx.db(self._open_row, run, sid)
             self.episode = run
             self.position.stage = "episode"
             self.send("episode_start", episode=run.episode_index, of=block.phase.episodes,
                       phase=block.phase.id, interface=getattr(iface, "kind", block.phase.interface),
                       policy_version=str(getattr(iface, "version", "")), scene=run.scene())
+
+    def _open_row(self, run: EpisodeRun, sid: int) -> int:
+        """db thread: the episode's row, status "open", with the meta known at its start."""
+        head = run.to_episode(False)
+        cd = self.intake.latest.shape[-1] if self.intake.latest is not None else FEATURE_DIM
+        return self.ctx.store.open_episode(
+            sid, run.domain_name, run.goal, int(np.asarray(run.state).shape[-1]), int(cd),
+            interface_kind=head.meta["interface_kind"], interface_version=head.meta["interface_version"],
+            seed=run.seed, meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")})
+
+    def _queue_steps(self, run: EpisodeRun) -> None:
+        """Hand the steps not yet queued to the db thread (no wait: the control loop goes on).
+        The db thread is one FIFO thread, so these appends and the end run in order."""
+        t0, t1 = run.steps_queued, run.length
+        if run.episode_id is None or t1 <= t0:
+            return
+        run.steps_queued = t1
+        rows = run.step_rows(t0, t1)
+
+        def append() -> None:
+            if run.steps_stored != t0:
+                return  # an earlier append failed: the end writes everything from steps_stored
+            try:
+                self.ctx.store.append_steps(run.episode_id, t0, *rows)
+                run.steps_stored = t1
+            except Exception:  # the episode end retries these steps in its own transaction
+                log.exception("could not append steps %d..%d of %s", t0, t1 - 1, self.ref.code)
+
+        asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
+
+    def _write_end(self, run: EpisodeRun, episode: Any, sid: int, status: str) -> int:
+        """db thread: the episode's end, one transaction (or the whole episode when its row
+        could not be opened)."""
+        if run.episode_id is None:
+            return self.ctx.store.add_episode(episode, sid, status=status)
+        t0, t1 = run.steps_stored, episode.length  # the steps of `episode`, even if a late tick added one
+        n = self.ctx.store.end_episode(
+            run.episode_id, status, episode.success, t0=t0, tail=run.step_rows(t0, t1),
+            meta=episode.meta, last_reward=float(episode.rewards[-1]) if t1 else None)
+        run.steps_stored = n
+        return run.episode_id
 
     async def _user_reward(self) -> None:
         if self.protocol.rewards.mode != "key":
@@ -449,7 +503,7 @@ class LiveSession:
             block = self.plan[run.block_index]
             sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
             try:
-                episode_id = await self.ctx.db(lambda: self.ctx.store.add_episode(episode, sid, status=status))
+                episode_id = await self.ctx.db(self._write_end, run, episode, sid, status)
             except Exception as e:
                 log.exception("could not store episode of %s", self.ref.code)
                 self.send_error("store_error", f"the episode could not be saved: {e}")
@@ -534,7 +588,17 @@ class LiveSession:
             del self.action_ms[:300]
         if self.episode is not run:
             return
-        self.send("state", t=run.length, agent=[float(v) for v in run.state[:2]], action=action)
+        self._queue_steps(run)
+        agent = [float(v) for v in run.state[:2]]
+        self.send("state", t=run.length, agent=agent, action=action)
+        feed = self.ctx.live_feed
+        if feed is not None:  # the experimenter's viser monitor (orbit serve --monitor-port)
+            try:  # a lock-guarded deque append: never waits on the monitor's drawing
+                feed.push(self.ref.code, agent, t=run.length - 1, goal=run.goal, action=action,
+                          latency_ms=tick_ms, done=bool(done),
+                          success=run.env_success if done else None)
+            except ValueError:
+                log.warning("live feed rejected a state of %s", self.ref.code)
         if done:
             auto = self.protocol.rewards.mode == "auto"
             await self._end_episode(run, "complete", success=run.env_success if auto else False)

@@ -218,7 +218,8 @@ def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit:
                   killed: bool = False) -> dict[str, Any]:
     """The replay's stored episodes (status, length, actions, commands) vs the recording's.
     `killed`: the original server died mid-session (no final disconnect), so the episode it was
-    running was never stored; the replay's aborted copy of it is not a mismatch."""
+    running has no episode_end in the recording (its own store kept it as aborted, steps and
+    all, at its restart); the replay's aborted copy of it is not a mismatch."""
     from server.store import EpisodeStore
     from server.store.listing import list_participants, list_sessions
 

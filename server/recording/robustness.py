@@ -7,8 +7,10 @@ benchmarks/robustness.py the full ones that write results/robustness/*.json).
   go on, the server must stay up and the good participant must lose no step.
 - `disconnects`: a scripted study with forced disconnects (TCP aborted mid-episode) and
   ``kill -9`` restarts of an `orbit serve` child process: every completed episode must be in
-  the store exactly once, the database must pass ``PRAGMA integrity_check``, and each
-  reconnect must resume where the store says the participant is.
+  the store exactly once, the database must pass ``PRAGMA integrity_check``, each
+  reconnect must resume where the store says the participant is, and the episode in
+  progress at each kill must be in the store as aborted with the steps the participant saw
+  (at most the one step whose write was in flight may be missing).
 """
 
 from __future__ import annotations
@@ -204,7 +206,8 @@ def stored_episodes(db: Path, code: str) -> list[dict[str, Any]]:
     for eid, status, length, meta, nsteps in rows:
         m = json.loads(meta) if isinstance(meta, str) else (meta or {})
         out.append({"id": eid, "status": status, "length": length, "steps_rows": nsteps,
-                    "block": m.get("block"), "episode_index": m.get("episode_index"), "seed": m.get("seed")})
+                    "block": m.get("block"), "episode_index": m.get("episode_index"), "seed": m.get("seed"),
+                    "abort_reason": m.get("abort_reason")})
     return out
 
 
@@ -278,6 +281,30 @@ async def _session_until(url: str, actor: GazeActor, rng: random.Random, max_s: 
     return c.log, (first or {}).get("episodes_done")
 
 
+CRASH_REASON = "left open"
+"""How store.abort_open_episodes (server start-up) marks the episodes a crash left open."""
+
+
+def killed_episode_check(cycle: int, log: list[dict[str, Any]], before: list[dict[str, Any]],
+                         after: list[dict[str, Any]]) -> dict[str, Any]:
+    """The episode a kill -9 interrupted: after the restart it must be stored as aborted
+    (crash reason) with contiguous steps, at least as many as the participant saw but one."""
+    known = {r["id"] for r in before}
+    crashed = [r for r in after if r["id"] not in known and r["status"] == "aborted"
+               and str(r.get("abort_reason") or "").startswith(CRASH_REASON)]
+    starts = [i for i, m in enumerate(log) if m.get("type") == "episode_start"]
+    ends = [i for i, m in enumerate(log) if m.get("type") == "episode_end"]
+    in_episode = bool(starts) and (not ends or starts[-1] > ends[-1])
+    seen = sum(m.get("type") == "state" for m in log[starts[-1]:]) if in_episode else 0
+    if in_episode:
+        ok = len(crashed) == 1 and crashed[0]["length"] == crashed[0]["steps_rows"] >= seen - 1
+    else:  # killed between episodes (or before the page saw episode_start): at most one, empty-ish
+        ok = len(crashed) <= 1
+    return {"cycle": cycle, "in_episode": in_episode, "steps_seen": seen,
+            "aborted_rows": [{k: r[k] for k in ("id", "length", "steps_rows")} for r in crashed],
+            "ok": bool(ok)}
+
+
 def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20.0, control_hz: float = 20.0,
                 workdir: Path | None = None, log: Any = print) -> dict[str, Any]:
     from server.recording.serving import ServerProcess, free_port
@@ -300,11 +327,13 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
     resume_checks = {"ok": 0, "wrong": []}
     restarts = []
     integrity_after_kill = []
+    killed_episodes: list[dict[str, Any]] = []
     t0 = time.monotonic()
     cycles = n_disconnects + n_kills
     forced = 0
     for i in range(cycles):
-        before = [r for r in stored_episodes(db, "D01") if r["status"] == "complete"]
+        rows_before = stored_episodes(db, "D01")
+        before = [r for r in rows_before if r["status"] == "complete"]
         if i in kill_at:
             # kill -9 somewhere in the middle of this connection's play.
             async def play_and_kill() -> list[dict]:
@@ -319,6 +348,7 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
             t_r = time.monotonic()
             srv.start()
             restarts.append(round(time.monotonic() - t_r, 2))
+            killed_episodes.append(killed_episode_check(i, lg, rows_before, stored_episodes(db, "D01")))
             log(f"drill: kill -9 #{len(restarts)} after cycle {i}; integrity {ok}; restarted in {restarts[-1]} s")
         else:
             lg, done = asyncio.run(_session_until(url, actor, rng, rng.uniform(0.4, 2.0), fps))
@@ -348,6 +378,11 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
         "calibrations_stored": cal, "duplicates": dup,
         "complete_episode_indices_contiguous": sorted(r["episode_index"] for r in complete) == list(range(len(complete))),
         "resume_checks": resume_checks, "completed_seen_by_participant": check,
+        "killed_episodes": killed_episodes,
+        "killed_episodes_kept_as_aborted": all(k["ok"] for k in killed_episodes),
+        "steps_seen_in_killed_episodes": sum(k["steps_seen"] for k in killed_episodes),
+        "steps_stored_of_killed_episodes": sum(r["steps_rows"] for k in killed_episodes
+                                                for r in k["aborted_rows"]),
         "seconds": round(time.monotonic() - t0, 1),
     }
     tmp.cleanup()
