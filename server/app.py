@@ -46,12 +46,28 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
         app.state.ctx = ctx
         app.state.registry = LiveRegistry(ctx)
         app.state.jobs = JobRunner(settings.runs_dir)
-        # Episodes left "open" by a crashed server are kept, marked aborted.
-        ctx.store.abort_open_episodes()
+        # Episodes left "open" by a crashed server (kill -9, power loss) are kept with the
+        # steps they had, marked aborted; done before any session can open a new one.
+        aborted = ctx.store.abort_open_episodes()
+        if aborted:
+            log.warning("marked %d episode(s) left open by a previous server as aborted: %s",
+                        len(aborted), aborted)
+        app.state.monitor = None
+        if settings.monitor_port is not None:
+            from server.monitor import start_monitor
+
+            # Same process, own threads: it reads the store itself and draws the live states
+            # the sessions push into its feed (server/live/session.py `_tick`).
+            app.state.monitor = start_monitor(ctx.store.url, port=settings.monitor_port, host=settings.host)
+            ctx.live_feed = app.state.monitor.feed
+            log.info("viser monitor on http://%s:%d/", settings.host, app.state.monitor.port)
         try:
             yield
         finally:
             await app.state.registry.drain()
+            if app.state.monitor is not None:
+                ctx.live_feed = None
+                app.state.monitor.stop()
             app.state.jobs.stop_all()
             ctx.close()
 

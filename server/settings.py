@@ -75,6 +75,9 @@ class Settings:
     a protocol can also ask for it with record_frames = true)."""
     recordings_dir: Path | None = None
     """Where recordings go (default runs_dir/recordings)."""
+    monitor_port: int | None = None
+    """Start the viser monitor (server/monitor) on this port in the server process, fed every
+    live state by the sessions (None: no monitor; 0: any free port). Binds `host`."""
 
     def __post_init__(self) -> None:
         if self.control_hz <= 0 or self.control_hz > 60:
@@ -83,6 +86,10 @@ class Settings:
             raise ValueError("the experimenter token must have at least 8 characters")
         if self.control_clock not in ("wall", "client"):
             raise ValueError(f"control_clock must be 'wall' or 'client', got {self.control_clock!r}")
+        if self.monitor_port is not None and not (0 <= self.monitor_port <= 65535
+                                                  and (self.monitor_port != self.port or self.port == 0)):
+            raise ValueError(f"monitor_port must be a free TCP port other than the server's "
+                             f"({self.port}), got {self.monitor_port}")
         if self.recordings_dir is not None:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)

@@ -140,3 +140,51 @@ def test_process_worker_updates_and_checkpoints(tmp_path, agent_and_data):
     finally:
         worker.close()
         pool.shutdown()
+
+
+def test_serve_with_monitor_pushes_every_live_state_into_the_viser_monitor(tmp_path):
+    """`orbit serve --monitor-port` (Settings.monitor_port): the viser monitor runs in the
+    server process, and one directional episode played over the participant WebSocket (real
+    JPEG frames, real gaze pipeline) lands in the monitor's live feed point by point; its
+    redraw puts the agent where the last state said. The episode's row was open while it ran."""
+    import urllib.request
+
+    from fastapi.testclient import TestClient
+    from test_server import GAZE_FOR, TOKEN, Participant, register, tiny_protocol
+
+    from server.app import create_app
+    from server.recording.serving import free_port
+    from server.settings import Settings
+
+    jpegs = {d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i) for i, (d, g) in enumerate(GAZE_FOR.items())}
+    port = free_port()
+    settings = Settings(db_url=f"sqlite:///{tmp_path / 'm.db'}", token=TOKEN, runs_dir=tmp_path / "runs",
+                        control_hz=40.0, monitor_port=port)
+    proto = tiny_protocol(offline_study=None, max_steps=10,
+                          phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}])
+    with TestClient(create_app(settings)) as client:
+        mon = client.app.state.monitor
+        assert mon is not None and mon.port == port
+        assert "<html" in urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode().lower()
+        mon.feed.clear()
+        p = register(client, proto)
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            part.calibrate()
+            part.until("progress")
+            ws.send_json({"type": "start"})
+            part.until("episode_start")
+            store = client.app.state.ctx.store
+            assert store.episode_ids(status="open"), "the episode's row is opened when it starts"
+            end = part.stream_until("episode_end", lambda: "right")
+        states = [m for m in part.log if m["type"] == "state"]
+        assert end["status"] == "complete" and len(states) == end["steps"] >= 1
+        track = mon.feed.snapshot().tracks["P01"]
+        goal, points, done, success = track
+        assert done and success == end["success"] and goal == store.get_episode(end["episode_id"]).goal
+        assert np.allclose(points, [m["agent"] for m in states], atol=1e-6), "every state, in order"
+        assert store.episode_ids(status="open") == [] and store.get_episode(end["episode_id"]).length == len(states)
+        mon._draw_live()
+        agent = mon.server.scene._handle_from_node_name["/arena/live/feed-P01/agent"]
+        assert agent.position[:2] == pytest.approx(states[-1]["agent"], abs=1e-6)
+    assert not mon._thread.is_alive(), "the monitor stops with the server"

@@ -30,6 +30,8 @@ def register(app: typer.Typer) -> None:
                                           help="wall (live) | client (deterministic replay: `orbit replay --against`)."),
         record_frames: bool = typer.Option(False, "--record-frames",
                                            help="Record every session's raw JPEG frames (personal data; docs/recording.md)."),
+        monitor_port: int = typer.Option(None, "--monitor-port",
+                                         help="Also start the viser monitor (live trajectories) on this port; off by default."),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -43,9 +45,12 @@ def register(app: typer.Typer) -> None:
         try:
             settings = Settings(db_url=db, host=host, port=port, ckpt=ckpt, offline_npz=offline_npz,
                                 runs_dir=runs_dir, control_hz=control_hz, featurizer=featurizer,
-                                control_clock=control_clock, record_frames=record_frames, **kw)
+                                control_clock=control_clock, record_frames=record_frames,
+                                monitor_port=monitor_port, **kw)
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
         typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")
         typer.echo(f"experimenter token: {settings.token}")
+        if monitor_port is not None:
+            typer.echo(f"viser monitor on http://{host}:{monitor_port}/")
         uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, ws_max_size=settings.max_message_bytes)
