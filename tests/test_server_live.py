@@ -179,12 +179,13 @@ def test_serve_with_monitor_pushes_every_live_state_into_the_viser_monitor(tmp_p
             end = part.stream_until("episode_end", lambda: "right")
         states = [m for m in part.log if m["type"] == "state"]
         assert end["status"] == "complete" and len(states) == end["steps"] >= 1
-        track = mon.feed.snapshot().tracks["P01"]
+        key = f"study{client.app.state.ctx.records.study_by_name('tiny')['id']}-P01"  # codes repeat across studies
+        track = mon.feed.snapshot().tracks[key]
         goal, points, done, success = track
         assert done and success == end["success"] and goal == store.get_episode(end["episode_id"]).goal
         assert np.allclose(points, [m["agent"] for m in states], atol=1e-6), "every state, in order"
         assert store.episode_ids(status="open") == [] and store.get_episode(end["episode_id"]).length == len(states)
         mon._draw_live()
-        agent = mon.server.scene._handle_from_node_name["/arena/live/feed-P01/agent"]
+        agent = mon.server.scene._handle_from_node_name[f"/arena/live/feed-{key}/agent"]
         assert agent.position[:2] == pytest.approx(states[-1]["agent"], abs=1e-6)
     assert not mon._thread.is_alive(), "the monitor stops with the server"

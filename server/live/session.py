@@ -461,7 +461,10 @@ class LiveSession:
             except Exception:  # the episode end retries these steps in its own transaction
                 log.exception("could not append steps %d..%d of %s", t0, t1 - 1, self.ref.code)
 
-        asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
+        try:
+            asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
+        except RuntimeError:  # the db pool is shut down (server stopping): the end, if any, writes them
+            run.steps_queued = t0
 
     def _write_end(self, run: EpisodeRun, episode: Any, sid: int, status: str) -> int:
         """db thread: the episode's end, one transaction (or the whole episode when its row
@@ -594,8 +597,9 @@ class LiveSession:
         feed = self.ctx.live_feed
         if feed is not None:  # the experimenter's viser monitor (orbit serve --monitor-port)
             try:  # a lock-guarded deque append: never waits on the monitor's drawing
-                feed.push(self.ref.code, agent, t=run.length - 1, goal=run.goal, action=action,
-                          latency_ms=tick_ms, done=bool(done),
+                # keyed by study and code: codes (P01...) repeat across studies
+                feed.push(f"study{self.ref.study_id}-{self.ref.code}", agent, t=run.length - 1,
+                          goal=run.goal, action=action, latency_ms=tick_ms, done=bool(done),
                           success=run.env_success if done else None)
             except ValueError:
                 log.warning("live feed rejected a state of %s", self.ref.code)
