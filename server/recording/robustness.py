@@ -305,6 +305,20 @@ def killed_episode_check(cycle: int, log: list[dict[str, Any]], before: list[dic
             "ok": bool(ok)}
 
 
+def settled_episodes(db: Path, code: str, timeout_s: float = 2.0) -> list[dict[str, Any]]:
+    """The participant's rows once none is "open": the server has written the end of the episode
+    the last (dropped) connection was running, so the count is the one a reconnect resumes from.
+    Capped: a row still open after that is one whose dropped connection the server has not
+    noticed yet; the reconnect replaces that connection and stores the episode as aborted,
+    which leaves the count of complete episodes as it is."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        rows = stored_episodes(db, code)
+        if not any(r["status"] == "open" for r in rows) or time.monotonic() > deadline:
+            return rows
+        time.sleep(0.05)
+
+
 def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20.0, control_hz: float = 20.0,
                 workdir: Path | None = None, log: Any = print) -> dict[str, Any]:
     from server.recording.serving import ServerProcess, free_port
@@ -332,7 +346,7 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
     cycles = n_disconnects + n_kills
     forced = 0
     for i in range(cycles):
-        rows_before = stored_episodes(db, "D01")
+        rows_before = settled_episodes(db, "D01")
         before = [r for r in rows_before if r["status"] == "complete"]
         if i in kill_at:
             # kill -9 somewhere in the middle of this connection's play.
