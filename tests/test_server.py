@@ -130,11 +130,16 @@ class Participant:
             if msg["type"] == "frame_ack":
                 return seen
 
-    def stream_until(self, kind: str, direction_of, limit: int = 3000) -> dict:
-        """Stream frames (direction chosen per frame) until a message of `kind` arrives."""
+    def stream_until(self, kind: str, direction_of, limit: int = 3000, fps: float | None = None) -> dict:
+        """Stream frames (direction chosen per frame) until a message of `kind` arrives.
+
+        fps paces the frames like the page does (~15/s); unpaced, the featurisation of a flood of
+        frames can keep both cores busy and starve the idle-priority fine-tuning worker."""
         for _ in range(limit):
             if any(m["type"] == kind for m in self.frame(direction_of())):
                 return self.until(kind)
+            if fps:
+                time.sleep(1.0 / fps)
         raise AssertionError(f"streamed {limit} frames without a {kind!r} message")
 
     def calibrate(self) -> dict:
@@ -175,7 +180,9 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
             assert done["train_accuracy"] == 1.0  # 4 distinct gazes are separable by the ridge map
             assert part.until("progress")["stage"] == "ready"
 
-            # 2. one directional episode, looking right all the time
+            # 2. one directional episode, looking right all the time. One "right" frame first, so
+            # the newest features are not the last calibration target's when the first tick runs.
+            part.frame("right")
             ws.send_json({"type": "start"})
             start = part.until("episode_start")
             assert start["interface"] == "directional" and start["scene"]["walls"]
@@ -200,7 +207,7 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
             version0 = start["policy_version"]
             end = part.stream_until("episode_end", lambda: "top")
             assert end["status"] == "complete"
-            upd = part.stream_until("policy", lambda: "top")
+            upd = part.stream_until("policy", lambda: "top", limit=1500, fps=15)
             assert upd["ok"] is True and upd["updates"] == 1, upd
             assert all(np.isfinite(v) for v in upd["losses"].values())
             ws.send_json({"type": "survey", "phase": "B", "likert": [5, 4, 4, 5, 6, 5, 2, 5],
