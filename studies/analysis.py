@@ -418,19 +418,23 @@ def _marker_legend(ax, results: StudyResults) -> None:
     ax.legend(handles=handles, loc="best", fontsize=8)
 
 
+def _scatter_participants(ax, results: StudyResults, x_field: str, y_field: str) -> None:
+    """One labelled marker per participant with both values defined (hollow: the offline user)."""
+    for r in results.participants:
+        x, y = getattr(r, x_field), getattr(r, y_field)
+        if math.isnan(x) or math.isnan(y):
+            continue
+        ax.scatter(x, y, s=60, facecolors="none" if r.is_offline_user else INTERFACE_COLOURS[ORBIT],
+                   edgecolors=INTERFACE_COLOURS[ORBIT], linewidths=1.5, zorder=3)
+        ax.annotate(r.label, (x, y), fontsize=7, xytext=(4, 4), textcoords="offset points")
+
+
 def plot_participant_scatter(results: StudyResults, path: Path, dpi: int = 130) -> None:
     """Fig. 4b: per participant, ORBIT success (y) against directional success (x)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(4.4, 4.4))
     ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls=":", label="equal")
-    for r in results.participants:
-        if math.isnan(r.directional_success) or math.isnan(r.orbit_success):
-            continue
-        ax.scatter(r.directional_success, r.orbit_success, s=60,
-                   facecolors="none" if r.is_offline_user else INTERFACE_COLOURS[ORBIT],
-                   edgecolors=INTERFACE_COLOURS[ORBIT], linewidths=1.5, zorder=3)
-        ax.annotate(r.label, (r.directional_success, r.orbit_success), fontsize=7,
-                    xytext=(4, 4), textcoords="offset points")
+    _scatter_participants(ax, results, "directional_success", "orbit_success")
     _marker_legend(ax, results)
     ax.set_xlim(-0.02, 1.02)
     ax.set_ylim(-0.02, 1.02)
@@ -449,14 +453,7 @@ def plot_distance_improvement(results: StudyResults, path: Path, dpi: int = 130)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.0, 4.0))
     ax.axhline(0.0, color="0.6", lw=1, ls=":")
-    for r in results.participants:
-        if math.isnan(r.command_distance) or math.isnan(r.improvement):
-            continue
-        ax.scatter(r.command_distance, r.improvement, s=60,
-                   facecolors="none" if r.is_offline_user else INTERFACE_COLOURS[ORBIT],
-                   edgecolors=INTERFACE_COLOURS[ORBIT], linewidths=1.5, zorder=3)
-        ax.annotate(r.label, (r.command_distance, r.improvement), fontsize=7,
-                    xytext=(4, 4), textcoords="offset points")
+    _scatter_participants(ax, results, "command_distance", "improvement")
     _marker_legend(ax, results)
     r_val = results.correlation_distance_improvement
     title = "Improvement vs. distance to the offline user"

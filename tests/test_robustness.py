@@ -66,6 +66,14 @@ def test_disconnects_and_kill9_restart_keep_every_episode_once(tmp_path):
     assert len(res["killed_episodes"]) == 1
 
 
+async def progress_on_reconnect(base_url: str, secret: str) -> dict:
+    """Connect with a participant link and return the first progress message (where it resumes)."""
+    c = await ParticipantClient(ws_url(base_url, secret)).connect()
+    _, prog = await c.wait_type("progress")
+    await c.close()
+    return prog
+
+
 def _orbit_protocol() -> dict:
     return {"name": "orbit_only", "domain": "nav", "seed": 3, "max_steps": 10, "calibrate_at_start": False,
             "phases": [{"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never", "survey": False}]}
@@ -183,13 +191,7 @@ def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
         assert [r["status"] for r in rows] == ["aborted"] and rows[0]["length"] == rows[0]["steps_rows"] >= 5
         srv.start()
 
-        async def resume() -> list:
-            c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
-            _, prog = await c.wait_type("progress")
-            await c.close()
-            return prog
-
-        prog = asyncio.run(resume())
+        prog = asyncio.run(progress_on_reconnect(srv.base_url, reg["secret"]))
         assert prog["stage"] == "ready" and prog["episodes_done"] == 0, prog
     finally:
         srv.stop()
@@ -244,13 +246,7 @@ def test_kill9_mid_episode_keeps_the_episode_as_aborted_with_its_steps(tmp_path)
                 store.load_dataset("nav")  # the default (complete) leaves it out
             assert store.load_dataset("nav", status=None).lengths.tolist() == [ep.length]
 
-        async def resume() -> tuple[dict, dict]:
-            c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
-            _, prog = await c.wait_type("progress")
-            await c.close()
-            return prog
-
-        prog = asyncio.run(resume())
+        prog = asyncio.run(progress_on_reconnect(srv.base_url, reg["secret"]))
         assert prog["stage"] == "ready" and prog["episodes_done"] == 0, prog
     finally:
         srv.stop()
