@@ -199,3 +199,25 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
     enc = [r for r in recs if r["stage"] == "encoder"]
     assert enc and all("disc" in r and "confusion" in r for r in enc)
     assert hasattr(agent, "discriminator")
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fast_gru_matches_nn_gru(dtype):
+    """The hand-written BPTT of the trajectory encoder's GRU gives nn.GRU's outputs and gradients."""
+    from interface.orbit.networks import gru_sequence
+
+    torch.manual_seed(0)
+    gru = torch.nn.GRU(7, 5, batch_first=True).to(dtype)
+    x = torch.randn(3, 11, 7, dtype=dtype, requires_grad=True)
+    w = torch.randn(3, 11, 5, dtype=dtype)
+    out, _ = gru(x)
+    (out * w).sum().backward()
+    ref = [x.grad.clone()] + [p.grad.clone() for p in gru.parameters()]
+    x.grad = None
+    gru.zero_grad()
+    out2 = gru_sequence(gru, x)
+    (out2 * w).sum().backward()
+    tol = 1e-10 if dtype == torch.float64 else 1e-5
+    assert torch.allclose(out, out2, atol=tol)
+    for a, b in zip(ref, [x.grad] + [p.grad for p in gru.parameters()]):
+        assert b is not None and torch.allclose(a, b, atol=tol)
