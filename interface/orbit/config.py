@@ -25,7 +25,7 @@ VARIANTS = (
 )
 """Every `--variant` (the directional baseline is not a learned agent; see experiments.py)."""
 
-SCALES = ("tiny", "quick", "medium", "paper")
+SCALES = ("tiny", "quick", "medium", "cpu", "paper")
 
 
 @dataclass
@@ -57,9 +57,13 @@ class OrbitConfig:
     beta1: float = 0.005
     """VIB weight on e_phi (0.005 nav, 0.05 pushing, 0.001 lander; 0.05 in the Q8 ablation)."""
     rpe_weighting: str = "thirds"
-    """"thirds": mean(pos), mean(neg), mean(NDA) weighted 1/3 each (nav).
+    """"thirds": mean(pos), mean(neg), mean(NDA) weighted 1/3 each (the paper's nav weighting).
     "halves": 1/2 pos, 1/6 neg, 1/6 NDA, 1/6 NDA on states whose reward was +1
-    (lander/pushing; the paper lists the fourth term without its weight; 1/6 is our reading)."""
+    (lander/pushing; the paper lists the fourth term without its weight; 1/6 is our reading).
+    Nav uses "halves" here (deviation): under "thirds" the only term that tells goals apart is
+    NDA on success states, ~1% of the NDA mean, and e_phi(tau) merged the 4 goals into 2
+    (nearest-centroid goal accuracy 0.57 after 8K steps; "halves" 0.74 after 4K; ORBIT 57% vs
+    78% success at otherwise equal settings, results/diagnostics)."""
     use_nda: bool = True
     """Negative data augmentation (off in the Q4 ablation and during fine-tuning)."""
     rpe_pairs_per_step: int = 2
@@ -109,7 +113,13 @@ class OrbitConfig:
     policy_dropout: float = 0.1
     """Dropout in the policy."""
     beta2: float = 1.0 / 3.0
-    """AWR inverse temperature: weights exp(beta2 * A) (1/3 nav, 0.5 pushing, 0.02 lander)."""
+    """AWR inverse temperature: weights exp(beta2 * A) (paper: 1/3 nav, 0.5 pushing, 0.02 lander).
+    Nav uses 2.0 here (deviation): beta2 sets the scale of advantages, which depend on the
+    domain's geometry, and our four-rooms (step length 0.06, a reconstruction: the paper gives
+    neither step length nor radius) gives advantages of about -1.6 for a wrong step, so 1/3
+    weighted good and bad actions only 1.7x apart. With the true goal as the embedding
+    (results/diagnostics) success was 65% at 1/3, 92% at 1, 85% at 3; the full pipeline
+    (seed-0 data, cpu scale) gave 81 / 88 / 88 / 88% at 1 / 1.5 / 2 / 2.5."""
     beta3: float = 0.01
     """VIB weight on e_eta (0.01 nav ablations and lander, 0.1 nav user study, 0.02 pushing)."""
     awr_clip: float = 100.0
@@ -171,8 +181,9 @@ class OrbitConfig:
 
 
 DOMAIN_PRESETS: dict[str, dict] = {
+    # beta2 and rpe_weighting deviate from the paper's nav values (see their docstrings)
     "nav": dict(state_dim=2, n_actions=4, latent_dim=2, history_window=30, beta1=0.005,
-                beta2=1.0 / 3.0, beta3=0.01, reward_scheme="neg", rpe_weighting="thirds"),
+                beta2=2.0, beta3=0.01, reward_scheme="neg", rpe_weighting="halves"),
     "pushing": dict(state_dim=4, n_actions=8, latent_dim=2, traj_gru_hidden=512, traj_dropout=0.5,
                     history_window=50, hist_hidden2=512, value_hidden=256, policy_hidden=256,
                     beta1=0.05, beta2=0.5, beta3=0.02, reward_scheme="neg", rpe_weighting="halves",
@@ -196,6 +207,14 @@ SCALE_STEPS: dict[str, dict] = {
                   history_encoder_steps=3_000, lr=1e-3, log_every=250,
                   online_episodes=200, online_steps_cap=10),
     # ~4x quick (one ORBIT run in ~30 min on the shared CPU): 8% / 10% / 10% of the paper.
+    # The CPU reproduction of Table I (~10 min per ORBIT run on one core): 8% of the paper's
+    # encoder steps, 50% of its value steps, 20% of its policy steps (e_eta joint for 15K of
+    # them). Values get the most because the advantages that weight the policy need them:
+    # quick's 6K left the AWR weights flat even with the true goal as the embedding (48%
+    # success against 73% at 30K value steps, benchmarks/orbit_oracle.py).
+    "cpu": dict(encoder_steps=4_000, value_steps=100_000, policy_steps=40_000,
+                history_encoder_steps=15_000, lr=1e-3, log_every=1000,
+                online_episodes=200, online_steps_cap=10),
     "medium": dict(encoder_steps=4_000, value_steps=20_000, policy_steps=20_000,
                    history_encoder_steps=6_000, lr=1e-3, log_every=500, policy_batch_trajectories=16,
                    online_episodes=200, online_steps_cap=10),
@@ -208,6 +227,10 @@ DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
     # Lander networks are 8x wider (GRU 512, window 200): fewer steps fit the CPU budget.
     ("lander", "quick"): dict(encoder_steps=400, value_steps=6_000, policy_steps=6_000,
                               history_encoder_steps=400),
+    # lander's beta2 = 0.02 on 0/1 values makes the AWR weights ~1 (e^{+-0.02}), so its policy is
+    # learnt like BC through e_eta: the cpu scale gives e_eta and the policy the steps.
+    ("lander", "cpu"): dict(encoder_steps=400, value_steps=6_000, policy_steps=20_000,
+                            history_encoder_steps=6_000, log_every=500),
 }
 
 VARIANT_OVERRIDES: dict[str, dict] = {

@@ -1,8 +1,8 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): ORBIT learning.
 
-    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|paper]
+    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|cpu|paper]
     orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user simulated|recorded
-    orbit ablate   --domain nav --scale quick --seeds 3 --out results/ablation_quick
+    orbit ablate   --domain nav --scale cpu --seeds 3 --out results/ablation_cpu
 
 Training itself lives in interface/orbit; these commands parse arguments, read the store
 and write result files.
@@ -51,7 +51,7 @@ def pretrain_cmd(
     domain: str = typer.Option("nav", help="nav | pushing | lander."),
     out: Path = typer.Option(..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."),
     variant: str = typer.Option("orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."),
-    scale: str = typer.Option("quick", help="quick (CPU budget) | paper (appendix step counts) | tiny."),
+    scale: str = typer.Option("quick", help="quick | cpu (CPU reproduction, ~10 min) | paper (appendix step counts) | tiny."),
     seed: int = typer.Option(0, help="Seed for initialisation and sampling."),
     threads: int = typer.Option(1, help="torch CPU threads."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -128,7 +128,7 @@ def finetune_cmd(
 
 def ablate_cmd(
     domain: str = typer.Option("nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."),
-    scale: str = typer.Option("quick", help="quick | medium | paper | tiny."),
+    scale: str = typer.Option("quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."),
     seeds: int = typer.Option(3, help="Seeds 0..seeds-1 (each with its own offline dataset)."),
     only_seed: list[int] = typer.Option([], help="Repeatable: run just these seeds (parallel processes "
                                                   "may share --out; the table merges every finished cell)."),
@@ -163,7 +163,7 @@ def ablate_cmd(
 def recorded_cmd(
     target: int = typer.Option(5, help="X2T participant fine-tuned online (its 'default' session)."),
     train: str = typer.Option("0,1,2,3,4,6,7", help="Participants whose 'offline' session is the offline data."),
-    scale: str = typer.Option("quick", help="quick | medium | paper | tiny."),
+    scale: str = typer.Option("quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."),
     interfaces: int = typer.Option(12, help="Directional interfaces for the offline data (paper: 12 x 100)."),
     episodes: int = typer.Option(200, help="Online fine-tuning episodes."),
     seed: int = typer.Option(0, help="Seed."),

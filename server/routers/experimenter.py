@@ -34,7 +34,7 @@ class ParticipantCreate(BaseModel):
 class PretrainRequest(BaseModel):
     source_study: str | None = None
     """Study whose episodes are the offline data (default: the protocol's offline_study)."""
-    scale: str = Field("paper", pattern=r"^(tiny|quick|paper)$")
+    scale: str = Field("paper", pattern=r"^(tiny|quick|cpu|paper)$")
     seed: int = 0
 
 
