@@ -219,5 +219,5 @@ def test_fast_gru_matches_nn_gru(dtype):
     (out2 * w).sum().backward()
     tol = 1e-10 if dtype == torch.float64 else 1e-5
     assert torch.allclose(out, out2, atol=tol)
-    for a, b in zip(ref, [x.grad] + [p.grad for p in gru.parameters()]):
+    for a, b in zip(ref, [x.grad] + [p.grad for p in gru.parameters()], strict=True):
         assert b is not None and torch.allclose(a, b, atol=tol)
