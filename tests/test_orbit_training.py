@@ -221,3 +221,13 @@ def test_fast_gru_matches_nn_gru(dtype):
     assert torch.allclose(out, out2, atol=tol)
     for a, b in zip(ref, [x.grad] + [p.grad for p in gru.parameters()], strict=True):
         assert b is not None and torch.allclose(a, b, atol=tol)
+
+
+def test_ablation_table_shows_spread_only_with_several_seeds():
+    from interface.orbit.experiments import aggregate, table_markdown
+
+    cells = {"orbit": [{"success_rate": 0.9, "mean_length": 70.0}, {"success_rate": 0.8, "mean_length": 80.0}],
+             "no_nda": [{"success_rate": 0.5, "mean_length": 120.0}]}
+    md = table_markdown(aggregate(cells), {"orbit": (95.2, 1.0, 66, 2)}, "t", "n")
+    assert "| 85.0 ± 5.0 | 75 ± 5 | 2 | 95.2 ± 1.0 | 66 ± 2 |" in md
+    assert "| 50.0 | 120 | 1 | - | - |" in md

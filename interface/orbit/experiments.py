@@ -214,8 +214,10 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         p = paper.get(v)
         ps = f"{p[0]:.1f} ± {p[1]:.1f}" if p else "-"
         pl = f"{p[2]:.0f} ± {p[3]:.0f}" if p and len(p) > 2 else "-"
-        lines.append(f"| {ROW_NAMES.get(v, v)} | {a['success_mean']:.1f} ± {a['success_std']:.1f} | "
-                     f"{a['length_mean']:.0f} ± {a['length_std']:.0f} | {a['n_seeds']} | {ps} | {pl} |")
+        one = a["n_seeds"] == 1  # a single seed has no spread to show
+        sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")
+        ln = f"{a['length_mean']:.0f}" + ("" if one else f" ± {a['length_std']:.0f}")
+        lines.append(f"| {ROW_NAMES.get(v, v)} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
     return "\n".join(lines) + "\n"
 
 
