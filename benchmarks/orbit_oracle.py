@@ -13,8 +13,10 @@ are: the mean weight on "good" behaviour actions (cosine with the user's intende
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -69,14 +71,15 @@ def main() -> None:
     good = (intent @ NAV_ACTIONS.T)[np.arange(len(a)), a] > 0.3
     rows = []
     for beta2 in betas:
-        agent = OrbitAgent(cfg)
+        # each agent gets its own config: OrbitAgent keeps a reference, and the greedy switch
+        # below must not carry over to the next beta2's sampled evaluation
+        agent = OrbitAgent(dataclasses.replace(cfg, beta2=beta2))
         agent.load_state_dict(base.state_dict())
-        agent.cfg.beta2 = beta2
         w = stages.advantage_weights(agent, tensors, cond, agent.cfg)
         stages.train_policy(agent, tensors, w, agent.cfg, gen, stages.JsonlLogger(None), progress=False)
         agent.eval()
         sampled = evaluate_interface("nav", agent.as_interface(), user, args.episodes, args.seed)
-        agent.cfg.greedy = True
+        agent.cfg = dataclasses.replace(agent.cfg, greedy=True)
         greedy = evaluate_interface("nav", agent.as_interface(), user, args.episodes, args.seed)
         wn = w.numpy()
         row = {"beta2": beta2, "weight_good": float(wn[good].mean()), "weight_bad": float(wn[~good].mean()),
@@ -84,8 +87,7 @@ def main() -> None:
                "sampled_length": sampled["mean_length"]}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    res = {"command": "python benchmarks/orbit_oracle.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k not in ("beta2", "out")),
+    res = {"command": " ".join(["python", *sys.argv]),
         "value_steps": args.value_steps, "policy_steps": args.policy_steps, "hist_steps": args.hist_steps,
         "good_action_fraction": float(good.mean()), "value_train_s": round(value_s, 1), "rows": rows}
     if args.out:
