@@ -206,7 +206,6 @@ SCALE_STEPS: dict[str, dict] = {
     "quick": dict(encoder_steps=1_000, value_steps=6_000, policy_steps=6_000,
                   history_encoder_steps=3_000, lr=1e-3, log_every=250,
                   online_episodes=200, online_steps_cap=10),
-    # ~4x quick (one ORBIT run in ~30 min on the shared CPU): 8% / 10% / 10% of the paper.
     # The CPU reproduction of Table I (~10 min per ORBIT run on one core): 8% of the paper's
     # encoder steps, 50% of its value steps, 20% of its policy steps (e_eta joint for 15K of
     # them). Values get the most because the advantages that weight the policy need them:
@@ -215,6 +214,7 @@ SCALE_STEPS: dict[str, dict] = {
     "cpu": dict(encoder_steps=4_000, value_steps=100_000, policy_steps=40_000,
                 history_encoder_steps=15_000, lr=1e-3, log_every=1000,
                 online_episodes=200, online_steps_cap=10),
+    # ~4x quick (one ORBIT run in ~30 min on the shared CPU): 8% / 10% / 10% of the paper.
     "medium": dict(encoder_steps=4_000, value_steps=20_000, policy_steps=20_000,
                    history_encoder_steps=6_000, lr=1e-3, log_every=500, policy_batch_trajectories=16,
                    online_episodes=200, online_steps_cap=10),
