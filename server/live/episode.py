@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from gaze.featurizers import FEATURE_DIM
 from interface.dataset import Episode
 from interface.domains import make_domain
 
@@ -80,7 +81,7 @@ class EpisodeRun:
         """(states, next_states, commands, actions, rewards) of steps t0..t1-1 for the store;
         rewards are 0 here (the final reward is set when the episode ends)."""
         sd = int(np.asarray(self.state).shape[-1])
-        cd = int(self.commands[0].shape[-1]) if self.commands else 128
+        cd = int(self.commands[0].shape[-1]) if self.commands else FEATURE_DIM
         n = t1 - t0
         return (np.stack(self.states[t0:t1]) if n else np.zeros((0, sd), np.float32),
                 np.stack(self.next_states[t0:t1]) if n else np.zeros((0, sd), np.float32),
@@ -93,15 +94,14 @@ class EpisodeRun:
         rewards = np.zeros(t, np.float32)
         if success and t:
             rewards[-1] = 1.0
-        sd = int(np.asarray(self.state).shape[-1])
-        cd = int(self.commands[0].shape[-1]) if self.commands else 128
+        states, next_states, commands, actions, _ = self.step_rows(0, t)
         return Episode(
             domain=self.domain_name,
             goal=self.goal,
-            states=np.stack(self.states) if t else np.zeros((0, sd), np.float32),
-            next_states=np.stack(self.next_states) if t else np.zeros((0, sd), np.float32),
-            commands=np.stack(self.commands) if t else np.zeros((0, cd), np.float32),
-            actions=np.asarray(self.actions, np.int64),
+            states=states,
+            next_states=next_states,
+            commands=commands,
+            actions=actions,
             rewards=rewards,
             success=bool(success),
             meta={
