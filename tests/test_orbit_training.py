@@ -231,3 +231,32 @@ def test_ablation_table_shows_spread_only_with_several_seeds():
     md = table_markdown(aggregate(cells), {"orbit": (95.2, 1.0, 66, 2)}, "t", "n")
     assert "| 85.0 ± 5.0 | 75 ± 5 | 2 | 95.2 ± 1.0 | 66 ± 2 |" in md
     assert "| 50.0 | 120 | 1 | - | - |" in md
+
+
+def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
+    """Eval-only rows read ORBIT's checkpoint; a finished checkpoint is re-evaluated, not retrained."""
+    import json
+
+    from interface.orbit.experiments import reusable_checkpoint, run_ablation
+
+    with pytest.raises(FileNotFoundError, match="run variant 'orbit'"):
+        run_ablation("nav", "tiny", [0], tmp_path, ["orbit_greedy"], episodes=10, progress=False)
+    # listed before "orbit" on purpose: run_ablation must still train ORBIT first
+    run_ablation("nav", "tiny", [0], tmp_path, ["orbit_greedy", "orbit"], episodes=20, progress=False)
+    trained = json.loads((tmp_path / "cells" / "orbit_seed0.json").read_text())
+    greedy = json.loads((tmp_path / "cells" / "orbit_greedy_seed0.json").read_text())
+    assert trained["greedy"] is False and "checkpoint_reused" not in trained
+    assert greedy["greedy"] is True and greedy["evaluated_checkpoint"] == "orbit_seed0.pt"
+    log_lines = (tmp_path / "logs" / "orbit_seed0.jsonl").read_text().count("\n")
+
+    (tmp_path / "cells" / "orbit_seed0.json").unlink()
+    result = run_ablation("nav", "tiny", [0], tmp_path, ["orbit"], episodes=20, progress=False)
+    again = json.loads((tmp_path / "cells" / "orbit_seed0.json").read_text())
+    assert again["checkpoint_reused"] == "orbit_seed0.pt"
+    assert again["success_rate"] == trained["success_rate"]  # same weights, same evaluation seed
+    assert (tmp_path / "logs" / "orbit_seed0.jsonl").read_text().count("\n") == log_lines  # no training
+    assert set(result["results"]) == {"orbit", "orbit_greedy"}
+
+    ckpt = tmp_path / "ckpt" / "orbit_seed0.pt"
+    assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", greedy=True)).cfg.greedy is True
+    assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", lr=1e-2)) is None

@@ -125,9 +125,13 @@ class OrbitConfig:
     awr_clip: float = 100.0
     """Clip of exp(beta2 * A) (IQL's value)."""
     greedy: bool = False
-    """Act with the policy's argmax instead of sampling. Paper silent; sampling is the default
-    because a greedy history-conditioned policy gets stuck on walls (nav BC: 4.6% greedy vs
-    48.8% sampled in our smoke run), and the paper's BC (72.5%) matches a sampled policy."""
+    """Act with the policy's argmax instead of sampling. Paper silent (its "we sample actions" is
+    about the PPO simulated user). Nav samples: a greedy history-conditioned policy gets stuck on
+    walls (nav BC: 4.6% greedy vs 48.8% sampled in our smoke run; cpu-scale ORBIT: see the
+    orbit_greedy row of results/ablation_cpu), and the paper's BC (72.5%) matches a sampled policy.
+    Lander acts greedily: at beta2 = 0.02 its AWR is BC, and sampling BC replays the directional
+    interface's decoding errors (quick-scale checkpoints, 500 episodes: greedy 85.0/60.2/73.4% vs
+    sampled 59.4/42.8/55.0% on seeds 0/1/2; results/lander_quick, rows orbit and orbit_greedy)."""
 
     # --- optimisation
     lr: float = 3e-4
@@ -192,7 +196,8 @@ DOMAIN_PRESETS: dict[str, dict] = {
     "lander": dict(state_dim=8, n_actions=4, latent_dim=1, traj_gru_hidden=512, traj_dropout=0.5,
                    history_window=200, hist_hidden2=512, value_hidden=256, policy_hidden=256,
                    beta1=0.001, beta2=0.02, beta3=0.01, reward_scheme="binary", value_sigmoid=True,
-                   rpe_weighting="halves", timeout_bootstraps=False, policy_batch_trajectories=16),
+                   rpe_weighting="halves", timeout_bootstraps=False, policy_batch_trajectories=16,
+                   greedy=True),
 }
 
 SCALE_STEPS: dict[str, dict] = {

@@ -43,6 +43,8 @@ ROW_NAMES = {
     "filtered_bc": "Filtered Behavior Cloning (Baseline) (Q2)",
     "vanilla_iql": "Vanilla IQL (Baseline) (Q3)",
     "orbit": "**ORBIT (Ours)**",
+    "orbit_greedy": "ORBIT, greedy actions (same checkpoint)",
+    "orbit_sampled": "ORBIT, sampled actions (same checkpoint)",
     "no_nda": "ORBIT w/o NDA (Q4)",
     "no_vib": "ORBIT w/o VIB (Q5)",
     "no_history_encoder": "ORBIT w/o Separate History Encoder (Q6)",
@@ -157,18 +159,74 @@ def smooth(xs: list[float], window: int = 20) -> list[float]:
 ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
 """Variants whose stage 1 is ORBIT's exactly: they reuse ORBIT's trained e_phi of the same seed."""
 
+ACTION_SELECTION_ROWS = {"orbit_greedy": True, "orbit_sampled": False}
+"""Evaluation-only rows: ORBIT's checkpoint of the same seed acting by argmax (True) or by
+sampling (False), whatever the domain preset says. The paper does not say how its interface
+picks an action, so the tables show both."""
+
+EVAL_ONLY_FIELDS = ("greedy",)
+"""OrbitConfig fields that change acting, not training: a checkpoint trained under a config that
+differs only in these is reused by `ablation_cell` instead of being retrained."""
+
+
+def reusable_checkpoint(path: Path | None, cfg: OrbitConfig) -> OrbitAgent | None:
+    """The agent saved at `path` if it was trained under `cfg` (up to EVAL_ONLY_FIELDS), else None.
+
+    Lets a changed evaluation setting be re-measured on finished cells without retraining."""
+    if path is None or not path.exists():
+        return None
+    agent = OrbitAgent.load(path)
+    saved, wanted = agent.cfg.to_dict(), cfg.to_dict()
+    for k in EVAL_ONLY_FIELDS:
+        saved.pop(k), wanted.pop(k)
+    if saved != wanted:
+        return None
+    for k in EVAL_ONLY_FIELDS:
+        setattr(agent.cfg, k, getattr(cfg, k))
+    return agent
+
+
+def evaluate_action_selection(variant: str, domain: str, seed: int, episodes: int,
+                              ckpt_dir: Path | None) -> dict:
+    """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
+    ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
+    if ckpt is None or not ckpt.exists():
+        raise FileNotFoundError(f"{variant} evaluates ORBIT's checkpoint of seed {seed}, which is missing "
+                                f"({ckpt}): run variant 'orbit' for that seed first")
+    agent = OrbitAgent.load(ckpt)
+    agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
+    return evaluate_saved(agent, domain, seed, episodes, evaluated_checkpoint=ckpt.name)
+
+
+def evaluate_saved(agent: OrbitAgent, domain: str, seed: int, episodes: int, **extra: Any) -> dict:
+    """A cell for an agent trained earlier: its evaluation plus the training facts in its meta."""
+    res = evaluate_interface(domain, agent.as_interface(), make_user(domain, "simulated", 0), episodes, seed)
+    res.update(train_s=float(agent.meta.get("train_time_s", 0.0)), greedy=agent.cfg.greedy,
+               dataset_success_rate=agent.meta.get("dataset_success_rate"),
+               dataset_episodes=agent.meta.get("n_episodes"), **extra)
+    return res
+
 
 def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: int,
                   log_dir: Path | None, progress: bool, datasets: dict,
                   ckpt_dir: Path | None = None) -> dict:
-    """Train one (variant, seed) and evaluate it on `episodes` simulated episodes."""
+    """Train one (variant, seed) and evaluate it on `episodes` simulated episodes.
+
+    A checkpoint already in ckpt_dir that was trained under the same config (reusable_checkpoint)
+    is evaluated instead of retrained."""
     user = make_user(domain, "simulated", 0)
     if variant == "directional":
         return evaluate_directional(domain, user, episodes, seed)
+    if variant in ACTION_SELECTION_ROWS:
+        return evaluate_action_selection(variant, domain, seed, episodes, ckpt_dir)
+    cfg = make_config(domain, variant, scale)
+    own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
+    reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
+    if reused is not None:
+        return evaluate_saved(reused, domain, seed, episodes, checkpoint_reused=own_ckpt.name)
     if seed not in datasets:
         datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
     data = datasets[seed]
-    cfg = make_config(domain, variant, scale)
     t0 = time.perf_counter()
     if variant == "no_pretraining":
         agent, curve = online_from_scratch(cfg, domain, user, cfg.online_episodes, seed, progress)
@@ -185,13 +243,13 @@ def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: in
             shared = OrbitAgent.load(orbit_ckpt)
         agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
         extra = {"encoder_shared_with_orbit": shared is not None}
-    if ckpt_dir is not None:
+    if own_ckpt is not None:
         agent.meta.update(variant=variant, scale=scale)
-        agent.save(ckpt_dir / f"{variant}_seed{seed}.pt")
+        agent.save(own_ckpt)
     train_s = time.perf_counter() - t0
     res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
     res.update(train_s=round(train_s, 1), dataset_success_rate=float(data.success.mean()),
-               dataset_episodes=int(data.n_episodes), **extra)
+               dataset_episodes=int(data.n_episodes), greedy=cfg.greedy, **extra)
     return res
 
 
@@ -234,7 +292,7 @@ def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str]
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    order = list(PAPER_TABLE_I)  # the paper's row order, whatever order the cells ran in
+    order = list(ROW_NAMES)  # the paper's row order, whatever order the cells ran in
     present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
     for v in sorted(present | set(variants), key=lambda v: order.index(v) if v in order else len(order)):
         for f in sorted((out / "cells").glob(f"{v}_seed*.json")):
@@ -268,6 +326,8 @@ def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants:
     (out / "cells").mkdir(parents=True, exist_ok=True)
     datasets: dict = {}
     result: dict = {}
+    # evaluation-only rows read ORBIT's checkpoint of the same seed, so they run after it
+    variants = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
     for seed in seeds:
         for v in variants:
             cell_path = out / "cells" / f"{v}_seed{seed}.json"

@@ -20,7 +20,7 @@ import typer
 
 ABLATION_ORDER = ["directional", "bc", "filtered_bc", "vanilla_iql", "orbit", "no_nda", "no_vib",
                   "no_history_encoder", "partial_traj_embedding", "end_to_end_encoder",
-                  "offline_500", "offline_100", "no_pretraining"]
+                  "offline_500", "offline_100", "no_pretraining", "orbit_greedy", "orbit_sampled"]
 
 
 def _threads(n: int) -> None:
