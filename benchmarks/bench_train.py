@@ -1,116 +1,116 @@
 """ORBIT training speed on this machine: gradient steps/s per stage, one fine-tuning update.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py [--steps 200] [--threads 1]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py [--steps 200] [--threads 1] [--out F]
 
-Uses the paper's navigation offline data recipe (10 directional interfaces x 100 episodes,
-simulated user) and the paper's network sizes; prints one JSON object.
+Times the real training functions of interface/orbit/pretrain.py (the same code `orbit
+pretrain` runs: samplers, schedulers, logging, caching) for a few hundred steps each, on the
+paper's navigation offline data recipe (10 directional interfaces x 100 episodes, simulated
+user) and the paper's network sizes, and extrapolates to the paper's step counts
+(50K / 200K / 200K). Prints one JSON object (and writes it to --out).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import importlib
 import json
 import os
+import sys
 import time
+from pathlib import Path
 
 import torch
 
 
-def rate(fn, steps: int) -> float:
-    fn()  # warm-up
+def timed(fn) -> float:
     t0 = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    return steps / (time.perf_counter() - t0)
+    fn()
+    return time.perf_counter() - t0
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=100, help="e_phi steps; values 5x, policy 2x / 5x")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--domain", default="nav")
+    ap.add_argument("--policy-batch-trajectories", type=int, default=None,
+                    help="override OrbitConfig.policy_batch_trajectories (0: per-step windows)")
+    ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     from interface.orbit import FineTuner, OrbitAgent, make_config
-    from interface.orbit import losses as L
     from interface.orbit.data import TrajectoryTensors
     from interface.orbit.experiments import OFFLINE_INTERFACES, collect_offline, make_user
-    from interface.orbit.pretrain import (
-        ValueConditioning,
-        encoder_loss,
-        full_embedding,
-        iql_losses,
-        policy_step_loss,
-        soft_update,
-    )
+
+    P = importlib.import_module("interface.orbit.pretrain")  # the package re-exports `pretrain`
 
     t0 = time.perf_counter()
     data = collect_offline(args.domain, [make_user(args.domain)], OFFLINE_INTERFACES[args.domain], 100, 0)
     collect_s = time.perf_counter() - t0
-    cfg = make_config(args.domain, "orbit", "paper")
+    over = {} if args.policy_batch_trajectories is None else \
+        {"policy_batch_trajectories": args.policy_batch_trajectories}
+    cfg = make_config(args.domain, "orbit", "paper", **over)
     tt = TrajectoryTensors.from_dataset(data, cfg)
-    agent = OrbitAgent(cfg).train()
+    torch.manual_seed(0)
+    agent = OrbitAgent(cfg)
     gen = torch.Generator().manual_seed(0)
-    opt = torch.optim.Adam(agent.parameters(), lr=cfg.lr, fused=True)
+    log = P.JsonlLogger(None)
+    S = args.steps
 
-    def enc_step():
-        batch = tt.subset(tt.sample_trajectories(cfg.encoder_batch, gen))
-        loss, *_ = encoder_loss(agent, batch, cfg, gen, True)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+    def stage(c: dataclasses.dataclass, fn) -> float:
+        fn(dataclasses.replace(c, encoder_steps=2, value_steps=2, policy_steps=2))  # warm-up
+        return timed(lambda: fn(c))
 
-    z = full_embedding(torch.zeros(tt.n, tt.t_max, cfg.latent_dim), tt.lengths)
-    cond = ValueConditioning("full", z, tt.lengths)
+    t_enc = stage(dataclasses.replace(cfg, encoder_steps=S),
+                  lambda c: P.train_trajectory_encoder(agent, tt, c, gen, log, progress=False))
+    t_embed = timed(lambda: P.value_conditioning(agent, tt, cfg))
+    cond = P.value_conditioning(agent, tt, cfg)
+    t_val = stage(dataclasses.replace(cfg, value_steps=5 * S),
+                  lambda c: P.train_values(agent, tt, cond, c, gen, log, c.value_steps, progress=False))
+    t_adv = timed(lambda: P.advantage_weights(agent, tt, cond, cfg))
+    w = P.advantage_weights(agent, tt, cond, cfg)
+    joint = dataclasses.replace(cfg, policy_steps=2 * S, history_encoder_steps=2 * S)
+    t_joint = stage(joint, lambda c: P.train_policy(agent, tt, w, dataclasses.replace(
+        c, history_encoder_steps=c.policy_steps), gen, log, progress=False))
+    t_cache = timed(lambda: P.history_embeddings(agent, tt, cfg))
+    cached = dataclasses.replace(cfg, policy_steps=5 * S, history_encoder_steps=0)
+    t_cached = stage(cached, lambda c: P.train_policy(agent, tt, w, c, gen, log, progress=False)) - t_cache
 
-    def value_step():
-        b, t = tt.sample_steps(cfg.batch_size, gen)
-        c, cn = cond(b, t)
-        lv, lq = iql_losses(agent, tt, b, t, c, cn, cfg)
-        opt.zero_grad(set_to_none=True)
-        (lv + lq).backward()
-        opt.step()
-        soft_update(agent.q_target, agent.q, cfg.target_tau)
-
-    w = torch.ones(tt.n_steps)
-    cache = torch.zeros(tt.n_steps, cfg.latent_dim)
-
-    def policy_step(cached: bool):
-        i = torch.randint(0, tt.n_steps, (cfg.batch_size,), generator=gen)
-        loss, _ = policy_step_loss(agent, tt, tt.flat_b[i], tt.flat_t[i], w[i], cfg,
-                                   cache[i] if cached else None)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    r_enc = rate(enc_step, args.steps)
-    r_val = rate(value_step, args.steps * 5)
-    r_pol_joint = rate(lambda: policy_step(False), args.steps * 2)
-    r_pol_cached = rate(lambda: policy_step(True), args.steps * 5)
-    paper_s = (cfg.encoder_steps / r_enc + cfg.value_steps / r_val + cfg.encoder_steps / r_pol_joint
-               + (cfg.policy_steps - cfg.encoder_steps) / r_pol_cached)
+    r_enc, r_val, r_joint, r_cached = S / t_enc, 5 * S / t_val, 2 * S / t_joint, 5 * S / max(t_cached, 1e-9)
+    hist = cfg.encoder_steps if cfg.history_encoder_steps is None else cfg.history_encoder_steps
+    stages_s = {"trajectory_encoder": cfg.encoder_steps / r_enc, "embed_dataset": t_embed,
+                "values": cfg.value_steps / r_val, "advantages": t_adv,
+                "policy_joint_history_encoder": hist / r_joint, "cache_history_embeddings": t_cache,
+                "policy_cached": (cfg.policy_steps - hist) / r_cached}
 
     ft = FineTuner(agent.eval(), data, seed=0)
-    eps = [data.episode(i) for i in range(6)]
+    eps = [data.episode(i) for i in range(11)]
     ft.update(eps[0])  # warm-up
-    times = []
-    for ep in eps[1:]:
-        t0 = time.perf_counter()
-        ft.update(ep)
-        times.append(time.perf_counter() - t0)
-    del L
-    print(json.dumps({
+    times = [ft.update(ep)["update_s"] for ep in eps[1:]]
+    result = {
+        "command": "python " + " ".join(sys.argv),
         "domain": args.domain, "threads": args.threads,
+        "policy_batch_trajectories": cfg.policy_batch_trajectories,
         "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "offline_data": {"episodes": data.n_episodes, "steps": data.n_steps, "collect_s": round(collect_s, 2)},
-        "steps_per_s": {"trajectory_encoder (batch 16 seq)": round(r_enc, 1),
-                        "iql_values (batch 256)": round(r_val, 1),
-                        "policy + history encoder (batch 256 x window)": round(r_pol_joint, 1),
-                        "policy, cached e_eta": round(r_pol_cached, 1)},
-        "paper_scale_pretrain_estimate_min": round(paper_s / 60, 1),
-        "finetune_update_s (n=m=20)": {"mean": round(sum(times) / len(times), 3), "max": round(max(times), 3)},
-    }, indent=2))
+        "steps_per_s": {f"trajectory_encoder (batch {cfg.encoder_batch} trajectories)": round(r_enc, 1),
+                        f"iql_values (batch {cfg.batch_size})": round(r_val, 1),
+                        "policy + history encoder": round(r_joint, 1),
+                        "policy, cached e_eta": round(r_cached, 1)},
+        "paper_steps": {"encoder": cfg.encoder_steps, "values": cfg.value_steps, "policy": cfg.policy_steps,
+                        "history_encoder_joint": hist},
+        "paper_scale_stage_min": {k: round(v / 60, 2) for k, v in stages_s.items()},
+        "paper_scale_pretrain_estimate_min": round(sum(stages_s.values()) / 60, 1),
+        "finetune_update_s (n=m=20, 10 updates)": {"mean": round(sum(times) / len(times), 3),
+                                                   "max": round(max(times), 3)},
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -77,10 +77,65 @@ def test_half_and_half_mix():
 def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
     ft = FineTuner(tiny_agent, nav_data, seed=0)
     ft.update(nav_data.episode(0), n_steps=1, m_steps=0)
-    batch, k = ft._batch(16)
+    batch, off = ft._batch(16)
+    k = len(off)
     assert k == 8 and batch.n == 16
+    assert torch.equal(batch.lengths[:k], ft.offline.lengths[off])  # offline ones come first
     b, _ = ft._transitions(batch, k, 256)
     assert int((b < k).sum()) == 128  # transitions: exactly half from the offline trajectories
+
+
+def test_finetune_trust_region_cache_matches_frozen_encoder(tiny_agent, nav_data):
+    """Cached e_phi_bar posteriors are what the frozen encoder gives on the batch itself."""
+    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    for i in range(3):
+        ft.update(nav_data.episode(i), n_steps=2, m_steps=0)
+    assert 0 < int(ft._frozen_done.sum()) <= 6 * 8  # only the trajectories drawn so far
+    batch, off = ft._batch(16)
+    k = len(off)
+    mu_c, std_c = ft._frozen_posteriors(off, batch.t_max + 5)  # longer than the batch: padded
+    with torch.no_grad():
+        mu, std, _ = ft.frozen_encoder(batch.states[:k], batch.commands[:k], batch.labels[:k])
+    valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:k, None]
+    assert mu_c.shape == (k, batch.t_max + 5, mu.shape[-1])
+    assert torch.allclose(mu_c[:, :batch.t_max][valid], mu[valid], atol=1e-6)
+    assert torch.allclose(std_c[:, :batch.t_max][valid], std[valid], atol=1e-6)
+    assert torch.all(std_c[:, batch.t_max:] == 1.0)
+
+
+def test_value_stage_single_backward_equals_two_optimisers(nav_data):
+    """train_values' one Adam over Q and V gives IQL's two-optimiser update exactly."""
+    import copy
+
+    from interface.orbit.data import TrajectoryTensors
+
+    P = __import__("importlib").import_module("interface.orbit.pretrain")
+    cfg = make_config("nav", "orbit", "tiny")
+    tt = TrajectoryTensors.from_dataset(nav_data, cfg)
+    torch.manual_seed(0)
+    a = OrbitAgent(cfg)
+    b = copy.deepcopy(a)
+    cond = P.ValueConditioning("full", torch.randn(tt.n, cfg.latent_dim), tt.lengths)
+    torch.manual_seed(1)  # the same dropout masks for both
+    P.train_values(a, tt, cond, cfg, torch.Generator().manual_seed(3), P.JsonlLogger(None), 5, progress=False)
+    torch.manual_seed(1)
+    gen = torch.Generator().manual_seed(3)
+    v_opt = torch.optim.Adam(b.v.parameters(), lr=cfg.lr, fused=True)
+    q_opt = torch.optim.Adam(b.q.parameters(), lr=cfg.lr, fused=True)
+    b.train()
+    for _ in range(5):
+        bb, t = tt.sample_steps(cfg.batch_size, gen)
+        c, cn = cond(bb, t)
+        lv, lq = P.iql_losses(b, tt, bb, t, c, cn, cfg)
+        v_opt.zero_grad()
+        lv.backward()
+        v_opt.step()
+        q_opt.zero_grad()
+        lq.backward()
+        q_opt.step()
+        P.soft_update(b.q_target, b.q, cfg.target_tau)
+    for (name, pa), pb in zip(a.named_parameters(), b.parameters(), strict=True):
+        assert torch.allclose(pa, pb, atol=1e-6), name
 
 
 def test_finetune_freezes_decoder_and_updates_policy(tiny_agent, nav_data):

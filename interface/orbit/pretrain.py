@@ -167,19 +167,18 @@ def iql_losses(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: t
 def train_values(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditioning, cfg: OrbitConfig,
                  gen: torch.Generator, log: JsonlLogger, steps: int, progress: bool = True,
                  start_step: int = 0) -> None:
-    v_opt = torch.optim.Adam(agent.v.parameters(), lr=cfg.lr, fused=True)  # constant lr (IQL)
-    q_opt = torch.optim.Adam(agent.q.parameters(), lr=cfg.lr, fused=True)
+    # One Adam and one backward for both losses: L_V reaches only V's weights and L_Q only Q's
+    # (each sees the other network through no_grad targets), and Adam is per-parameter, so this
+    # is the same update as IQL's two optimisers with half the autograd/optimiser calls.
+    opt = torch.optim.Adam([*agent.v.parameters(), *agent.q.parameters()], lr=cfg.lr, fused=True)  # constant lr
     agent.train()
     for step in tqdm(range(steps), desc="IQL Q/V", disable=not progress, mininterval=2):
         b, t = data.sample_steps(cfg.batch_size, gen)
         c, cn = cond(b, t)
         lv, lq = iql_losses(agent, data, b, t, c, cn, cfg)
-        v_opt.zero_grad(set_to_none=True)
-        lv.backward()
-        v_opt.step()
-        q_opt.zero_grad(set_to_none=True)
-        lq.backward()
-        q_opt.step()
+        opt.zero_grad(set_to_none=True)
+        (lv + lq).backward()
+        opt.step()
         soft_update(agent.q_target, agent.q, cfg.target_tau)
         if step % cfg.log_every == 0 or step == steps - 1:
             log.log("values", start_step + step, loss_v=lv.item(), loss_q=lq.item())
