@@ -38,3 +38,22 @@ def test_bad_inputs_fail_clearly(tmp_path):
                             "--variant", "nonsense"])
     assert r.exit_code == 2 and "unknown variant" in r.output
     assert not (tmp_path / "o.pt").exists()
+
+
+def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
+    """`orbit recorded --pretrained` fine-tunes an earlier run's checkpoint with its own beta4."""
+    import json
+
+    from interface.orbit.experiments import run_recorded
+
+    first = run_recorded(5, [0, 1], tmp_path / "a", scale="tiny", interfaces=2, episodes_per=5,
+                         online_episodes=2, progress=False)
+    assert first["pretrained_from"] is None and first["beta4"] == 0.0  # nav preset
+    ckpt = tmp_path / "a" / "pretrained.pt"
+    again = run_recorded(5, [0, 1], tmp_path / "b", scale="tiny", interfaces=2, episodes_per=5,
+                         online_episodes=2, progress=False, pretrained=ckpt, beta4=1.0)
+    assert again["pretrained_from"] == str(ckpt) and again["beta4"] == 1.0
+    assert not (tmp_path / "b" / "pretrain.jsonl").exists()  # no second pretraining
+    # same checkpoint, same evaluation seed: the same pretrained score
+    assert again["orbit_pretrained_target"]["success_rate"] == first["orbit_pretrained_target"]["success_rate"]
+    assert json.loads((tmp_path / "b" / "recorded.json").read_text())["beta4"] == 1.0

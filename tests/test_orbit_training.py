@@ -85,9 +85,23 @@ def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
     assert int((b < k).sum()) == 128  # transitions: exactly half from the offline trajectories
 
 
+def with_trust_region(agent: OrbitAgent):
+    """The paper's beta4 = 1 (the nav preset fine-tunes without a trust region)."""
+    import dataclasses
+
+    return dataclasses.replace(agent.cfg, beta4=1.0)
+
+
+def test_finetune_without_trust_region_skips_it(tiny_agent, nav_data):
+    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    assert ft.cfg.beta4 == 0.0
+    logs = ft.update(nav_data.episode(1), n_steps=2, m_steps=1)
+    assert "trust_region" not in logs and not ft._frozen_done.any()
+
+
 def test_finetune_trust_region_cache_matches_frozen_encoder(tiny_agent, nav_data):
     """Cached e_phi_bar posteriors are what the frozen encoder gives on the batch itself."""
-    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    ft = FineTuner(tiny_agent, nav_data, with_trust_region(tiny_agent), seed=0)
     for i in range(3):
         ft.update(nav_data.episode(i), n_steps=2, m_steps=0)
     assert 0 < int(ft._frozen_done.sum()) <= 6 * 8  # only the trajectories drawn so far
@@ -139,7 +153,7 @@ def test_value_stage_single_backward_equals_two_optimisers(nav_data):
 
 
 def test_finetune_freezes_decoder_and_updates_policy(tiny_agent, nav_data):
-    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    ft = FineTuner(tiny_agent, nav_data, with_trust_region(tiny_agent), seed=0)
     dec0 = {k: v.clone() for k, v in ft.agent.decoder.state_dict().items()}
     bar0 = {k: v.clone() for k, v in ft.frozen_encoder.state_dict().items()}
     enc0 = {k: v.clone() for k, v in ft.agent.traj_encoder.state_dict().items()}

@@ -157,7 +157,12 @@ class OrbitConfig:
     finetune_lr: float = 3e-4
     """Constant Adam learning rate online (user-study appendix: 3e-4)."""
     beta4: float = 1.0
-    """Trust-region weight KL(e_phi_bar || e_phi) on offline data."""
+    """Trust-region weight KL(e_phi_bar || e_phi) on offline data (paper: 1). Nav uses 0, a
+    deviation: with any trust region, 200 episodes of fine-tuning did not adapt to a new person.
+    Recorded gaze, participant 5, cpu-scale checkpoint pretrained on the other 7 (58% before
+    fine-tuning; results/diagnostics/finetune): 500-episode success after fine-tuning was
+    37 / 26% (seeds 0 / 1) at beta4 = 1, 47% at 0.1, 24% at 0.01, and 99.6 / 99.0% at 0.
+    A new simulated user (projection seed 1; 32% before): 31% at 1, 79% at 0.01, 83% at 0."""
     finetune_pool: int = 64
     """Trajectories per half (offline/online) whose embeddings are refreshed for the m policy steps."""
     online_from_scratch: bool = False
@@ -187,7 +192,7 @@ class OrbitConfig:
 DOMAIN_PRESETS: dict[str, dict] = {
     # beta2 and rpe_weighting deviate from the paper's nav values (see their docstrings)
     "nav": dict(state_dim=2, n_actions=4, latent_dim=2, history_window=30, beta1=0.005,
-                beta2=2.0, beta3=0.01, reward_scheme="neg", rpe_weighting="halves"),
+                beta2=2.0, beta3=0.01, reward_scheme="neg", rpe_weighting="halves", beta4=0.0),
     "pushing": dict(state_dim=4, n_actions=8, latent_dim=2, traj_gru_hidden=512, traj_dropout=0.5,
                     history_window=50, hist_hidden2=512, value_hidden=256, policy_hidden=256,
                     beta1=0.05, beta2=0.5, beta3=0.02, reward_scheme="neg", rpe_weighting="halves",

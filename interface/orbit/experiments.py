@@ -6,6 +6,7 @@ CLI (server/cli/learn.py) only parses arguments and writes files.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -344,29 +345,41 @@ def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants:
 # ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)
 def run_recorded(target: int, train_participants: list[int], out: Path, scale: str = "quick",
                  interfaces: int = 12, episodes_per: int = 100, online_episodes: int = 200,
-                 seed: int = 0, command: str = "", progress: bool = True) -> dict:
+                 seed: int = 0, command: str = "", progress: bool = True,
+                 pretrained: Path | None = None, beta4: float | None = None) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
-    against that person's own calibrated directional interface (20 samples per direction)."""
+    against that person's own calibrated directional interface (20 samples per direction).
+
+    pretrained: skip pretraining and fine-tune this checkpoint (made by an earlier run with the
+    same participants, scale and seed: the offline data is rebuilt for the 50/50 batches).
+    beta4: fine-tuning trust-region weight (default: the checkpoint's config)."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
     data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
-    cfg = make_config("nav", "orbit", scale)
-    agent = pretrain(data, cfg, seed, log_path=out / "pretrain.jsonl", progress=progress)
-    agent.save(out / "pretrained.pt")
+    if pretrained is not None:
+        agent = OrbitAgent.load(pretrained)
+        if agent.cfg.domain != "nav":
+            raise ValueError(f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav")
+    else:
+        agent = pretrain(data, make_config("nav", "orbit", scale), seed, log_path=out / "pretrain.jsonl",
+                         progress=progress)
+        agent.save(out / "pretrained.pt")
+    ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
     user = make_user("nav", "recorded", target, session="default")
     rng = np.random.default_rng(40_000 + seed)
     directional = evaluate_interface("nav", DirectionalInterface.calibrate("nav", user, rng, 20),
                                      user, 500, seed)
     offline_only = evaluate_interface("nav", agent.as_interface(), user, 500, seed)
-    tuner = FineTuner(agent, data, seed=seed)
+    tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
     tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
     succ = [c["success"] for c in curve]
     res = {"command": command, "scale": scale, "target_participant": target,
+           "pretrained_from": str(pretrained) if pretrained is not None else None, "beta4": ft_cfg.beta4,
            "train_participants": train_participants, "offline_episodes": data.n_episodes,
            "offline_success_rate": float(data.success.mean()),
            "directional_target": directional, "orbit_pretrained_target": offline_only,

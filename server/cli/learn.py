@@ -10,6 +10,7 @@ and write result files.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import sys
@@ -92,6 +93,7 @@ def finetune_cmd(
     out: Path = typer.Option(None, help="Learning-curve JSON (default: beside the checkpoint)."),
     save: Path = typer.Option(None, help="Also save the fine-tuned agent here."),
     threads: int = typer.Option(1, help="torch CPU threads."),
+    beta4: float = typer.Option(None, help="Trust-region weight (default: the checkpoint's config)."),
 ) -> None:
     """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
     from interface.orbit import FineTuner, OrbitAgent
@@ -104,13 +106,14 @@ def finetune_cmd(
         domain = agent.cfg.domain
         offline = _load_offline(db, domain)
         u = make_user(domain, user, participant, gaze_session)
-        tuner = FineTuner(agent, offline, seed=seed)
+        cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
+        tuner = FineTuner(agent, offline, cfg, seed=seed)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
         typer.echo(f"orbit finetune: {e}", err=True)
         raise typer.Exit(2) from e
     curve = run_online(agent, tuner, domain, u, episodes, seed, progress=sys.stderr.isatty())
     directional = evaluate_directional(domain, u, 500, seed)
-    res = {"command": _command_line(), "checkpoint": str(ckpt), "user": u.describe(),
+    res = {"command": _command_line(), "checkpoint": str(ckpt), "user": u.describe(), "beta4": cfg.beta4,
            "episodes": episodes, "curve": curve,
            "success_smoothed_20": smooth([c["success"] for c in curve]),
            "success_first50": sum(c["success"] for c in curve[:50]) / max(1, min(50, len(curve))),
@@ -169,8 +172,12 @@ def recorded_cmd(
     seed: int = typer.Option(0, help="Seed."),
     out: Path = typer.Option(Path("results/recorded"), help="Output folder."),
     threads: int = typer.Option(1, help="torch CPU threads."),
+    pretrained: Path = typer.Option(None, help="Skip pretraining: fine-tune this checkpoint (an earlier "
+                                               "run's pretrained.pt with the same --train, --scale, --seed)."),
+    beta4: float = typer.Option(None, help="Fine-tuning trust-region weight (default: the checkpoint's)."),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
+    from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import run_recorded
 
     _threads(threads)
@@ -178,8 +185,12 @@ def recorded_cmd(
     if target in people or not people:
         typer.echo("orbit recorded: --target must not be among --train (and --train is needed)", err=True)
         raise typer.Exit(2)
-    res = run_recorded(target, people, out, scale, interfaces, 100, episodes, seed, _command_line(),
-                       progress=sys.stderr.isatty())
+    try:
+        res = run_recorded(target, people, out, scale, interfaces, 100, episodes, seed, _command_line(),
+                           progress=sys.stderr.isatty(), pretrained=pretrained, beta4=beta4)
+    except (CheckpointError, ValueError) as e:
+        typer.echo(f"orbit recorded: {e}", err=True)
+        raise typer.Exit(2) from e
     typer.echo(f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
                f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
                f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
