@@ -49,6 +49,8 @@ def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
     first = run_recorded(5, [0, 1], tmp_path / "a", scale="tiny", interfaces=2, episodes_per=5,
                          online_episodes=2, progress=False)
     assert first["pretrained_from"] is None and first["beta4"] == 0.0  # nav preset
+    held = first["target_heldout_session"]
+    assert held["session"] == "offline" and held["orbit_finetuned"]["n_episodes"] == 500
     ckpt = tmp_path / "a" / "pretrained.pt"
     again = run_recorded(5, [0, 1], tmp_path / "b", scale="tiny", interfaces=2, episodes_per=5,
                          online_episodes=2, progress=False, pretrained=ckpt, beta4=1.0)

@@ -377,13 +377,23 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
     tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
+    # The online user replays the target's "default" recording, so the evaluations above draw
+    # from the gaze samples fine-tuning saw. Their "offline" recording was never used (the
+    # target is not among the training people): evaluating there tells adaptation to the
+    # person from memorising their samples.
+    heldout_user = make_user("nav", "recorded", target, session="offline")
+    heldout = {"session": "offline",
+               "directional": evaluate_interface("nav", DirectionalInterface.calibrate(
+                   "nav", heldout_user, np.random.default_rng(40_000 + seed), 20), heldout_user, 500, seed),
+               "orbit_pretrained": evaluate_interface("nav", agent.as_interface(), heldout_user, 500, seed),
+               "orbit_finetuned": evaluate_interface("nav", tuner.agent.as_interface(), heldout_user, 500, seed)}
     succ = [c["success"] for c in curve]
     res = {"command": command, "scale": scale, "target_participant": target,
            "pretrained_from": str(pretrained) if pretrained is not None else None, "beta4": ft_cfg.beta4,
            "train_participants": train_participants, "offline_episodes": data.n_episodes,
            "offline_success_rate": float(data.success.mean()),
            "directional_target": directional, "orbit_pretrained_target": offline_only,
-           "orbit_finetuned_target_eval": tuned,
+           "orbit_finetuned_target_eval": tuned, "target_heldout_session": heldout,
            "online_success_first50": float(np.mean(succ[:50])), "online_success_last50": float(np.mean(succ[-50:])),
            "online_curve": curve, "online_success_smoothed_20": smooth(succ),
            "mean_update_s": float(np.mean([c["update_s"] for c in curve])),

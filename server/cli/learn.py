@@ -194,7 +194,10 @@ def recorded_cmd(
     typer.echo(f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
                f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
                f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-               f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f} -> {out}")
+               f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out recording: "
+               f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, pretrained "
+               f"{res['target_heldout_session']['orbit_pretrained']['success_rate']:.3f}, fine-tuned "
+               f"{res['target_heldout_session']['orbit_finetuned']['success_rate']:.3f} -> {out}")
 
 
 def register(app: typer.Typer) -> None:
