@@ -59,3 +59,10 @@ def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
     # same checkpoint, same evaluation seed: the same pretrained score
     assert again["orbit_pretrained_target"]["success_rate"] == first["orbit_pretrained_target"]["success_rate"]
     assert json.loads((tmp_path / "b" / "recorded.json").read_text())["beta4"] == 1.0
+    # the held-out "pretrained" score is the checkpoint's own (measured before fine-tuning swaps weights)
+    from interface.orbit import OrbitAgent
+    from interface.orbit.experiments import evaluate_interface, make_user
+
+    fresh = evaluate_interface("nav", OrbitAgent.load(ckpt).as_interface(),
+                               make_user("nav", "recorded", 5, session="offline"), 500, 0)
+    assert again["target_heldout_session"]["orbit_pretrained"]["success_rate"] == fresh["success_rate"]

@@ -110,12 +110,15 @@ def evaluate_directional(domain: str, user: Any, episodes: int, seed: int) -> di
 def run_online(agent: OrbitAgent, tuner: FineTuner, domain: str, user: Any, episodes: int, seed: int,
                steps_fn: Callable[[int], tuple[int, int]] | None = None,
                progress: bool = True) -> list[dict]:
-    """The live loop in simulation: one episode with the current policy, update, swap weights."""
+    """The live loop in simulation: one episode with the current policy, update, swap weights.
+
+    The tuner's weights are loaded into `agent` after every update (as the server does), so
+    evaluate the pretrained agent before calling this."""
     from tqdm import tqdm
 
     from interface.rollout import rollout
 
-    live = agent.as_interface()  # the acting copy; the tuner trains its own
+    live = agent.as_interface()  # acts with `agent`, whose policy weights are swapped in place
     rng = np.random.default_rng(30_000 + seed)
     curve = []
     prev_len = None
@@ -374,19 +377,19 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
     directional = evaluate_interface("nav", DirectionalInterface.calibrate("nav", user, rng, 20),
                                      user, 500, seed)
     offline_only = evaluate_interface("nav", agent.as_interface(), user, 500, seed)
-    tuner = FineTuner(agent, data, ft_cfg, seed=seed)
-    curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
-    tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
-    # The online user replays the target's "default" recording, so the evaluations above draw
-    # from the gaze samples fine-tuning saw. Their "offline" recording was never used (the
-    # target is not among the training people): evaluating there tells adaptation to the
-    # person from memorising their samples.
+    # The online user replays the target's "default" recording, so the evaluations on `user`
+    # draw from the gaze samples fine-tuning sees. Their "offline" recording is never used (the
+    # target is not among the training people): scores there tell adapting to the person from
+    # memorising their samples.
     heldout_user = make_user("nav", "recorded", target, session="offline")
     heldout = {"session": "offline",
                "directional": evaluate_interface("nav", DirectionalInterface.calibrate(
                    "nav", heldout_user, np.random.default_rng(40_000 + seed), 20), heldout_user, 500, seed),
-               "orbit_pretrained": evaluate_interface("nav", agent.as_interface(), heldout_user, 500, seed),
-               "orbit_finetuned": evaluate_interface("nav", tuner.agent.as_interface(), heldout_user, 500, seed)}
+               "orbit_pretrained": evaluate_interface("nav", agent.as_interface(), heldout_user, 500, seed)}
+    tuner = FineTuner(agent, data, ft_cfg, seed=seed)
+    curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
+    tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
+    heldout["orbit_finetuned"] = evaluate_interface("nav", tuner.agent.as_interface(), heldout_user, 500, seed)
     succ = [c["success"] for c in curve]
     res = {"command": command, "scale": scale, "target_participant": target,
            "pretrained_from": str(pretrained) if pretrained is not None else None, "beta4": ft_cfg.beta4,
