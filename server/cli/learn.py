@@ -136,7 +136,8 @@ def ablate_cmd(
     only_seed: list[int] = typer.Option([], help="Repeatable: run just these seeds (parallel processes "
                                                   "may share --out; the table merges every finished cell)."),
     out: Path = typer.Option(..., help="Output folder (ablation.json, ablation.md, logs/)."),
-    variants: str = typer.Option("", help="Comma-separated subset (default: all for nav; directional,orbit for lander)."),
+    variants: str = typer.Option("", help="Comma-separated subset (default: all for nav but orbit_sampled; "
+                                            "directional,orbit,orbit_sampled for lander)."),
     episodes: int = typer.Option(500, help="Evaluation episodes per seed."),
     threads: int = typer.Option(1, help="torch CPU threads."),
     table_only: bool = typer.Option(False, help="Only rebuild ablation.md/json from the finished cells."),
@@ -145,7 +146,11 @@ def ablate_cmd(
     from interface.orbit.experiments import run_ablation
 
     _threads(threads)
-    vs = [v for v in variants.split(",") if v] or (ABLATION_ORDER if domain == "nav" else ["directional", "orbit"])
+    # defaults: every nav row (ORBIT's preset samples, so "orbit_sampled" would repeat "orbit");
+    # lander: Table II's two rows, plus sampling (its preset acts greedily)
+    vs = [v for v in variants.split(",") if v] or (
+        [v for v in ABLATION_ORDER if v != "orbit_sampled"] if domain == "nav"
+        else ["directional", "orbit", "orbit_sampled"])
     bad = [v for v in vs if v not in ABLATION_ORDER]
     if bad:
         typer.echo(f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True)
