@@ -77,10 +77,8 @@ def test_half_and_half_mix():
 def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
     ft = FineTuner(tiny_agent, nav_data, seed=0)
     ft.update(nav_data.episode(0), n_steps=1, m_steps=0)
-    batch, off = ft._batch(16)
-    k = len(off)
+    batch, k = ft._batch(16)
     assert k == 8 and batch.n == 16
-    assert torch.equal(batch.lengths[:k], ft.offline.lengths[off])  # offline ones come first
     b, _ = ft._transitions(batch, k, 256)
     assert int((b < k).sum()) == 128  # transitions: exactly half from the offline trajectories
 
@@ -96,25 +94,7 @@ def test_finetune_without_trust_region_skips_it(tiny_agent, nav_data):
     ft = FineTuner(tiny_agent, nav_data, seed=0)
     assert ft.cfg.beta4 == 0.0
     logs = ft.update(nav_data.episode(1), n_steps=2, m_steps=1)
-    assert "trust_region" not in logs and not ft._frozen_done.any()
-
-
-def test_finetune_trust_region_cache_matches_frozen_encoder(tiny_agent, nav_data):
-    """Cached e_phi_bar posteriors are what the frozen encoder gives on the batch itself."""
-    ft = FineTuner(tiny_agent, nav_data, with_trust_region(tiny_agent), seed=0)
-    for i in range(3):
-        ft.update(nav_data.episode(i), n_steps=2, m_steps=0)
-    assert 0 < int(ft._frozen_done.sum()) <= 6 * 8  # only the trajectories drawn so far
-    batch, off = ft._batch(16)
-    k = len(off)
-    mu_c, std_c = ft._frozen_posteriors(off, batch.t_max + 5)  # longer than the batch: padded
-    with torch.no_grad():
-        mu, std, _ = ft.frozen_encoder(batch.states[:k], batch.commands[:k], batch.labels[:k])
-    valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:k, None]
-    assert mu_c.shape == (k, batch.t_max + 5, mu.shape[-1])
-    assert torch.allclose(mu_c[:, :batch.t_max][valid], mu[valid], atol=1e-6)
-    assert torch.allclose(std_c[:, :batch.t_max][valid], std[valid], atol=1e-6)
-    assert torch.all(std_c[:, batch.t_max:] == 1.0)
+    assert "trust_region" not in logs
 
 
 def test_value_stage_single_backward_equals_two_optimisers(nav_data):

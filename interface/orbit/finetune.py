@@ -15,9 +15,6 @@ Choices the paper leaves open (documented here):
 * For the m policy steps the embeddings of a pool of `finetune_pool` offline trajectories
   and the `finetune_pool` most recent online ones are refreshed once per update.
 * Learning rates are constant (user-study appendix: "a constant learning rate of 3e-4").
-* The trust region's frozen posteriors e_phi_bar(z_t | tau) of offline trajectories never change
-  (frozen weights, eval mode), so each is computed the first time its trajectory is drawn and
-  kept (`_frozen_posteriors`): a GRU pass per encoder step saved, same numbers.
 """
 
 from __future__ import annotations
@@ -28,7 +25,6 @@ import threading
 import time
 
 import torch
-import torch.nn.functional as F
 
 from interface.dataset import Episode, TrajectoryDataset
 from interface.orbit import losses as L
@@ -88,10 +84,6 @@ class FineTuner:
         self._lock = threading.Lock()
         self._policy_sd = a.policy_state_dict()
         self.n_updates = 0
-        if self.offline is not None:  # trust-region cache, filled on first use
-            shape = (self.offline.n, self.offline.t_max, self.cfg.latent_dim)
-            self._frozen_mu, self._frozen_std = torch.zeros(shape), torch.ones(shape)
-            self._frozen_done = torch.zeros(self.offline.n, dtype=torch.bool)
 
     @property
     def n_offline(self) -> int:
@@ -122,32 +114,15 @@ class FineTuner:
             return logs
 
     # ------------------------------------------------------------------
-    def _batch(self, n: int) -> tuple[TrajectoryTensors, torch.Tensor]:
-        """A mini-batch of trajectories: first the offline ones (their indices returned), then online."""
+    def _batch(self, n: int) -> tuple[TrajectoryTensors, int]:
+        """A mini-batch of trajectories: first `k` offline, the rest online."""
         off, on = half_and_half(n, self.n_offline, self.online.n, self.gen)
         parts = []
         if len(off):
             parts.append(self.offline.subset(off))
         parts.append(self.online.subset(on))
         batch = parts[0] if len(parts) == 1 else merge(*parts)
-        return batch, off
-
-    @torch.no_grad()
-    def _frozen_posteriors(self, off: torch.Tensor, t_max: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """e_phi_bar's mean and std on offline trajectories `off`, (len(off), t_max, k); padding
-        steps are (0, 1), which the trust region's mask ignores."""
-        todo = torch.unique(off[~self._frozen_done[off]])
-        if len(todo):
-            sub = self.offline.subset(todo)
-            mu, std, _ = self.frozen_encoder(sub.states, sub.commands, sub.labels)
-            self._frozen_mu[todo, :sub.t_max], self._frozen_std[todo, :sub.t_max] = mu, std
-            self._frozen_done[todo] = True
-        T = min(t_max, self.offline.t_max)
-        mu, std = self._frozen_mu[off, :T], self._frozen_std[off, :T]
-        if T < t_max:  # an online episode in the batch is longer than every offline one
-            pad = (0, 0, 0, t_max - T)
-            mu, std = F.pad(mu, pad), F.pad(std, pad, value=1.0)
-        return mu, std
+        return batch, len(off)
 
     def _steps(self, n: int, m: int) -> dict:
         cfg, a, gen = self.cfg, self.agent, self.gen
@@ -155,13 +130,14 @@ class FineTuner:
         a.train()
         # ---- lines 8-12: n steps on e_phi (RPE + VIB + TR) and IQL
         for _ in range(n):
-            batch, off = self._batch(cfg.encoder_batch)
-            k = len(off)
+            batch, k = self._batch(cfg.encoder_batch)
             use_nda = cfg.use_nda and batch.n >= 2
             loss, enc_logs, _, valid = encoder_loss(a, batch, cfg, gen, use_nda)
             mu, std = enc_logs.pop("_mu"), enc_logs.pop("_std")
             if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
-                mu_bar, std_bar = self._frozen_posteriors(off, batch.t_max)
+                with torch.no_grad():
+                    mu_bar, std_bar, _ = self.frozen_encoder(batch.states[:k], batch.commands[:k],
+                                                             batch.labels[:k])
                 tr = L.trust_region_loss(mu_bar, std_bar, mu[:k], std[:k], valid[:k])
                 loss = loss + cfg.beta4 * tr
                 enc_logs["trust_region"] = tr.item()
