@@ -85,10 +85,13 @@ def main() -> None:
                 "policy_joint_history_encoder": hist / r_joint, "cache_history_embeddings": t_cache,
                 "policy_cached": (cfg.policy_steps - hist) / r_cached}
 
-    ft = FineTuner(agent.eval(), data, seed=0)
     eps = [data.episode(i) for i in range(11)]
-    ft.update(eps[0])  # warm-up
-    times = [ft.update(ep)["update_s"] for ep in eps[1:]]
+
+    def update_times(beta4: float) -> dict:
+        ft = FineTuner(agent.eval(), data, dataclasses.replace(cfg, beta4=beta4), seed=0)
+        ft.update(eps[0])  # warm-up
+        times = [ft.update(ep)["update_s"] for ep in eps[1:]]
+        return {"mean": round(sum(times) / len(times), 3), "max": round(max(times), 3)}
     result = {
         "command": "python " + " ".join(sys.argv),
         "domain": args.domain, "threads": args.threads,
@@ -103,8 +106,8 @@ def main() -> None:
                         "history_encoder_joint": hist},
         "paper_scale_stage_min": {k: round(v / 60, 2) for k, v in stages_s.items()},
         "paper_scale_pretrain_estimate_min": round(sum(stages_s.values()) / 60, 1),
-        "finetune_update_s (n=m=20, 10 updates)": {"mean": round(sum(times) / len(times), 3),
-                                                   "max": round(max(times), 3)},
+        f"finetune_update_s (n=m=20, 10 updates, preset beta4 = {cfg.beta4:g})": update_times(cfg.beta4),
+        "finetune_update_s (n=m=20, 10 updates, paper's trust region beta4 = 1)": update_times(1.0),
     }
     text = json.dumps(result, indent=2)
     print(text)
