@@ -38,6 +38,9 @@ def test_bad_inputs_fail_clearly(tmp_path):
                             "--variant", "nonsense"])
     assert r.exit_code == 2 and "unknown variant" in r.output
     assert not (tmp_path / "o.pt").exists()
+    r = runner.invoke(app, ["recorded", "--pretrained", str(bad), "--scale", "tiny", "--out", str(tmp_path / "rec")])
+    assert r.exit_code == 2 and "not a readable torch checkpoint" in r.output
+    assert not (tmp_path / "rec" / "recorded.json").exists()
 
 
 def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):

@@ -361,13 +361,13 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
-    data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
-    if pretrained is not None:
+    if pretrained is not None:  # checked before the offline data is collected: fail fast
         agent = OrbitAgent.load(pretrained)
         if agent.cfg.domain != "nav":
             raise ValueError(f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav")
-    else:
+    train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
+    data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
+    if pretrained is None:
         agent = pretrain(data, make_config("nav", "orbit", scale), seed, log_path=out / "pretrain.jsonl",
                          progress=progress)
         agent.save(out / "pretrained.pt")
