@@ -23,10 +23,11 @@ from pathlib import Path
 import torch
 
 
-def timed(fn) -> float:
+def timed(fn) -> tuple[float, object]:
+    """(seconds, result) of one call."""
     t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
+    out = fn()
+    return time.perf_counter() - t0, out
 
 
 def main() -> None:
@@ -59,22 +60,20 @@ def main() -> None:
     log = P.JsonlLogger(None)
     S = args.steps
 
-    def stage(c: dataclasses.dataclass, fn) -> float:
+    def stage(c, fn) -> float:
         fn(dataclasses.replace(c, encoder_steps=2, value_steps=2, policy_steps=2))  # warm-up
-        return timed(lambda: fn(c))
+        return timed(lambda: fn(c))[0]
 
     t_enc = stage(dataclasses.replace(cfg, encoder_steps=S),
                   lambda c: P.train_trajectory_encoder(agent, tt, c, gen, log, progress=False))
-    t_embed = timed(lambda: P.value_conditioning(agent, tt, cfg))
-    cond = P.value_conditioning(agent, tt, cfg)
+    t_embed, cond = timed(lambda: P.value_conditioning(agent, tt, cfg))
     t_val = stage(dataclasses.replace(cfg, value_steps=5 * S),
                   lambda c: P.train_values(agent, tt, cond, c, gen, log, c.value_steps, progress=False))
-    t_adv = timed(lambda: P.advantage_weights(agent, tt, cond, cfg))
-    w = P.advantage_weights(agent, tt, cond, cfg)
+    t_adv, w = timed(lambda: P.advantage_weights(agent, tt, cond, cfg))
+    # e_eta trains jointly for min(history_encoder_steps, policy_steps): every step, warm-up included
     joint = dataclasses.replace(cfg, policy_steps=2 * S, history_encoder_steps=2 * S)
-    t_joint = stage(joint, lambda c: P.train_policy(agent, tt, w, dataclasses.replace(
-        c, history_encoder_steps=c.policy_steps), gen, log, progress=False))
-    t_cache = timed(lambda: P.history_embeddings(agent, tt, cfg))
+    t_joint = stage(joint, lambda c: P.train_policy(agent, tt, w, c, gen, log, progress=False))
+    t_cache, _ = timed(lambda: P.history_embeddings(agent, tt, cfg))
     cached = dataclasses.replace(cfg, policy_steps=5 * S, history_encoder_steps=0)
     t_cached = stage(cached, lambda c: P.train_policy(agent, tt, w, c, gen, log, progress=False)) - t_cache
 

@@ -180,17 +180,18 @@ def reusable_checkpoint(path: Path | None, cfg: OrbitConfig) -> OrbitAgent | Non
     if path is None or not path.exists():
         return None
     agent = OrbitAgent.load(path)
-    saved, wanted = agent.cfg.to_dict(), cfg.to_dict()
-    for k in EVAL_ONLY_FIELDS:
-        saved.pop(k), wanted.pop(k)
-    if saved != wanted:
+
+    def training_fields(c: OrbitConfig) -> dict:
+        return {k: v for k, v in c.to_dict().items() if k not in EVAL_ONLY_FIELDS}
+
+    if training_fields(agent.cfg) != training_fields(cfg):
         return None
     for k in EVAL_ONLY_FIELDS:
         setattr(agent.cfg, k, getattr(cfg, k))
     return agent
 
 
-def evaluate_action_selection(variant: str, domain: str, seed: int, episodes: int,
+def evaluate_action_selection(variant: str, domain: str, user: Any, seed: int, episodes: int,
                               ckpt_dir: Path | None) -> dict:
     """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
@@ -199,12 +200,12 @@ def evaluate_action_selection(variant: str, domain: str, seed: int, episodes: in
                                 f"({ckpt}): run variant 'orbit' for that seed first")
     agent = OrbitAgent.load(ckpt)
     agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
-    return evaluate_saved(agent, domain, seed, episodes, evaluated_checkpoint=ckpt.name)
+    return evaluate_saved(agent, domain, user, seed, episodes, evaluated_checkpoint=ckpt.name)
 
 
-def evaluate_saved(agent: OrbitAgent, domain: str, seed: int, episodes: int, **extra: Any) -> dict:
+def evaluate_saved(agent: OrbitAgent, domain: str, user: Any, seed: int, episodes: int, **extra: Any) -> dict:
     """A cell for an agent trained earlier: its evaluation plus the training facts in its meta."""
-    res = evaluate_interface(domain, agent.as_interface(), make_user(domain, "simulated", 0), episodes, seed)
+    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
     res.update(train_s=float(agent.meta.get("train_time_s", 0.0)), greedy=agent.cfg.greedy,
                dataset_success_rate=agent.meta.get("dataset_success_rate"),
                dataset_episodes=agent.meta.get("n_episodes"), **extra)
@@ -222,12 +223,12 @@ def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: in
     if variant == "directional":
         return evaluate_directional(domain, user, episodes, seed)
     if variant in ACTION_SELECTION_ROWS:
-        return evaluate_action_selection(variant, domain, seed, episodes, ckpt_dir)
+        return evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir)
     cfg = make_config(domain, variant, scale)
     own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
     reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
     if reused is not None:
-        return evaluate_saved(reused, domain, seed, episodes, checkpoint_reused=own_ckpt.name)
+        return evaluate_saved(reused, domain, user, seed, episodes, checkpoint_reused=own_ckpt.name)
     if seed not in datasets:
         datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
     data = datasets[seed]
@@ -372,24 +373,27 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
                          progress=progress)
         agent.save(out / "pretrained.pt")
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
+
+    def score(interface: Any, u: Any) -> dict:
+        return evaluate_interface("nav", interface, u, 500, seed)
+
+    def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
+        return score(DirectionalInterface.calibrate("nav", u, np.random.default_rng(40_000 + seed), 20), u)
+
     user = make_user("nav", "recorded", target, session="default")
-    rng = np.random.default_rng(40_000 + seed)
-    directional = evaluate_interface("nav", DirectionalInterface.calibrate("nav", user, rng, 20),
-                                     user, 500, seed)
-    offline_only = evaluate_interface("nav", agent.as_interface(), user, 500, seed)
+    directional = directional_of(user)
+    offline_only = score(agent.as_interface(), user)
     # The online user replays the target's "default" recording, so the evaluations on `user`
     # draw from the gaze samples fine-tuning sees. Their "offline" recording is never used (the
     # target is not among the training people): scores there tell adapting to the person from
     # memorising their samples.
     heldout_user = make_user("nav", "recorded", target, session="offline")
-    heldout = {"session": "offline",
-               "directional": evaluate_interface("nav", DirectionalInterface.calibrate(
-                   "nav", heldout_user, np.random.default_rng(40_000 + seed), 20), heldout_user, 500, seed),
-               "orbit_pretrained": evaluate_interface("nav", agent.as_interface(), heldout_user, 500, seed)}
+    heldout = {"session": "offline", "directional": directional_of(heldout_user),
+               "orbit_pretrained": score(agent.as_interface(), heldout_user)}
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
-    tuned = evaluate_interface("nav", tuner.agent.as_interface(), user, 500, seed)
-    heldout["orbit_finetuned"] = evaluate_interface("nav", tuner.agent.as_interface(), heldout_user, 500, seed)
+    tuned = score(tuner.agent.as_interface(), user)
+    heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
     res = {"command": command, "scale": scale, "target_participant": target,
            "pretrained_from": str(pretrained) if pretrained is not None else None, "beta4": ft_cfg.beta4,
