@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import json
 import math
+import sqlite3
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -201,6 +203,23 @@ def _statuses(status: str | Sequence[str] | None) -> tuple[str, ...] | None:
 # --------------------------------------------------------------------------- the store
 
 
+def _enable_wal(cur: sqlite3.Cursor, timeout_s: float) -> None:
+    """PRAGMA journal_mode=WAL, retried while another connection holds the lock.
+
+    Switching a new file to WAL needs an exclusive lock, and SQLite reports "database is locked"
+    at once instead of waiting on the busy timeout: several connections opening a fresh store
+    together (threads or processes) failed about 1 time in 10 without this."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as e:
+            if "locked" not in str(e) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.01)
+
+
 class EpisodeStore:
     """The episode store. `EpisodeStore("runs/study.db")` or `EpisodeStore("postgresql://...")`.
 
@@ -227,7 +246,7 @@ class EpisodeStore:
         except Exception as e:  # bad URL, missing driver
             raise StoreError(f"cannot open store {self._safe_url()}: {e}") from e
         if self.is_sqlite:
-            self._install_sqlite_hooks(self.engine, sqlite_synchronous.upper())
+            self._install_sqlite_hooks(self.engine, sqlite_synchronous.upper(), busy_timeout_s)
         try:
             self._check_and_create_schema()
         except DatabaseError as e:
@@ -273,13 +292,13 @@ class EpisodeStore:
         self.engine.dispose()
 
     @staticmethod
-    def _install_sqlite_hooks(engine: Engine, synchronous: str) -> None:
+    def _install_sqlite_hooks(engine: Engine, synchronous: str, busy_timeout_s: float) -> None:
         @event.listens_for(engine, "connect")
         def _on_connect(dbapi_conn: Any, _record: Any) -> None:
             dbapi_conn.isolation_level = None  # the store emits BEGIN itself (see "begin")
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA foreign_keys=ON")
-            cur.execute("PRAGMA journal_mode=WAL")
+            _enable_wal(cur, busy_timeout_s)
             cur.execute(f"PRAGMA synchronous={synchronous}")
             cur.close()
 
