@@ -250,26 +250,43 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
     assert hasattr(agent, "discriminator")
 
 
-@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_fast_gru_matches_nn_gru(dtype):
-    """The hand-written BPTT of the trajectory encoder's GRU gives nn.GRU's outputs and gradients."""
+@pytest.mark.parametrize("hidden,steps", [(5, 11), (64, 60)])
+def test_compiled_gru_matches_nn_gru(hidden, steps):
+    """The compiled GRU loops of the trajectory encoder give nn.GRU's outputs and gradients
+    (nn.GRU in float64 as the reference) within each sequence's length, and 0 past it."""
     from interface.orbit.networks import gru_sequence
 
     torch.manual_seed(0)
-    gru = torch.nn.GRU(7, 5, batch_first=True).to(dtype)
-    x = torch.randn(3, 11, 7, dtype=dtype, requires_grad=True)
-    w = torch.randn(3, 11, 5, dtype=dtype)
-    out, _ = gru(x)
-    (out * w).sum().backward()
-    ref = [x.grad.clone()] + [p.grad.clone() for p in gru.parameters()]
-    x.grad = None
-    gru.zero_grad()
-    out2 = gru_sequence(gru, x)
-    (out2 * w).sum().backward()
-    tol = 1e-10 if dtype == torch.float64 else 1e-5
-    assert torch.allclose(out, out2, atol=tol)
-    for a, b in zip(ref, [x.grad] + [p.grad for p in gru.parameters()], strict=True):
-        assert b is not None and torch.allclose(a, b, atol=tol)
+    gru = torch.nn.GRU(7, hidden, batch_first=True)
+    ref_gru = torch.nn.GRU(7, hidden, batch_first=True).double()
+    ref_gru.load_state_dict(gru.state_dict())
+    lengths = torch.tensor([steps, 1, steps // 2, steps - 1])
+    inside = (torch.arange(steps)[None, :] < lengths[:, None])[..., None]
+    x = torch.randn(4, steps, 7)
+    w = torch.randn(4, steps, hidden)
+    x64 = x.double().requires_grad_(True)
+    out_ref, _ = ref_gru(x64)
+    (out_ref * w.double() * inside).sum().backward()
+    x32 = x.clone().requires_grad_(True)
+    out = gru_sequence(gru, x32, lengths)
+    (out * w).sum().backward()  # the weights past each length must not matter
+    assert torch.allclose(out, (out_ref * inside).float(), atol=1e-5)
+    assert (out[~inside.expand_as(out)] == 0).all()
+    grads = [x32.grad] + [p.grad for p in gru.parameters()]
+    refs = [x64.grad] + [p.grad for p in ref_gru.parameters()]
+    for g, r in zip(grads, refs, strict=True):
+        assert g is not None and torch.allclose(g.double(), r, atol=1e-4, rtol=1e-4), (g - r).abs().max()
+
+
+def test_gru_sequence_falls_back_to_nn_gru_for_float64():
+    from interface.orbit.networks import gru_sequence
+
+    torch.manual_seed(0)
+    gru = torch.nn.GRU(3, 4, batch_first=True).double()
+    x = torch.randn(2, 5, 3, dtype=torch.float64)
+    out = gru_sequence(gru, x, torch.tensor([5, 2]))
+    ref, _ = gru(x)
+    assert torch.equal(out[0], ref[0]) and torch.equal(out[1, :2], ref[1, :2]) and (out[1, 2:] == 0).all()
 
 
 def test_ablation_table_shows_spread_only_with_several_seeds():

@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from interface.orbit import gru_kernels
 from interface.orbit.config import OrbitConfig
 
 MIN_STD = 1e-3
@@ -34,65 +35,51 @@ def split_gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class _GRUSequence(torch.autograd.Function):
-    """One-layer batch-first GRU over a whole sequence from h0 = 0, with a hand-written BPTT.
-
-    Why: the trajectory encoder is the slowest part of pretraining and of every fine-tuning
-    update, and autograd through nn.GRU on CPU records many small ops per time step and forms
-    the weight gradients one step at a time. Here the forward pass is the fused native GRU
-    (no graph), the gates are recomputed for all steps at once from its outputs, the backward
-    loop does ~10 small ops per step, and the weight gradients are a few large matmuls. Same
-    maths as nn.GRU (tests/test_orbit_training.py checks outputs and gradients against it).
+    """One-layer batch-first GRU from h0 = 0 over sequences of given lengths, with compiled
+    forward and BPTT loops (interface/orbit/gru_kernels.py says why). Outputs past a
+    sequence's length are 0. The large matmuls (input gates, weight gradients) stay in torch.
     """
 
     @staticmethod
-    def forward(ctx, x, w_ih, w_hh, b_ih, b_hh):
-        h0 = x.new_zeros(1, x.shape[0], w_hh.shape[1])
-        out, _ = torch._VF.gru(x, h0, [w_ih, w_hh, b_ih, b_hh], True, 1, 0.0, False, False, True)
-        ctx.save_for_backward(x, w_ih, w_hh, b_ih, b_hh, out)
+    def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
+        B, T, D = x.shape
+        H = w_hh.shape[1]
+        gi = torch.addmm(b_ih, x.reshape(B * T, D), w_ih.t()).view(B, T, 3 * H)
+        lens = lengths.to(torch.int64).numpy()
+        order = np.argsort(-lens, kind="stable")
+        out, *gates = gru_kernels.gru_forward(gi.detach().numpy(), w_hh.detach().t().contiguous().numpy(),
+                                              b_hh.detach().numpy(), order, lens)
+        ctx.gates, ctx.order, ctx.lens = gates, order, lens
+        out = torch.from_numpy(out)
+        ctx.save_for_backward(x, w_ih, w_hh, out)  # autograd checks these are not changed in place
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, w_ih, w_hh, b_ih, b_hh, out = ctx.saved_tensors
+        x, w_ih, w_hh, out = ctx.saved_tensors
         B, T, D = x.shape
-        H = w_hh.shape[1]
-        h_prev = torch.cat([out.new_zeros(B, 1, H), out[:, :-1]], 1)  # (B,T,H)
-        gi = torch.addmm(b_ih, x.reshape(B * T, D), w_ih.t()).view(B, T, 3 * H)
-        gh = torch.addmm(b_hh, h_prev.reshape(B * T, H), w_hh.t()).view(B, T, 3 * H)
-        rz = torch.sigmoid(gi[..., :2 * H] + gh[..., :2 * H])
-        r, z = rz[..., :H], rz[..., H:]
-        gh_n = gh[..., 2 * H:]
-        n = torch.tanh(gi[..., 2 * H:] + r * gh_n)
-        # h_t = n + z (h_{t-1} - n): per-step coefficients, computed for all t at once
-        c_n = (1 - z) * (1 - n * n)            # dh -> d(pre-tanh n)
-        c_z = (h_prev - n) * z * (1 - z)       # dh -> d(pre-sigmoid z)
-        c_r = gh_n * r * (1 - r)               # d(pre-tanh n) -> d(pre-sigmoid r)
-        # The loop runs in numpy: its per-op overhead is ~10x below torch's on these small
-        # (B, H) blocks, and the loop is T steps of a handful of such ops.
-        c_n, c_z, c_r, r_t, z_t, g_t = (v.detach().transpose(0, 1).contiguous().numpy()
-                                        for v in (c_n, c_z, c_r, r, z, grad_out))
-        w = w_hh.detach().numpy()
-        d_gh_np = np.empty((T, B, 3 * H), dtype=c_n.dtype)
-        d_n_np = np.empty((T, B, H), dtype=c_n.dtype)
-        dh = np.zeros((B, H), dtype=c_n.dtype)
-        for t in range(T - 1, -1, -1):
-            dh += g_t[t]
-            dn = np.multiply(dh, c_n[t], out=d_n_np[t])
-            np.multiply(dn, c_r[t], out=d_gh_np[t, :, :H])
-            np.multiply(dh, c_z[t], out=d_gh_np[t, :, H:2 * H])
-            np.multiply(dn, r_t[t], out=d_gh_np[t, :, 2 * H:])
-            dh = dh * z_t[t] + d_gh_np[t] @ w
-        d_gh, d_n = torch.from_numpy(d_gh_np), torch.from_numpy(d_n_np)
-        d_gh = d_gh.transpose(0, 1).reshape(B * T, 3 * H)
-        d_gi = torch.cat([d_gh[:, :2 * H], d_n.transpose(0, 1).reshape(B * T, H)], 1)
-        dx = (d_gi @ w_ih).view(B, T, D)
-        return (dx, d_gi.t() @ x.reshape(B * T, D), d_gh.t() @ h_prev.reshape(B * T, H),
+        H = out.shape[2]
+        d_gh, d_gi = gru_kernels.gru_backward(grad_out.contiguous().numpy(), out.numpy(), *ctx.gates,
+                                              w_hh.detach().numpy(), ctx.order, ctx.lens)
+        d_gh, d_gi = torch.from_numpy(d_gh).view(B * T, 3 * H), torch.from_numpy(d_gi).view(B * T, 3 * H)
+        h_prev = torch.cat([out.new_zeros(B, 1, H), out[:, :-1]], 1).reshape(B * T, H)
+        return ((d_gi @ w_ih).view(B, T, D), None, d_gi.t() @ x.reshape(B * T, D), d_gh.t() @ h_prev,
                 d_gi.sum(0), d_gh.sum(0))
 
 
-def gru_sequence(gru: nn.GRU, x: torch.Tensor) -> torch.Tensor:
-    """All hidden states of a 1-layer batch-first `gru` from h0 = 0: (B,T,D) -> (B,T,H)."""
-    return _GRUSequence.apply(x, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+def gru_sequence(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """All hidden states of a 1-layer batch-first `gru` from h0 = 0: (B,T,D) -> (B,T,H).
+
+    lengths (B,) of the real steps (default: all T); outputs past them are 0. Float32 CPU
+    tensors take the compiled path; anything else runs nn.GRU itself (same outputs within
+    lengths).
+    """
+    if lengths is None:
+        lengths = torch.full((x.shape[0],), x.shape[1], dtype=torch.int64)
+    if x.dtype != torch.float32 or x.device.type != "cpu":
+        out, _ = gru(x)
+        return out * (torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None].to(x.device))[..., None]
+    return _GRUSequence.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
 
 
 class TrajectoryEncoder(nn.Module):
@@ -109,13 +96,19 @@ class TrajectoryEncoder(nn.Module):
         self.head = nn.Linear(cfg.traj_gru_hidden, 2 * cfg.latent_dim)
 
     def forward(self, states: torch.Tensor, commands: torch.Tensor, rewards: torch.Tensor,
-                h0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """states (B,T,sd), commands (B,T,cd), rewards (B,T) -> mu, std (B,T,k), last hidden."""
+                h0: torch.Tensor | None = None, lengths: torch.Tensor | None = None,
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """states (B,T,sd), commands (B,T,cd), rewards (B,T) -> mu, std (B,T,k), last hidden.
+
+        lengths (B,), when given, skips the GRU work on padding while training; mu and std past
+        a length are then those of a zero hidden state (callers mask them out anyway).
+        """
         e = self.dropout(F.relu(self.embed(torch.cat([states, commands], -1))))
         inp = torch.cat([e, rewards.unsqueeze(-1)], -1)
-        if h0 is None and torch.is_grad_enabled():  # training: the fast hand-written BPTT
-            out = gru_sequence(self.gru, inp)
-            h = out[:, -1].unsqueeze(0)
+        if h0 is None and torch.is_grad_enabled():  # training: the compiled GRU loops
+            out = gru_sequence(self.gru, inp, lengths)
+            last = (lengths - 1).clamp_min(0) if lengths is not None else torch.full((len(out),), out.shape[1] - 1)
+            h = out[torch.arange(len(out)), last].unsqueeze(0)
         else:
             out, h = self.gru(inp, h0)
         mu, std = split_gaussian(self.head(out))

@@ -59,7 +59,7 @@ def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, 
                  use_nda: bool) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
     """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask
     (logs["_mu"], logs["_std"] carry the posterior for callers that need it)."""
-    mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels)
+    mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels, lengths=batch.lengths)
     z = mu + std * torch.randn(mu.shape, generator=gen)
     valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
     terms = L.rpe_pair_terms(agent.decoder, z, batch.next_states, batch.labels, batch.lengths,
@@ -193,7 +193,7 @@ def train_encoder_end_to_end(agent: OrbitAgent, data: TrajectoryTensors, cfg: Or
     agent.train()
     for step in tqdm(range(cfg.encoder_steps), desc="e_phi end-to-end", disable=not progress, mininterval=2):
         batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
-        mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels)
+        mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels, lengths=batch.lengths)
         valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
         z_tau = full_embedding(mu, batch.lengths)
         i = torch.randint(0, batch.n_steps, (cfg.batch_size,), generator=gen)

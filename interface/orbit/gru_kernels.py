@@ -1,0 +1,122 @@
+"""Compiled (numba) forward and backward passes of the trajectory encoder's one-layer GRU.
+
+Why: e_phi's GRU runs ~200 sequential steps on a batch of only 16 trajectories, so on a CPU
+its cost is per-step overhead, not arithmetic: nn.GRU's autograd records ~20 small ops per
+step, and the native forward alone spends ~25 us a step dispatching them. These loops fuse
+each step into one pass over the gates (benchmarks/bench_train.py measures the effect), and
+skip the padding past each trajectory's length (half of a navigation batch).
+
+Same maths as torch.nn.GRU (gate order r, z, n; n = tanh(W_in x + b_in + r (W_hn h + b_hn))),
+except that tanh is Eigen's float32 rational approximation (|error| < 3e-7 over all floats)
+because libm's scalar tanh/exp do not vectorize; tests/test_orbit_training.py checks outputs
+and gradients against nn.GRU. Float32 only.
+
+Layout: gi (B,T,3H) are the input-side gate pre-activations W_ih x + b_ih, computed outside
+in one large matmul; rows are visited in `order` (lengths descending) so that the rows still
+running at step t are a prefix and their W_hh products are one matmul.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_F = np.float32
+_CLAMP = _F(7.90531110763549805)  # tanh(x) rounds to +-1 in float32 beyond this
+_A13, _A11, _A9, _A7, _A5, _A3, _A1 = (
+    _F(-2.76076847742355e-16), _F(2.00018790482477e-13), _F(-8.60467152213735e-11),
+    _F(5.12229709037114e-08), _F(1.48572235717979e-05), _F(6.37261928875436e-04),
+    _F(4.89352455891786e-03))
+_B6, _B4, _B2, _B0 = (_F(1.19825839466702e-06), _F(1.18534705686654e-04),
+                      _F(2.26843463243900e-03), _F(4.89352518554385e-03))
+_HALF, _ONE = _F(0.5), _F(1.0)
+
+# error_model="numpy": no ZeroDivisionError check on p / q, which would stop vectorisation.
+_jit = numba.njit(cache=True, fastmath=True, error_model="numpy")
+
+
+@numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")
+def tanh32(x):
+    """tanh by a 13/6 rational polynomial on [-7.9, 7.9] (Eigen's fast float tanh)."""
+    x = min(max(x, -_CLAMP), _CLAMP)
+    x2 = x * x
+    p = ((((((x2 * _A13 + _A11) * x2 + _A9) * x2 + _A7) * x2 + _A5) * x2 + _A3) * x2 + _A1) * x
+    q = ((x2 * _B6 + _B4) * x2 + _B2) * x2 + _B0
+    return p / q
+
+
+@_jit
+def _n_running(order, lengths, t):
+    """How many rows (in `order`) are still inside their sequence at step t."""
+    n = 0
+    while n < order.shape[0] and lengths[order[n]] > t:
+        n += 1
+    return n
+
+
+@_jit
+def gru_forward(gi, w_hh_t, b_hh, order, lengths):
+    """-> out (B,T,H) hidden states (0 past each length), and what the backward needs:
+    rz (B,T,2H) gate values r|z, n (B,T,H), ghn (B,T,H) = W_hn h + b_hn."""
+    B, T, H3 = gi.shape
+    H = H3 // 3
+    out = np.zeros((B, T, H), _F)
+    rz_s = np.zeros((B, T, 2 * H), _F)
+    n_s = np.zeros((B, T, H), _F)
+    ghn_s = np.zeros((B, T, H), _F)
+    h = np.zeros((B, H), _F)  # row i is sequence order[i]
+    gh = np.zeros((B, H3), _F)
+    for t in range(T):
+        na = _n_running(order, lengths, t)
+        if na == 0:
+            break
+        gh[:na] = np.dot(h[:na], w_hh_t)
+        for i in range(na):
+            b = order[i]
+            gib, ghi, hi, rz = gi[b, t], gh[i], h[i], rz_s[b, t]
+            for j in range(2 * H):  # sigmoid(x) = (1 + tanh(x / 2)) / 2
+                rz[j] = _HALF + _HALF * tanh32(_HALF * (gib[j] + ghi[j] + b_hh[j]))
+            ob, nb, gb = out[b, t], n_s[b, t], ghn_s[b, t]
+            for j in range(H):
+                ghn = ghi[2 * H + j] + b_hh[2 * H + j]
+                n = tanh32(gib[2 * H + j] + rz[j] * ghn)
+                hi[j] = n + rz[H + j] * (hi[j] - n)
+                ob[j] = hi[j]
+                nb[j] = n
+                gb[j] = ghn
+    return out, rz_s, n_s, ghn_s
+
+
+@_jit
+def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths):
+    """BPTT. -> d_gh (B,T,3H) gradient wrt W_hh h_{t-1} + b_hh, d_gi (B,T,3H) wrt W_ih x_t + b_ih.
+    grad_out past each length is ignored (those outputs are constants)."""
+    B, T, H = grad_out.shape
+    d_gh = np.zeros((B, T, 3 * H), _F)
+    d_gi = np.zeros((B, T, 3 * H), _F)
+    dh = np.zeros((B, H), _F)  # dL/dh_t carried back, row i is sequence order[i]
+    dgh_now = np.zeros((B, 3 * H), _F)  # step t's d_gh rows, in `order`, for one matmul
+    h0 = np.zeros(H, _F)
+    for t in range(T - 1, -1, -1):
+        na = _n_running(order, lengths, t)
+        for i in range(na):
+            b = order[i]
+            g, rz, nv, ghn = grad_out[b, t], rz_s[b, t], n_s[b, t], ghn_s[b, t]
+            hp = out[b, t - 1] if t > 0 else h0
+            dhi, dgh_i, dgh_bt, dgi_bt = dh[i], dgh_now[i], d_gh[b, t], d_gi[b, t]
+            for j in range(H):  # h = n + z (h_prev - n)
+                d = dhi[j] + g[j]
+                r, z, n = rz[j], rz[H + j], nv[j]
+                dn = d * (_ONE - z) * (_ONE - n * n)           # d pre-tanh n
+                dgh_i[j] = dn * ghn[j] * r * (_ONE - r)          # d pre-sigmoid r
+                dgh_i[H + j] = d * (hp[j] - n) * z * (_ONE - z)  # d pre-sigmoid z
+                dgh_i[2 * H + j] = dn * r                        # d (W_hn h + b_hn)
+                dgi_bt[2 * H + j] = dn                             # d (W_in x + b_in)
+                dhi[j] = d * z
+            for j in range(3 * H):
+                dgh_bt[j] = dgh_i[j]
+            for j in range(2 * H):  # r and z: W_ih x and W_hh h enter the same pre-activation
+                dgi_bt[j] = dgh_i[j]
+        if na > 0:
+            dh[:na] += np.dot(dgh_now[:na], w_hh)
+    return d_gh, d_gi
