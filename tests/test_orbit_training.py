@@ -326,3 +326,34 @@ def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
     ckpt = tmp_path / "ckpt" / "orbit_seed0.pt"
     assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", greedy=True)).cfg.greedy is True
     assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", lr=1e-2)) is None
+
+
+@pytest.mark.parametrize("p,short_draws", [(0.01, False), (0.1, False), (0.5, False), (0.1, True)])
+def test_sparse_dropout_is_bernoulli_dropout(p, short_draws):
+    """Same law as nn.Dropout: each element zeroed independently with probability p, the rest
+    scaled by 1/(1-p), gradients masked alike; identity in eval mode."""
+    from interface.orbit.networks import SparseDropout
+
+    drop = SparseDropout(p)
+    if short_draws:  # run out of gaps every few elements, to exercise the 'draw more' loop
+        drop.gaps_per_draw = lambda n: 3
+    torch.manual_seed(0)
+    x = torch.full((400, 500), 2.0, requires_grad=True)
+    y = drop(x)
+    zero = y == 0
+    n = zero.numel()
+    sd = (p * (1 - p) / n) ** 0.5
+    assert abs(zero.float().mean().item() - p) < 5 * sd
+    assert torch.allclose(y[~zero], torch.tensor(2.0 / (1 - p)))
+    # independence: neighbours both dropped at rate p^2
+    flat = zero.reshape(-1)
+    both = (flat[1:] & flat[:-1]).float().mean().item()
+    assert abs(both - p * p) < 5 * (p * p * (1 - p * p) / n) ** 0.5
+    # every position, the first and last included, is dropped at rate p
+    small = torch.ones(3, 4)
+    rate = torch.stack([drop(small) == 0 for _ in range(3000)]).float().mean(0)
+    assert (rate - p).abs().max() < 5 * (p * (1 - p) / 3000) ** 0.5
+    y.sum().backward()
+    assert torch.equal(x.grad == 0, zero) and torch.allclose(x.grad[~zero], torch.tensor(1 / (1 - p)))
+    drop.eval()
+    assert drop(x) is x

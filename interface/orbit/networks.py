@@ -14,6 +14,42 @@ MIN_STD = 1e-3
 """Floor on predicted standard deviations (numerical safety; paper silent)."""
 
 
+class SparseDropout(nn.Module):
+    """nn.Dropout (each element zeroed independently with probability p, the rest scaled by
+    1 / (1 - p)) that draws ~p n random numbers instead of n.
+
+    Why: torch's CPU Bernoulli sampler costs ~5 ns an element, and the value networks drop
+    p = 0.01 of twelve 256 x 64 activations per IQL step, which made dropout ~30% of stage 2.
+    The gaps between the zeroed positions of an i.i.d. Bernoulli(p) sequence are i.i.d.
+    Geometric(p), so drawing the gaps gives exactly the same distribution.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        n, p = x.numel(), self.p
+        chunk = self.gaps_per_draw(n)
+        positions = torch.empty(chunk, dtype=torch.float64).geometric_(p).cumsum_(0)  # 1-based
+        while positions[-1].item() <= n:  # rare: draw more gaps
+            more = torch.empty(chunk, dtype=torch.float64).geometric_(p).cumsum_(0)
+            positions = torch.cat([positions, more.add_(positions[-1])])
+        dropped = positions[positions <= n].long().sub_(1)
+        return (x * (1.0 / (1.0 - p))).reshape(-1).index_fill(0, dropped, 0.0).view(x.shape)
+
+    def gaps_per_draw(self, n: int) -> int:
+        """Mean + 6 sd of the number of dropped elements: one draw suffices but ~1e-9 of the time."""
+        return int(n * self.p + 6.0 * (n * self.p) ** 0.5) + 16
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"
+
+
 def mlp(inp: int, hidden: tuple[int, ...], out: int, dropout: float = 0.0,
         dropout_first_only: bool = False) -> nn.Sequential:
     """Linear/ReLU stack; dropout after each hidden ReLU (or only the first)."""
@@ -22,7 +58,7 @@ def mlp(inp: int, hidden: tuple[int, ...], out: int, dropout: float = 0.0,
     for i, h in enumerate(hidden):
         layers += [nn.Linear(d, h), nn.ReLU()]
         if dropout > 0 and (i == 0 or not dropout_first_only):
-            layers.append(nn.Dropout(dropout))
+            layers.append(SparseDropout(dropout))
         d = h
     layers.append(nn.Linear(d, out))
     return nn.Sequential(*layers)
@@ -91,7 +127,7 @@ class TrajectoryEncoder(nn.Module):
     def __init__(self, cfg: OrbitConfig):
         super().__init__()
         self.embed = nn.Linear(cfg.state_dim + cfg.command_dim, cfg.traj_embed_hidden)
-        self.dropout = nn.Dropout(cfg.traj_dropout) if cfg.traj_dropout > 0 else nn.Identity()
+        self.dropout = SparseDropout(cfg.traj_dropout) if cfg.traj_dropout > 0 else nn.Identity()
         self.gru = nn.GRU(cfg.traj_embed_hidden + 1, cfg.traj_gru_hidden, batch_first=True)
         self.head = nn.Linear(cfg.traj_gru_hidden, 2 * cfg.latent_dim)
 
