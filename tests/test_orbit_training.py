@@ -357,3 +357,42 @@ def test_sparse_dropout_is_bernoulli_dropout(p, short_draws):
     assert torch.equal(x.grad == 0, zero) and torch.allclose(x.grad[~zero], torch.tensor(1 / (1 - p)))
     drop.eval()
     assert drop(x) is x
+
+
+def test_trajectory_encoder_training_path_matches_its_eval_path():
+    """The packed training forward (compiled GRU, real steps only) gives the plain nn.GRU
+    forward's mu, std and last hidden state on every real step."""
+    from interface.orbit.networks import TrajectoryEncoder
+
+    torch.manual_seed(0)
+    cfg = make_config("nav", "orbit", "tiny")
+    enc = TrajectoryEncoder(cfg)
+    lengths = torch.tensor([9, 1, 5])
+    s, x, r = torch.randn(3, 9, cfg.state_dim), torch.randn(3, 9, cfg.command_dim), torch.rand(3, 9).round()
+    mu, std, h = enc(s, x, r, lengths=lengths)
+    with torch.no_grad():
+        mu_ref, std_ref, _ = enc(s, x, r)
+        for b, n in enumerate(lengths.tolist()):  # last hidden state: run each sequence alone
+            _, _, h_ref = enc(s[b:b + 1, :n], x[b:b + 1, :n], r[b:b + 1, :n])
+            assert torch.allclose(h[0, b], h_ref[0, 0], atol=1e-5)
+    valid = torch.arange(9)[None, :] < lengths[:, None]
+    assert torch.allclose(mu[valid], mu_ref[valid], atol=1e-5) and torch.allclose(std[valid], std_ref[valid], atol=1e-5)
+
+
+def test_q_network_loads_checkpoints_with_separate_twin_heads():
+    """State dicts written before the twin Q heads became one ensemble still load, and give
+    the outputs of the two separate MLPs they came from."""
+    from interface.orbit.networks import QNetwork, mlp
+
+    torch.manual_seed(0)
+    cfg = make_config("nav", "orbit", "tiny")
+    q1, q2 = (mlp(cfg.state_dim + 2, (cfg.value_hidden,) * 2, cfg.n_actions, cfg.value_dropout) for _ in range(2))
+    old = {f"q1.{k}": v for k, v in q1.state_dict().items()} | {f"q2.{k}": v for k, v in q2.state_dict().items()}
+    q = QNetwork(cfg, 2)
+    q.load_state_dict(old, strict=True)
+    q.eval(), q1.eval(), q2.eval()
+    s, c = torch.randn(5, cfg.state_dim), torch.randn(5, 2)
+    out1, out2 = q(s, c)
+    x = torch.cat([s, c], -1)
+    assert torch.allclose(out1, q1(x), atol=1e-6) and torch.allclose(out2, q2(x), atol=1e-6)
+    assert not torch.allclose(out1, out2)

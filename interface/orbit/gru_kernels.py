@@ -11,9 +11,11 @@ except that tanh is Eigen's float32 rational approximation (|error| < 3e-7 over 
 because libm's scalar tanh/exp do not vectorize; tests/test_orbit_training.py checks outputs
 and gradients against nn.GRU. Float32 only.
 
-Layout: gi (B,T,3H) are the input-side gate pre-activations W_ih x + b_ih, computed outside
-in one large matmul; rows are visited in `order` (lengths descending) so that the rows still
-running at step t are a prefix and their W_hh products are one matmul.
+Layout: packed, like x[valid] for a (B,T) mask of real steps: sequence b's steps are rows
+start[b] .. start[b] + lengths[b] - 1. gi (N,3H) are the input-side gate pre-activations
+W_ih x + b_ih, computed outside in one large matmul. Sequences are visited in `order`
+(lengths descending), so those still running at step t are a prefix of `order` and their
+W_hh products are one matmul.
 """
 
 from __future__ import annotations
@@ -55,28 +57,26 @@ def _n_running(order, lengths, t):
 
 
 @_jit
-def gru_forward(gi, w_hh_t, b_hh, order, lengths):
-    """-> out (B,T,H) hidden states (0 past each length), and what the backward needs:
-    rz (B,T,2H) gate values r|z, n (B,T,H), ghn (B,T,H) = W_hn h + b_hn."""
-    B, T, H3 = gi.shape
-    H = H3 // 3
-    out = np.zeros((B, T, H), _F)
-    rz_s = np.zeros((B, T, 2 * H), _F)
-    n_s = np.zeros((B, T, H), _F)
-    ghn_s = np.zeros((B, T, H), _F)
+def gru_forward(gi, w_hh_t, b_hh, order, lengths, start):
+    """-> out (N,H) hidden states, and what the backward needs: rz (N,2H) gate values r|z,
+    n (N,H), ghn (N,H) = W_hn h + b_hn."""
+    N, H3 = gi.shape
+    B, H = order.shape[0], H3 // 3
+    out = np.zeros((N, H), _F)
+    rz_s = np.zeros((N, 2 * H), _F)
+    n_s = np.zeros((N, H), _F)
+    ghn_s = np.zeros((N, H), _F)
     h = np.zeros((B, H), _F)  # row i is sequence order[i]
     gh = np.zeros((B, H3), _F)
-    for t in range(T):
+    for t in range(lengths[order[0]] if B else 0):
         na = _n_running(order, lengths, t)
-        if na == 0:
-            break
         gh[:na] = np.dot(h[:na], w_hh_t)
         for i in range(na):
-            b = order[i]
-            gib, ghi, hi, rz = gi[b, t], gh[i], h[i], rz_s[b, t]
+            row = start[order[i]] + t
+            gib, ghi, hi, rz = gi[row], gh[i], h[i], rz_s[row]
             for j in range(2 * H):  # sigmoid(x) = (1 + tanh(x / 2)) / 2
                 rz[j] = _HALF + _HALF * tanh32(_HALF * (gib[j] + ghi[j] + b_hh[j]))
-            ob, nb, gb = out[b, t], n_s[b, t], ghn_s[b, t]
+            ob, nb, gb = out[row], n_s[row], ghn_s[row]
             for j in range(H):
                 ghn = ghi[2 * H + j] + b_hh[2 * H + j]
                 n = tanh32(gib[2 * H + j] + rz[j] * ghn)
@@ -88,35 +88,34 @@ def gru_forward(gi, w_hh_t, b_hh, order, lengths):
 
 
 @_jit
-def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths):
-    """BPTT. -> d_gh (B,T,3H) gradient wrt W_hh h_{t-1} + b_hh, d_gi (B,T,3H) wrt W_ih x_t + b_ih.
-    grad_out past each length is ignored (those outputs are constants)."""
-    B, T, H = grad_out.shape
-    d_gh = np.zeros((B, T, 3 * H), _F)
-    d_gi = np.zeros((B, T, 3 * H), _F)
+def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start):
+    """BPTT. -> d_gh (N,3H) gradient wrt W_hh h_{t-1} + b_hh, d_gi (N,3H) wrt W_ih x_t + b_ih."""
+    N, H = grad_out.shape
+    B = order.shape[0]
+    d_gh = np.zeros((N, 3 * H), _F)
+    d_gi = np.zeros((N, 3 * H), _F)
     dh = np.zeros((B, H), _F)  # dL/dh_t carried back, row i is sequence order[i]
     dgh_now = np.zeros((B, 3 * H), _F)  # step t's d_gh rows, in `order`, for one matmul
     h0 = np.zeros(H, _F)
-    for t in range(T - 1, -1, -1):
+    for t in range((lengths[order[0]] if B else 0) - 1, -1, -1):
         na = _n_running(order, lengths, t)
         for i in range(na):
-            b = order[i]
-            g, rz, nv, ghn = grad_out[b, t], rz_s[b, t], n_s[b, t], ghn_s[b, t]
-            hp = out[b, t - 1] if t > 0 else h0
-            dhi, dgh_i, dgh_bt, dgi_bt = dh[i], dgh_now[i], d_gh[b, t], d_gi[b, t]
+            row = start[order[i]] + t
+            g, rz, nv, ghn = grad_out[row], rz_s[row], n_s[row], ghn_s[row]
+            hp = out[row - 1] if t > 0 else h0
+            dhi, dgh_i, dgh_row, dgi_row = dh[i], dgh_now[i], d_gh[row], d_gi[row]
             for j in range(H):  # h = n + z (h_prev - n)
                 d = dhi[j] + g[j]
                 r, z, n = rz[j], rz[H + j], nv[j]
-                dn = d * (_ONE - z) * (_ONE - n * n)           # d pre-tanh n
+                dn = d * (_ONE - z) * (_ONE - n * n)             # d pre-tanh n
                 dgh_i[j] = dn * ghn[j] * r * (_ONE - r)          # d pre-sigmoid r
                 dgh_i[H + j] = d * (hp[j] - n) * z * (_ONE - z)  # d pre-sigmoid z
                 dgh_i[2 * H + j] = dn * r                        # d (W_hn h + b_hn)
-                dgi_bt[2 * H + j] = dn                             # d (W_in x + b_in)
+                dgi_row[2 * H + j] = dn                          # d (W_in x + b_in)
                 dhi[j] = d * z
             for j in range(3 * H):
-                dgh_bt[j] = dgh_i[j]
+                dgh_row[j] = dgh_i[j]
             for j in range(2 * H):  # r and z: W_ih x and W_hh h enter the same pre-activation
-                dgi_bt[j] = dgh_i[j]
-        if na > 0:
-            dh[:na] += np.dot(dgh_now[:na], w_hh)
+                dgi_row[j] = dgh_i[j]
+        dh[:na] += np.dot(dgh_now[:na], w_hh)
     return d_gh, d_gi

@@ -108,13 +108,16 @@ def rpe_pair_terms(decoder, z: torch.Tensor, next_states: torch.Tensor, labels: 
             w = (rows.unsqueeze(2) & cand.unsqueeze(1)).float()
             return weighted_bce_mean(logits, 0.0, w)
         K = pairs_per_step
-        # uniform over each row's candidates: a uniform rank, mapped to its index via cumsum
-        rank = (torch.rand(B, T * K, generator=generator, device=dev) * n_cand[:, None]).floor()
-        cum = cand.long().cumsum(1).contiguous()
-        idx = torch.searchsorted(cum, rank.long() + 1).clamp(max=T - 1).view(B, T, K)
-        hs_sel = hs[torch.arange(B, device=dev)[:, None, None], idx]  # (B,T,K,H)
-        logits = decoder.from_first_layer(hz_src.unsqueeze(2) + hs_sel)
-        w = (rows.float() * n_cand[:, None]).unsqueeze(-1).expand(-1, -1, K) / K
+        # Only the R real rows: draw a uniform rank among each row's candidates and look it up
+        # in the list of b's candidate steps (cand.nonzero() is sorted by b, then t').
+        rb, rt = rows.nonzero(as_tuple=True)
+        cand_t = cand.nonzero(as_tuple=True)[1]
+        cand_start = torch.cumsum(n_cand.long(), 0) - n_cand.long()
+        n_row = n_cand[rb]  # (R,)
+        rank = (torch.rand(len(rb), K, generator=generator, device=dev) * n_row[:, None]).long()
+        t_pair = cand_t[cand_start[rb][:, None] + rank.clamp(max=n_row[:, None].long() - 1)]  # (R,K)
+        logits = decoder.from_first_layer(hz_src[rb, rt].unsqueeze(1) + hs[rb[:, None], t_pair])  # (R,K)
+        w = (n_row / K)[:, None].expand(-1, K)
         return weighted_bce_mean(logits, 0.0, w)
 
     out["neg"] = sampled(hz, valid, neg)

@@ -70,22 +70,24 @@ def split_gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mu, F.softplus(pre) + MIN_STD
 
 
-class _GRUSequence(torch.autograd.Function):
-    """One-layer batch-first GRU from h0 = 0 over sequences of given lengths, with compiled
-    forward and BPTT loops (interface/orbit/gru_kernels.py says why). Outputs past a
-    sequence's length are 0. The large matmuls (input gates, weight gradients) stay in torch.
+class _PackedGRU(torch.autograd.Function):
+    """One-layer GRU from h0 = 0 over packed sequences (x[valid] of a (B,T) mask of real steps,
+    so sequence b is rows start[b] .. start[b] + lengths[b] - 1), with compiled forward and
+    BPTT loops (interface/orbit/gru_kernels.py says why). The large matmuls (input gates,
+    weight gradients) stay in torch. Work is proportional to the real steps, not to B x T.
     """
 
     @staticmethod
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
-        B, T, D = x.shape
-        H = w_hh.shape[1]
-        gi = torch.addmm(b_ih, x.reshape(B * T, D), w_ih.t()).view(B, T, 3 * H)
         lens = lengths.to(torch.int64).numpy()
+        if int(lens.sum()) != x.shape[0]:
+            raise ValueError(f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}")
+        start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
         order = np.argsort(-lens, kind="stable")
+        gi = torch.addmm(b_ih, x, w_ih.t())
         out, *gates = gru_kernels.gru_forward(gi.detach().numpy(), w_hh.detach().t().contiguous().numpy(),
-                                              b_hh.detach().numpy(), order, lens)
-        ctx.gates, ctx.order, ctx.lens = gates, order, lens
+                                              b_hh.detach().numpy(), order, lens, start)
+        ctx.gates, ctx.order, ctx.lens, ctx.start = gates, order, lens, start
         out = torch.from_numpy(out)
         ctx.save_for_backward(x, w_ih, w_hh, out)  # autograd checks these are not changed in place
         return out
@@ -93,29 +95,36 @@ class _GRUSequence(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         x, w_ih, w_hh, out = ctx.saved_tensors
-        B, T, D = x.shape
-        H = out.shape[2]
         d_gh, d_gi = gru_kernels.gru_backward(grad_out.contiguous().numpy(), out.numpy(), *ctx.gates,
-                                              w_hh.detach().numpy(), ctx.order, ctx.lens)
-        d_gh, d_gi = torch.from_numpy(d_gh).view(B * T, 3 * H), torch.from_numpy(d_gi).view(B * T, 3 * H)
-        h_prev = torch.cat([out.new_zeros(B, 1, H), out[:, :-1]], 1).reshape(B * T, H)
-        return ((d_gi @ w_ih).view(B, T, D), None, d_gi.t() @ x.reshape(B * T, D), d_gh.t() @ h_prev,
-                d_gi.sum(0), d_gh.sum(0))
+                                              w_hh.detach().numpy(), ctx.order, ctx.lens, ctx.start)
+        d_gh, d_gi = torch.from_numpy(d_gh), torch.from_numpy(d_gi)
+        h_prev = torch.cat([out.new_zeros(1, out.shape[1]), out[:-1]])
+        h_prev[torch.from_numpy(ctx.start[ctx.lens > 0])] = 0.0  # each sequence starts from h0 = 0
+        return d_gi @ w_ih, None, d_gi.t() @ x, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
+
+
+def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Hidden states of a 1-layer `gru` from h0 = 0 over packed float32 CPU sequences:
+    x (N,D) = x_grid[valid] with N = lengths.sum() -> (N,H) in the same rows."""
+    return _PackedGRU.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
 
 
 def gru_sequence(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
     """All hidden states of a 1-layer batch-first `gru` from h0 = 0: (B,T,D) -> (B,T,H).
 
     lengths (B,) of the real steps (default: all T); outputs past them are 0. Float32 CPU
-    tensors take the compiled path; anything else runs nn.GRU itself (same outputs within
-    lengths).
+    tensors take the compiled packed path; anything else runs nn.GRU itself (same outputs).
     """
+    B, T, _ = x.shape
     if lengths is None:
-        lengths = torch.full((x.shape[0],), x.shape[1], dtype=torch.int64)
+        lengths = torch.full((B,), T, dtype=torch.int64)
+    valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None].to(x.device)
     if x.dtype != torch.float32 or x.device.type != "cpu":
         out, _ = gru(x)
-        return out * (torch.arange(x.shape[1], device=x.device)[None, :] < lengths[:, None].to(x.device))[..., None]
-    return _GRUSequence.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+        return out * valid[..., None]
+    out = x.new_zeros(B, T, gru.hidden_size)
+    out[valid] = packed_gru(gru, x[valid], lengths)
+    return out
 
 
 class TrajectoryEncoder(nn.Module):
@@ -136,19 +145,31 @@ class TrajectoryEncoder(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """states (B,T,sd), commands (B,T,cd), rewards (B,T) -> mu, std (B,T,k), last hidden.
 
-        lengths (B,), when given, skips the GRU work on padding while training; mu and std past
-        a length are then those of a zero hidden state (callers mask them out anyway).
+        lengths (B,), when given, skips the work on padding while training; mu and std past a
+        length are then 0 and softplus(0) (callers mask them out anyway).
         """
+        if h0 is None and torch.is_grad_enabled() and states.dtype == torch.float32:
+            return self._forward_packed(states, commands, rewards, lengths)
         e = self.dropout(F.relu(self.embed(torch.cat([states, commands], -1))))
-        inp = torch.cat([e, rewards.unsqueeze(-1)], -1)
-        if h0 is None and torch.is_grad_enabled():  # training: the compiled GRU loops
-            out = gru_sequence(self.gru, inp, lengths)
-            last = (lengths - 1).clamp_min(0) if lengths is not None else torch.full((len(out),), out.shape[1] - 1)
-            h = out[torch.arange(len(out)), last].unsqueeze(0)
-        else:
-            out, h = self.gru(inp, h0)
+        out, h = self.gru(torch.cat([e, rewards.unsqueeze(-1)], -1), h0)
         mu, std = split_gaussian(self.head(out))
         return mu, std, h
+
+    def _forward_packed(self, states, commands, rewards, lengths):
+        """Training: every layer on the real steps only, the GRU by the compiled loops."""
+        B, T = rewards.shape
+        if lengths is None:
+            lengths = torch.full((B,), T, dtype=torch.int64)
+        valid = torch.arange(T)[None, :] < lengths[:, None]
+        e = self.dropout(F.relu(self.embed(torch.cat([states[valid], commands[valid]], -1))))
+        out = packed_gru(self.gru, torch.cat([e, rewards[valid].unsqueeze(-1)], -1), lengths)
+        head = self.head(out)
+        grid = head.new_zeros(B, T, head.shape[1]).index_put((valid,), head)  # padding: mu 0, std softplus(0)
+        mu, std = split_gaussian(grid)
+        has_steps = lengths > 0
+        h = out.new_zeros(B, out.shape[1])
+        h[has_steps] = out[(torch.cumsum(lengths, 0) - 1)[has_steps]]  # each sequence's last step
+        return mu, std, h.unsqueeze(0)
 
 
 class RewardDecoder(nn.Module):
@@ -204,22 +225,57 @@ class HistoryEncoder(nn.Module):
         return self.combine(mu, std, mask)
 
 
+class EnsembleLinear(nn.Module):
+    """E independent Linear layers in one batched matmul: (E, B, inp) -> (E, B, out).
+
+    Why: IQL's twin Q networks are tiny (4 -> 64 -> 64 -> 4 in navigation), so their cost is
+    per-op overhead; one baddbmm for both halves their forward and backward ops (the same
+    device as CORL's VectorizedLinear). Each member is initialised like nn.Linear.
+    """
+
+    def __init__(self, inp: int, out: int, ensemble: int):
+        super().__init__()
+        bound = 1.0 / inp ** 0.5  # nn.Linear's default init bound, for weight and bias
+        self.weight = nn.Parameter(torch.empty(ensemble, inp, out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(ensemble, 1, out).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
 class QNetwork(nn.Module):
-    """Q(s, . ; z_tau) for all discrete actions; twin heads (IQL's clipped double Q)."""
+    """Q(s, . ; z_tau) for all discrete actions; twin heads (IQL's clipped double Q), computed
+    together as a 2-member ensemble (EnsembleLinear says why)."""
 
     def __init__(self, cfg: OrbitConfig, cond_dim: int):
         super().__init__()
-        h = (cfg.value_hidden,) * 2
-        self.q1 = mlp(cfg.state_dim + cond_dim, h, cfg.n_actions, cfg.value_dropout)
-        self.q2 = mlp(cfg.state_dim + cond_dim, h, cfg.n_actions, cfg.value_dropout)
+        dims = [cfg.state_dim + cond_dim, cfg.value_hidden, cfg.value_hidden, cfg.n_actions]
+        layers: list[nn.Module] = []
+        for i in range(3):  # same layout as mlp(): Linear, ReLU, Dropout, ..., Linear
+            layers.append(EnsembleLinear(dims[i], dims[i + 1], 2))
+            if i < 2:
+                layers.append(nn.ReLU())
+                if cfg.value_dropout > 0:
+                    layers.append(SparseDropout(cfg.value_dropout))
+        self.net = nn.Sequential(*layers)
         self.sigmoid = cfg.value_sigmoid
+        self._register_load_state_dict_pre_hook(self._from_separate_heads)
 
     def forward(self, states: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([states, cond], -1)
-        q1, q2 = self.q1(x), self.q2(x)
+        q = self.net(x.expand(2, *x.shape))
         if self.sigmoid:
-            q1, q2 = torch.sigmoid(q1), torch.sigmoid(q2)
-        return q1, q2
+            q = torch.sigmoid(q)
+        return q[0], q[1]
+
+    @staticmethod
+    def _from_separate_heads(state_dict, prefix, *args) -> None:
+        """Checkpoints written before the ensemble kept q1 and q2 as two mlp()s: stack them."""
+        for key in [k for k in state_dict if k.startswith(prefix + "q1.")]:
+            layer, kind = key[len(prefix) + 3:].rsplit(".", 1)
+            w1, w2 = state_dict.pop(key), state_dict.pop(f"{prefix}q2.{layer}.{kind}")
+            stacked = torch.stack([w1.t(), w2.t()]) if kind == "weight" else torch.stack([w1, w2])[:, None]
+            state_dict[f"{prefix}net.{layer}.{kind}"] = stacked
 
 
 class VNetwork(nn.Module):

@@ -155,9 +155,10 @@ def iql_losses(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: t
     with torch.no_grad():
         q1t, q2t = agent.q_target(s, c.detach())
         q_tgt = torch.minimum(q1t, q2t).gather(1, a[:, None]).squeeze(1)
-    lv = L.expectile_loss(q_tgt, agent.v(s, c), cfg.expectile)
-    with torch.no_grad():
-        v_next = agent.v(data.next_states[b, t], cn.detach())
+    # V(s) and V(s') in one forward (half the small ops); V(s') is a target, so detached
+    v_both = agent.v(torch.cat([s, data.next_states[b, t]]), torch.cat([c, cn.detach()]))
+    v_s, v_next = v_both[:len(b)], v_both[len(b):].detach()
+    lv = L.expectile_loss(q_tgt, v_s, cfg.expectile)
     q1, q2 = agent.q(s, c)
     lq = L.q_loss(q1.gather(1, a[:, None]).squeeze(1), q2.gather(1, a[:, None]).squeeze(1),
                   data.value_rewards[b, t], v_next, data.terminals[b, t], cfg.gamma)
