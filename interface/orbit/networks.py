@@ -211,7 +211,12 @@ class HistoryEncoder(nn.Module):
                           2 * cfg.latent_dim)
 
     def factors(self, states: torch.Tensor, commands: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return split_gaussian(self.factor(torch.cat([states, commands], -1)))
+        """Per-step factors (..., k). The first Linear is applied as W_x x + W_s s + b, which
+        is the Linear of the concatenation [s, x] without building it (a policy batch's
+        windows are 256 x 30 x 130 floats: the copy cost more than the layer)."""
+        first, sd = self.factor[0], states.shape[-1]
+        h = F.linear(commands, first.weight[:, sd:], first.bias) + F.linear(states, first.weight[:, :sd])
+        return split_gaussian(self.factor[1:](h))
 
     @staticmethod
     def combine(mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
