@@ -250,11 +250,14 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
     assert hasattr(agent, "discriminator")
 
 
-@pytest.mark.parametrize("hidden,steps", [(5, 11), (64, 60)])
+@pytest.mark.parametrize("hidden,steps", [(5, 11), (64, 60), (130, 9)])
 def test_compiled_gru_matches_nn_gru(hidden, steps):
-    """The compiled GRU loops of the trajectory encoder give nn.GRU's outputs and gradients
-    (nn.GRU in float64 as the reference) within each sequence's length, and 0 past it."""
-    from interface.orbit.networks import gru_sequence
+    """The trajectory encoder's GRU path (compiled loops; nn.GRU above
+    COMPILED_GRU_MAX_HIDDEN) gives nn.GRU's outputs and gradients (nn.GRU in float64 as the
+    reference) within each sequence's length, and 0 past it."""
+    from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, gru_sequence
+
+    assert (hidden <= COMPILED_GRU_MAX_HIDDEN) == (hidden < 100)  # both paths are covered
 
     torch.manual_seed(0)
     gru = torch.nn.GRU(7, hidden, batch_first=True)

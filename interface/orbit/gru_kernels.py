@@ -34,7 +34,8 @@ _B6, _B4, _B2, _B0 = (_F(1.19825839466702e-06), _F(1.18534705686654e-04),
 _HALF, _ONE = _F(0.5), _F(1.0)
 
 # error_model="numpy": no ZeroDivisionError check on p / q, which would stop vectorisation.
-_jit = numba.njit(cache=True, fastmath=True, error_model="numpy")
+# nogil: the loops touch no Python objects, so a server thread can run while one trains.
+_jit = numba.njit(cache=True, fastmath=True, error_model="numpy", nogil=True)
 
 
 @numba.njit(cache=True, fastmath=True, error_model="numpy", inline="always")

@@ -103,17 +103,30 @@ class _PackedGRU(torch.autograd.Function):
         return d_gi @ w_ih, None, d_gi.t() @ x, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
 
 
+COMPILED_GRU_MAX_HIDDEN = 128
+"""Largest GRU hidden size that takes the compiled loops. Measured on the 2-core CPU, one
+forward + backward of 16 sequences of 300 steps (benchmarks/bench_train.py has the stage
+figures): H = 64 (navigation) 2.3 ms compiled vs ~17 ms before; H = 512 (lander, pushing)
+390 ms compiled vs 289 ms for nn.GRU's own autograd, because there the per-step W_hh
+matmul dominates and torch's BLAS does it faster than the one numba calls."""
+
+
 def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """Hidden states of a 1-layer `gru` from h0 = 0 over packed float32 CPU sequences:
     x (N,D) = x_grid[valid] with N = lengths.sum() -> (N,H) in the same rows."""
-    return _PackedGRU.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN:
+        return _PackedGRU.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    B, T = len(lengths), int(lengths.max()) if len(lengths) else 0
+    valid = torch.arange(T)[None, :] < lengths[:, None]
+    grid, _ = gru(x.new_zeros(B, T, x.shape[1]).index_put((valid,), x))  # padding comes last: causal
+    return grid[valid]
 
 
 def gru_sequence(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
     """All hidden states of a 1-layer batch-first `gru` from h0 = 0: (B,T,D) -> (B,T,H).
 
     lengths (B,) of the real steps (default: all T); outputs past them are 0. Float32 CPU
-    tensors take the compiled packed path; anything else runs nn.GRU itself (same outputs).
+    tensors go through packed_gru; anything else runs nn.GRU itself (same outputs).
     """
     B, T, _ = x.shape
     if lengths is None:
