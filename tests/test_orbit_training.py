@@ -251,11 +251,11 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
 
 
 @pytest.mark.parametrize("hidden,steps", [(5, 11), (64, 60), (130, 9)])
-def test_compiled_gru_matches_nn_gru(hidden, steps):
-    """The trajectory encoder's GRU path (compiled loops; nn.GRU above
+def test_packed_gru_matches_nn_gru(hidden, steps):
+    """The trajectory encoder's GRU over packed real steps (compiled loops; nn.GRU above
     COMPILED_GRU_MAX_HIDDEN) gives nn.GRU's outputs and gradients (nn.GRU in float64 as the
-    reference) within each sequence's length, and 0 past it."""
-    from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, gru_sequence
+    reference) on every real step."""
+    from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, packed_gru
 
     assert (hidden <= COMPILED_GRU_MAX_HIDDEN) == (hidden < 100)  # both paths are covered
 
@@ -264,32 +264,20 @@ def test_compiled_gru_matches_nn_gru(hidden, steps):
     ref_gru = torch.nn.GRU(7, hidden, batch_first=True).double()
     ref_gru.load_state_dict(gru.state_dict())
     lengths = torch.tensor([steps, 1, steps // 2, steps - 1])
-    inside = (torch.arange(steps)[None, :] < lengths[:, None])[..., None]
+    valid = torch.arange(steps)[None, :] < lengths[:, None]
     x = torch.randn(4, steps, 7)
     w = torch.randn(4, steps, hidden)
     x64 = x.double().requires_grad_(True)
     out_ref, _ = ref_gru(x64)
-    (out_ref * w.double() * inside).sum().backward()
+    (out_ref * w.double() * valid[..., None]).sum().backward()
     x32 = x.clone().requires_grad_(True)
-    out = gru_sequence(gru, x32, lengths)
-    (out * w).sum().backward()  # the weights past each length must not matter
-    assert torch.allclose(out, (out_ref * inside).float(), atol=1e-5)
-    assert (out[~inside.expand_as(out)] == 0).all()
+    out = packed_gru(gru, x32[valid], lengths)
+    (out * w[valid]).sum().backward()
+    assert torch.allclose(out, out_ref[valid].float(), atol=1e-5)
     grads = [x32.grad] + [p.grad for p in gru.parameters()]
     refs = [x64.grad] + [p.grad for p in ref_gru.parameters()]
     for g, r in zip(grads, refs, strict=True):
         assert g is not None and torch.allclose(g.double(), r, atol=1e-4, rtol=1e-4), (g - r).abs().max()
-
-
-def test_gru_sequence_falls_back_to_nn_gru_for_float64():
-    from interface.orbit.networks import gru_sequence
-
-    torch.manual_seed(0)
-    gru = torch.nn.GRU(3, 4, batch_first=True).double()
-    x = torch.randn(2, 5, 3, dtype=torch.float64)
-    out = gru_sequence(gru, x, torch.tensor([5, 2]))
-    ref, _ = gru(x)
-    assert torch.equal(out[0], ref[0]) and torch.equal(out[1, :2], ref[1, :2]) and (out[1, 2:] == 0).all()
 
 
 def test_ablation_table_shows_spread_only_with_several_seeds():

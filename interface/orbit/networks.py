@@ -122,24 +122,6 @@ def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Ten
     return grid[valid]
 
 
-def gru_sequence(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
-    """All hidden states of a 1-layer batch-first `gru` from h0 = 0: (B,T,D) -> (B,T,H).
-
-    lengths (B,) of the real steps (default: all T); outputs past them are 0. Float32 CPU
-    tensors go through packed_gru; anything else runs nn.GRU itself (same outputs).
-    """
-    B, T, _ = x.shape
-    if lengths is None:
-        lengths = torch.full((B,), T, dtype=torch.int64)
-    valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None].to(x.device)
-    if x.dtype != torch.float32 or x.device.type != "cpu":
-        out, _ = gru(x)
-        return out * valid[..., None]
-    out = x.new_zeros(B, T, gru.hidden_size)
-    out[valid] = packed_gru(gru, x[valid], lengths)
-    return out
-
-
 class TrajectoryEncoder(nn.Module):
     """e_phi: (s_t, x_t) -> Linear -> ReLU [-> dropout] -> concat r_t -> GRU -> Linear -> (mu, std).
 
@@ -169,7 +151,7 @@ class TrajectoryEncoder(nn.Module):
         return mu, std, h
 
     def _forward_packed(self, states, commands, rewards, lengths):
-        """Training: every layer on the real steps only, the GRU by the compiled loops."""
+        """Training: every layer on the real steps only (the GRU through packed_gru)."""
         B, T = rewards.shape
         if lengths is None:
             lengths = torch.full((B,), T, dtype=torch.int64)
