@@ -29,8 +29,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="replays; per-frame minimum is reported")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "gaze")
     ap.add_argument("--no-signal", action="store_true", help="skip the gaze-signal probe")
-    ap.add_argument("--itracker-random", action="store_true",
-                    help="also time the itracker featurizer (seeded random weights)")
+    ap.add_argument(
+        "--itracker-random",
+        action="store_true",
+        help="also time the itracker featurizer (seeded random weights)",
+    )
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     command = "python benchmarks/bench_gaze.py " + " ".join(sys.argv[1:])
@@ -38,21 +41,36 @@ def main() -> None:
     result = run_benchmark(BenchConfig(frames=args.frames, repeats=args.repeats))
     result["command"] = command.strip()
     if args.itracker_random:
-        it = run_benchmark(BenchConfig(frames=min(args.frames, 60), featurizer="itracker",
-                                       random_itracker=True, acquire_frames=5, repeats=1))
-        result["itracker_random_weights"] = {k: it[k] for k in ("pipeline_ms", "pipeline_stage_ms",
-                                                                "decode_only_ms", "ratio_to_decode")}
+        it = run_benchmark(
+            BenchConfig(
+                frames=min(args.frames, 60),
+                featurizer="itracker",
+                random_itracker=True,
+                acquire_frames=5,
+                repeats=1,
+            )
+        )
+        result["itracker_random_weights"] = {
+            k: it[k]
+            for k in ("pipeline_ms", "pipeline_stage_ms", "decode_only_ms", "ratio_to_decode")
+        }
     (args.out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
     p, d = result["pipeline_ms"], result["decode_only_ms"]
     pc, dc = result["pipeline_cpu_ms"], result["decode_only_cpu_ms"]
-    print(f"CPU time: pipeline p50 {pc['p50']:.3f} p95 {pc['p95']:.3f} ms | imdecode p50 {dc['p50']:.3f} "
-          f"p95 {dc['p95']:.3f} ms (load {result['machine']['loadavg_1min']})")
-    print(f"pipeline p50 {p['p50']:.3f} ms p95 {p['p95']:.3f} ms | imdecode p50 {d['p50']:.3f} ms "
-          f"p95 {d['p95']:.3f} ms | ratio p50 {result['ratio_to_decode']['p50']:.2f}x "
-          f"p95 {result['ratio_to_decode']['p95']:.2f}x | {result['targets']}")
+    print(
+        f"CPU time: pipeline p50 {pc['p50']:.3f} p95 {pc['p95']:.3f} ms | imdecode p50 {dc['p50']:.3f} "
+        f"p95 {dc['p95']:.3f} ms (load {result['machine']['loadavg_1min']})"
+    )
+    print(
+        f"pipeline p50 {p['p50']:.3f} ms p95 {p['p95']:.3f} ms | imdecode p50 {d['p50']:.3f} ms "
+        f"p95 {d['p95']:.3f} ms | ratio p50 {result['ratio_to_decode']['p50']:.2f}x "
+        f"p95 {result['ratio_to_decode']['p95']:.2f}x | {result['targets']}"
+    )
     for stage, v in result["pipeline_stage_ms"].items():
         print(f"  {stage:<10} p50 {v['p50']:.3f} ms p95 {v['p95']:.3f} ms")
-    print(f"  acquire p50 {result['acquire_ms']['p50']:.2f} ms, no-face p50 {result['no_face_ms']['p50']:.2f} ms")
+    print(
+        f"  acquire p50 {result['acquire_ms']['p50']:.2f} ms, no-face p50 {result['no_face_ms']['p50']:.2f} ms"
+    )
     if "itracker_random_weights" in result:
         q = result["itracker_random_weights"]["pipeline_ms"]
         print(f"itracker (random weights) p50 {q['p50']:.2f} ms p95 {q['p95']:.2f} ms")

@@ -57,6 +57,7 @@ async def participant(url: str, frames: list[bytes], seconds: float, results: li
     flags = {"calibrated": asyncio.Event(), "episode_end": asyncio.Event(), "stage": None}
     rtts = []
     async with connect(url, max_size=None) as ws:
+
         async def reader():
             async for raw in ws:
                 msg = json.loads(raw)
@@ -92,8 +93,13 @@ async def participant(url: str, frames: list[bytes], seconds: float, results: li
             while not flags["episode_end"].is_set() and time.perf_counter() < end:
                 await send_frame()
         rtask.cancel()
-    results.append({"frames": k, "client_rtt_p50_ms": float(np.percentile(rtts, 50)),
-                    "client_rtt_p95_ms": float(np.percentile(rtts, 95))})
+    results.append(
+        {
+            "frames": k,
+            "client_rtt_p50_ms": float(np.percentile(rtts, 50)),
+            "client_rtt_p95_ms": float(np.percentile(rtts, 95)),
+        }
+    )
 
 
 def run_participants(urls: list[str], seconds: float) -> None:
@@ -105,8 +111,16 @@ def run_participants(urls: list[str], seconds: float) -> None:
     async def main():
         tasks = []
         for i, url in enumerate(urls):
-            frames = [testing.jpeg(dx=8 * np.sin(j), dy=-6, gaze=gazes[(i + j // 6) % len(gazes)], noise=2.0,
-                                   seed=100 * i + j) for j in range(30)]
+            frames = [
+                testing.jpeg(
+                    dx=8 * np.sin(j),
+                    dy=-6,
+                    gaze=gazes[(i + j // 6) % len(gazes)],
+                    noise=2.0,
+                    seed=100 * i + j,
+                )
+                for j in range(30)
+            ]
             tasks.append(participant(url, frames, seconds, results))
         await asyncio.gather(*tasks)
 
@@ -142,15 +156,28 @@ class LoopLag:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0, help="length of one measurement window")
-    ap.add_argument("--rounds", type=int, default=4,
-                    help="windows per kind; with the most participants, no-fine-tuning and fine-tuning windows alternate")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=4,
+        help="windows per kind; with the most participants, no-fine-tuning and fine-tuning windows alternate",
+    )
     ap.add_argument("--participants", type=int, nargs="+", default=[1, 8])
-    ap.add_argument("--finetune-in-thread", action="store_true",
-                    help="fine-tune in a thread of the server process (the slower alternative, for comparison)")
-    ap.add_argument("--client-nice", type=int, default=10,
-                    help="nice value of the simulated participants' process: they stand in for browsers on "
-                         "other machines, so they should not take CPU from the server being measured")
-    ap.add_argument("--finetune-priority", default="idle", help='"idle" (SCHED_IDLE) or a nice value')
+    ap.add_argument(
+        "--finetune-in-thread",
+        action="store_true",
+        help="fine-tune in a thread of the server process (the slower alternative, for comparison)",
+    )
+    ap.add_argument(
+        "--client-nice",
+        type=int,
+        default=10,
+        help="nice value of the simulated participants' process: they stand in for browsers on "
+        "other machines, so they should not take CPU from the server being measured",
+    )
+    ap.add_argument(
+        "--finetune-priority", default="idle", help='"idle" (SCHED_IDLE) or a nice value'
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "server" / "bench.json")
     a = ap.parse_args()
     if a.participants == ["child"]:
@@ -174,8 +201,14 @@ def main() -> None:
     torch.set_num_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="orbit-bench-"))
     port = free_port()
-    settings = Settings(db_url=f"sqlite:///{tmp / 'bench.db'}", token=TOKEN, runs_dir=tmp / "runs", port=port,
-                        finetune_process=not a.finetune_in_thread, finetune_priority=a.finetune_priority)
+    settings = Settings(
+        db_url=f"sqlite:///{tmp / 'bench.db'}",
+        token=TOKEN,
+        runs_dir=tmp / "runs",
+        port=port,
+        finetune_process=not a.finetune_in_thread,
+        finetune_priority=a.finetune_priority,
+    )
     app = create_app(settings)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     loop_holder: dict = {}
@@ -192,9 +225,15 @@ def main() -> None:
     loop = loop_holder["loop"]
     lag = LoopLag()
     asyncio.run_coroutine_threadsafe(lag.run(), loop)
-    api = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"})
-    proto = {"name": "bench", "seed": 1, "calibration": {"frames_per_target": 10, "settle_s": 0.0},
-             "phases": [{"id": "A", "interface": "directional", "episodes": 100000, "survey": False}]}
+    api = httpx.Client(
+        base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}
+    )
+    proto = {
+        "name": "bench",
+        "seed": 1,
+        "calibration": {"frames_per_target": 10, "settle_s": 0.0},
+        "phases": [{"id": "A", "interface": "directional", "episodes": 100000, "survey": False}],
+    }
 
     # A small pretrained agent and its offline data for the fine-tuning scenario (Alg. 1 updates).
     rng = np.random.default_rng(0)
@@ -215,30 +254,61 @@ def main() -> None:
 
     agent.save(tmp / "base.pt")
     worker = app.state.ctx.finetune_worker  # the server's own fine-tuning worker
-    worker.init("bench", {"base_checkpoint": str(tmp / "base.pt"), "participant_checkpoint": str(tmp / "ft.pt"),
-                          "offline": OfflineSource(dataset=offline), "online_history": []})
+    worker.init(
+        "bench",
+        {
+            "base_checkpoint": str(tmp / "base.pt"),
+            "participant_checkpoint": str(tmp / "ft.pt"),
+            "offline": OfflineSource(dataset=offline),
+            "online_history": [],
+        },
+    )
 
     def scenario(n: int, rounds: int, with_finetune: bool) -> list[dict]:
         """n participants stream for the whole run; the measurement windows alternate between
         no fine-tuning and fine-tuning running back to back (when with_finetune), so both see
         the same (shared, varying) machine load."""
-        sid = api.post("/api/studies", json={"name": f"bench-{n}-{time.time()}", "protocol": proto}).json()["id"]
-        links = [api.post(f"/api/studies/{sid}/participants", json={"code": f"B{i}"}).json() for i in range(n)]
+        sid = api.post(
+            "/api/studies", json={"name": f"bench-{n}-{time.time()}", "protocol": proto}
+        ).json()["id"]
+        links = [
+            api.post(f"/api/studies/{sid}/participants", json={"code": f"B{i}"}).json()
+            for i in range(n)
+        ]
         urls = [f"ws://127.0.0.1:{port}/ws/participant/{p['secret']}" for p in links]
         warm = 8.0  # child start-up, calibration and first episodes before the first window
         kinds = [False, True] * rounds if with_finetune else [False] * rounds
         total = warm + len(kinds) * (a.seconds + 1.5) + 2
-        nice = ["/usr/bin/nice", "-n", str(a.client_nice)] if a.client_nice and Path("/usr/bin/nice").exists() else []
-        child = subprocess.Popen([*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total)],
-                                 stdout=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        nice = (
+            ["/usr/bin/nice", "-n", str(a.client_nice)]
+            if a.client_nice and Path("/usr/bin/nice").exists()
+            else []
+        )
+        child = subprocess.Popen(
+            [*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total)],
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
         time.sleep(warm)
         sessions = [app.state.registry.get(p["participant_id"]) for p in links]
-        pooled = {k: {"frame": [], "tick": [], "r2a": [], "age": [], "lag": [], "received": 0, "updates": []}
-                  for k in (False, True)}
+        pooled = {
+            k: {
+                "frame": [],
+                "tick": [],
+                "r2a": [],
+                "age": [],
+                "lag": [],
+                "received": 0,
+                "updates": [],
+            }
+            for k in (False, True)
+        }
         for ft_on in kinds:
             stop = threading.Event()
             updates = pooled[ft_on]["updates"]
             if ft_on:
+
                 def finetune_loop(stop=stop, updates=updates):
                     i = 0
                     while not stop.is_set():
@@ -281,15 +351,25 @@ def main() -> None:
             P = pooled[ft_on]
             window = a.seconds * kinds.count(ft_on)
             res = {
-                "participants": n, "finetune_running": ft_on, "measured_s": window,
-                "frames": len(P["frame"]), "frames_per_s_per_participant": round(P["received"] / window / n, 2),
-                "frame_ms_p50": pct(P["frame"], 50), "frame_ms_p95": pct(P["frame"], 95),
-                "tick_ms_p50": pct(P["tick"], 50), "tick_ms_p95": pct(P["tick"], 95), "ticks": len(P["tick"]),
-                "receive_to_action_ms_p50": pct(P["r2a"], 50), "receive_to_action_ms_p95": pct(P["r2a"], 95),
+                "participants": n,
+                "finetune_running": ft_on,
+                "measured_s": window,
+                "frames": len(P["frame"]),
+                "frames_per_s_per_participant": round(P["received"] / window / n, 2),
+                "frame_ms_p50": pct(P["frame"], 50),
+                "frame_ms_p95": pct(P["frame"], 95),
+                "tick_ms_p50": pct(P["tick"], 50),
+                "tick_ms_p95": pct(P["tick"], 95),
+                "ticks": len(P["tick"]),
+                "receive_to_action_ms_p50": pct(P["r2a"], 50),
+                "receive_to_action_ms_p95": pct(P["r2a"], 95),
                 "features_age_at_tick_ms_p50": pct(P["age"], 50),
-                "loop_lag_ms_p50": pct(P["lag"], 50), "loop_lag_ms_p95": pct(P["lag"], 95),
+                "loop_lag_ms_p50": pct(P["lag"], 50),
+                "loop_lag_ms_p95": pct(P["lag"], 95),
                 "dropped_frames_whole_run": drops,
-                "client_rtt_ms_p95_mean_whole_run": round(float(np.mean([c["client_rtt_p95_ms"] for c in clients])), 2),
+                "client_rtt_ms_p95_mean_whole_run": round(
+                    float(np.mean([c["client_rtt_p95_ms"] for c in clients])), 2
+                ),
             }
             if ft_on:
                 res["finetune_updates"] = len(P["updates"])
@@ -301,23 +381,45 @@ def main() -> None:
     results = []
     for n in a.participants:
         results += scenario(n, a.rounds, with_finetune=(n == max(a.participants)))
-    base = next(r for r in results if r["participants"] == max(a.participants) and not r["finetune_running"])
+    base = next(
+        r for r in results if r["participants"] == max(a.participants) and not r["finetune_running"]
+    )
     ft = next(r for r in results if r["finetune_running"])
     summary = {
-        "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py " + " ".join(sys.argv[1:]),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "loadavg_at_end": os.getloadavg(), "note": "2 cores shared with other engineers' jobs"},
-        "settings": {"control_hz": settings.control_hz, "frame_workers": settings.frame_workers,
-                     "finetune_process": settings.finetune_process, "finetune_priority": settings.finetune_priority, "inline_ticks": settings.inline_ticks,
-                     "client_process_nice": a.client_nice,
-                     "featurizer": settings.featurizer, "frame": "640x480 JPEG q85", "client_fps_cap": FPS},
+        "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py "
+        + " ".join(sys.argv[1:]),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "loadavg_at_end": os.getloadavg(),
+            "note": "2 cores shared with other engineers' jobs",
+        },
+        "settings": {
+            "control_hz": settings.control_hz,
+            "frame_workers": settings.frame_workers,
+            "finetune_process": settings.finetune_process,
+            "finetune_priority": settings.finetune_priority,
+            "inline_ticks": settings.inline_ticks,
+            "client_process_nice": a.client_nice,
+            "featurizer": settings.featurizer,
+            "frame": "640x480 JPEG q85",
+            "client_fps_cap": FPS,
+        },
         "orbit_act_ms": {"p50": pct(act_ms, 50), "p95": pct(act_ms, 95)},
         "scenarios": results,
         "targets": {
             "p95_receive_to_action_ms_8_participants": base["receive_to_action_ms_p95"],
-            "p95_under_25ms": bool(base["receive_to_action_ms_p95"] is not None and base["receive_to_action_ms_p95"] < 25),
-            "finetune_p95_increase_pct": round(100 * (ft["receive_to_action_ms_p95"] / base["receive_to_action_ms_p95"] - 1), 1),
-            "finetune_adds_under_20pct": bool(ft["receive_to_action_ms_p95"] < 1.2 * base["receive_to_action_ms_p95"]),
+            "p95_under_25ms": bool(
+                base["receive_to_action_ms_p95"] is not None
+                and base["receive_to_action_ms_p95"] < 25
+            ),
+            "finetune_p95_increase_pct": round(
+                100 * (ft["receive_to_action_ms_p95"] / base["receive_to_action_ms_p95"] - 1), 1
+            ),
+            "finetune_adds_under_20pct": bool(
+                ft["receive_to_action_ms_p95"] < 1.2 * base["receive_to_action_ms_p95"]
+            ),
         },
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -33,10 +33,19 @@ def make_episodes(n: int, steps: int, seed: int = 0) -> list[Episode]:
         s = rng.uniform(-0.6, 0.6, size=(steps + 1, 2)).astype(np.float32)
         r = np.zeros(steps, np.float32)
         r[-1] = 1.0
-        out.append(Episode("nav", int(rng.integers(4)), s[:-1], s[1:],
-                           np.maximum(rng.normal(size=(steps, 128)), 0).astype(np.float32),
-                           rng.integers(0, 4, steps), r, True,
-                           {"seed": i, "interface_kind": "directional", "interface_version": "1"}))
+        out.append(
+            Episode(
+                "nav",
+                int(rng.integers(4)),
+                s[:-1],
+                s[1:],
+                np.maximum(rng.normal(size=(steps, 128)), 0).astype(np.float32),
+                rng.integers(0, 4, steps),
+                r,
+                True,
+                {"seed": i, "interface_kind": "directional", "interface_version": "1"},
+            )
+        )
     return out
 
 
@@ -67,8 +76,15 @@ def bench(url: str, n_episodes: int, steps: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     for t in range(n_live):
         k = t % steps
-        store.append_step(eid, t, e.states[k], e.next_states[k], e.commands[k],
-                          int(e.actions[k]), float(e.rewards[k]))
+        store.append_step(
+            eid,
+            t,
+            e.states[k],
+            e.next_states[k],
+            e.commands[k],
+            int(e.actions[k]),
+            float(e.rewards[k]),
+        )
     live_s = time.perf_counter() - t0
     store.finish_episode(eid, success=False)
 
@@ -79,7 +95,8 @@ def bench(url: str, n_episodes: int, steps: int, repeats: int) -> dict:
     return {
         "store": url.split("?")[0] if "://" in url else "sqlite file " + Path(url).name,
         "load_average_1min": round(os.getloadavg()[0], 2),  # the machine is shared: context
-        "episodes": n_episodes, "steps_per_episode": steps,
+        "episodes": n_episodes,
+        "steps_per_episode": steps,
         "write_s": round(write_s, 3),
         "episodes_written_per_s": round(n_episodes / write_s, 1),
         "steps_written_per_s": round(total_steps / write_s),
@@ -92,7 +109,9 @@ def bench(url: str, n_episodes: int, steps: int, repeats: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=100, help="steps per episode")
     ap.add_argument("--repeats", type=int, default=3, help="loads timed (median reported)")
@@ -109,18 +128,24 @@ def main() -> None:
 
         base = os.environ.get("ORBIT_TEST_POSTGRES_URL")
         if not base:
-            raise SystemExit("--postgres needs ORBIT_TEST_POSTGRES_URL (bash scripts/start-postgres.sh)")
+            raise SystemExit(
+                "--postgres needs ORBIT_TEST_POSTGRES_URL (bash scripts/start-postgres.sh)"
+            )
         schema = f"bench_{uuid.uuid4().hex[:8]}"
         engine = sa.create_engine(normalize_url(base), isolation_level="AUTOCOMMIT")
         with engine.connect() as c:
             c.execute(sa.text(f'create schema "{schema}"'))
-        url = sa.engine.make_url(normalize_url(base)).update_query_dict(
-            {"options": f"-csearch_path={schema}"}).render_as_string(hide_password=False)
+        url = (
+            sa.engine.make_url(normalize_url(base))
+            .update_query_dict({"options": f"-csearch_path={schema}"})
+            .render_as_string(hide_password=False)
+        )
 
         def cleanup() -> None:
             with engine.connect() as c:
                 c.execute(sa.text(f'drop schema "{schema}" cascade'))
             engine.dispose()
+
     tmp = tempfile.TemporaryDirectory()
     if not args.postgres:
         url = args.url or str(Path(tmp.name) / "bench.db")

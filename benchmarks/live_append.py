@@ -25,7 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--participants", type=int, default=8)
     ap.add_argument("--hz", type=float, default=5.5)
     ap.add_argument("--seconds", type=float, default=20.0)
@@ -48,8 +50,15 @@ def main() -> None:
                 eps[k] = store.open_episode(sid, "nav", 0, 4, 128)
             else:
                 s = rng.standard_normal((1, 4)).astype(np.float32)
-                store.append_steps(eps[k], t, s, s, rng.standard_normal((1, 128)).astype(np.float32),
-                                   np.zeros(1, np.int64), np.zeros(1, np.float32))
+                store.append_steps(
+                    eps[k],
+                    t,
+                    s,
+                    s,
+                    rng.standard_normal((1, 128)).astype(np.float32),
+                    np.zeros(1, np.int64),
+                    np.zeros(1, np.float32),
+                )
             lat.append((time.perf_counter() - t0) * 1000.0)
 
         period = 1.0 / a.hz
@@ -67,11 +76,20 @@ def main() -> None:
         wall = time.perf_counter() - start
         pool.shutdown()
     x = np.asarray(lat)
-    print(json.dumps({"participants": a.participants, "hz": a.hz, "appends": len(x),
-                      "append_ms_p50": round(float(np.percentile(x, 50)), 3),
-                      "append_ms_p95": round(float(np.percentile(x, 95)), 3),
-                      "append_ms_max": round(float(x.max()), 3),
-                      "db_thread_busy_fraction": round(float(x.sum() / 1000.0 / wall), 4)}, indent=1))
+    print(
+        json.dumps(
+            {
+                "participants": a.participants,
+                "hz": a.hz,
+                "appends": len(x),
+                "append_ms_p50": round(float(np.percentile(x, 50)), 3),
+                "append_ms_p95": round(float(np.percentile(x, 95)), 3),
+                "append_ms_max": round(float(x.max()), 3),
+                "db_thread_busy_fraction": round(float(x.sum() / 1000.0 / wall), 4),
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -35,11 +35,15 @@ from interface.orbit.experiments import (
 )
 from interface.users.intent import intended_velocity
 
-stages = importlib.import_module("interface.orbit.pretrain")  # the module (the package re-exports the function)
+stages = importlib.import_module(
+    "interface.orbit.pretrain"
+)  # the module (the package re-exports the function)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--value-steps", type=int, default=100_000)
     ap.add_argument("--policy-steps", type=int, default=20_000)
     ap.add_argument("--hist-steps", type=int, default=10_000, help="joint e_eta + policy steps")
@@ -53,17 +57,28 @@ def main() -> None:
     betas = args.beta2 or [1 / 3, 1.0]
     user = make_user("nav")
     data = collect_offline("nav", [user], OFFLINE_INTERFACES["nav"], 100, args.seed)
-    cfg = make_config("nav", "orbit", "paper", lr=args.lr, value_steps=args.value_steps,
-                      policy_steps=args.policy_steps, history_encoder_steps=args.hist_steps,
-                      log_every=10**9)
+    cfg = make_config(
+        "nav",
+        "orbit",
+        "paper",
+        lr=args.lr,
+        value_steps=args.value_steps,
+        policy_steps=args.policy_steps,
+        history_encoder_steps=args.hist_steps,
+        log_every=10**9,
+    )
     tensors = TrajectoryTensors.from_dataset(data, cfg)
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     base = OrbitAgent(cfg)
-    oracle = torch.as_tensor(GOALS[data.goals] * 2, dtype=torch.float32)  # +-1: the VIB prior's scale
+    oracle = torch.as_tensor(
+        GOALS[data.goals] * 2, dtype=torch.float32
+    )  # +-1: the VIB prior's scale
     cond = stages.ValueConditioning("full", oracle, tensors.lengths)
     t0 = time.perf_counter()
-    stages.train_values(base, tensors, cond, cfg, gen, stages.JsonlLogger(None), args.value_steps, progress=False)
+    stages.train_values(
+        base, tensors, cond, cfg, gen, stages.JsonlLogger(None), args.value_steps, progress=False
+    )
     value_s = time.perf_counter() - t0
     s = tensors.states[tensors.flat_b, tensors.flat_t].numpy()
     a = tensors.actions[tensors.flat_b, tensors.flat_t].numpy()
@@ -76,20 +91,33 @@ def main() -> None:
         agent = OrbitAgent(dataclasses.replace(cfg, beta2=beta2))
         agent.load_state_dict(base.state_dict())
         w = stages.advantage_weights(agent, tensors, cond, agent.cfg)
-        stages.train_policy(agent, tensors, w, agent.cfg, gen, stages.JsonlLogger(None), progress=False)
+        stages.train_policy(
+            agent, tensors, w, agent.cfg, gen, stages.JsonlLogger(None), progress=False
+        )
         agent.eval()
         sampled = evaluate_interface("nav", agent.as_interface(), user, args.episodes, args.seed)
         agent.cfg = dataclasses.replace(agent.cfg, greedy=True)
         greedy = evaluate_interface("nav", agent.as_interface(), user, args.episodes, args.seed)
         wn = w.numpy()
-        row = {"beta2": beta2, "weight_good": float(wn[good].mean()), "weight_bad": float(wn[~good].mean()),
-               "sampled_success": sampled["success_rate"], "greedy_success": greedy["success_rate"],
-               "sampled_length": sampled["mean_length"]}
+        row = {
+            "beta2": beta2,
+            "weight_good": float(wn[good].mean()),
+            "weight_bad": float(wn[~good].mean()),
+            "sampled_success": sampled["success_rate"],
+            "greedy_success": greedy["success_rate"],
+            "sampled_length": sampled["mean_length"],
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
-    res = {"command": " ".join(["python", *sys.argv]),
-        "value_steps": args.value_steps, "policy_steps": args.policy_steps, "hist_steps": args.hist_steps,
-        "good_action_fraction": float(good.mean()), "value_train_s": round(value_s, 1), "rows": rows}
+    res = {
+        "command": " ".join(["python", *sys.argv]),
+        "value_steps": args.value_steps,
+        "policy_steps": args.policy_steps,
+        "hist_steps": args.hist_steps,
+        "good_action_fraction": float(good.mean()),
+        "value_train_s": round(value_s, 1),
+        "rows": rows,
+    }
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=2) + "\n")

@@ -24,16 +24,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def machine() -> dict:
-    return {"cpus": os.cpu_count(), "loadavg_1min_at_start": round(os.getloadavg()[0], 2),
-            "python": platform.python_version(), "platform": platform.platform()}
+    return {
+        "cpus": os.cpu_count(),
+        "loadavg_1min_at_start": round(os.getloadavg()[0], 2),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = ap.add_subparsers(dest="drill", required=True)
     f = sub.add_parser("fuzz")
     f.add_argument("--messages", type=int, default=10_000)
-    f.add_argument("--big-every", type=int, default=1000, help="a 20 MB frame every this many messages")
+    f.add_argument(
+        "--big-every", type=int, default=1000, help="a 20 MB frame every this many messages"
+    )
     f.add_argument("--seed", type=int, default=0)
     d = sub.add_parser("disconnects")
     d.add_argument("--disconnects", type=int, default=100)
@@ -54,19 +62,35 @@ def main() -> None:
     if a.drill == "fuzz":
         res = r.fuzz(a.messages, seed=a.seed, big_every=a.big_every, log=log)
         cfg = {"messages": a.messages, "big_every": a.big_every, "seed": a.seed}
-        res["pass"] = bool(res["server_alive"] and not res["unanswered"] and res["lost_steps"] == 0
-                           and not res["good"]["errors"] and res["integrity_check"] == "ok")
+        res["pass"] = bool(
+            res["server_alive"]
+            and not res["unanswered"]
+            and res["lost_steps"] == 0
+            and not res["good"]["errors"]
+            and res["integrity_check"] == "ok"
+        )
     else:
         res = r.disconnects(a.disconnects, a.kills, seed=a.seed, log=log)
         cfg = {"disconnects": a.disconnects, "kills": a.kills, "seed": a.seed}
         seen = res["completed_seen_by_participant"]
-        res["pass"] = bool(not res["duplicates"] and not seen["missing_episodes"]
-                           and not seen["episodes_with_wrong_steps"] and res["integrity_final"] == "ok"
-                           and all(x == "ok" for x in res["integrity_after_each_kill"])
-                           and not res["resume_checks"]["wrong"] and res["killed_episodes_kept_as_aborted"])
+        res["pass"] = bool(
+            not res["duplicates"]
+            and not seen["missing_episodes"]
+            and not seen["episodes_with_wrong_steps"]
+            and res["integrity_final"] == "ok"
+            and all(x == "ok" for x in res["integrity_after_each_kill"])
+            and not res["resume_checks"]["wrong"]
+            and res["killed_episodes_kept_as_aborted"]
+        )
     info["loadavg_1min_at_end"] = round(os.getloadavg()[0], 2)
-    out = {"drill": a.drill, "command": " ".join(["python", *sys.argv]), "config": cfg, "machine": info,
-           "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)), "result": res}
+    out = {
+        "drill": a.drill,
+        "command": " ".join(["python", *sys.argv]),
+        "config": cfg,
+        "machine": info,
+        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)),
+        "result": res,
+    }
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1, default=str))
     print(json.dumps({"pass": res["pass"], "out": str(a.out)}))

@@ -53,22 +53,66 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         db, ckpt = Path(tmp) / "nav.db", Path(tmp) / "orbit_nav_paper.pt"
-        collect_s, _ = run(["collect", "--domain", "nav", "--interfaces", "10", "--episodes-per-interface",
-                            "100", "--db", str(db), "--seed", str(args.seed)], args.threads)
+        collect_s, _ = run(
+            [
+                "collect",
+                "--domain",
+                "nav",
+                "--interfaces",
+                "10",
+                "--episodes-per-interface",
+                "100",
+                "--db",
+                str(db),
+                "--seed",
+                str(args.seed),
+            ],
+            args.threads,
+        )
         load_before = os.getloadavg()
-        pretrain_s, _ = run(["pretrain", "--db", str(db), "--domain", "nav", "--out", str(ckpt),
-                             "--scale", args.scale, "--seed", str(args.seed), "--threads", str(args.threads)],
-                            args.threads)
+        pretrain_s, _ = run(
+            [
+                "pretrain",
+                "--db",
+                str(db),
+                "--domain",
+                "nav",
+                "--out",
+                str(ckpt),
+                "--scale",
+                args.scale,
+                "--seed",
+                str(args.seed),
+                "--threads",
+                str(args.threads),
+            ],
+            args.threads,
+        )
         load_after = os.getloadavg()
         stages = stage_minutes(ckpt.with_suffix(".jsonl"))
-        eval_s, ev = run(["evaluate", "--ckpt", str(ckpt), "--episodes", "500", "--seed", "0", "--json"],
-                         args.threads)
+        eval_s, ev = run(
+            ["evaluate", "--ckpt", str(ckpt), "--episodes", "500", "--seed", "0", "--json"],
+            args.threads,
+        )
     result = {
-        "command": " ".join(["python", "benchmarks/time_paper_pretrain.py", "--threads", str(args.threads),
-                             "--scale", args.scale, "--out", str(args.out)]),
+        "command": " ".join(
+            [
+                "python",
+                "benchmarks/time_paper_pretrain.py",
+                "--threads",
+                str(args.threads),
+                "--scale",
+                args.scale,
+                "--out",
+                str(args.out),
+            ]
+        ),
         "scale": args.scale,
-        "threads": args.threads, "cpu_count": os.cpu_count(),
-        "load_average_1_5_15_before_after": [[round(x, 2) for x in load] for load in (load_before, load_after)],
+        "threads": args.threads,
+        "cpu_count": os.cpu_count(),
+        "load_average_1_5_15_before_after": [
+            [round(x, 2) for x in load] for load in (load_before, load_after)
+        ],
         "collect_s": collect_s,
         "pretrain_wall_min": round(pretrain_s / 60, 2),
         "pretrain_stage_min": stages,

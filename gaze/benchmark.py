@@ -52,19 +52,29 @@ def make_sequence(n: int, seed: int = 0, quality: int = 85) -> list[bytes]:
     for i in range(n):
         if i % 10 == 0:
             gaze = tuple(rng.uniform(-1, 1, 2))
-        frames.append(testing.jpeg(
-            quality=quality, dx=40 * np.sin(i / 30) + rng.normal(0, 0.5),
-            dy=15 * np.sin(i / 47) + rng.normal(0, 0.5), scale=1 + 0.05 * np.sin(i / 60),
-            gaze=gaze, noise=3.0, seed=seed * 100_003 + i,
-        ))
+        frames.append(
+            testing.jpeg(
+                quality=quality,
+                dx=40 * np.sin(i / 30) + rng.normal(0, 0.5),
+                dy=15 * np.sin(i / 47) + rng.normal(0, 0.5),
+                scale=1 + 0.05 * np.sin(i / 60),
+                gaze=gaze,
+                noise=3.0,
+                seed=seed * 100_003 + i,
+            )
+        )
     return frames
 
 
 def _pct(values: list[float]) -> dict[str, float]:
     a = np.asarray(values, dtype=np.float64)
-    return {"p50": round(float(np.percentile(a, 50)), 4), "p95": round(float(np.percentile(a, 95)), 4),
-            "p99": round(float(np.percentile(a, 99)), 4), "mean": round(float(a.mean()), 4),
-            "max": round(float(a.max()), 4)}
+    return {
+        "p50": round(float(np.percentile(a, 50)), 4),
+        "p95": round(float(np.percentile(a, 95)), 4),
+        "p99": round(float(np.percentile(a, 99)), 4),
+        "mean": round(float(a.mean()), 4),
+        "max": round(float(a.max()), 4),
+    }
 
 
 def _featurizer(cfg: BenchConfig):
@@ -109,7 +119,7 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
         pipe = GazePipeline(featurizer=featurizer)
         for f in frames[: cfg.warmup]:
             pipe.process(f)
-        for i, (f, b) in enumerate(zip(frames[cfg.warmup:], bufs[cfg.warmup:], strict=True)):
+        for i, (f, b) in enumerate(zip(frames[cfg.warmup :], bufs[cfg.warmup :], strict=True)):
             c0, t0 = time.thread_time(), time.perf_counter()
             img = cv2.imdecode(b, cv2.IMREAD_COLOR)
             t1, c1 = time.perf_counter(), time.thread_time()
@@ -145,14 +155,25 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
     floor = _pct(decode_all)
     result = {
         "config": asdict(cfg),
-        "frame": {"width": 640, "height": 480, "mean_jpeg_bytes": int(np.mean([len(f) for f in frames]))},
+        "frame": {
+            "width": 640,
+            "height": 480,
+            "mean_jpeg_bytes": int(np.mean([len(f) for f in frames])),
+        },
         "threads": {"opencv": cv2.getNumThreads(), "torch": _torch_threads()},
-        "machine": {"cpu": _cpu_name(), "cores": os.cpu_count(), "loadavg_1min": _loadavg(),
-                    "python": platform.python_version(), "opencv": cv2.__version__},
-        "timing_note": ("*_ms: wall time per frame, minimum over the repeats (other processes' "
-                        "bursts filtered out); *_raw_ms: every wall sample; *_cpu_ms: thread CPU time (min over repeats); "
-                        "pipeline_stage_ms, acquire_ms, no_face_ms: raw wall samples. "
-                        "The targets are checked on *_ms."),
+        "machine": {
+            "cpu": _cpu_name(),
+            "cores": os.cpu_count(),
+            "loadavg_1min": _loadavg(),
+            "python": platform.python_version(),
+            "opencv": cv2.__version__,
+        },
+        "timing_note": (
+            "*_ms: wall time per frame, minimum over the repeats (other processes' "
+            "bursts filtered out); *_raw_ms: every wall sample; *_cpu_ms: thread CPU time (min over repeats); "
+            "pipeline_stage_ms, acquire_ms, no_face_ms: raw wall samples. "
+            "The targets are checked on *_ms."
+        ),
         "decode_only_ms": floor,
         "pipeline_ms": pipeline,
         "decode_only_raw_ms": _pct(decode_ms.ravel()),
@@ -160,16 +181,20 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
         "decode_only_cpu_ms": _pct(decode_cpu.min(axis=0)),
         "pipeline_cpu_ms": _pct(total_cpu.min(axis=0)),
         "pipeline_stage_ms": {k: _pct(v) for k, v in stages.items() if v},
-        "ratio_to_decode": {"p50": round(pipeline["p50"] / floor["p50"], 3),
-                            "p95": round(pipeline["p95"] / floor["p95"], 3)},
+        "ratio_to_decode": {
+            "p50": round(pipeline["p50"] / floor["p50"], 3),
+            "p95": round(pipeline["p95"] / floor["p95"], 3),
+        },
         "statuses": statuses,
         "tracker_events": events,
         "acquire_ms": _pct(acquire_ms),
         "no_face_ms": _pct(no_face_ms),
-        "targets": {"p95_under_10ms": pipeline["p95"] < 10.0,
-                    "p50_at_most_4x_decode": pipeline["p50"] <= 4 * floor["p50"],
-                    "p95_at_most_4x_decode": pipeline["p95"] <= 4 * floor["p95"],
-                    "p95_at_most_4x_decode_p50": pipeline["p95"] <= 4 * floor["p50"]},
+        "targets": {
+            "p95_under_10ms": pipeline["p95"] < 10.0,
+            "p50_at_most_4x_decode": pipeline["p50"] <= 4 * floor["p50"],
+            "p95_at_most_4x_decode": pipeline["p95"] <= 4 * floor["p95"],
+            "p95_at_most_4x_decode_p50": pipeline["p95"] <= 4 * floor["p50"],
+        },
     }
     return result
 
@@ -179,7 +204,9 @@ def _no_face_jpeg(quality: int) -> bytes:
 
     from gaze import testing
 
-    scene = cv2.resize(np.ascontiguousarray(data.coffee()[:, :, ::-1]), (640, 480), interpolation=cv2.INTER_AREA)
+    scene = cv2.resize(
+        np.ascontiguousarray(data.coffee()[:, :, ::-1]), (640, 480), interpolation=cv2.INTER_AREA
+    )
     return testing.encode_jpeg(scene, quality)
 
 
@@ -198,23 +225,50 @@ def signal_probe(frames: int = 400, seed: int = 0) -> dict:
     feats, gazes = [], []
     for i in range(frames):
         gaze = rng.uniform(-1, 1, 2)
-        r = pipe.process(testing.jpeg(dx=rng.normal(0, 2), dy=rng.normal(0, 2), scale=1 + rng.normal(0, 0.01),
-                                      gaze=tuple(gaze), noise=3.0, seed=seed * 100_003 + i))
+        r = pipe.process(
+            testing.jpeg(
+                dx=rng.normal(0, 2),
+                dy=rng.normal(0, 2),
+                scale=1 + rng.normal(0, 0.01),
+                gaze=tuple(gaze),
+                noise=3.0,
+                seed=seed * 100_003 + i,
+            )
+        )
         if r.ok:
             feats.append(r.features)
             gazes.append(gaze)
     x, g = np.asarray(feats), np.asarray(gazes)
     n = len(x) // 2
-    out = {"frames": frames, "frames_with_face": len(x), "train": n, "test": len(x) - n, "seed": seed}
-    for name, cols in (("all_128", slice(0, 128)), ("eye_terms_0_103", EYE_TERMS), ("head_terms_104_127", HEAD_TERMS)):
+    out = {
+        "frames": frames,
+        "frames_with_face": len(x),
+        "train": n,
+        "test": len(x) - n,
+        "seed": seed,
+    }
+    for name, cols in (
+        ("all_128", slice(0, 128)),
+        ("eye_terms_0_103", EYE_TERMS),
+        ("head_terms_104_127", HEAD_TERMS),
+    ):
         est = GazeEstimator().fit(x[:n, cols], g[:n])
         pred = est.predict(x[n:, cols])
         r2 = 1 - ((pred - g[n:]) ** 2).sum(0) / ((g[n:] - g[n:].mean(0)) ** 2).sum(0)
         # 4 directions: the dominant axis of the true and the estimated gaze
-        true_dir = np.where(np.abs(g[n:, 0]) > np.abs(g[n:, 1]), np.sign(g[n:, 0]) + 1, np.sign(g[n:, 1]) + 5)
-        pred_dir = np.where(np.abs(pred[:, 0]) > np.abs(pred[:, 1]), np.sign(pred[:, 0]) + 1, np.sign(pred[:, 1]) + 5)
-        out[name] = {"r2_x": round(float(r2[0]), 4), "r2_y": round(float(r2[1]), 4),
-                     "direction_accuracy": round(float((true_dir == pred_dir).mean()), 4)}
+        true_dir = np.where(
+            np.abs(g[n:, 0]) > np.abs(g[n:, 1]), np.sign(g[n:, 0]) + 1, np.sign(g[n:, 1]) + 5
+        )
+        pred_dir = np.where(
+            np.abs(pred[:, 0]) > np.abs(pred[:, 1]),
+            np.sign(pred[:, 0]) + 1,
+            np.sign(pred[:, 1]) + 5,
+        )
+        out[name] = {
+            "r2_x": round(float(r2[0]), 4),
+            "r2_y": round(float(r2[1]), 4),
+            "direction_accuracy": round(float((true_dir == pred_dir).mean()), 4),
+        }
     return out
 
 

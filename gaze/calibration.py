@@ -53,12 +53,19 @@ class CalibrationResult:
     the 4 calibration directions)."""
 
     def to_dict(self) -> dict:
-        return {"estimator": self.estimator.to_dict(), "n_samples": int(len(self.features)),
-                "frames_total": self.frames_total, "rejected": dict(self.rejected),
-                "train_rmse": self.train_rmse, "train_direction_accuracy": self.train_direction_accuracy}
+        return {
+            "estimator": self.estimator.to_dict(),
+            "n_samples": int(len(self.features)),
+            "frames_total": self.frames_total,
+            "rejected": dict(self.rejected),
+            "train_rmse": self.train_rmse,
+            "train_direction_accuracy": self.train_direction_accuracy,
+        }
 
 
-def calibrate_features(features: np.ndarray, targets: np.ndarray, alpha: float | None = None) -> CalibrationResult:
+def calibrate_features(
+    features: np.ndarray, targets: np.ndarray, alpha: float | None = None
+) -> CalibrationResult:
     """Fit the estimator on labelled features (N, D) and targets (N, 2)."""
     x = np.asarray(features, dtype=np.float64)
     y = np.asarray(targets, dtype=np.float64)
@@ -74,12 +81,18 @@ def calibrate_features(features: np.ndarray, targets: np.ndarray, alpha: float |
     dirs = np.asarray(CALIBRATION_DIRECTIONS, dtype=np.float64)
     if all((np.abs(dirs - t).sum(axis=1) < 1e-9).any() for t in np.unique(y, axis=0)):
         acc = float((direction_of(fitted) == direction_of(y)).mean())
-    return CalibrationResult(estimator=estimator, features=x, targets=y, train_rmse=rmse,
-                             train_direction_accuracy=acc)
+    return CalibrationResult(
+        estimator=estimator, features=x, targets=y, train_rmse=rmse, train_direction_accuracy=acc
+    )
 
 
-def calibrate_frames(frames: Iterable, targets: np.ndarray, pipeline=None, alpha: float | None = None,
-                     min_samples_per_target: int = 3) -> CalibrationResult:
+def calibrate_frames(
+    frames: Iterable,
+    targets: np.ndarray,
+    pipeline=None,
+    alpha: float | None = None,
+    min_samples_per_target: int = 3,
+) -> CalibrationResult:
     """Run calibration frames (JPEG bytes or BGR arrays, in recording order) through one
     :class:`~gaze.GazePipeline` and fit the estimator on those with a face.
 
@@ -114,8 +127,10 @@ def calibrate_frames(frames: Iterable, targets: np.ndarray, pipeline=None, alpha
     for t in np.unique(y, axis=0):
         count = int((np.abs(kept_y - t).sum(axis=1) < 1e-9).sum())
         if count < min_samples_per_target:
-            raise ValueError(f"only {count} usable frames for target {t.tolist()} "
-                             f"(need {min_samples_per_target}); rejected: {rejected}")
+            raise ValueError(
+                f"only {count} usable frames for target {t.tolist()} "
+                f"(need {min_samples_per_target}); rejected: {rejected}"
+            )
     result = calibrate_features(np.asarray(feats), kept_y, alpha=alpha)
     result.frames_total = n
     result.rejected = rejected

@@ -147,8 +147,12 @@ def face_grid_coverage(box, frame_size, cells: int = 4) -> np.ndarray:
     x, y, w, h = box
     edges_x = np.linspace(0.0, width, cells + 1)
     edges_y = np.linspace(0.0, height, cells + 1)
-    ox = np.clip(np.minimum(edges_x[1:], x + w) - np.maximum(edges_x[:-1], x), 0, None) / (width / cells)
-    oy = np.clip(np.minimum(edges_y[1:], y + h) - np.maximum(edges_y[:-1], y), 0, None) / (height / cells)
+    ox = np.clip(np.minimum(edges_x[1:], x + w) - np.maximum(edges_x[:-1], x), 0, None) / (
+        width / cells
+    )
+    oy = np.clip(np.minimum(edges_y[1:], y + h) - np.maximum(edges_y[:-1], y), 0, None) / (
+        height / cells
+    )
     return np.outer(oy, ox).ravel().astype(np.float32)
 
 
@@ -163,8 +167,10 @@ def head_terms(inputs: GazeInputs) -> np.ndarray:
     mid_u = ((lx + rx) / 2 - x) / w
     mid_v = ((ly + ry) / 2 - y) / w
     score = inputs.match_score
-    extra = np.array([(x + w / 2) / width, (y + h / 2) / height, w / width, tilt, dist,
-                      mid_u, mid_v, score], dtype=np.float32)
+    extra = np.array(
+        [(x + w / 2) / width, (y + h / 2) / height, w / width, tilt, dist, mid_u, mid_v, score],
+        dtype=np.float32,
+    )
     return np.concatenate([face_grid_coverage(inputs.face_box, (width, height)), extra])
 
 
@@ -185,5 +191,7 @@ def make_featurizer(name: str = "appearance", **kw) -> Featurizer:
     try:
         factory = FEATURIZERS[name]
     except KeyError:
-        raise ValueError(f"unknown featurizer {name!r}; choose one of {sorted(FEATURIZERS)}") from None
+        raise ValueError(
+            f"unknown featurizer {name!r}; choose one of {sorted(FEATURIZERS)}"
+        ) from None
     return factory(**kw)

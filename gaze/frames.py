@@ -84,11 +84,16 @@ def png_size(data: bytes) -> tuple[int, int] | None:
 
 def _check_size(width: int, height: int, limits: FrameLimits) -> None:
     if width < limits.min_side or height < limits.min_side:
-        raise InvalidFrame(f"image too small ({width}x{height}); need at least {limits.min_side} px a side")
+        raise InvalidFrame(
+            f"image too small ({width}x{height}); need at least {limits.min_side} px a side"
+        )
 
 
-def decode_frame(data: bytes | bytearray | memoryview | np.ndarray, want_color: bool = False,
-                 limits: FrameLimits | None = None) -> Frame:
+def decode_frame(
+    data: bytes | bytearray | memoryview | np.ndarray,
+    want_color: bool = False,
+    limits: FrameLimits | None = None,
+) -> Frame:
     """Decode JPEG/PNG bytes (or take a BGR/grey uint8 array) into a :class:`Frame`.
 
     Raises :class:`InvalidFrame` for empty, non-image, truncated, tiny or oversized input.
@@ -118,7 +123,9 @@ def decode_frame(data: bytes | bytearray | memoryview | np.ndarray, want_color: 
         width, height = size
         _check_size(width, height, limits)
         if width * height > limits.max_header_pixels:
-            raise InvalidFrame(f"image too large ({width}x{height}); limit {limits.max_header_pixels} pixels")
+            raise InvalidFrame(
+                f"image too large ({width}x{height}); limit {limits.max_header_pixels} pixels"
+            )
         while width * height > limits.max_pixels * downscale * downscale and downscale < 8:
             downscale *= 2
         if width * height > limits.max_pixels * downscale * downscale:
@@ -130,7 +137,9 @@ def decode_frame(data: bytes | bytearray | memoryview | np.ndarray, want_color: 
         width, height = size
         _check_size(width, height, limits)
         if width * height > limits.max_pixels:
-            raise InvalidFrame(f"image too large ({width}x{height}); PNG limit {limits.max_pixels} pixels")
+            raise InvalidFrame(
+                f"image too large ({width}x{height}); PNG limit {limits.max_pixels} pixels"
+            )
     else:
         raise InvalidFrame("not a JPEG or PNG image (unrecognised file signature)")
 
@@ -151,10 +160,18 @@ def decode_frame(data: bytes | bytearray | memoryview | np.ndarray, want_color: 
 
 def _imread_flag(want_color: bool, downscale: int) -> int:
     if want_color:
-        return {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-                8: cv2.IMREAD_REDUCED_COLOR_8}[downscale]
-    return {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
-            4: cv2.IMREAD_REDUCED_GRAYSCALE_4, 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}[downscale]
+        return {
+            1: cv2.IMREAD_COLOR,
+            2: cv2.IMREAD_REDUCED_COLOR_2,
+            4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8,
+        }[downscale]
+    return {
+        1: cv2.IMREAD_GRAYSCALE,
+        2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }[downscale]
 
 
 def _from_array(img: np.ndarray, want_color: bool, limits: FrameLimits) -> Frame:
@@ -172,12 +189,17 @@ def _from_array(img: np.ndarray, want_color: bool, limits: FrameLimits) -> Frame
     if width * height > limits.max_pixels * downscale * downscale:
         raise InvalidFrame(f"image too large ({width}x{height}) even at 1/8 scale")
     if downscale > 1:
-        img = cv2.resize(img, (width // downscale, height // downscale), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img, (width // downscale, height // downscale), interpolation=cv2.INTER_AREA
+        )
     if img.ndim == 3 and img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
     img = np.ascontiguousarray(img)
     if img.ndim == 2:
         bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if want_color else None
         return Frame(gray=img, bgr=bgr, downscale=downscale)
-    return Frame(gray=cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), bgr=img if want_color else None,
-                 downscale=downscale)
+    return Frame(
+        gray=cv2.cvtColor(img, cv2.COLOR_BGR2GRAY),
+        bgr=img if want_color else None,
+        downscale=downscale,
+    )

@@ -100,8 +100,9 @@ class GazeInputs:
             raise ValueError("colour crops need a colour frame (featurizer.needs_color = True)")
         affine = _square_affine(centre, side, out)
         # Webcam faces (~100-250 px) and eyes are upsampled to 224, so bilinear is enough.
-        bgr_crop = cv2.warpAffine(self.bgr, affine, (out, out), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_REPLICATE)
+        bgr_crop = cv2.warpAffine(
+            self.bgr, affine, (out, out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
         return cv2.cvtColor(bgr_crop, cv2.COLOR_BGR2RGB)
 
     def face_crop(self, size: int = CROP_SIZE) -> np.ndarray:
@@ -119,7 +120,9 @@ class GazeInputs:
             self._cache[key] = self._color_crop(self.eyes[which], self.eye_side, size)
         return self._cache[key]
 
-    def eye_patch(self, which: int, out_size: tuple[int, int], box: tuple[float, float]) -> np.ndarray:
+    def eye_patch(
+        self, which: int, out_size: tuple[int, int], box: tuple[float, float]
+    ) -> np.ndarray:
         """Grey (h, w) uint8 patch around eye ``which``: a ``box`` = (width, height) region in face
         widths, resampled to ``out_size`` = (width, height) pixels (sub-pixel, edges repeated)."""
         key = ("patch", which, out_size, box)
@@ -128,7 +131,9 @@ class GazeInputs:
             bw, bh = box[0] * fw, box[1] * fw
             kx, ky = out_size[0] / bw, out_size[1] / bh
             cx, cy = self.eyes[which]
-            affine = np.array([[kx, 0.0, out_size[0] / 2 - kx * cx],
-                               [0.0, ky, out_size[1] / 2 - ky * cy]], dtype=np.float64)
+            affine = np.array(
+                [[kx, 0.0, out_size[0] / 2 - kx * cx], [0.0, ky, out_size[1] / 2 - ky * cy]],
+                dtype=np.float64,
+            )
             self._cache[key] = self.gray.warp(affine, out_size)
         return self._cache[key]

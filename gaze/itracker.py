@@ -35,7 +35,11 @@ from gaze.inputs import CROP_SIZE, GRID_SIZE, GazeInputs
 
 log = logging.getLogger(__name__)
 
-MEAN_FILES = {"face": "mean_face_224.mat", "left": "mean_left_224.mat", "right": "mean_right_224.mat"}
+MEAN_FILES = {
+    "face": "mean_face_224.mat",
+    "left": "mean_left_224.mat",
+    "right": "mean_right_224.mat",
+}
 
 
 class ItrackerImageModel(nn.Module):
@@ -66,8 +70,12 @@ class FaceImageModel(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.conv = ItrackerImageModel()
-        self.fc = nn.Sequential(nn.Linear(12 * 12 * 64, 128), nn.ReLU(inplace=True),
-                                nn.Linear(128, 64), nn.ReLU(inplace=True))
+        self.fc = nn.Sequential(
+            nn.Linear(12 * 12 * 64, 128),
+            nn.ReLU(inplace=True),
+            nn.Linear(128, 64),
+            nn.ReLU(inplace=True),
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(self.conv(x))
@@ -76,8 +84,12 @@ class FaceImageModel(nn.Module):
 class FaceGridModel(nn.Module):
     def __init__(self, grid_size: int = GRID_SIZE) -> None:
         super().__init__()
-        self.fc = nn.Sequential(nn.Linear(grid_size * grid_size, 256), nn.ReLU(inplace=True),
-                                nn.Linear(256, 128), nn.ReLU(inplace=True))
+        self.fc = nn.Sequential(
+            nn.Linear(grid_size * grid_size, 256),
+            nn.ReLU(inplace=True),
+            nn.Linear(256, 128),
+            nn.ReLU(inplace=True),
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.fc(x.flatten(1))
@@ -92,20 +104,34 @@ class ITrackerModel(nn.Module):
         self.faceModel = FaceImageModel()
         self.gridModel = FaceGridModel()
         self.eyesFC = nn.Sequential(nn.Linear(2 * 12 * 12 * 64, 128), nn.ReLU(inplace=True))
-        self.fc = nn.Sequential(nn.Linear(128 + 64 + 128, 128), nn.ReLU(inplace=True), nn.Linear(128, 2))
+        self.fc = nn.Sequential(
+            nn.Linear(128 + 64 + 128, 128), nn.ReLU(inplace=True), nn.Linear(128, 2)
+        )
 
-    def features(self, faces: torch.Tensor, eyes_left: torch.Tensor, eyes_right: torch.Tensor,
-                 face_grids: torch.Tensor) -> torch.Tensor:
+    def features(
+        self,
+        faces: torch.Tensor,
+        eyes_left: torch.Tensor,
+        eyes_right: torch.Tensor,
+        face_grids: torch.Tensor,
+    ) -> torch.Tensor:
         x_eyes = self.eyesFC(torch.cat((self.eyeModel(eyes_left), self.eyeModel(eyes_right)), 1))
         x = torch.cat((x_eyes, self.faceModel(faces), self.gridModel(face_grids)), 1)
         return self.fc[1](self.fc[0](x))
 
-    def forward(self, faces: torch.Tensor, eyes_left: torch.Tensor, eyes_right: torch.Tensor,
-                face_grids: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        faces: torch.Tensor,
+        eyes_left: torch.Tensor,
+        eyes_right: torch.Tensor,
+        face_grids: torch.Tensor,
+    ) -> torch.Tensor:
         return self.fc[2](self.features(faces, eyes_left, eyes_right, face_grids))
 
 
-def save_checkpoint(model: ITrackerModel, path: str | Path, means: dict[str, np.ndarray] | None = None) -> None:
+def save_checkpoint(
+    model: ITrackerModel, path: str | Path, means: dict[str, np.ndarray] | None = None
+) -> None:
     """Write a GazeCapture-style checkpoint ({'state_dict', 'epoch', 'best_prec1'}) [+ means]."""
     payload: dict = {"state_dict": model.state_dict(), "epoch": 0, "best_prec1": float("nan")}
     for key, img in (means or {}).items():
@@ -121,12 +147,15 @@ def load_checkpoint(path: str | Path) -> tuple[ITrackerModel, dict[str, np.ndarr
         raise FileNotFoundError(
             f"iTracker checkpoint not found: {path}. GazeCapture weights are research-licensed and "
             "not shipped with this project; obtain checkpoint.pth.tar from the GazeCapture project "
-            "(gazecapture.csail.mit.edu) and pass its path.")
+            "(gazecapture.csail.mit.edu) and pass its path."
+        )
     try:
         # weights_only: a checkpoint is data, never code to run.
         payload = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many types for a bad file
-        raise ValueError(f"not a readable torch checkpoint: {path} ({type(exc).__name__}: {exc})") from exc
+        raise ValueError(
+            f"not a readable torch checkpoint: {path} ({type(exc).__name__}: {exc})"
+        ) from exc
     if not isinstance(payload, dict):
         raise ValueError(f"checkpoint {path} holds a {type(payload).__name__}, not a dict")
     state = payload.get("state_dict", payload)
@@ -138,9 +167,11 @@ def load_checkpoint(path: str | Path) -> tuple[ITrackerModel, dict[str, np.ndarr
     # X2T's variant drops the final 2-unit layer, which the feature does not use.
     missing = [k for k in missing if not k.startswith("fc.2.")]
     if missing or unexpected:
-        raise ValueError(f"checkpoint {path} does not match the iTracker architecture: "
-                         f"missing {missing[:6]}{'...' if len(missing) > 6 else ''}, "
-                         f"unexpected {unexpected[:6]}{'...' if len(unexpected) > 6 else ''}")
+        raise ValueError(
+            f"checkpoint {path} does not match the iTracker architecture: "
+            f"missing {missing[:6]}{'...' if len(missing) > 6 else ''}, "
+            f"unexpected {unexpected[:6]}{'...' if len(unexpected) > 6 else ''}"
+        )
     model.eval()
     means = {}
     for key in MEAN_FILES:
@@ -176,14 +207,22 @@ class ITrackerFeaturizer(Featurizer):
     name = "itracker"
     needs_color = True
 
-    def __init__(self, checkpoint: str | Path | None = None, *, model: ITrackerModel | None = None,
-                 means_dir: str | Path | None = None, num_threads: int | None = None):
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        *,
+        model: ITrackerModel | None = None,
+        means_dir: str | Path | None = None,
+        num_threads: int | None = None,
+    ):
         if num_threads is not None:
             torch.set_num_threads(int(num_threads))
         means: dict[str, np.ndarray] = {}
         if model is None:
             if checkpoint is None:
-                raise ValueError("the itracker featurizer needs checkpoint=PATH (weights are not shipped)")
+                raise ValueError(
+                    "the itracker featurizer needs checkpoint=PATH (weights are not shipped)"
+                )
             model, means = load_checkpoint(checkpoint)
         if means_dir is not None:
             means = load_mean_images(means_dir)
@@ -194,7 +233,9 @@ class ITrackerFeaturizer(Featurizer):
         for key in MEAN_FILES:
             img = means.get(key, np.full((CROP_SIZE, CROP_SIZE, 3), 127.5, dtype=np.float32))
             if img.shape != (CROP_SIZE, CROP_SIZE, 3):
-                raise ValueError(f"mean image {key} must be {CROP_SIZE}x{CROP_SIZE}x3, got {img.shape}")
+                raise ValueError(
+                    f"mean image {key} must be {CROP_SIZE}x{CROP_SIZE}x3, got {img.shape}"
+                )
             self._means[key] = img.astype(np.float32)
 
     def _tensor(self, rgb: np.ndarray, key: str) -> torch.Tensor:

@@ -94,8 +94,12 @@ class GazePipeline:
         **featurizer_kwargs: passed to :func:`make_featurizer` when ``featurizer`` is a name.
     """
 
-    def __init__(self, featurizer: str | Featurizer = "appearance", config: PipelineConfig | None = None,
-                 **featurizer_kwargs):
+    def __init__(
+        self,
+        featurizer: str | Featurizer = "appearance",
+        config: PipelineConfig | None = None,
+        **featurizer_kwargs,
+    ):
         self.config = config or PipelineConfig()
         if isinstance(featurizer, str):
             featurizer = make_featurizer(featurizer, **featurizer_kwargs)
@@ -122,8 +126,9 @@ class GazePipeline:
         timings: dict[str, float] = {}
         try:
             try:
-                decoded = decode_frame(frame, want_color=self.featurizer.needs_color,
-                                       limits=self.config.limits)
+                decoded = decode_frame(
+                    frame, want_color=self.featurizer.needs_color, limits=self.config.limits
+                )
             except InvalidFrame as exc:
                 timings["total"] = (time.perf_counter() - t0) * 1e3
                 return GazeResult("invalid_frame", reason=str(exc), timings=timings)
@@ -136,11 +141,20 @@ class GazePipeline:
             to_input = float(decoded.downscale)  # report boxes in the caller's pixel units
             if obs is None:
                 timings["total"] = (t2 - t0) * 1e3
-                return GazeResult("no_face", reason="no face found in the frame",
-                                  frame_size=_scaled(decoded.size, to_input), timings=timings)
-            inputs = GazeInputs(gray=pyramid, bgr=decoded.bgr, face_box=obs.box, eyes=obs.eyes,
-                                match_score=obs.match_score,
-                                eye_box_fraction=self.config.eye_box_fraction)
+                return GazeResult(
+                    "no_face",
+                    reason="no face found in the frame",
+                    frame_size=_scaled(decoded.size, to_input),
+                    timings=timings,
+                )
+            inputs = GazeInputs(
+                gray=pyramid,
+                bgr=decoded.bgr,
+                face_box=obs.box,
+                eyes=obs.eyes,
+                match_score=obs.match_score,
+                eye_box_fraction=self.config.eye_box_fraction,
+            )
             features = np.asarray(self.featurizer(inputs), dtype=np.float32)
             if features.shape != (FEATURE_DIM,) or not np.all(np.isfinite(features)):
                 raise RuntimeError(f"featurizer returned {features.shape} / non-finite values")
@@ -148,18 +162,24 @@ class GazePipeline:
             timings["featurize"] = (t3 - t2) * 1e3
             timings["total"] = (t3 - t0) * 1e3
             return GazeResult(
-                "ok", features=features,
+                "ok",
+                features=features,
                 face_box=tuple(v * to_input for v in obs.box),  # type: ignore[arg-type]
                 eyes=tuple((x * to_input, y * to_input) for x, y in obs.eyes),  # type: ignore[arg-type]
-                eyes_detected=obs.eyes_detected, event=obs.event,
-                frame_size=_scaled(decoded.size, to_input), timings=timings,
+                eyes_detected=obs.eyes_detected,
+                event=obs.event,
+                frame_size=_scaled(decoded.size, to_input),
+                timings=timings,
             )
         except Exception as exc:  # noqa: BLE001 - a broken frame must not end a live session
             log.exception("gaze pipeline failed on a frame")
             self.tracker.reset()
             timings["total"] = (time.perf_counter() - t0) * 1e3
-            return GazeResult("invalid_frame", reason=f"processing failed: {type(exc).__name__}: {exc}",
-                              timings=timings)
+            return GazeResult(
+                "invalid_frame",
+                reason=f"processing failed: {type(exc).__name__}: {exc}",
+                timings=timings,
+            )
 
 
 def _scaled(size: tuple[int, int], k: float) -> tuple[int, int]:

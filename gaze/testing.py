@@ -64,8 +64,9 @@ def _astronaut_bgr() -> np.ndarray:
     try:
         from skimage import data  # scikit-image ships the photo; imported lazily (dev extra)
     except ImportError as exc:  # pragma: no cover - dev extra installed in tests
-        raise ImportError("gaze.testing needs scikit-image for its face photo: "
-                          "pip install 'orbit-hmi[dev]'") from exc
+        raise ImportError(
+            "gaze.testing needs scikit-image for its face photo: pip install 'orbit-hmi[dev]'"
+        ) from exc
 
     rgb = data.astronaut()
     bgr = np.ascontiguousarray(rgb[:, :, ::-1])
@@ -96,7 +97,9 @@ def _move_irises(src: np.ndarray, gaze: tuple[float, float]) -> np.ndarray:
         w = np.where(r <= r0, 1.0, np.exp(-((r - r0) ** 2) / (2 * falloff**2))).astype(np.float32)
         map_x = xs - dx * w
         map_y = ys - dy * w
-        out[y0:y1, x0:x1] = cv2.remap(src, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        out[y0:y1, x0:x1] = cv2.remap(
+            src, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+        )
     return out
 
 
@@ -127,8 +130,12 @@ def face_frame(
     ty = height / 2 + dy - k * _SRC_FACE_CENTER[1]
     affine = np.array([[k, 0.0, tx], [0.0, k, ty]], dtype=np.float64)
     frame = cv2.warpAffine(
-        src, affine, (width, height), flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND_BGR,
+        src,
+        affine,
+        (width, height),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=BACKGROUND_BGR,
     )
     if noise > 0:
         # Gaussian grain from a fixed bank (offset chosen by the seed): one saturating C pass,
@@ -143,7 +150,9 @@ def face_frame(
     return frame
 
 
-def image_gaze(screen_direction: tuple[float, float], magnitude: float = 0.8) -> tuple[float, float]:
+def image_gaze(
+    screen_direction: tuple[float, float], magnitude: float = 0.8
+) -> tuple[float, float]:
     """The ``gaze`` argument of :func:`face_frame` for a person looking toward a screen
     direction (x to the person's right, y up, the directional interface's convention), seen
     by an unmirrored webcam: their right is the image's left, and up is image y < 0."""

@@ -182,8 +182,9 @@ class Pyramid:
             s = float(2**lvl)
             to_frame = np.array([[s, 0.0, (s - 1) / 2], [0.0, s, (s - 1) / 2], [0.0, 0.0, 1.0]])
             affine = affine @ to_frame
-        return cv2.warpAffine(img, affine, size, flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_REPLICATE)
+        return cv2.warpAffine(
+            img, affine, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
 
 
 def subpixel_peak(res: np.ndarray) -> tuple[float, float, float]:
@@ -268,10 +269,15 @@ class FaceTracker:
         cfg = self.config
         height, width = gray.levels[0].shape
         k = min(1.0, cfg.detect_width / width)
-        small = cv2.resize(gray.level(int(np.log2(1 / k)) if k < 1 else 0),
-                           (round(width * k), round(height * k)), interpolation=cv2.INTER_AREA)
+        small = cv2.resize(
+            gray.level(int(np.log2(1 / k)) if k < 1 else 0),
+            (round(width * k), round(height * k)),
+            interpolation=cv2.INTER_AREA,
+        )
         faces, votes = self._face.detectMultiScale2(
-            small, scaleFactor=cfg.detect_scale_factor, minNeighbors=cfg.min_neighbors,
+            small,
+            scaleFactor=cfg.detect_scale_factor,
+            minNeighbors=cfg.min_neighbors,
             minSize=(24, 24),
         )
         if len(faces) == 0:
@@ -297,12 +303,16 @@ class FaceTracker:
         self._failed_verifications = 0
         return self._observation(1.0, "acquired")
 
-    def _match(self, gray: Pyramid, box: Box, margin: float, coarse: bool = False) -> tuple[Box, float]:
+    def _match(
+        self, gray: Pyramid, box: Box, margin: float, coarse: bool = False
+    ) -> tuple[Box, float]:
         """Find the eye-band template within ``margin`` canonical pixels of ``box`` (whose width
         sets the scale): the box moved to the best match, and its normalised cross-correlation.
         ``coarse`` matches at half the canonical resolution (4x fewer pixels, 4x fewer shifts)."""
         c = self.config.canonical_px / (2 if coarse else 1)
-        template, mask = (self._template_half, self._mask_half) if coarse else (self._template, self._mask)
+        template, mask = (
+            (self._template_half, self._mask_half) if coarse else (self._template, self._mask)
+        )
         assert template is not None
         th, tw = template.shape
         # Search window: the template's region grown by the margin, in canonical pixels.
@@ -403,13 +413,18 @@ class FaceTracker:
         side = int(round(r * (1 + 2 * pad)))
         window = gray.warp(affine, (side, side))
         faces = self._face.detectMultiScale(
-            window, scaleFactor=cfg.refine_scale_factor, minNeighbors=cfg.min_neighbors,
-            minSize=(int(r * 0.75), int(r * 0.75)), maxSize=(int(r * 1.33), int(r * 1.33)),
+            window,
+            scaleFactor=cfg.refine_scale_factor,
+            minNeighbors=cfg.min_neighbors,
+            minSize=(int(r * 0.75), int(r * 0.75)),
+            maxSize=(int(r * 1.33), int(r * 1.33)),
         )
         if len(faces) == 0:
             return None
         centre = r * (0.5 + pad)
-        fx, fy, fw, _ = min(faces, key=lambda f: abs(f[0] + f[2] / 2 - centre) + abs(f[1] + f[3] / 2 - centre))
+        fx, fy, fw, _ = min(
+            faces, key=lambda f: abs(f[0] + f[2] / 2 - centre) + abs(f[1] + f[3] / 2 - centre)
+        )
         k = box[2] / r
         x0, y0 = box[0] - pad * box[2], box[1] - pad * box[2]
         return (x0 + fx * k, y0 + fy * k, fw * k, fw * k)
@@ -426,8 +441,11 @@ class FaceTracker:
             x0 = 0 if u_exp < 0.5 else e // 2 - int(0.05 * e)
             half = face[:, x0 : x0 + int(0.55 * e)]
             eyes = self._eye.detectMultiScale(
-                half, scaleFactor=1.1, minNeighbors=cfg.min_neighbors,
-                minSize=(max(20, int(0.16 * e)),) * 2, maxSize=(int(0.42 * e),) * 2,
+                half,
+                scaleFactor=1.1,
+                minNeighbors=cfg.min_neighbors,
+                minSize=(max(20, int(0.16 * e)),) * 2,
+                maxSize=(int(0.42 * e),) * 2,
             )
             best, best_d = None, 0.15  # reject detections far from where an eye can be
             for ex, ey, ew, eh in eyes:
@@ -463,7 +481,10 @@ class FaceTracker:
 
     def _cut_template(self, gray: Pyramid, box: Box) -> None:
         c = self.config.canonical_px
-        size = (int(round((_BAND_U[1] - _BAND_U[0]) * c)), int(round((_BAND_V[1] - _BAND_V[0]) * c)))
+        size = (
+            int(round((_BAND_U[1] - _BAND_U[0]) * c)),
+            int(round((_BAND_V[1] - _BAND_V[0]) * c)),
+        )
         self._template = gray.warp(_affine_to(box, c, _BAND_U[0], _BAND_V[0]), size)
         self._template_w = box[2]
         # Mask out the eye openings around the anchors: the irises move with gaze, and a match
@@ -483,5 +504,10 @@ class FaceTracker:
         assert self._box is not None
         x, y, w, _ = self._box
         eyes = tuple((x + u * w, y + v * w) for u, v in self._anchors)
-        return FaceObservation(box=self._box, eyes=eyes, eyes_detected=self._eyes_detected,
-                               match_score=score, event=event)
+        return FaceObservation(
+            box=self._box,
+            eyes=eyes,
+            eyes_detected=self._eyes_detected,
+            match_score=score,
+            event=event,
+        )

@@ -46,7 +46,9 @@ class Episode:
         t = len(self.actions)
         for name in ("states", "next_states", "commands", "rewards"):
             if len(getattr(self, name)) != t:
-                raise ValueError(f"Episode.{name} has {len(getattr(self, name))} rows, expected {t}")
+                raise ValueError(
+                    f"Episode.{name} has {len(getattr(self, name))} rows, expected {t}"
+                )
 
     @property
     def length(self) -> int:
@@ -90,7 +92,9 @@ class TrajectoryDataset:
         return int(self.commands.shape[-1])
 
     @classmethod
-    def from_episodes(cls, episodes: Sequence[Episode], t_max: int | None = None) -> TrajectoryDataset:
+    def from_episodes(
+        cls, episodes: Sequence[Episode], t_max: int | None = None
+    ) -> TrajectoryDataset:
         """Pad a list of episodes into arrays (t_max defaults to the longest episode)."""
         if not episodes:
             raise ValueError("cannot build a TrajectoryDataset from zero episodes")
@@ -159,16 +163,30 @@ class TrajectoryDataset:
     def save_npz(self, path: str) -> None:
         """Portable snapshot (for sharing a dataset without the database)."""
         np.savez_compressed(
-            path, domain=self.domain, states=self.states, next_states=self.next_states,
-            commands=self.commands, actions=self.actions, rewards=self.rewards,
-            lengths=self.lengths, success=self.success, goals=self.goals,
+            path,
+            domain=self.domain,
+            states=self.states,
+            next_states=self.next_states,
+            commands=self.commands,
+            actions=self.actions,
+            rewards=self.rewards,
+            lengths=self.lengths,
+            success=self.success,
+            goals=self.goals,
         )
 
     @classmethod
     def load_npz(cls, path: str) -> TrajectoryDataset:
         z = np.load(path, allow_pickle=False)
         return cls(
-            domain=str(z["domain"]), states=z["states"], next_states=z["next_states"],
-            commands=z["commands"], actions=z["actions"], rewards=z["rewards"],
-            lengths=z["lengths"], success=z["success"], goals=z["goals"], meta=[],
+            domain=str(z["domain"]),
+            states=z["states"],
+            next_states=z["next_states"],
+            commands=z["commands"],
+            actions=z["actions"],
+            rewards=z["rewards"],
+            lengths=z["lengths"],
+            success=z["success"],
+            goals=z["goals"],
+            meta=[],
         )

@@ -56,7 +56,9 @@ class GazeEstimator:
         x = np.asarray(features, dtype=np.float64)
         y = np.asarray(targets, dtype=np.float64)
         if x.ndim != 2 or y.ndim != 2 or y.shape[1] != 2 or len(x) != len(y):
-            raise ValueError(f"need features (N, D) and targets (N, 2); got {x.shape} and {y.shape}")
+            raise ValueError(
+                f"need features (N, D) and targets (N, 2); got {x.shape} and {y.shape}"
+            )
         if len(x) < 2:
             raise ValueError("need at least 2 calibration samples")
         if not (np.isfinite(x).all() and np.isfinite(y).all()):
@@ -91,9 +93,14 @@ class GazeEstimator:
         """JSON-able parameters (lists of floats)."""
         if self.coef is None:
             raise RuntimeError("cannot serialise an unfitted GazeEstimator")
-        return {"kind": "ridge", "alpha": float(self.alpha), "mean": self.mean.tolist(),
-                "scale": self.scale.tolist(), "coef": self.coef.tolist(),
-                "intercept": self.intercept.tolist()}
+        return {
+            "kind": "ridge",
+            "alpha": float(self.alpha),
+            "mean": self.mean.tolist(),
+            "scale": self.scale.tolist(),
+            "coef": self.coef.tolist(),
+            "intercept": self.intercept.tolist(),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GazeEstimator:
@@ -108,8 +115,12 @@ class GazeEstimator:
         except KeyError as e:
             raise ValueError(f"GazeEstimator dict lacks field {e}") from e
         dim = est.coef.shape[0] if est.coef.ndim == 2 else -1
-        if est.coef.shape != (dim, 2) or est.mean.shape != (dim,) or est.scale.shape != (dim,) \
-                or est.intercept.shape != (2,):
+        if (
+            est.coef.shape != (dim, 2)
+            or est.mean.shape != (dim,)
+            or est.scale.shape != (dim,)
+            or est.intercept.shape != (2,)
+        ):
             raise ValueError("GazeEstimator dict has inconsistent shapes")
         return est
 
@@ -128,8 +139,12 @@ def direction_actions(domain: str) -> np.ndarray:
     return np.asarray(module.DIRECTION_ACTIONS, dtype=np.int64)
 
 
-def calibrate_estimator(user: Any, rng: np.random.Generator, samples_per_direction: int = 10,
-                        alpha: float = GazeEstimator.alpha) -> GazeEstimator:
+def calibrate_estimator(
+    user: Any,
+    rng: np.random.Generator,
+    samples_per_direction: int = 10,
+    alpha: float = GazeEstimator.alpha,
+) -> GazeEstimator:
     """Ask `user` to look at each of the 4 targets and fit a GazeEstimator on the samples."""
     if samples_per_direction < 1:
         raise ValueError("samples_per_direction must be >= 1")
@@ -155,8 +170,14 @@ class DirectionalInterface:
         self.actions = direction_actions(self.domain)
 
     @classmethod
-    def calibrate(cls, domain: str, user: Any, rng: np.random.Generator,
-                  samples_per_direction: int = 10, alpha: float = GazeEstimator.alpha) -> DirectionalInterface:
+    def calibrate(
+        cls,
+        domain: str,
+        user: Any,
+        rng: np.random.Generator,
+        samples_per_direction: int = 10,
+        alpha: float = GazeEstimator.alpha,
+    ) -> DirectionalInterface:
         """Calibrate on `user` (10 samples per direction in simulation, 20 with people)."""
         return cls(domain, calibrate_estimator(user, rng, samples_per_direction, alpha))
 
@@ -168,8 +189,12 @@ class DirectionalInterface:
         return self.actions[direction_of(self.estimator.predict(commands))]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "version": self.version, "domain": self.domain,
-                "estimator": self.estimator.to_dict()}
+        return {
+            "kind": self.kind,
+            "version": self.version,
+            "domain": self.domain,
+            "estimator": self.estimator.to_dict(),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DirectionalInterface:

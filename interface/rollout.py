@@ -26,9 +26,17 @@ class Interface(Protocol):
     def act(self, states: np.ndarray, commands: np.ndarray) -> np.ndarray: ...
 
 
-def rollout(domain_name: str, interface: Interface, user: Any, n_episodes: int,
-            rng: np.random.Generator | int, goals: np.ndarray | None = None, batch: int = 500,
-            meta: dict[str, Any] | None = None, domain_kw: dict[str, Any] | None = None) -> list[Episode]:
+def rollout(
+    domain_name: str,
+    interface: Interface,
+    user: Any,
+    n_episodes: int,
+    rng: np.random.Generator | int,
+    goals: np.ndarray | None = None,
+    batch: int = 500,
+    meta: dict[str, Any] | None = None,
+    domain_kw: dict[str, Any] | None = None,
+) -> list[Episode]:
     """Run n_episodes (in parallel chunks of `batch`) and return them as Episodes.
 
     rng: a Generator, or an int seed (then recorded as meta["seed"]).
@@ -46,22 +54,34 @@ def rollout(domain_name: str, interface: Interface, user: Any, n_episodes: int,
         goals = np.asarray(goals, dtype=np.int64).reshape(-1)
         if len(goals) != n_episodes:
             raise ValueError(f"goals has {len(goals)} entries, expected {n_episodes}")
-    base_meta = {"interface_kind": getattr(interface, "kind", type(interface).__name__),
-                 "interface_version": str(getattr(interface, "version", "")),
-                 "user": user.describe() if hasattr(user, "describe") else {}, "seed": seed}
+    base_meta = {
+        "interface_kind": getattr(interface, "kind", type(interface).__name__),
+        "interface_version": str(getattr(interface, "version", "")),
+        "user": user.describe() if hasattr(user, "describe") else {},
+        "seed": seed,
+    }
     base_meta.update(meta or {})
     episodes: list[Episode] = []
     for start in range(0, n_episodes, batch):
         n = min(batch, n_episodes - start)
-        chunk_goals = None if goals is None else goals[start:start + n]
-        episodes += _rollout_chunk(domain_name, interface, user, n, rng, chunk_goals,
-                                   base_meta, start, domain_kw or {})
+        chunk_goals = None if goals is None else goals[start : start + n]
+        episodes += _rollout_chunk(
+            domain_name, interface, user, n, rng, chunk_goals, base_meta, start, domain_kw or {}
+        )
     return episodes
 
 
-def _rollout_chunk(domain_name: str, interface: Interface, user: Any, n: int,
-                   rng: np.random.Generator, goals: np.ndarray | None, base_meta: dict[str, Any],
-                   first_index: int, domain_kw: dict[str, Any]) -> list[Episode]:
+def _rollout_chunk(
+    domain_name: str,
+    interface: Interface,
+    user: Any,
+    n: int,
+    rng: np.random.Generator,
+    goals: np.ndarray | None,
+    base_meta: dict[str, Any],
+    first_index: int,
+    domain_kw: dict[str, Any],
+) -> list[Episode]:
     env = make_batch_domain(domain_name, n, **domain_kw)
     states = env.reset(rng, goals)
     user.reset(env.goals, rng)
@@ -89,13 +109,19 @@ def _rollout_chunk(domain_name: str, interface: Interface, user: Any, n: int,
     out = []
     for i in range(n):
         t = int(lengths[i])
-        out.append(Episode(
-            domain=domain_name, goal=int(env.goals[i]),
-            states=buf_s[:t, i].copy(), next_states=buf_s2[:t, i].copy(),
-            commands=buf_x[:t, i].copy(), actions=buf_a[:t, i].copy(), rewards=buf_r[:t, i].copy(),
-            success=bool(env.succeeded[i]),
-            meta={**base_meta, "episode_index": first_index + i},
-        ))
+        out.append(
+            Episode(
+                domain=domain_name,
+                goal=int(env.goals[i]),
+                states=buf_s[:t, i].copy(),
+                next_states=buf_s2[:t, i].copy(),
+                commands=buf_x[:t, i].copy(),
+                actions=buf_a[:t, i].copy(),
+                rewards=buf_r[:t, i].copy(),
+                success=bool(env.succeeded[i]),
+                meta={**base_meta, "episode_index": first_index + i},
+            )
+        )
     return out
 
 
@@ -103,14 +129,25 @@ def summarize(episodes: list[Episode]) -> dict[str, Any]:
     """Success rate and mean length (timeouts included) of a list of episodes."""
     success = np.array([e.success for e in episodes], bool)
     lengths = np.array([e.length for e in episodes], np.int64)
-    return {"success_rate": float(success.mean()), "mean_length": float(lengths.mean()),
-            "mean_length_successful": float(lengths[success].mean()) if success.any() else None,
-            "n_episodes": int(len(episodes))}
+    return {
+        "success_rate": float(success.mean()),
+        "mean_length": float(lengths.mean()),
+        "mean_length_successful": float(lengths[success].mean()) if success.any() else None,
+        "n_episodes": int(len(episodes)),
+    }
 
 
-def evaluate(domain_name: str, interface: Interface, user: Any, n_episodes: int,
-             rng: np.random.Generator | int, goals: np.ndarray | None = None, batch: int = 500,
-             domain_kw: dict[str, Any] | None = None) -> dict[str, Any]:
+def evaluate(
+    domain_name: str,
+    interface: Interface,
+    user: Any,
+    n_episodes: int,
+    rng: np.random.Generator | int,
+    goals: np.ndarray | None = None,
+    batch: int = 500,
+    domain_kw: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """dict(success_rate, mean_length, n_episodes, mean_length_successful)."""
-    return summarize(rollout(domain_name, interface, user, n_episodes, rng, goals, batch,
-                             domain_kw=domain_kw))
+    return summarize(
+        rollout(domain_name, interface, user, n_episodes, rng, goals, batch, domain_kw=domain_kw)
+    )

@@ -1,10 +1,10 @@
 """The study server: `create_app(settings)` builds the FastAPI app (tests call it directly).
 
-    /                         -> experimenter page (web/experimenter.html)
-    /p/<secret>               -> participant page for one participant link
-    /ws/participant/<secret>  -> that participant's WebSocket (server/live/protocol.py)
-    /api/...                  -> experimenter REST API (token), /api/health (open)
-    /static/...               -> web/ (plain HTML/JS/CSS, no build step)
+/                         -> experimenter page (web/experimenter.html)
+/p/<secret>               -> participant page for one participant link
+/ws/participant/<secret>  -> that participant's WebSocket (server/live/protocol.py)
+/api/...                  -> experimenter REST API (token), /api/health (open)
+/static/...               -> web/ (plain HTML/JS/CSS, no build step)
 """
 
 from __future__ import annotations
@@ -50,15 +50,20 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
         # steps they had, marked aborted; done before any session can open a new one.
         aborted = ctx.store.abort_open_episodes()
         if aborted:
-            log.warning("marked %d episode(s) left open by a previous server as aborted: %s",
-                        len(aborted), aborted)
+            log.warning(
+                "marked %d episode(s) left open by a previous server as aborted: %s",
+                len(aborted),
+                aborted,
+            )
         app.state.monitor = None
         if settings.monitor_port is not None:
             from server.monitor import start_monitor
 
             # Same process, own threads: it reads the store itself and draws the live states
             # the sessions push into its feed (server/live/session.py `_tick`).
-            app.state.monitor = start_monitor(ctx.store.url, port=settings.monitor_port, host=settings.host)
+            app.state.monitor = start_monitor(
+                ctx.store.url, port=settings.monitor_port, host=settings.host
+            )
             ctx.live_feed = app.state.monitor.feed
             log.info("viser monitor on http://%s:%d/", settings.host, app.state.monitor.port)
         try:

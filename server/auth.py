@@ -25,7 +25,11 @@ def get_ctx(request: Request) -> LiveContext:
 def require_experimenter(request: Request, ctx: LiveContext = Depends(get_ctx)) -> None:
     """Dependency: 401 unless the request carries the experimenter token."""
     header = request.headers.get("authorization", "")
-    given = header[7:].strip() if header.lower().startswith("bearer ") else request.query_params.get("token", "")
+    given = (
+        header[7:].strip()
+        if header.lower().startswith("bearer ")
+        else request.query_params.get("token", "")
+    )
     if not given or not hmac.compare_digest(given.encode(), ctx.settings.token.encode()):
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,

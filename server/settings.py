@@ -85,11 +85,16 @@ class Settings:
         if not self.token or len(self.token) < 8:
             raise ValueError("the experimenter token must have at least 8 characters")
         if self.control_clock not in ("wall", "client"):
-            raise ValueError(f"control_clock must be 'wall' or 'client', got {self.control_clock!r}")
-        if self.monitor_port is not None and not (0 <= self.monitor_port <= 65535
-                                                  and (self.monitor_port != self.port or self.port == 0)):
-            raise ValueError(f"monitor_port must be a free TCP port other than the server's "
-                             f"({self.port}), got {self.monitor_port}")
+            raise ValueError(
+                f"control_clock must be 'wall' or 'client', got {self.control_clock!r}"
+            )
+        if self.monitor_port is not None and not (
+            0 <= self.monitor_port <= 65535 and (self.monitor_port != self.port or self.port == 0)
+        ):
+            raise ValueError(
+                f"monitor_port must be a free TCP port other than the server's "
+                f"({self.port}), got {self.monitor_port}"
+            )
         if self.recordings_dir is not None:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)

@@ -218,7 +218,7 @@ def participant_summaries(study: StudyData, cfg: AnalysisConfig) -> list[Partici
     for p in study.participants:
         d = p.success(DIRECTIONAL)
         o = p.success(ORBIT)
-        d_rate, o_rate = _rate(d), _rate(o[-cfg.orbit_last:])
+        d_rate, o_rate = _rate(d), _rate(o[-cfg.orbit_last :])
         rows.append(
             ParticipantSummary(
                 participant_id=p.participant_id,
@@ -324,7 +324,7 @@ def heatmap_episodes(study: StudyData, kind: str, cfg: AnalysisConfig) -> list[E
     for p in study.main_participants:
         eps = p.episodes.get(kind, [])
         if kind == ORBIT:
-            eps = eps[-cfg.orbit_last:]
+            eps = eps[-cfg.orbit_last :]
         out.extend(e for e in eps if e.goal == cfg.heatmap_goal)
     return out
 
@@ -341,12 +341,22 @@ def compute_results(study: StudyData, cfg: AnalysisConfig | None = None) -> Stud
         mean, lo, hi, n = mean_and_band(per_person, cfg.confidence)
         offline = [p for p in study.participants if p.is_offline_user and p.episodes.get(kind)]
         curves[kind] = CurveData(
-            mean=mean, low=lo, high=hi, n=n,
-            offline_user=trailing_success_rate(offline[0].success(kind), cfg.window) if offline else None,
+            mean=mean,
+            low=lo,
+            high=hi,
+            n=n,
+            offline_user=trailing_success_rate(offline[0].success(kind), cfg.window)
+            if offline
+            else None,
         )
     rows = participant_summaries(study, cfg)
-    main = [r for r in rows if not r.is_offline_user and not math.isnan(r.command_distance)
-            and not math.isnan(r.improvement)]
+    main = [
+        r
+        for r in rows
+        if not r.is_offline_user
+        and not math.isnan(r.command_distance)
+        and not math.isnan(r.improvement)
+    ]
     corr = float("nan")
     if len(main) >= 3:
         x = np.array([r.command_distance for r in main])
@@ -354,10 +364,19 @@ def compute_results(study: StudyData, cfg: AnalysisConfig | None = None) -> Stud
         if np.ptp(x) > 0 and np.ptp(y) > 0:
             corr = float(np.corrcoef(x, y)[0, 1])
     heat = {k: heatmap_episodes(study, k, cfg) for k in INTERFACES}
-    upd = np.array([float(e.meta["update_s"]) for p in study.participants for e in p.episodes.get(ORBIT, [])
-                    if e.meta.get("update_s") is not None])
-    update_s = {"median": float(np.median(upd)), "p90": float(np.percentile(upd, 90)),
-                "n": int(len(upd))} if len(upd) else {}
+    upd = np.array(
+        [
+            float(e.meta["update_s"])
+            for p in study.participants
+            for e in p.episodes.get(ORBIT, [])
+            if e.meta.get("update_s") is not None
+        ]
+    )
+    update_s = (
+        {"median": float(np.median(upd)), "p90": float(np.percentile(upd, 90)), "n": int(len(upd))}
+        if len(upd)
+        else {}
+    )
     return StudyResults(
         config=cfg,
         curves=curves,
@@ -393,10 +412,14 @@ def plot_success_curves(results: StudyResults, path: Path, dpi: int = 130) -> No
         if len(c.mean):
             x = np.arange(1, len(c.mean) + 1)
             ax.plot(x, c.mean, color=colour, lw=2, label=f"{label} (mean of {int(c.n.max())})")
-            ax.fill_between(x, np.clip(c.low, 0, 1), np.clip(c.high, 0, 1), color=colour, alpha=0.2, lw=0)
+            ax.fill_between(
+                x, np.clip(c.low, 0, 1), np.clip(c.high, 0, 1), color=colour, alpha=0.2, lw=0
+            )
         if c.offline_user is not None:
             x = np.arange(1, len(c.offline_user) + 1)
-            ax.plot(x, c.offline_user, color=colour, lw=1.5, ls="--", label=f"{label}, offline user")
+            ax.plot(
+                x, c.offline_user, color=colour, lw=1.5, ls="--", label=f"{label}, offline user"
+            )
     ax.set_xlabel("episode")
     ax.set_ylabel(f"success rate (last {cfg.window} episodes)")
     ax.set_ylim(-0.02, 1.02)
@@ -414,7 +437,9 @@ def _marker_legend(ax, results: StudyResults) -> None:
     c = INTERFACE_COLOURS[ORBIT]
     handles = [Line2D([], [], ls="", marker="o", ms=8, mfc=c, mec=c, label="participant")]
     if any(r.is_offline_user for r in results.participants):
-        handles.append(Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=c, label="offline user"))
+        handles.append(
+            Line2D([], [], ls="", marker="o", ms=8, mfc="none", mec=c, label="offline user")
+        )
     ax.legend(handles=handles, loc="best", fontsize=8)
 
 
@@ -424,8 +449,15 @@ def _scatter_participants(ax, results: StudyResults, x_field: str, y_field: str)
         x, y = getattr(r, x_field), getattr(r, y_field)
         if math.isnan(x) or math.isnan(y):
             continue
-        ax.scatter(x, y, s=60, facecolors="none" if r.is_offline_user else INTERFACE_COLOURS[ORBIT],
-                   edgecolors=INTERFACE_COLOURS[ORBIT], linewidths=1.5, zorder=3)
+        ax.scatter(
+            x,
+            y,
+            s=60,
+            facecolors="none" if r.is_offline_user else INTERFACE_COLOURS[ORBIT],
+            edgecolors=INTERFACE_COLOURS[ORBIT],
+            linewidths=1.5,
+            zorder=3,
+        )
         ax.annotate(r.label, (x, y), fontsize=7, xytext=(4, 4), textcoords="offset points")
 
 
@@ -514,24 +546,38 @@ def plot_heatmaps(study: StudyData, results: StudyResults, path: Path, dpi: int 
     hists = {}
     for kind in INTERFACES:
         pos = visited_positions(heatmap_episodes(study, kind, cfg))
-        hists[kind], _, _ = np.histogram2d(pos[:, 0], pos[:, 1], bins=[edges, edges]) if len(pos) \
+        hists[kind], _, _ = (
+            np.histogram2d(pos[:, 0], pos[:, 1], bins=[edges, edges])
+            if len(pos)
             else (np.zeros((cfg.heatmap_bins, cfg.heatmap_bins)), None, None)
+        )
     from matplotlib.colors import PowerNorm
 
-    vmax = max(1.0, max(float(np.percentile(hh[hh > 0], 99)) if (hh > 0).any() else 1.0
-                        for hh in hists.values()))
+    vmax = max(
+        1.0,
+        max(
+            float(np.percentile(hh[hh > 0], 99)) if (hh > 0).any() else 1.0 for hh in hists.values()
+        ),
+    )
     # One colour scale for both panels (comparable), square-root so sparse visits stay visible.
     norm = PowerNorm(gamma=0.5, vmin=0, vmax=vmax)
     for ax, kind, tag in ((axes[1], DIRECTIONAL, "(b)"), (axes[2], ORBIT, "(c)")):
         hh = np.ma.masked_equal(hists[kind], 0)
         im = ax.pcolormesh(edges, edges, hh.T, cmap="Blues", norm=norm, shading="flat")
         _draw_navigation(ax, cfg.heatmap_goal)
-        n_used = max((min(cfg.orbit_last, len(p.episodes.get(ORBIT, []))) for p in study.main_participants),
-                     default=0)
+        n_used = max(
+            (min(cfg.orbit_last, len(p.episodes.get(ORBIT, []))) for p in study.main_participants),
+            default=0,
+        )
         which = "" if kind == DIRECTIONAL else f", last {n_used} episodes each"
-        ax.set_title(f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes to "
-                     f"goal {cfg.heatmap_goal}, {results.heatmap_counts[kind]} positions", fontsize=9)
-    fig.colorbar(im, ax=axes[1:], shrink=0.8, label="visits per bin (repeated states removed; sqrt scale)")
+        ax.set_title(
+            f"{tag} {INTERFACE_LABELS[kind]}{which}\n{results.heatmap_episodes[kind]} episodes to "
+            f"goal {cfg.heatmap_goal}, {results.heatmap_counts[kind]} positions",
+            fontsize=9,
+        )
+    fig.colorbar(
+        im, ax=axes[1:], shrink=0.8, label="visits per bin (repeated states removed; sqrt scale)"
+    )
     fig.savefig(path, dpi=dpi, bbox_inches="tight")
     plt.close(fig)
 
@@ -581,47 +627,81 @@ def render_markdown(study: StudyData, results: StudyResults, command: str | None
         lines.append(f"- {k}: {v}")
     if results.update_s:
         u = results.update_s
-        lines.append(f"- ORBIT fine-tuning update (Alg. 1, one per episode): median {u['median']:.2f} s, "
-                     f"90th percentile {u['p90']:.2f} s wall time over {u['n']} updates")
-    lines += ["", "## Fig. 4a: success rate per episode", "",
-              f"![Fig. 4a]({FIGURES['success']})", "",
-              "Mean across participants of each participant's trailing success rate, with a "
-              f"{int(cfg.confidence * 100)}% Student-t band; dashed: the offline user (if present).", ""]
+        lines.append(
+            f"- ORBIT fine-tuning update (Alg. 1, one per episode): median {u['median']:.2f} s, "
+            f"90th percentile {u['p90']:.2f} s wall time over {u['n']} updates"
+        )
+    lines += [
+        "",
+        "## Fig. 4a: success rate per episode",
+        "",
+        f"![Fig. 4a]({FIGURES['success']})",
+        "",
+        "Mean across participants of each participant's trailing success rate, with a "
+        f"{int(cfg.confidence * 100)}% Student-t band; dashed: the offline user (if present).",
+        "",
+    ]
     for kind in INTERFACES:
         c = results.curves[kind]
         if len(c.mean):
-            lines.append(f"- {INTERFACE_LABELS[kind]}: {len(c.mean)} episodes; success rate over the last "
-                         f"{cfg.window} episodes, mean across participants {_fmt(float(c.mean[-1]))} "
-                         f"(band {_fmt(float(np.clip(c.low[-1], 0, 1)))} to "
-                         f"{_fmt(float(np.clip(c.high[-1], 0, 1)))})")
-    lines += ["", "## Fig. 4b / 4c: per participant", "",
-              f"![Fig. 4b]({FIGURES['scatter']})", f"![Fig. 4c]({FIGURES['distance']})", "",
-              "| participant | order | directional episodes | directional success | ORBIT episodes "
-              f"| ORBIT success (last {cfg.orbit_last}, or all if fewer) | ORBIT success (all) | improvement "
-              "| command distance |",
-              "|---|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"- {INTERFACE_LABELS[kind]}: {len(c.mean)} episodes; success rate over the last "
+                f"{cfg.window} episodes, mean across participants {_fmt(float(c.mean[-1]))} "
+                f"(band {_fmt(float(np.clip(c.low[-1], 0, 1)))} to "
+                f"{_fmt(float(np.clip(c.high[-1], 0, 1)))})"
+            )
+    lines += [
+        "",
+        "## Fig. 4b / 4c: per participant",
+        "",
+        f"![Fig. 4b]({FIGURES['scatter']})",
+        f"![Fig. 4c]({FIGURES['distance']})",
+        "",
+        "| participant | order | directional episodes | directional success | ORBIT episodes "
+        f"| ORBIT success (last {cfg.orbit_last}, or all if fewer) | ORBIT success (all) | improvement "
+        "| command distance |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results.participants:
         who = r.label + (" (offline user)" if r.is_offline_user else "")
-        lines.append(f"| {who} | {r.order or '-'} | {r.n_directional} | {_fmt(r.directional_success)} "
-                     f"| {r.n_orbit} | {_fmt(r.orbit_success)} | {_fmt(r.orbit_success_all)} "
-                     f"| {_fmt(r.improvement, '+.2f')} | {_fmt(r.command_distance)} |")
-    lines += ["", f"Pearson r (command distance, improvement), main participants: "
-              f"{_fmt(results.correlation_distance_improvement)}", "",
-              "## Fig. 5: state occupancy", "", f"![Fig. 5]({FIGURES['heatmap']})", "",
-              f"Positions visited in pursuit of goal {cfg.heatmap_goal} with repeated (identical "
-              f"consecutive) states removed; ORBIT: each participant's last {cfg.orbit_last} episodes.", "",
-              "## Table III: survey", ""]
+        lines.append(
+            f"| {who} | {r.order or '-'} | {r.n_directional} | {_fmt(r.directional_success)} "
+            f"| {r.n_orbit} | {_fmt(r.orbit_success)} | {_fmt(r.orbit_success_all)} "
+            f"| {_fmt(r.improvement, '+.2f')} | {_fmt(r.command_distance)} |"
+        )
+    lines += [
+        "",
+        f"Pearson r (command distance, improvement), main participants: "
+        f"{_fmt(results.correlation_distance_improvement)}",
+        "",
+        "## Fig. 5: state occupancy",
+        "",
+        f"![Fig. 5]({FIGURES['heatmap']})",
+        "",
+        f"Positions visited in pursuit of goal {cfg.heatmap_goal} with repeated (identical "
+        f"consecutive) states removed; ORBIT: each participant's last {cfg.orbit_last} episodes.",
+        "",
+        "## Table III: survey",
+        "",
+    ]
     if study.simulated:
         lines += ["**Simulated answers** (see above): these numbers say nothing about people.", ""]
     if results.survey:
-        lines += [f"| item | p | {INTERFACE_LABELS[DIRECTIONAL]} | {INTERFACE_LABELS[ORBIT]} | n |",
-                  "|---|---|---|---|---|"]
+        lines += [
+            f"| item | p | {INTERFACE_LABELS[DIRECTIONAL]} | {INTERFACE_LABELS[ORBIT]} | n |",
+            "|---|---|---|---|---|",
+        ]
         for s in results.survey:
-            lines.append(f"| {s.item} | {_fmt_p(s.p)} | {_fmt(s.means[DIRECTIONAL])} "
-                         f"| {_fmt(s.means[ORBIT])} | {s.n} |")
-        lines += ["", "Means on the 7-point Likert scale (1 = strongly disagree, 7 = strongly agree); "
-                  "p from a one-way repeated-measures ANOVA with the interface as the factor "
-                  "(pingouin.rm_anova); n = participants with both answers."]
+            lines.append(
+                f"| {s.item} | {_fmt_p(s.p)} | {_fmt(s.means[DIRECTIONAL])} "
+                f"| {_fmt(s.means[ORBIT])} | {s.n} |"
+            )
+        lines += [
+            "",
+            "Means on the 7-point Likert scale (1 = strongly disagree, 7 = strongly agree); "
+            "p from a one-way repeated-measures ANOVA with the interface as the factor "
+            "(pingouin.rm_anova); n = participants with both answers.",
+        ]
     else:
         lines.append("No survey responses in the store.")
     return "\n".join(lines) + "\n"
@@ -642,24 +722,38 @@ def _jsonable(x: Any) -> Any:
 
 
 def results_dict(study: StudyData, results: StudyResults) -> dict[str, Any]:
-    return _jsonable({
-        "study": study.name,
-        "simulated": study.simulated,
-        "config": asdict(results.config),
-        "curves": {k: {"mean": c.mean, "low": c.low, "high": c.high, "n": c.n,
-                       "offline_user": c.offline_user} for k, c in results.curves.items()},
-        "participants": [asdict(r) for r in results.participants],
-        "survey": [asdict(s) for s in results.survey],
-        "heatmap_episodes": results.heatmap_episodes,
-        "heatmap_positions": results.heatmap_counts,
-        "correlation_distance_improvement": results.correlation_distance_improvement,
-        "finetune_update_s": results.update_s,
-        "figures": FIGURES,
-    })
+    return _jsonable(
+        {
+            "study": study.name,
+            "simulated": study.simulated,
+            "config": asdict(results.config),
+            "curves": {
+                k: {
+                    "mean": c.mean,
+                    "low": c.low,
+                    "high": c.high,
+                    "n": c.n,
+                    "offline_user": c.offline_user,
+                }
+                for k, c in results.curves.items()
+            },
+            "participants": [asdict(r) for r in results.participants],
+            "survey": [asdict(s) for s in results.survey],
+            "heatmap_episodes": results.heatmap_episodes,
+            "heatmap_positions": results.heatmap_counts,
+            "correlation_distance_improvement": results.correlation_distance_improvement,
+            "finetune_update_s": results.update_s,
+            "figures": FIGURES,
+        }
+    )
 
 
-def write_report(study: StudyData, out_dir: str | Path, cfg: AnalysisConfig | None = None,
-                 command: str | None = None) -> dict[str, Any]:
+def write_report(
+    study: StudyData,
+    out_dir: str | Path,
+    cfg: AnalysisConfig | None = None,
+    command: str | None = None,
+) -> dict[str, Any]:
     """Compute everything and write report.md, results.json and the figures into out_dir.
 
     command: the command line that produced the report (written into report.md)."""
@@ -711,7 +805,10 @@ def load_study(store, study: str | int | None = None) -> StudyData:
     sessions = list_sessions(store, info["id"])
     if not sessions:
         raise ValueError(f"study {info['name']!r} (id {info['id']}) has no sessions")
-    people = {p["id"]: p for p in list_participants(store, sorted({s["participant_id"] for s in sessions}))}
+    people = {
+        p["id"]: p
+        for p in list_participants(store, sorted({s["participant_id"] for s in sessions}))
+    }
 
     # The offline (reference) user's calibrations.
     offline_info = None
@@ -729,9 +826,14 @@ def load_study(store, study: str | int | None = None) -> StudyData:
         feats = [c.features for s in off_sessions for c in store.calibrations(s["id"])]
         if feats:
             reference = np.concatenate(feats, axis=0)
-        labels = [p["label"] or f"participant {p['id']}" for p in list_participants(store, sorted(offline_pids))]
-        reference_label = (f"{', '.join(labels)} (study {offline_info['name']!r}, "
-                           f"{0 if reference is None else len(reference)} calibration samples)")
+        labels = [
+            p["label"] or f"participant {p['id']}"
+            for p in list_participants(store, sorted(offline_pids))
+        ]
+        reference_label = (
+            f"{', '.join(labels)} (study {offline_info['name']!r}, "
+            f"{0 if reference is None else len(reference)} calibration samples)"
+        )
 
     by_person: dict[int, ParticipantData] = {}
     for s in sessions:
@@ -741,11 +843,18 @@ def load_study(store, study: str | int | None = None) -> StudyData:
         if pd_ is None:
             order = tuple(s["meta"].get("order") or p["meta"].get("order") or ())
             pd_ = by_person[pid] = ParticipantData(
-                participant_id=pid, label=p["label"] or f"P{pid}", order=order,
-                is_offline_user=pid in offline_pids, simulated=p["kind"] != "human")
+                participant_id=pid,
+                label=p["label"] or f"P{pid}",
+                order=order,
+                is_offline_user=pid in offline_pids,
+                simulated=p["kind"] != "human",
+            )
         for c in store.calibrations(s["id"]):
-            pd_.calibration_features = c.features if pd_.calibration_features is None else \
-                np.concatenate([pd_.calibration_features, c.features], axis=0)
+            pd_.calibration_features = (
+                c.features
+                if pd_.calibration_features is None
+                else np.concatenate([pd_.calibration_features, c.features], axis=0)
+            )
         kind = _kind(s["interface_kind"])
         for r in store.survey_responses(s["id"]):
             if r["value"] is not None:
@@ -772,17 +881,25 @@ def load_study(store, study: str | int | None = None) -> StudyData:
     if sim:
         notes["simulation"] = ", ".join(f"{k}={v}" for k, v in sim.items())
     return StudyData(
-        name=info["name"], domain=domain, participants=participants,
-        reference_features=reference, reference_label=reference_label,
+        name=info["name"],
+        domain=domain,
+        participants=participants,
+        reference_features=reference,
+        reference_label=reference_label,
         items=tuple(i[:128] for i in survey.get("likert", ())),  # stored cut to 128 characters
-        simulated=bool(proto.get("simulated")) or (bool(participants)
-                                                   and all(p.simulated for p in participants)),
+        simulated=bool(proto.get("simulated"))
+        or (bool(participants) and all(p.simulated for p in participants)),
         notes=notes,
     )
 
 
-def analyze(db_url: str, out_dir: str | Path, study: str | int | None = None,
-            cfg: AnalysisConfig | None = None, command: str | None = None) -> dict[str, Any]:
+def analyze(
+    db_url: str,
+    out_dir: str | Path,
+    study: str | int | None = None,
+    cfg: AnalysisConfig | None = None,
+    command: str | None = None,
+) -> dict[str, Any]:
     """`orbit analyze`: read the study from the store at db_url and write the report into out_dir."""
     from server.store import EpisodeStore
 

@@ -163,7 +163,9 @@ class Protocol(_Strict):
     @classmethod
     def _known_version(cls, v: int) -> int:
         if v != SCHEMA_VERSION:
-            raise ValueError(f"schema_version {v} is not supported (this server reads {SCHEMA_VERSION})")
+            raise ValueError(
+                f"schema_version {v} is not supported (this server reads {SCHEMA_VERSION})"
+            )
         return v
 
     @model_validator(mode="after")
@@ -195,7 +197,9 @@ class Protocol(_Strict):
     def plan(self, order: tuple[str, ...] | list[str]) -> list[Block]:
         """The flat list of blocks a participant with this phase order goes through."""
         if sorted(order) != sorted(p.id for p in self.phases):
-            raise ProtocolError(f"order {list(order)} is not a permutation of the phases of {self.name!r}")
+            raise ProtocolError(
+                f"order {list(order)} is not a permutation of the phases of {self.name!r}"
+            )
         blocks: list[Block] = []
         for phase_id in order:
             ph = self.phase(phase_id)
@@ -263,7 +267,9 @@ def _explain(source: str, err: ValidationError) -> ProtocolError:
 def parse_protocol(data: dict, source: str = "<protocol>") -> Protocol:
     """Validate a protocol given as a dict (e.g. posted by the experimenter page)."""
     if not isinstance(data, dict):
-        raise ProtocolError(f"{source}: a protocol must be a table/object, got {type(data).__name__}")
+        raise ProtocolError(
+            f"{source}: a protocol must be a table/object, got {type(data).__name__}"
+        )
     try:
         return Protocol.model_validate(data)
     except ValidationError as e:
@@ -278,7 +284,9 @@ def load_protocol(name_or_path: str | Path, directory: Path = PROTOCOL_DIR) -> P
         found = [c for c in candidates if c.exists()]
         if not found:
             known = ", ".join(available_protocols(directory)) or "none"
-            raise ProtocolError(f"no protocol named {str(name_or_path)!r} in {directory} (known: {known})")
+            raise ProtocolError(
+                f"no protocol named {str(name_or_path)!r} in {directory} (known: {known})"
+            )
         p = found[0]
     proto = parse_protocol(_read(p), source=str(p))
     if proto.name != p.stem:

@@ -86,12 +86,19 @@ class SimulationConfig:
         if self.participants < 1:
             raise ValueError(f"participants must be >= 1, got {self.participants}")
         if self.participants > len(self.x2t_participants):
-            raise ValueError(f"only {len(self.x2t_participants)} recorded participants available "
-                             f"({self.x2t_participants}), asked for {self.participants}")
+            raise ValueError(
+                f"only {len(self.x2t_participants)} recorded participants available "
+                f"({self.x2t_participants}), asked for {self.participants}"
+            )
         if self.offline_user in self.x2t_participants[: self.participants]:
             raise ValueError(f"offline user {self.offline_user} is also a study participant")
-        for name in ("episodes_a", "episodes_b", "offline_sessions", "offline_episodes",
-                     "calibration_samples"):
+        for name in (
+            "episodes_a",
+            "episodes_b",
+            "offline_sessions",
+            "offline_episodes",
+            "calibration_samples",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
@@ -134,23 +141,44 @@ def _calibrate(store, session_id: int, user, rng: np.random.Generator, samples: 
         labels.append(np.full(len(x), d, np.int64))
     feats, targets, labels = np.concatenate(feats), np.concatenate(targets), np.concatenate(labels)
     interface = DirectionalInterface("nav", GazeEstimator().fit(feats, targets))
-    store.add_calibration(session_id, "directional", interface.to_dict(), feats,
-                          targets_xy=targets, target_labels=labels)
+    store.add_calibration(
+        session_id,
+        "directional",
+        interface.to_dict(),
+        feats,
+        targets_xy=targets,
+        target_labels=labels,
+    )
     return interface
 
 
-def _survey(store, session_id: int, items: tuple[str, ...], free_text: tuple[str, ...], kind: str,
-            success: np.ndarray, rng: np.random.Generator) -> None:
+def _survey(
+    store,
+    session_id: int,
+    items: tuple[str, ...],
+    free_text: tuple[str, ...],
+    kind: str,
+    success: np.ndarray,
+    rng: np.random.Generator,
+) -> None:
     # Items are stored cut to the column's 128 characters, as the live server does.
     for item in items:
-        store.add_survey_response(session_id, item[:128],
-                                  value=simulated_likert(item, kind, success, rng), text=SIMULATED_NOTE)
+        store.add_survey_response(
+            session_id,
+            item[:128],
+            value=simulated_likert(item, kind, success, rng),
+            text=SIMULATED_NOTE,
+        )
     for question in free_text:
         store.add_survey_response(session_id, question[:128], text=SIMULATED_NOTE)
 
 
-def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None] = print,
-                   command: str | None = None) -> dict[str, Any]:
+def simulate_study(
+    db_url: str,
+    cfg: SimulationConfig,
+    log: Callable[[str], None] = print,
+    command: str | None = None,
+) -> dict[str, Any]:
     """Run the whole simulated study into the store at db_url; returns a summary dict.
 
     command: the command line that ran it, kept in the study's protocol record for the report."""
@@ -168,37 +196,60 @@ def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None
     proto = load_protocol(cfg.protocol)
     by_kind = {p.interface: p.id for p in proto.phases}
     if set(by_kind) != {"directional", "orbit"}:
-        raise ValueError(f"protocol {proto.name!r} must have one directional and one orbit phase, "
-                         f"has {[(p.id, p.interface) for p in proto.phases]}")
+        raise ValueError(
+            f"protocol {proto.name!r} must have one directional and one orbit phase, "
+            f"has {[(p.id, p.interface) for p in proto.phases]}"
+        )
     # The protocol's episode counts, overridden by the simulation's.
     counts = {by_kind["directional"]: cfg.episodes_a, by_kind["orbit"]: cfg.episodes_b}
-    proto = proto.model_copy(update={"phases": tuple(
-        p.model_copy(update={"episodes": counts[p.id], "sessions": 1}) for p in proto.phases)})
+    proto = proto.model_copy(
+        update={
+            "phases": tuple(
+                p.model_copy(update={"episodes": counts[p.id], "sessions": 1}) for p in proto.phases
+            )
+        }
+    )
     torch.manual_seed(cfg.seed)
     store = EpisodeStore(db_url)
     try:
         # ---- 1. offline data from the expert
-        off_study = store.add_study(f"{cfg.study_name}_offline", protocol={
-            "simulated": True, "offline_user": f"x2t-P{cfg.offline_user}/offline",
-            "sessions": cfg.offline_sessions, "episodes": cfg.offline_episodes})
+        off_study = store.add_study(
+            f"{cfg.study_name}_offline",
+            protocol={
+                "simulated": True,
+                "offline_user": f"x2t-P{cfg.offline_user}/offline",
+                "sessions": cfg.offline_sessions,
+                "episodes": cfg.offline_episodes,
+            },
+        )
         expert_off = RecordedGazeUser("nav", cfg.offline_user, root=root, session="offline")
         expert_pid = store.get_or_add_participant(
-            "recorded", f"x2t-P{cfg.offline_user}",
-            meta={"x2t_participant": cfg.offline_user, "simulated": True, "role": "offline user"})
+            "recorded",
+            f"x2t-P{cfg.offline_user}",
+            meta={"x2t_participant": cfg.offline_user, "simulated": True, "role": "offline user"},
+        )
         off_sessions = []
         for s in range(cfg.offline_sessions):
             rng = _rng(cfg.seed, 1, s)
-            sid = store.start_session(expert_pid, "offline", "directional", study_id=off_study,
-                                      meta={"simulated": True, "x2t_session": "offline"})
+            sid = store.start_session(
+                expert_pid,
+                "offline",
+                "directional",
+                study_id=off_study,
+                meta={"simulated": True, "x2t_session": "offline"},
+            )
             interface = _calibrate(store, sid, expert_off, rng, cfg.calibration_samples)
-            eps = rollout("nav", interface, expert_off, cfg.offline_episodes, rng,
-                          meta={"simulated": True})
+            eps = rollout(
+                "nav", interface, expert_off, cfg.offline_episodes, rng, meta={"simulated": True}
+            )
             store.add_episodes(eps, sid)
             store.end_session(sid)
             off_sessions.append(sid)
         offline = store.load_dataset("nav", session_ids=off_sessions)
-        log(f"offline data: {offline.n_episodes} episodes, {offline.n_steps} steps, "
-            f"success {offline.success.mean():.1%} ({time.time() - t0:.0f} s)")
+        log(
+            f"offline data: {offline.n_episodes} episodes, {offline.n_steps} steps, "
+            f"success {offline.success.mean():.1%} ({time.time() - t0:.0f} s)"
+        )
 
         # ---- 2. pretraining
         orbit_cfg = make_config("nav", "orbit", cfg.orbit_scale, **cfg.orbit_overrides)
@@ -212,28 +263,55 @@ def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None
 
         # ---- 3. the study
         sim = {k: v for k, v in asdict(cfg).items() if k not in ("gaze_root", "checkpoint_dir")}
-        study_id = store.add_study(cfg.study_name, protocol={
-            **proto.model_dump(mode="json"), "simulated": True, "simulation": sim,
-            "simulation_command": command, "pretrain_s": round(pretrain_s, 1),
-            "offline_study_id": off_study, "offline_user": f"x2t-P{cfg.offline_user}"})
+        study_id = store.add_study(
+            cfg.study_name,
+            protocol={
+                **proto.model_dump(mode="json"),
+                "simulated": True,
+                "simulation": sim,
+                "simulation_command": command,
+                "pretrain_s": round(pretrain_s, 1),
+                "offline_study_id": off_study,
+                "offline_user": f"x2t-P{cfg.offline_user}",
+            },
+        )
         people = [(p, False) for p in cfg.x2t_participants[: cfg.participants]]
         if cfg.include_offline_user:
             people.append((cfg.offline_user, True))
-        summary: dict[str, Any] = {"study": cfg.study_name, "study_id": study_id,
-                                   "offline_study_id": off_study, "participants": []}
+        summary: dict[str, Any] = {
+            "study": cfg.study_name,
+            "study_id": study_id,
+            "offline_study_id": off_study,
+            "participants": [],
+        }
         for index, (x2t, is_expert) in enumerate(people):
             order = proto.order_for(index)
             user = RecordedGazeUser("nav", x2t, root=root, session="default")
-            pid = expert_pid if is_expert else store.get_or_add_participant(
-                "recorded", f"x2t-P{x2t}", meta={"x2t_participant": x2t, "simulated": True})
+            pid = (
+                expert_pid
+                if is_expert
+                else store.get_or_add_participant(
+                    "recorded", f"x2t-P{x2t}", meta={"x2t_participant": x2t, "simulated": True}
+                )
+            )
             directional = None
             row = {"x2t_participant": x2t, "order": "".join(order), "offline_user": is_expert}
             for block in proto.plan(order):
                 ph = block.phase
                 rng = _rng(cfg.seed, 2, index, block.index)
-                sid = store.start_session(pid, ph.id, ph.interface, study_id=study_id, meta={
-                    "simulated": True, "order": list(order), "x2t_participant": x2t,
-                    "x2t_session": "default", "offline_user": is_expert})
+                sid = store.start_session(
+                    pid,
+                    ph.id,
+                    ph.interface,
+                    study_id=study_id,
+                    meta={
+                        "simulated": True,
+                        "order": list(order),
+                        "x2t_participant": x2t,
+                        "x2t_session": "default",
+                        "offline_user": is_expert,
+                    },
+                )
                 if block.needs_calibration and (directional is None or block.fresh_calibration):
                     directional = _calibrate(store, sid, user, rng, cfg.calibration_samples)
                 meta = {"simulated": True, "x2t_participant": x2t}
@@ -241,29 +319,61 @@ def simulate_study(db_url: str, cfg: SimulationConfig, log: Callable[[str], None
                     eps = rollout("nav", directional, user, ph.episodes, rng, meta=meta)
                     store.add_episodes(eps, sid)
                 else:
-                    eps = _orbit_phase(store, sid, agent, offline, ph.episodes, user, rng, meta,
-                                       finetune=cfg.finetune and ph.finetune,
-                                       seed=cfg.seed * 1000 + index)
+                    eps = _orbit_phase(
+                        store,
+                        sid,
+                        agent,
+                        offline,
+                        ph.episodes,
+                        user,
+                        rng,
+                        meta,
+                        finetune=cfg.finetune and ph.finetune,
+                        seed=cfg.seed * 1000 + index,
+                    )
                 success = np.array([e.success for e in eps], np.float64)
                 row[ph.interface] = float(success.mean())
                 if block.survey_after:
-                    _survey(store, sid, proto.survey.likert, proto.survey.free_text, ph.interface,
-                            success, rng)
+                    _survey(
+                        store,
+                        sid,
+                        proto.survey.likert,
+                        proto.survey.free_text,
+                        ph.interface,
+                        success,
+                        rng,
+                    )
                 store.end_session(sid)
             summary["participants"].append(row)
-            log(f"participant x2t-P{x2t}{' (offline user)' if is_expert else ''} order {row['order']}: "
+            log(
+                f"participant x2t-P{x2t}{' (offline user)' if is_expert else ''} order {row['order']}: "
                 f"directional {row['directional']:.0%}, ORBIT {row['orbit']:.0%} "
-                f"({time.time() - t0:.0f} s)")
-        summary.update(pretrain_s=round(pretrain_s, 1), total_s=round(time.time() - t0, 1),
-                       orbit_config=orbit_cfg.to_dict(), offline_episodes=offline.n_episodes,
-                       offline_success=float(offline.success.mean()))
+                f"({time.time() - t0:.0f} s)"
+            )
+        summary.update(
+            pretrain_s=round(pretrain_s, 1),
+            total_s=round(time.time() - t0, 1),
+            orbit_config=orbit_cfg.to_dict(),
+            offline_episodes=offline.n_episodes,
+            offline_success=float(offline.success.mean()),
+        )
         return summary
     finally:
         store.close()
 
 
-def _orbit_phase(store, session_id: int, agent, offline, n_episodes: int, user,
-                 rng: np.random.Generator, meta: dict, finetune: bool, seed: int) -> list:
+def _orbit_phase(
+    store,
+    session_id: int,
+    agent,
+    offline,
+    n_episodes: int,
+    user,
+    rng: np.random.Generator,
+    meta: dict,
+    finetune: bool,
+    seed: int,
+) -> list:
     """Phase B: the pretrained agent, one episode at a time, fine-tuned after each (Alg. 1).
 
     The acting copy is fresh per participant; FineTuner trains its own copy and the new

@@ -33,8 +33,10 @@ def postgres_url() -> str:
     """The PostgreSQL server URL, after checking that it answers."""
     url = os.environ.get(POSTGRES_ENV)
     if not url:
-        pytest.skip(f"PostgreSQL store tests skipped: {POSTGRES_ENV} is not set "
-                    "(url=$(bash scripts/start-postgres.sh) starts a local server)")
+        pytest.skip(
+            f"PostgreSQL store tests skipped: {POSTGRES_ENV} is not set "
+            "(url=$(bash scripts/start-postgres.sh) starts a local server)"
+        )
     import sqlalchemy as sa
 
     from server.store import normalize_url

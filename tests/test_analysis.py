@@ -31,8 +31,9 @@ from studies.analysis import (
 def test_trailing_success_rate_is_a_trailing_window_mean():
     r = trailing_success_rate(np.array([1, 0, 1, 1, 0], float), window=2)
     np.testing.assert_allclose(r, [1.0, 0.5, 0.5, 1.0, 0.5])
-    np.testing.assert_allclose(trailing_success_rate(np.array([0, 1, 1], float), window=10),
-                               [0.0, 0.5, 2 / 3])
+    np.testing.assert_allclose(
+        trailing_success_rate(np.array([0, 1, 1], float), window=10), [0.0, 0.5, 2 / 3]
+    )
     with pytest.raises(ValueError):
         trailing_success_rate(np.ones(3), window=0)
 
@@ -70,9 +71,16 @@ def test_visited_positions_drops_repeated_states_from_real_navigation_steps():
         nxt, _, _ = dom.step(np.array([0]))  # 0 = right
         states.append(s)
         nexts.append(nxt[0].copy())
-    ep = Episode(domain="nav", goal=0, states=np.array(states), next_states=np.array(nexts),
-                 commands=np.zeros((5, 128), np.float32), actions=np.zeros(5, np.int64),
-                 rewards=np.zeros(5, np.float32), success=False)
+    ep = Episode(
+        domain="nav",
+        goal=0,
+        states=np.array(states),
+        next_states=np.array(nexts),
+        commands=np.zeros((5, 128), np.float32),
+        actions=np.zeros(5, np.int64),
+        rewards=np.zeros(5, np.float32),
+        success=False,
+    )
     pos = visited_positions([ep])
     # s_0 = 0.55, 0.575, 0.6, then stuck at 0.6 for 3 more steps: 3 distinct consecutive states.
     np.testing.assert_allclose(pos[:, 0], ARENA_HALF + np.array([-0.05, -0.025, 0.0]), atol=1e-6)
@@ -80,9 +88,12 @@ def test_visited_positions_drops_repeated_states_from_real_navigation_steps():
 
 
 def _survey_study(answers: dict[int, tuple[float, float]]) -> StudyData:
-    people = [ParticipantData(participant_id=i, label=f"P{i}",
-                              survey={DIRECTIONAL: {"q": d}, ORBIT: {"q": o}})
-              for i, (d, o) in answers.items()]
+    people = [
+        ParticipantData(
+            participant_id=i, label=f"P{i}", survey={DIRECTIONAL: {"q": d}, ORBIT: {"q": o}}
+        )
+        for i, (d, o) in answers.items()
+    ]
     return StudyData(name="s", domain="nav", participants=people, items=("q",))
 
 
@@ -104,10 +115,23 @@ def test_survey_without_within_subject_variance_reports_no_p_value():
 
 # ---------------------------------------------------------------------------- a simulated study
 
-TINY = dict(participants=2, episodes_a=5, episodes_b=2, offline_sessions=2, offline_episodes=10,
-            orbit_scale="tiny", seed=5,
-            orbit_overrides=dict(encoder_steps=20, value_steps=30, policy_steps=30,
-                                 finetune_n=2, finetune_m=2, finetune_pool=8))
+TINY = dict(
+    participants=2,
+    episodes_a=5,
+    episodes_b=2,
+    offline_sessions=2,
+    offline_episodes=10,
+    orbit_scale="tiny",
+    seed=5,
+    orbit_overrides=dict(
+        encoder_steps=20,
+        value_steps=30,
+        policy_steps=30,
+        finetune_n=2,
+        finetune_m=2,
+        finetune_pool=8,
+    ),
+)
 
 
 def _simulate(url: str, **changes) -> dict:
@@ -148,7 +172,12 @@ def test_simulated_study_follows_the_counterbalanced_protocol(sim_db):
             orders.append("".join(s["phase"] for s in ss))
             for s in ss:
                 n = len(store.episode_ids(session_ids=[s["id"]], status="complete"))
-                assert n == {"directional": TINY["episodes_a"], "orbit": TINY["episodes_b"]}[s["interface_kind"]]
+                assert (
+                    n
+                    == {"directional": TINY["episodes_a"], "orbit": TINY["episodes_b"]}[
+                        s["interface_kind"]
+                    ]
+                )
                 survey = store.survey_responses(s["id"])
                 assert len(survey) == 9  # 8 Likert items + the free-text question
                 assert all(r["text"].startswith("[simulated]") for r in survey)
@@ -165,8 +194,14 @@ def test_simulated_study_follows_the_counterbalanced_protocol(sim_db):
 def test_simulated_study_is_deterministic(tmp_path):
     from server.store import EpisodeStore
 
-    small = dict(participants=1, include_offline_user=False, episodes_a=3, episodes_b=1,
-                 offline_sessions=1, offline_episodes=5)
+    small = dict(
+        participants=1,
+        include_offline_user=False,
+        episodes_a=3,
+        episodes_b=1,
+        offline_sessions=1,
+        offline_episodes=5,
+    )
     for name in ("a", "b"):
         _simulate(f"sqlite:///{tmp_path / name}.db", **small)
     with EpisodeStore(tmp_path / "a.db") as a, EpisodeStore(tmp_path / "b.db") as b:
@@ -184,18 +219,27 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
     from studies.analysis import analyze
 
     path, _ = sim_db
-    res = analyze(f"sqlite:///{path}", tmp_path / "report", cfg=AnalysisConfig(window=3, orbit_last=2))
+    res = analyze(
+        f"sqlite:///{path}", tmp_path / "report", cfg=AnalysisConfig(window=3, orbit_last=2)
+    )
     store, study, sessions, people = _sessions(path)
     try:
         from server.store.listing import find_study, list_sessions
 
         off_study = find_study(store, "simulated_user_study_offline")
-        ref = np.concatenate([c.features for s in list_sessions(store, off_study["id"])
-                              for c in store.calibrations(s["id"])])
+        ref = np.concatenate(
+            [
+                c.features
+                for s in list_sessions(store, off_study["id"])
+                for c in store.calibrations(s["id"])
+            ]
+        )
         assert len(ref) == TINY["offline_sessions"] * 80
         rows = {r["label"]: r for r in res["participants"]}
         assert set(rows) == {"x2t-P5", "x2t-P4", "x2t-P0"}
-        assert [r["is_offline_user"] for r in res["participants"] if r["label"] == "x2t-P0"] == [True]
+        assert [r["is_offline_user"] for r in res["participants"] if r["label"] == "x2t-P0"] == [
+            True
+        ]
         for r in rows.values():
             pid = r["participant_id"]
             # Independently through the store's filtered loader (phase labels), not the session list.
@@ -205,16 +249,25 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
             assert r["directional_success"] == pytest.approx(a_phase.success.mean())
             assert r["orbit_success"] == pytest.approx(b_phase.success[-2:].mean())
             assert r["orbit_success_all"] == pytest.approx(b_phase.success.mean())
-            mine = np.concatenate([c.features for s in sessions if s["participant_id"] == pid
-                                   for c in store.calibrations(s["id"])])
+            mine = np.concatenate(
+                [
+                    c.features
+                    for s in sessions
+                    if s["participant_id"] == pid
+                    for c in store.calibrations(s["id"])
+                ]
+            )
             assert r["command_distance"] == pytest.approx(
-                float(np.linalg.norm(mine.mean(0) - ref.mean(0))), rel=1e-5)
+                float(np.linalg.norm(mine.mean(0) - ref.mean(0))), rel=1e-5
+            )
         # Fig. 4a means exclude the offline user (2 main participants).
         assert max(res["curves"][DIRECTIONAL]["n"]) == 2
         assert len(res["curves"][DIRECTIONAL]["mean"]) == TINY["episodes_a"]
         assert len(res["curves"][ORBIT]["offline_user"]) == TINY["episodes_b"]
         assert [s["n"] for s in res["survey"]] == [2] * 8
-        assert res["finetune_update_s"]["n"] == 3 * TINY["episodes_b"]  # one update per ORBIT episode
+        assert (
+            res["finetune_update_s"]["n"] == 3 * TINY["episodes_b"]
+        )  # one update per ORBIT episode
     finally:
         store.close()
     out = tmp_path / "report"
@@ -235,15 +288,30 @@ def test_analyze_cli_json_and_bad_input(sim_db, tmp_path):
 
     path, _ = sim_db
     runner = CliRunner()
-    res = runner.invoke(app, ["analyze", "--db", str(path), "--out", str(tmp_path / "r"), "--json",
-                              "--study", "simulated_user_study"])
+    res = runner.invoke(
+        app,
+        [
+            "analyze",
+            "--db",
+            str(path),
+            "--out",
+            str(tmp_path / "r"),
+            "--json",
+            "--study",
+            "simulated_user_study",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert len(json.loads(res.output)["participants"]) == 3
-    missing = runner.invoke(app, ["analyze", "--db", str(tmp_path / "nope.db"), "--out", str(tmp_path / "x")])
+    missing = runner.invoke(
+        app, ["analyze", "--db", str(tmp_path / "nope.db"), "--out", str(tmp_path / "x")]
+    )
     assert missing.exit_code == 2 and "no database" in missing.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "nope.db").exists()
-    unknown = runner.invoke(app, ["analyze", "--db", str(path), "--out", str(tmp_path / "y"),
-                                  "--study", "no_such_study"])
+    unknown = runner.invoke(
+        app,
+        ["analyze", "--db", str(path), "--out", str(tmp_path / "y"), "--study", "no_such_study"],
+    )
     assert unknown.exit_code == 2 and "no study" in unknown.output
     assert not (tmp_path / "y").exists()
 
@@ -273,8 +341,10 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
     sid = store.start_session(expert, "offline", "directional", study_id=off)
     ref = rng.normal(size=(8, 128)).astype(np.float32)
     store.add_calibration(sid, "directional", {}, ref, target_labels=np.arange(8) % 4)
-    study = store.add_study("hand_built", {"domain": "nav", "offline_study": "offline_x",
-                                           "survey": {"likert": ["q1", "q2"]}})
+    study = store.add_study(
+        "hand_built",
+        {"domain": "nav", "offline_study": "offline_x", "survey": {"likert": ["q1", "q2"]}},
+    )
     other = store.add_study("unrelated", {"domain": "nav"})
     user = RecordedGazeUser("nav", 3, session="default")
     itf = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=5)
@@ -295,8 +365,10 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
                 store.add_survey_response(s, item, value=v + (phase == "B"))
             want[(k, kind)] = [e.success for e in eps]
         want[(k, "cal")] = cal
-        store.add_episodes(rollout("nav", itf, user, 2, rng),
-                           store.start_session(pid, "A", "directional", study_id=other))
+        store.add_episodes(
+            rollout("nav", itf, user, 2, rng),
+            store.start_session(pid, "A", "directional", study_id=other),
+        )
     data = load_study(store, "hand_built")
     # Default: the newest study with both interfaces ("unrelated" is newer but directional only).
     assert load_study(store).name == "hand_built"
@@ -312,7 +384,9 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
     res = compute_results(data, AnalysisConfig(window=2))
     dist = [r.command_distance for r in res.participants]
     for k in range(2):
-        assert dist[k] == pytest.approx(float(np.linalg.norm(want[(k, "cal")].mean(0) - ref.mean(0))), rel=1e-5)
+        assert dist[k] == pytest.approx(
+            float(np.linalg.norm(want[(k, "cal")].mean(0) - ref.mean(0))), rel=1e-5
+        )
     q1 = res.survey[0]
     assert q1.means == {"directional": 2.5, "orbit": 3.5} and q1.n == 2 and np.isnan(q1.p)
 
@@ -320,7 +394,9 @@ def test_load_study_reads_a_hand_built_study_on_every_store_backend(store):
 def test_simulate_study_set_overrides_are_typed_like_the_config_fields():
     from server.cli.study import _parse_overrides
 
-    got = _parse_overrides(["batch_size=128", "lr=1e-3", "greedy=true", "history_encoder_steps=1250"])
+    got = _parse_overrides(
+        ["batch_size=128", "lr=1e-3", "greedy=true", "history_encoder_steps=1250"]
+    )
     assert got == {"batch_size": 128, "lr": 1e-3, "greedy": True, "history_encoder_steps": 1250}
     assert _parse_overrides(["history_encoder_steps=none"]) == {"history_encoder_steps": None}
     for bad in (["batch_size"], ["nope=1"], ["greedy=maybe"], ["batch_size=1.5"]):

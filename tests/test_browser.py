@@ -25,9 +25,16 @@ from server.recording.serving import ServerProcess
 
 CHROMIUM = Path("/usr/bin/chromium")
 IN_CI = os.environ.get("CI", "").lower() == "true"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run", "--use-fake-ui-for-media-stream",
-                 "--use-fake-device-for-media-stream"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-fake-ui-for-media-stream",
+    "--use-fake-device-for-media-stream",
+]
 
 FPS = 15
 SETTLE_S = 2.0
@@ -60,8 +67,12 @@ def face_frames(direction: str | None, n: int, seed: int) -> list[np.ndarray]:
     from gaze import testing
 
     g = testing.image_gaze(SCREEN[direction]) if direction else (0.0, 0.0)
-    return [testing.face_frame(size=(320, 240), scale=0.55, dx=2 * np.sin(i / 4), gaze=g, noise=1.5,
-                               seed=seed + i % 8) for i in range(n)]
+    return [
+        testing.face_frame(
+            size=(320, 240), scale=0.55, dx=2 * np.sin(i / 4), gaze=g, noise=1.5, seed=seed + i % 8
+        )
+        for i in range(n)
+    ]
 
 
 def write_y4m(path: Path) -> None:
@@ -75,11 +86,27 @@ def write_y4m(path: Path) -> None:
 
 
 def protocol() -> dict:
-    return {"name": "browser_e2e", "domain": "nav", "seed": 4, "max_steps": 25, "calibrate_at_start": True,
-            "calibration": {"directions": list(DIRECTIONS), "frames_per_target": FRAMES_PER_TARGET,
-                            "settle_s": SETTLE_S},
-            "phases": [{"id": "A", "title": "Phase A", "interface": "directional", "episodes": 1,
-                        "survey": False}]}
+    return {
+        "name": "browser_e2e",
+        "domain": "nav",
+        "seed": 4,
+        "max_steps": 25,
+        "calibrate_at_start": True,
+        "calibration": {
+            "directions": list(DIRECTIONS),
+            "frames_per_target": FRAMES_PER_TARGET,
+            "settle_s": SETTLE_S,
+        },
+        "phases": [
+            {
+                "id": "A",
+                "title": "Phase A",
+                "interface": "directional",
+                "episodes": 1,
+                "survey": False,
+            }
+        ],
+    }
 
 
 def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
@@ -90,24 +117,36 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     write_y4m(video)
     db = tmp_path / "study.db"
     token = secrets.token_urlsafe(18)
-    srv = ServerProcess(db, tmp_path / "runs", token, log_path=tmp_path / "server.log", extra=["--record-frames"])
+    srv = ServerProcess(
+        db, tmp_path / "runs", token, log_path=tmp_path / "server.log", extra=["--record-frames"]
+    )
     with srv:
-        api = httpx.Client(base_url=srv.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30)
+        api = httpx.Client(
+            base_url=srv.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=30
+        )
         study = api.post("/api/studies", json={"name": "browser", "protocol": protocol()})
         assert study.status_code == 201, study.text
-        part = api.post(f"/api/studies/{study.json()['id']}/participants", json={"code": "B01"}).json()
+        part = api.post(
+            f"/api/studies/{study.json()['id']}/participants", json={"code": "B01"}
+        ).json()
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM),
-                                         args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"])
+            browser = pw.chromium.launch(
+                executable_path=str(CHROMIUM),
+                args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"],
+            )
             try:
                 page = browser.new_page(viewport={"width": 1280, "height": 860})
                 console: list[str] = []
                 page.on("console", lambda m: console.append(m.text))
                 page.goto(f"{srv.base_url}/p/{part['secret']}")
                 page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=30_000)
-                page.wait_for_function("document.querySelector('#conn').textContent.includes('connected')")
-                page.wait_for_function("document.querySelector('#camStats').textContent.includes('frames')",
-                                       timeout=30_000)
+                page.wait_for_function(
+                    "document.querySelector('#conn').textContent.includes('connected')"
+                )
+                page.wait_for_function(
+                    "document.querySelector('#camStats').textContent.includes('frames')",
+                    timeout=30_000,
+                )
                 assert "participant B01" in page.text_content("#who")
                 assert "calibration" in page.text_content("#banner").lower()
                 # Click so that target 1's frames (SETTLE_S after the click) land mid-segment 1.
@@ -118,20 +157,31 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
                         break
                     time.sleep(0.02)
                 page.click("#btnCalibrate")
-                page.wait_for_function("document.querySelector('#calibWhich').textContent.includes('target 1 of 4 (left)')",
-                                       timeout=10_000)
-                page.wait_for_function("document.querySelector('#calib').classList.contains('hidden')",
-                                       timeout=60_000)
-                assert page.text_content("#banner").startswith(f"Calibration done ({4 * FRAMES_PER_TARGET} samples)")
+                page.wait_for_function(
+                    "document.querySelector('#calibWhich').textContent.includes('target 1 of 4 (left)')",
+                    timeout=10_000,
+                )
+                page.wait_for_function(
+                    "document.querySelector('#calib').classList.contains('hidden')", timeout=60_000
+                )
+                assert page.text_content("#banner").startswith(
+                    f"Calibration done ({4 * FRAMES_PER_TARGET} samples)"
+                )
                 page.wait_for_selector("#btnStart:not([disabled])", timeout=20_000)
                 page.click("#btnStart")
-                page.wait_for_function("document.querySelector('#banner').textContent.includes('Episode 1 of 1')",
-                                       timeout=20_000)
+                page.wait_for_function(
+                    "document.querySelector('#banner').textContent.includes('Episode 1 of 1')",
+                    timeout=20_000,
+                )
                 page.wait_for_function(
                     "document.querySelector('#progressText').textContent.includes('1 of 1 episodes')"
-                    " || document.querySelector('#banner').textContent.includes('study is complete')", timeout=60_000)
-                page.wait_for_function("document.querySelector('#banner').textContent.includes('study is complete')",
-                                       timeout=20_000)
+                    " || document.querySelector('#banner').textContent.includes('study is complete')",
+                    timeout=60_000,
+                )
+                page.wait_for_function(
+                    "document.querySelector('#banner').textContent.includes('study is complete')",
+                    timeout=20_000,
+                )
                 stats = page.text_content("#camStats")
             finally:
                 browser.close()
@@ -143,18 +193,23 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     assert "frames" in stats
 
     con = sqlite3.connect(db)
-    (n_cal, n_samples), = con.execute(
+    ((n_cal, n_samples),) = con.execute(
         "SELECT COUNT(DISTINCT c.id), COUNT(*) FROM calibrations c JOIN calibration_samples cs "
-        "ON cs.calibration_id = c.id").fetchall()
+        "ON cs.calibration_id = c.id"
+    ).fetchall()
     assert (n_cal, n_samples) == (1, 4 * FRAMES_PER_TARGET)
-    eps = con.execute("SELECT e.status, e.length, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id), "
-                      "e.interface_kind FROM episodes e").fetchall()
+    eps = con.execute(
+        "SELECT e.status, e.length, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id), "
+        "e.interface_kind FROM episodes e"
+    ).fetchall()
     assert len(eps) == 1 and eps[0][0] == "complete" and eps[0][3] == "directional"
     assert 1 <= eps[0][1] == eps[0][2] <= 25, eps
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     # The samples of each target were taken while the video looked at it: the calibrated
     # estimator (fitted on them) puts each target's samples on the right side of the screen.
-    labels = np.array([r[0] for r in con.execute("SELECT target_label FROM calibration_samples ORDER BY idx")])
+    labels = np.array(
+        [r[0] for r in con.execute("SELECT target_label FROM calibration_samples ORDER BY idx")]
+    )
     assert sorted(set(labels.tolist())) == [0, 1, 2, 3]
     from interface.directional import DirectionalInterface, direction_of
 
@@ -162,8 +217,12 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     import json
 
     iface = DirectionalInterface.from_dict(json.loads(params))
-    feats = np.stack([np.frombuffer(r[0], np.float32) for r in
-                      con.execute("SELECT feature FROM calibration_samples ORDER BY idx")])
+    feats = np.stack(
+        [
+            np.frombuffer(r[0], np.float32)
+            for r in con.execute("SELECT feature FROM calibration_samples ORDER BY idx")
+        ]
+    )
     acc = float(np.mean(direction_of(iface.estimator.predict(feats)) == labels))
     print(f"browser calibration: train accuracy {acc:.2f} over {len(labels)} samples")
     assert acc >= 0.75, f"calibration labels do not follow the video's gaze (train accuracy {acc})"
@@ -175,4 +234,6 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
     report = replay(recording)
     bad = report["messages"]["mismatches"] + report["store"]["mismatches"]
     assert report["match"], f"the browser session does not replay exactly: {bad[:5]}"
-    assert report["store"]["steps_stored"] == eps[0][1] and report["store"]["calibrations_stored"] == 1
+    assert (
+        report["store"]["steps_stored"] == eps[0][1] and report["store"]["calibrations_stored"] == 1
+    )

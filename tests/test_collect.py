@@ -25,14 +25,14 @@ def regenerate(cfg: CollectConfig) -> tuple[list, list]:
         rng = np.random.default_rng(cfg.seed + i)
         interface, feats, targets, labels = _calibrate(cfg, user, rng)
         calibrations.append((feats, targets, labels))
-        episodes += rollout(cfg.domain, interface, user, cfg.episodes_per_interface, rng,
-                            batch=cfg.batch)
+        episodes += rollout(
+            cfg.domain, interface, user, cfg.episodes_per_interface, rng, batch=cfg.batch
+        )
     return episodes, calibrations
 
 
 def test_collect_stores_exactly_what_was_rolled_out(store_url):
-    cfg = CollectConfig(domain="nav", db=store_url, interfaces=3, episodes_per_interface=5,
-                        seed=5)
+    cfg = CollectConfig(domain="nav", db=store_url, interfaces=3, episodes_per_interface=5, seed=5)
     summary = run_collection(cfg, progress=False)
     assert summary["n_episodes"] == 15
     assert summary["rows_added"]["sessions"] == 3 and summary["rows_added"]["calibrations"] == 3
@@ -48,8 +48,9 @@ def test_collect_stores_exactly_what_was_rolled_out(store_url):
         # every stored array, bitwise for the float32 ones
         for name in ("states", "next_states", "commands", "rewards"):
             assert getattr(got, name).dtype == np.float32
-            assert np.array_equal(getattr(got, name).view(np.uint32),
-                                  getattr(want, name).view(np.uint32)), name
+            assert np.array_equal(
+                getattr(got, name).view(np.uint32), getattr(want, name).view(np.uint32)
+            ), name
         for name in ("actions", "lengths", "success", "goals"):
             assert np.array_equal(getattr(got, name), getattr(want, name)), name
         sessions = [p["session_id"] for p in summary["per_interface"]]
@@ -69,8 +70,22 @@ def test_collect_stores_exactly_what_was_rolled_out(store_url):
 
 def test_collect_cli_json_and_result_file(tmp_path):
     db, out = tmp_path / "offline.db", tmp_path / "out" / "summary.json"
-    args = ["collect", "--domain", "nav", "--interfaces", "2", "--episodes-per-interface", "4",
-            "--db", str(db), "--seed", "3", "--json", "--out", str(out)]
+    args = [
+        "collect",
+        "--domain",
+        "nav",
+        "--interfaces",
+        "2",
+        "--episodes-per-interface",
+        "4",
+        "--db",
+        str(db),
+        "--seed",
+        "3",
+        "--json",
+        "--out",
+        str(out),
+    ]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     printed = json.loads(result.stdout)
@@ -85,19 +100,31 @@ def test_collect_cli_json_and_result_file(tmp_path):
 
 def test_collect_refuses_bad_input_before_writing(tmp_path):
     db = tmp_path / "never.db"
-    for bad in (["--user", "robot"], ["--domain", "chess"], ["--interfaces", "0"],
-                ["--user", "recorded", "--participant", "42"]):
+    for bad in (
+        ["--user", "robot"],
+        ["--domain", "chess"],
+        ["--interfaces", "0"],
+        ["--user", "recorded", "--participant", "42"],
+    ):
         result = CliRunner().invoke(app, ["collect", "--db", str(db), *bad])
         assert result.exit_code == 2, (bad, result.output)
         assert "orbit collect:" in result.output
     assert not db.exists()
 
 
-@pytest.mark.skipif(not (DEFAULT_GAZE_ROOT / "offline" / "2").is_dir(),
-                    reason=f"X2T gaze recordings not found under {DEFAULT_GAZE_ROOT}")
+@pytest.mark.skipif(
+    not (DEFAULT_GAZE_ROOT / "offline" / "2").is_dir(),
+    reason=f"X2T gaze recordings not found under {DEFAULT_GAZE_ROOT}",
+)
 def test_collect_with_recorded_gaze_users(tmp_path):
-    cfg = CollectConfig(domain="nav", db=str(tmp_path / "rec.db"), interfaces=2,
-                        episodes_per_interface=3, user="recorded", participants=[2, 5])
+    cfg = CollectConfig(
+        domain="nav",
+        db=str(tmp_path / "rec.db"),
+        interfaces=2,
+        episodes_per_interface=3,
+        user="recorded",
+        participants=[2, 5],
+    )
     summary = run_collection(cfg, progress=False)
     assert [p["participant"] for p in summary["per_interface"]] == ["x2t-P2", "x2t-P5"]
     assert summary["rows_added"]["calibration_samples"] == 2 * 4 * 20  # 20 per target with people

@@ -39,7 +39,7 @@ def _instructions(text: str) -> list[tuple[str, str]]:
 
 def _final_stage(ins: list[tuple[str, str]]) -> list[tuple[str, str]]:
     starts = [i for i, (w, _) in enumerate(ins) if w == "FROM"]
-    return ins[starts[-1]:]
+    return ins[starts[-1] :]
 
 
 def test_dockerfile_passes_hadolint():
@@ -110,8 +110,9 @@ def test_the_images_entry_command_serves_healthz_outside_docker(tmp_path):
             for k, v in re.findall(r"(\w+)=(\S+)", a):
                 if k != "PATH":
                     env[k] = v
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=tmp_path)
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path
+    )
     try:
         body, deadline = None, time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
@@ -124,11 +125,16 @@ def test_the_images_entry_command_serves_healthz_outside_docker(tmp_path):
         assert proc.poll() is None, proc.stdout.read()
         assert body is not None and body["ok"] is True
         # The HEALTHCHECK's own command, pointed at this port, succeeds.
-        probe = json.loads(re.search(r"CMD\s+(\[.*\])", [a for w, a in final if w == "HEALTHCHECK"][0])
-                           .group(1))
+        probe = json.loads(
+            re.search(r"CMD\s+(\[.*\])", [a for w, a in final if w == "HEALTHCHECK"][0]).group(1)
+        )
         assert probe[0] == "python"
-        res = subprocess.run([sys.executable] + [p.replace(":8000/", f":{port}/") for p in probe[1:]],
-                             capture_output=True, text=True, timeout=30)
+        res = subprocess.run(
+            [sys.executable] + [p.replace(":8000/", f":{port}/") for p in probe[1:]],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert res.returncode == 0, res.stderr
         assert (tmp_path / "orbit.db").is_file()  # the store was created where the volume would be
     finally:
@@ -144,12 +150,18 @@ def test_the_images_entry_command_serves_healthz_outside_docker(tmp_path):
 
 
 def test_dockerignore_keeps_local_state_out_but_not_the_sources():
-    ignored = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
-               if ln.strip() and not ln.startswith("#")]
+    ignored = [
+        ln.strip()
+        for ln in (ROOT / ".dockerignore").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     for must in (".venv", ".git", "tests", "results", "*.db"):
         assert must in ignored
-    copied = [a.split()[0] for w, a in _instructions(DOCKERFILE.read_text()) if w == "COPY"
-              and not a.startswith("--from")]
+    copied = [
+        a.split()[0]
+        for w, a in _instructions(DOCKERFILE.read_text())
+        if w == "COPY" and not a.startswith("--from")
+    ]
     for src in copied:
         assert src not in ignored, f"{src} is copied but ignored"
         assert (ROOT / src).exists(), f"COPY source {src} missing from the repository"
@@ -160,15 +172,37 @@ def test_the_non_editable_install_the_image_uses_carries_every_runtime_file(tmp_
     module of the packages, the static web pages and the shipped study protocols."""
     import zipfile
 
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation",
-                          "-q", "-w", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            ".",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr
     (whl,) = tmp_path.glob("orbit_hmi-*.whl")
     names = set(zipfile.ZipFile(whl).namelist())
-    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+    tracked = subprocess.run(
+        ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.split()
     packages = ("server", "gaze", "interface", "web", "studies")
-    needed = [t for t in tracked if t.split("/")[0] in packages
-              and (t.endswith(".py") or t.startswith("web/") or t.startswith("studies/protocols/"))]
+    needed = [
+        t
+        for t in tracked
+        if t.split("/")[0] in packages
+        and (t.endswith(".py") or t.startswith("web/") or t.startswith("studies/protocols/"))
+    ]
     assert any(t.startswith("web/") and t.endswith(".html") for t in needed)
     missing = [t for t in needed if t not in names]
     assert not missing, f"not in the wheel (so not in the image): {missing}"

@@ -13,8 +13,10 @@ from interface.directional import (
 )
 from interface.users import DEFAULT_GAZE_ROOT, RecordedGazeUser, SimulatedUser
 
-needs_gaze_data = pytest.mark.skipif(not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
-                                     reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}")
+needs_gaze_data = pytest.mark.skipif(
+    not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
+    reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}",
+)
 
 
 def test_estimator_recovers_a_linear_map_and_round_trips_through_json():
@@ -56,10 +58,12 @@ def test_direction_is_the_dominant_axis():
     assert direction_of(pos).tolist() == [0, 1, 2, 3]
 
 
-@pytest.mark.parametrize("domain,expected", [("nav", [0, 1, 2, 3]), ("pushing", [0, 2, 4, 6]),
-                                             ("lander", [3, 2, 1, 0])])
+@pytest.mark.parametrize(
+    "domain,expected", [("nav", [0, 1, 2, 3]), ("pushing", [0, 2, 4, 6]), ("lander", [3, 2, 1, 0])]
+)
 def test_noise_free_simulated_user_is_decoded_perfectly(domain, expected):
     from interface.users import CommandModelConfig
+
     user = SimulatedUser(domain, CommandModelConfig(sigma=0.0, lag_prob=0.0, projection_seed=2))
     iface = DirectionalInterface.calibrate(domain, user, np.random.default_rng(0), 10)
     rng = np.random.default_rng(1)

@@ -29,6 +29,7 @@ def test_terrain_is_flat_and_there_is_no_initial_push():
     assert abs(obs[2]) < 1e-6  # no horizontal velocity after the first frame
     # the patch of gymnasium's module constant is undone
     import gymnasium.envs.box2d.lunar_lander as ll
+
     assert ll.INITIAL_RANDOM == 1000.0
 
 

@@ -33,10 +33,15 @@ def walk(start, action, n_steps, n_directions=4):
     return np.array(path)
 
 
-@pytest.mark.parametrize("start,action", [
-    ((-0.2, 0.3), RIGHT), ((0.2, 0.3), LEFT),      # top door (x = 0 wall)
-    ((0.0 + 0.3, 0.2), DOWN), ((-0.3, -0.2), UP),  # right / left doors (y = 0 wall)
-])
+@pytest.mark.parametrize(
+    "start,action",
+    [
+        ((-0.2, 0.3), RIGHT),
+        ((0.2, 0.3), LEFT),  # top door (x = 0 wall)
+        ((0.0 + 0.3, 0.2), DOWN),
+        ((-0.3, -0.2), UP),  # right / left doors (y = 0 wall)
+    ],
+)
 def test_doors_are_passable(start, action):
     path = walk(start, action, 10)
     d = NAV_ACTIONS[action]
@@ -45,10 +50,17 @@ def test_doors_are_passable(start, action):
     assert np.sign(path[-1][axis]) == np.sign(d[axis])  # crossed into the next room
 
 
-@pytest.mark.parametrize("start,action,axis", [
-    ((-0.2, 0.1), RIGHT, 0), ((-0.2, 0.5), RIGHT, 0), ((0.2, -0.5), LEFT, 0),
-    ((0.1, 0.2), DOWN, 1), ((-0.5, -0.2), UP, 1), ((0.5, 0.2), DOWN, 1),
-])
+@pytest.mark.parametrize(
+    "start,action,axis",
+    [
+        ((-0.2, 0.1), RIGHT, 0),
+        ((-0.2, 0.5), RIGHT, 0),
+        ((0.2, -0.5), LEFT, 0),
+        ((0.1, 0.2), DOWN, 1),
+        ((-0.5, -0.2), UP, 1),
+        ((0.5, 0.2), DOWN, 1),
+    ],
+)
 def test_walls_block(start, action, axis):
     path = walk(start, action, 40)
     # never crosses the wall centre line, stops at the capsule surface
@@ -70,9 +82,13 @@ def test_moves_slide_along_walls_and_border():
 
 def _crosses_a_wall(a, b):
     """(n,) True where the straight move a -> b intersects a wall segment's centre line."""
+
     def orient(p, q, r):
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return np.sign(
+            (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+            - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+        )
+
     hit = np.zeros(len(a), bool)
     for x1, y1, x2, y2 in WALL_SEGMENTS:
         c, d = np.array([x1, y1]), np.array([x2, y2])
@@ -135,7 +151,7 @@ def test_batched_equals_unbatched_stepping():
     for i in range(20):
         d = make_domain("nav", max_steps=60)
         d.reset(np.random.default_rng(0))
-        d.batch.reset_to(batch.positions[i:i + 1], batch.goals[i:i + 1])
+        d.batch.reset_to(batch.positions[i : i + 1], batch.goals[i : i + 1])
         singles.append(d)
     actions = rng.integers(0, 4, size=(60, 20))
     for t in range(60):

@@ -37,7 +37,9 @@ def test_reset_puts_both_at_the_centre_and_first_push_moves_the_puck_ahead():
 def test_push_along_the_contact_normal_and_no_push_without_contact():
     # effector touching the puck from the left, moving right: puck moves right by one step
     e, p = push(np.array([[0.0, 0.0]]), np.array([[PUCK_RADIUS, 0.0]]), np.array([[1.0, 0.0]]))
-    assert np.allclose(p, [[PUCK_RADIUS + EFFECTOR_STEP, 0.0]]) and np.allclose(e, [[EFFECTOR_STEP, 0]])
+    assert np.allclose(p, [[PUCK_RADIUS + EFFECTOR_STEP, 0.0]]) and np.allclose(
+        e, [[EFFECTOR_STEP, 0]]
+    )
     # off-centre contact (normal at 45 degrees) pushing right: the puck also moves up
     n = np.array([[np.sqrt(0.5), np.sqrt(0.5)]])
     e, p = push(np.zeros((1, 2)), n * PUCK_RADIUS, np.array([[1.0, 0.0]]))

@@ -22,8 +22,16 @@ def _frames(directions, rng, start_seed):
     out = []
     for i, d in enumerate(directions):
         target = direction_targets([d])[0]
-        out.append(testing.jpeg(gaze=testing.image_gaze(target), dx=rng.normal(0, 2), dy=rng.normal(0, 2),
-                                scale=1 + rng.normal(0, 0.01), noise=3.0, seed=start_seed + i))
+        out.append(
+            testing.jpeg(
+                gaze=testing.image_gaze(target),
+                dx=rng.normal(0, 2),
+                dy=rng.normal(0, 2),
+                scale=1 + rng.normal(0, 0.01),
+                noise=3.0,
+                seed=start_seed + i,
+            )
+        )
     return out
 
 
@@ -82,17 +90,25 @@ def test_eye_terms_still_decode_after_lighting_or_head_changes(change):
     calib_dirs = np.repeat(np.arange(4), 20)
     feats = np.array([pipe.process(f).features for f in _frames(calib_dirs, rng, 0)])
     est = calibrate_features(feats[:, EYE_TERMS], direction_targets(calib_dirs)).estimator
-    end = {"darker": dict(gain=0.55), "closer": dict(scale=1.2), "farther": dict(scale=0.85),
-           "moved": dict(dx=100.0, dy=-40.0)}[change]
+    end = {
+        "darker": dict(gain=0.55),
+        "closer": dict(scale=1.2),
+        "farther": dict(scale=0.85),
+        "moved": dict(dx=100.0, dy=-40.0),
+    }[change]
     drift, test = 20, 40
     correct = []
     for i in range(drift + test):
         t = min(1.0, i / drift)
         d = int(rng.integers(4))
-        frame = testing.face_frame(gaze=testing.image_gaze(direction_targets([d])[0]),
-                                   dx=t * end.get("dx", 0.0) + rng.normal(0, 2),
-                                   dy=t * end.get("dy", 0.0) + rng.normal(0, 2),
-                                   scale=1 + t * (end.get("scale", 1.0) - 1), noise=3.0, seed=500 + i)
+        frame = testing.face_frame(
+            gaze=testing.image_gaze(direction_targets([d])[0]),
+            dx=t * end.get("dx", 0.0) + rng.normal(0, 2),
+            dy=t * end.get("dy", 0.0) + rng.normal(0, 2),
+            scale=1 + t * (end.get("scale", 1.0) - 1),
+            noise=3.0,
+            seed=500 + i,
+        )
         gain = 1 + t * (end.get("gain", 1.0) - 1)
         frame = np.clip(frame.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         r = pipe.process(testing.encode_jpeg(frame))

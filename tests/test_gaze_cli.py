@@ -53,8 +53,18 @@ def test_features_bad_files(tmp_path):
     junk.write_bytes(b"\x00" * 100)
     r = runner.invoke(app, ["gaze", "features", str(junk)])
     assert r.exit_code == 2 and "neither an image nor a video" in r.output
-    r = runner.invoke(app, ["gaze", "features", str(bad), "--featurizer", "itracker",
-                            "--checkpoint", str(tmp_path / "none.pth.tar")])
+    r = runner.invoke(
+        app,
+        [
+            "gaze",
+            "features",
+            str(bad),
+            "--featurizer",
+            "itracker",
+            "--checkpoint",
+            str(tmp_path / "none.pth.tar"),
+        ],
+    )
     assert r.exit_code == 2 and "not shipped" in r.output
 
 

@@ -24,7 +24,9 @@ def _scene(name: str) -> np.ndarray:
     from skimage import data
 
     rgb = getattr(data, name)()
-    return cv2.resize(np.ascontiguousarray(rgb[:, :, ::-1]), (640, 480), interpolation=cv2.INTER_AREA)
+    return cv2.resize(
+        np.ascontiguousarray(rgb[:, :, ::-1]), (640, 480), interpolation=cv2.INTER_AREA
+    )
 
 
 @pytest.mark.parametrize(
@@ -117,7 +119,12 @@ def test_big_array_is_downscaled():
 
 
 def test_grey_frame_and_scenes_without_faces_give_no_face(pipe):
-    for img in (testing.blank_frame(128), testing.blank_frame(0), _scene("coffee"), _scene("rocket")):
+    for img in (
+        testing.blank_frame(128),
+        testing.blank_frame(0),
+        _scene("coffee"),
+        _scene("rocket"),
+    ):
         r = pipe.process(testing.encode_jpeg(img))
         assert r.status == "no_face", r
         assert r.features is None and r.reason
@@ -141,7 +148,9 @@ def test_jpeg_with_bytes_after_the_end_marker_is_accepted(face_jpeg):
     # Some cameras append data after EOI; that is a complete image, not a truncated one.
     assert GazePipeline().process(face_jpeg + b"\x00\x00TRAILER" * 10).status == "ok"
     # Progressive JPEGs (several scans) are checked after their last scan.
-    prog = cv2.imencode(".jpg", testing.face_frame(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    prog = cv2.imencode(".jpg", testing.face_frame(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[
+        1
+    ].tobytes()
     assert GazePipeline().process(prog).status == "ok"
     cut = prog[: int(len(prog) * 0.8)]
     r = GazePipeline().process(cut)

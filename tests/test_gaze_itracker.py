@@ -42,14 +42,22 @@ def test_architecture_shapes(model):
     assert model(x, x, x, grid).shape == (2, 2)
     # The state-dict keys are GazeCapture's (so its checkpoint.pth.tar loads).
     keys = set(model.state_dict())
-    assert {"eyeModel.features.0.weight", "faceModel.fc.2.weight", "gridModel.fc.0.weight",
-            "eyesFC.0.weight", "fc.0.weight", "fc.2.weight"} <= keys
+    assert {
+        "eyeModel.features.0.weight",
+        "faceModel.fc.2.weight",
+        "gridModel.fc.0.weight",
+        "eyesFC.0.weight",
+        "fc.0.weight",
+        "fc.2.weight",
+    } <= keys
 
 
 def test_features_on_a_face_frame_are_relu_and_deterministic(checkpoint):
     frame = testing.jpeg(dx=-30, dy=15, noise=2.0)
     a = GazePipeline(featurizer="itracker", checkpoint=str(checkpoint)).process(frame)
-    b = GazePipeline(featurizer=make_featurizer("itracker", checkpoint=str(checkpoint))).process(frame)
+    b = GazePipeline(featurizer=make_featurizer("itracker", checkpoint=str(checkpoint))).process(
+        frame
+    )
     assert a.ok and b.ok
     assert a.features.shape == (128,) and a.features.dtype == np.float32
     assert (a.features >= 0).all() and (a.features > 0).any()  # a ReLU output, not all dead
@@ -67,7 +75,10 @@ def test_features_respond_to_the_eyes_and_to_the_face_position(model):
 
 
 def test_round_trip_and_mean_images(model, tmp_path):
-    means = {k: np.full((224, 224, 3), v, np.float32) for k, v in (("face", 120), ("left", 100), ("right", 90))}
+    means = {
+        k: np.full((224, 224, 3), v, np.float32)
+        for k, v in (("face", 120), ("left", 100), ("right", 90))
+    }
     path = tmp_path / "own.pt"
     save_checkpoint(model, path, means=means)
     loaded, loaded_means = load_checkpoint(path)

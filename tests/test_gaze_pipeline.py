@@ -28,7 +28,9 @@ def _one_thread():
     cv2.setNumThreads(1)
 
 
-@pytest.mark.parametrize("dx, dy, scale", [(0, 0, 1.0), (-150, 60, 0.9), (140, -70, 1.2), (60, 100, 0.75)])
+@pytest.mark.parametrize(
+    "dx, dy, scale", [(0, 0, 1.0), (-150, 60, 0.9), (140, -70, 1.2), (60, 100, 0.75)]
+)
 def test_face_and_eyes_found_where_they_are(dx, dy, scale):
     r = GazePipeline().process(testing.jpeg(dx=dx, dy=dy, scale=scale, noise=2.0, quality=80))
     assert r.status == "ok", r.reason
@@ -47,7 +49,10 @@ def test_face_and_eyes_found_where_they_are(dx, dy, scale):
 
 
 def test_features_are_deterministic():
-    frames = [testing.jpeg(dx=d, gaze=(g, 0), noise=3, seed=i) for i, (d, g) in enumerate([(0, 0), (5, 1), (8, -1)])]
+    frames = [
+        testing.jpeg(dx=d, gaze=(g, 0), noise=3, seed=i)
+        for i, (d, g) in enumerate([(0, 0), (5, 1), (8, -1)])
+    ]
     a = [GazePipeline().process(f).features for f in frames]
     b = [GazePipeline().process(f).features for f in frames]
     for u, v in zip(a, b, strict=True):
@@ -88,8 +93,12 @@ def test_itracker_inputs_shapes_and_content():
     pipe = GazePipeline()
     r = pipe.process(bgr)
     assert r.ok
-    inputs = GazeInputs(gray=Pyramid(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)), bgr=bgr,
-                        face_box=r.face_box, eyes=r.eyes)
+    inputs = GazeInputs(
+        gray=Pyramid(cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)),
+        bgr=bgr,
+        face_box=r.face_box,
+        eyes=r.eyes,
+    )
     face = inputs.face_crop()
     left, right = inputs.eye_crop(0), inputs.eye_crop(1)
     assert face.shape == left.shape == right.shape == (224, 224, 3) and face.dtype == np.uint8
@@ -161,8 +170,10 @@ def test_eye_anchors_survive_a_lost_track_and_reset_forgets_them():
 def test_pipelines_in_parallel_threads_match_sequential_results():
     from concurrent.futures import ThreadPoolExecutor
 
-    sessions = [[testing.jpeg(dx=10 * s + i, gaze=(0.3 * s - 0.5, 0), noise=2.0, seed=i) for i in range(6)]
-                for s in range(4)]
+    sessions = [
+        [testing.jpeg(dx=10 * s + i, gaze=(0.3 * s - 0.5, 0), noise=2.0, seed=i) for i in range(6)]
+        for s in range(4)
+    ]
 
     def run(frames):
         pipe = GazePipeline()
@@ -208,11 +219,15 @@ def test_detection_on_many_real_faces_and_non_faces():
     from skimage import data
 
     patches = data.lfw_subset()
+
     def found(patch):  # noqa: E306
         frame = np.full((480, 640), 105, np.uint8)
-        frame[140:340, 220:420] = cv2.resize((patch * 255).astype(np.uint8), (200, 200),
-                                             interpolation=cv2.INTER_CUBIC)
-        return GazePipeline().process(testing.encode_jpeg(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))).ok
+        frame[140:340, 220:420] = cv2.resize(
+            (patch * 255).astype(np.uint8), (200, 200), interpolation=cv2.INTER_CUBIC
+        )
+        return (
+            GazePipeline().process(testing.encode_jpeg(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))).ok
+        )
 
     faces = [found(p) for p in patches[:100:2]]
     non_faces = [found(p) for p in patches[100::2]]

@@ -10,7 +10,9 @@ import pytest
 from gaze import GazePipeline, testing
 from gaze.featurizers import EYE_TERMS, HEAD_TERMS
 
-DIRECTIONS = np.array([(1, 0), (0, -1), (-1, 0), (0, 1)], dtype=float)  # right, up, left, down (image y down)
+DIRECTIONS = np.array(
+    [(1, 0), (0, -1), (-1, 0), (0, 1)], dtype=float
+)  # right, up, left, down (image y down)
 
 
 @pytest.fixture(autouse=True)
@@ -18,8 +20,15 @@ def _one_thread():
     cv2.setNumThreads(1)
 
 
-def _session(n: int, seed: int, magnitude: float = 0.6, jitter_px: float = 2.0, jitter_scale: float = 0.01,
-             continuous: bool = False, fresh: bool = False):
+def _session(
+    n: int,
+    seed: int,
+    magnitude: float = 0.6,
+    jitter_px: float = 2.0,
+    jitter_scale: float = 0.01,
+    continuous: bool = False,
+    fresh: bool = False,
+):
     """n webcam-like JPEG frames of a participant holding still (small head jitter, sensor noise)
     while looking in random directions; returns features, direction labels and gaze vectors."""
     rng = np.random.default_rng(seed)
@@ -28,9 +37,15 @@ def _session(n: int, seed: int, magnitude: float = 0.6, jitter_px: float = 2.0, 
     for i in range(n):
         label = int(rng.integers(4))
         gaze = rng.uniform(-1, 1, 2) if continuous else DIRECTIONS[label] * magnitude
-        frame = testing.jpeg(dx=rng.normal(0, jitter_px), dy=rng.normal(0, jitter_px),
-                             scale=1 + rng.normal(0, jitter_scale), gaze=tuple(gaze), noise=3.0,
-                             seed=seed * 1000 + i, quality=85)
+        frame = testing.jpeg(
+            dx=rng.normal(0, jitter_px),
+            dy=rng.normal(0, jitter_px),
+            scale=1 + rng.normal(0, jitter_scale),
+            gaze=tuple(gaze),
+            noise=3.0,
+            seed=seed * 1000 + i,
+            quality=85,
+        )
         r = (GazePipeline() if fresh else pipe).process(frame)
         assert r.ok, r.reason
         feats.append(r.features)

@@ -118,8 +118,11 @@ def test_episode_latents_equal_the_encoder_run_on_each_unpadded_episode(tiny_age
     agent.eval()
     with torch.no_grad():
         for i, e in enumerate(eps):
-            mu, _, _ = agent.traj_encoder(torch.as_tensor(e.states)[None], torch.as_tensor(e.commands)[None],
-                                          torch.as_tensor(e.rewards)[None])
+            mu, _, _ = agent.traj_encoder(
+                torch.as_tensor(e.states)[None],
+                torch.as_tensor(e.commands)[None],
+                torch.as_tensor(e.rewards)[None],
+            )
             np.testing.assert_allclose(lat[i], mu[0, -1].numpy(), rtol=1e-4, atol=1e-5)
 
 
@@ -146,13 +149,20 @@ def test_monitor_serves_the_scene_and_shows_live_states(nav_store, tiny_agent):
 
     _, ckpt = tiny_agent
     feed = LiveFeed()
-    mon = Monitor(MonitorConfig(db_url=str(nav_store), port=0, ckpt=ckpt, poll_s=60.0), feed=feed).start()
+    mon = Monitor(
+        MonitorConfig(db_url=str(nav_store), port=0, ckpt=ckpt, poll_s=60.0), feed=feed
+    ).start()
     try:
         html = urllib.request.urlopen(f"http://127.0.0.1:{mon.port}/", timeout=10).read().decode()
         assert "<html" in html.lower()
         nodes = mon.server.scene._handle_from_node_name
-        for name in ("/arena/walls/0", "/arena/goals/3", "/arena/history", "/commands/points",
-                     "/latents/points"):
+        for name in (
+            "/arena/walls/0",
+            "/arena/goals/3",
+            "/arena/history",
+            "/commands/points",
+            "/latents/points",
+        ):
             assert name in nodes, name
         assert len(mon.episodes) == 8
         assert nodes["/latents/points"].points.shape == (8, 3)
@@ -163,15 +173,26 @@ def test_monitor_serves_the_scene_and_shows_live_states(nav_store, tiny_agent):
         for t in range(5):
             feed.push("s1", (-0.4 + 0.05 * t, 0.2), t=t, goal=0, latency_ms=40.0)
         mon._draw_live()
-        assert nodes["/arena/live/feed-s1/agent"].position[:2] == pytest.approx((-0.2, 0.2), abs=1e-6)
+        assert nodes["/arena/live/feed-s1/agent"].position[:2] == pytest.approx(
+            (-0.2, 0.2), abs=1e-6
+        )
         # Live, other process: an episode the server is recording (status "open") in the store.
         with EpisodeStore(nav_store) as store:
             eid = store.open_episode(1, "nav", 1, 2, 128, interface_kind="directional")
             s = np.array([[0.1, 0.1], [0.15, 0.1]], np.float32)
-            store.append_steps(eid, 0, s, s + [0.05, 0.0], np.zeros((2, 128), np.float32),
-                               np.array([0, 0]), np.zeros(2, np.float32))
+            store.append_steps(
+                eid,
+                0,
+                s,
+                s + [0.05, 0.0],
+                np.zeros((2, 128), np.float32),
+                np.array([0, 0]),
+                np.zeros(2, np.float32),
+            )
         mon.refresh()
-        assert nodes[f"/arena/live/store-{eid}/agent"].position[:2] == pytest.approx((0.2, 0.1), abs=1e-6)
+        assert nodes[f"/arena/live/store-{eid}/agent"].position[:2] == pytest.approx(
+            (0.2, 0.1), abs=1e-6
+        )
     finally:
         mon.stop()
 
@@ -182,24 +203,34 @@ def test_monitor_cli_rejects_missing_inputs(tmp_path):
     res = CliRunner().invoke(app, ["monitor", "--db", str(tmp_path / "none.db"), "--seconds", "1"])
     assert res.exit_code == 2 and "no database" in res.output
     assert not (tmp_path / "none.db").exists()
-    res = CliRunner().invoke(app, ["monitor", "--db", str(tmp_path / "none.db"), "--ckpt",
-                                   str(tmp_path / "x.pt")])
+    res = CliRunner().invoke(
+        app, ["monitor", "--db", str(tmp_path / "none.db"), "--ckpt", str(tmp_path / "x.pt")]
+    )
     assert res.exit_code == 2 and "not found" in res.output
 
 
 @pytest.mark.browser
-@pytest.mark.skipif(shutil.which("chromium") is None and not __import__("os").path.exists("/usr/bin/chromium"),
-                    reason="needs /usr/bin/chromium")
+@pytest.mark.skipif(
+    shutil.which("chromium") is None and not __import__("os").path.exists("/usr/bin/chromium"),
+    reason="needs /usr/bin/chromium",
+)
 def test_monitor_renders_in_headless_chromium(nav_store, tmp_path):
     from PIL import Image
 
     from server.monitor.app import Monitor, MonitorConfig
     from server.monitor.screenshot import capture
 
-    mon = Monitor(MonitorConfig(db_url=str(nav_store), port=0, poll_s=60.0), feed=LiveFeed()).start()
+    mon = Monitor(
+        MonitorConfig(db_url=str(nav_store), port=0, poll_s=60.0), feed=LiveFeed()
+    ).start()
     try:
-        info = capture(f"http://127.0.0.1:{mon.port}/", tmp_path / "shot.png", width=1200, height=800,
-                       settle_s=4.0)
+        info = capture(
+            f"http://127.0.0.1:{mon.port}/",
+            tmp_path / "shot.png",
+            width=1200,
+            height=800,
+            settle_s=4.0,
+        )
     finally:
         mon.stop()
     assert info["webgl"] and info["canvas"][0] > 0 and info["canvas"][1] > 0
@@ -214,7 +245,9 @@ def test_monitor_renders_in_headless_chromium(nav_store, tmp_path):
 def test_command_projection_switches_between_3d_and_2d(nav_store):
     from server.monitor.app import Monitor, MonitorConfig
 
-    mon = Monitor(MonitorConfig(db_url=str(nav_store), port=0, poll_s=60.0), feed=LiveFeed()).start()
+    mon = Monitor(
+        MonitorConfig(db_url=str(nav_store), port=0, poll_s=60.0), feed=LiveFeed()
+    ).start()
     try:
         pts3 = mon.server.scene._handle_from_node_name["/commands/points"].points.copy()
         assert np.ptp(pts3[:, 2]) > 0.1
@@ -245,22 +278,37 @@ def test_pushing_latents_coloured_by_success_for_the_discriminator_diagnostic(tm
     rng = np.random.default_rng(0)
     user = SimulatedUser("pushing", paper_command_config("pushing", projection_seed=0))
     eps = rollout("pushing", DirectionalInterface.calibrate("pushing", user, rng), user, 6, rng)
-    agent = pretrain(TrajectoryDataset.from_episodes(eps),
-                     make_config("pushing", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4),
-                     seed=0, progress=False)
+    agent = pretrain(
+        TrajectoryDataset.from_episodes(eps),
+        make_config("pushing", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4),
+        seed=0,
+        progress=False,
+    )
     agent.save(tmp_path / "push.pt")
     with EpisodeStore(tmp_path / "p.db") as store:
-        sid = store.start_session(store.add_participant("simulated", "sim"), "offline", "directional")
+        sid = store.start_session(
+            store.add_participant("simulated", "sim"), "offline", "directional"
+        )
         store.add_episodes(eps, sid)
-    mon = Monitor(MonitorConfig(db_url=str(tmp_path / "p.db"), port=0, ckpt=tmp_path / "push.pt",
-                                domain="pushing", poll_s=60.0), feed=LiveFeed()).start()
+    mon = Monitor(
+        MonitorConfig(
+            db_url=str(tmp_path / "p.db"),
+            port=0,
+            ckpt=tmp_path / "push.pt",
+            domain="pushing",
+            poll_s=60.0,
+        ),
+        feed=LiveFeed(),
+    ).start()
     try:
         nodes = mon.server.scene._handle_from_node_name
         assert "/arena/walls/0" not in nodes and "/arena/history" not in nodes
         mon._latent_colour.value = "success"
         mon._draw_latents()
         cols = nodes["/latents/points"].colors
-        want = np.where(np.array([e.success for e in eps])[:, None], scene.SUCCESS_COLOUR, scene.FAILURE_COLOUR)
+        want = np.where(
+            np.array([e.success for e in eps])[:, None], scene.SUCCESS_COLOUR, scene.FAILURE_COLOUR
+        )
         np.testing.assert_array_equal(cols, want)
     finally:
         mon.stop()

@@ -71,7 +71,9 @@ def test_discriminator_and_confusion_losses():
     success = torch.tensor([True, False, False])
     pos = -math.log(0.75)
     neg = (-math.log(0.5) - math.log(0.75)) / 2
-    assert L.discriminator_loss(logits, success).item() == pytest.approx(0.5 * pos + 0.5 * neg, rel=1e-6)
+    assert L.discriminator_loss(logits, success).item() == pytest.approx(
+        0.5 * pos + 0.5 * neg, rel=1e-6
+    )
     # encoder: -log D on failed latents: (-log .5 - log .25) / 2
     conf = (-math.log(0.5) - math.log(0.25)) / 2
     assert L.encoder_confusion_loss(logits, success).item() == pytest.approx(conf, rel=1e-6)
@@ -105,12 +107,22 @@ def toy_batch():
 
 def test_rpe_terms_exact_by_hand():
     z, s, labels, lengths = toy_batch()
-    out = L.rpe_pair_terms(SumDecoder(), z, s, labels, lengths, use_nda=True, pairs_per_step=0,
-                           generator=torch.Generator().manual_seed(0))
+    out = L.rpe_pair_terms(
+        SumDecoder(),
+        z,
+        s,
+        labels,
+        lengths,
+        use_nda=True,
+        pairs_per_step=0,
+        generator=torch.Generator().manual_seed(0),
+    )
     # positives: (z=0, s=1) and (z=1, s=1): BCE(x, 1) = softplus(-x)
     assert out["pos"].item() == pytest.approx((softplus(-1) + softplus(-2)) / 2, rel=1e-5)
     # negatives: traj 0 t'=0 with z = 0, 1; traj 1 (z=2, s=-1): BCE(x, 0) = softplus(x)
-    assert out["neg"].item() == pytest.approx((softplus(0) + softplus(1) + softplus(1)) / 3, rel=1e-5)
+    assert out["neg"].item() == pytest.approx(
+        (softplus(0) + softplus(1) + softplus(1)) / 3, rel=1e-5
+    )
     # NDA with B=2 is a swap: traj0 states {0, 1} with traj1's z=2 ; traj1 state -1 with z in {0, 1}
     nda = (softplus(2) + softplus(3) + softplus(-1) + softplus(0)) / 4
     assert out["nda"].item() == pytest.approx(nda, rel=1e-5)
@@ -135,7 +147,9 @@ def test_sampled_rpe_is_unbiased():
     labels[0, 11] = labels[2, 2] = labels[4, 8] = 1.0
     dec = SumDecoder()
     exact = L.rpe_pair_terms(dec, z, s, labels, lengths, False, 0)
-    draws = [L.rpe_pair_terms(dec, z, s, labels, lengths, False, 2, g)["neg"].item() for _ in range(800)]
+    draws = [
+        L.rpe_pair_terms(dec, z, s, labels, lengths, False, 2, g)["neg"].item() for _ in range(800)
+    ]
     assert sum(draws) / len(draws) == pytest.approx(exact["neg"].item(), rel=0.01)
     # NDA: with two trajectories the derangement is the swap, so the exact value is fixed
     z2, s2, l2, n2 = z[:2], s[:2], labels[:2], lengths[:2]

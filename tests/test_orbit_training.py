@@ -111,7 +111,9 @@ def test_value_stage_single_backward_equals_two_optimisers(nav_data):
     b = copy.deepcopy(a)
     cond = P.ValueConditioning("full", torch.randn(tt.n, cfg.latent_dim), tt.lengths)
     torch.manual_seed(1)  # the same dropout masks for both
-    P.train_values(a, tt, cond, cfg, torch.Generator().manual_seed(3), P.JsonlLogger(None), 5, progress=False)
+    P.train_values(
+        a, tt, cond, cfg, torch.Generator().manual_seed(3), P.JsonlLogger(None), 5, progress=False
+    )
     torch.manual_seed(1)
     gen = torch.Generator().manual_seed(3)
     v_opt = torch.optim.Adam(b.v.parameters(), lr=cfg.lr, fused=True)
@@ -177,12 +179,16 @@ def test_online_from_scratch_trains_decoder(nav_data):
     from interface.orbit.experiments import online_from_scratch
 
     cfg = make_config("nav", "no_pretraining", "tiny", online_steps_cap=2, batch_size=32)
-    agent, curve = online_from_scratch(cfg, "nav", make_user("nav"), episodes=3, seed=0, progress=False)
+    agent, curve = online_from_scratch(
+        cfg, "nav", make_user("nav"), episodes=3, seed=0, progress=False
+    )
     assert len(curve) == 3 and all(0 < c["length"] <= 200 for c in curve)
 
 
-@pytest.mark.parametrize("variant", ["bc", "vanilla_iql", "no_history_encoder",
-                                     "partial_traj_embedding", "end_to_end_encoder"])
+@pytest.mark.parametrize(
+    "variant",
+    ["bc", "vanilla_iql", "no_history_encoder", "partial_traj_embedding", "end_to_end_encoder"],
+)
 def test_variants_train_and_act(variant, nav_data):
     cfg = make_config("nav", variant, "tiny", encoder_steps=10, value_steps=20, policy_steps=20)
     agent = pretrain(nav_data, cfg, seed=0, progress=False)
@@ -207,8 +213,15 @@ def test_short_training_beats_chance(nav_data):
 
     user = make_user("nav")
     chance = evaluate_interface("nav", RandomInterface(), user, 200, seed=3)["success_rate"]
-    cfg = make_config("nav", "filtered_bc", "tiny", encoder_steps=800, policy_steps=800, lr=1e-3,
-                      policy_batch_trajectories=8)
+    cfg = make_config(
+        "nav",
+        "filtered_bc",
+        "tiny",
+        encoder_steps=800,
+        policy_steps=800,
+        lr=1e-3,
+        policy_batch_trajectories=8,
+    )
     agent = pretrain(nav_data, cfg, seed=0, progress=False)
     got = evaluate_interface("nav", agent.as_interface(), user, 200, seed=3)["success_rate"]
     assert got > chance + 0.2, (got, chance)
@@ -240,8 +253,17 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
 
     user = make_user("pushing", "simulated", 0)
     data = collect_offline("pushing", [user], n_interfaces=1, episodes_per=12, seed=0)
-    cfg = make_config("pushing", "orbit", "tiny", encoder_steps=4, value_steps=4, policy_steps=4,
-                      log_every=1, traj_gru_hidden=32, hist_hidden2=32)
+    cfg = make_config(
+        "pushing",
+        "orbit",
+        "tiny",
+        encoder_steps=4,
+        value_steps=4,
+        policy_steps=4,
+        log_every=1,
+        traj_gru_hidden=32,
+        hist_hidden2=32,
+    )
     assert cfg.use_discriminator and cfg.rpe_weighting == "halves" and cfg.n_actions == 8
     agent = pretrain(data, cfg, seed=0, log_path=tmp_path / "log.jsonl", progress=False)
     recs = [json.loads(x) for x in (tmp_path / "log.jsonl").read_text().splitlines()]
@@ -277,14 +299,21 @@ def test_packed_gru_matches_nn_gru(hidden, steps):
     grads = [x32.grad] + [p.grad for p in gru.parameters()]
     refs = [x64.grad] + [p.grad for p in ref_gru.parameters()]
     for g, r in zip(grads, refs, strict=True):
-        assert g is not None and torch.allclose(g.double(), r, atol=1e-4, rtol=1e-4), (g - r).abs().max()
+        assert g is not None and torch.allclose(g.double(), r, atol=1e-4, rtol=1e-4), (
+            (g - r).abs().max()
+        )
 
 
 def test_ablation_table_shows_spread_only_with_several_seeds():
     from interface.orbit.experiments import aggregate, table_markdown
 
-    cells = {"orbit": [{"success_rate": 0.9, "mean_length": 70.0}, {"success_rate": 0.8, "mean_length": 80.0}],
-             "no_nda": [{"success_rate": 0.5, "mean_length": 120.0}]}
+    cells = {
+        "orbit": [
+            {"success_rate": 0.9, "mean_length": 70.0},
+            {"success_rate": 0.8, "mean_length": 80.0},
+        ],
+        "no_nda": [{"success_rate": 0.5, "mean_length": 120.0}],
+    }
     md = table_markdown(aggregate(cells), {"orbit": (95.2, 1.0, 66, 2)}, "t", "n")
     assert "| 85.0 ± 5.0 | 75 ± 5 | 2 | 95.2 ± 1.0 | 66 ± 2 |" in md
     assert "| 50.0 | 120 | 1 | - | - |" in md
@@ -299,7 +328,9 @@ def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
     with pytest.raises(FileNotFoundError, match="run variant 'orbit'"):
         run_ablation("nav", "tiny", [0], tmp_path, ["orbit_greedy"], episodes=10, progress=False)
     # listed before "orbit" on purpose: run_ablation must still train ORBIT first
-    run_ablation("nav", "tiny", [0], tmp_path, ["orbit_greedy", "orbit"], episodes=20, progress=False)
+    run_ablation(
+        "nav", "tiny", [0], tmp_path, ["orbit_greedy", "orbit"], episodes=20, progress=False
+    )
     trained = json.loads((tmp_path / "cells" / "orbit_seed0.json").read_text())
     greedy = json.loads((tmp_path / "cells" / "orbit_greedy_seed0.json").read_text())
     assert trained["greedy"] is False and "checkpoint_reused" not in trained
@@ -311,11 +342,16 @@ def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
     again = json.loads((tmp_path / "cells" / "orbit_seed0.json").read_text())
     assert again["checkpoint_reused"] == "orbit_seed0.pt"
     assert again["success_rate"] == trained["success_rate"]  # same weights, same evaluation seed
-    assert (tmp_path / "logs" / "orbit_seed0.jsonl").read_text().count("\n") == log_lines  # no training
+    assert (tmp_path / "logs" / "orbit_seed0.jsonl").read_text().count(
+        "\n"
+    ) == log_lines  # no training
     assert set(result["results"]) == {"orbit", "orbit_greedy"}
 
     ckpt = tmp_path / "ckpt" / "orbit_seed0.pt"
-    assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", greedy=True)).cfg.greedy is True
+    assert (
+        reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", greedy=True)).cfg.greedy
+        is True
+    )
     assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", lr=1e-2)) is None
 
 
@@ -345,7 +381,9 @@ def test_sparse_dropout_is_bernoulli_dropout(p, short_draws):
     rate = torch.stack([drop(small) == 0 for _ in range(3000)]).float().mean(0)
     assert (rate - p).abs().max() < 5 * (p * (1 - p) / 3000) ** 0.5
     y.sum().backward()
-    assert torch.equal(x.grad == 0, zero) and torch.allclose(x.grad[~zero], torch.tensor(1 / (1 - p)))
+    assert torch.equal(x.grad == 0, zero) and torch.allclose(
+        x.grad[~zero], torch.tensor(1 / (1 - p))
+    )
     drop.eval()
     assert drop(x) is x
 
@@ -359,15 +397,21 @@ def test_trajectory_encoder_training_path_matches_its_eval_path():
     cfg = make_config("nav", "orbit", "tiny")
     enc = TrajectoryEncoder(cfg)
     lengths = torch.tensor([9, 1, 5])
-    s, x, r = torch.randn(3, 9, cfg.state_dim), torch.randn(3, 9, cfg.command_dim), torch.rand(3, 9).round()
+    s, x, r = (
+        torch.randn(3, 9, cfg.state_dim),
+        torch.randn(3, 9, cfg.command_dim),
+        torch.rand(3, 9).round(),
+    )
     mu, std, h = enc(s, x, r, lengths=lengths)
     with torch.no_grad():
         mu_ref, std_ref, _ = enc(s, x, r)
         for b, n in enumerate(lengths.tolist()):  # last hidden state: run each sequence alone
-            _, _, h_ref = enc(s[b:b + 1, :n], x[b:b + 1, :n], r[b:b + 1, :n])
+            _, _, h_ref = enc(s[b : b + 1, :n], x[b : b + 1, :n], r[b : b + 1, :n])
             assert torch.allclose(h[0, b], h_ref[0, 0], atol=1e-5)
     valid = torch.arange(9)[None, :] < lengths[:, None]
-    assert torch.allclose(mu[valid], mu_ref[valid], atol=1e-5) and torch.allclose(std[valid], std_ref[valid], atol=1e-5)
+    assert torch.allclose(mu[valid], mu_ref[valid], atol=1e-5) and torch.allclose(
+        std[valid], std_ref[valid], atol=1e-5
+    )
 
 
 def test_q_network_loads_checkpoints_with_separate_twin_heads():
@@ -377,8 +421,13 @@ def test_q_network_loads_checkpoints_with_separate_twin_heads():
 
     torch.manual_seed(0)
     cfg = make_config("nav", "orbit", "tiny")
-    q1, q2 = (mlp(cfg.state_dim + 2, (cfg.value_hidden,) * 2, cfg.n_actions, cfg.value_dropout) for _ in range(2))
-    old = {f"q1.{k}": v for k, v in q1.state_dict().items()} | {f"q2.{k}": v for k, v in q2.state_dict().items()}
+    q1, q2 = (
+        mlp(cfg.state_dim + 2, (cfg.value_hidden,) * 2, cfg.n_actions, cfg.value_dropout)
+        for _ in range(2)
+    )
+    old = {f"q1.{k}": v for k, v in q1.state_dict().items()} | {
+        f"q2.{k}": v for k, v in q2.state_dict().items()
+    }
     q = QNetwork(cfg, 2)
     q.load_state_dict(old, strict=True)
     q.eval(), q1.eval(), q2.eval()

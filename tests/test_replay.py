@@ -27,12 +27,17 @@ from studies.protocol import parse_protocol
 
 torch.set_num_threads(1)
 FIXTURES = Path(__file__).parent / "fixtures"
-REGENERATE = "regenerate with: python -m server.recording.scripted --out <fixture> (docs/recording.md)"
+REGENERATE = (
+    "regenerate with: python -m server.recording.scripted --out <fixture> (docs/recording.md)"
+)
 
 
 def _explain(report: dict) -> str:
-    lines = [f"{m['where']}: {m['what']} expected={m['expected']} got={m['got']}"
-             for m in report["messages"]["mismatches"] + ((report["store"] or {}).get("mismatches") or [])]
+    lines = [
+        f"{m['where']}: {m['what']} expected={m['expected']} got={m['got']}"
+        for m in report["messages"]["mismatches"]
+        + ((report["store"] or {}).get("mismatches") or [])
+    ]
     return "\n".join(lines[:20])
 
 
@@ -49,7 +54,11 @@ def test_fixture_replays_exactly(name):
     if name == "replay_disconnect.orbitrec":
         assert report["connections"] == 2
         rec = read_recording(path)
-        ends = [e["msg"] for e in rec.events if e["kind"] == "sent" and e["msg"]["type"] == "episode_end"]
+        ends = [
+            e["msg"]
+            for e in rec.events
+            if e["kind"] == "sent" and e["msg"]["type"] == "episode_end"
+        ]
         assert ends[0]["status"] == "aborted" and all(e["status"] == "complete" for e in ends[1:])
 
 
@@ -72,7 +81,9 @@ def test_fresh_recording_replays_and_tampering_is_located(tmp_path):
     ticks, tampered = 0, 0
     in_episode = False
     out = tmp_path / "tampered.orbitrec"
-    w = RecordingWriter(out, {k: v for k, v in rec.header.items() if k not in ("kind", "format_version")})
+    w = RecordingWriter(
+        out, {k: v for k, v in rec.header.items() if k not in ("kind", "format_version")}
+    )
     for ev in rec.events:
         ev = dict(ev)
         if ev["kind"] == "sent" and ev["msg"]["type"] in ("episode_start", "episode_end"):
@@ -107,7 +118,9 @@ def _look_of(rec, ev) -> str:
         from gaze import GazePipeline
 
         pipe, actor = GazePipeline(featurizer="appearance"), GazeActor()
-        cache = {d: pipe.process(actor.jpeg(d)).features for d in ("right", "left", "top", "bottom")}
+        cache = {
+            d: pipe.process(actor.jpeg(d)).features for d in ("right", "left", "top", "bottom")
+        }
         _look_of.cache = cache
     f = features_from_b64(ev["features"])
     return min(cache, key=lambda d: float(np.linalg.norm(cache[d] - f)))
@@ -118,7 +131,9 @@ def test_bad_recordings_give_clear_errors(tmp_path):
     cut = tmp_path / "cut.orbitrec"
     cut.write_bytes(good[: len(good) // 2])
     rec = read_recording(cut)
-    assert rec.truncated and rec.events, "a file cut mid-record (kill -9) keeps its complete records"
+    assert rec.truncated and rec.events, (
+        "a file cut mid-record (kill -9) keeps its complete records"
+    )
     # ... and replays: the steps up to the cut match, the episode the dead server never stored is no mismatch
     cut_mid_episode = tmp_path / "cut70.orbitrec"
     cut_mid_episode.write_bytes(good[: int(len(good) * 0.7)])
@@ -128,21 +143,40 @@ def test_bad_recordings_give_clear_errors(tmp_path):
     (tmp_path / "junk.orbitrec").write_bytes(b"not a recording")
     with pytest.raises(RecordingError, match="bad magic"):
         read_recording(tmp_path / "junk.orbitrec")
-    (tmp_path / "v9.orbitrec").write_bytes(b"ORBITREC9\n" + good[len(MAGIC):])
+    (tmp_path / "v9.orbitrec").write_bytes(b"ORBITREC9\n" + good[len(MAGIC) :])
     with pytest.raises(RecordingError, match="not supported"):
         read_recording(tmp_path / "v9.orbitrec")
     with pytest.raises(RecordingError, match="cannot read"):
         read_recording(tmp_path / "missing.orbitrec")
-    r = subprocess.run([str(Path(sys.executable).with_name("orbit")), "replay", str(tmp_path / "junk.orbitrec"),
-                        "--json"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("orbit")),
+            "replay",
+            str(tmp_path / "junk.orbitrec"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "not an ORBIT recording" in r.stderr
 
 
 def test_cli_replay_json(tmp_path):
     out = tmp_path / "report.json"
-    r = subprocess.run([str(Path(sys.executable).with_name("orbit")), "replay",
-                        str(FIXTURES / "replay_directional.orbitrec"), "--json", "--out", str(out)],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            str(Path(sys.executable).with_name("orbit")),
+            "replay",
+            str(FIXTURES / "replay_directional.orbitrec"),
+            "--json",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert json.loads(r.stdout)["match"] is True and json.loads(out.read_text())["match"] is True
 
@@ -169,13 +203,30 @@ def test_replay_against_a_running_server(tmp_path):
 
     token = secrets.token_urlsafe(18)
     fixture = FIXTURES / "replay_directional.orbitrec"
-    with ServerProcess(tmp_path / "a.db", tmp_path / "runs", token, extra=["--control-clock", "client"]) as srv:
+    with ServerProcess(
+        tmp_path / "a.db", tmp_path / "runs", token, extra=["--control-clock", "client"]
+    ) as srv:
         report = replay(fixture, against=srv.base_url, token=token)
     assert report["match"], _explain(report)
-    assert report["store"] is None and report["messages"]["steps_replayed"] == report["messages"]["steps_expected"]
+    assert (
+        report["store"] is None
+        and report["messages"]["steps_replayed"] == report["messages"]["steps_expected"]
+    )
     with ServerProcess(tmp_path / "b.db", tmp_path / "runs", token) as srv:
-        r = subprocess.run([str(Path(sys.executable).with_name("orbit")), "replay", str(fixture), "--against",
-                            srv.base_url, "--token", token], capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [
+                str(Path(sys.executable).with_name("orbit")),
+                "replay",
+                str(fixture),
+                "--against",
+                srv.base_url,
+                "--token",
+                token,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert r.returncode == 2 and "control_clock" in r.stderr, r.stderr[-2000:]
 
 
@@ -206,12 +257,22 @@ def test_orbit_phase_replays_exactly(tmp_path):
     user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
     iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
     cfg = make_config("nav", "orbit", "tiny", encoder_steps=2, value_steps=2, policy_steps=2)
-    agent = pretrain(TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)), cfg, seed=0, progress=False)
+    agent = pretrain(
+        TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)),
+        cfg,
+        seed=0,
+        progress=False,
+    )
     ckpt = tmp_path / "pretrained.pt"
     agent.save(ckpt)
-    proto = tiny_protocol(max_steps=15, calibrate_at_start=False, survey={"likert": ["ok"], "free_text": []},
-                          phases=[{"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never",
-                                   "survey": False}])
+    proto = tiny_protocol(
+        max_steps=15,
+        calibrate_at_start=False,
+        survey={"likert": ["ok"], "free_text": []},
+        phases=[
+            {"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never", "survey": False}
+        ],
+    )
     info = record_scripted_session(tmp_path / "orbit.orbitrec", proto, ckpt=ckpt)
     assert len(info["episodes"]) == 2
     report = replay(info["path"], ckpt=ckpt)
@@ -223,13 +284,20 @@ def test_message_comparison_aligns_and_names_the_step():
     from server.recording.replay import compare_messages
 
     states = [{"type": "state", "t": t, "agent": [0.1 * t, 0.0], "action": 0} for t in range(1, 6)]
-    exp = [{"type": "episode_start", "episode": 0}, *states, {"type": "episode_end", "episode": 0, "steps": 5}]
+    exp = [
+        {"type": "episode_start", "episode": 0},
+        *states,
+        {"type": "episode_end", "episode": 0, "steps": 5},
+    ]
     got = [dict(m) for m in exp]
-    got.insert(3, {"type": "paused", "reason": "face not found"})       # one extra message
-    got[5] = {**got[5], "action": 2}                                     # step 4 acted differently
+    got.insert(3, {"type": "paused", "reason": "face not found"})  # one extra message
+    got[5] = {**got[5], "action": 2}  # step 4 acted differently
     found, total = compare_messages(exp, got, 0, 50)
     assert total == 2
     assert found[0].what == "extra in replay" or found[1].what == "extra in replay"
     step = next(m for m in found if m.what == "action")
-    assert step.where.endswith("episode 0 step 4") and (step.expected, step.got) == ({"action": 0}, {"action": 2})
+    assert step.where.endswith("episode 0 step 4") and (step.expected, step.got) == (
+        {"action": 0},
+        {"action": 2},
+    )
     assert compare_messages(exp, [dict(m) for m in exp], 0, 50) == ([], 0)

@@ -38,16 +38,25 @@ def test_fuzz_every_bad_message_answered_and_good_participant_loses_nothing():
     # every kind of bad input got its own clear error code or invalid_frame ack
     codes = {k: set(v) for k, v in res["answers"].items()}
     assert codes["deep_json"] >= {"bad_json"} and codes["unknown_type"] >= {"unknown_type"}
-    assert codes["random_bytes"] == {"invalid_frame"} and codes["truncated_jpeg"] == {"invalid_frame"}
+    assert codes["random_bytes"] == {"invalid_frame"} and codes["truncated_jpeg"] == {
+        "invalid_frame"
+    }
     # a 20 MB frame gets an in-band error naming the limit; the connection stays open
     assert "exceeds 2000000" in res["examples"]["big_frame_ack"]
-    assert res["big_frames"]["outcome"] == {"ack:invalid_frame": res["big_frames"]["sent"]} and res["big_frames"]["sent"] >= 2
+    assert (
+        res["big_frames"]["outcome"] == {"ack:invalid_frame": res["big_frames"]["sent"]}
+        and res["big_frames"]["sent"] >= 2
+    )
     assert res["big_frames"]["reconnected"] == 0
     # the fuzzed session goes on (a whole episode afterwards); the neighbour saw no error, lost no step
     assert [e["status"] for e in res["fuzzed_session_after"]["episodes"]] == ["complete"]
     assert res["good"]["errors"] == [] and res["good"]["episodes_seen"] >= 2
     g = res["good_participant"]
-    assert res["lost_steps"] == 0 and g["missing_episodes"] == [] and g["episodes_with_wrong_steps"] == []
+    assert (
+        res["lost_steps"] == 0
+        and g["missing_episodes"] == []
+        and g["episodes_with_wrong_steps"] == []
+    )
     assert g["steps_played"] == g["steps_stored"] > 0
 
 
@@ -59,9 +68,13 @@ def test_disconnects_and_kill9_restart_keep_every_episode_once(tmp_path):
     seen = res["completed_seen_by_participant"]
     assert seen["missing_episodes"] == [] and seen["episodes_with_wrong_steps"] == []
     assert res["episodes_complete_stored"] >= seen["episodes_completed_seen"] >= 1
-    assert res["episodes_aborted_stored"] >= 1, "a connection dropped mid-episode stores it as aborted"
+    assert res["episodes_aborted_stored"] >= 1, (
+        "a connection dropped mid-episode stores it as aborted"
+    )
     assert res["resume_checks"]["wrong"] == [] and res["resume_checks"]["ok"] >= 5
-    assert res["calibrations_stored"] == 1, "the calibration survived kill -9 and was not asked again"
+    assert res["calibrations_stored"] == 1, (
+        "the calibration survived kill -9 and was not asked again"
+    )
     assert res["killed_episodes_kept_as_aborted"], res["killed_episodes"]
     assert len(res["killed_episodes"]) == 1
 
@@ -75,8 +88,16 @@ async def progress_on_reconnect(base_url: str, secret: str) -> dict:
 
 
 def _orbit_protocol() -> dict:
-    return {"name": "orbit_only", "domain": "nav", "seed": 3, "max_steps": 10, "calibrate_at_start": False,
-            "phases": [{"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never", "survey": False}]}
+    return {
+        "name": "orbit_only",
+        "domain": "nav",
+        "seed": 3,
+        "max_steps": 10,
+        "calibrate_at_start": False,
+        "phases": [
+            {"id": "B", "interface": "orbit", "episodes": 2, "calibrate": "never", "survey": False}
+        ],
+    }
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +114,12 @@ def tiny_ckpt(tmp_path_factory) -> Path:
     user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
     iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
     cfg = make_config("nav", "orbit", "tiny", encoder_steps=2, value_steps=2, policy_steps=2)
-    agent = pretrain(TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)), cfg, seed=0, progress=False)
+    agent = pretrain(
+        TrajectoryDataset.from_episodes(rollout("nav", iface, user, 4, rng)),
+        cfg,
+        seed=0,
+        progress=False,
+    )
     path = tmp_path_factory.mktemp("ck") / "pretrained.pt"
     agent.save(path)
     return path
@@ -105,8 +131,15 @@ def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case)
     garbage.write_bytes(b"\x80\x02 not a torch file" + bytes(300))
     ckpt = {"missing": None, "corrupt_base": garbage, "corrupt_participant": tiny_ckpt}[case]
     token = secrets.token_urlsafe(18)
-    settings = Settings(db_url=f"sqlite:///{tmp_path / 's.db'}", token=token, port=0, runs_dir=tmp_path / "runs",
-                        ckpt=ckpt, control_hz=20.0, inter_episode_s=0.0)
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 's.db'}",
+        token=token,
+        port=0,
+        runs_dir=tmp_path / "runs",
+        ckpt=ckpt,
+        control_hz=20.0,
+        inter_episode_s=0.0,
+    )
 
     async def scenario(base: str) -> tuple[dict, list, list]:
         orbit = await register_participant(base, token, "orbit", _orbit_protocol(), "O1")
@@ -144,7 +177,9 @@ def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case)
 
 def test_clock_messages_refused_by_a_live_server(tmp_path):
     token = secrets.token_urlsafe(18)
-    settings = Settings(db_url=f"sqlite:///{tmp_path / 's.db'}", token=token, port=0, runs_dir=tmp_path / "runs")
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 's.db'}", token=token, port=0, runs_dir=tmp_path / "runs"
+    )
 
     async def go(base: str) -> dict:
         reg = await register_participant(base, token, "s", drill_protocol(), "C1")
@@ -175,7 +210,9 @@ def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
     srv.start()
 
     async def play_then_stop() -> dict:
-        reg = await register_participant(srv.base_url, token, "g", drill_protocol(max_steps=200), "G1")
+        reg = await register_participant(
+            srv.base_url, token, "g", drill_protocol(max_steps=200), "G1"
+        )
         c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
         task = asyncio.create_task(ScriptedParticipant(c, GazeActor(), fps=15).run())
         await c.wait_for(lambda m: m.get("type") == "state" and m.get("t", 0) >= 5, timeout=60)
@@ -188,7 +225,9 @@ def test_graceful_stop_mid_episode_stores_it_aborted_and_resumes(tmp_path):
         reg = asyncio.run(play_then_stop())
         assert srv.proc.wait(30) == 0
         rows = stored_episodes(db, "G1")
-        assert [r["status"] for r in rows] == ["aborted"] and rows[0]["length"] == rows[0]["steps_rows"] >= 5
+        assert [r["status"] for r in rows] == ["aborted"] and rows[0]["length"] == rows[0][
+            "steps_rows"
+        ] >= 5
         srv.start()
 
         prog = asyncio.run(progress_on_reconnect(srv.base_url, reg["secret"]))
@@ -212,7 +251,9 @@ def test_kill9_mid_episode_keeps_the_episode_as_aborted_with_its_steps(tmp_path)
     srv.start()
 
     async def play_then_kill() -> tuple[dict, list[dict]]:
-        reg = await register_participant(srv.base_url, token, "k", drill_protocol(max_steps=200), "K1")
+        reg = await register_participant(
+            srv.base_url, token, "k", drill_protocol(max_steps=200), "K1"
+        )
         c = await ParticipantClient(ws_url(srv.base_url, reg["secret"])).connect()
         task = asyncio.create_task(ScriptedParticipant(c, GazeActor(), fps=15).run())
         await c.wait_for(lambda m: m.get("type") == "state" and m.get("t", 0) >= 6, timeout=60)
@@ -239,7 +280,9 @@ def test_kill9_mid_episode_keeps_the_episode_as_aborted_with_its_steps(tmp_path)
             assert ep.meta["episode_index"] == 0 and ep.meta["block"] == 0
             # The stored steps are the ones the participant saw: agent position after each step.
             n = min(len(seen), ep.length)
-            np.testing.assert_allclose(ep.next_states[:n, :2], [m["agent"] for m in seen[:n]], atol=1e-6)
+            np.testing.assert_allclose(
+                ep.next_states[:n, :2], [m["agent"] for m in seen[:n]], atol=1e-6
+            )
             assert [int(a) for a in ep.actions[:n]] == [m["action"] for m in seen[:n]]
             assert not ep.rewards.any() and not ep.success
             with pytest.raises(StoreError, match="no complete episodes"):
@@ -256,14 +299,33 @@ def test_reconnect_resumes_at_the_right_place_of_a_multi_phase_protocol(tmp_path
     """Drop the connection during calibration, mid-episode, at the survey and in phase 2: each
     reconnect with the same link lands where the store says the participant is."""
     token = secrets.token_urlsafe(18)
-    settings = Settings(db_url=f"sqlite:///{tmp_path / 'm.db'}", token=token, port=0, runs_dir=tmp_path / "runs",
-                        control_hz=20.0, inter_episode_s=0.0)
-    proto = {"name": "two_phases", "domain": "nav", "seed": 8, "max_steps": 12, "calibrate_at_start": True,
-             "calibration": {"frames_per_target": 4, "settle_s": 0.1},
-             "survey": {"likert": ["I felt in control"], "free_text": []},
-             "phases": [{"id": "A", "interface": "directional", "episodes": 2, "survey": True},
-                        {"id": "B", "interface": "directional", "episodes": 1, "calibrate": "each_session",
-                         "survey": False}]}
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 'm.db'}",
+        token=token,
+        port=0,
+        runs_dir=tmp_path / "runs",
+        control_hz=20.0,
+        inter_episode_s=0.0,
+    )
+    proto = {
+        "name": "two_phases",
+        "domain": "nav",
+        "seed": 8,
+        "max_steps": 12,
+        "calibrate_at_start": True,
+        "calibration": {"frames_per_target": 4, "settle_s": 0.1},
+        "survey": {"likert": ["I felt in control"], "free_text": []},
+        "phases": [
+            {"id": "A", "interface": "directional", "episodes": 2, "survey": True},
+            {
+                "id": "B",
+                "interface": "directional",
+                "episodes": 1,
+                "calibrate": "each_session",
+                "survey": False,
+            },
+        ],
+    }
     actor = GazeActor()
 
     async def go(base: str) -> list[dict]:
@@ -281,16 +343,16 @@ def test_reconnect_resumes_at_the_right_place_of_a_multi_phase_protocol(tmp_path
             await ScriptedParticipant(c, actor, fps=20).run(stop_on=pred)
             await c.abort()
 
-        c, _ = await connect()                                   # calibrate, drop mid-calibration
+        c, _ = await connect()  # calibrate, drop mid-calibration
         await drop_when(c, lambda m: m.get("type") == "calibration_target" and m.get("index") == 2)
-        c, _ = await connect()                                   # calibrate again, drop mid-episode 1
+        c, _ = await connect()  # calibrate again, drop mid-episode 1
         await drop_when(c, lambda m: m.get("type") == "state" and m.get("t") == 3)
-        c, _ = await connect()                                   # episode 1 again; drop at the survey
+        c, _ = await connect()  # episode 1 again; drop at the survey
         await drop_when(c, lambda m: m.get("type") == "progress" and m.get("stage") == "survey")
-        c, _ = await connect()                                   # the survey; then B needs its own calibration
+        c, _ = await connect()  # the survey; then B needs its own calibration
         await drop_when(c, lambda m: m.get("type") == "progress" and m.get("phase") == "B")
         c, _ = await connect()
-        await ScriptedParticipant(c, actor, fps=20).run()        # finish the protocol
+        await ScriptedParticipant(c, actor, fps=20).run()  # finish the protocol
         await c.close()
         c, _ = await connect()
         await c.close()
@@ -300,8 +362,18 @@ def test_reconnect_resumes_at_the_right_place_of_a_multi_phase_protocol(tmp_path
         seen = asyncio.run(go(srv.base_url))
     assert seen == [
         {"stage": "calibrate", "phase": "A", "block": 0, "episodes_done": 0},
-        {"stage": "calibrate", "phase": "A", "block": 0, "episodes_done": 0},   # half a calibration is none
-        {"stage": "ready", "phase": "A", "block": 0, "episodes_done": 0},       # the dropped episode runs again
+        {
+            "stage": "calibrate",
+            "phase": "A",
+            "block": 0,
+            "episodes_done": 0,
+        },  # half a calibration is none
+        {
+            "stage": "ready",
+            "phase": "A",
+            "block": 0,
+            "episodes_done": 0,
+        },  # the dropped episode runs again
         {"stage": "survey", "phase": "A", "block": 0, "episodes_done": 2},
         {"stage": "calibrate", "phase": "B", "block": 1, "episodes_done": 0},
         {"stage": "done", "phase": None, "block": None, "episodes_done": None},
@@ -309,4 +381,6 @@ def test_reconnect_resumes_at_the_right_place_of_a_multi_phase_protocol(tmp_path
     from server.recording.robustness import stored_episodes
 
     rows = stored_episodes(tmp_path / "m.db", "M1")
-    assert [r["status"] for r in rows].count("complete") == 3 and [r["status"] for r in rows].count("aborted") == 1
+    assert [r["status"] for r in rows].count("complete") == 3 and [r["status"] for r in rows].count(
+        "aborted"
+    ) == 1

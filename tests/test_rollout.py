@@ -50,7 +50,9 @@ def test_rollout_is_deterministic_and_respects_goals():
     outs = []
     for _ in range(2):
         iface, user = directional(1)
-        outs.append(rollout("nav", iface, user, 30, np.random.default_rng(4), goals=np.arange(30) % 4))
+        outs.append(
+            rollout("nav", iface, user, 30, np.random.default_rng(4), goals=np.arange(30) % 4)
+        )
     for a, b in zip(*outs, strict=True):
         assert np.array_equal(a.states, b.states) and np.array_equal(a.commands, b.commands)
         assert np.array_equal(a.actions, b.actions)

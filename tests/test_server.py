@@ -42,13 +42,24 @@ GAZE_FOR = {"left": (-1.0, 0.0), "right": (1.0, 0.0), "top": (0.0, -1.0), "botto
 def tiny_protocol(**over) -> dict:
     """The user_study shape with tiny counts: 1 directional + 1 ORBIT fine-tuned episode."""
     proto = {
-        "name": "tiny_study", "domain": "nav", "seed": 7, "max_steps": 12,
-        "calibrate_at_start": True, "counterbalance": False, "offline_study": "offline",
+        "name": "tiny_study",
+        "domain": "nav",
+        "seed": 7,
+        "max_steps": 12,
+        "calibrate_at_start": True,
+        "counterbalance": False,
+        "offline_study": "offline",
         "calibration": {"frames_per_target": 3, "settle_s": 0.0},
         "phases": [
             {"id": "A", "interface": "directional", "episodes": 1, "survey": True},
-            {"id": "B", "interface": "orbit", "episodes": 1, "finetune": True, "calibrate": "never",
-             "survey": True},
+            {
+                "id": "B",
+                "interface": "orbit",
+                "episodes": 1,
+                "finetune": True,
+                "calibrate": "never",
+                "survey": True,
+            },
         ],
     }
     proto.update(over)
@@ -58,7 +69,10 @@ def tiny_protocol(**over) -> dict:
 @pytest.fixture(scope="module")
 def jpegs() -> dict[str, bytes]:
     """One real webcam-like JPEG per gaze direction (slight head offset, sensor noise)."""
-    return {d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i) for i, (d, g) in enumerate(GAZE_FOR.items())}
+    return {
+        d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i)
+        for i, (d, g) in enumerate(GAZE_FOR.items())
+    }
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +92,14 @@ def offline_assets(tmp_path_factory) -> tuple[Path, list]:
 
 
 def make_client(tmp_path: Path, ckpt: Path | None, **settings) -> TestClient:
-    s = Settings(db_url=f"sqlite:///{tmp_path / 'study.db'}", token=TOKEN, runs_dir=tmp_path / "runs",
-                 ckpt=ckpt, control_hz=40.0, **settings)
+    s = Settings(
+        db_url=f"sqlite:///{tmp_path / 'study.db'}",
+        token=TOKEN,
+        runs_dir=tmp_path / "runs",
+        ckpt=ckpt,
+        control_hz=40.0,
+        **settings,
+    )
     return TestClient(create_app(s))
 
 
@@ -130,7 +150,9 @@ class Participant:
             if msg["type"] == "frame_ack":
                 return seen
 
-    def stream_until(self, kind: str, direction_of, limit: int = 3000, fps: float | None = None) -> dict:
+    def stream_until(
+        self, kind: str, direction_of, limit: int = 3000, fps: float | None = None
+    ) -> dict:
         """Stream frames (direction chosen per frame) until a message of `kind` arrives.
 
         fps paces the frames like the page does (~15/s); unpaced, the featurisation of a flood of
@@ -157,7 +179,9 @@ class Participant:
 def register(client: TestClient, protocol: dict, code: str = "P01") -> dict:
     r = client.post("/api/studies", json={"name": "tiny", "protocol": protocol}, headers=AUTH)
     assert r.status_code == 201, r.text
-    r = client.post(f"/api/studies/{r.json()['id']}/participants", json={"code": code}, headers=AUTH)
+    r = client.post(
+        f"/api/studies/{r.json()['id']}/participants", json={"code": code}, headers=AUTH
+    )
     assert r.status_code == 201, r.text
     return r.json()
 
@@ -194,8 +218,14 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
             assert prog["stage"] == "survey" and len(prog["survey"]["likert"]) == 8
 
             # survey after phase A (Table III items + strategy text)
-            ws.send_json({"type": "survey", "phase": "A", "likert": [4, 5, 3, 4, 2, 5, 1, 6],
-                          "text": ["looked at the edges"]})
+            ws.send_json(
+                {
+                    "type": "survey",
+                    "phase": "A",
+                    "likert": [4, 5, 3, 4, 2, 5, 1, 6],
+                    "text": ["looked at the edges"],
+                }
+            )
             assert part.until("survey_saved")["phase"] == "A"
             prog = part.until("progress")
             assert prog["stage"] == "ready" and prog["phase"] == "B"
@@ -210,8 +240,14 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
             upd = part.stream_until("policy", lambda: "top", limit=1500, fps=15)
             assert upd["ok"] is True and upd["updates"] == 1, upd
             assert all(np.isfinite(v) for v in upd["losses"].values())
-            ws.send_json({"type": "survey", "phase": "B", "likert": [5, 4, 4, 5, 6, 5, 2, 5],
-                          "text": ["looked at the goal"]})
+            ws.send_json(
+                {
+                    "type": "survey",
+                    "phase": "B",
+                    "likert": [5, 4, 4, 5, 6, 5, 2, 5],
+                    "text": ["looked at the goal"],
+                }
+            )
             part.until("survey_saved")
             assert part.until("progress")["stage"] == "done"
         ck = tmp_path / "runs" / "study-2" / "participant-P01" / "orbit_latest.pt"
@@ -224,23 +260,31 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
     # The rows in the SQLite file (read with plain sqlite3, not through our code).
     con = sqlite3.connect(tmp_path / "study.db")
     q = lambda sql: con.execute(sql).fetchall()  # noqa: E731
-    sessions = q("SELECT s.id, s.phase, s.interface_kind FROM sessions s JOIN participants p "
-                 "ON p.id = s.participant_id WHERE p.label = 'P01' ORDER BY s.id")
+    sessions = q(
+        "SELECT s.id, s.phase, s.interface_kind FROM sessions s JOIN participants p "
+        "ON p.id = s.participant_id WHERE p.label = 'P01' ORDER BY s.id"
+    )
     assert [(ph, kind) for _, ph, kind in sessions] == [("A", "directional"), ("B", "orbit")]
-    (cal_n,), = q("SELECT COUNT(*) FROM calibration_samples cs JOIN calibrations c ON c.id = cs.calibration_id "
-                  f"WHERE c.session_id = {sessions[0][0]}")
+    ((cal_n,),) = q(
+        "SELECT COUNT(*) FROM calibration_samples cs JOIN calibrations c ON c.id = cs.calibration_id "
+        f"WHERE c.session_id = {sessions[0][0]}"
+    )
     assert cal_n == 12
-    eps = q("SELECT e.session_id, e.status, e.length, e.interface_kind, "
-            "(SELECT COUNT(*) FROM steps st WHERE st.episode_id = e.id) FROM episodes e "
-            f"WHERE e.session_id IN ({sessions[0][0]}, {sessions[1][0]}) ORDER BY e.id")
+    eps = q(
+        "SELECT e.session_id, e.status, e.length, e.interface_kind, "
+        "(SELECT COUNT(*) FROM steps st WHERE st.episode_id = e.id) FROM episodes e "
+        f"WHERE e.session_id IN ({sessions[0][0]}, {sessions[1][0]}) ORDER BY e.id"
+    )
     assert [(e[1], e[3]) for e in eps] == [("complete", "directional"), ("complete", "orbit")]
     assert all(e[2] == e[4] and e[2] >= 1 for e in eps), "every step of every episode is stored"
-    (n_survey,), = q("SELECT COUNT(*) FROM survey_responses")
+    ((n_survey,),) = q("SELECT COUNT(*) FROM survey_responses")
     assert n_survey == 2 * 9
-    (strategy,), = q("SELECT text FROM survey_responses WHERE item LIKE 'Please describe%' ORDER BY id LIMIT 1")
+    ((strategy,),) = q(
+        "SELECT text FROM survey_responses WHERE item LIKE 'Please describe%' ORDER BY id LIMIT 1"
+    )
     assert strategy == "looked at the edges"
     # each step's command is the 128-D float32 gaze feature
-    (blob,), = q("SELECT command FROM steps LIMIT 1")
+    ((blob,),) = q("SELECT command FROM steps LIMIT 1")
     assert len(blob) == 4 * 128
 
 
@@ -248,8 +292,13 @@ def calibrated_client(tmp_path, jpegs, protocol=None, ckpt=None, **settings):
     """A client, a registered participant and an open, calibrated WebSocket (context managers)."""
     client = make_client(tmp_path, ckpt, **settings)
     client.__enter__()
-    p = register(client, protocol or tiny_protocol(phases=[
-        {"id": "A", "interface": "directional", "episodes": 2, "survey": False}]))
+    p = register(
+        client,
+        protocol
+        or tiny_protocol(
+            phases=[{"id": "A", "interface": "directional", "episodes": 2, "survey": False}]
+        ),
+    )
     return client, p
 
 
@@ -277,12 +326,16 @@ def test_reconnect_resumes_and_keeps_interrupted_episode_as_aborted(tmp_path, jp
     finally:
         client.__exit__(None, None, None)
     con = sqlite3.connect(tmp_path / "study.db")
-    rows = con.execute("SELECT status, length, seed, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) "
-                       "FROM episodes e ORDER BY id").fetchall()
+    rows = con.execute(
+        "SELECT status, length, seed, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) "
+        "FROM episodes e ORDER BY id"
+    ).fetchall()
     assert [r[0] for r in rows] == ["aborted", "complete"]
-    assert rows[0][1] >= 3 and rows[0][1] == rows[0][3], "the aborted episode keeps the steps it had"
+    assert rows[0][1] >= 3 and rows[0][1] == rows[0][3], (
+        "the aborted episode keeps the steps it had"
+    )
     assert rows[0][2] != rows[1][2], "a re-run episode gets a fresh seed (attempt index)"
-    (n_cal,), = con.execute("SELECT COUNT(*) FROM calibrations").fetchall()
+    ((n_cal,),) = con.execute("SELECT COUNT(*) FROM calibrations").fetchall()
     assert n_cal == 1
 
 
@@ -298,9 +351,9 @@ def test_malformed_messages_get_clear_errors_and_the_session_survives(tmp_path, 
                 ('{"type": "launch"}', "unknown_type"),
                 ('{"type": "survey", "phase": "A"}', "bad_fields"),
                 ('{"type": "start", "v": 99}', "bad_version"),
-                ('{"type": "start"}', "wrong_stage"),          # not calibrated yet
+                ('{"type": "start"}', "wrong_stage"),  # not calibrated yet
                 ('{"type": "survey", "phase": "A", "likert": [1], "text": []}', "wrong_stage"),
-                ('{"type": "reward"}', "wrong_stage"),          # automatic rewards
+                ('{"type": "reward"}', "wrong_stage"),  # automatic rewards
             ]
             for text, code in cases:
                 ws.send_text(text)
@@ -334,7 +387,9 @@ def test_no_face_pauses_the_agent_and_logs_no_steps(tmp_path, jpegs):
             n_states = sum(m["type"] == "state" for m in part.log)
             time.sleep(0.3)
             part.frame("none")
-            assert sum(m["type"] == "state" for m in part.log) == n_states, "no steps while the face is lost"
+            assert sum(m["type"] == "state" for m in part.log) == n_states, (
+                "no steps while the face is lost"
+            )
             part.stream_until("resumed", lambda: "right")
     finally:
         client.__exit__(None, None, None)
@@ -344,11 +399,21 @@ def test_auth_token_and_participant_links(tmp_path):
     with make_client(tmp_path, None) as client:
         assert client.get("/api/health").json()["ok"] is True
         assert client.get("/api/studies").status_code == 401
-        assert client.get("/api/studies", headers={"Authorization": "Bearer wrong-token-xx"}).status_code == 401
+        assert (
+            client.get(
+                "/api/studies", headers={"Authorization": "Bearer wrong-token-xx"}
+            ).status_code
+            == 401
+        )
         assert client.get(f"/api/studies?token={TOKEN}").status_code == 200
         p = register(client, tiny_protocol())
         # the participant secret is no experimenter token
-        assert client.get("/api/studies", headers={"Authorization": f"Bearer {p['secret']}"}).status_code == 401
+        assert (
+            client.get(
+                "/api/studies", headers={"Authorization": f"Bearer {p['secret']}"}
+            ).status_code
+            == 401
+        )
         assert client.get(f"/api/participant/{p['secret']}").json()["code"] == "P01"
         assert client.get("/api/participant/not-a-secret").status_code == 404
         assert client.get(f"/p/{p['secret']}").status_code == 200
@@ -359,14 +424,27 @@ def test_auth_token_and_participant_links(tmp_path):
         sid = client.get("/api/studies", headers=AUTH).json()[0]["id"]
         r = client.post(f"/api/studies/{sid}/participants", json={"code": "P01"}, headers=AUTH)
         assert r.status_code == 409 and "already registered" in r.json()["detail"]
-        r = client.post("/api/studies", json={"name": "bad", "protocol": tiny_protocol(max_steps=-1)}, headers=AUTH)
+        r = client.post(
+            "/api/studies",
+            json={"name": "bad", "protocol": tiny_protocol(max_steps=-1)},
+            headers=AUTH,
+        )
         assert r.status_code == 422 and "max_steps" in r.json()["detail"]
         # counterbalancing: the second participant of a counterbalanced study gets B then A
-        r = client.post("/api/studies", json={"name": "cb", "protocol": "user_study"}, headers=AUTH).json()
-        orders = [client.post(f"/api/studies/{r['id']}/participants", json={"code": c}, headers=AUTH).json()["order"]
-                  for c in ("P1", "P2", "P3")]
+        r = client.post(
+            "/api/studies", json={"name": "cb", "protocol": "user_study"}, headers=AUTH
+        ).json()
+        orders = [
+            client.post(
+                f"/api/studies/{r['id']}/participants", json={"code": c}, headers=AUTH
+            ).json()["order"]
+            for c in ("P1", "P2", "P3")
+        ]
         assert orders == [["A", "B"], ["B", "A"], ["A", "B"]]
-        assert {x["name"] for x in client.get("/api/protocols", headers=AUTH).json()} >= {"user_study", "offline_collection"}
+        assert {x["name"] for x in client.get("/api/protocols", headers=AUTH).json()} >= {
+            "user_study",
+            "offline_collection",
+        }
 
 
 def test_export_contains_every_row(tmp_path, jpegs):
@@ -380,16 +458,28 @@ def test_export_contains_every_row(tmp_path, jpegs):
             end = part.stream_until("episode_end", lambda: "left")
         sid = client.get("/api/studies", headers=AUTH).json()[0]["id"]
         live = client.get("/api/live", headers=AUTH).json()
-        assert live[0]["code"] == "P01" and live[0]["frames"]["ok"] > 12 and live[0]["episodes_done"] == 1
+        assert (
+            live[0]["code"] == "P01"
+            and live[0]["frames"]["ok"] > 12
+            and live[0]["episodes_done"] == 1
+        )
         r = client.get(f"/api/studies/{sid}/export", headers=AUTH)
         assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
     finally:
         client.__exit__(None, None, None)
     z = zipfile.ZipFile(io.BytesIO(r.content))
-    assert set(z.namelist()) >= {"study.json", "episodes.csv", "steps.csv", "surveys.csv", "episodes.npz",
-                                 "calibrations.npz"}
+    assert set(z.namelist()) >= {
+        "study.json",
+        "episodes.csv",
+        "steps.csv",
+        "surveys.csv",
+        "episodes.npz",
+        "calibrations.npz",
+    }
     summary = json.loads(z.read("study.json"))
-    assert summary["participants"][0]["code"] == "P01" and summary["counts"]["steps"] == end["steps"]
+    assert (
+        summary["participants"][0]["code"] == "P01" and summary["counts"]["steps"] == end["steps"]
+    )
     steps = z.read("steps.csv").decode().strip().splitlines()
     assert len(steps) == 1 + end["steps"] and len(steps[1].split(",")) == 8 + 128
     npz = np.load(io.BytesIO(z.read("episodes.npz")))
@@ -399,8 +489,11 @@ def test_export_contains_every_row(tmp_path, jpegs):
 
 
 def test_key_press_rewards_end_the_episode_with_the_users_label(tmp_path, jpegs):
-    proto = tiny_protocol(rewards={"mode": "key", "key": " "}, max_steps=200,
-                          phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}])
+    proto = tiny_protocol(
+        rewards={"mode": "key", "key": " "},
+        max_steps=200,
+        phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}],
+    )
     client, p = calibrated_client(tmp_path, jpegs, protocol=proto)
     try:
         with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
@@ -418,8 +511,10 @@ def test_key_press_rewards_end_the_episode_with_the_users_label(tmp_path, jpegs)
     finally:
         client.__exit__(None, None, None)
     con = sqlite3.connect(tmp_path / "study.db")
-    (eid, success, length), = con.execute("SELECT id, success, length FROM episodes").fetchall()
-    rewards = [r for (r,) in con.execute(f"SELECT reward FROM steps WHERE episode_id = {eid} ORDER BY t")]
+    ((eid, success, length),) = con.execute("SELECT id, success, length FROM episodes").fetchall()
+    rewards = [
+        r for (r,) in con.execute(f"SELECT reward FROM steps WHERE episode_id = {eid} ORDER BY t")
+    ]
     assert success == 1 and rewards[-1] == 1.0 and sum(rewards) == 1.0 and len(rewards) == length
 
 
@@ -428,10 +523,17 @@ def test_pretraining_job_from_the_api_writes_the_study_checkpoint(tmp_path, offl
     _, offline = offline_assets
     seed_offline_study(tmp_path / "study.db", offline)
     with make_client(tmp_path, None) as client:
-        sid = client.post("/api/studies", json={"name": "us", "protocol": tiny_protocol()}, headers=AUTH).json()["id"]
+        sid = client.post(
+            "/api/studies", json={"name": "us", "protocol": tiny_protocol()}, headers=AUTH
+        ).json()["id"]
         r = client.post(f"/api/studies/{sid}/pretrain", json={"scale": "tiny"}, headers=AUTH)
         assert r.status_code == 202, r.text
-        assert client.post(f"/api/studies/{sid}/pretrain", json={"scale": "tiny"}, headers=AUTH).status_code == 409
+        assert (
+            client.post(
+                f"/api/studies/{sid}/pretrain", json={"scale": "tiny"}, headers=AUTH
+            ).status_code
+            == 409
+        )
         deadline = time.time() + 240
         while time.time() < deadline:
             job = client.get("/api/jobs", headers=AUTH).json()[0]

@@ -40,7 +40,9 @@ def agent_and_data(tmp_path_factory):
     return ck, data, episodes
 
 
-def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tmp_path, agent_and_data):
+def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(
+    tmp_path, agent_and_data
+):
     """In-process worker (ThreadWorker) so the test can look inside; the server e2e test uses
     the default process worker."""
     ck, data, episodes = agent_and_data
@@ -55,10 +57,14 @@ def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tm
         bad = type(bad)(**{**bad.__dict__, "commands": np.full_like(bad.commands, np.nan)})
         rec = await pol.submit(bad)
         assert not rec.ok and "non-finite" in rec.error
-        assert pol.updates_done == 0 and not part_ck.exists(), "nothing checkpointed from a failed update"
+        assert pol.updates_done == 0 and not part_ck.exists(), (
+            "nothing checkpointed from a failed update"
+        )
         assert pol.interface_for_next_episode().version == v0, "the acting policy is unchanged"
         w = pol.worker._trainers[pol.key].finetuner.agent.state_dict()
-        assert all(torch.isfinite(t).all() for t in w.values() if t.is_floating_point()), "rolled back"
+        assert all(torch.isfinite(t).all() for t in w.values() if t.is_floating_point()), (
+            "rolled back"
+        )
         # Finite but absurd features (1e30) make the real update itself overflow to NaN.
         huge = type(bad)(**{**bad.__dict__, "commands": np.full_like(bad.commands, 1e30)})
         rec = await pol.submit(huge)
@@ -76,7 +82,9 @@ def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(tm
     v1 = asyncio.run(scenario())
     assert OrbitAgent.load(part_ck).meta["finetune_updates"] == 1
     # A restart resumes from the participant's checkpoint, not the base one.
-    resumed = ParticipantPolicy(ck, part_ck, data, finetune=True, executor=pool, online_history=episodes[1:2])
+    resumed = ParticipantPolicy(
+        ck, part_ck, data, finetune=True, executor=pool, online_history=episodes[1:2]
+    )
     assert resumed.resumed_from == str(part_ck) and resumed.updates_done == 1
     assert resumed.interface_for_next_episode().version == v1
     assert resumed.n_online == 1
@@ -128,13 +136,22 @@ def test_process_worker_updates_and_checkpoints(tmp_path, agent_and_data):
     pool = ThreadPoolExecutor(1)
     worker = ProcessWorker()
     try:
+
         async def scenario():
-            pol = ParticipantPolicy(ck, tmp_path / "p.pt", OfflineSource(npz=str(npz)), finetune=True,
-                                    executor=pool, worker=worker, key="p")
+            pol = ParticipantPolicy(
+                ck,
+                tmp_path / "p.pt",
+                OfflineSource(npz=str(npz)),
+                finetune=True,
+                executor=pool,
+                worker=worker,
+                key="p",
+            )
             v0 = pol.interface_for_next_episode().version
             rec = await pol.submit(episodes[2])
             assert rec.ok and rec.index == 1 and np.isfinite(list(rec.losses.values())).all(), rec
             assert pol.interface_for_next_episode().version != v0
+
         asyncio.run(scenario())
         assert OrbitAgent.load(tmp_path / "p.pt").meta["finetune_updates"] == 1
     finally:
@@ -156,16 +173,33 @@ def test_serve_with_monitor_pushes_every_live_state_into_the_viser_monitor(tmp_p
     from server.recording.serving import free_port
     from server.settings import Settings
 
-    jpegs = {d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i) for i, (d, g) in enumerate(GAZE_FOR.items())}
+    jpegs = {
+        d: frames.jpeg(dx=12, dy=-8, gaze=g, noise=2.0, seed=i)
+        for i, (d, g) in enumerate(GAZE_FOR.items())
+    }
     port = free_port()
-    settings = Settings(db_url=f"sqlite:///{tmp_path / 'm.db'}", token=TOKEN, runs_dir=tmp_path / "runs",
-                        control_hz=40.0, monitor_port=port)
-    proto = tiny_protocol(offline_study=None, max_steps=10,
-                          phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}])
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 'm.db'}",
+        token=TOKEN,
+        runs_dir=tmp_path / "runs",
+        control_hz=40.0,
+        monitor_port=port,
+    )
+    proto = tiny_protocol(
+        offline_study=None,
+        max_steps=10,
+        phases=[{"id": "A", "interface": "directional", "episodes": 1, "survey": False}],
+    )
     with TestClient(create_app(settings)) as client:
         mon = client.app.state.monitor
         assert mon is not None and mon.port == port
-        assert "<html" in urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode().lower()
+        assert (
+            "<html"
+            in urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10)
+            .read()
+            .decode()
+            .lower()
+        )
         mon.feed.clear()
         p = register(client, proto)
         with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
@@ -182,9 +216,13 @@ def test_serve_with_monitor_pushes_every_live_state_into_the_viser_monitor(tmp_p
         key = f"study{client.app.state.ctx.records.study_by_name('tiny')['id']}-P01"  # codes repeat across studies
         track = mon.feed.snapshot().tracks[key]
         goal, points, done, success = track
-        assert done and success == end["success"] and goal == store.get_episode(end["episode_id"]).goal
+        assert (
+            done and success == end["success"] and goal == store.get_episode(end["episode_id"]).goal
+        )
         assert np.allclose(points, [m["agent"] for m in states], atol=1e-6), "every state, in order"
-        assert store.episode_ids(status="open") == [] and store.get_episode(end["episode_id"]).length == len(states)
+        assert store.episode_ids(status="open") == [] and store.get_episode(
+            end["episode_id"]
+        ).length == len(states)
         mon._draw_live()
         agent = mon.server.scene._handle_from_node_name[f"/arena/live/feed-{key}/agent"]
         assert agent.position[:2] == pytest.approx(states[-1]["agent"], abs=1e-6)

@@ -19,17 +19,33 @@ def make_episode(rng: np.random.Generator, length: int, domain: str = "nav", **m
     """A random episode whose arrays include awkward float32 values (-0.0, subnormals, extremes)."""
     s = rng.normal(size=(length + 1, STATE_DIM)).astype(np.float32)
     commands = np.maximum(rng.normal(size=(length, COMMAND_DIM)), 0).astype(np.float32)
-    special = np.array([-0.0, 1e-45, np.finfo(np.float32).max, np.finfo(np.float32).tiny,
-                        -np.finfo(np.float32).eps], np.float32)
+    special = np.array(
+        [
+            -0.0,
+            1e-45,
+            np.finfo(np.float32).max,
+            np.finfo(np.float32).tiny,
+            -np.finfo(np.float32).eps,
+        ],
+        np.float32,
+    )
     commands.flat[: min(commands.size, len(special))] = special[: commands.size]
     s.flat[0] = -0.0
     success = bool(rng.random() < 0.7)
     rewards = np.zeros(length, np.float32)
     if success:
         rewards[-1] = 1.0
-    return Episode(domain=domain, goal=int(rng.integers(4)), states=s[:-1], next_states=s[1:],
-                   commands=commands, actions=rng.integers(0, 4, length), rewards=rewards,
-                   success=success, meta=dict(meta))
+    return Episode(
+        domain=domain,
+        goal=int(rng.integers(4)),
+        states=s[:-1],
+        next_states=s[1:],
+        commands=commands,
+        actions=rng.integers(0, 4, length),
+        rewards=rewards,
+        success=success,
+        meta=dict(meta),
+    )
 
 
 def bits(a: np.ndarray) -> np.ndarray:
@@ -57,9 +73,12 @@ def session_id(store: EpisodeStore) -> int:
 
 def test_round_trip_is_bitwise_exact(store, session_id):
     rng = np.random.default_rng(0)
-    episodes = [make_episode(rng, int(n), seed=i, interface_kind="directional",
-                             interface_version="v1", note=f"ep{i}")
-                for i, n in enumerate(rng.integers(1, 60, size=25))]
+    episodes = [
+        make_episode(
+            rng, int(n), seed=i, interface_kind="directional", interface_version="v1", note=f"ep{i}"
+        )
+        for i, n in enumerate(rng.integers(1, 60, size=25))
+    ]
     ids = [store.add_episode(e, session_id) for e in episodes]
     got = store.load_dataset("nav")
     assert_datasets_identical(got, TrajectoryDataset.from_episodes(episodes))
@@ -76,8 +95,9 @@ def test_round_trip_is_bitwise_exact(store, session_id):
     assert np.array_equal(one.actions, episodes[7].actions) and one.goal == episodes[7].goal
     streamed = list(store.iter_episodes("nav", chunk_size=4))
     assert [e.meta["episode_id"] for e in streamed] == ids
-    assert_datasets_identical(TrajectoryDataset.from_episodes(streamed),
-                              TrajectoryDataset.from_episodes(episodes))
+    assert_datasets_identical(
+        TrajectoryDataset.from_episodes(streamed), TrajectoryDataset.from_episodes(episodes)
+    )
 
 
 def test_filters_and_limit(store):
@@ -149,13 +169,28 @@ def test_aborted_episodes_are_kept_but_not_loaded_by_default(store, session_id):
 
     # the live path: open, append step by step, then the participant closes the tab
     live = make_episode(rng, 5)
-    eid = store.open_episode(session_id, "nav", live.goal, STATE_DIM, COMMAND_DIM,
-                             interface_version="v2", seed=11)
+    eid = store.open_episode(
+        session_id, "nav", live.goal, STATE_DIM, COMMAND_DIM, interface_version="v2", seed=11
+    )
     for t in range(3):
-        store.append_step(eid, t, live.states[t], live.next_states[t], live.commands[t],
-                          int(live.actions[t]), float(live.rewards[t]))
-    store.append_steps(eid, 3, live.states[3:], live.next_states[3:], live.commands[3:],
-                       live.actions[3:], live.rewards[3:])
+        store.append_step(
+            eid,
+            t,
+            live.states[t],
+            live.next_states[t],
+            live.commands[t],
+            int(live.actions[t]),
+            float(live.rewards[t]),
+        )
+    store.append_steps(
+        eid,
+        3,
+        live.states[3:],
+        live.next_states[3:],
+        live.commands[3:],
+        live.actions[3:],
+        live.rewards[3:],
+    )
     in_progress = store.get_episode(eid)
     assert in_progress.meta["status"] == "open" and in_progress.length == 5
     assert store.load_dataset("nav", status="open").lengths.tolist() == [5]
@@ -215,8 +250,9 @@ def test_calibration_samples_round_trip(store, session_id):
     xy = np.stack([np.cos(labels * np.pi / 2), np.sin(labels * np.pi / 2)], axis=1) * 300.0
     params = {"kind": "ridge", "alpha": 1.0, "weights": rng.normal(size=(2, 129)).tolist()}
     cid = store.add_calibration(session_id, "directional", params, feats, xy, labels)
-    store.add_calibration(session_id, "directional", {"kind": "labels-only"}, feats[:4],
-                          target_labels=labels[:4])
+    store.add_calibration(
+        session_id, "directional", {"kind": "labels-only"}, feats[:4], target_labels=labels[:4]
+    )
 
     rec = store.get_calibration(cid)
     assert rec.session_id == session_id and rec.interface_kind == "directional"
@@ -264,7 +300,9 @@ def test_survey_responses(store, session_id):
     store.add_survey_response(session_id, "comments", text="the agent drifted left")
     got = store.survey_responses(session_id)
     assert [(r["item"], r["value"], r["text"]) for r in got] == [
-        ("likert_control", 6.0, None), ("comments", None, "the agent drifted left")]
+        ("likert_control", 6.0, None),
+        ("comments", None, "the agent drifted left"),
+    ]
     with pytest.raises(StoreError, match="give a value or a text"):
         store.add_survey_response(session_id, "empty")
 
@@ -273,8 +311,10 @@ def test_schema_version_row_and_newer_schema_refused(store_url):
     store = EpisodeStore(store_url)
     assert store.schema_version == SCHEMA_VERSION
     with store.engine.begin() as conn:
-        conn.execute(sa.text("update store_info set value = :v where key = 'schema_version'"),
-                     {"v": str(SCHEMA_VERSION + 1)})
+        conn.execute(
+            sa.text("update store_info set value = :v where key = 'schema_version'"),
+            {"v": str(SCHEMA_VERSION + 1)},
+        )
     store.close()
     with pytest.raises(SchemaVersionError, match=f"version {SCHEMA_VERSION + 1}, newer"):
         EpisodeStore(store_url)
@@ -318,8 +358,12 @@ def test_sqlite_wal_and_foreign_keys(tmp_path):
     # foreign keys are enforced by the database itself, not only by the store's checks
     with pytest.raises(sa.exc.IntegrityError):
         with store.engine.begin() as conn:
-            conn.execute(sa.text("insert into steps (episode_id, t, state, next_state, command, "
-                                 "action, reward) values (999, 0, x'00', x'00', x'00', 0, 0)"))
+            conn.execute(
+                sa.text(
+                    "insert into steps (episode_id, t, state, next_state, command, "
+                    "action, reward) values (999, 0, x'00', x'00', x'00', 0, 0)"
+                )
+            )
 
     # WAL: a writer commits while a reader holds an open snapshot (a rollback journal would
     # block the commit until the reader finished), and the reader keeps its snapshot.
@@ -353,8 +397,9 @@ def test_concurrent_writers_queue_instead_of_failing(store_url):
         except BaseException as e:  # report in the main thread
             errors.append(e)
 
-    threads = [threading.Thread(target=write, args=(s, e)) for s, e in zip(stores, episodes,
-                                                                           strict=True)]
+    threads = [
+        threading.Thread(target=write, args=(s, e)) for s, e in zip(stores, episodes, strict=True)
+    ]
     for t in threads:
         t.start()
     for t in threads:

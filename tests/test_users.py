@@ -15,8 +15,10 @@ from interface.users import (
 )
 from interface.users.recorded import load_participant, nearest_target
 
-needs_gaze_data = pytest.mark.skipif(not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
-                                     reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}")
+needs_gaze_data = pytest.mark.skipif(
+    not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
+    reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}",
+)
 
 
 def nav_states(n=64, seed=0):
@@ -26,7 +28,10 @@ def nav_states(n=64, seed=0):
 
 def test_paper_defaults():
     assert (paper_command_config("nav").sigma, paper_command_config("nav").lag_prob) == (1.0, 0.75)
-    assert (paper_command_config("lander").sigma, paper_command_config("lander").lag_prob) == (0.25, 0.25)
+    assert (paper_command_config("lander").sigma, paper_command_config("lander").lag_prob) == (
+        0.25,
+        0.25,
+    )
     with pytest.raises(ValueError):
         CommandModelConfig(lag_prob=1.0)
     with pytest.raises(ValueError):
@@ -101,7 +106,9 @@ def test_recorded_user_emits_that_persons_recorded_features():
     assert x.shape == (32, 128) and x.dtype == np.float32
     for i in range(32):
         pool = data["obses"][data["targets"] == k[i]].reshape(-1, 128)
-        assert np.any(np.all(pool == x[i], axis=1)), "command is not a recorded sample of the intended target"
+        assert np.any(np.all(pool == x[i], axis=1)), (
+            "command is not a recorded sample of the intended target"
+        )
     # consecutive steps with the same intent play one recorded group in order
     x2 = user.command(s)
     g, p = user._group, user._pos

@@ -28,9 +28,16 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 TOKEN = "screenshot-token-0123"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                 "--disable-sync", "--no-first-run", "--use-fake-ui-for-media-stream",
-                 "--use-fake-device-for-media-stream"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--use-fake-ui-for-media-stream",
+    "--use-fake-device-for-media-stream",
+]
 
 
 def write_face_y4m(path: Path, fps: int = 10, seconds_per_gaze: float = 2.0) -> None:
@@ -42,7 +49,9 @@ def write_face_y4m(path: Path, fps: int = 10, seconds_per_gaze: float = 2.0) -> 
         f.write(f"YUV4MPEG2 W640 H480 F{fps}:1 Ip A1:1 C420jpeg\n".encode())
         for k, g in enumerate(gazes):
             for i in range(int(fps * seconds_per_gaze)):
-                bgr = testing.face_frame(dx=6 * np.sin(i / 5), dy=-10, gaze=g, noise=1.5, seed=100 * k + i)
+                bgr = testing.face_frame(
+                    dx=6 * np.sin(i / 5), dy=-10, gaze=g, noise=1.5, seed=100 * k + i
+                )
                 f.write(b"FRAME\n")
                 f.write(cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420).tobytes())
 
@@ -86,44 +95,75 @@ def main() -> None:
         base = f"http://127.0.0.1:{port}"
         h = {"Authorization": f"Bearer {TOKEN}"}
         api = httpx.Client(base_url=base, headers=h, timeout=30)
-        api.post("/api/studies", json={"name": "offline_expert", "protocol": "offline_collection"}).raise_for_status()
-        study = api.post("/api/studies", json={"name": "pilot_2026", "protocol": "user_study"}).json()
-        links = [api.post(f"/api/studies/{study['id']}/participants", json={"code": c}).json() for c in ("P01", "P02")]
+        api.post(
+            "/api/studies", json={"name": "offline_expert", "protocol": "offline_collection"}
+        ).raise_for_status()
+        study = api.post(
+            "/api/studies", json={"name": "pilot_2026", "protocol": "user_study"}
+        ).json()
+        links = [
+            api.post(f"/api/studies/{study['id']}/participants", json={"code": c}).json()
+            for c in ("P01", "P02")
+        ]
         # A short demo protocol so the survey after a phase can be reached in seconds.
-        demo = {"name": "survey_demo", "max_steps": 15, "calibration": {"frames_per_target": 8, "settle_s": 0.5},
-                "phases": [{"id": "A", "title": "Phase A", "interface": "directional", "episodes": 1}]}
+        demo = {
+            "name": "survey_demo",
+            "max_steps": 15,
+            "calibration": {"frames_per_target": 8, "settle_s": 0.5},
+            "phases": [{"id": "A", "title": "Phase A", "interface": "directional", "episodes": 1}],
+        }
         sdemo = api.post("/api/studies", json={"name": "survey_demo", "protocol": demo}).json()
-        demo_link = api.post(f"/api/studies/{sdemo['id']}/participants", json={"code": "D01"}).json()
+        demo_link = api.post(
+            f"/api/studies/{sdemo['id']}/participants", json={"code": "D01"}
+        ).json()
 
         with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path="/usr/bin/chromium",
-                                         args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"])
-            ctx = browser.new_context(viewport={"width": 1280, "height": 860}, permissions=["camera"])
+            browser = pw.chromium.launch(
+                executable_path="/usr/bin/chromium",
+                args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"],
+            )
+            ctx = browser.new_context(
+                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+            )
             page = ctx.new_page()
             page.goto(links[0]["link"])
             page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
-            page.wait_for_function("document.querySelector('#camStats').textContent.includes('frames')", timeout=20_000)
+            page.wait_for_function(
+                "document.querySelector('#camStats').textContent.includes('frames')", timeout=20_000
+            )
             page.click("#btnCalibrate")
-            page.wait_for_function("document.querySelector('#calibWhich').textContent.includes('target 2')", timeout=30_000)
+            page.wait_for_function(
+                "document.querySelector('#calibWhich').textContent.includes('target 2')",
+                timeout=30_000,
+            )
             time.sleep(0.8)  # let the dot finish its move and a few frames count
             page.screenshot(path=str(a.out / "participant_calibration.png"))
             page.wait_for_selector("#calib.hidden", state="attached", timeout=60_000)
             page.wait_for_selector("#btnStart:not([disabled])", timeout=20_000)
             page.click("#btnStart")
-            page.wait_for_function("document.querySelector('#banner').textContent.includes('Episode')", timeout=20_000)
+            page.wait_for_function(
+                "document.querySelector('#banner').textContent.includes('Episode')", timeout=20_000
+            )
             time.sleep(6.0)  # ~33 control steps at 5.5 Hz
             page.screenshot(path=str(a.out / "participant_episode.png"))
 
-            exp = browser.new_context(viewport={"width": 1280, "height": 860}).new_page()  # own window
+            exp = browser.new_context(
+                viewport={"width": 1280, "height": 860}
+            ).new_page()  # own window
             exp.goto(f"{base}/#token={TOKEN}")
-            exp.wait_for_function("document.querySelectorAll('#studies tbody button').length == 3", timeout=20_000)
+            exp.wait_for_function(
+                "document.querySelectorAll('#studies tbody button').length == 3", timeout=20_000
+            )
             exp.locator("#studies tbody button").nth(1).click()  # open pilot_2026
-            exp.wait_for_function("document.querySelector('#live tbody').textContent.includes('P01')", timeout=20_000)
+            exp.wait_for_function(
+                "document.querySelector('#live tbody').textContent.includes('P01')", timeout=20_000
+            )
             time.sleep(2.5)
             exp.screenshot(path=str(a.out / "experimenter.png"), full_page=True)
 
-            demo_page = browser.new_context(viewport={"width": 1280, "height": 860},
-                                            permissions=["camera"]).new_page()
+            demo_page = browser.new_context(
+                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+            ).new_page()
             demo_page.goto(demo_link["link"])
             demo_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
             demo_page.click("#btnCalibrate")

@@ -43,5 +43,13 @@ def batch_domain_class(name: str) -> type[BatchDomain]:
     return _lookup(name, 2)
 
 
-__all__ = ["DOMAINS", "BatchDomain", "Domain", "SingleFromBatch", "StepResult",
-           "batch_domain_class", "make_batch_domain", "make_domain"]
+__all__ = [
+    "DOMAINS",
+    "BatchDomain",
+    "Domain",
+    "SingleFromBatch",
+    "StepResult",
+    "batch_domain_class",
+    "make_batch_domain",
+    "make_domain",
+]

@@ -174,7 +174,9 @@ class BatchLander(BatchDomain):
         self.goals = self._draw_goals(rng, goals)
         seeds = rng.integers(0, 2**31 - 1, size=self.n)
         for i, env in enumerate(self.envs):
-            self.obs[i], _ = env.reset(seed=int(seeds[i]), options={"goal_zone": int(self.goals[i])})
+            self.obs[i], _ = env.reset(
+                seed=int(seeds[i]), options={"goal_zone": int(self.goals[i])}
+            )
         self.steps[:] = 0
         self.done[:] = False
         self.succeeded[:] = False
@@ -194,9 +196,12 @@ class BatchLander(BatchDomain):
             self.obs[i] = obs
             self.steps[i] += 1
             crashed = bool(env.game_over or abs(obs[0]) >= 1.0)
-            at_rest = (not crashed and obs[6] > 0 and obs[7] > 0
-                       and max(abs(obs[2]), abs(obs[3]), abs(obs[5])) < REST_SPEED) or \
-                      (not crashed and terminated)  # Box2D put it to sleep: at rest too
+            at_rest = (
+                not crashed
+                and obs[6] > 0
+                and obs[7] > 0
+                and max(abs(obs[2]), abs(obs[3]), abs(obs[5])) < REST_SPEED
+            ) or (not crashed and terminated)  # Box2D put it to sleep: at rest too
             if at_rest:
                 self.landed[i] = True
                 reached[i] = zone_of(np.array([obs[0]]))[0] == self.goals[i]
@@ -216,13 +221,20 @@ class BatchLander(BatchDomain):
             return {"position": list(b.position), "angle": float(b.angle), "vertices": verts}
 
         return {
-            "domain": self.name, "world": [w, h], "ground_y": float(env.helipad_y),
+            "domain": self.name,
+            "world": [w, h],
+            "ground_y": float(env.helipad_y),
             "lander": body(env.lander) if env.lander else None,
             "legs": [body(leg) for leg in env.legs] if env.lander else [],
-            "zones": [[float(a), float(b)] for a, b in zip(ZONE_EDGES[:-1], ZONE_EDGES[1:], strict=True)],
-            "goal_index": int(self.goals[i]), "observation": self.obs[i].tolist(),
-            "step": int(self.steps[i]), "done": bool(self.done[i]),
-            "success": bool(self.succeeded[i]), "crashed": bool(self.crashed[i]),
+            "zones": [
+                [float(a), float(b)] for a, b in zip(ZONE_EDGES[:-1], ZONE_EDGES[1:], strict=True)
+            ],
+            "goal_index": int(self.goals[i]),
+            "observation": self.obs[i].tolist(),
+            "step": int(self.steps[i]),
+            "done": bool(self.done[i]),
+            "success": bool(self.succeeded[i]),
+            "crashed": bool(self.crashed[i]),
         }
 
 

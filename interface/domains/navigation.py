@@ -50,9 +50,9 @@ WALL_SEGMENTS = np.array(
 DOOR_CENTRES = np.array([[0.0, 0.3], [-0.3, 0.0], [0.0, -0.3], [0.3, 0.0]], dtype=np.float64)
 """Doors: between rooms 0|1 (top), 1|2 (left), 2|3 (bottom), 3|0 (right)."""
 GOAL_INSET = 0.1
-GOALS = np.array(
-    [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=np.float64
-) * (ARENA_HALF - GOAL_INSET)
+GOALS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=np.float64) * (
+    ARENA_HALF - GOAL_INSET
+)
 """(4, 2) goal positions, indexed like the rooms (quadrants counter-clockwise from top right)."""
 STEP_LENGTH = 0.06
 """Distance one action moves the agent (tuned, see module docstring)."""
@@ -120,7 +120,9 @@ def _push_out_of_walls(p: np.ndarray, prev: np.ndarray) -> np.ndarray:
     return p
 
 
-def move(positions: np.ndarray, directions: np.ndarray, step_length: float = STEP_LENGTH) -> np.ndarray:
+def move(
+    positions: np.ndarray, directions: np.ndarray, step_length: float = STEP_LENGTH
+) -> np.ndarray:
     """Move points (n, 2) by step_length along unit directions (n, 2), sliding along walls."""
     p = np.array(positions, dtype=np.float64, copy=True)
     n_sub = max(1, int(np.ceil(step_length / (0.5 * WALL_RADIUS))))
@@ -132,8 +134,9 @@ def move(positions: np.ndarray, directions: np.ndarray, step_length: float = STE
     return p
 
 
-def sample_free_positions(rng: np.random.Generator, n: int, avoid: np.ndarray | None = None,
-                          avoid_radius: float = 0.0) -> np.ndarray:
+def sample_free_positions(
+    rng: np.random.Generator, n: int, avoid: np.ndarray | None = None, avoid_radius: float = 0.0
+) -> np.ndarray:
     """n points uniform over free space; optionally outside discs of avoid_radius around avoid (n, 2)."""
     out = np.zeros((n, 2))
     todo = np.arange(n)
@@ -176,7 +179,11 @@ def _route(positions: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, np.nda
         d2a, d2b = DOOR_CENTRES[(r - 1) % 4], DOOR_CENTRES[(r - 2) % 4]  # via the cw neighbour
 
         def length(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            return np.linalg.norm(a - p, axis=1) + np.linalg.norm(b - a, axis=1) + np.linalg.norm(g - b, axis=1)
+            return (
+                np.linalg.norm(a - p, axis=1)
+                + np.linalg.norm(b - a, axis=1)
+                + np.linalg.norm(g - b, axis=1)
+            )
 
         via_ccw = length(d1a, d1b) <= length(d2a, d2b)
         door[opp] = np.where(via_ccw, r, (r - 1) % 4)
@@ -223,8 +230,14 @@ class BatchNavigation(BatchDomain):
     n_goals = 4
     max_steps = MAX_STEPS
 
-    def __init__(self, n: int, step_length: float = STEP_LENGTH, success_radius: float = SUCCESS_RADIUS,
-                 n_directions: int = 4, max_steps: int = MAX_STEPS) -> None:
+    def __init__(
+        self,
+        n: int,
+        step_length: float = STEP_LENGTH,
+        success_radius: float = SUCCESS_RADIUS,
+        n_directions: int = 4,
+        max_steps: int = MAX_STEPS,
+    ) -> None:
         super().__init__(n)
         self.step_length = float(step_length)
         self.success_radius = float(success_radius)
@@ -244,7 +257,9 @@ class BatchNavigation(BatchDomain):
     def reset_to(self, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Start all episodes at given free-space positions (n, 2) with given goals (n,)."""
         positions = np.asarray(positions, dtype=np.float64).reshape(self.n, 2)
-        if (np.abs(positions) > ARENA_HALF).any() or (distance_to_walls(positions) < WALL_RADIUS).any():
+        if (np.abs(positions) > ARENA_HALF).any() or (
+            distance_to_walls(positions) < WALL_RADIUS
+        ).any():
             raise ValueError("start positions must lie inside the arena and outside the walls")
         self.goals = self._draw_goals(np.random.default_rng(0), goals)
         self.positions = positions.copy()
@@ -263,7 +278,9 @@ class BatchNavigation(BatchDomain):
         self.positions[active] = new
         self.steps[active] += 1
         reached = np.zeros(self.n, bool)
-        reached[active] = np.linalg.norm(new - GOALS[self.goals[active]], axis=1) <= self.success_radius
+        reached[active] = (
+            np.linalg.norm(new - GOALS[self.goals[active]], axis=1) <= self.success_radius
+        )
         self.succeeded |= reached
         self.done |= reached | (self.steps >= self.max_steps)
         return self.states(), reached, self.done.copy()

@@ -50,8 +50,9 @@ def _normalize(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v / np.maximum(norm, 1e-12), norm[..., 0]
 
 
-def push(effector: np.ndarray, puck: np.ndarray, velocity: np.ndarray,
-         step: float = EFFECTOR_STEP) -> tuple[np.ndarray, np.ndarray]:
+def push(
+    effector: np.ndarray, puck: np.ndarray, velocity: np.ndarray, step: float = EFFECTOR_STEP
+) -> tuple[np.ndarray, np.ndarray]:
     """Kinematic push: move effectors (n, 2) by step * velocity (n, 2, unit); returns (effector, puck)."""
     e0 = np.asarray(effector, dtype=np.float64)
     p = np.array(puck, dtype=np.float64, copy=True)
@@ -149,12 +150,18 @@ class BatchPushing(BatchDomain):
 
     def render_state(self, i: int) -> dict[str, Any]:
         return {
-            "domain": self.name, "table": [-1.0, 1.0],
-            "effector": self.effector[i].tolist(), "puck": self.puck[i].tolist(),
-            "puck_radius": PUCK_RADIUS, "goal": GOALS[self.goals[i]].tolist(),
-            "goal_index": int(self.goals[i]), "goals": GOALS.tolist(),
-            "success_radius": SUCCESS_RADIUS, "step": int(self.steps[i]),
-            "done": bool(self.done[i]), "success": bool(self.succeeded[i]),
+            "domain": self.name,
+            "table": [-1.0, 1.0],
+            "effector": self.effector[i].tolist(),
+            "puck": self.puck[i].tolist(),
+            "puck_radius": PUCK_RADIUS,
+            "goal": GOALS[self.goals[i]].tolist(),
+            "goal_index": int(self.goals[i]),
+            "goals": GOALS.tolist(),
+            "success_radius": SUCCESS_RADIUS,
+            "step": int(self.steps[i]),
+            "done": bool(self.done[i]),
+            "success": bool(self.succeeded[i]),
         }
 
 

@@ -11,5 +11,13 @@ from interface.orbit.config import VARIANTS, OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.pretrain import pretrain
 
-__all__ = ["VARIANTS", "CheckpointError", "FineTuner", "OrbitAgent", "OrbitConfig", "OrbitInterface",
-           "make_config", "pretrain"]
+__all__ = [
+    "VARIANTS",
+    "CheckpointError",
+    "FineTuner",
+    "OrbitAgent",
+    "OrbitConfig",
+    "OrbitInterface",
+    "make_config",
+    "pretrain",
+]

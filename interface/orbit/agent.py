@@ -114,16 +114,22 @@ class OrbitAgent(nn.Module):
         try:
             ck = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # torch raises several types for truncated/garbage files
-            raise CheckpointError(f"{path} is not a readable torch checkpoint ({type(e).__name__}: {e})") from e
+            raise CheckpointError(
+                f"{path} is not a readable torch checkpoint ({type(e).__name__}: {e})"
+            ) from e
         return cls.from_checkpoint(ck, source=str(path))
 
     @classmethod
     def from_checkpoint(cls, ck: dict, source: str = "<memory>") -> OrbitAgent:
         if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-            raise CheckpointError(f"{source} is not an ORBIT checkpoint (no format={CHECKPOINT_FORMAT!r})")
+            raise CheckpointError(
+                f"{source} is not an ORBIT checkpoint (no format={CHECKPOINT_FORMAT!r})"
+            )
         if ck.get("format_version") != CHECKPOINT_VERSION:
-            raise CheckpointError(f"{source}: checkpoint format version {ck.get('format_version')} "
-                                  f"is not supported (expected {CHECKPOINT_VERSION})")
+            raise CheckpointError(
+                f"{source}: checkpoint format version {ck.get('format_version')} "
+                f"is not supported (expected {CHECKPOINT_VERSION})"
+            )
         try:
             cfg = OrbitConfig.from_dict(ck["config"])
             agent = cls(cfg)
@@ -143,9 +149,13 @@ class OrbitAgent(nn.Module):
     def policy_state_dict(self) -> dict[str, torch.Tensor]:
         """Deep copy of the weights the interface acts with (policy + history encoder)."""
         with self._lock:
-            return {k: v.detach().clone() for k, v in self.state_dict().items()
-                    if k.split(".")[0] in POLICY_MODULES or k.startswith("traj_encoder.")
-                    and self.cfg.variant == "no_history_encoder"}
+            return {
+                k: v.detach().clone()
+                for k, v in self.state_dict().items()
+                if k.split(".")[0] in POLICY_MODULES
+                or k.startswith("traj_encoder.")
+                and self.cfg.variant == "no_history_encoder"
+            }
 
     def load_policy_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
         """Swap in new acting weights under a lock (act() holds the same lock)."""
@@ -198,7 +208,9 @@ class OrbitInterface:
                 if self.cfg.variant == "vanilla_iql":
                     cond = x
                 elif self.cfg.variant == "no_history_encoder":
-                    mu, _, self.h = a.traj_encoder(s[:, None], x[:, None], torch.zeros(self.n, 1), self.h)
+                    mu, _, self.h = a.traj_encoder(
+                        s[:, None], x[:, None], torch.zeros(self.n, 1), self.h
+                    )
                     cond = mu[:, 0]
                 else:
                     self.win_s = torch.roll(self.win_s, -1, 1)
@@ -212,7 +224,9 @@ class OrbitInterface:
                 if self.cfg.greedy:
                     act = logits.argmax(-1)
                 else:
-                    act = torch.multinomial(torch.softmax(logits, -1), 1, generator=self.gen).squeeze(1)
+                    act = torch.multinomial(
+                        torch.softmax(logits, -1), 1, generator=self.gen
+                    ).squeeze(1)
             finally:
                 a.train(was_training)
         return act.numpy().astype(np.int64)

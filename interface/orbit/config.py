@@ -191,18 +191,58 @@ class OrbitConfig:
 
 DOMAIN_PRESETS: dict[str, dict] = {
     # beta2 and rpe_weighting deviate from the paper's nav values (see their docstrings)
-    "nav": dict(state_dim=2, n_actions=4, latent_dim=2, history_window=30, beta1=0.005,
-                beta2=2.0, beta3=0.01, reward_scheme="neg", rpe_weighting="halves", beta4=0.0),
-    "pushing": dict(state_dim=4, n_actions=8, latent_dim=2, traj_gru_hidden=512, traj_dropout=0.5,
-                    history_window=50, hist_hidden2=512, value_hidden=256, policy_hidden=256,
-                    beta1=0.05, beta2=0.5, beta3=0.02, reward_scheme="neg", rpe_weighting="halves",
-                    use_discriminator=True, encoder_steps=100_000, value_steps=300_000,
-                    policy_steps=300_000),
-    "lander": dict(state_dim=8, n_actions=4, latent_dim=1, traj_gru_hidden=512, traj_dropout=0.5,
-                   history_window=200, hist_hidden2=512, value_hidden=256, policy_hidden=256,
-                   beta1=0.001, beta2=0.02, beta3=0.01, reward_scheme="binary", value_sigmoid=True,
-                   rpe_weighting="halves", timeout_bootstraps=False, policy_batch_trajectories=16,
-                   greedy=True),
+    "nav": dict(
+        state_dim=2,
+        n_actions=4,
+        latent_dim=2,
+        history_window=30,
+        beta1=0.005,
+        beta2=2.0,
+        beta3=0.01,
+        reward_scheme="neg",
+        rpe_weighting="halves",
+        beta4=0.0,
+    ),
+    "pushing": dict(
+        state_dim=4,
+        n_actions=8,
+        latent_dim=2,
+        traj_gru_hidden=512,
+        traj_dropout=0.5,
+        history_window=50,
+        hist_hidden2=512,
+        value_hidden=256,
+        policy_hidden=256,
+        beta1=0.05,
+        beta2=0.5,
+        beta3=0.02,
+        reward_scheme="neg",
+        rpe_weighting="halves",
+        use_discriminator=True,
+        encoder_steps=100_000,
+        value_steps=300_000,
+        policy_steps=300_000,
+    ),
+    "lander": dict(
+        state_dim=8,
+        n_actions=4,
+        latent_dim=1,
+        traj_gru_hidden=512,
+        traj_dropout=0.5,
+        history_window=200,
+        hist_hidden2=512,
+        value_hidden=256,
+        policy_hidden=256,
+        beta1=0.001,
+        beta2=0.02,
+        beta3=0.01,
+        reward_scheme="binary",
+        value_sigmoid=True,
+        rpe_weighting="halves",
+        timeout_bootstraps=False,
+        policy_batch_trajectories=16,
+        greedy=True,
+    ),
 }
 
 SCALE_STEPS: dict[str, dict] = {
@@ -213,34 +253,72 @@ SCALE_STEPS: dict[str, dict] = {
     # episodes, steps = previous episode length).
     # lr 1e-3 (paper 3e-4): with ~2% of the paper's encoder steps, 3e-4 left the reward
     # decoder unable to tell matched from permuted latents after 1.5K steps; 1e-3 did by 1K.
-    "quick": dict(encoder_steps=1_000, value_steps=6_000, policy_steps=6_000,
-                  history_encoder_steps=3_000, lr=1e-3, log_every=250,
-                  online_episodes=200, online_steps_cap=10),
+    "quick": dict(
+        encoder_steps=1_000,
+        value_steps=6_000,
+        policy_steps=6_000,
+        history_encoder_steps=3_000,
+        lr=1e-3,
+        log_every=250,
+        online_episodes=200,
+        online_steps_cap=10,
+    ),
     # The CPU reproduction of Table I (~10 min per ORBIT run on one core): 8% of the paper's
     # encoder steps, 50% of its value steps, 20% of its policy steps (e_eta joint for 15K of
     # them). Values get the most because the advantages that weight the policy need them:
     # quick's 6K left the AWR weights flat even with the true goal as the embedding (48%
     # success against 73% at 30K value steps, benchmarks/orbit_oracle.py).
-    "cpu": dict(encoder_steps=4_000, value_steps=100_000, policy_steps=40_000,
-                history_encoder_steps=15_000, lr=1e-3, log_every=1000,
-                online_episodes=200, online_steps_cap=10),
+    "cpu": dict(
+        encoder_steps=4_000,
+        value_steps=100_000,
+        policy_steps=40_000,
+        history_encoder_steps=15_000,
+        lr=1e-3,
+        log_every=1000,
+        online_episodes=200,
+        online_steps_cap=10,
+    ),
     # ~4x quick (one ORBIT run in ~30 min on the shared CPU): 8% / 10% / 10% of the paper.
-    "medium": dict(encoder_steps=4_000, value_steps=20_000, policy_steps=20_000,
-                   history_encoder_steps=6_000, lr=1e-3, log_every=500, policy_batch_trajectories=16,
-                   online_episodes=200, online_steps_cap=10),
+    "medium": dict(
+        encoder_steps=4_000,
+        value_steps=20_000,
+        policy_steps=20_000,
+        history_encoder_steps=6_000,
+        lr=1e-3,
+        log_every=500,
+        policy_batch_trajectories=16,
+        online_episodes=200,
+        online_steps_cap=10,
+    ),
     # unit tests
-    "tiny": dict(encoder_steps=60, value_steps=120, policy_steps=120, log_every=20, batch_size=64,
-                 encoder_batch=8, online_episodes=4, online_steps_cap=2, finetune_n=3, finetune_m=3),
+    "tiny": dict(
+        encoder_steps=60,
+        value_steps=120,
+        policy_steps=120,
+        log_every=20,
+        batch_size=64,
+        encoder_batch=8,
+        online_episodes=4,
+        online_steps_cap=2,
+        finetune_n=3,
+        finetune_m=3,
+    ),
 }
 
 DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
     # Lander networks are 8x wider (GRU 512, window 200): fewer steps fit the CPU budget.
-    ("lander", "quick"): dict(encoder_steps=400, value_steps=6_000, policy_steps=6_000,
-                              history_encoder_steps=400),
+    ("lander", "quick"): dict(
+        encoder_steps=400, value_steps=6_000, policy_steps=6_000, history_encoder_steps=400
+    ),
     # lander's beta2 = 0.02 on 0/1 values makes the AWR weights ~1 (e^{+-0.02}), so its policy is
     # learnt like BC through e_eta: the cpu scale gives e_eta and the policy the steps.
-    ("lander", "cpu"): dict(encoder_steps=400, value_steps=6_000, policy_steps=20_000,
-                            history_encoder_steps=6_000, log_every=500),
+    ("lander", "cpu"): dict(
+        encoder_steps=400,
+        value_steps=6_000,
+        policy_steps=20_000,
+        history_encoder_steps=6_000,
+        log_every=500,
+    ),
 }
 
 VARIANT_OVERRIDES: dict[str, dict] = {
@@ -251,7 +329,9 @@ VARIANT_OVERRIDES: dict[str, dict] = {
 }
 
 
-def make_config(domain: str = "nav", variant: str = "orbit", scale: str = "paper", **overrides) -> OrbitConfig:
+def make_config(
+    domain: str = "nav", variant: str = "orbit", scale: str = "paper", **overrides
+) -> OrbitConfig:
     """The preset for (domain, variant, scale), then explicit overrides."""
     if domain not in DOMAIN_PRESETS:
         raise ValueError(f"unknown domain {domain!r}; expected one of {sorted(DOMAIN_PRESETS)}")

@@ -52,9 +52,12 @@ class TrajectoryTensors:
         if data.state_dim != cfg.state_dim or data.command_dim != cfg.command_dim:
             raise ValueError(
                 f"dataset has state_dim={data.state_dim}, command_dim={data.command_dim}; config "
-                f"expects {cfg.state_dim}, {cfg.command_dim}")
+                f"expects {cfg.state_dim}, {cfg.command_dim}"
+            )
         if data.n_episodes and int(data.actions.max()) >= cfg.n_actions:
-            raise ValueError(f"dataset has action {int(data.actions.max())} >= n_actions={cfg.n_actions}")
+            raise ValueError(
+                f"dataset has action {int(data.actions.max())} >= n_actions={cfg.n_actions}"
+            )
         lengths = torch.as_tensor(data.lengths, dtype=torch.int64)
         T = data.states.shape[1]
         mask = torch.arange(T)[None, :] < lengths[:, None]
@@ -77,12 +80,19 @@ class TrajectoryTensors:
             next_states=torch.as_tensor(data.next_states, dtype=torch.float32),
             commands=torch.as_tensor(data.commands, dtype=torch.float32),
             actions=torch.as_tensor(data.actions, dtype=torch.int64),
-            labels=labels, value_rewards=value_rewards, terminals=terminals, lengths=lengths,
-            success=success, flat_b=fb, flat_t=ft,
+            labels=labels,
+            value_rewards=value_rewards,
+            terminals=terminals,
+            lengths=lengths,
+            success=success,
+            flat_b=fb,
+            flat_t=ft,
         )
 
     @classmethod
-    def from_episodes(cls, episodes: list[Episode], cfg: OrbitConfig, t_max: int) -> TrajectoryTensors:
+    def from_episodes(
+        cls, episodes: list[Episode], cfg: OrbitConfig, t_max: int
+    ) -> TrajectoryTensors:
         return cls.from_dataset(TrajectoryDataset.from_episodes(episodes, t_max=t_max), cfg)
 
     def subset(self, idx: torch.Tensor) -> TrajectoryTensors:
@@ -92,11 +102,18 @@ class TrajectoryTensors:
         mask = torch.arange(T)[None, :] < lengths[:, None]
         fb, ft = mask.nonzero(as_tuple=True)
         return TrajectoryTensors(
-            states=self.states[idx, :T], next_states=self.next_states[idx, :T],
-            commands=self.commands[idx, :T], actions=self.actions[idx, :T],
-            labels=self.labels[idx, :T], value_rewards=self.value_rewards[idx, :T],
-            terminals=self.terminals[idx, :T], lengths=lengths, success=self.success[idx],
-            flat_b=fb, flat_t=ft)
+            states=self.states[idx, :T],
+            next_states=self.next_states[idx, :T],
+            commands=self.commands[idx, :T],
+            actions=self.actions[idx, :T],
+            labels=self.labels[idx, :T],
+            value_rewards=self.value_rewards[idx, :T],
+            terminals=self.terminals[idx, :T],
+            lengths=lengths,
+            success=self.success[idx],
+            flat_b=fb,
+            flat_t=ft,
+        )
 
     def sample_trajectories(self, n: int, gen: torch.Generator) -> torch.Tensor:
         return torch.randint(0, self.n, (n,), generator=gen)
@@ -106,7 +123,9 @@ class TrajectoryTensors:
         i = torch.randint(0, self.n_steps, (n,), generator=gen)
         return self.flat_b[i], self.flat_t[i]
 
-    def windows(self, b: torch.Tensor, t: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def windows(
+        self, b: torch.Tensor, t: torch.Tensor, window: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """History windows (s_i, x_i) for i in [t-W+1, t]: states (n,W,sd), commands (n,W,cd), mask (n,W)."""
         offs = torch.arange(-window + 1, 1)
         idx = t[:, None] + offs[None, :]
@@ -130,7 +149,19 @@ def merge(a: TrajectoryTensors, b: TrajectoryTensors) -> TrajectoryTensors:
     lengths = torch.cat([a.lengths, b.lengths])
     mask = torch.arange(T)[None, :] < lengths[:, None]
     fb, ft = mask.nonzero(as_tuple=True)
-    fields = ("states", "next_states", "commands", "actions", "labels", "value_rewards", "terminals")
-    return TrajectoryTensors(**{f: torch.cat([pad(getattr(a, f)), pad(getattr(b, f))]) for f in fields},
-                             lengths=lengths, success=torch.cat([a.success, b.success]),
-                             flat_b=fb, flat_t=ft)
+    fields = (
+        "states",
+        "next_states",
+        "commands",
+        "actions",
+        "labels",
+        "value_rewards",
+        "terminals",
+    )
+    return TrajectoryTensors(
+        **{f: torch.cat([pad(getattr(a, f)), pad(getattr(b, f))]) for f in fields},
+        lengths=lengths,
+        success=torch.cat([a.success, b.success]),
+        flat_b=fb,
+        flat_t=ft,
+    )

@@ -72,8 +72,9 @@ def make_user(domain: str, user: str = "simulated", participant: int = 0, sessio
     raise ValueError(f"user must be 'simulated' or 'recorded', got {user!r}")
 
 
-def collect_offline(domain: str, users: list[Any], n_interfaces: int, episodes_per: int,
-                    seed: int) -> TrajectoryDataset:
+def collect_offline(
+    domain: str, users: list[Any], n_interfaces: int, episodes_per: int, seed: int
+) -> TrajectoryDataset:
     """The paper's offline data: n_interfaces directional interfaces (seed + i), episodes_per each.
 
     Same recipe as `orbit collect` (which writes to the store); here straight to memory for
@@ -104,12 +105,21 @@ def evaluate_directional(domain: str, user: Any, episodes: int, seed: int) -> di
     from interface.directional import DirectionalInterface
 
     rng = np.random.default_rng(20_000 + seed)
-    return evaluate_interface(domain, DirectionalInterface.calibrate(domain, user, rng), user, episodes, seed)
+    return evaluate_interface(
+        domain, DirectionalInterface.calibrate(domain, user, rng), user, episodes, seed
+    )
 
 
-def run_online(agent: OrbitAgent, tuner: FineTuner, domain: str, user: Any, episodes: int, seed: int,
-               steps_fn: Callable[[int], tuple[int, int]] | None = None,
-               progress: bool = True) -> list[dict]:
+def run_online(
+    agent: OrbitAgent,
+    tuner: FineTuner,
+    domain: str,
+    user: Any,
+    episodes: int,
+    seed: int,
+    steps_fn: Callable[[int], tuple[int, int]] | None = None,
+    progress: bool = True,
+) -> list[dict]:
     """The live loop in simulation: one episode with the current policy, update, swap weights.
 
     The tuner's weights are loaded into `agent` after every update (as the server does), so
@@ -128,13 +138,20 @@ def run_online(agent: OrbitAgent, tuner: FineTuner, domain: str, user: Any, epis
         logs = tuner.update(ep, n, m)
         live.load_policy_state_dict(tuner.policy_state_dict())
         prev_len = ep.length
-        curve.append({"episode": k, "success": bool(ep.success), "length": ep.length,
-                      "update_s": round(logs["update_s"], 4)})
+        curve.append(
+            {
+                "episode": k,
+                "success": bool(ep.success),
+                "length": ep.length,
+                "update_s": round(logs["update_s"], 4),
+            }
+        )
     return curve
 
 
-def online_from_scratch(cfg: OrbitConfig, domain: str, user: Any, episodes: int, seed: int,
-                        progress: bool = True) -> tuple[OrbitAgent, list[dict]]:
+def online_from_scratch(
+    cfg: OrbitConfig, domain: str, user: Any, episodes: int, seed: int, progress: bool = True
+) -> tuple[OrbitAgent, list[dict]]:
     """Q10: online RL with no offline data (NDA on, decoder trained, beta4 = 0); gradient steps
     per episode = length of the previous episode, capped at cfg.online_steps_cap (CPU budget)."""
     torch.manual_seed(seed)
@@ -155,7 +172,10 @@ def online_from_scratch(cfg: OrbitConfig, domain: str, user: Any, episodes: int,
 def smooth(xs: list[float], window: int = 20) -> list[float]:
     a = np.asarray(xs, float)
     c = np.cumsum(np.insert(a, 0, 0.0))
-    out = [(c[i + 1] - c[max(0, i + 1 - window)]) / (i + 1 - max(0, i + 1 - window)) for i in range(len(a))]
+    out = [
+        (c[i + 1] - c[max(0, i + 1 - window)]) / (i + 1 - max(0, i + 1 - window))
+        for i in range(len(a))
+    ]
     return [round(float(v), 4) for v in out]
 
 
@@ -191,30 +211,47 @@ def reusable_checkpoint(path: Path | None, cfg: OrbitConfig) -> OrbitAgent | Non
     return agent
 
 
-def evaluate_action_selection(variant: str, domain: str, user: Any, seed: int, episodes: int,
-                              ckpt_dir: Path | None) -> dict:
+def evaluate_action_selection(
+    variant: str, domain: str, user: Any, seed: int, episodes: int, ckpt_dir: Path | None
+) -> dict:
     """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
     if ckpt is None or not ckpt.exists():
-        raise FileNotFoundError(f"{variant} evaluates ORBIT's checkpoint of seed {seed}, which is missing "
-                                f"({ckpt}): run variant 'orbit' for that seed first")
+        raise FileNotFoundError(
+            f"{variant} evaluates ORBIT's checkpoint of seed {seed}, which is missing "
+            f"({ckpt}): run variant 'orbit' for that seed first"
+        )
     agent = OrbitAgent.load(ckpt)
     agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
     return evaluate_saved(agent, domain, user, seed, episodes, evaluated_checkpoint=ckpt.name)
 
 
-def evaluate_saved(agent: OrbitAgent, domain: str, user: Any, seed: int, episodes: int, **extra: Any) -> dict:
+def evaluate_saved(
+    agent: OrbitAgent, domain: str, user: Any, seed: int, episodes: int, **extra: Any
+) -> dict:
     """A cell for an agent trained earlier: its evaluation plus the training facts in its meta."""
     res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
-    res.update(train_s=float(agent.meta.get("train_time_s", 0.0)), greedy=agent.cfg.greedy,
-               dataset_success_rate=agent.meta.get("dataset_success_rate"),
-               dataset_episodes=agent.meta.get("n_episodes"), **extra)
+    res.update(
+        train_s=float(agent.meta.get("train_time_s", 0.0)),
+        greedy=agent.cfg.greedy,
+        dataset_success_rate=agent.meta.get("dataset_success_rate"),
+        dataset_episodes=agent.meta.get("n_episodes"),
+        **extra,
+    )
     return res
 
 
-def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: int,
-                  log_dir: Path | None, progress: bool, datasets: dict,
-                  ckpt_dir: Path | None = None) -> dict:
+def ablation_cell(
+    variant: str,
+    domain: str,
+    scale: str,
+    seed: int,
+    episodes: int,
+    log_dir: Path | None,
+    progress: bool,
+    datasets: dict,
+    ckpt_dir: Path | None = None,
+) -> dict:
     """Train one (variant, seed) and evaluate it on `episodes` simulated episodes.
 
     A checkpoint already in ckpt_dir that was trained under the same config (reusable_checkpoint)
@@ -253,8 +290,13 @@ def ablation_cell(variant: str, domain: str, scale: str, seed: int, episodes: in
         agent.save(own_ckpt)
     train_s = time.perf_counter() - t0
     res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
-    res.update(train_s=round(train_s, 1), dataset_success_rate=float(data.success.mean()),
-               dataset_episodes=int(data.n_episodes), greedy=cfg.greedy, **extra)
+    res.update(
+        train_s=round(train_s, 1),
+        dataset_success_rate=float(data.success.mean()),
+        dataset_episodes=int(data.n_episodes),
+        greedy=cfg.greedy,
+        **extra,
+    )
     return res
 
 
@@ -263,16 +305,26 @@ def aggregate(rows: dict[str, list[dict]]) -> dict[str, dict]:
     for v, cells in rows.items():
         s = np.array([c["success_rate"] for c in cells]) * 100
         ln = np.array([c["mean_length"] for c in cells])
-        out[v] = {"success_mean": float(s.mean()), "success_std": float(s.std()),
-                  "length_mean": float(ln.mean()), "length_std": float(ln.std()),
-                  "n_seeds": len(cells), "per_seed": cells}
+        out[v] = {
+            "success_mean": float(s.mean()),
+            "success_std": float(s.std()),
+            "length_mean": float(ln.mean()),
+            "length_std": float(ln.std()),
+            "n_seeds": len(cells),
+            "per_seed": cells,
+        }
     return out
 
 
 def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: str) -> str:
-    lines = [f"# {title}", "", header_note, "",
-             "| | Success rate (ours) | Episode length (ours) | seeds | Success rate (paper) | Episode length (paper) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"# {title}",
+        "",
+        header_note,
+        "",
+        "| | Success rate (ours) | Episode length (ours) | seeds | Success rate (paper) | Episode length (paper) |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, a in agg.items():
         p = paper.get(v)
         ps = f"{p[0]:.1f} ± {p[1]:.1f}" if p else "-"
@@ -290,8 +342,9 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str], episodes: int,
-                         command: str) -> dict:
+def write_ablation_table(
+    out: Path, domain: str, scale: str, variants: list[str], episodes: int, command: str
+) -> dict:
     """Aggregate every finished cell under out/cells into ablation.json and ablation.md.
 
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
@@ -299,31 +352,57 @@ def write_ablation_table(out: Path, domain: str, scale: str, variants: list[str]
     rows: dict[str, list[dict]] = {}
     order = list(ROW_NAMES)  # the paper's row order, whatever order the cells ran in
     present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
-    for v in sorted(present | set(variants), key=lambda v: order.index(v) if v in order else len(order)):
+    for v in sorted(
+        present | set(variants), key=lambda v: order.index(v) if v in order else len(order)
+    ):
         for f in sorted((out / "cells").glob(f"{v}_seed*.json")):
             rows.setdefault(v, []).append(json.loads(f.read_text()))
     commands = sorted({c.get("command", "") for cells in rows.values() for c in cells} - {""})
     command = "; ".join(commands) or command
     agg = aggregate(rows)
     paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
-    steps = {k: getattr(make_config(domain, "orbit", scale), k)
-             for k in ("encoder_steps", "value_steps", "policy_steps")}
-    result = {"command": command, "commands": commands, "domain": domain, "scale": scale, "config_steps": steps,
-              "eval_episodes": episodes, "results": agg, "paper": paper}
+    steps = {
+        k: getattr(make_config(domain, "orbit", scale), k)
+        for k in ("encoder_steps", "value_steps", "policy_steps")
+    }
+    result = {
+        "command": command,
+        "commands": commands,
+        "domain": domain,
+        "scale": scale,
+        "config_steps": steps,
+        "eval_episodes": episodes,
+        "results": agg,
+        "paper": paper,
+    }
     _write_atomic(out / "ablation.json", json.dumps(result, indent=2) + "\n")
     seeds = sorted({c["seed"] for cells in rows.values() for c in cells})
-    note = ("Commands (one process per line, sharing this folder):  \n"
-            + "".join(f"`{c}`  \n" for c in commands) + f"Scale: {scale} ({steps}); simulated commands (the paper's "
-            f"sigma and lag); {episodes} evaluation episodes per seed; seeds {seeds} "
-            f"(mean ± std over the seeds finished); training on a shared 2-core CPU.")
-    title = "Table I: ablations, simulated navigation" if domain == "nav" else \
-        f"Table II: {domain}, simulated commands"
+    note = (
+        "Commands (one process per line, sharing this folder):  \n"
+        + "".join(f"`{c}`  \n" for c in commands)
+        + f"Scale: {scale} ({steps}); simulated commands (the paper's "
+        f"sigma and lag); {episodes} evaluation episodes per seed; seeds {seeds} "
+        f"(mean ± std over the seeds finished); training on a shared 2-core CPU."
+    )
+    title = (
+        "Table I: ablations, simulated navigation"
+        if domain == "nav"
+        else f"Table II: {domain}, simulated commands"
+    )
     _write_atomic(out / "ablation.md", table_markdown(agg, paper, title, note))
     return result
 
 
-def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants: list[str],
-                 episodes: int = 500, command: str = "", progress: bool = True) -> dict:
+def run_ablation(
+    domain: str,
+    scale: str,
+    seeds: list[int],
+    out: Path,
+    variants: list[str],
+    episodes: int = 500,
+    command: str = "",
+    progress: bool = True,
+) -> dict:
     """Table I (nav) or Table II's lander column: every variant x seed -> JSON + Markdown.
 
     Each finished cell is written to out/cells/<variant>_seed<k>.json at once, so an
@@ -338,8 +417,17 @@ def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants:
             cell_path = out / "cells" / f"{v}_seed{seed}.json"
             if cell_path.exists():
                 continue
-            cell = ablation_cell(v, domain, scale, seed, episodes, out / "logs", progress, datasets,
-                                 ckpt_dir=out / "ckpt")
+            cell = ablation_cell(
+                v,
+                domain,
+                scale,
+                seed,
+                episodes,
+                out / "logs",
+                progress,
+                datasets,
+                ckpt_dir=out / "ckpt",
+            )
             cell.update(seed=seed, command=command)
             _write_atomic(cell_path, json.dumps(cell, indent=2) + "\n")
             result = write_ablation_table(out, domain, scale, variants, episodes, command)
@@ -347,10 +435,20 @@ def run_ablation(domain: str, scale: str, seeds: list[int], out: Path, variants:
 
 
 # ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)
-def run_recorded(target: int, train_participants: list[int], out: Path, scale: str = "quick",
-                 interfaces: int = 12, episodes_per: int = 100, online_episodes: int = 200,
-                 seed: int = 0, command: str = "", progress: bool = True,
-                 pretrained: Path | None = None, beta4: float | None = None) -> dict:
+def run_recorded(
+    target: int,
+    train_participants: list[int],
+    out: Path,
+    scale: str = "quick",
+    interfaces: int = 12,
+    episodes_per: int = 100,
+    online_episodes: int = 200,
+    seed: int = 0,
+    command: str = "",
+    progress: bool = True,
+    pretrained: Path | None = None,
+    beta4: float | None = None,
+) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
     against that person's own calibrated directional interface (20 samples per direction).
@@ -365,12 +463,19 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
     if pretrained is not None:  # checked before the offline data is collected: fail fast
         agent = OrbitAgent.load(pretrained)
         if agent.cfg.domain != "nav":
-            raise ValueError(f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav")
+            raise ValueError(
+                f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav"
+            )
     train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
     data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
     if pretrained is None:
-        agent = pretrain(data, make_config("nav", "orbit", scale), seed, log_path=out / "pretrain.jsonl",
-                         progress=progress)
+        agent = pretrain(
+            data,
+            make_config("nav", "orbit", scale),
+            seed,
+            log_path=out / "pretrain.jsonl",
+            progress=progress,
+        )
         agent.save(out / "pretrained.pt")
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
 
@@ -378,7 +483,9 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
         return evaluate_interface("nav", interface, u, 500, seed)
 
     def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
-        return score(DirectionalInterface.calibrate("nav", u, np.random.default_rng(40_000 + seed), 20), u)
+        return score(
+            DirectionalInterface.calibrate("nav", u, np.random.default_rng(40_000 + seed), 20), u
+        )
 
     user = make_user("nav", "recorded", target, session="default")
     directional = directional_of(user)
@@ -388,23 +495,36 @@ def run_recorded(target: int, train_participants: list[int], out: Path, scale: s
     # target is not among the training people): scores there tell adapting to the person from
     # memorising their samples.
     heldout_user = make_user("nav", "recorded", target, session="offline")
-    heldout = {"session": "offline", "directional": directional_of(heldout_user),
-               "orbit_pretrained": score(agent.as_interface(), heldout_user)}
+    heldout = {
+        "session": "offline",
+        "directional": directional_of(heldout_user),
+        "orbit_pretrained": score(agent.as_interface(), heldout_user),
+    }
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
     tuned = score(tuner.agent.as_interface(), user)
     heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
-    res = {"command": command, "scale": scale, "target_participant": target,
-           "pretrained_from": str(pretrained) if pretrained is not None else None, "beta4": ft_cfg.beta4,
-           "train_participants": train_participants, "offline_episodes": data.n_episodes,
-           "offline_success_rate": float(data.success.mean()),
-           "directional_target": directional, "orbit_pretrained_target": offline_only,
-           "orbit_finetuned_target_eval": tuned, "target_heldout_session": heldout,
-           "online_success_first50": float(np.mean(succ[:50])), "online_success_last50": float(np.mean(succ[-50:])),
-           "online_curve": curve, "online_success_smoothed_20": smooth(succ),
-           "mean_update_s": float(np.mean([c["update_s"] for c in curve])),
-           "wall_s": round(time.time() - t0, 1)}
+    res = {
+        "command": command,
+        "scale": scale,
+        "target_participant": target,
+        "pretrained_from": str(pretrained) if pretrained is not None else None,
+        "beta4": ft_cfg.beta4,
+        "train_participants": train_participants,
+        "offline_episodes": data.n_episodes,
+        "offline_success_rate": float(data.success.mean()),
+        "directional_target": directional,
+        "orbit_pretrained_target": offline_only,
+        "orbit_finetuned_target_eval": tuned,
+        "target_heldout_session": heldout,
+        "online_success_first50": float(np.mean(succ[:50])),
+        "online_success_last50": float(np.mean(succ[-50:])),
+        "online_curve": curve,
+        "online_success_smoothed_20": smooth(succ),
+        "mean_update_s": float(np.mean([c["update_s"] for c in curve])),
+        "wall_s": round(time.time() - t0, 1),
+    }
     (out / "recorded.json").write_text(json.dumps(res, indent=2) + "\n")
     plot_curve(res, out / "learning_curve.png")
     return res
@@ -419,13 +539,20 @@ def plot_curve(res: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ys = res["online_success_smoothed_20"]
     ax.plot(range(1, len(ys) + 1), ys, label="ORBIT, online fine-tuning (20-episode mean)")
-    ax.axhline(res["directional_target"]["success_rate"], color="k", ls="--",
-               label="directional interface (same person)")
+    ax.axhline(
+        res["directional_target"]["success_rate"],
+        color="k",
+        ls="--",
+        label="directional interface (same person)",
+    )
     ax.set_xlabel("online episode")
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.02)
-    ax.set_title(f"Recorded gaze, participant {res['target_participant']} (pretrained on "
-                 f"{res['train_participants']})", fontsize=9)
+    ax.set_title(
+        f"Recorded gaze, participant {res['target_participant']} (pretrained on "
+        f"{res['train_participants']})",
+        fontsize=9,
+    )
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

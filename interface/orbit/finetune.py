@@ -42,25 +42,36 @@ from interface.orbit.pretrain import (
 )
 
 
-def half_and_half(n: int, n_offline: int, n_online: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def half_and_half(
+    n: int, n_offline: int, n_online: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices for a mini-batch of n: n//2 offline and n - n//2 online (with replacement).
 
     Without offline data (Q10) the whole batch is online."""
     if n_offline == 0:
         return torch.zeros(0, dtype=torch.int64), torch.randint(0, n_online, (n,), generator=gen)
     k = n // 2
-    return (torch.randint(0, n_offline, (k,), generator=gen),
-            torch.randint(0, n_online, (n - k,), generator=gen))
+    return (
+        torch.randint(0, n_offline, (k,), generator=gen),
+        torch.randint(0, n_online, (n - k,), generator=gen),
+    )
 
 
 class FineTuner:
     """Alg. 1's online loop for one user. Thread-safe; `update` serialises on a lock."""
 
-    def __init__(self, agent: OrbitAgent, offline_dataset: TrajectoryDataset | None,
-                 config: OrbitConfig | None = None, seed: int = 0):
+    def __init__(
+        self,
+        agent: OrbitAgent,
+        offline_dataset: TrajectoryDataset | None,
+        config: OrbitConfig | None = None,
+        seed: int = 0,
+    ):
         cfg = config or agent.cfg
         if not (uses_trajectory_encoder(cfg) and uses_history_encoder(cfg)):
-            raise ValueError(f"fine-tuning is defined for ORBIT variants with both encoders, not {cfg.variant!r}")
+            raise ValueError(
+                f"fine-tuning is defined for ORBIT variants with both encoders, not {cfg.variant!r}"
+            )
         scratch = cfg.online_from_scratch
         # Fine-tuning removes NDA (Sec. II-C); Q10 keeps it (App. B).
         self.cfg = dataclasses.replace(cfg, use_nda=scratch and cfg.use_nda)
@@ -68,7 +79,11 @@ class FineTuner:
         self.frozen_encoder = copy.deepcopy(agent.traj_encoder).eval().requires_grad_(False)
         if not scratch:
             self.agent.decoder.requires_grad_(False)  # frozen decoder d_psi
-        self.offline = TrajectoryTensors.from_dataset(offline_dataset, self.cfg) if offline_dataset is not None else None
+        self.offline = (
+            TrajectoryTensors.from_dataset(offline_dataset, self.cfg)
+            if offline_dataset is not None
+            else None
+        )
         if self.offline is None and not scratch:
             raise ValueError("fine-tuning needs the offline dataset (50/50 batches, trust region)")
         self.online_episodes: list[Episode] = []
@@ -76,11 +91,15 @@ class FineTuner:
         self.t_max = self.offline.t_max if self.offline is not None else 200
         self.gen = torch.Generator().manual_seed(seed)
         a = self.agent
-        enc_params = list(a.traj_encoder.parameters()) + (list(a.decoder.parameters()) if scratch else [])
+        enc_params = list(a.traj_encoder.parameters()) + (
+            list(a.decoder.parameters()) if scratch else []
+        )
         self.enc_opt = torch.optim.Adam(enc_params, lr=self.cfg.finetune_lr)
         self.v_opt = torch.optim.Adam(a.v.parameters(), lr=self.cfg.finetune_lr)
         self.q_opt = torch.optim.Adam(a.q.parameters(), lr=self.cfg.finetune_lr)
-        self.pi_opt = torch.optim.Adam(list(a.policy.parameters()) + list(a.hist_encoder.parameters()), lr=self.cfg.finetune_lr)
+        self.pi_opt = torch.optim.Adam(
+            list(a.policy.parameters()) + list(a.hist_encoder.parameters()), lr=self.cfg.finetune_lr
+        )
         self._lock = threading.Lock()
         self._policy_sd = a.policy_state_dict()
         self.n_updates = 0
@@ -93,20 +112,29 @@ class FineTuner:
         """The latest published acting weights (a private copy; safe to load anywhere)."""
         return {k: v.clone() for k, v in self._policy_sd.items()}
 
-    def update(self, episode: Episode, n_steps: int | None = None, m_steps: int | None = None) -> dict:
+    def update(
+        self, episode: Episode, n_steps: int | None = None, m_steps: int | None = None
+    ) -> dict:
         """Add one finished episode and take n encoder/value steps and m policy steps."""
         if episode.length == 0:
             raise ValueError("cannot fine-tune on an empty episode")
-        if episode.states.shape[1] != self.cfg.state_dim or episode.commands.shape[1] != self.cfg.command_dim:
+        if (
+            episode.states.shape[1] != self.cfg.state_dim
+            or episode.commands.shape[1] != self.cfg.command_dim
+        ):
             raise ValueError("episode dimensions do not match the agent")
         with self._lock:
             t0 = time.perf_counter()
             self.online_episodes.append(episode)
             # online episodes may be longer than every offline one (offline t_max < max_steps)
-            new = TrajectoryTensors.from_episodes([episode], self.cfg, t_max=max(self.t_max, episode.length))
+            new = TrajectoryTensors.from_episodes(
+                [episode], self.cfg, t_max=max(self.t_max, episode.length)
+            )
             self.online = new if self.online is None else merge(self.online, new)
-            logs = self._steps(n_steps if n_steps is not None else self.cfg.finetune_n,
-                               m_steps if m_steps is not None else self.cfg.finetune_m)
+            logs = self._steps(
+                n_steps if n_steps is not None else self.cfg.finetune_n,
+                m_steps if m_steps is not None else self.cfg.finetune_m,
+            )
             self._policy_sd = self.agent.policy_state_dict()
             self.n_updates += 1
             logs["update_s"] = time.perf_counter() - t0
@@ -136,8 +164,9 @@ class FineTuner:
             mu, std = enc_logs.pop("_mu"), enc_logs.pop("_std")
             if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
                 with torch.no_grad():
-                    mu_bar, std_bar, _ = self.frozen_encoder(batch.states[:k], batch.commands[:k],
-                                                             batch.labels[:k])
+                    mu_bar, std_bar, _ = self.frozen_encoder(
+                        batch.states[:k], batch.commands[:k], batch.labels[:k]
+                    )
                 tr = L.trust_region_loss(mu_bar, std_bar, mu[:k], std[:k], valid[:k])
                 loss = loss + cfg.beta4 * tr
                 enc_logs["trust_region"] = tr.item()
@@ -175,11 +204,15 @@ class FineTuner:
             idx_on = (~offline_steps).nonzero().squeeze(1)
             for _ in range(m):
                 half = cfg.batch_size // 2 if len(idx_off) else 0
-                sel = [idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]]
+                sel = [
+                    idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]
+                ]
                 if half:
                     sel.append(idx_off[torch.randint(0, len(idx_off), (half,), generator=gen)])
                 i = torch.cat(sel)
-                loss, pol_logs = policy_step_loss(a, pool, pool.flat_b[i], pool.flat_t[i], weights[i], cfg)
+                loss, pol_logs = policy_step_loss(
+                    a, pool, pool.flat_b[i], pool.flat_t[i], weights[i], cfg
+                )
                 self.pi_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.pi_opt.step()
@@ -188,7 +221,9 @@ class FineTuner:
         a.eval()
         return logs
 
-    def _transitions(self, batch: TrajectoryTensors, k: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _transitions(
+        self, batch: TrajectoryTensors, k: int, n: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """n steps from batch: half from its first k (offline) trajectories, half from the rest."""
         is_off = batch.flat_b < k
         idx_off, idx_on = is_off.nonzero().squeeze(1), (~is_off).nonzero().squeeze(1)

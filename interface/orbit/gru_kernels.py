@@ -26,11 +26,20 @@ import numpy as np
 _F = np.float32
 _CLAMP = _F(7.90531110763549805)  # tanh(x) rounds to +-1 in float32 beyond this
 _A13, _A11, _A9, _A7, _A5, _A3, _A1 = (
-    _F(-2.76076847742355e-16), _F(2.00018790482477e-13), _F(-8.60467152213735e-11),
-    _F(5.12229709037114e-08), _F(1.48572235717979e-05), _F(6.37261928875436e-04),
-    _F(4.89352455891786e-03))
-_B6, _B4, _B2, _B0 = (_F(1.19825839466702e-06), _F(1.18534705686654e-04),
-                      _F(2.26843463243900e-03), _F(4.89352518554385e-03))
+    _F(-2.76076847742355e-16),
+    _F(2.00018790482477e-13),
+    _F(-8.60467152213735e-11),
+    _F(5.12229709037114e-08),
+    _F(1.48572235717979e-05),
+    _F(6.37261928875436e-04),
+    _F(4.89352455891786e-03),
+)
+_B6, _B4, _B2, _B0 = (
+    _F(1.19825839466702e-06),
+    _F(1.18534705686654e-04),
+    _F(2.26843463243900e-03),
+    _F(4.89352518554385e-03),
+)
 _HALF, _ONE = _F(0.5), _F(1.0)
 
 # error_model="numpy": no ZeroDivisionError check on p / q, which would stop vectorisation.
@@ -108,11 +117,11 @@ def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start):
             for j in range(H):  # h = n + z (h_prev - n)
                 d = dhi[j] + g[j]
                 r, z, n = rz[j], rz[H + j], nv[j]
-                dn = d * (_ONE - z) * (_ONE - n * n)             # d pre-tanh n
-                dgh_i[j] = dn * ghn[j] * r * (_ONE - r)          # d pre-sigmoid r
+                dn = d * (_ONE - z) * (_ONE - n * n)  # d pre-tanh n
+                dgh_i[j] = dn * ghn[j] * r * (_ONE - r)  # d pre-sigmoid r
                 dgh_i[H + j] = d * (hp[j] - n) * z * (_ONE - z)  # d pre-sigmoid z
-                dgh_i[2 * H + j] = dn * r                        # d (W_hn h + b_hn)
-                dgi_row[2 * H + j] = dn                          # d (W_in x + b_in)
+                dgh_i[2 * H + j] = dn * r  # d (W_hn h + b_hn)
+                dgi_row[2 * H + j] = dn  # d (W_in x + b_in)
                 dhi[j] = d * z
             for j in range(3 * H):
                 dgh_row[j] = dgh_i[j]

@@ -31,10 +31,14 @@ def gaussian_kl_standard(mu: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     return 0.5 * (var + mu.pow(2) - 1.0 - var.log()).sum(-1)
 
 
-def gaussian_kl(mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor) -> torch.Tensor:
+def gaussian_kl(
+    mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor
+) -> torch.Tensor:
     """KL(N_p || N_q) for diagonal Gaussians, summed over the last dim."""
     var_p, var_q = std_p.pow(2), std_q.pow(2)
-    return 0.5 * (var_p / var_q + (mu_q - mu_p).pow(2) / var_q - 1.0 + (var_q / var_p).log()).sum(-1)
+    return 0.5 * (var_p / var_q + (mu_q - mu_p).pow(2) / var_q - 1.0 + (var_q / var_p).log()).sum(
+        -1
+    )
 
 
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -65,13 +69,22 @@ def derangement(n: int, generator: torch.Generator | None = None) -> torch.Tenso
 
 def weighted_bce_mean(logits: torch.Tensor, target: float, weights: torch.Tensor) -> torch.Tensor:
     """sum(w * BCE(logit, target)) / sum(w)."""
-    loss = F.binary_cross_entropy_with_logits(logits, torch.full_like(logits, target), reduction="none")
+    loss = F.binary_cross_entropy_with_logits(
+        logits, torch.full_like(logits, target), reduction="none"
+    )
     return (loss * weights).sum() / weights.sum().clamp_min(1e-12)
 
 
-def rpe_pair_terms(decoder, z: torch.Tensor, next_states: torch.Tensor, labels: torch.Tensor,
-                   lengths: torch.Tensor, use_nda: bool, pairs_per_step: int,
-                   generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+def rpe_pair_terms(
+    decoder,
+    z: torch.Tensor,
+    next_states: torch.Tensor,
+    labels: torch.Tensor,
+    lengths: torch.Tensor,
+    use_nda: bool,
+    pairs_per_step: int,
+    generator: torch.Generator | None = None,
+) -> dict[str, torch.Tensor]:
     """The mean BCE terms of Eqns. 1-2 for one batch.
 
     decoder: a RewardDecoder (uses its split first layer so pairs are formed by broadcasting
@@ -115,8 +128,12 @@ def rpe_pair_terms(decoder, z: torch.Tensor, next_states: torch.Tensor, labels: 
         cand_start = torch.cumsum(n_cand.long(), 0) - n_cand.long()
         n_row = n_cand[rb]  # (R,)
         rank = (torch.rand(len(rb), K, generator=generator, device=dev) * n_row[:, None]).long()
-        t_pair = cand_t[cand_start[rb][:, None] + rank.clamp(max=n_row[:, None].long() - 1)]  # (R,K)
-        logits = decoder.from_first_layer(hz_src[rb, rt].unsqueeze(1) + hs[rb[:, None], t_pair])  # (R,K)
+        t_pair = cand_t[
+            cand_start[rb][:, None] + rank.clamp(max=n_row[:, None].long() - 1)
+        ]  # (R,K)
+        logits = decoder.from_first_layer(
+            hz_src[rb, rt].unsqueeze(1) + hs[rb[:, None], t_pair]
+        )  # (R,K)
         w = (n_row / K)[:, None].expand(-1, K)
         return weighted_bce_mean(logits, 0.0, w)
 
@@ -155,8 +172,14 @@ def expectile_loss(q: torch.Tensor, v: torch.Tensor, expectile: float) -> torch.
     return (weight * u.pow(2)).mean()
 
 
-def q_loss(q1: torch.Tensor, q2: torch.Tensor, rewards: torch.Tensor, v_next: torch.Tensor,
-           terminals: torch.Tensor, gamma: float) -> torch.Tensor:
+def q_loss(
+    q1: torch.Tensor,
+    q2: torch.Tensor,
+    rewards: torch.Tensor,
+    v_next: torch.Tensor,
+    terminals: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
     """IQL L_Q for twin Q: target r + gamma (1 - done) V(s') (target held fixed)."""
     target = (rewards + gamma * (1.0 - terminals) * v_next).detach()
     return F.mse_loss(q1, target) + F.mse_loss(q2, target)

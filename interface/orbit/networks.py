@@ -50,8 +50,13 @@ class SparseDropout(nn.Module):
         return f"p={self.p}"
 
 
-def mlp(inp: int, hidden: tuple[int, ...], out: int, dropout: float = 0.0,
-        dropout_first_only: bool = False) -> nn.Sequential:
+def mlp(
+    inp: int,
+    hidden: tuple[int, ...],
+    out: int,
+    dropout: float = 0.0,
+    dropout_first_only: bool = False,
+) -> nn.Sequential:
     """Linear/ReLU stack; dropout after each hidden ReLU (or only the first)."""
     layers: list[nn.Module] = []
     d = inp
@@ -81,12 +86,20 @@ class _PackedGRU(torch.autograd.Function):
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
         lens = lengths.to(torch.int64).numpy()
         if int(lens.sum()) != x.shape[0]:
-            raise ValueError(f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}")
+            raise ValueError(
+                f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}"
+            )
         start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
         order = np.argsort(-lens, kind="stable")
         gi = torch.addmm(b_ih, x, w_ih.t())
-        out, *gates = gru_kernels.gru_forward(gi.detach().numpy(), w_hh.detach().t().contiguous().numpy(),
-                                              b_hh.detach().numpy(), order, lens, start)
+        out, *gates = gru_kernels.gru_forward(
+            gi.detach().numpy(),
+            w_hh.detach().t().contiguous().numpy(),
+            b_hh.detach().numpy(),
+            order,
+            lens,
+            start,
+        )
         ctx.gates, ctx.order, ctx.lens, ctx.start = gates, order, lens, start
         out = torch.from_numpy(out)
         ctx.save_for_backward(x, w_ih, w_hh, out)  # autograd checks these are not changed in place
@@ -95,8 +108,15 @@ class _PackedGRU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         x, w_ih, w_hh, out = ctx.saved_tensors
-        d_gh, d_gi = gru_kernels.gru_backward(grad_out.contiguous().numpy(), out.numpy(), *ctx.gates,
-                                              w_hh.detach().numpy(), ctx.order, ctx.lens, ctx.start)
+        d_gh, d_gi = gru_kernels.gru_backward(
+            grad_out.contiguous().numpy(),
+            out.numpy(),
+            *ctx.gates,
+            w_hh.detach().numpy(),
+            ctx.order,
+            ctx.lens,
+            ctx.start,
+        )
         d_gh, d_gi = torch.from_numpy(d_gh), torch.from_numpy(d_gi)
         h_prev = torch.cat([out.new_zeros(1, out.shape[1]), out[:-1]])
         h_prev[torch.from_numpy(ctx.start[ctx.lens > 0])] = 0.0  # each sequence starts from h0 = 0
@@ -115,10 +135,14 @@ def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Ten
     """Hidden states of a 1-layer `gru` from h0 = 0 over packed float32 CPU sequences:
     x (N,D) = x_grid[valid] with N = lengths.sum() -> (N,H) in the same rows."""
     if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN:
-        return _PackedGRU.apply(x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+        return _PackedGRU.apply(
+            x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0
+        )
     B, T = len(lengths), int(lengths.max()) if len(lengths) else 0
     valid = torch.arange(T)[None, :] < lengths[:, None]
-    grid, _ = gru(x.new_zeros(B, T, x.shape[1]).index_put((valid,), x))  # padding comes last: causal
+    grid, _ = gru(
+        x.new_zeros(B, T, x.shape[1]).index_put((valid,), x)
+    )  # padding comes last: causal
     return grid[valid]
 
 
@@ -135,9 +159,14 @@ class TrajectoryEncoder(nn.Module):
         self.gru = nn.GRU(cfg.traj_embed_hidden + 1, cfg.traj_gru_hidden, batch_first=True)
         self.head = nn.Linear(cfg.traj_gru_hidden, 2 * cfg.latent_dim)
 
-    def forward(self, states: torch.Tensor, commands: torch.Tensor, rewards: torch.Tensor,
-                h0: torch.Tensor | None = None, lengths: torch.Tensor | None = None,
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        states: torch.Tensor,
+        commands: torch.Tensor,
+        rewards: torch.Tensor,
+        h0: torch.Tensor | None = None,
+        lengths: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """states (B,T,sd), commands (B,T,cd), rewards (B,T) -> mu, std (B,T,k), last hidden.
 
         lengths (B,), when given, skips the work on padding while training; mu and std past a
@@ -159,7 +188,9 @@ class TrajectoryEncoder(nn.Module):
         e = self.dropout(F.relu(self.embed(torch.cat([states[valid], commands[valid]], -1))))
         out = packed_gru(self.gru, torch.cat([e, rewards[valid].unsqueeze(-1)], -1), lengths)
         head = self.head(out)
-        grid = head.new_zeros(B, T, head.shape[1]).index_put((valid,), head)  # padding: mu 0, std softplus(0)
+        grid = head.new_zeros(B, T, head.shape[1]).index_put(
+            (valid,), head
+        )  # padding: mu 0, std softplus(0)
         mu, std = split_gaussian(grid)
         has_steps = lengths > 0
         h = out.new_zeros(B, out.shape[1])
@@ -179,11 +210,13 @@ class RewardDecoder(nn.Module):
     def forward(self, z: torch.Tensor, next_states: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([z, next_states], -1)).squeeze(-1)
 
-    def first_layer_parts(self, z: torch.Tensor, next_states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def first_layer_parts(
+        self, z: torch.Tensor, next_states: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The first Linear split as W_z z + (W_s s' + b): lets RPE broadcast over (t, t') pairs
         without materialising every concatenated pair (same numbers as forward)."""
         lin = self.net[0]
-        w_z, w_s = lin.weight[:, : self.latent_dim], lin.weight[:, self.latent_dim:]
+        w_z, w_s = lin.weight[:, : self.latent_dim], lin.weight[:, self.latent_dim :]
         return z @ w_z.T, next_states @ w_s.T + lin.bias
 
     def from_first_layer(self, h: torch.Tensor) -> torch.Tensor:
@@ -202,19 +235,26 @@ class HistoryEncoder(nn.Module):
 
     def __init__(self, cfg: OrbitConfig):
         super().__init__()
-        self.factor = mlp(cfg.state_dim + cfg.command_dim, (cfg.hist_hidden, cfg.hist_hidden2),
-                          2 * cfg.latent_dim)
+        self.factor = mlp(
+            cfg.state_dim + cfg.command_dim, (cfg.hist_hidden, cfg.hist_hidden2), 2 * cfg.latent_dim
+        )
 
-    def factors(self, states: torch.Tensor, commands: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def factors(
+        self, states: torch.Tensor, commands: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-step factors (..., k). The first Linear is applied as W_x x + W_s s + b, which
         is the Linear of the concatenation [s, x] without building it (a policy batch's
         windows are 256 x 30 x 130 floats: the copy cost more than the layer)."""
         first, sd = self.factor[0], states.shape[-1]
-        h = F.linear(commands, first.weight[:, sd:], first.bias) + F.linear(states, first.weight[:, :sd])
+        h = F.linear(commands, first.weight[:, sd:], first.bias) + F.linear(
+            states, first.weight[:, :sd]
+        )
         return split_gaussian(self.factor[1:](h))
 
     @staticmethod
-    def combine(mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def combine(
+        mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """mu, std (..., W, k); mask (..., W) bool of real steps (>= 1 per row) -> posterior (..., k)."""
         prec = mask.unsqueeze(-1).to(mu.dtype) / std.pow(2)
         total = prec.sum(-2).clamp_min(1e-8)
@@ -235,7 +275,7 @@ class EnsembleLinear(nn.Module):
 
     def __init__(self, inp: int, out: int, ensemble: int):
         super().__init__()
-        bound = 1.0 / inp ** 0.5  # nn.Linear's default init bound, for weight and bias
+        bound = 1.0 / inp**0.5  # nn.Linear's default init bound, for weight and bias
         self.weight = nn.Parameter(torch.empty(ensemble, inp, out).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(ensemble, 1, out).uniform_(-bound, bound))
 
@@ -261,7 +301,9 @@ class QNetwork(nn.Module):
         self.sigmoid = cfg.value_sigmoid
         self._register_load_state_dict_pre_hook(self._from_separate_heads)
 
-    def forward(self, states: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, states: torch.Tensor, cond: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([states, cond], -1)
         q = self.net(x.expand(2, *x.shape))
         if self.sigmoid:
@@ -272,9 +314,13 @@ class QNetwork(nn.Module):
     def _from_separate_heads(state_dict, prefix, *args) -> None:
         """Checkpoints written before the ensemble kept q1 and q2 as two mlp()s: stack them."""
         for key in [k for k in state_dict if k.startswith(prefix + "q1.")]:
-            layer, kind = key[len(prefix) + 3:].rsplit(".", 1)
+            layer, kind = key[len(prefix) + 3 :].rsplit(".", 1)
             w1, w2 = state_dict.pop(key), state_dict.pop(f"{prefix}q2.{layer}.{kind}")
-            stacked = torch.stack([w1.t(), w2.t()]) if kind == "weight" else torch.stack([w1, w2])[:, None]
+            stacked = (
+                torch.stack([w1.t(), w2.t()])
+                if kind == "weight"
+                else torch.stack([w1, w2])[:, None]
+            )
             state_dict[f"{prefix}net.{layer}.{kind}"] = stacked
 
 
@@ -296,8 +342,9 @@ class Policy(nn.Module):
 
     def __init__(self, cfg: OrbitConfig, cond_dim: int):
         super().__init__()
-        self.net = mlp(cfg.state_dim + cond_dim, (cfg.policy_hidden,) * 2, cfg.n_actions,
-                       cfg.policy_dropout)
+        self.net = mlp(
+            cfg.state_dim + cond_dim, (cfg.policy_hidden,) * 2, cfg.n_actions, cfg.policy_dropout
+        )
 
     def forward(self, states: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([states, cond], -1))

@@ -55,15 +55,30 @@ def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) ->
 
 
 # ---------------------------------------------------------------- stage 1
-def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, gen: torch.Generator,
-                 use_nda: bool) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
+def encoder_loss(
+    agent: OrbitAgent,
+    batch: TrajectoryTensors,
+    cfg: OrbitConfig,
+    gen: torch.Generator,
+    use_nda: bool,
+) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
     """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask
     (logs["_mu"], logs["_std"] carry the posterior for callers that need it)."""
-    mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels, lengths=batch.lengths)
+    mu, std, _ = agent.traj_encoder(
+        batch.states, batch.commands, batch.labels, lengths=batch.lengths
+    )
     z = mu + std * torch.randn(mu.shape, generator=gen)
     valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
-    terms = L.rpe_pair_terms(agent.decoder, z, batch.next_states, batch.labels, batch.lengths,
-                             use_nda, cfg.rpe_pairs_per_step, gen)
+    terms = L.rpe_pair_terms(
+        agent.decoder,
+        z,
+        batch.next_states,
+        batch.labels,
+        batch.lengths,
+        use_nda,
+        cfg.rpe_pairs_per_step,
+        gen,
+    )
     rpe = L.combine_rpe_terms(terms, cfg.rpe_weighting)
     vib = L.vib_loss(mu, std, valid)
     loss = rpe + cfg.beta1 * vib
@@ -73,22 +88,31 @@ def encoder_loss(agent: OrbitAgent, batch: TrajectoryTensors, cfg: OrbitConfig, 
     return loss, logs, z, valid
 
 
-def train_trajectory_encoder(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
-                             gen: torch.Generator, log: JsonlLogger, progress: bool = True) -> None:
+def train_trajectory_encoder(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    cfg: OrbitConfig,
+    gen: torch.Generator,
+    log: JsonlLogger,
+    progress: bool = True,
+) -> None:
     params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(cfg.encoder_steps))
     if cfg.use_discriminator:
         d_opt = torch.optim.Adam(agent.discriminator.parameters(), lr=cfg.lr, fused=True)
     agent.train()
-    for step in tqdm(range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2):
+    for step in tqdm(
+        range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
+    ):
         batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
         loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
         del logs["_mu"], logs["_std"]
         if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
             succ = batch.success[:, None].expand_as(valid)[valid]
             d_loss = cfg.discriminator_weight * L.discriminator_loss(
-                agent.discriminator(z.detach()[valid]), succ)
+                agent.discriminator(z.detach()[valid]), succ
+            )
             d_opt.zero_grad(set_to_none=True)
             d_loss.backward()
             d_opt.step()
@@ -104,8 +128,9 @@ def train_trajectory_encoder(agent: OrbitAgent, data: TrajectoryTensors, cfg: Or
 
 
 @torch.no_grad()
-def embed_trajectories(agent: OrbitAgent, data: TrajectoryTensors, zero_rewards: bool = False,
-                       chunk: int = 256) -> torch.Tensor:
+def embed_trajectories(
+    agent: OrbitAgent, data: TrajectoryTensors, zero_rewards: bool = False, chunk: int = 256
+) -> torch.Tensor:
     """Mean embedding e_phi(z_t | tau_{0:t}) at every step: (N, T, k) (eval mode, no dropout)."""
     was = agent.training
     agent.eval()
@@ -138,7 +163,9 @@ class ValueConditioning:
         return self.table[b, t], self.table[b, tn]
 
 
-def value_conditioning(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig) -> ValueConditioning:
+def value_conditioning(
+    agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig
+) -> ValueConditioning:
     if cfg.variant == "vanilla_iql":
         return ValueConditioning("per_step", data.commands, data.lengths)
     per_step = embed_trajectories(agent, data)
@@ -148,8 +175,15 @@ def value_conditioning(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitCon
 
 
 # ---------------------------------------------------------------- stage 2
-def iql_losses(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: torch.Tensor,
-               c: torch.Tensor, cn: torch.Tensor, cfg: OrbitConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def iql_losses(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    b: torch.Tensor,
+    t: torch.Tensor,
+    c: torch.Tensor,
+    cn: torch.Tensor,
+    cfg: OrbitConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """L_V (expectile of target Q) and L_Q (target r + gamma V(s')) on steps (b, t)."""
     s, a = data.states[b, t], data.actions[b, t]
     with torch.no_grad():
@@ -157,21 +191,37 @@ def iql_losses(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: t
         q_tgt = torch.minimum(q1t, q2t).gather(1, a[:, None]).squeeze(1)
     # V(s) and V(s') in one forward (half the small ops); V(s') is a target, so detached
     v_both = agent.v(torch.cat([s, data.next_states[b, t]]), torch.cat([c, cn.detach()]))
-    v_s, v_next = v_both[:len(b)], v_both[len(b):].detach()
+    v_s, v_next = v_both[: len(b)], v_both[len(b) :].detach()
     lv = L.expectile_loss(q_tgt, v_s, cfg.expectile)
     q1, q2 = agent.q(s, c)
-    lq = L.q_loss(q1.gather(1, a[:, None]).squeeze(1), q2.gather(1, a[:, None]).squeeze(1),
-                  data.value_rewards[b, t], v_next, data.terminals[b, t], cfg.gamma)
+    lq = L.q_loss(
+        q1.gather(1, a[:, None]).squeeze(1),
+        q2.gather(1, a[:, None]).squeeze(1),
+        data.value_rewards[b, t],
+        v_next,
+        data.terminals[b, t],
+        cfg.gamma,
+    )
     return lv, lq
 
 
-def train_values(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditioning, cfg: OrbitConfig,
-                 gen: torch.Generator, log: JsonlLogger, steps: int, progress: bool = True,
-                 start_step: int = 0) -> None:
+def train_values(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    cond: ValueConditioning,
+    cfg: OrbitConfig,
+    gen: torch.Generator,
+    log: JsonlLogger,
+    steps: int,
+    progress: bool = True,
+    start_step: int = 0,
+) -> None:
     # One Adam and one backward for both losses: L_V reaches only V's weights and L_Q only Q's
     # (each sees the other network through no_grad targets), and Adam is per-parameter, so this
     # is the same update as IQL's two optimisers with half the autograd/optimiser calls.
-    opt = torch.optim.Adam([*agent.v.parameters(), *agent.q.parameters()], lr=cfg.lr, fused=True)  # constant lr
+    opt = torch.optim.Adam(
+        [*agent.v.parameters(), *agent.q.parameters()], lr=cfg.lr, fused=True
+    )  # constant lr
     agent.train()
     for step in tqdm(range(steps), desc="IQL Q/V", disable=not progress, mininterval=2):
         b, t = data.sample_steps(cfg.batch_size, gen)
@@ -185,16 +235,28 @@ def train_values(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditio
             log.log("values", start_step + step, loss_v=lv.item(), loss_q=lq.item())
 
 
-def train_encoder_end_to_end(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
-                             gen: torch.Generator, log: JsonlLogger, progress: bool = True) -> None:
+def train_encoder_end_to_end(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    cfg: OrbitConfig,
+    gen: torch.Generator,
+    log: JsonlLogger,
+    progress: bool = True,
+) -> None:
     """Q8: e_phi trained on L_Q + L_V (+ beta1 VIB) instead of reward prediction."""
     enc_opt = torch.optim.Adam(agent.traj_encoder.parameters(), lr=cfg.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(enc_opt, cosine(cfg.encoder_steps))
-    val_opt = torch.optim.Adam(list(agent.q.parameters()) + list(agent.v.parameters()), lr=cfg.lr, fused=True)
+    val_opt = torch.optim.Adam(
+        list(agent.q.parameters()) + list(agent.v.parameters()), lr=cfg.lr, fused=True
+    )
     agent.train()
-    for step in tqdm(range(cfg.encoder_steps), desc="e_phi end-to-end", disable=not progress, mininterval=2):
+    for step in tqdm(
+        range(cfg.encoder_steps), desc="e_phi end-to-end", disable=not progress, mininterval=2
+    ):
         batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
-        mu, std, _ = agent.traj_encoder(batch.states, batch.commands, batch.labels, lengths=batch.lengths)
+        mu, std, _ = agent.traj_encoder(
+            batch.states, batch.commands, batch.labels, lengths=batch.lengths
+        )
         valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
         z_tau = full_embedding(mu, batch.lengths)
         i = torch.randint(0, batch.n_steps, (cfg.batch_size,), generator=gen)
@@ -215,8 +277,13 @@ def train_encoder_end_to_end(agent: OrbitAgent, data: TrajectoryTensors, cfg: Or
 
 # ---------------------------------------------------------------- stage 3
 @torch.no_grad()
-def advantage_weights(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueConditioning | None,
-                      cfg: OrbitConfig, chunk: int = 8192) -> torch.Tensor:
+def advantage_weights(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    cond: ValueConditioning | None,
+    cfg: OrbitConfig,
+    chunk: int = 8192,
+) -> torch.Tensor:
     """exp(beta2 * A) clipped, for every real step: (M,) aligned with data.flat_b/flat_t.
 
     BC baselines (cond None) weight every step 1.
@@ -227,7 +294,7 @@ def advantage_weights(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueCon
     agent.eval()
     out = []
     for i in range(0, data.n_steps, chunk):
-        b, t = data.flat_b[i:i + chunk], data.flat_t[i:i + chunk]
+        b, t = data.flat_b[i : i + chunk], data.flat_t[i : i + chunk]
         c, _ = cond(b, t)
         s, a = data.states[b, t], data.actions[b, t]
         q1, q2 = agent.q_target(s, c)
@@ -238,8 +305,9 @@ def advantage_weights(agent: OrbitAgent, data: TrajectoryTensors, cond: ValueCon
 
 
 @torch.no_grad()
-def history_embeddings(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig,
-                       chunk: int = 4096) -> torch.Tensor:
+def history_embeddings(
+    agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig, chunk: int = 4096
+) -> torch.Tensor:
     """e_eta mean for every real step, (M, k). Factors are per-step, so compute them once per
     step and combine over windows by gathering (W times cheaper than re-running the MLP)."""
     was = agent.training
@@ -249,7 +317,7 @@ def history_embeddings(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitCon
     W = cfg.history_window
     offs = torch.arange(-W + 1, 1)
     for i in range(0, data.n_steps, chunk):
-        b, t = data.flat_b[i:i + chunk], data.flat_t[i:i + chunk]
+        b, t = data.flat_b[i : i + chunk], data.flat_t[i : i + chunk]
         idx = t[:, None] + offs[None, :]
         mask = idx >= 0
         idx = idx.clamp_min(0)
@@ -260,9 +328,15 @@ def history_embeddings(agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitCon
     return torch.cat(out)
 
 
-def policy_step_loss(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor, t: torch.Tensor,
-                     weights: torch.Tensor, cfg: OrbitConfig, cached_cond: torch.Tensor | None = None
-                     ) -> tuple[torch.Tensor, dict]:
+def policy_step_loss(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    b: torch.Tensor,
+    t: torch.Tensor,
+    weights: torch.Tensor,
+    cfg: OrbitConfig,
+    cached_cond: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict]:
     """AWR loss (+ beta3 VIB on e_eta) on steps (b, t); cached_cond skips the history encoder."""
     s, a = data.states[b, t], data.actions[b, t]
     logs = {}
@@ -280,8 +354,9 @@ def policy_step_loss(agent: OrbitAgent, data: TrajectoryTensors, b: torch.Tensor
     return bc + cfg.beta3 * vib, logs
 
 
-def history_posteriors_prefix(agent: OrbitAgent, data: TrajectoryTensors, traj: torch.Tensor,
-                              window: int) -> tuple[torch.Tensor, torch.Tensor]:
+def history_posteriors_prefix(
+    agent: OrbitAgent, data: TrajectoryTensors, traj: torch.Tensor, window: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """e_eta's posterior at every step of trajectories `traj`: (n, T, k) mean and std.
 
     The product of Gaussians over [t-W+1, t] is a sum of precisions and precision-weighted
@@ -298,8 +373,9 @@ def history_posteriors_prefix(agent: OrbitAgent, data: TrajectoryTensors, traj: 
     return cpm / total, total.rsqrt()
 
 
-def sample_steps_by_trajectory(data: TrajectoryTensors, n_traj: int, n_steps: int,
-                               gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def sample_steps_by_trajectory(
+    data: TrajectoryTensors, n_traj: int, n_steps: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """n_traj trajectories (prob. proportional to length), n_steps // n_traj steps uniformly in each:
     every real step is equally likely. Returns traj (n_traj,), row (S,) into traj, t (S,)."""
     traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
@@ -309,9 +385,16 @@ def sample_steps_by_trajectory(data: TrajectoryTensors, n_traj: int, n_steps: in
     return traj, row.reshape(-1), t.reshape(-1)
 
 
-def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tensor, cfg: OrbitConfig,
-                 gen: torch.Generator, log: JsonlLogger, progress: bool = True,
-                 zero_reward_cond: torch.Tensor | None = None) -> None:
+def train_policy(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    weights: torch.Tensor,
+    cfg: OrbitConfig,
+    gen: torch.Generator,
+    log: JsonlLogger,
+    progress: bool = True,
+    zero_reward_cond: torch.Tensor | None = None,
+) -> None:
     """pi (and e_eta for its first `encoder_steps` steps) on advantage-weighted BC.
 
     `weights` is (M,) over data's real steps. zero_reward_cond (M,k): Q6's frozen e_phi
@@ -334,20 +417,25 @@ def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tens
             agent.hist_encoder.requires_grad_(False)
             cache = history_embeddings(agent, data, cfg)
         if cache is None and use_hist and cfg.policy_batch_trajectories > 0:
-            traj, row, t = sample_steps_by_trajectory(data, cfg.policy_batch_trajectories,
-                                                      cfg.batch_size, gen)
+            traj, row, t = sample_steps_by_trajectory(
+                data, cfg.policy_batch_trajectories, cfg.batch_size, gen
+            )
             mu, std = history_posteriors_prefix(agent, data, traj, cfg.history_window)
             b = traj[row]
             cond = mu[row, t]
             vib = L.gaussian_kl_standard(cond, std[row, t]).mean()
-            bc = L.awr_loss(agent.policy(data.states[b, t], cond), data.actions[b, t],
-                            weights[data.flat_index[b, t]])
+            bc = L.awr_loss(
+                agent.policy(data.states[b, t], cond),
+                data.actions[b, t],
+                weights[data.flat_index[b, t]],
+            )
             loss, logs = bc + cfg.beta3 * vib, {"awr": bc.item(), "vib_eta": vib.item()}
         else:
             i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen)
             b, t = data.flat_b[i], data.flat_t[i]
-            loss, logs = policy_step_loss(agent, data, b, t, weights[i], cfg,
-                                          None if cache is None else cache[i])
+            loss, logs = policy_step_loss(
+                agent, data, b, t, weights[i], cfg, None if cache is None else cache[i]
+            )
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -359,16 +447,23 @@ def train_policy(agent: OrbitAgent, data: TrajectoryTensors, weights: torch.Tens
 
 
 # ---------------------------------------------------------------- the whole thing
-def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
-             log_path: str | Path | None = None, progress: bool = True,
-             encoder_from: OrbitAgent | None = None) -> OrbitAgent:
+def pretrain(
+    dataset: TrajectoryDataset,
+    config: OrbitConfig,
+    seed: int = 0,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    encoder_from: OrbitAgent | None = None,
+) -> OrbitAgent:
     """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode).
 
     encoder_from: reuse that agent's trained e_phi and d_psi and skip stage 1 (Q6 and Q7 change
     only stages 2-3, so the ablation trains ORBIT's encoder once per seed and shares it)."""
     cfg = config
     if cfg.variant == "no_pretraining":
-        raise ValueError("variant no_pretraining has no offline stage: use orbit.finetune.online_from_scratch")
+        raise ValueError(
+            "variant no_pretraining has no offline stage: use orbit.finetune.online_from_scratch"
+        )
     if dataset.domain != cfg.domain:
         raise ValueError(f"dataset is for domain {dataset.domain!r}, config for {cfg.domain!r}")
     torch.manual_seed(seed)
@@ -396,7 +491,9 @@ def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
         elif cfg.variant != "vanilla_iql":
             train_trajectory_encoder(agent, data, cfg, gen, log, progress)
         cond = value_conditioning(agent, data, cfg)
-        remaining = cfg.value_steps - (cfg.encoder_steps if cfg.variant == "end_to_end_encoder" else 0)
+        remaining = cfg.value_steps - (
+            cfg.encoder_steps if cfg.variant == "end_to_end_encoder" else 0
+        )
         train_values(agent, data, cond, cfg, gen, log, max(remaining, 0), progress)
         weights = advantage_weights(agent, data, cond, cfg)
         zero_r = None
@@ -404,8 +501,12 @@ def pretrain(dataset: TrajectoryDataset, config: OrbitConfig, seed: int = 0,
             per_step = embed_trajectories(agent, data, zero_rewards=True)
             zero_r = per_step[data.flat_b, data.flat_t]
         train_policy(agent, data, weights, cfg, gen, log, progress, zero_reward_cond=zero_r)
-    agent.meta = {"seed": seed, "n_episodes": dataset.n_episodes, "n_steps": dataset.n_steps,
-                  "train_time_s": round(time.time() - t0, 1),
-                  "dataset_success_rate": float(dataset.success.mean())}
+    agent.meta = {
+        "seed": seed,
+        "n_episodes": dataset.n_episodes,
+        "n_steps": dataset.n_steps,
+        "train_time_s": round(time.time() - t0, 1),
+        "dataset_success_rate": float(dataset.success.mean()),
+    }
     log.log("done", 0, train_time_s=time.time() - t0)
     return agent.eval()

@@ -14,6 +14,15 @@ from interface.users.command_model import (
 from interface.users.recorded import DEFAULT_GAZE_ROOT, GazeDataMissing, RecordedGazeUser
 from interface.users.simulated import SimulatedUser
 
-__all__ = ["CALIBRATION_DIRECTIONS", "DEFAULT_GAZE_ROOT", "PAPER_COMMAND_DEFAULTS", "CommandModel",
-           "CommandModelConfig", "GazeDataMissing", "RecordedGazeUser", "SimulatedUser", "User",
-           "paper_command_config"]
+__all__ = [
+    "CALIBRATION_DIRECTIONS",
+    "DEFAULT_GAZE_ROOT",
+    "PAPER_COMMAND_DEFAULTS",
+    "CommandModel",
+    "CommandModelConfig",
+    "GazeDataMissing",
+    "RecordedGazeUser",
+    "SimulatedUser",
+    "User",
+    "paper_command_config",
+]

@@ -70,5 +70,7 @@ class User(ABC):
 
 def check_direction(direction: int) -> int:
     if int(direction) not in range(len(CALIBRATION_DIRECTIONS)):
-        raise ValueError(f"calibration direction must be 0..3 (right, up, left, down), got {direction}")
+        raise ValueError(
+            f"calibration direction must be 0..3 (right, up, left, down), got {direction}"
+        )
     return int(direction)

@@ -33,7 +33,9 @@ N_TARGETS = 8
 PARTICIPANTS = tuple(range(8))
 SESSIONS = ("default", "offline")
 DEFAULT_GAZE_ROOT = Path(
-    os.environ.get("ORBIT_GAZE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data" / "x2t-gaze")
+    os.environ.get(
+        "ORBIT_GAZE_DATA", Path(__file__).resolve().parents[3] / "shared" / "data" / "x2t-gaze"
+    )
 )
 """Where the X2T recordings live (env ORBIT_GAZE_DATA overrides; default /work/shared/data/x2t-gaze)."""
 
@@ -79,8 +81,14 @@ def load_participant(root: Path, participant: int, session: str) -> dict[str, np
 class RecordedGazeUser(User):
     """Batched user whose commands are one real person's recorded gaze features."""
 
-    def __init__(self, domain: Any, participant: int, root: Path | str | None = None,
-                 session: str = "default", lag_prob: float = 0.0) -> None:
+    def __init__(
+        self,
+        domain: Any,
+        participant: int,
+        root: Path | str | None = None,
+        session: str = "default",
+        lag_prob: float = 0.0,
+    ) -> None:
         super().__init__()
         self.domain = domain_name(domain)
         self.participant = int(participant)
@@ -95,7 +103,9 @@ class RecordedGazeUser(User):
         self._groups_of_target = [np.flatnonzero(data["targets"] == k) for k in range(N_TARGETS)]
         missing = [k for k, g in enumerate(self._groups_of_target) if len(g) == 0]
         if missing:
-            raise ValueError(f"participant {participant} ({session}) has no recordings for targets {missing}")
+            raise ValueError(
+                f"participant {participant} ({session}) has no recordings for targets {missing}"
+            )
         calib_k = nearest_target(data["labels"])
         self._calibration = [data["signals"][calib_k == k] for k in range(N_TARGETS)]
         self._group = np.zeros(0, np.int64)
@@ -137,11 +147,21 @@ class RecordedGazeUser(User):
         k = 2 * check_direction(direction)  # right, up, left, down = targets 0, 2, 4, 6
         pool = self._calibration[k]
         if len(pool) == 0:
-            raise ValueError(f"participant {self.participant} has no calibration samples for target {k}")
+            raise ValueError(
+                f"participant {self.participant} has no calibration samples for target {k}"
+            )
         # Without replacement while the recording lasts (20 per target), then with replacement.
-        idx = rng.permutation(len(pool))[: int(n)] if n <= len(pool) else rng.integers(0, len(pool), int(n))
+        idx = (
+            rng.permutation(len(pool))[: int(n)]
+            if n <= len(pool)
+            else rng.integers(0, len(pool), int(n))
+        )
         return pool[idx].copy()
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": "recorded", "participant": self.participant, "session": self.session,
-                "lag_prob": self.lag_prob}
+        return {
+            "kind": "recorded",
+            "participant": self.participant,
+            "session": self.session,
+            "lag_prob": self.lag_prob,
+        }

@@ -51,5 +51,10 @@ class SimulatedUser(User):
         return self.model.encode(np.repeat(d[None], int(n), axis=0), rng)
 
     def describe(self) -> dict[str, Any]:
-        return {"kind": "simulated", "sigma": self.config.sigma, "lag_prob": self.config.lag_prob,
-                "dim": self.config.dim, "projection_seed": self.config.projection_seed}
+        return {
+            "kind": "simulated",
+            "sigma": self.config.sigma,
+            "lag_prob": self.config.lag_prob,
+            "dim": self.config.dim,
+            "projection_seed": self.config.projection_seed,
+        }

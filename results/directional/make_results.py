@@ -22,8 +22,11 @@ SEEDS = [0, 1, 2]
 def save(name: str, command: str, res: dict) -> dict:
     res = {"command": command, **res}
     (OUT / f"{name}.json").write_text(json.dumps(res, indent=2) + "\n")
-    print(f"{name}: success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
-          f"length {res['mean_length']:.1f} ({res['wall_time_s']:.1f} s)", flush=True)
+    print(
+        f"{name}: success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
+        f"length {res['mean_length']:.1f} ({res['wall_time_s']:.1f} s)",
+        flush=True,
+    )
     return res
 
 
@@ -49,58 +52,103 @@ def time_nav_rollout() -> tuple[float, int]:
 def main() -> None:
     t0 = time.time()
     seeds = " ".join(f"--seed {s}" for s in SEEDS)
-    nav = save("nav_directional", f"orbit evaluate --interface directional --domain nav --episodes 500 {seeds} --json",
-               run_evaluation("nav", "directional", 500, SEEDS))
-    nav10 = save("nav_directional_10seeds",
-                 "orbit evaluate --interface directional --domain nav --episodes 500 " +
-                 " ".join(f"--seed {s}" for s in range(10)) + " --json",
-                 run_evaluation("nav", "directional", 500, list(range(10))))
+    nav = save(
+        "nav_directional",
+        f"orbit evaluate --interface directional --domain nav --episodes 500 {seeds} --json",
+        run_evaluation("nav", "directional", 500, SEEDS),
+    )
+    nav10 = save(
+        "nav_directional_10seeds",
+        "orbit evaluate --interface directional --domain nav --episodes 500 "
+        + " ".join(f"--seed {s}" for s in range(10))
+        + " --json",
+        run_evaluation("nav", "directional", 500, list(range(10))),
+    )
     recorded = {}
     for p in range(8):
-        recorded[p] = save(f"nav_recorded_P{p}",
-                           f"orbit evaluate --interface directional --domain nav --user recorded --participant {p} "
-                           f"--episodes 500 {seeds} --json",
-                           run_evaluation("nav", "directional", 500, SEEDS, user="recorded", participant=p))
-    pushing = save("pushing_directional",
-                   f"orbit evaluate --interface directional --domain pushing --episodes 500 {seeds} --json",
-                   run_evaluation("pushing", "directional", 500, SEEDS))
+        recorded[p] = save(
+            f"nav_recorded_P{p}",
+            f"orbit evaluate --interface directional --domain nav --user recorded --participant {p} "
+            f"--episodes 500 {seeds} --json",
+            run_evaluation("nav", "directional", 500, SEEDS, user="recorded", participant=p),
+        )
+    pushing = save(
+        "pushing_directional",
+        f"orbit evaluate --interface directional --domain pushing --episodes 500 {seeds} --json",
+        run_evaluation("pushing", "directional", 500, SEEDS),
+    )
     pushing_rec = {}
     for p in range(8):
-        pushing_rec[p] = save(f"pushing_recorded_P{p}",
-                              f"orbit evaluate --interface directional --domain pushing --user recorded "
-                              f"--participant {p} --episodes 100 --seed 0 --json",
-                              run_evaluation("pushing", "directional", 100, [0], user="recorded", participant=p))
-    lander = save("lander_directional",
-                  f"orbit evaluate --interface directional --domain lander --episodes 500 {seeds} --json",
-                  run_evaluation("lander", "directional", 500, SEEDS))
+        pushing_rec[p] = save(
+            f"pushing_recorded_P{p}",
+            f"orbit evaluate --interface directional --domain pushing --user recorded "
+            f"--participant {p} --episodes 100 --seed 0 --json",
+            run_evaluation("pushing", "directional", 100, [0], user="recorded", participant=p),
+        )
+    lander = save(
+        "lander_directional",
+        f"orbit evaluate --interface directional --domain lander --episodes 500 {seeds} --json",
+        run_evaluation("lander", "directional", 500, SEEDS),
+    )
     # The sweep that chose the navigation step length and success radius (10 seeds x 500).
     sweep = []
     for step in (0.025, 0.03, 0.04, 0.05, 0.06):
         for radius in (0.05, 0.06, 0.07, 0.1):
-            r = run_evaluation("nav", "directional", 500, list(range(10)),
-                               domain_kw={"step_length": step, "success_radius": radius})
-            sweep.append({"step_length": step, "success_radius": radius,
-                          "success_rate": r["success_rate"], "mean_length": r["mean_length"]})
-            print(f"sweep step {step} radius {radius}: {r['success_rate']:.3f} {r['mean_length']:.1f}", flush=True)
+            r = run_evaluation(
+                "nav",
+                "directional",
+                500,
+                list(range(10)),
+                domain_kw={"step_length": step, "success_radius": radius},
+            )
+            sweep.append(
+                {
+                    "step_length": step,
+                    "success_radius": radius,
+                    "success_rate": r["success_rate"],
+                    "mean_length": r["mean_length"],
+                }
+            )
+            print(
+                f"sweep step {step} radius {radius}: {r['success_rate']:.3f} {r['mean_length']:.1f}",
+                flush=True,
+            )
     # Selection rule: squared distance to the paper in units of the paper's std over seeds.
     for c in sweep:
-        c["distance_to_paper"] = ((100 * c["success_rate"] - 79.9) / 5.8) ** 2 + ((c["mean_length"] - 98) / 8) ** 2
+        c["distance_to_paper"] = ((100 * c["success_rate"] - 79.9) / 5.8) ** 2 + (
+            (c["mean_length"] - 98) / 8
+        ) ** 2
     best = min(sweep, key=lambda c: c["distance_to_paper"])
     from interface.domains.navigation import STEP_LENGTH, SUCCESS_RADIUS
-    (OUT / "nav_tuning.json").write_text(json.dumps(
-        {"what": "directional interface, simulated user (sigma 1, lag 0.75, 10 calibration samples/direction), "
-                 "500 episodes x seeds 0..9 per cell",
-         "rule": "minimise ((success% - 79.9) / 5.8)^2 + ((mean_length - 98) / 8)^2 (paper value and std)",
-         "best": best, "in_code": {"step_length": STEP_LENGTH, "success_radius": SUCCESS_RADIUS},
-         "paper": {"success_rate": 0.799, "mean_length": 98}, "cells": sweep}, indent=2) + "\n")
+
+    (OUT / "nav_tuning.json").write_text(
+        json.dumps(
+            {
+                "what": "directional interface, simulated user (sigma 1, lag 0.75, 10 calibration samples/direction), "
+                "500 episodes x seeds 0..9 per cell",
+                "rule": "minimise ((success% - 79.9) / 5.8)^2 + ((mean_length - 98) / 8)^2 (paper value and std)",
+                "best": best,
+                "in_code": {"step_length": STEP_LENGTH, "success_radius": SUCCESS_RADIUS},
+                "paper": {"success_rate": 0.799, "mean_length": 98},
+                "cells": sweep,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     if (best["step_length"], best["success_radius"]) != (STEP_LENGTH, SUCCESS_RADIUS):
-        print(f"WARNING: best sweep cell {best} differs from the constants in navigation.py", flush=True)
+        print(
+            f"WARNING: best sweep cell {best} differs from the constants in navigation.py",
+            flush=True,
+        )
 
     rollout_s, rollout_steps = time_nav_rollout()
 
     def row(label: str, r: dict, paper: str) -> str:
-        return (f"| {label} | {100 * r['success_rate']:.1f} ± {100 * r['success_rate_std']:.1f} | "
-                f"{r['mean_length']:.1f} ± {r['mean_length_std']:.1f} | {paper} |")
+        return (
+            f"| {label} | {100 * r['success_rate']:.1f} ± {100 * r['success_rate_std']:.1f} | "
+            f"{r['mean_length']:.1f} ± {r['mean_length_std']:.1f} | {paper} |"
+        )
 
     lines = [
         "# Directional interface: measured figures",
@@ -111,20 +159,34 @@ def main() -> None:
         "",
         "| setting | success % | mean length | paper |",
         "|---|---|---|---|",
-        row("nav, simulated (σ 1, lag .75), 500 ep x 3 seeds", nav, "79.9 ± 5.8 %, 98 ± 8 steps (Table II)"),
+        row(
+            "nav, simulated (σ 1, lag .75), 500 ep x 3 seeds",
+            nav,
+            "79.9 ± 5.8 %, 98 ± 8 steps (Table II)",
+        ),
         row("nav, simulated, 500 ep x 10 seeds", nav10, ""),
     ]
     for p, r in recorded.items():
-        lines.append(row(f"nav, recorded gaze P{p} (default session, 20 calib/dir), 500 ep x 3 seeds", r, ""))
+        lines.append(
+            row(f"nav, recorded gaze P{p} (default session, 20 calib/dir), 500 ep x 3 seeds", r, "")
+        )
     mean_rec = sum(r["success_rate"] for r in recorded.values()) / len(recorded)
     lines += [
         f"| nav, recorded gaze, mean over the 8 people | {100 * mean_rec:.1f} | | |",
-        row("pushing, simulated (σ .7, lag .5), 500 ep x 3 seeds", pushing, "57.9 ± 4.8 % (webcam, 1 person)"),
+        row(
+            "pushing, simulated (σ .7, lag .5), 500 ep x 3 seeds",
+            pushing,
+            "57.9 ± 4.8 % (webcam, 1 person)",
+        ),
     ]
     for p, r in pushing_rec.items():
         lines.append(row(f"pushing, recorded gaze P{p}, 100 ep x 1 seed", r, ""))
     lines += [
-        row("lander, simulated (σ .25, lag .25), 500 ep x 3 seeds", lander, "66.9 ± 1.8 % (Table III)"),
+        row(
+            "lander, simulated (σ .25, lag .25), 500 ep x 3 seeds",
+            lander,
+            "66.9 ± 1.8 % (Table III)",
+        ),
         "",
         f"Navigation tuning (nav_tuning.json): best cell step {best['step_length']}, radius "
         f"{best['success_radius']} ({100 * best['success_rate']:.1f} %, {best['mean_length']:.1f} steps over 10 seeds); "

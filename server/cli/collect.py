@@ -55,12 +55,16 @@ def _make_user(cfg: CollectConfig, participant: int) -> tuple[Any, str]:
     from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
 
     if cfg.user == "simulated":
-        user = SimulatedUser(cfg.domain, paper_command_config(cfg.domain, projection_seed=participant))
+        user = SimulatedUser(
+            cfg.domain, paper_command_config(cfg.domain, projection_seed=participant)
+        )
         c = user.config
         return user, f"sim-{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
     if cfg.user == "recorded":
-        return (RecordedGazeUser(cfg.domain, participant, session=cfg.gaze_session),
-                f"x2t-P{participant}")
+        return (
+            RecordedGazeUser(cfg.domain, participant, session=cfg.gaze_session),
+            f"x2t-P{participant}",
+        )
     raise ValueError(f"--user must be 'simulated' or 'recorded', got {cfg.user!r}")
 
 
@@ -112,8 +116,13 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     all_episodes_summary: list[Any] = []
     with EpisodeStore(cfg.db) as store:
         before = store.counts()
-        bar = tqdm(total=cfg.interfaces * cfg.episodes_per_interface, unit="ep",
-                   desc=f"collect {cfg.domain}", disable=not progress, file=sys.stderr)
+        bar = tqdm(
+            total=cfg.interfaces * cfg.episodes_per_interface,
+            unit="ep",
+            desc=f"collect {cfg.domain}",
+            disable=not progress,
+            file=sys.stderr,
+        )
         for i in range(cfg.interfaces):
             seed_i = cfg.seed + i
             participant = cfg.participants[i % len(cfg.participants)]
@@ -121,16 +130,37 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             user, label = users[participant]
             interface, feats, targets, labels = _calibrate(cfg, user, rng)
             t0 = time.perf_counter()
-            episodes = rollout(cfg.domain, interface, user, cfg.episodes_per_interface, rng,
-                               batch=cfg.batch, meta={"seed": seed_i, "interface_index": i})
+            episodes = rollout(
+                cfg.domain,
+                interface,
+                user,
+                cfg.episodes_per_interface,
+                rng,
+                batch=cfg.batch,
+                meta={"seed": seed_i, "interface_index": i},
+            )
             t1 = time.perf_counter()
             pid = store.get_or_add_participant(cfg.user, label, meta=user.describe())
-            sid = store.start_session(pid, cfg.phase, interface.kind, meta={
-                "seed": seed_i, "interface_index": i, "user": user.describe(),
-                "interface": {"kind": interface.kind, "version": interface.version},
-                "collect": asdict(cfg)})
-            cid = store.add_calibration(sid, interface.kind, interface.to_dict(), feats,
-                                        targets_xy=targets, target_labels=labels)
+            sid = store.start_session(
+                pid,
+                cfg.phase,
+                interface.kind,
+                meta={
+                    "seed": seed_i,
+                    "interface_index": i,
+                    "user": user.describe(),
+                    "interface": {"kind": interface.kind, "version": interface.version},
+                    "collect": asdict(cfg),
+                },
+            )
+            cid = store.add_calibration(
+                sid,
+                interface.kind,
+                interface.to_dict(),
+                feats,
+                targets_xy=targets,
+                target_labels=labels,
+            )
             for ep in episodes:
                 store.add_episode(ep, sid)  # one transaction per episode
                 bar.update(1)
@@ -140,10 +170,18 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             write_s += t2 - t1
             s = summarize(episodes)
             all_episodes_summary += [(e.success, e.length) for e in episodes]
-            per_interface.append({"index": i, "seed": seed_i, "participant": label,
-                                  "participant_id": pid, "session_id": sid,
-                                  "calibration_id": cid, "success_rate": s["success_rate"],
-                                  "mean_length": s["mean_length"]})
+            per_interface.append(
+                {
+                    "index": i,
+                    "seed": seed_i,
+                    "participant": label,
+                    "participant_id": pid,
+                    "session_id": sid,
+                    "calibration_id": cid,
+                    "success_rate": s["success_rate"],
+                    "mean_length": s["mean_length"],
+                }
+            )
             bar.set_postfix(success=f"{s['success_rate']:.2f}", length=f"{s['mean_length']:.0f}")
         bar.close()
         after = store.counts()
@@ -158,8 +196,12 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
 
     summary: dict[str, Any] = {
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "versions": {"orbit-hmi": md.version("orbit-hmi"), "numpy": np.__version__,
-                     "sqlalchemy": sqlalchemy.__version__, "python": platform.python_version()},
+        "versions": {
+            "orbit-hmi": md.version("orbit-hmi"),
+            "numpy": np.__version__,
+            "sqlalchemy": sqlalchemy.__version__,
+            "python": platform.python_version(),
+        },
         "config": asdict(cfg),
         "store": url,
         "n_episodes": int(len(lengths)),
@@ -182,16 +224,23 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
 
 def collect(
     domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
-    interfaces: int = typer.Option(10, help="Directional interfaces, each calibrated with seed + i."),
+    interfaces: int = typer.Option(
+        10, help="Directional interfaces, each calibrated with seed + i."
+    ),
     episodes_per_interface: int = typer.Option(100, help="Episodes per interface."),
-    db: str = typer.Option(..., help="Episode store: SQLite file path or SQLAlchemy URL (appended to)."),
+    db: str = typer.Option(
+        ..., help="Episode store: SQLite file path or SQLAlchemy URL (appended to)."
+    ),
     seed: int = typer.Option(0, help="Base seed; interface i uses seed + i."),
     user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
     participant: list[int] = typer.Option(
-        [0], help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
-                  "Cycled over the interfaces."),
+        [0],
+        help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
+        "Cycled over the interfaces.",
+    ),
     samples_per_direction: int | None = typer.Option(
-        None, help="Calibration samples per direction (default: 10 simulated, 20 recorded)."),
+        None, help="Calibration samples per direction (default: 10 simulated, 20 recorded)."
+    ),
     gaze_session: str = typer.Option("offline", help="Recorded users: X2T session to replay."),
     batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
     out: Path | None = typer.Option(None, help="Also write the summary JSON to this file."),
@@ -200,10 +249,18 @@ def collect(
     """Record offline data: K calibrated directional interfaces x M episodes into the store."""
     from server.store import StoreError
 
-    cfg = CollectConfig(domain=domain, db=db, interfaces=interfaces,
-                        episodes_per_interface=episodes_per_interface, seed=seed, user=user,
-                        participants=list(participant), samples_per_direction=samples_per_direction,
-                        gaze_session=gaze_session, batch=batch)
+    cfg = CollectConfig(
+        domain=domain,
+        db=db,
+        interfaces=interfaces,
+        episodes_per_interface=episodes_per_interface,
+        seed=seed,
+        user=user,
+        participants=list(participant),
+        samples_per_direction=samples_per_direction,
+        gaze_session=gaze_session,
+        batch=batch,
+    )
     try:
         summary = run_collection(cfg, progress=not as_json or sys.stderr.isatty())
     except (ValueError, StoreError, FileNotFoundError) as e:
@@ -221,7 +278,8 @@ def collect(
             f"success {summary['success_rate']:.3f}, mean length {summary['mean_length']:.1f}; "
             f"{summary['wall_time_s']:.1f} s wall ({summary['rollout_time_s']:.1f} s rollouts, "
             f"{summary['store_write_time_s']:.1f} s store writes)"
-            + (f"; {summary['file_size_mb']} MiB" if "file_size_mb" in summary else ""))
+            + (f"; {summary['file_size_mb']} MiB" if "file_size_mb" in summary else "")
+        )
 
 
 # --------------------------------------------------------------------------------------
@@ -231,8 +289,14 @@ def collect(
 # --------------------------------------------------------------------------------------
 
 
-def build_eval_user(domain: str, user: str, seed: int, participant: int | None = None,
-                    gaze_session: str = "default", gaze_root: Path | None = None) -> Any:
+def build_eval_user(
+    domain: str,
+    user: str,
+    seed: int,
+    participant: int | None = None,
+    gaze_session: str = "default",
+    gaze_root: Path | None = None,
+) -> Any:
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
     Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
@@ -242,13 +306,15 @@ def build_eval_user(domain: str, user: str, seed: int, participant: int | None =
         proj = seed if participant is None else participant
         return SimulatedUser(domain, paper_command_config(domain, projection_seed=proj))
     if user == "recorded":
-        return RecordedGazeUser(domain, 0 if participant is None else participant,
-                                root=gaze_root, session=gaze_session)
+        return RecordedGazeUser(
+            domain, 0 if participant is None else participant, root=gaze_root, session=gaze_session
+        )
     raise ValueError(f"--user must be 'simulated' or 'recorded', got {user!r}")
 
 
-def build_interface(kind: str, domain: str, user: Any, rng: Any,
-                    samples_per_direction: int, **options: Any) -> Any:
+def build_interface(
+    kind: str, domain: str, user: Any, rng: Any, samples_per_direction: int, **options: Any
+) -> Any:
     """An interface of `kind` for `domain` (calibrated on `user` where the kind needs it)."""
     if kind == "directional":
         from interface.directional import DirectionalInterface
@@ -264,12 +330,20 @@ def build_interface(kind: str, domain: str, user: Any, rng: Any,
     raise ValueError(f"unknown --interface {kind!r} (known: directional, orbit)")
 
 
-def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[int],
-                   user: str = "simulated", participant: int | None = None,
-                   samples_per_direction: int | None = None, gaze_session: str = "default",
-                   gaze_root: Path | None = None, batch: int = 500,
-                   domain_kw: dict[str, Any] | None = None,
-                   **interface_options: Any) -> dict[str, Any]:
+def run_evaluation(
+    domain: str,
+    interface_kind: str,
+    episodes: int,
+    seeds: list[int],
+    user: str = "simulated",
+    participant: int | None = None,
+    samples_per_direction: int | None = None,
+    gaze_session: str = "default",
+    gaze_root: Path | None = None,
+    batch: int = 500,
+    domain_kw: dict[str, Any] | None = None,
+    **interface_options: Any,
+) -> dict[str, Any]:
     """Evaluate one interface kind over several seeds; per seed a fresh user (simulated:
     new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds."""
     import numpy as np
@@ -288,20 +362,41 @@ def run_evaluation(domain: str, interface_kind: str, episodes: int, seeds: list[
     for seed in seeds:
         calib_ss, rollout_ss = np.random.SeedSequence(seed).spawn(2)
         u = build_eval_user(domain, user, seed, participant, gaze_session, gaze_root)
-        iface = build_interface(interface_kind, domain, u, np.random.default_rng(calib_ss),
-                                samples_per_direction, **interface_options)
-        res = evaluate(domain, iface, u, episodes, np.random.default_rng(rollout_ss), batch=batch,
-                       domain_kw=domain_kw)
+        iface = build_interface(
+            interface_kind,
+            domain,
+            u,
+            np.random.default_rng(calib_ss),
+            samples_per_direction,
+            **interface_options,
+        )
+        res = evaluate(
+            domain,
+            iface,
+            u,
+            episodes,
+            np.random.default_rng(rollout_ss),
+            batch=batch,
+            domain_kw=domain_kw,
+        )
         per_seed.append({"seed": seed, "user": u.describe(), **res})
     sr = np.array([r["success_rate"] for r in per_seed])
     ml = np.array([r["mean_length"] for r in per_seed])
     return {
-        "interface": interface_kind, "domain": domain, "user": user, "participant": participant,
-        "episodes_per_seed": episodes, "seeds": list(seeds),
-        "samples_per_direction": samples_per_direction, "domain_kw": domain_kw or {},
-        "success_rate": float(sr.mean()), "success_rate_std": float(sr.std()),
-        "mean_length": float(ml.mean()), "mean_length_std": float(ml.std()),
-        "per_seed": per_seed, "wall_time_s": round(time.perf_counter() - t0, 3),
+        "interface": interface_kind,
+        "domain": domain,
+        "user": user,
+        "participant": participant,
+        "episodes_per_seed": episodes,
+        "seeds": list(seeds),
+        "samples_per_direction": samples_per_direction,
+        "domain_kw": domain_kw or {},
+        "success_rate": float(sr.mean()),
+        "success_rate_std": float(sr.std()),
+        "mean_length": float(ml.mean()),
+        "mean_length_std": float(ml.std()),
+        "per_seed": per_seed,
+        "wall_time_s": round(time.perf_counter() - t0, 3),
     }
 
 
@@ -312,17 +407,22 @@ def evaluate_cmd(
     seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
     user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
     participant: int | None = typer.Option(
-        None, help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
-                   "(default: the evaluation seed)."),
+        None,
+        help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
+        "(default: the evaluation seed).",
+    ),
     samples_per_direction: int | None = typer.Option(
-        None, help="Calibration samples per direction (default 10 simulated, 20 recorded)."),
+        None, help="Calibration samples per direction (default 10 simulated, 20 recorded)."
+    ),
     gaze_session: str = typer.Option("default", help="Recorded users: X2T session to replay."),
     batch: int = typer.Option(500, help="Episodes rolled out in parallel."),
     out: Path | None = typer.Option(None, help="Also write the result JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     ckpt: Path | None = typer.Option(
-        None, help="ORBIT checkpoint to evaluate (implies --interface orbit and its domain; a "
-                   "simulated user then defaults to projection seed 0, the collect default)."),
+        None,
+        help="ORBIT checkpoint to evaluate (implies --interface orbit and its domain; a "
+        "simulated user then defaults to projection seed 0, the collect default).",
+    ),
 ) -> None:
     """Evaluate an interface: success rate and mean episode length (timeouts count 200)."""
     from interface.orbit.agent import CheckpointError
@@ -343,8 +443,18 @@ def evaluate_cmd(
         if participant is None and user == "simulated":
             participant = 0
     try:
-        res = run_evaluation(domain, interface, episodes, list(seed), user, participant,
-                             samples_per_direction, gaze_session, batch=batch, **opts)
+        res = run_evaluation(
+            domain,
+            interface,
+            episodes,
+            list(seed),
+            user,
+            participant,
+            samples_per_direction,
+            gaze_session,
+            batch=batch,
+            **opts,
+        )
     except (ValueError, FileNotFoundError, CheckpointError) as e:
         typer.echo(f"orbit evaluate: {e}", err=True)
         raise typer.Exit(2) from e
@@ -355,9 +465,11 @@ def evaluate_cmd(
     if as_json:
         typer.echo(json.dumps(res, indent=2))
     else:
-        typer.echo(f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
-                   f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
-                   f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}")
+        typer.echo(
+            f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
+            f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
+            f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}"
+        )
 
 
 def register(app: typer.Typer) -> None:

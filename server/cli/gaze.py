@@ -14,8 +14,12 @@ from pathlib import Path
 
 import typer
 
-gaze_app = typer.Typer(name="gaze", help="Webcam gaze features (128-D x_t): latency benchmark, features of a file.",
-                       no_args_is_help=True, add_completion=False)
+gaze_app = typer.Typer(
+    name="gaze",
+    help="Webcam gaze features (128-D x_t): latency benchmark, features of a file.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 
@@ -25,7 +29,9 @@ def bench(
     frames: int = typer.Option(300, help="Timed frames (640x480 JPEG webcam sequence)."),
     featurizer: str = typer.Option("appearance", help="appearance | itracker"),
     checkpoint: str | None = typer.Option(None, help="iTracker checkpoint (itracker only)."),
-    random_itracker: bool = typer.Option(False, help="itracker with seeded random weights (timing only)."),
+    random_itracker: bool = typer.Option(
+        False, help="itracker with seeded random weights (timing only)."
+    ),
     seed: int = typer.Option(0, help="Seed of the synthetic session."),
     out: Path | None = typer.Option(None, help="Also write the figures to this JSON file."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
@@ -33,9 +39,18 @@ def bench(
     """Per-frame latency (decode + detect/track + featurize) on one core vs. cv2.imdecode alone."""
     from gaze.benchmark import BenchConfig, run_benchmark
 
-    result = run_benchmark(BenchConfig(frames=frames, featurizer=featurizer, checkpoint=checkpoint,
-                                       random_itracker=random_itracker, seed=seed))
-    result["command"] = "orbit gaze " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "orbit gaze bench"
+    result = run_benchmark(
+        BenchConfig(
+            frames=frames,
+            featurizer=featurizer,
+            checkpoint=checkpoint,
+            random_itracker=random_itracker,
+            seed=seed,
+        )
+    )
+    result["command"] = (
+        "orbit gaze " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "orbit gaze bench"
+    )
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2) + "\n")
@@ -46,11 +61,15 @@ def bench(
     typer.echo(f"featurizer {featurizer}, {frames} frames 640x480, 1 thread")
     typer.echo(f"pipeline     p50 {p['p50']:.3f} ms  p95 {p['p95']:.3f} ms  p99 {p['p99']:.3f} ms")
     typer.echo(f"imdecode     p50 {d['p50']:.3f} ms  p95 {d['p95']:.3f} ms")
-    typer.echo(f"ratio        p50 {result['ratio_to_decode']['p50']:.2f}x  p95 {result['ratio_to_decode']['p95']:.2f}x")
+    typer.echo(
+        f"ratio        p50 {result['ratio_to_decode']['p50']:.2f}x  p95 {result['ratio_to_decode']['p95']:.2f}x"
+    )
     for stage, v in result["pipeline_stage_ms"].items():
         typer.echo(f"  {stage:<10} p50 {v['p50']:.3f} ms  p95 {v['p95']:.3f} ms")
-    typer.echo(f"acquire (fresh pipeline) p50 {result['acquire_ms']['p50']:.2f} ms; "
-               f"no-face frame p50 {result['no_face_ms']['p50']:.2f} ms")
+    typer.echo(
+        f"acquire (fresh pipeline) p50 {result['acquire_ms']['p50']:.2f} ms; "
+        f"no-face frame p50 {result['no_face_ms']['p50']:.2f} ms"
+    )
     typer.echo(f"targets {result['targets']}")
 
 
@@ -63,11 +82,15 @@ def _is_image(path: Path) -> bool:
 
 @gaze_app.command("features")
 def features(
-    path: Path = typer.Argument(..., help="A JPEG/PNG image or a video file (one pipeline over all frames)."),
+    path: Path = typer.Argument(
+        ..., help="A JPEG/PNG image or a video file (one pipeline over all frames)."
+    ),
     featurizer: str = typer.Option("appearance", help="appearance | itracker"),
     checkpoint: str | None = typer.Option(None, help="iTracker checkpoint (itracker only)."),
     max_frames: int = typer.Option(0, help="Video: stop after this many frames (0 = all)."),
-    as_json: bool = typer.Option(False, "--json", help="Print results as JSON (one object, or a list for a video)."),
+    as_json: bool = typer.Option(
+        False, "--json", help="Print results as JSON (one object, or a list for a video)."
+    ),
 ) -> None:
     """The 128-D features of an image, or of each frame of a video."""
     from gaze import GazePipeline
@@ -119,9 +142,11 @@ def _print_result(label: str, r) -> None:
     if r.ok:
         x, y, w, h = r.face_box
         f = r.features
-        typer.echo(f"{label}: ok face ({x:.0f},{y:.0f},{w:.0f}x{h:.0f}) eyes {r.eyes_detected} "
-                   f"[{r.event}] {r.timings['total']:.2f} ms; x[:4]={[round(float(v), 3) for v in f[:4]]} "
-                   f"|x|={float((f ** 2).sum() ** 0.5):.3f}")
+        typer.echo(
+            f"{label}: ok face ({x:.0f},{y:.0f},{w:.0f}x{h:.0f}) eyes {r.eyes_detected} "
+            f"[{r.event}] {r.timings['total']:.2f} ms; x[:4]={[round(float(v), 3) for v in f[:4]]} "
+            f"|x|={float((f**2).sum() ** 0.5):.3f}"
+        )
     else:
         typer.echo(f"{label}: {r.status} ({r.reason})")
 

@@ -19,9 +19,23 @@ from pathlib import Path
 
 import typer
 
-ABLATION_ORDER = ["directional", "bc", "filtered_bc", "vanilla_iql", "orbit", "no_nda", "no_vib",
-                  "no_history_encoder", "partial_traj_embedding", "end_to_end_encoder",
-                  "offline_500", "offline_100", "no_pretraining", "orbit_greedy", "orbit_sampled"]
+ABLATION_ORDER = [
+    "directional",
+    "bc",
+    "filtered_bc",
+    "vanilla_iql",
+    "orbit",
+    "no_nda",
+    "no_vib",
+    "no_history_encoder",
+    "partial_traj_embedding",
+    "end_to_end_encoder",
+    "offline_500",
+    "offline_100",
+    "no_pretraining",
+    "orbit_greedy",
+    "orbit_sampled",
+]
 
 
 def _threads(n: int) -> None:
@@ -48,11 +62,20 @@ def _load_offline(db: str, domain: str, participants: list[int] | None = None):
 
 
 def pretrain_cmd(
-    db: str = typer.Option(..., help="Episode store (SQLite path or SQLAlchemy URL) with the offline data."),
+    db: str = typer.Option(
+        ..., help="Episode store (SQLite path or SQLAlchemy URL) with the offline data."
+    ),
     domain: str = typer.Option("nav", help="nav | pushing | lander."),
-    out: Path = typer.Option(..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."),
-    variant: str = typer.Option("orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."),
-    scale: str = typer.Option("quick", help="quick | cpu (CPU reproduction, ~10 min) | paper (appendix step counts) | tiny."),
+    out: Path = typer.Option(
+        ..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."
+    ),
+    variant: str = typer.Option(
+        "orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."
+    ),
+    scale: str = typer.Option(
+        "quick",
+        help="quick | cpu (CPU reproduction, ~10 min) | paper (appendix step counts) | tiny.",
+    ),
     seed: int = typer.Option(0, help="Seed for initialisation and sampling."),
     threads: int = typer.Option(1, help="torch CPU threads."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -68,32 +91,50 @@ def pretrain_cmd(
         if variant in ("offline_500", "offline_100"):
             data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
         t0 = time.perf_counter()
-        agent = pretrain(data, cfg, seed, log_path=out.with_suffix(".jsonl"),
-                         progress=sys.stderr.isatty())
+        agent = pretrain(
+            data, cfg, seed, log_path=out.with_suffix(".jsonl"), progress=sys.stderr.isatty()
+        )
     except ValueError as e:
         typer.echo(f"orbit pretrain: {e}", err=True)
         raise typer.Exit(2) from e
     agent.meta["db"] = db
     agent.save(out)
-    summary = {"checkpoint": str(out), "log": str(out.with_suffix(".jsonl")), "domain": domain,
-               "variant": variant, "scale": scale, "seed": seed, "episodes": data.n_episodes,
-               "steps": data.n_steps, "train_s": round(time.perf_counter() - t0, 1)}
-    typer.echo(json.dumps(summary, indent=2) if as_json else
-               f"trained {variant} on {data.n_episodes} {domain} episodes in {summary['train_s']} s -> {out}")
+    summary = {
+        "checkpoint": str(out),
+        "log": str(out.with_suffix(".jsonl")),
+        "domain": domain,
+        "variant": variant,
+        "scale": scale,
+        "seed": seed,
+        "episodes": data.n_episodes,
+        "steps": data.n_steps,
+        "train_s": round(time.perf_counter() - t0, 1),
+    }
+    typer.echo(
+        json.dumps(summary, indent=2)
+        if as_json
+        else f"trained {variant} on {data.n_episodes} {domain} episodes in {summary['train_s']} s -> {out}"
+    )
 
 
 def finetune_cmd(
     ckpt: Path = typer.Option(..., help="Pretrained checkpoint."),
-    db: str = typer.Option(..., help="Episode store holding the offline data (50/50 batches, trust region)."),
+    db: str = typer.Option(
+        ..., help="Episode store holding the offline data (50/50 batches, trust region)."
+    ),
     episodes: int = typer.Option(200, help="Online episodes."),
     user: str = typer.Option("simulated", help="simulated | recorded."),
-    participant: int = typer.Option(0, help="Recorded: X2T participant 0..7; simulated: projection seed."),
+    participant: int = typer.Option(
+        0, help="Recorded: X2T participant 0..7; simulated: projection seed."
+    ),
     gaze_session: str = typer.Option("default", help="Recorded: X2T session replayed online."),
     seed: int = typer.Option(0, help="Seed."),
     out: Path = typer.Option(None, help="Learning-curve JSON (default: beside the checkpoint)."),
     save: Path = typer.Option(None, help="Also save the fine-tuned agent here."),
     threads: int = typer.Option(1, help="torch CPU threads."),
-    beta4: float = typer.Option(None, help="Trust-region weight (default: the checkpoint's config)."),
+    beta4: float = typer.Option(
+        None, help="Trust-region weight (default: the checkpoint's config)."
+    ),
 ) -> None:
     """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
     from interface.orbit import FineTuner, OrbitAgent
@@ -113,34 +154,54 @@ def finetune_cmd(
         raise typer.Exit(2) from e
     curve = run_online(agent, tuner, domain, u, episodes, seed, progress=sys.stderr.isatty())
     directional = evaluate_directional(domain, u, 500, seed)
-    res = {"command": _command_line(), "checkpoint": str(ckpt), "user": u.describe(), "beta4": cfg.beta4,
-           "episodes": episodes, "curve": curve,
-           "success_smoothed_20": smooth([c["success"] for c in curve]),
-           "success_first50": sum(c["success"] for c in curve[:50]) / max(1, min(50, len(curve))),
-           "success_last50": sum(c["success"] for c in curve[-50:]) / max(1, min(50, len(curve))),
-           "directional_same_user": directional,
-           "mean_update_s": sum(c["update_s"] for c in curve) / max(1, len(curve))}
+    res = {
+        "command": _command_line(),
+        "checkpoint": str(ckpt),
+        "user": u.describe(),
+        "beta4": cfg.beta4,
+        "episodes": episodes,
+        "curve": curve,
+        "success_smoothed_20": smooth([c["success"] for c in curve]),
+        "success_first50": sum(c["success"] for c in curve[:50]) / max(1, min(50, len(curve))),
+        "success_last50": sum(c["success"] for c in curve[-50:]) / max(1, min(50, len(curve))),
+        "directional_same_user": directional,
+        "mean_update_s": sum(c["update_s"] for c in curve) / max(1, len(curve)),
+    }
     out = out or ckpt.with_name(ckpt.stem + "_finetune.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
     if save:
         tuner.agent.save(save)
-    typer.echo(f"fine-tuned {episodes} episodes: success first50 {res['success_first50']:.2f}, last50 "
-               f"{res['success_last50']:.2f} (directional {directional['success_rate']:.2f}) -> {out}")
+    typer.echo(
+        f"fine-tuned {episodes} episodes: success first50 {res['success_first50']:.2f}, last50 "
+        f"{res['success_last50']:.2f} (directional {directional['success_rate']:.2f}) -> {out}"
+    )
 
 
 def ablate_cmd(
-    domain: str = typer.Option("nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."),
-    scale: str = typer.Option("quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."),
+    domain: str = typer.Option(
+        "nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."
+    ),
+    scale: str = typer.Option(
+        "quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."
+    ),
     seeds: int = typer.Option(3, help="Seeds 0..seeds-1 (each with its own offline dataset)."),
-    only_seed: list[int] = typer.Option([], help="Repeatable: run just these seeds (parallel processes "
-                                                  "may share --out; the table merges every finished cell)."),
+    only_seed: list[int] = typer.Option(
+        [],
+        help="Repeatable: run just these seeds (parallel processes "
+        "may share --out; the table merges every finished cell).",
+    ),
     out: Path = typer.Option(..., help="Output folder (ablation.json, ablation.md, logs/)."),
-    variants: str = typer.Option("", help="Comma-separated subset (default: all for nav but orbit_sampled; "
-                                            "directional,orbit,orbit_sampled for lander)."),
+    variants: str = typer.Option(
+        "",
+        help="Comma-separated subset (default: all for nav but orbit_sampled; "
+        "directional,orbit,orbit_sampled for lander).",
+    ),
     episodes: int = typer.Option(500, help="Evaluation episodes per seed."),
     threads: int = typer.Option(1, help="torch CPU threads."),
-    table_only: bool = typer.Option(False, help="Only rebuild ablation.md/json from the finished cells."),
+    table_only: bool = typer.Option(
+        False, help="Only rebuild ablation.md/json from the finished cells."
+    ),
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
@@ -149,11 +210,15 @@ def ablate_cmd(
     # defaults: every nav row (ORBIT's preset samples, so "orbit_sampled" would repeat "orbit");
     # lander: Table II's two rows, plus sampling (its preset acts greedily)
     vs = [v for v in variants.split(",") if v] or (
-        [v for v in ABLATION_ORDER if v != "orbit_sampled"] if domain == "nav"
-        else ["directional", "orbit", "orbit_sampled"])
+        [v for v in ABLATION_ORDER if v != "orbit_sampled"]
+        if domain == "nav"
+        else ["directional", "orbit", "orbit_sampled"]
+    )
     bad = [v for v in vs if v not in ABLATION_ORDER]
     if bad:
-        typer.echo(f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True)
+        typer.echo(
+            f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True
+        )
         raise typer.Exit(2)
     if table_only:
         from interface.orbit.experiments import write_ablation_table
@@ -163,23 +228,38 @@ def ablate_cmd(
         return
     seed_list = list(only_seed) or list(range(seeds))
     t0 = time.perf_counter()
-    run_ablation(domain, scale, seed_list, out, vs, episodes, _command_line(), progress=sys.stderr.isatty())
+    run_ablation(
+        domain, scale, seed_list, out, vs, episodes, _command_line(), progress=sys.stderr.isatty()
+    )
     typer.echo((out / "ablation.md").read_text())
     typer.echo(f"wall {time.perf_counter() - t0:.0f} s -> {out}")
 
 
 def recorded_cmd(
-    target: int = typer.Option(5, help="X2T participant fine-tuned online (its 'default' session)."),
-    train: str = typer.Option("0,1,2,3,4,6,7", help="Participants whose 'offline' session is the offline data."),
-    scale: str = typer.Option("quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."),
-    interfaces: int = typer.Option(12, help="Directional interfaces for the offline data (paper: 12 x 100)."),
+    target: int = typer.Option(
+        5, help="X2T participant fine-tuned online (its 'default' session)."
+    ),
+    train: str = typer.Option(
+        "0,1,2,3,4,6,7", help="Participants whose 'offline' session is the offline data."
+    ),
+    scale: str = typer.Option(
+        "quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."
+    ),
+    interfaces: int = typer.Option(
+        12, help="Directional interfaces for the offline data (paper: 12 x 100)."
+    ),
     episodes: int = typer.Option(200, help="Online fine-tuning episodes."),
     seed: int = typer.Option(0, help="Seed."),
     out: Path = typer.Option(Path("results/recorded"), help="Output folder."),
     threads: int = typer.Option(1, help="torch CPU threads."),
-    pretrained: Path = typer.Option(None, help="Skip pretraining: fine-tune this checkpoint (an earlier "
-                                               "run's pretrained.pt with the same --train, --scale, --seed)."),
-    beta4: float = typer.Option(None, help="Fine-tuning trust-region weight (default: the checkpoint's)."),
+    pretrained: Path = typer.Option(
+        None,
+        help="Skip pretraining: fine-tune this checkpoint (an earlier "
+        "run's pretrained.pt with the same --train, --scale, --seed).",
+    ),
+    beta4: float = typer.Option(
+        None, help="Fine-tuning trust-region weight (default: the checkpoint's)."
+    ),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
@@ -188,21 +268,37 @@ def recorded_cmd(
     _threads(threads)
     people = [int(p) for p in train.split(",") if p.strip()]
     if target in people or not people:
-        typer.echo("orbit recorded: --target must not be among --train (and --train is needed)", err=True)
+        typer.echo(
+            "orbit recorded: --target must not be among --train (and --train is needed)", err=True
+        )
         raise typer.Exit(2)
     try:
-        res = run_recorded(target, people, out, scale, interfaces, 100, episodes, seed, _command_line(),
-                           progress=sys.stderr.isatty(), pretrained=pretrained, beta4=beta4)
+        res = run_recorded(
+            target,
+            people,
+            out,
+            scale,
+            interfaces,
+            100,
+            episodes,
+            seed,
+            _command_line(),
+            progress=sys.stderr.isatty(),
+            pretrained=pretrained,
+            beta4=beta4,
+        )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
         raise typer.Exit(2) from e
-    typer.echo(f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
-               f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
-               f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-               f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out recording: "
-               f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, pretrained "
-               f"{res['target_heldout_session']['orbit_pretrained']['success_rate']:.3f}, fine-tuned "
-               f"{res['target_heldout_session']['orbit_finetuned']['success_rate']:.3f} -> {out}")
+    typer.echo(
+        f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
+        f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
+        f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out recording: "
+        f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, pretrained "
+        f"{res['target_heldout_session']['orbit_pretrained']['success_rate']:.3f}, fine-tuned "
+        f"{res['target_heldout_session']['orbit_finetuned']['success_rate']:.3f} -> {out}"
+    )
 
 
 def register(app: typer.Typer) -> None:

@@ -14,24 +14,52 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def serve(
-        db: str = typer.Option("sqlite:///orbit.db", "--db", help="Episode store URL (SQLite file by default; PostgreSQL URLs work)."),
+        db: str = typer.Option(
+            "sqlite:///orbit.db",
+            "--db",
+            help="Episode store URL (SQLite file by default; PostgreSQL URLs work).",
+        ),
         host: str = typer.Option("127.0.0.1", "--host", help="Interface to bind."),
         port: int = typer.Option(8000, "--port", help="TCP port."),
-        token: str = typer.Option(None, "--token", envvar="ORBIT_TOKEN",
-                                  help="Experimenter token (default: a random one, printed at start-up)."),
-        ckpt: Path = typer.Option(None, "--ckpt", help="Pretrained ORBIT checkpoint for orbit phases."),
-        offline_npz: Path = typer.Option(None, "--offline-npz",
-                                         help="Offline dataset (.npz) for fine-tuning when the protocol's offline study is not in --db."),
-        runs_dir: Path = typer.Option(Path("runs/server"), "--runs-dir", help="Per-participant checkpoints, job logs."),
-        control_hz: float = typer.Option(DEFAULT_CONTROL_HZ, "--control-hz", help="Control-loop rate (steps/s)."),
-        featurizer: str = typer.Option("appearance", "--featurizer", help="gaze featurizer (appearance | itracker)."),
+        token: str = typer.Option(
+            None,
+            "--token",
+            envvar="ORBIT_TOKEN",
+            help="Experimenter token (default: a random one, printed at start-up).",
+        ),
+        ckpt: Path = typer.Option(
+            None, "--ckpt", help="Pretrained ORBIT checkpoint for orbit phases."
+        ),
+        offline_npz: Path = typer.Option(
+            None,
+            "--offline-npz",
+            help="Offline dataset (.npz) for fine-tuning when the protocol's offline study is not in --db.",
+        ),
+        runs_dir: Path = typer.Option(
+            Path("runs/server"), "--runs-dir", help="Per-participant checkpoints, job logs."
+        ),
+        control_hz: float = typer.Option(
+            DEFAULT_CONTROL_HZ, "--control-hz", help="Control-loop rate (steps/s)."
+        ),
+        featurizer: str = typer.Option(
+            "appearance", "--featurizer", help="gaze featurizer (appearance | itracker)."
+        ),
         log_level: str = typer.Option("info", "--log-level"),
-        control_clock: str = typer.Option("wall", "--control-clock",
-                                          help="wall (live) | client (deterministic replay: `orbit replay --against`)."),
-        record_frames: bool = typer.Option(False, "--record-frames",
-                                           help="Record every session's raw JPEG frames (personal data; docs/recording.md)."),
-        monitor_port: int = typer.Option(None, "--monitor-port",
-                                         help="Also start the viser monitor (live trajectories) on this port; off by default."),
+        control_clock: str = typer.Option(
+            "wall",
+            "--control-clock",
+            help="wall (live) | client (deterministic replay: `orbit replay --against`).",
+        ),
+        record_frames: bool = typer.Option(
+            False,
+            "--record-frames",
+            help="Record every session's raw JPEG frames (personal data; docs/recording.md).",
+        ),
+        monitor_port: int = typer.Option(
+            None,
+            "--monitor-port",
+            help="Also start the viser monitor (live trajectories) on this port; off by default.",
+        ),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -43,14 +71,30 @@ def register(app: typer.Typer) -> None:
             raise typer.BadParameter(f"checkpoint not found: {ckpt}", param_hint="--ckpt")
         kw = {} if token is None else {"token": token}
         try:
-            settings = Settings(db_url=db, host=host, port=port, ckpt=ckpt, offline_npz=offline_npz,
-                                runs_dir=runs_dir, control_hz=control_hz, featurizer=featurizer,
-                                control_clock=control_clock, record_frames=record_frames,
-                                monitor_port=monitor_port, **kw)
+            settings = Settings(
+                db_url=db,
+                host=host,
+                port=port,
+                ckpt=ckpt,
+                offline_npz=offline_npz,
+                runs_dir=runs_dir,
+                control_hz=control_hz,
+                featurizer=featurizer,
+                control_clock=control_clock,
+                record_frames=record_frames,
+                monitor_port=monitor_port,
+                **kw,
+            )
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
         typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")
         typer.echo(f"experimenter token: {settings.token}")
         if monitor_port is not None:
             typer.echo(f"viser monitor on http://{host}:{monitor_port}/")
-        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, ws_max_size=settings.max_message_bytes)
+        uvicorn.run(
+            create_app(settings),
+            host=host,
+            port=port,
+            log_level=log_level,
+            ws_max_size=settings.max_message_bytes,
+        )

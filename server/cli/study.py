@@ -1,8 +1,8 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): study analysis, simulation, monitor.
 
-    orbit simulate-study --db runs/sim.db --participants 4 --episodes-a 40 --episodes-b 60
-    orbit analyze --db runs/sim.db --out docs/report
-    orbit monitor --db runs/sim.db --port 8080 [--ckpt runs/sim/pretrained.pt]
+orbit simulate-study --db runs/sim.db --participants 4 --episodes-a 40 --episodes-b 60
+orbit analyze --db runs/sim.db --out docs/report
+orbit monitor --db runs/sim.db --port 8080 [--ckpt runs/sim/pretrained.pt]
 """
 
 from __future__ import annotations
@@ -22,10 +22,20 @@ def _fail(msg: str) -> None:
 
 def analyze(
     db: str = typer.Option(..., "--db", help="Episode store URL or SQLite path."),
-    out: Path = typer.Option(..., "--out", help="Directory for report.md, results.json and the PNG figures."),
-    study: str | None = typer.Option(None, "--study", help="Study name or id (default: the newest study with directional and ORBIT sessions)."),
-    window: int = typer.Option(10, help="Trailing window (episodes) of the success curves (Fig. 4a)."),
-    orbit_last: int = typer.Option(50, help="ORBIT episodes (the last ones) for Fig. 4b/4c and Fig. 5."),
+    out: Path = typer.Option(
+        ..., "--out", help="Directory for report.md, results.json and the PNG figures."
+    ),
+    study: str | None = typer.Option(
+        None,
+        "--study",
+        help="Study name or id (default: the newest study with directional and ORBIT sessions).",
+    ),
+    window: int = typer.Option(
+        10, help="Trailing window (episodes) of the success curves (Fig. 4a)."
+    ),
+    orbit_last: int = typer.Option(
+        50, help="ORBIT episodes (the last ones) for Fig. 4b/4c and Fig. 5."
+    ),
     heatmap_goal: int = typer.Option(0, help="Goal shown in the Fig. 5 heatmaps (0 = top right)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
@@ -40,18 +50,29 @@ def analyze(
         _fail(f"no database at {db!r} (give an existing SQLite file or a URL)")
     cfg = AnalysisConfig(window=window, orbit_last=orbit_last, heatmap_goal=heatmap_goal)
     try:
-        command = f"orbit analyze --db {db} --out {out}" + (f" --study {study}" if study else "") + \
-            "".join(f" --{k.replace('_', '-')} {v}" for k, v in (
-                ("window", window), ("orbit_last", orbit_last), ("heatmap_goal", heatmap_goal))
-                if v != {"window": 10, "orbit_last": 50, "heatmap_goal": 0}[k])
+        command = (
+            f"orbit analyze --db {db} --out {out}"
+            + (f" --study {study}" if study else "")
+            + "".join(
+                f" --{k.replace('_', '-')} {v}"
+                for k, v in (
+                    ("window", window),
+                    ("orbit_last", orbit_last),
+                    ("heatmap_goal", heatmap_goal),
+                )
+                if v != {"window": 10, "orbit_last": 50, "heatmap_goal": 0}[k]
+            )
+        )
         res = run(db, out, study=study, cfg=cfg, command=command)
     except (StoreError, ValueError) as e:
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(res, indent=1))
     else:
-        typer.echo(f"wrote {out / 'report.md'} ({len(res['participants'])} participants, "
-                   f"{len(res['survey'])} survey items)")
+        typer.echo(
+            f"wrote {out / 'report.md'} ({len(res['participants'])} participants, "
+            f"{len(res['survey'])} survey items)"
+        )
 
 
 def _parse_overrides(items: list[str]) -> dict:
@@ -90,29 +111,46 @@ def _parse_overrides(items: list[str]) -> dict:
         elif isinstance(current, str):
             out[key] = raw
         else:
-            raise ValueError(f"--set {key}: field of type {type(current).__name__} cannot be set here")
+            raise ValueError(
+                f"--set {key}: field of type {type(current).__name__} cannot be set here"
+            )
     return out
 
 
 def simulate_study(
-    db: str = typer.Option(..., "--db", help="Episode store URL or SQLite path (created if absent)."),
+    db: str = typer.Option(
+        ..., "--db", help="Episode store URL or SQLite path (created if absent)."
+    ),
     participants: int = typer.Option(4, help="Study participants (recorded-gaze users)."),
-    episodes_a: int = typer.Option(100, "--episodes-a", help="Phase A (directional) episodes (paper: 100)."),
-    episodes_b: int = typer.Option(200, "--episodes-b", help="Phase B (ORBIT fine-tuning) episodes (paper: 200)."),
+    episodes_a: int = typer.Option(
+        100, "--episodes-a", help="Phase A (directional) episodes (paper: 100)."
+    ),
+    episodes_b: int = typer.Option(
+        200, "--episodes-b", help="Phase B (ORBIT fine-tuning) episodes (paper: 200)."
+    ),
     offline_sessions: int = typer.Option(12, help="Offline sessions of the expert (paper: 12)."),
     offline_episodes: int = typer.Option(100, help="Episodes per offline session (paper: 100)."),
-    offline_user: int = typer.Option(0, help="X2T participant who plays the expert (offline data)."),
+    offline_user: int = typer.Option(
+        0, help="X2T participant who plays the expert (offline data)."
+    ),
     include_offline_user: bool = typer.Option(True, help="Also run the expert through the study."),
     scale: str = typer.Option("quick", help="ORBIT pretraining preset: paper, quick or tiny."),
     encoder_steps: int | None = typer.Option(None, help="Override the preset's encoder steps."),
     value_steps: int | None = typer.Option(None, help="Override the preset's value steps."),
     policy_steps: int | None = typer.Option(None, help="Override the preset's policy steps."),
     orbit_set: list[str] = typer.Option(
-        [], "--set", help="Any other OrbitConfig field, KEY=VALUE (repeatable), e.g. --set batch_size=128."),
-    no_finetune: bool = typer.Option(False, "--no-finetune", help="Freeze the pretrained policy in phase B."),
+        [],
+        "--set",
+        help="Any other OrbitConfig field, KEY=VALUE (repeatable), e.g. --set batch_size=128.",
+    ),
+    no_finetune: bool = typer.Option(
+        False, "--no-finetune", help="Freeze the pretrained policy in phase B."
+    ),
     study_name: str = typer.Option("simulated_user_study", help="Study name in the store."),
     seed: int = typer.Option(0, help="Seed of everything random."),
-    ckpt_dir: Path | None = typer.Option(None, help="Save the pretrained checkpoint here (pretrained.pt)."),
+    ckpt_dir: Path | None = typer.Option(
+        None, help="Save the pretrained checkpoint here (pretrained.pt)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Run a simulated user study (recorded-gaze users, simulated survey answers) into a store."""
@@ -122,23 +160,42 @@ def simulate_study(
     from studies.simulate import simulate_study as run
 
     torch.set_num_threads(1)
-    overrides = {k: v for k, v in (("encoder_steps", encoder_steps), ("value_steps", value_steps),
-                                   ("policy_steps", policy_steps)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("encoder_steps", encoder_steps),
+            ("value_steps", value_steps),
+            ("policy_steps", policy_steps),
+        )
+        if v is not None
+    }
     try:
         overrides.update(_parse_overrides(orbit_set))
     except ValueError as e:
         _fail(str(e))
     try:
         cfg = SimulationConfig(
-            participants=participants, episodes_a=episodes_a, episodes_b=episodes_b,
-            offline_sessions=offline_sessions, offline_episodes=offline_episodes,
-            offline_user=offline_user, include_offline_user=include_offline_user,
-            orbit_scale=scale, orbit_overrides=overrides, finetune=not no_finetune,
-            study_name=study_name, seed=seed, checkpoint_dir=ckpt_dir)
+            participants=participants,
+            episodes_a=episodes_a,
+            episodes_b=episodes_b,
+            offline_sessions=offline_sessions,
+            offline_episodes=offline_episodes,
+            offline_user=offline_user,
+            include_offline_user=include_offline_user,
+            orbit_scale=scale,
+            orbit_overrides=overrides,
+            finetune=not no_finetune,
+            study_name=study_name,
+            seed=seed,
+            checkpoint_dir=ckpt_dir,
+        )
     except ValueError as e:
         _fail(str(e))
-    log = (lambda m: print(m, file=sys.stderr, flush=True)) if as_json else \
-        (lambda m: print(m, flush=True))
+    log = (
+        (lambda m: print(m, file=sys.stderr, flush=True))
+        if as_json
+        else (lambda m: print(m, flush=True))
+    )
     try:
         # The shell command line, when run as `orbit ...` (not under a test runner).
         command = "orbit " + " ".join(sys.argv[1:]) if Path(sys.argv[0]).name == "orbit" else None
@@ -148,20 +205,33 @@ def simulate_study(
     if as_json:
         typer.echo(json.dumps(summary, indent=1, default=str))
     else:
-        typer.echo(f"simulated study {summary['study']!r} (id {summary['study_id']}) in {summary['total_s']} s")
+        typer.echo(
+            f"simulated study {summary['study']!r} (id {summary['study_id']}) in {summary['total_s']} s"
+        )
 
 
 def monitor(
     db: str = typer.Option(..., "--db", help="Episode store URL or SQLite path."),
-    port: int = typer.Option(8080, help="The monitor's own port (the FastAPI server uses another)."),
+    port: int = typer.Option(
+        8080, help="The monitor's own port (the FastAPI server uses another)."
+    ),
     host: str = typer.Option("127.0.0.1", help="Interface to bind."),
-    ckpt: Path | None = typer.Option(None, help="ORBIT checkpoint: embed episodes with its trajectory encoder."),
+    ckpt: Path | None = typer.Option(
+        None, help="ORBIT checkpoint: embed episodes with its trajectory encoder."
+    ),
     max_episodes: int = typer.Option(400, help="Most recent episodes kept in memory."),
-    domain: str = typer.Option("nav", help="Domain whose episodes to show (the 3-D arena is navigation's; "
-                               "other domains get latents, commands and plots)."),
-    seconds: float | None = typer.Option(None, help="Stop after this many seconds (default: run until Ctrl-C)."),
+    domain: str = typer.Option(
+        "nav",
+        help="Domain whose episodes to show (the 3-D arena is navigation's; "
+        "other domains get latents, commands and plots).",
+    ),
+    seconds: float | None = typer.Option(
+        None, help="Stop after this many seconds (default: run until Ctrl-C)."
+    ),
     screenshot: Path | None = typer.Option(
-        None, help="Save a PNG of the monitor from headless Chromium (/usr/bin/chromium), then exit."),
+        None,
+        help="Save a PNG of the monitor from headless Chromium (/usr/bin/chromium), then exit.",
+    ),
 ) -> None:
     """Serve the viser monitor: 3-D scene, trajectories, latents, command PCA, success and latency."""
     from server.monitor.app import Monitor, MonitorConfig
@@ -171,8 +241,11 @@ def monitor(
     if not ("://" in db or Path(db).is_file()):
         _fail(f"no database at {db!r} (give an existing SQLite file or a URL)")
     try:
-        mon = Monitor(MonitorConfig(db_url=db, host=host, port=port, ckpt=ckpt, max_episodes=max_episodes,
-                                    domain=domain))
+        mon = Monitor(
+            MonitorConfig(
+                db_url=db, host=host, port=port, ckpt=ckpt, max_episodes=max_episodes, domain=domain
+            )
+        )
     except ValueError as e:  # checkpoint of another domain
         _fail(str(e))
     mon.start()
@@ -184,8 +257,10 @@ def monitor(
             info = capture(f"http://127.0.0.1:{mon.port}/", screenshot)
         finally:
             mon.stop()
-        typer.echo(f"wrote {info['path']} (canvas {info['canvas'][0]}x{info['canvas'][1]}, "
-                   f"webgl={info['webgl']})")
+        typer.echo(
+            f"wrote {info['path']} (canvas {info['canvas'][0]}x{info['canvas'][1]}, "
+            f"webgl={info['webgl']})"
+        )
         return
     try:
         deadline = None if seconds is None else time.monotonic() + seconds
@@ -198,13 +273,22 @@ def monitor(
 
 
 def replay(
-    recording: Path = typer.Argument(..., help="A session recording (*.orbitrec, docs/recording.md)."),
+    recording: Path = typer.Argument(
+        ..., help="A session recording (*.orbitrec, docs/recording.md)."
+    ),
     against: str | None = typer.Option(
-        None, "--against", help="URL of a running server started with --control-clock client "
-        "(default: an in-process server on a fresh temporary SQLite database)."),
+        None,
+        "--against",
+        help="URL of a running server started with --control-clock client "
+        "(default: an in-process server on a fresh temporary SQLite database).",
+    ),
     token: str | None = typer.Option(None, "--token", help="That server's experimenter token."),
-    speed: str = typer.Option("max", "--speed", help="recorded: keep the recorded pacing; max: as fast as possible."),
-    ckpt: Path | None = typer.Option(None, "--ckpt", help="ORBIT checkpoint (recordings with ORBIT phases)."),
+    speed: str = typer.Option(
+        "max", "--speed", help="recorded: keep the recorded pacing; max: as fast as possible."
+    ),
+    ckpt: Path | None = typer.Option(
+        None, "--ckpt", help="ORBIT checkpoint (recordings with ORBIT phases)."
+    ),
     max_mismatches: int = typer.Option(50, help="List at most this many mismatches."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
     out: Path | None = typer.Option(None, "--out", help="Also write the JSON report here."),
@@ -216,7 +300,14 @@ def replay(
     if speed not in ("recorded", "max"):
         _fail(f"--speed must be 'recorded' or 'max', got {speed!r}")
     try:
-        res = run(recording, against=against, token=token, speed=speed, ckpt=ckpt, max_mismatches=max_mismatches)
+        res = run(
+            recording,
+            against=against,
+            token=token,
+            speed=speed,
+            ckpt=ckpt,
+            max_mismatches=max_mismatches,
+        )
     except (RecordingError, ValueError, RuntimeError, OSError) as e:
         _fail(str(e))
     if out is not None:
@@ -226,9 +317,11 @@ def replay(
         typer.echo(json.dumps(res, indent=1))
     else:
         m = res["messages"]
-        typer.echo(f"{'MATCH' if res['match'] else 'MISMATCH'}: {m['steps_replayed']}/{m['steps_expected']} steps, "
-                   f"{m['mismatch_count']} message mismatches"
-                   + (f", {res['store']['mismatch_count']} stored-row mismatches" if res["store"] else ""))
+        typer.echo(
+            f"{'MATCH' if res['match'] else 'MISMATCH'}: {m['steps_replayed']}/{m['steps_expected']} steps, "
+            f"{m['mismatch_count']} message mismatches"
+            + (f", {res['store']['mismatch_count']} stored-row mismatches" if res["store"] else "")
+        )
         for x in m["mismatches"] + (res["store"]["mismatches"] if res["store"] else []):
             typer.echo(f"  {x['where']}: {x['what']} expected={x['expected']} got={x['got']}")
     if not res["match"]:

@@ -17,7 +17,10 @@ import numpy as np
 # (0 right, 1 up, 2 left, 3 down), which is also the action the directional interface
 # takes when the estimated gaze falls on that side.
 TARGET_POSITIONS: dict[str, tuple[float, float]] = {
-    "right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0), "bottom": (0.0, -1.0),
+    "right": (1.0, 0.0),
+    "top": (0.0, 1.0),
+    "left": (-1.0, 0.0),
+    "bottom": (0.0, -1.0),
 }
 TARGET_LABELS: dict[str, int] = {"right": 0, "top": 1, "left": 2, "bottom": 3}
 
@@ -47,8 +50,11 @@ class CalibrationRun:
 
     def target_message(self) -> dict:
         return {
-            "direction": self.direction, "position": list(TARGET_POSITIONS[self.direction]),
-            "index": self.index, "of": len(self.directions), "frames": self.frames_per_target,
+            "direction": self.direction,
+            "position": list(TARGET_POSITIONS[self.direction]),
+            "index": self.index,
+            "of": len(self.directions),
+            "frames": self.frames_per_target,
             "settle_s": self.settle_s,
         }
 

@@ -32,17 +32,26 @@ T = TypeVar("T")
 class LiveContext:
     """Everything sessions share. Built by `create_app`, closed on shutdown."""
 
-    def __init__(self, settings: Settings, pipeline_factory: Callable[[], Any] | None = None) -> None:
+    def __init__(
+        self, settings: Settings, pipeline_factory: Callable[[], Any] | None = None
+    ) -> None:
         self.settings = settings
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
-        self.frames_pool = ThreadPoolExecutor(settings.frame_workers, thread_name_prefix="orbit-frames")
+        self.frames_pool = ThreadPoolExecutor(
+            settings.frame_workers, thread_name_prefix="orbit-frames"
+        )
         self.control_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-control")
         self.db_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-db")
-        self.finetune_pool = ThreadPoolExecutor(settings.finetune_workers, thread_name_prefix="orbit-finetune")
+        self.finetune_pool = ThreadPoolExecutor(
+            settings.finetune_workers, thread_name_prefix="orbit-finetune"
+        )
         self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
-        self.finetune_worker = (ProcessWorker(settings.finetune_priority) if settings.finetune_process
-                                else ThreadWorker())
+        self.finetune_worker = (
+            ProcessWorker(settings.finetune_priority)
+            if settings.finetune_process
+            else ThreadWorker()
+        )
         self.live_feed: Any = None
         """The viser monitor's LiveFeed when `orbit serve --monitor-port` runs one (else None):
         sessions push every live state into it."""
@@ -64,7 +73,8 @@ class LiveContext:
                 return default
             raise FileNotFoundError(
                 "no ORBIT checkpoint for this study: start the server with --ckpt PATH or run "
-                "pretraining from the experimenter page first")
+                "pretraining from the experimenter page first"
+            )
         return Path(ck)
 
     def offline_source(self, study_name: str | None) -> OfflineSource | None:

@@ -83,10 +83,13 @@ class EpisodeRun:
         sd = int(np.asarray(self.state).shape[-1])
         cd = int(self.commands[0].shape[-1]) if self.commands else FEATURE_DIM
         n = t1 - t0
-        return (np.stack(self.states[t0:t1]) if n else np.zeros((0, sd), np.float32),
-                np.stack(self.next_states[t0:t1]) if n else np.zeros((0, sd), np.float32),
-                np.stack(self.commands[t0:t1]) if n else np.zeros((0, cd), np.float32),
-                np.asarray(self.actions[t0:t1], np.int64), np.zeros(n, np.float32))
+        return (
+            np.stack(self.states[t0:t1]) if n else np.zeros((0, sd), np.float32),
+            np.stack(self.next_states[t0:t1]) if n else np.zeros((0, sd), np.float32),
+            np.stack(self.commands[t0:t1]) if n else np.zeros((0, cd), np.float32),
+            np.asarray(self.actions[t0:t1], np.int64),
+            np.zeros(n, np.float32),
+        )
 
     def to_episode(self, success: bool, extra_meta: dict | None = None) -> Episode:
         """The Episode to store; reward 1.0 on the last step when successful (dataset convention)."""

@@ -81,10 +81,15 @@ class OfflineSource:
                 study = rec.study_by_name(self.study)
                 if study is None:
                     raise LookupError(f"offline study {self.study!r} is not in {self.db_url}")
-                sids = [s["session_id"] for p in rec.participants(study["id"])
-                        for s in rec.session_summaries(p.participant_id)]
+                sids = [
+                    s["session_id"]
+                    for p in rec.participants(study["id"])
+                    for s in rec.session_summaries(p.participant_id)
+                ]
                 return store.load_dataset("nav", session_ids=sids)
-        raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
+        raise ValueError(
+            "fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)"
+        )
 
 
 def _finite_losses(losses: dict[str, Any]) -> dict[str, float]:
@@ -101,7 +106,11 @@ def _weights_finite(agent: Any) -> bool:
     import torch
 
     with torch.no_grad():
-        return all(bool(torch.isfinite(p).all()) for p in agent.state_dict().values() if p.is_floating_point())
+        return all(
+            bool(torch.isfinite(p).all())
+            for p in agent.state_dict().values()
+            if p.is_floating_point()
+        )
 
 
 def _copy_state(agent: Any) -> dict:
@@ -109,15 +118,23 @@ def _copy_state(agent: Any) -> dict:
 
 
 def _episode_finite(episode: Episode) -> bool:
-    return all(bool(np.all(np.isfinite(getattr(episode, k)))) for k in ("states", "next_states", "commands", "rewards"))
+    return all(
+        bool(np.all(np.isfinite(getattr(episode, k))))
+        for k in ("states", "next_states", "commands", "rewards")
+    )
 
 
 # ---------------------------------------------------------------------------------- training side
 class TrainerCore:
     """The fine-tuning half of one participant's policy (lives in a worker)."""
 
-    def __init__(self, base_checkpoint: str | Path, participant_checkpoint: str | Path,
-                 offline: TrajectoryDataset, online_history: list[Episode] | None = None) -> None:
+    def __init__(
+        self,
+        base_checkpoint: str | Path,
+        participant_checkpoint: str | Path,
+        offline: TrajectoryDataset,
+        online_history: list[Episode] | None = None,
+    ) -> None:
         from interface.orbit.agent import OrbitAgent
 
         self.participant_checkpoint = Path(participant_checkpoint)
@@ -126,7 +143,9 @@ class TrainerCore:
         start = OrbitAgent.load(self.participant_checkpoint) if resumed else self._base
         self.updates_done = int(start.meta.get("finetune_updates", 0)) if resumed else 0
         self._offline = offline
-        self._online: list[Episode] = [e for e in (online_history or []) if e.length and _episode_finite(e)]
+        self._online: list[Episode] = [
+            e for e in (online_history or []) if e.length and _episode_finite(e)
+        ]
         """Episodes the fine-tuner has trained on (a restart rebuilds the buffer from the store)."""
         self._last_good = _copy_state(start)
         self.finetuner = self._new_finetuner(self._last_good)
@@ -160,7 +179,9 @@ class TrainerCore:
         agent = self.finetuner.agent
         try:
             if not _episode_finite(episode):
-                raise FloatingPointError("non-finite values in the episode (states/commands/rewards)")
+                raise FloatingPointError(
+                    "non-finite values in the episode (states/commands/rewards)"
+                )
             losses = _finite_losses(self.finetuner.update(episode))
             bad = [k for k, v in losses.items() if not math.isfinite(v)]
             if bad:
@@ -175,9 +196,17 @@ class TrainerCore:
                 self.finetuner = self._new_finetuner(self._last_good)
             except Exception as e2:  # pragma: no cover - rebuilding from good weights
                 error += f"; rebuilding the fine-tuner failed too: {e2}"
-            log.warning("fine-tuning update %d failed, keeping the last good policy: %s", index, error)
-            return {"ok": False, "index": index, "seconds": time.perf_counter() - t0, "losses": {},
-                    "error": error, "policy_state_dict": None}
+            log.warning(
+                "fine-tuning update %d failed, keeping the last good policy: %s", index, error
+            )
+            return {
+                "ok": False,
+                "index": index,
+                "seconds": time.perf_counter() - t0,
+                "losses": {},
+                "error": error,
+                "policy_state_dict": None,
+            }
         sd = self.finetuner.policy_state_dict()
         self._online.append(episode)
         self._last_good = _copy_state(agent)
@@ -187,8 +216,14 @@ class TrainerCore:
             agent.save(self.participant_checkpoint)
         except Exception as e:  # the update still counts; the next one tries to save again
             log.error("could not checkpoint %s: %s", self.participant_checkpoint, e)
-        return {"ok": True, "index": index, "seconds": time.perf_counter() - t0, "losses": losses,
-                "error": "", "policy_state_dict": sd}
+        return {
+            "ok": True,
+            "index": index,
+            "seconds": time.perf_counter() - t0,
+            "losses": losses,
+            "error": "",
+            "policy_state_dict": sd,
+        }
 
 
 def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
@@ -196,8 +231,12 @@ def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
     key = (source.db_url, source.study, source.npz, id(source.dataset))
     if key not in offline_cache:
         offline_cache[key] = source.load()
-    return TrainerCore(spec["base_checkpoint"], spec["participant_checkpoint"], offline_cache[key],
-                       spec.get("online_history"))
+    return TrainerCore(
+        spec["base_checkpoint"],
+        spec["participant_checkpoint"],
+        offline_cache[key],
+        spec.get("online_history"),
+    )
 
 
 class ThreadWorker:
@@ -270,8 +309,12 @@ class ProcessWorker:
             if self._proc is None or not self._proc.is_alive():
                 ctx = mp.get_context("spawn")  # fork is unsafe in a threaded server
                 parent, child = ctx.Pipe()
-                self._proc = ctx.Process(target=_worker_main, args=(child, self._priority), daemon=True,
-                                         name="orbit-finetune-worker")
+                self._proc = ctx.Process(
+                    target=_worker_main,
+                    args=(child, self._priority),
+                    daemon=True,
+                    name="orbit-finetune-worker",
+                )
                 self._proc.start()
                 child.close()
                 self._conn = parent
@@ -339,14 +382,21 @@ class ParticipantPolicy:
         self.key = key or str(self.participant_checkpoint)
         if finetune:
             if offline is None:
-                raise ValueError("fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)")
+                raise ValueError(
+                    "fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)"
+                )
             if isinstance(offline, TrajectoryDataset):
                 offline = OfflineSource(dataset=offline)
             self.worker = worker or ThreadWorker()
-            info = self.worker.init(self.key, {
-                "base_checkpoint": str(base_checkpoint), "participant_checkpoint": str(self.participant_checkpoint),
-                "offline": offline, "online_history": list(online_history or []),
-            })
+            info = self.worker.init(
+                self.key,
+                {
+                    "base_checkpoint": str(base_checkpoint),
+                    "participant_checkpoint": str(self.participant_checkpoint),
+                    "offline": offline,
+                    "online_history": list(online_history or []),
+                },
+            )
             self.n_online = int(info["n_online"])
 
     @property
@@ -379,12 +429,25 @@ class ParticipantPolicy:
             if prev is not None:
                 await asyncio.shield(prev)
             try:
-                res = await loop.run_in_executor(self._executor, self.worker.update, self.key, episode)
+                res = await loop.run_in_executor(
+                    self._executor, self.worker.update, self.key, episode
+                )
             except Exception as e:  # the worker itself failed (e.g. its process died)
-                res = {"ok": False, "index": self.updates_done + 1, "seconds": 0.0, "losses": {},
-                       "error": f"{type(e).__name__}: {e}", "policy_state_dict": None}
-            rec = UpdateRecord(int(res["index"]), bool(res["ok"]), float(res["seconds"]),
-                               dict(res["losses"]), str(res["error"]))
+                res = {
+                    "ok": False,
+                    "index": self.updates_done + 1,
+                    "seconds": 0.0,
+                    "losses": {},
+                    "error": f"{type(e).__name__}: {e}",
+                    "policy_state_dict": None,
+                }
+            rec = UpdateRecord(
+                int(res["index"]),
+                bool(res["ok"]),
+                float(res["seconds"]),
+                dict(res["losses"]),
+                str(res["error"]),
+            )
             if rec.ok:
                 self._staged = res["policy_state_dict"]
                 self.updates_done = rec.index

@@ -26,7 +26,9 @@ class PipelineFactory:
     """Builds one gaze pipeline per participant (the face tracker keeps per-stream state),
     all sharing one featurizer instance (stateless; weights loaded once)."""
 
-    def __init__(self, featurizer: str = "appearance", make: Callable[[], Any] | None = None) -> None:
+    def __init__(
+        self, featurizer: str = "appearance", make: Callable[[], Any] | None = None
+    ) -> None:
         self._name = featurizer
         self._make = make
         self._featurizer: Any = None
@@ -72,8 +74,12 @@ class FrameStats:
 
     def summary(self) -> dict[str, Any]:
         return {
-            "received": self.received, "ok": self.ok, "no_face": self.no_face,
-            "invalid": self.invalid, "dropped": self.dropped, "fps": round(self.fps(), 2),
+            "received": self.received,
+            "ok": self.ok,
+            "no_face": self.no_face,
+            "invalid": self.invalid,
+            "dropped": self.dropped,
+            "fps": round(self.fps(), 2),
             "latency_p50_ms": _round(self.percentile_ms(50)),
             "latency_p95_ms": _round(self.percentile_ms(95)),
         }
@@ -136,7 +142,13 @@ class FrameIntake:
             return seq, None, FrameOutcome(seq, "dropped", "a frame was already being processed")
         if len(data) > self._max_bytes:
             self.stats.invalid += 1
-            return seq, None, FrameOutcome(seq, "invalid_frame", f"frame of {len(data)} bytes exceeds {self._max_bytes}")
+            return (
+                seq,
+                None,
+                FrameOutcome(
+                    seq, "invalid_frame", f"frame of {len(data)} bytes exceeds {self._max_bytes}"
+                ),
+            )
         self._busy = True
         loop = asyncio.get_running_loop()
         fut = loop.run_in_executor(self._executor, self._pipeline.process, data)

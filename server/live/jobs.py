@@ -49,9 +49,17 @@ class Job:
             return []
 
     def summary(self) -> dict[str, Any]:
-        return {"id": self.id, "kind": self.kind, "study_id": self.study_id, "status": self.status,
-                "started_at": self.started_at, "ended_at": self.ended_at, "out": str(self.out_path),
-                "returncode": None if self.proc is None else self.proc.poll(), "log_tail": self.tail()}
+        return {
+            "id": self.id,
+            "kind": self.kind,
+            "study_id": self.study_id,
+            "status": self.status,
+            "started_at": self.started_at,
+            "ended_at": self.ended_at,
+            "out": str(self.out_path),
+            "returncode": None if self.proc is None else self.proc.poll(),
+            "log_tail": self.tail(),
+        }
 
 
 class JobRunner:
@@ -61,22 +69,45 @@ class JobRunner:
         self.runs_dir = Path(runs_dir)
         self.jobs: dict[int, Job] = {}
 
-    def start_pretrain(self, study_id: int, db_url: str, source_study: str, out_path: Path,
-                       scale: str = "paper", seed: int = 0) -> Job:
+    def start_pretrain(
+        self,
+        study_id: int,
+        db_url: str,
+        source_study: str,
+        out_path: Path,
+        scale: str = "paper",
+        seed: int = 0,
+    ) -> Job:
         for j in self.jobs.values():
             if j.study_id == study_id and j.kind == "pretrain" and j.status == "running":
-                raise RuntimeError(f"study {study_id} already has a running pretraining job ({j.id})")
+                raise RuntimeError(
+                    f"study {study_id} already has a running pretraining job ({j.id})"
+                )
         job_id = len(self.jobs) + 1
         log_path = self.runs_dir / f"study-{study_id}" / f"pretrain-job{job_id}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        args = [sys.executable, "-m", "server.live.pretrain_job", "--db", db_url, "--study", source_study,
-                "--out", str(out_path), "--scale", scale, "--seed", str(seed)]
+        args = [
+            sys.executable,
+            "-m",
+            "server.live.pretrain_job",
+            "--db",
+            db_url,
+            "--study",
+            source_study,
+            "--out",
+            str(out_path),
+            "--scale",
+            scale,
+            "--seed",
+            str(seed),
+        ]
         if os.name == "posix" and Path("/usr/bin/nice").exists():
             args = ["/usr/bin/nice", "-n", "10", *args]
         job = Job(job_id, "pretrain", study_id, args, log_path, Path(out_path))
         with open(log_path, "w") as log:
-            job.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT,
-                                        cwd=Path(__file__).resolve().parents[2])
+            job.proc = subprocess.Popen(
+                args, stdout=log, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[2]
+            )
         self.jobs[job_id] = job
         return job
 

@@ -15,7 +15,9 @@ import sys
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--db", required=True, help="SQLAlchemy URL of the episode store")
-    ap.add_argument("--study", required=True, help="name of the study whose episodes are the offline data")
+    ap.add_argument(
+        "--study", required=True, help="name of the study whose episodes are the offline data"
+    )
     ap.add_argument("--out", required=True, help="checkpoint path to write")
     ap.add_argument("--scale", default="paper", help="interface.orbit.config scale preset")
     ap.add_argument("--seed", type=int, default=0)
@@ -35,8 +37,11 @@ def main(argv: list[str] | None = None) -> int:
         if study is None:
             print(f"error: no study named {a.study!r} in {a.db}", file=sys.stderr)
             return 2
-        sids = [s["session_id"] for p in records.participants(study["id"])
-                for s in records.session_summaries(p.participant_id)]
+        sids = [
+            s["session_id"]
+            for p in records.participants(study["id"])
+            for s in records.session_summaries(p.participant_id)
+        ]
         data = store.load_dataset("nav", session_ids=sids)
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
     cfg = make_config("nav", "orbit", a.scale)

@@ -104,8 +104,9 @@ class Tick(_Msg):
     t: float = Field(allow_inf_nan=False)
 
 
-ClientMessage = Annotated[Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick,
-                          Field(discriminator="type")]
+ClientMessage = Annotated[
+    Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick, Field(discriminator="type")
+]
 _client_adapter: TypeAdapter = TypeAdapter(ClientMessage)
 
 
@@ -117,27 +118,37 @@ class BadMessage(ValueError):
         self.code = code
 
 
-def parse_client_message(text: str) -> Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick:
+def parse_client_message(
+    text: str,
+) -> Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick:
     """Parse one JSON text message from the browser, or raise BadMessage saying why."""
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as e:
         raise BadMessage("bad_json", f"message is not JSON: {e.msg} at position {e.pos}") from None
     except RecursionError:  # e.g. "[[[[..." 50k deep: json's C scanner recurses (found by fuzzing)
-        raise BadMessage("bad_json", "message is nested too deeply to be a protocol message") from None
+        raise BadMessage(
+            "bad_json", "message is nested too deeply to be a protocol message"
+        ) from None
     if not isinstance(raw, dict):
         raise BadMessage("bad_message", "message must be a JSON object with a 'type'")
     if "v" in raw and raw["v"] != PROTOCOL_VERSION:
-        raise BadMessage("bad_version", f"protocol version {raw['v']!r} not supported (server speaks {PROTOCOL_VERSION})")
+        raise BadMessage(
+            "bad_version",
+            f"protocol version {raw['v']!r} not supported (server speaks {PROTOCOL_VERSION})",
+        )
     kind = raw.get("type")
     known = ("hello", "calibrate", "start", "reward", "survey", "ping", "clock", "tick")
     if kind not in known:
-        raise BadMessage("unknown_type", f"unknown message type {kind!r}; expected one of {', '.join(known)}")
+        raise BadMessage(
+            "unknown_type", f"unknown message type {kind!r}; expected one of {', '.join(known)}"
+        )
     try:
         return _client_adapter.validate_python(raw)
     except ValidationError as e:
         problems = "; ".join(
-            f"{'.'.join(str(x) for x in err['loc'][1:]) or 'message'}: {err['msg']}" for err in e.errors()
+            f"{'.'.join(str(x) for x in err['loc'][1:]) or 'message'}: {err['msg']}"
+            for err in e.errors()
         )
         raise BadMessage("bad_fields", f"{kind}: {problems}") from None
 

@@ -98,16 +98,26 @@ class StudyRecords:
         return [p for p in list_participants(self.store) if p["kind"] == "human"]
 
     def participants(self, study_id: int) -> list[ParticipantRef]:
-        return [self._ref(r) for r in self._human_participants()
-                if r["meta"].get("study_id") == study_id]
+        return [
+            self._ref(r)
+            for r in self._human_participants()
+            if r["meta"].get("study_id") == study_id
+        ]
 
     @staticmethod
     def _ref(r: dict[str, Any]) -> ParticipantRef:
         m = r["meta"]
-        return ParticipantRef(participant_id=int(r["id"]), study_id=int(m["study_id"]), code=str(r["label"]),
-                              index=int(m.get("index", 0)), order=tuple(m.get("order", ())))
+        return ParticipantRef(
+            participant_id=int(r["id"]),
+            study_id=int(m["study_id"]),
+            code=str(r["label"]),
+            index=int(m.get("index", 0)),
+            order=tuple(m.get("order", ())),
+        )
 
-    def register_participant(self, study_id: int, code: str, protocol: Protocol) -> tuple[ParticipantRef, str]:
+    def register_participant(
+        self, study_id: int, code: str, protocol: Protocol
+    ) -> tuple[ParticipantRef, str]:
         """A new participant of the study with a counterbalanced phase order and a link secret."""
         existing = self.participants(study_id)
         if any(p.code == code for p in existing):
@@ -115,9 +125,16 @@ class StudyRecords:
         index = len(existing)
         order = protocol.order_for(index)
         secret = new_secret()
-        pid = self.store.add_participant("human", code, {
-            "study_id": study_id, "index": index, "order": list(order), "link_sha256": hash_secret(secret),
-        })
+        pid = self.store.add_participant(
+            "human",
+            code,
+            {
+                "study_id": study_id,
+                "index": index,
+                "order": list(order),
+                "link_sha256": hash_secret(secret),
+            },
+        )
         return ParticipantRef(pid, study_id, code, index, tuple(order)), secret
 
     def participant_by_secret(self, secret: str) -> ParticipantRef | None:
@@ -143,7 +160,10 @@ class StudyRecords:
         if sid is not None:
             return sid
         return self.store.start_session(
-            ref.participant_id, block.phase.id, block.phase.interface, study_id=ref.study_id,
+            ref.participant_id,
+            block.phase.id,
+            block.phase.interface,
+            study_id=ref.study_id,
             meta={"block": block.index, "phase_session": block.session_index},
         )
 
@@ -157,15 +177,24 @@ class StudyRecords:
                     out.append(BlockProgress(None))
                     continue
                 e = EpisodeRow.__table__.c
-                rows = conn.execute(select(e.status, func.count(), func.sum(e.success.cast(Integer)))
-                                    .where(e.session_id == sid).group_by(e.status)).all()
+                rows = conn.execute(
+                    select(e.status, func.count(), func.sum(e.success.cast(Integer)))
+                    .where(e.session_id == sid)
+                    .group_by(e.status)
+                ).all()
                 by = {r[0]: (int(r[1]), int(r[2] or 0)) for r in rows}
                 complete, succ = by.get("complete", (0, 0))
                 attempts = complete + by.get("aborted", (0, 0))[0] + by.get("open", (0, 0))[0]
-                n_cal = conn.execute(select(func.count()).select_from(Calibration.__table__)
-                                     .where(Calibration.session_id == sid)).scalar_one()
-                n_survey = conn.execute(select(func.count()).select_from(SurveyResponse.__table__)
-                                        .where(SurveyResponse.session_id == sid)).scalar_one()
+                n_cal = conn.execute(
+                    select(func.count())
+                    .select_from(Calibration.__table__)
+                    .where(Calibration.session_id == sid)
+                ).scalar_one()
+                n_survey = conn.execute(
+                    select(func.count())
+                    .select_from(SurveyResponse.__table__)
+                    .where(SurveyResponse.session_id == sid)
+                ).scalar_one()
                 out.append(BlockProgress(sid, complete, succ, attempts, n_cal > 0, n_survey > 0))
         return out
 
@@ -173,11 +202,21 @@ class StudyRecords:
         c = Calibration.__table__.c
         s = Session.__table__.c
         with self.store.engine.connect() as conn:
-            return conn.execute(select(c.id).join(Session.__table__, s.id == c.session_id)
-                                .where(s.participant_id == participant_id)
-                                .order_by(c.id.desc()).limit(1)).scalar_one_or_none()
+            return conn.execute(
+                select(c.id)
+                .join(Session.__table__, s.id == c.session_id)
+                .where(s.participant_id == participant_id)
+                .order_by(c.id.desc())
+                .limit(1)
+            ).scalar_one_or_none()
 
     def session_summaries(self, participant_id: int) -> list[dict[str, Any]]:
-        return [{"session_id": r["id"], "phase": r["phase"], "interface": r["interface_kind"],
-                 "block": r["meta"].get("block")} for r in list_sessions(self.store, participant_ids=[participant_id])]
-
+        return [
+            {
+                "session_id": r["id"],
+                "phase": r["phase"],
+                "interface": r["interface_kind"],
+                "block": r["meta"].get("block"),
+            }
+            for r in list_sessions(self.store, participant_ids=[participant_id])
+        ]

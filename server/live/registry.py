@@ -31,7 +31,11 @@ class LiveRegistry:
         return self._sessions.get(participant_id)
 
     def snapshots(self, study_id: int | None = None) -> list[dict[str, Any]]:
-        return [s.snapshot() for s in self._sessions.values() if study_id is None or s.ref.study_id == study_id]
+        return [
+            s.snapshot()
+            for s in self._sessions.values()
+            if study_id is None or s.ref.study_id == study_id
+        ]
 
     async def drain(self, timeout_s: float = 30.0) -> None:
         """Shutdown: let closing connections write their aborted episodes, and running

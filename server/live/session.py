@@ -74,15 +74,26 @@ class Position:
         out: dict[str, Any] = {"stage": self.stage, "blocks": len(plan)}
         if self.block is not None:
             ph = self.block.phase
-            out.update(block=self.block.index, phase=ph.id, phase_title=ph.title or ph.id,
-                       interface=ph.interface, session_index=self.block.session_index,
-                       sessions=ph.sessions, episodes=ph.episodes, instructions=ph.instructions,
-                       finetune=ph.finetune)
+            out.update(
+                block=self.block.index,
+                phase=ph.id,
+                phase_title=ph.title or ph.id,
+                interface=ph.interface,
+                session_index=self.block.session_index,
+                sessions=ph.sessions,
+                episodes=ph.episodes,
+                instructions=ph.instructions,
+                finetune=ph.finetune,
+            )
         if self.progress is not None:
             out.update(episodes_done=self.progress.complete, successes=self.progress.successes)
         if self.stage == "survey":
-            out["survey"] = {"phase": self.block.phase.id, "likert": list(protocol.survey.likert),
-                             "scale": protocol.survey.scale, "text": list(protocol.survey.free_text)}
+            out["survey"] = {
+                "phase": self.block.phase.id,
+                "likert": list(protocol.survey.likert),
+                "scale": protocol.survey.scale,
+                "text": list(protocol.survey.free_text),
+            }
         out["reward_mode"] = protocol.rewards.mode
         out["reward_key"] = protocol.rewards.key
         return out
@@ -97,7 +108,9 @@ class LiveSession:
         self.protocol = protocol
         self.plan = protocol.plan(ref.order)
         self.position = Position("calibrate", None, None)
-        self.intake = FrameIntake(ctx.pipelines.new(), ctx.frames_pool, ctx.settings.max_frame_bytes)
+        self.intake = FrameIntake(
+            ctx.pipelines.new(), ctx.frames_pool, ctx.settings.max_frame_bytes
+        )
         self.calibration: CalibrationRun | None = None
         self.episode: EpisodeRun | None = None
         self.policy: ParticipantPolicy | None = None
@@ -123,7 +136,9 @@ class LiveSession:
     async def run(self, ws: WebSocket) -> None:
         """Serve one WebSocket connection until it closes. A newer connection replaces this one."""
         if self._cleanup is not None and not self._cleanup.done():
-            await asyncio.shield(self._cleanup)  # the previous connection is still writing its abort
+            await asyncio.shield(
+                self._cleanup
+            )  # the previous connection is still writing its abort
         if self._ws is not None:
             if self.recorder is not None:
                 self.recorder.disconnected(self.clock())
@@ -137,12 +152,20 @@ class LiveSession:
         ticker = asyncio.create_task(self._control_loop())
         try:
             await self.refresh()
-            self.send("welcome", participant=self.ref.code, study_id=self.ref.study_id,
-                      protocol={"name": self.protocol.name, "title": self.protocol.title,
-                                "total_episodes": self.protocol.total_episodes},
-                      order=list(self.ref.order), control_hz=self.ctx.settings.control_hz,
-                      inter_episode_s=self.ctx.settings.inter_episode_s,
-                      calibration=self.protocol.calibration.model_dump())
+            self.send(
+                "welcome",
+                participant=self.ref.code,
+                study_id=self.ref.study_id,
+                protocol={
+                    "name": self.protocol.name,
+                    "title": self.protocol.title,
+                    "total_episodes": self.protocol.total_episodes,
+                },
+                order=list(self.ref.order),
+                control_hz=self.ctx.settings.control_hz,
+                inter_episode_s=self.ctx.settings.inter_episode_s,
+                calibration=self.protocol.calibration.model_dump(),
+            )
             self.send_progress()
             await self._receive_loop(ws)
         finally:
@@ -154,8 +177,9 @@ class LiveSession:
             self._cleanup = cleanup
             await asyncio.shield(cleanup)
 
-    async def _close_connection(self, ws: WebSocket, ticker: asyncio.Task, sender: asyncio.Task,
-                                done: asyncio.Event) -> None:
+    async def _close_connection(
+        self, ws: WebSocket, ticker: asyncio.Task, sender: asyncio.Task, done: asyncio.Event
+    ) -> None:
         try:
             ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -224,11 +248,15 @@ class LiveSession:
     async def refresh(self) -> Position:
         """Recompute the position from the store (resumable by construction)."""
         progress = await self.ctx.db(self.ctx.records.progress, self.ref, self.plan)
-        latest_cal = await self.ctx.db(self.ctx.records.latest_calibration_id, self.ref.participant_id)
+        latest_cal = await self.ctx.db(
+            self.ctx.records.latest_calibration_id, self.ref.participant_id
+        )
         pos = Position("done", None, None)
         for block, prog in zip(self.plan, progress, strict=True):
             if prog.complete < block.phase.episodes:
-                has_cal = prog.has_calibration if block.fresh_calibration else latest_cal is not None
+                has_cal = (
+                    prog.has_calibration if block.fresh_calibration else latest_cal is not None
+                )
                 stage = "calibrate" if block.needs_calibration and not has_cal else "ready"
                 pos = Position(stage, block, prog)
                 break
@@ -278,8 +306,11 @@ class LiveSession:
     async def _client_clock_message(self, msg: Clock | Tick) -> None:
         """control_clock = "client" (replay): the client sets the time and asks for ticks."""
         if not self.clock.client:
-            self.send_error("wrong_mode", f"{msg.type!r} messages need a server started with "
-                            "control_clock = 'client' (deterministic replay)")
+            self.send_error(
+                "wrong_mode",
+                f"{msg.type!r} messages need a server started with "
+                "control_clock = 'client' (deterministic replay)",
+            )
             return
         self.clock.set(msg.t, getattr(msg, "done", None))
         if isinstance(msg, Tick) and self.episode is not None:
@@ -300,7 +331,9 @@ class LiveSession:
             return None
         return asyncio.ensure_future(self._finish_frame(seq, fut, received_at, data))
 
-    async def _finish_frame(self, seq: int, fut: asyncio.Future, received_at: float, data: bytes) -> None:
+    async def _finish_frame(
+        self, seq: int, fut: asyncio.Future, received_at: float, data: bytes
+    ) -> None:
         out = await self.intake.finish(seq, fut, received_at)
         done_at = self.clock.frame_done()
         if self.recorder is not None:
@@ -312,31 +345,45 @@ class LiveSession:
         self._ack(out)
 
     def _ack(self, out: FrameOutcome) -> None:
-        self.send("frame_ack", seq=out.seq, status=out.status, reason=out.reason, ms=round(out.ms, 2))
+        self.send(
+            "frame_ack", seq=out.seq, status=out.status, reason=out.reason, ms=round(out.ms, 2)
+        )
 
     # ---- calibration ---------------------------------------------------------------------------
     async def _start_calibration(self, requested_at: float | None = None) -> None:
         async with self._lock:
             await self.refresh()
             if self.position.stage in ("episode", "calibrating"):
-                raise BadMessage("wrong_stage", f"cannot calibrate during stage {self.position.stage!r}")
+                raise BadMessage(
+                    "wrong_stage", f"cannot calibrate during stage {self.position.stage!r}"
+                )
             if self.position.block is None:
                 raise BadMessage("wrong_stage", "the protocol is finished; nothing to calibrate")
             spec = self.protocol.calibration
             # Settle time counts from the request's arrival (the target shows a DB round trip,
             # ~ms, later): the recorded arrival time then makes a replay exact (server/recording).
-            self.calibration = CalibrationRun(spec.directions, spec.frames_per_target, spec.settle_s,
-                                              shown_at=self.clock() if requested_at is None else requested_at)
+            self.calibration = CalibrationRun(
+                spec.directions,
+                spec.frames_per_target,
+                spec.settle_s,
+                shown_at=self.clock() if requested_at is None else requested_at,
+            )
             self.position.stage = "calibrating"
             self.send_progress()
             self.send("calibration_target", **self.calibration.target_message())
 
-    async def _calibration_frame(self, features: np.ndarray, received_at: float, done_at: float) -> None:
+    async def _calibration_frame(
+        self, features: np.ndarray, received_at: float, done_at: float
+    ) -> None:
         run = self.calibration
         if run is None or not run.offer(features, received_at):
             return
-        self.send("calibration_progress", direction=run.direction, collected=run.collected_for_target,
-                  needed=run.frames_per_target)
+        self.send(
+            "calibration_progress",
+            direction=run.direction,
+            collected=run.collected_for_target,
+            needed=run.frames_per_target,
+        )
         if not run.target_complete():
             return
         run.advance(done_at)
@@ -359,10 +406,21 @@ class LiveSession:
         block = self.position.block
         sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
         cal_id = await self.ctx.db(
-            self.ctx.store.add_calibration, sid, "directional", iface.to_dict(), feats, positions, labels)
+            self.ctx.store.add_calibration,
+            sid,
+            "directional",
+            iface.to_dict(),
+            feats,
+            positions,
+            labels,
+        )
         self._directional = (cal_id, iface)
-        self.send("calibration_done", calibration_id=cal_id, n_samples=len(feats),
-                  train_accuracy=round(train_acc, 4))
+        self.send(
+            "calibration_done",
+            calibration_id=cal_id,
+            n_samples=len(feats),
+            train_accuracy=round(train_acc, 4),
+        )
         await self.refresh()
         self.send_progress()
 
@@ -370,7 +428,9 @@ class LiveSession:
     async def _interface_for(self, block: Block) -> Any:
         ph = block.phase
         if ph.interface == "directional":
-            cal_id = await self.ctx.db(self.ctx.records.latest_calibration_id, self.ref.participant_id)
+            cal_id = await self.ctx.db(
+                self.ctx.records.latest_calibration_id, self.ref.participant_id
+            )
             if cal_id is None:
                 raise BadMessage("needs_calibration", "calibrate first")
             if self._directional is None or self._directional[0] != cal_id:
@@ -380,7 +440,8 @@ class LiveSession:
         if self.policy is None:
             self.send("loading", what="ORBIT policy")
             self.policy = await asyncio.get_running_loop().run_in_executor(
-                self.ctx.finetune_pool, self._load_policy, block)
+                self.ctx.finetune_pool, self._load_policy, block
+            )
         return self.policy.interface_for_next_episode()
 
     def _load_policy(self, block: Block) -> ParticipantPolicy:
@@ -389,15 +450,22 @@ class LiveSession:
         offline = self.ctx.offline_source(self.protocol.offline_study) if finetune else None
         online = []
         if finetune:
-            sids = [s["session_id"] for s in self.ctx.records.session_summaries(self.ref.participant_id)
-                    if s["interface"] == "orbit"]
+            sids = [
+                s["session_id"]
+                for s in self.ctx.records.session_summaries(self.ref.participant_id)
+                if s["interface"] == "orbit"
+            ]
             if sids:
                 online = list(self.ctx.store.iter_episodes("nav", session_ids=sids))
         return ParticipantPolicy(
             base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
-            participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt",
-            offline=offline, finetune=finetune, executor=self.ctx.finetune_pool,
-            online_history=online, worker=self.ctx.finetune_worker,
+            participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)
+            / "orbit_latest.pt",
+            offline=offline,
+            finetune=finetune,
+            executor=self.ctx.finetune_pool,
+            online_history=online,
+            worker=self.ctx.finetune_worker,
             key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
         )
 
@@ -406,10 +474,16 @@ class LiveSession:
             await self.refresh()
             pos = self.position
             if pos.stage != "ready":
-                hint = {"calibrate": "calibrate first", "survey": "answer the survey first",
-                        "done": "the protocol is finished"}.get(pos.stage, "")
-                raise BadMessage("wrong_stage", f"cannot start an episode during stage {pos.stage!r}"
-                                 + (f": {hint}" if hint else ""))
+                hint = {
+                    "calibrate": "calibrate first",
+                    "survey": "answer the survey first",
+                    "done": "the protocol is finished",
+                }.get(pos.stage, "")
+                raise BadMessage(
+                    "wrong_stage",
+                    f"cannot start an episode during stage {pos.stage!r}"
+                    + (f": {hint}" if hint else ""),
+                )
             block = pos.block
             iface = await self._interface_for(block)
             sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
@@ -418,30 +492,55 @@ class LiveSession:
             # episodes were written only at their end. An episode a crash left open is kept
             # (aborted) and counts as an attempt, so the retry gets a fresh seed.
             attempt = pos.progress.attempts
-            seed = int(np.random.SeedSequence(
-                [self.protocol.seed, zlib.crc32(self.ref.code.encode()), block.index, attempt]).generate_state(1)[0])
+            seed = int(
+                np.random.SeedSequence(
+                    [self.protocol.seed, zlib.crc32(self.ref.code.encode()), block.index, attempt]
+                ).generate_state(1)[0]
+            )
             run = EpisodeRun(
-                domain_name=self.protocol.domain, interface=iface, seed=seed, block_index=block.index,
-                episode_index=pos.progress.complete, max_steps=self.protocol.max_steps,
-                meta={"participant": self.ref.code, "phase": block.phase.id, "attempt": attempt,
-                      "control_hz": self.ctx.settings.control_hz, "reward_mode": self.protocol.rewards.mode,
-                      "calibration_id": self._directional[0] if self._directional else None},
+                domain_name=self.protocol.domain,
+                interface=iface,
+                seed=seed,
+                block_index=block.index,
+                episode_index=pos.progress.complete,
+                max_steps=self.protocol.max_steps,
+                meta={
+                    "participant": self.ref.code,
+                    "phase": block.phase.id,
+                    "attempt": attempt,
+                    "control_hz": self.ctx.settings.control_hz,
+                    "reward_mode": self.protocol.rewards.mode,
+                    "calibration_id": self._directional[0] if self._directional else None,
+                },
             )
             run.episode_id = await self.ctx.db(self._open_row, run, sid)
             self.episode = run
             self.position.stage = "episode"
-            self.send("episode_start", episode=run.episode_index, of=block.phase.episodes,
-                      phase=block.phase.id, interface=getattr(iface, "kind", block.phase.interface),
-                      policy_version=str(getattr(iface, "version", "")), scene=run.scene())
+            self.send(
+                "episode_start",
+                episode=run.episode_index,
+                of=block.phase.episodes,
+                phase=block.phase.id,
+                interface=getattr(iface, "kind", block.phase.interface),
+                policy_version=str(getattr(iface, "version", "")),
+                scene=run.scene(),
+            )
 
     def _open_row(self, run: EpisodeRun, sid: int) -> int:
         """db thread: the episode's row, status "open", with the meta known at its start."""
         head = run.to_episode(False)
         cd = self.intake.latest.shape[-1] if self.intake.latest is not None else FEATURE_DIM
         return self.ctx.store.open_episode(
-            sid, run.domain_name, run.goal, int(np.asarray(run.state).shape[-1]), int(cd),
-            interface_kind=head.meta["interface_kind"], interface_version=head.meta["interface_version"],
-            seed=run.seed, meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")})
+            sid,
+            run.domain_name,
+            run.goal,
+            int(np.asarray(run.state).shape[-1]),
+            int(cd),
+            interface_kind=head.meta["interface_kind"],
+            interface_version=head.meta["interface_version"],
+            seed=run.seed,
+            meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")},
+        )
 
     def _queue_steps(self, run: EpisodeRun) -> None:
         """Hand the steps not yet queued to the db thread (no wait: the control loop goes on).
@@ -463,7 +562,9 @@ class LiveSession:
 
         try:
             asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
-        except RuntimeError:  # the db pool is shut down (server stopping): the end, if any, writes them
+        except (
+            RuntimeError
+        ):  # the db pool is shut down (server stopping): the end, if any, writes them
             run.steps_queued = t0
 
     def _write_end(self, run: EpisodeRun, episode: Any, sid: int, status: str) -> int:
@@ -471,10 +572,19 @@ class LiveSession:
         could not be opened)."""
         if run.episode_id is None:
             return self.ctx.store.add_episode(episode, sid, status=status)
-        t0, t1 = run.steps_stored, episode.length  # the steps of `episode`, even if a late tick added one
+        t0, t1 = (
+            run.steps_stored,
+            episode.length,
+        )  # the steps of `episode`, even if a late tick added one
         n = self.ctx.store.end_episode(
-            run.episode_id, status, episode.success, t0=t0, tail=run.step_rows(t0, t1),
-            meta=episode.meta, last_reward=float(episode.rewards[-1]) if t1 else None)
+            run.episode_id,
+            status,
+            episode.success,
+            t0=t0,
+            tail=run.step_rows(t0, t1),
+            meta=episode.meta,
+            last_reward=float(episode.rewards[-1]) if t1 else None,
+        )
         run.steps_stored = n
         return run.episode_id
 
@@ -493,7 +603,9 @@ class LiveSession:
         if run is not None:
             await self._end_episode(run, "aborted", success=False, reason=reason)
 
-    async def _end_episode(self, run: EpisodeRun, status: str, success: bool, reason: str = "") -> None:
+    async def _end_episode(
+        self, run: EpisodeRun, status: str, success: bool, reason: str = ""
+    ) -> None:
         async with self._lock:
             if self.episode is not run:
                 return  # already ended (e.g. reward key and goal in the same tick)
@@ -513,10 +625,21 @@ class LiveSession:
                 episode_id = None
             await self.refresh()
             prog = self.position.progress
-            self.send("episode_end", episode=run.episode_index, status=status, success=bool(success),
-                      steps=run.length, episode_id=episode_id,
-                      successes=prog.successes if prog and self.position.block is block else None)
-            if status == "complete" and block.phase.finetune and self.policy is not None and run.length:
+            self.send(
+                "episode_end",
+                episode=run.episode_index,
+                status=status,
+                success=bool(success),
+                steps=run.length,
+                episode_id=episode_id,
+                successes=prog.successes if prog and self.position.block is block else None,
+            )
+            if (
+                status == "complete"
+                and block.phase.finetune
+                and self.policy is not None
+                and run.length
+            ):
                 fut = self.policy.submit(episode)
                 if fut is not None:
                     fut.add_done_callback(self._update_done)
@@ -529,11 +652,20 @@ class LiveSession:
         rec: UpdateRecord | None = None if exc else fut.result()
         if rec is None or not rec.ok:
             self.finetune_failures += 1
-            self.send("policy", ok=False, error=str(exc) if exc else rec.error,
-                      updates=self.policy.updates_done if self.policy else 0)
+            self.send(
+                "policy",
+                ok=False,
+                error=str(exc) if exc else rec.error,
+                updates=self.policy.updates_done if self.policy else 0,
+            )
             return
-        self.send("policy", ok=True, updates=rec.index, seconds=round(rec.seconds, 3),
-                  losses={k: round(v, 5) for k, v in rec.losses.items()})
+        self.send(
+            "policy",
+            ok=True,
+            updates=rec.index,
+            seconds=round(rec.seconds, 3),
+            losses={k: round(v, 5) for k, v in rec.losses.items()},
+        )
 
     # ---- control loop ---------------------------------------------------------------------------
     async def _control_loop(self) -> None:
@@ -568,8 +700,12 @@ class LiveSession:
             run.paused_ticks += 1
             if not run.paused:
                 run.paused = True
-                self.send("paused", reason="face not found: centre your face in the camera view"
-                          if self.intake.latest_status == "no_face" else "waiting for camera frames")
+                self.send(
+                    "paused",
+                    reason="face not found: centre your face in the camera view"
+                    if self.intake.latest_status == "no_face"
+                    else "waiting for camera frames",
+                )
             return
         if run.paused:
             run.paused = False
@@ -580,7 +716,9 @@ class LiveSession:
             # than a thread hop, which under CPU contention waits for a scheduler wake-up.
             action, done = run.step(feats)
         else:
-            action, done = await asyncio.get_running_loop().run_in_executor(self.ctx.control_pool, run.step, feats)
+            action, done = await asyncio.get_running_loop().run_in_executor(
+                self.ctx.control_pool, run.step, feats
+            )
         tick_ms = (time.perf_counter() - t0) * 1000.0
         self.tick_ms.append(tick_ms)
         # Server time from the bytes of the frame behind this action to the action itself
@@ -598,9 +736,16 @@ class LiveSession:
         if feed is not None:  # the experimenter's viser monitor (orbit serve --monitor-port)
             try:  # a lock-guarded deque append: never waits on the monitor's drawing
                 # keyed by study and code: codes (P01...) repeat across studies
-                feed.push(f"study{self.ref.study_id}-{self.ref.code}", agent, t=run.length - 1,
-                          goal=run.goal, action=action, latency_ms=tick_ms, done=bool(done),
-                          success=run.env_success if done else None)
+                feed.push(
+                    f"study{self.ref.study_id}-{self.ref.code}",
+                    agent,
+                    t=run.length - 1,
+                    goal=run.goal,
+                    action=action,
+                    latency_ms=tick_ms,
+                    done=bool(done),
+                    success=run.env_success if done else None,
+                )
             except ValueError:
                 log.warning("live feed rejected a state of %s", self.ref.code)
         if done:
@@ -615,14 +760,22 @@ class LiveSession:
             if pos.stage != "survey":
                 raise BadMessage("wrong_stage", f"no survey is due (stage {pos.stage!r})")
             if msg.phase != pos.block.phase.id:
-                raise BadMessage("bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}")
+                raise BadMessage(
+                    "bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}"
+                )
             spec = self.protocol.survey
             if len(msg.likert) != len(spec.likert):
-                raise BadMessage("bad_fields", f"expected {len(spec.likert)} Likert answers, got {len(msg.likert)}")
+                raise BadMessage(
+                    "bad_fields",
+                    f"expected {len(spec.likert)} Likert answers, got {len(msg.likert)}",
+                )
             if any(v > spec.scale for v in msg.likert):
                 raise BadMessage("bad_fields", f"Likert answers must be 1..{spec.scale}")
             if len(msg.text) != len(spec.free_text):
-                raise BadMessage("bad_fields", f"expected {len(spec.free_text)} text answers, got {len(msg.text)}")
+                raise BadMessage(
+                    "bad_fields",
+                    f"expected {len(spec.free_text)} text answers, got {len(msg.text)}",
+                )
             sid = pos.progress.session_id
 
             def write() -> None:
@@ -642,8 +795,11 @@ class LiveSession:
         pos = self.position
         ticks = np.asarray(self.tick_ms[-300:], float)
         out: dict[str, Any] = {
-            "participant_id": self.ref.participant_id, "code": self.ref.code, "study_id": self.ref.study_id,
-            "connected": self._ws is not None, "stage": pos.stage,
+            "participant_id": self.ref.participant_id,
+            "code": self.ref.code,
+            "study_id": self.ref.study_id,
+            "connected": self._ws is not None,
+            "stage": pos.stage,
             "phase": pos.block.phase.id if pos.block else None,
             "block": pos.block.index if pos.block else None,
             "episodes_done": pos.progress.complete if pos.progress else None,
@@ -655,7 +811,11 @@ class LiveSession:
             "errors_sent": self.errors_sent,
         }
         if self.policy is not None:
-            out["policy"] = {"version": self.policy.version, "updates": self.policy.updates_done,
-                             "busy": self.policy.busy, "failures": self.finetune_failures,
-                             "resumed_from": self.policy.resumed_from}
+            out["policy"] = {
+                "version": self.policy.version,
+                "updates": self.policy.updates_done,
+                "busy": self.policy.busy,
+                "failures": self.finetune_failures,
+                "resumed_from": self.policy.resumed_from,
+            }
         return out

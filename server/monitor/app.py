@@ -91,8 +91,10 @@ class Monitor:
 
             self.agent = OrbitAgent.load(cfg.ckpt)
             if self.agent.cfg.domain != cfg.domain:
-                raise ValueError(f"checkpoint {cfg.ckpt} is for domain {self.agent.cfg.domain!r}, "
-                                 f"the monitor shows {cfg.domain!r}")
+                raise ValueError(
+                    f"checkpoint {cfg.ckpt} is for domain {self.agent.cfg.domain!r}, "
+                    f"the monitor shows {cfg.domain!r}"
+                )
         self.store = EpisodeStore(cfg.db_url)
         self.episodes: list[Episode] = []
         self._last_id = 0
@@ -150,13 +152,16 @@ class Monitor:
     # ---- data
     def _poll_store(self) -> bool:
         """Load complete episodes newer than the last seen one; True if any arrived."""
-        ids = [i for i in self.store.episode_ids(domain=self.cfg.domain, status="complete")
-               if i > self._last_id]
+        ids = [
+            i
+            for i in self.store.episode_ids(domain=self.cfg.domain, status="complete")
+            if i > self._last_id
+        ]
         if not ids:
             return False
-        ids = ids[-self.cfg.max_episodes:]
+        ids = ids[-self.cfg.max_episodes :]
         new = [self.store.get_episode(i) for i in ids]
-        self.episodes = (self.episodes + new)[-self.cfg.max_episodes:]
+        self.episodes = (self.episodes + new)[-self.cfg.max_episodes :]
         self._last_id = ids[-1]
         if self.agent is not None:
             self._latents = scene.episode_latents(self.agent, self.episodes)
@@ -190,14 +195,21 @@ class Monitor:
         gui.configure_theme(control_width="large", dark_mode=False, show_share_button=False)
         self._summary = gui.add_markdown("**ORBIT monitor**: loading ...")
         with gui.add_folder("Trajectories"):
-            self._colour_by = gui.add_dropdown("colour by", ("success", "goal", "interface"),
-                                               initial_value="success")
-            self._n_draw = gui.add_slider("recent episodes", min=0, max=self.cfg.max_episodes, step=1,
-                                          initial_value=min(self.cfg.draw_episodes, self.cfg.max_episodes))
+            self._colour_by = gui.add_dropdown(
+                "colour by", ("success", "goal", "interface"), initial_value="success"
+            )
+            self._n_draw = gui.add_slider(
+                "recent episodes",
+                min=0,
+                max=self.cfg.max_episodes,
+                step=1,
+                initial_value=min(self.cfg.draw_episodes, self.cfg.max_episodes),
+            )
             self._time_height = gui.add_checkbox("time as height", initial_value=False)
         with gui.add_folder("Latents & commands"):
-            self._latent_colour = gui.add_dropdown("latents coloured by", ("goal", "success"),
-                                                   initial_value="goal")
+            self._latent_colour = gui.add_dropdown(
+                "latents coloured by", ("goal", "success"), initial_value="goal"
+            )
             self._pca_dims = gui.add_dropdown("command PCA", ("3-D", "2-D"), initial_value="3-D")
             self._latent_note = gui.add_markdown("")
             self._command_note = gui.add_markdown("")
@@ -222,36 +234,77 @@ class Monitor:
         if self.cfg.domain != "nav":
             # Other domains (e.g. pushing, for the discriminator diagnostic): latents,
             # commands and plots only.
-            sc.add_label("/arena/title", f"domain {self.cfg.domain!r}: no arena view",
-                         position=(0.0, 0.0, 0.0), anchor="center-center")
+            sc.add_label(
+                "/arena/title",
+                f"domain {self.cfg.domain!r}: no arena view",
+                position=(0.0, 0.0, 0.0),
+                anchor="center-center",
+            )
             self._draw_panels()
             return
         h = nav.ARENA_HALF
-        sc.add_box("/arena/floor", color=(245, 245, 240), dimensions=(2 * h, 2 * h, 0.004),
-                   position=(0.0, 0.0, -0.003), cast_shadow=False)
+        sc.add_box(
+            "/arena/floor",
+            color=(245, 245, 240),
+            dimensions=(2 * h, 2 * h, 0.004),
+            position=(0.0, 0.0, -0.003),
+            cast_shadow=False,
+        )
         for i, b in enumerate(scene.wall_boxes()):
-            sc.add_box(f"/arena/walls/{i}", color=(70, 70, 80), dimensions=b.dimensions, position=b.centre)
+            sc.add_box(
+                f"/arena/walls/{i}", color=(70, 70, 80), dimensions=b.dimensions, position=b.centre
+            )
         for i, g in enumerate(scene.goal_positions()):
             colour = tuple(int(c) for c in scene.GOAL_COLOURS[i % len(scene.GOAL_COLOURS)])
-            sc.add_cylinder(f"/arena/goals/{i}", radius=float(nav.SUCCESS_RADIUS), height=0.006,
-                            color=colour, opacity=0.45, position=(float(g[0]), float(g[1]), 0.003))
-            sc.add_label(f"/arena/goals/{i}/label", f"goal {i}", position=(0.0, 0.0, 0.06),
-                         anchor="bottom-center")
+            sc.add_cylinder(
+                f"/arena/goals/{i}",
+                radius=float(nav.SUCCESS_RADIUS),
+                height=0.006,
+                color=colour,
+                opacity=0.45,
+                position=(float(g[0]), float(g[1]), 0.003),
+            )
+            sc.add_label(
+                f"/arena/goals/{i}/label",
+                f"goal {i}",
+                position=(0.0, 0.0, 0.06),
+                anchor="bottom-center",
+            )
         for i, (dx, dy) in enumerate(nav.DOOR_CENTRES):
-            sc.add_box(f"/arena/doors/{i}", color=(31, 119, 180), dimensions=(0.04, 0.04, 0.004),
-                       position=(float(dx), float(dy), 0.0), cast_shadow=False)
-        sc.add_label("/arena/title", "four-rooms navigation: stored + live trajectories",
-                     position=(0.0, h + 0.1, PANEL_HALF), anchor="bottom-center")
+            sc.add_box(
+                f"/arena/doors/{i}",
+                color=(31, 119, 180),
+                dimensions=(0.04, 0.04, 0.004),
+                position=(float(dx), float(dy), 0.0),
+                cast_shadow=False,
+            )
+        sc.add_label(
+            "/arena/title",
+            "four-rooms navigation: stored + live trajectories",
+            position=(0.0, h + 0.1, PANEL_HALF),
+            anchor="bottom-center",
+        )
         self._draw_panels()
 
     def _draw_panels(self) -> None:
         sc = self.server.scene
-        for name, offset, text in (("latents", LATENT_OFFSET, "trajectory-encoder latents e_phi(tau)"),
-                                   ("commands", COMMAND_OFFSET, "commands x_t (128-D), PCA")):
-            sc.add_box(f"/{name}/frame", color=(150, 150, 150), dimensions=(2 * PANEL_HALF,) * 3,
-                       wireframe=True, position=tuple(float(v) for v in offset))
-            sc.add_label(f"/{name}/title", text, anchor="bottom-center",
-                         position=tuple(float(v) for v in offset + [0, PANEL_HALF, PANEL_HALF]))
+        for name, offset, text in (
+            ("latents", LATENT_OFFSET, "trajectory-encoder latents e_phi(tau)"),
+            ("commands", COMMAND_OFFSET, "commands x_t (128-D), PCA"),
+        ):
+            sc.add_box(
+                f"/{name}/frame",
+                color=(150, 150, 150),
+                dimensions=(2 * PANEL_HALF,) * 3,
+                wireframe=True,
+                position=tuple(float(v) for v in offset),
+            )
+            sc.add_label(
+                f"/{name}/title",
+                text,
+                anchor="bottom-center",
+                position=tuple(float(v) for v in offset + [0, PANEL_HALF, PANEL_HALF]),
+            )
 
     def _draw_history(self) -> None:
         if self.cfg.domain != "nav":
@@ -259,12 +312,18 @@ class Monitor:
         n = int(self._n_draw.value)
         eps = self.episodes[-n:] if n > 0 else []
         pts, cols = scene.trajectories_segments(
-            eps, colour_by=str(self._colour_by.value),
-            time_as_height=0.6 if self._time_height.value else 0.0)
+            eps,
+            colour_by=str(self._colour_by.value),
+            time_as_height=0.6 if self._time_height.value else 0.0,
+        )
         if len(pts):
-            self.server.scene.add_line_segments("/arena/history", points=pts + np.float32([0, 0, 0.004]),
-                                                colors=cols, thickness=1.5,
-                                                thickness_units="screen")
+            self.server.scene.add_line_segments(
+                "/arena/history",
+                points=pts + np.float32([0, 0, 0.004]),
+                colors=cols,
+                thickness=1.5,
+                thickness_units="screen",
+            )
         else:
             self.server.scene.remove_by_name("/arena/history")
 
@@ -275,8 +334,11 @@ class Monitor:
         if not force and snap.version == self._feed_version:
             return
         self._feed_version = snap.version
-        tracks = {f"feed-{k}": (goal, np.asarray(points, np.float32), done, success)
-                  for k, (goal, points, done, success) in snap.tracks.items() if points}
+        tracks = {
+            f"feed-{k}": (goal, np.asarray(points, np.float32), done, success)
+            for k, (goal, points, done, success) in snap.tracks.items()
+            if points
+        }
         for k, (goal, path) in self._open_tracks.items():
             tracks.setdefault(k, (goal, path, False, None))
         sc = self.server.scene
@@ -284,19 +346,35 @@ class Monitor:
         for k, (goal, path, done, success) in tracks.items():
             name = f"/arena/live/{k}"
             live_names.add(name)
-            colour = (20, 20, 20) if not done else tuple(
-                int(c) for c in (scene.SUCCESS_COLOUR if success else scene.FAILURE_COLOUR))
+            colour = (
+                (20, 20, 20)
+                if not done
+                else tuple(
+                    int(c) for c in (scene.SUCCESS_COLOUR if success else scene.FAILURE_COLOUR)
+                )
+            )
             segs = scene.path_segments(path, 0.012)
             if len(segs):
-                sc.add_line_segments(f"{name}/path", points=segs, colors=colour, thickness=4.0,
-                                     thickness_units="screen")
+                sc.add_line_segments(
+                    f"{name}/path",
+                    points=segs,
+                    colors=colour,
+                    thickness=4.0,
+                    thickness_units="screen",
+                )
             x, y = (float(v) for v in path[-1][:2])
-            sc.add_icosphere(f"{name}/agent", radius=0.025, color=(30, 30, 200), position=(x, y, 0.025))
+            sc.add_icosphere(
+                f"{name}/agent", radius=0.025, color=(30, 30, 200), position=(x, y, 0.025)
+            )
             if goal is not None:
                 gx, gy = (float(v) for v in nav.GOALS[goal])
-                sc.add_line_segments(f"{name}/intent", points=np.float32([[[x, y, 0.03], [gx, gy, 0.03]]]),
-                                     colors=(44, 160, 44), thickness=1.0,
-                                     thickness_units="screen")
+                sc.add_line_segments(
+                    f"{name}/intent",
+                    points=np.float32([[[x, y, 0.03], [gx, gy, 0.03]]]),
+                    colors=(44, 160, 44),
+                    thickness=1.0,
+                    thickness_units="screen",
+                )
         for name in self._live_names - live_names:  # tracks that vanished from feed and store
             for child in ("path", "agent", "intent"):
                 sc.remove_by_name(f"{name}/{child}")
@@ -307,8 +385,10 @@ class Monitor:
 
     def _draw_latents(self) -> None:
         if self.agent is None:
-            self._latent_note.content = ("*No `--ckpt` given: start the monitor with an ORBIT checkpoint "
-                                         "to embed episodes with its trajectory encoder.*")
+            self._latent_note.content = (
+                "*No `--ckpt` given: start the monitor with an ORBIT checkpoint "
+                "to embed episodes with its trajectory encoder.*"
+            )
             return
         if self._latents is None or len(self._latents) == 0:
             self._latent_note.content = "*No episodes yet.*"
@@ -317,18 +397,29 @@ class Monitor:
         k = lat.shape[1]
         pts = scene.fit_into_cube(lat if k <= 3 else scene.pca(lat, 3)[0], PANEL_HALF * 0.9)
         if str(self._latent_colour.value) == "success":
-            cols = np.where(np.array([e.success for e in self.episodes])[:, None],
-                            scene.SUCCESS_COLOUR, scene.FAILURE_COLOUR)
+            cols = np.where(
+                np.array([e.success for e in self.episodes])[:, None],
+                scene.SUCCESS_COLOUR,
+                scene.FAILURE_COLOUR,
+            )
         else:
-            cols = scene.GOAL_COLOURS[np.array([e.goal for e in self.episodes]) % len(scene.GOAL_COLOURS)]
-        self.server.scene.add_point_cloud("/latents/points", points=pts + LATENT_OFFSET,
-                                          colors=cols.astype(np.uint8), point_size=0.035,
-                                          point_shape="circle")
+            cols = scene.GOAL_COLOURS[
+                np.array([e.goal for e in self.episodes]) % len(scene.GOAL_COLOURS)
+            ]
+        self.server.scene.add_point_cloud(
+            "/latents/points",
+            points=pts + LATENT_OFFSET,
+            colors=cols.astype(np.uint8),
+            point_size=0.035,
+            point_shape="circle",
+        )
         variant = self.agent.cfg.variant
-        self._latent_note.content = (f"Latents: {len(lat)} episodes, k = {k} "
-                                     f"({'shown directly' if k <= 3 else 'PCA to 3-D'}); ORBIT variant "
-                                     f"`{variant}`; colour = {self._latent_colour.value} "
-                                     "(goal: tab10 by index; success: green / red).")
+        self._latent_note.content = (
+            f"Latents: {len(lat)} episodes, k = {k} "
+            f"({'shown directly' if k <= 3 else 'PCA to 3-D'}); ORBIT variant "
+            f"`{variant}`; colour = {self._latent_colour.value} "
+            "(goal: tab10 by index; success: green / red)."
+        )
 
     def _draw_commands(self) -> None:
         x, g = scene.command_points(self.episodes, self.cfg.max_command_points)
@@ -339,10 +430,14 @@ class Monitor:
         proj, ratio = scene.pca(x, dims)
         pts = scene.fit_into_cube(proj, PANEL_HALF * 0.9) + COMMAND_OFFSET  # 2-D: the z = 0 plane
         cols = scene.GOAL_COLOURS[g % len(scene.GOAL_COLOURS)]
-        self.server.scene.add_point_cloud("/commands/points", points=pts, colors=cols,
-                                          point_size=0.015, point_shape="circle")
-        self._command_note.content = (f"Commands: {len(x)} of the stored x_t, PCA to {dims}-D, explained variance "
-                                      + ", ".join(f"{r:.0%}" for r in ratio) + "; colour = intended goal.")
+        self.server.scene.add_point_cloud(
+            "/commands/points", points=pts, colors=cols, point_size=0.015, point_shape="circle"
+        )
+        self._command_note.content = (
+            f"Commands: {len(x)} of the stored x_t, PCA to {dims}-D, explained variance "
+            + ", ".join(f"{r:.0%}" for r in ratio)
+            + "; colour = intended goal."
+        )
 
     def _draw_plots(self) -> None:
         from viser import uplot
@@ -350,8 +445,10 @@ class Monitor:
         kinds = sorted({str(e.meta.get("interface_kind", "?")) for e in self.episodes})
         if not kinds:
             return
-        per_kind = {k: [e.success for e in self.episodes if str(e.meta.get("interface_kind")) == k]
-                    for k in kinds}
+        per_kind = {
+            k: [e.success for e in self.episodes if str(e.meta.get("interface_kind")) == k]
+            for k in kinds
+        }
         n = max(len(v) for v in per_kind.values())
         x = np.arange(1, n + 1, dtype=np.float64)
         ys, series = [], [uplot.Series(label="episode")]
@@ -366,9 +463,15 @@ class Monitor:
         if self._success_plot is None:
             with self._plot_folder:
                 self._success_plot = self.server.gui.add_uplot(
-                    data=data, series=tuple(series), title="success rate per episode (recent store)",
-                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=False, range=(0.0, 1.0))},
-                    aspect=1.6)
+                    data=data,
+                    series=tuple(series),
+                    title="success rate per episode (recent store)",
+                    scales={
+                        "x": uplot.Scale(time=False),
+                        "y": uplot.Scale(auto=False, range=(0.0, 1.0)),
+                    },
+                    aspect=1.6,
+                )
         else:
             self._success_plot.data = data
             self._success_plot.series = tuple(series)
@@ -379,8 +482,11 @@ class Monitor:
             pairs = [(i + 1.0, v) for i, v in enumerate(lat) if v]
             label = "stored wall time per step (ms)"
             if not pairs:
-                pairs = [(i + 1.0, 1000.0 * float(e.meta["update_s"])) for i, e in enumerate(self.episodes)
-                         if e.meta.get("update_s") is not None]
+                pairs = [
+                    (i + 1.0, 1000.0 * float(e.meta["update_s"]))
+                    for i, e in enumerate(self.episodes)
+                    if e.meta.get("update_s") is not None
+                ]
                 label = "fine-tuning update per episode (ms)"
             if pairs:
                 self._draw_latency(np.array(pairs, np.float64), live=False, label=label)
@@ -390,13 +496,19 @@ class Monitor:
 
         data = (pairs[:, 0].astype(np.float64), pairs[:, 1].astype(np.float64))
         label = "live step latency: interface act (ms)" if live else label
-        series = (uplot.Series(label="s since start" if live else "episode"),
-                  uplot.Series(label=label, stroke="rgb(31, 119, 180)", width=1.5))
+        series = (
+            uplot.Series(label="s since start" if live else "episode"),
+            uplot.Series(label=label, stroke="rgb(31, 119, 180)", width=1.5),
+        )
         if self._latency_plot is None:
             with self._plot_folder:
                 self._latency_plot = self.server.gui.add_uplot(
-                    data=data, series=series, aspect=1.6, title="latency",
-                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)})
+                    data=data,
+                    series=series,
+                    aspect=1.6,
+                    title="latency",
+                    scales={"x": uplot.Scale(time=False), "y": uplot.Scale(auto=True)},
+                )
         else:
             self._latency_plot.data = data
             self._latency_plot.series = series
@@ -405,16 +517,30 @@ class Monitor:
         kinds: dict[str, list[bool]] = {}
         for e in self.episodes:
             kinds.setdefault(str(e.meta.get("interface_kind", "?")), []).append(bool(e.success))
-        lines = [f"**ORBIT monitor** · store `{self.store.display_url}`",
-                 "", f"{len(self.episodes)} recent complete `{self.cfg.domain}` episodes "
-                 f"(newest id {self._last_id}); live tracks: {self._n_live}", ""]
+        lines = [
+            f"**ORBIT monitor** · store `{self.store.display_url}`",
+            "",
+            f"{len(self.episodes)} recent complete `{self.cfg.domain}` episodes "
+            f"(newest id {self._last_id}); live tracks: {self._n_live}",
+            "",
+        ]
         for k, s in sorted(kinds.items()):
-            lines.append(f"- {k}: {len(s)} episodes, success {np.mean(s):.0%} "
-                         f"(last 10: {np.mean(s[-10:]):.0%})")
+            lines.append(
+                f"- {k}: {len(s)} episodes, success {np.mean(s):.0%} "
+                f"(last 10: {np.mean(s[-10:]):.0%})"
+            )
         self._summary.content = "\n".join(lines)
 
 
-def start_monitor(db_url: str, port: int = 8080, host: str = "127.0.0.1", ckpt: Path | None = None,
-                  feed: LiveFeed | None = None, **kw) -> Monitor:
+def start_monitor(
+    db_url: str,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    ckpt: Path | None = None,
+    feed: LiveFeed | None = None,
+    **kw,
+) -> Monitor:
     """Start a monitor in background threads (for the server process); returns it (call .stop())."""
-    return Monitor(MonitorConfig(db_url=db_url, host=host, port=port, ckpt=ckpt, **kw), feed=feed).start()
+    return Monitor(
+        MonitorConfig(db_url=db_url, host=host, port=port, ckpt=ckpt, **kw), feed=feed
+    ).start()

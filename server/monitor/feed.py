@@ -54,8 +54,9 @@ class FeedSnapshot:
 class LiveFeed:
     """Thread-safe, bounded buffer of live navigation states from one or more sessions."""
 
-    def __init__(self, max_points: int = 2000, max_latencies: int = 2000,
-                 forget_after_s: float = 600.0) -> None:
+    def __init__(
+        self, max_points: int = 2000, max_latencies: int = 2000, forget_after_s: float = 600.0
+    ) -> None:
         self._lock = threading.Lock()
         self._tracks: dict[int | str, LiveTrack] = {}
         self._latencies: deque = deque(maxlen=max_latencies)
@@ -64,9 +65,18 @@ class LiveFeed:
         self._t0 = time.monotonic()
         self._version = 0
 
-    def push(self, session_id: int | str, agent: Sequence[float], *, t: int | None = None,
-             goal: int | None = None, action: int | None = None, latency_ms: float | None = None,
-             done: bool = False, success: bool | None = None) -> None:
+    def push(
+        self,
+        session_id: int | str,
+        agent: Sequence[float],
+        *,
+        t: int | None = None,
+        goal: int | None = None,
+        action: int | None = None,
+        latency_ms: float | None = None,
+        done: bool = False,
+        success: bool | None = None,
+    ) -> None:
         """Record one live state. `agent` is the 2-D position after the step.
 
         A push with t == 0 (or the first push after a finished episode) starts a new
@@ -85,8 +95,12 @@ class LiveFeed:
             tr = self._tracks.get(session_id)
             if tr is None or tr.done or t == 0:
                 finished, succ = (tr.episodes_finished, tr.successes) if tr else (0, 0)
-                tr = LiveTrack(session_id=session_id, points=deque(maxlen=self._max_points),
-                               episodes_finished=finished, successes=succ)
+                tr = LiveTrack(
+                    session_id=session_id,
+                    points=deque(maxlen=self._max_points),
+                    episodes_finished=finished,
+                    successes=succ,
+                )
                 self._tracks[session_id] = tr
             if goal is not None:
                 tr.goal = int(goal)
@@ -101,7 +115,9 @@ class LiveFeed:
             if latency_ms is not None:
                 self._latencies.append((now - self._t0, float(latency_ms)))
             # Sessions silent for long (participant gone) are forgotten.
-            stale = [k for k, v in self._tracks.items() if now - v.updated_at > self._forget_after_s]
+            stale = [
+                k for k, v in self._tracks.items() if now - v.updated_at > self._forget_after_s
+            ]
             for k in stale:
                 del self._tracks[k]
             self._version += 1
@@ -109,7 +125,9 @@ class LiveFeed:
     def snapshot(self) -> FeedSnapshot:
         with self._lock:
             return FeedSnapshot(
-                tracks={k: (v.goal, tuple(v.points), v.done, v.success) for k, v in self._tracks.items()},
+                tracks={
+                    k: (v.goal, tuple(v.points), v.done, v.success) for k, v in self._tracks.items()
+                },
                 latencies_ms=tuple(self._latencies),
                 version=self._version,
             )

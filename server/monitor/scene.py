@@ -15,8 +15,19 @@ import numpy as np
 from interface.dataset import Episode
 from interface.domains import navigation as nav
 
-GOAL_COLOURS = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40],
-                         [148, 103, 189], [140, 86, 75], [227, 119, 194], [127, 127, 127]], np.uint8)
+GOAL_COLOURS = np.array(
+    [
+        [31, 119, 180],
+        [255, 127, 14],
+        [44, 160, 44],
+        [214, 39, 40],
+        [148, 103, 189],
+        [140, 86, 75],
+        [227, 119, 194],
+        [127, 127, 127],
+    ],
+    np.uint8,
+)
 """One colour per goal index (matplotlib's tab10)."""
 SUCCESS_COLOUR = np.array([44, 160, 44], np.uint8)
 FAILURE_COLOUR = np.array([214, 39, 40], np.uint8)
@@ -42,8 +53,12 @@ def wall_boxes(height: float = WALL_HEIGHT) -> list[Box]:
         dx, dy = abs(x2 - x1) + t, abs(y2 - y1) + t
         out.append(Box((float(cx), float(cy), height / 2), (float(dx), float(dy), height)))
     h, b = nav.ARENA_HALF, 0.01
-    for cx, cy, dx, dy in ((0, h + b, 2 * h + 4 * b, 2 * b), (0, -h - b, 2 * h + 4 * b, 2 * b),
-                           (h + b, 0, 2 * b, 2 * h), (-h - b, 0, 2 * b, 2 * h)):
+    for cx, cy, dx, dy in (
+        (0, h + b, 2 * h + 4 * b, 2 * b),
+        (0, -h - b, 2 * h + 4 * b, 2 * b),
+        (h + b, 0, 2 * b, 2 * h),
+        (-h - b, 0, 2 * b, 2 * h),
+    ):
         out.append(Box((float(cx), float(cy), height / 4), (float(dx), float(dy), height / 2)))
     return out
 
@@ -56,7 +71,9 @@ def goal_positions() -> np.ndarray:
 
 def episode_path(episode: Episode) -> np.ndarray:
     """(T+1, 2) positions s_0 .. s_T of a navigation episode."""
-    return np.concatenate([episode.states[:1, :2], episode.next_states[:, :2]], axis=0).astype(np.float32)
+    return np.concatenate([episode.states[:1, :2], episode.next_states[:, :2]], axis=0).astype(
+        np.float32
+    )
 
 
 def path_segments(points: np.ndarray, z: float | np.ndarray = 0.0) -> np.ndarray:
@@ -70,8 +87,9 @@ def path_segments(points: np.ndarray, z: float | np.ndarray = 0.0) -> np.ndarray
     return np.stack([p[:-1], p[1:]], axis=1).astype(np.float32)
 
 
-def trajectories_segments(episodes: Sequence[Episode], colour_by: str = "success",
-                          time_as_height: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def trajectories_segments(
+    episodes: Sequence[Episode], colour_by: str = "success", time_as_height: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """All episodes' paths as one batch of segments with per-segment colours.
 
     colour_by: "success" (green / red), "goal" (GOAL_COLOURS) or "interface".
@@ -86,7 +104,9 @@ def trajectories_segments(episodes: Sequence[Episode], colour_by: str = "success
         if colour_by == "goal":
             c = GOAL_COLOURS[e.goal % len(GOAL_COLOURS)]
         elif colour_by == "interface":
-            c = np.array(INTERFACE_COLOURS.get(str(e.meta.get("interface_kind")), (31, 119, 180)), np.uint8)
+            c = np.array(
+                INTERFACE_COLOURS.get(str(e.meta.get("interface_kind")), (31, 119, 180)), np.uint8
+            )
         else:
             c = SUCCESS_COLOUR if e.success else FAILURE_COLOUR
         segs.append(s)
@@ -134,8 +154,9 @@ def fit_into_cube(points: np.ndarray, half: float) -> np.ndarray:
     return p[:, :3].astype(np.float32)
 
 
-def command_points(episodes: Sequence[Episode], max_points: int = 4000, seed: int = 0
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def command_points(
+    episodes: Sequence[Episode], max_points: int = 4000, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """A fixed random subsample of all commands (M, D) and the intended goal of each (M,)."""
     if not episodes:
         return np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
@@ -186,7 +207,7 @@ def episode_latents(agent, episodes: Sequence[Episode], chunk: int = 256) -> np.
         return np.zeros((0, agent.cfg.latent_dim), np.float32)
     out = []
     for i in range(0, len(episodes), chunk):
-        part = list(episodes[i:i + chunk])
+        part = list(episodes[i : i + chunk])
         tt = TrajectoryTensors.from_episodes(part, agent.cfg, t_max=max(e.length for e in part))
         out.append(full_embedding(embed_trajectories(agent, tt), tt.lengths).numpy())
     return np.concatenate(out, axis=0).astype(np.float32)

@@ -11,15 +11,27 @@ from pathlib import Path
 
 CHROMIUM = os.environ.get("ORBIT_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-    "--disable-sync", "--no-first-run",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
     # software WebGL for the viser canvas
-    "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
 ]
 
 
-def capture(url: str, path: str | Path, width: int = 1600, height: int = 1000, settle_s: float = 6.0,
-            timeout_s: float = 60.0) -> dict:
+def capture(
+    url: str,
+    path: str | Path,
+    width: int = 1600,
+    height: int = 1000,
+    settle_s: float = 6.0,
+    timeout_s: float = 60.0,
+) -> dict:
     """Load `url`, wait for the WebGL canvas and `settle_s` for the scene to stream, save a PNG.
 
     Returns {"path", "canvas": (w, h), "webgl": bool}.
@@ -44,15 +56,17 @@ def capture(url: str, path: str | Path, width: int = 1600, height: int = 1000, s
                            cs.sort((a, b) => b.width * b.height - a.width * a.height);
                            const c = cs[0];
                            const gl = c.getContext('webgl2') || c.getContext('webgl');
-                           return {w: c.width, h: c.height, webgl: !!gl}; }""")
+                           return {w: c.width, h: c.height, webgl: !!gl}; }"""
+            )
             page.screenshot(path=str(out))
         finally:
             browser.close()
     return {"path": str(out), "canvas": (info["w"], info["h"]), "webgl": bool(info["webgl"])}
 
 
-def drive_live_episodes(feed, ckpt: str | Path, participant: int = 3, episodes: int = 3,
-                        seed: int = 0) -> list[dict]:
+def drive_live_episodes(
+    feed, ckpt: str | Path, participant: int = 3, episodes: int = 3, seed: int = 0
+) -> list[dict]:
     """Feed the monitor the way the live server does: step ORBIT episodes one control tick at a
     time (a recorded-gaze user, the checkpoint's policy) and push every state into `feed`.
 
@@ -85,10 +99,19 @@ def drive_live_episodes(feed, ckpt: str | Path, participant: int = 3, episodes: 
         was_done = env.done.copy()
         states, success, done = env.step(actions)
         for i in np.flatnonzero(~was_done):
-            feed.push(f"demo-{i}", states[i], t=t, goal=int(env.goals[i]), latency_ms=ms,
-                      done=bool(done[i]), success=bool(env.succeeded[i]))
-    return [{"goal": int(env.goals[i]), "steps": int(env.steps[i]), "success": bool(env.succeeded[i])}
-            for i in range(episodes)]
+            feed.push(
+                f"demo-{i}",
+                states[i],
+                t=t,
+                goal=int(env.goals[i]),
+                latency_ms=ms,
+                done=bool(done[i]),
+                success=bool(env.succeeded[i]),
+            )
+    return [
+        {"goal": int(env.goals[i]), "steps": int(env.steps[i]), "success": bool(env.succeeded[i])}
+        for i in range(episodes)
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -102,7 +125,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--db", required=True)
     ap.add_argument("--ckpt", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--participant", type=int, default=3, help="X2T recording for the live episodes")
+    ap.add_argument(
+        "--participant", type=int, default=3, help="X2T recording for the live episodes"
+    )
     ap.add_argument("--live-episodes", type=int, default=3)
     args = ap.parse_args(argv)
     feed = LiveFeed()

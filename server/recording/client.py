@@ -19,17 +19,26 @@ from typing import Any
 import httpx
 import numpy as np
 
-DIRECTION_VECTORS = {"right": (1.0, 0.0), "top": (0.0, 1.0), "left": (-1.0, 0.0), "bottom": (0.0, -1.0)}
+DIRECTION_VECTORS = {
+    "right": (1.0, 0.0),
+    "top": (0.0, 1.0),
+    "left": (-1.0, 0.0),
+    "bottom": (0.0, -1.0),
+}
 ACTION_DIRECTION = {0: "right", 1: "top", 2: "left", 3: "bottom"}
 
 
 def ws_url(base_url: str, secret: str) -> str:
     base = base_url.rstrip("/")
-    return base.replace("http://", "ws://", 1).replace("https://", "wss://", 1) + f"/ws/participant/{secret}"
+    return (
+        base.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
+        + f"/ws/participant/{secret}"
+    )
 
 
-async def register_participant(base_url: str, token: str, study_name: str, protocol: dict | str,
-                               code: str = "P01") -> dict[str, Any]:
+async def register_participant(
+    base_url: str, token: str, study_name: str, protocol: dict | str, code: str = "P01"
+) -> dict[str, Any]:
     """Create a study with `protocol` and register one participant; returns the API's answer
     (secret, link, order, ...) plus ``study_id``."""
     auth = {"Authorization": f"Bearer {token}"}
@@ -69,8 +78,9 @@ class ParticipantClient:
     async def connect(self) -> ParticipantClient:
         from websockets.asyncio.client import connect
 
-        self.ws = await connect(self.url, max_size=self.max_size, open_timeout=30, ping_interval=None,
-                                compression=None)
+        self.ws = await connect(
+            self.url, max_size=self.max_size, open_timeout=30, ping_interval=None, compression=None
+        )
         self.closed.clear()
         self._reader = asyncio.create_task(self._read())
         return self
@@ -132,7 +142,9 @@ class ParticipantClient:
                     return i, self.log[i]
                 i += 1
             if self.closed.is_set():
-                raise ConnectionError(f"socket closed ({self.close_code}) while waiting; last: {self.log[-3:]}")
+                raise ConnectionError(
+                    f"socket closed ({self.close_code}) while waiting; last: {self.log[-3:]}"
+                )
             left = deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutError(f"no matching message in {timeout} s; last: {self.log[-3:]}")
@@ -184,8 +196,14 @@ class GazeActor:
                 self._cache[key] = testing.encode_jpeg(frame, self.quality)
             else:
                 vec = DIRECTION_VECTORS.get(look, (0.0, 0.0))
-                self._cache[key] = testing.jpeg(quality=self.quality, size=self.size, scale=self.scale,
-                                                gaze=testing.image_gaze(vec), noise=self.noise, seed=var)
+                self._cache[key] = testing.jpeg(
+                    quality=self.quality,
+                    size=self.size,
+                    scale=self.scale,
+                    gaze=testing.image_gaze(vec),
+                    noise=self.noise,
+                    seed=var,
+                )
         return self._cache[key]
 
     @staticmethod
@@ -213,8 +231,13 @@ class ScriptedParticipant:
     """Goes through the protocol like a cooperative person: calibrate when asked, start each
     episode, look toward the goal, answer surveys. Frames are paced at `fps` (0 = as fast as acks)."""
 
-    def __init__(self, client: ParticipantClient, actor: GazeActor | None = None, fps: float = 15.0,
-                 away_every: int = 0) -> None:
+    def __init__(
+        self,
+        client: ParticipantClient,
+        actor: GazeActor | None = None,
+        fps: float = 15.0,
+        away_every: int = 0,
+    ) -> None:
         self.c = client
         self.actor = actor or GazeActor()
         self.fps = fps
@@ -235,7 +258,7 @@ class ScriptedParticipant:
 
     def _absorb(self) -> None:
         """Read the messages that arrived since last time and update what we know."""
-        for m in self.c.log[self._cursor:]:
+        for m in self.c.log[self._cursor :]:
             if self.stop_on is not None and self.stopped_on is None and self.stop_on(m):
                 self.stopped_on = m
             k = m.get("type")
@@ -279,9 +302,14 @@ class ScriptedParticipant:
             await self.c.send_json({"type": "start"})
         elif self.stage == "survey" and self.survey is not None:
             self.stage = "surveying?"
-            await self.c.send_json({"type": "survey", "phase": self.survey["phase"],
-                                    "likert": [4] * len(self.survey["likert"]),
-                                    "text": ["scripted"] * len(self.survey["text"])})
+            await self.c.send_json(
+                {
+                    "type": "survey",
+                    "phase": self.survey["phase"],
+                    "likert": [4] * len(self.survey["likert"]),
+                    "text": ["scripted"] * len(self.survey["text"]),
+                }
+            )
         return True
 
     def _look(self) -> str | None:
@@ -293,8 +321,13 @@ class ScriptedParticipant:
             return self.actor.toward_goal(self.agent, self.goal_index)
         return self.look
 
-    async def run(self, max_episodes: int | None = None, deadline: float | None = None,
-                  stop: asyncio.Event | None = None, stop_on: Any = None) -> RunStats:
+    async def run(
+        self,
+        max_episodes: int | None = None,
+        deadline: float | None = None,
+        stop: asyncio.Event | None = None,
+        stop_on: Any = None,
+    ) -> RunStats:
         """Stream frames until the protocol is done, `max_episodes` ended, the deadline, stop,
         or a server message for which stop_on(message) is true (nothing is sent after it)."""
         self.stop_on = stop_on
@@ -306,7 +339,11 @@ class ScriptedParticipant:
                 break
             if deadline is not None and time.monotonic() > deadline:
                 break
-            if max_episodes is not None and len(self.stats.episodes) >= max_episodes and not self.in_episode:
+            if (
+                max_episodes is not None
+                and len(self.stats.episodes) >= max_episodes
+                and not self.in_episode
+            ):
                 break
             if not await self._next_action():
                 break

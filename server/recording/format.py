@@ -104,8 +104,9 @@ class Recording:
         try:
             return self.frames[event["sha"]]
         except KeyError:
-            raise RecordingError(f"{self.path}: frame {event.get('seq')} refers to missing data "
-                                 f"{event.get('sha')!r}") from None
+            raise RecordingError(
+                f"{self.path}: frame {event.get('seq')} refers to missing data {event.get('sha')!r}"
+            ) from None
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -117,8 +118,10 @@ def read_recording(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: cannot read recording ({e.strerror})") from None
     if not blob.startswith(MAGIC):
         if blob.startswith(b"ORBITREC"):
-            raise RecordingError(f"{path}: recording format {blob[8:9]!r} is not supported "
-                                 f"(this reader knows version {FORMAT_VERSION})")
+            raise RecordingError(
+                f"{path}: recording format {blob[8:9]!r} is not supported "
+                f"(this reader knows version {FORMAT_VERSION})"
+            )
         raise RecordingError(f"{path}: not an ORBIT recording (bad magic)")
     pos, records, frames, truncated = len(MAGIC), [], {}, False
     while pos < len(blob):
@@ -132,7 +135,7 @@ def read_recording(path: str | Path) -> Recording:
             truncated = True
             break
         try:
-            rec = json.loads(blob[pos + 4:pos + 4 + n])
+            rec = json.loads(blob[pos + 4 : pos + 4 + n])
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise RecordingError(f"{path}: corrupt record at byte {pos}: {e}") from None
         pos += 4 + n
@@ -141,13 +144,15 @@ def read_recording(path: str | Path) -> Recording:
             if pos + nbytes > len(blob):
                 truncated = True
                 break
-            frames[rec["sha"]] = blob[pos:pos + nbytes]
+            frames[rec["sha"]] = blob[pos : pos + nbytes]
             pos += nbytes
         records.append(rec)
     if not records or records[0].get("kind") != "header":
         raise RecordingError(f"{path}: the first record is not a header")
     header = records[0]
     if header.get("format_version") != FORMAT_VERSION:
-        raise RecordingError(f"{path}: recording format version {header.get('format_version')!r} "
-                             f"is not supported (this reader knows {FORMAT_VERSION})")
+        raise RecordingError(
+            f"{path}: recording format version {header.get('format_version')!r} "
+            f"is not supported (this reader knows {FORMAT_VERSION})"
+        )
     return Recording(path, header, records[1:], frames, truncated)

@@ -62,11 +62,21 @@ class SessionRecorder:
     def disconnected(self, t: float) -> None:
         self._write({"kind": "disconnect", "t": t, "wall": time.time()})
 
-    def frame(self, seq: int, t: float, done: float, data: bytes, status: str,
-              features: np.ndarray | None) -> None:
+    def frame(
+        self, seq: int, t: float, done: float, data: bytes, status: str, features: np.ndarray | None
+    ) -> None:
         """A frame whose processing finished (status ok | no_face | invalid_frame)."""
-        self._write({"kind": "frame", "seq": seq, "t": t, "done": done, "status": status,
-                     "features": features_b64(features)}, data)
+        self._write(
+            {
+                "kind": "frame",
+                "seq": seq,
+                "t": t,
+                "done": done,
+                "status": status,
+                "features": features_b64(features),
+            },
+            data,
+        )
 
     def frame_skipped(self, seq: int, t: float, status: str, nbytes: int) -> None:
         """A frame answered at once (dropped while busy, or too large): it changed nothing."""
@@ -102,13 +112,27 @@ def open_recorder(ctx: Any, ref: Any, protocol: Any) -> SessionRecorder | None:
     header = {
         "created": datetime.now(timezone.utc).isoformat(),
         "protocol": protocol.model_dump(mode="json"),
-        "participant": {"code": ref.code, "study_id": ref.study_id, "index": ref.index,
-                        "order": list(ref.order)},
-        "seeds": {"protocol_seed": protocol.seed,
-                  "episode_seed": "SeedSequence([protocol.seed, crc32(code), block, attempt])"},
-        "settings": {k: getattr(settings, k, None) for k in (
-            "control_hz", "stale_features_s", "max_frame_bytes", "featurizer", "control_clock",
-            "inter_episode_s")},
+        "participant": {
+            "code": ref.code,
+            "study_id": ref.study_id,
+            "index": ref.index,
+            "order": list(ref.order),
+        },
+        "seeds": {
+            "protocol_seed": protocol.seed,
+            "episode_seed": "SeedSequence([protocol.seed, crc32(code), block, attempt])",
+        },
+        "settings": {
+            k: getattr(settings, k, None)
+            for k in (
+                "control_hz",
+                "stale_features_s",
+                "max_frame_bytes",
+                "featurizer",
+                "control_clock",
+                "inter_episode_s",
+            )
+        },
         "software": _versions(),
     }
     try:

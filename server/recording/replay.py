@@ -36,7 +36,9 @@ from server.recording.recorder import features_from_b64
 
 IGNORED_KINDS = frozenset({"policy", "loading", "pong", "frame_ack"})
 """Not compared: fine-tuning results arrive whenever the worker finishes (wall time)."""
-IGNORED_FIELDS = frozenset({"_rx", "v", "ms", "server_time", "episode_id", "calibration_id", "study_id"})
+IGNORED_FIELDS = frozenset(
+    {"_rx", "v", "ms", "server_time", "episode_id", "calibration_id", "study_id"}
+)
 """Database ids and timings differ between databases and machines by design."""
 WELCOME_SETTINGS = ("control_hz", "inter_episode_s")
 """Server settings the welcome reports that do not change a client-clocked session's steps
@@ -127,8 +129,11 @@ def _norm(msg: dict[str, Any]) -> dict[str, Any]:
 def settings_differences(expected: list[dict], got: list[dict]) -> list[str]:
     e = next((m for m in expected if m.get("type") == "welcome"), {})
     g = next((m for m in got if m.get("type") == "welcome"), {})
-    return [f"server setting {k}: recorded {e.get(k)!r}, replay server {g.get(k)!r} (does not change the steps)"
-            for k in WELCOME_SETTINGS if e and g and e.get(k) != g.get(k)]
+    return [
+        f"server setting {k}: recorded {e.get(k)!r}, replay server {g.get(k)!r} (does not change the steps)"
+        for k in WELCOME_SETTINGS
+        if e and g and e.get(k) != g.get(k)
+    ]
 
 
 def _diff(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
@@ -177,7 +182,9 @@ def _signature(m: dict[str, Any]) -> tuple:
     return (k,)
 
 
-def compare_messages(expected: list[dict], got: list[dict], segment: int, limit: int) -> tuple[list[Mismatch], int]:
+def compare_messages(
+    expected: list[dict], got: list[dict], segment: int, limit: int
+) -> tuple[list[Mismatch], int]:
     """Align the two streams (difflib on message signatures, so one extra or missing message
     does not shift every later one), then compare aligned messages field by field."""
     import difflib
@@ -197,25 +204,46 @@ def compare_messages(expected: list[dict], got: list[dict], segment: int, limit:
     def where(i: int, msg: dict) -> str:
         return f"connection {segment} message {i}: " + _where(ctx, msg)
 
-    sm = difflib.SequenceMatcher(None, [_signature(m) for m in exp], [_signature(m) for m in rep], autojunk=False)
+    sm = difflib.SequenceMatcher(
+        None, [_signature(m) for m in exp], [_signature(m) for m in rep], autojunk=False
+    )
     for op, i1, i2, j1, j2 in sm.get_opcodes():
-        pairs = list(zip(range(i1, i2), range(j1, j2), strict=False)) if op in ("equal", "replace") else []
+        pairs = (
+            list(zip(range(i1, i2), range(j1, j2), strict=False))
+            if op in ("equal", "replace")
+            else []
+        )
         for i, j in pairs:
             diffs = _diff(exp[i], rep[j])
             w = where(i, exp[i])
             if diffs:
-                note(i, Mismatch(w, ", ".join(p or "message" for p, _, _ in diffs[:6]),
-                                 {p: x for p, x, _ in diffs[:6]}, {p: y for p, _, y in diffs[:6]}))
+                note(
+                    i,
+                    Mismatch(
+                        w,
+                        ", ".join(p or "message" for p, _, _ in diffs[:6]),
+                        {p: x for p, x, _ in diffs[:6]},
+                        {p: y for p, _, y in diffs[:6]},
+                    ),
+                )
         for i in range(i1 + len(pairs), i2):
             note(i, Mismatch(where(i, exp[i]), "missing in replay", exp[i], None))
         for j in range(j1 + len(pairs), j2):
-            note(j, Mismatch(f"connection {segment} replay message {j}: " + _where(ctx, rep[j]),
-                             "extra in replay", None, rep[j]))
+            note(
+                j,
+                Mismatch(
+                    f"connection {segment} replay message {j}: " + _where(ctx, rep[j]),
+                    "extra in replay",
+                    None,
+                    rep[j],
+                ),
+            )
     return out, total
 
 
-def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit: int,
-                  killed: bool = False) -> dict[str, Any]:
+def compare_store(
+    db_url: str, code: str, expected: list[dict[str, Any]], limit: int, killed: bool = False
+) -> dict[str, Any]:
     """The replay's stored episodes (status, length, actions, commands) vs the recording's.
     `killed`: the original server died mid-session (no final disconnect), so the episode it was
     running has no episode_end in the recording (its own store kept it as aborted, steps and
@@ -226,24 +254,35 @@ def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit:
     mismatches: list[Mismatch] = []
     total = 0
     with EpisodeStore(db_url) as store:
-        pids = [p["id"] for p in list_participants(store) if p["label"] == code and p["kind"] == "human"]
+        pids = [
+            p["id"] for p in list_participants(store) if p["label"] == code and p["kind"] == "human"
+        ]
         sids = [s["id"] for s in list_sessions(store, participant_ids=pids)]
         ids = store.episode_ids(session_ids=sids, status=("complete", "aborted")) if sids else []
         stored = [(i, store.get_episode(i)) for i in sorted(ids)]
         n_cal = sum(len(store.calibrations(s)) for s in sids)
-    if killed and len(stored) == len(expected) + 1 and stored[-1][1].meta.get("status") == "aborted":
+    if (
+        killed
+        and len(stored) == len(expected) + 1
+        and stored[-1][1].meta.get("status") == "aborted"
+    ):
         stored = stored[:-1]
     for k in range(max(len(stored), len(expected))):
         if k >= len(stored) or k >= len(expected):
             total += 1
             if len(mismatches) < limit:
-                mismatches.append(Mismatch(f"stored episode {k}", "missing" if k >= len(stored) else "extra"))
+                mismatches.append(
+                    Mismatch(f"stored episode {k}", "missing" if k >= len(stored) else "extra")
+                )
             continue
         _, ep = stored[k]
         exp = expected[k]
         status = ep.meta.get("status", exp["status"])
-        checks = [("length", exp["steps"], int(len(ep.actions))), ("success", exp["success"], bool(ep.success)),
-                  ("status", exp["status"], status)]
+        checks = [
+            ("length", exp["steps"], int(len(ep.actions))),
+            ("success", exp["success"], bool(ep.success)),
+            ("status", exp["status"], status),
+        ]
         for what, a, b in checks:
             if a != b:
                 total += 1
@@ -254,20 +293,35 @@ def compare_store(db_url: str, code: str, expected: list[dict[str, Any]], limit:
             if int(ep.actions[t]) != exp["actions"][t]:
                 total += 1
                 if len(mismatches) < limit:
-                    mismatches.append(Mismatch(f"stored episode {k} step {t}", "action",
-                                               exp["actions"][t], int(ep.actions[t])))
+                    mismatches.append(
+                        Mismatch(
+                            f"stored episode {k} step {t}",
+                            "action",
+                            exp["actions"][t],
+                            int(ep.actions[t]),
+                        )
+                    )
             c = exp["commands"][t]
             if c is not None:
                 err = float(np.max(np.abs(np.asarray(ep.commands[t], np.float32) - c)))
                 if err > FEATURE_TOL:
                     total += 1
                     if len(mismatches) < limit:
-                        mismatches.append(Mismatch(f"stored episode {k} step {t}",
-                                                   f"command (gaze features) max |diff| {err:.3g}"))
-    return {"episodes_expected": len(expected), "episodes_stored": len(stored), "calibrations_stored": n_cal,
-            "steps_expected": sum(len(e["actions"]) for e in expected),
-            "steps_stored": sum(len(ep.actions) for _, ep in stored),
-            "mismatch_count": total, "mismatches": [m.to_dict() for m in mismatches]}
+                        mismatches.append(
+                            Mismatch(
+                                f"stored episode {k} step {t}",
+                                f"command (gaze features) max |diff| {err:.3g}",
+                            )
+                        )
+    return {
+        "episodes_expected": len(expected),
+        "episodes_stored": len(stored),
+        "calibrations_stored": n_cal,
+        "steps_expected": sum(len(e["actions"]) for e in expected),
+        "steps_stored": sum(len(ep.actions) for _, ep in stored),
+        "mismatch_count": total,
+        "mismatches": [m.to_dict() for m in mismatches],
+    }
 
 
 def replay_protocol(rec: Recording) -> dict[str, Any]:
@@ -281,7 +335,9 @@ def replay_protocol(rec: Recording) -> dict[str, Any]:
     return proto
 
 
-async def _play(rec: Recording, base_url: str, token: str, speed: str, study_name: str) -> dict[str, Any]:
+async def _play(
+    rec: Recording, base_url: str, token: str, speed: str, study_name: str
+) -> dict[str, Any]:
     code = rec.header["participant"]["code"]
     reg = await register_participant(base_url, token, study_name, replay_protocol(rec), code=code)
     url = ws_url(base_url, reg["secret"])
@@ -317,18 +373,29 @@ async def _play(rec: Recording, base_url: str, token: str, speed: str, study_nam
                 await client.send_json({"type": "clock", "t": ev["t"], "done": ev["done"]})
                 await client.frame(rec.frame_bytes(ev))
                 sent["frames"] += 1
-            wrong = [m for m in client.log if m.get("type") == "error" and m.get("code") == "wrong_mode"]
+            wrong = [
+                m for m in client.log if m.get("type") == "error" and m.get("code") == "wrong_mode"
+            ]
             if wrong:
-                raise RuntimeError(f"the server at {base_url} does not run control_clock = 'client': "
-                                   f"{wrong[0]['message']}")
+                raise RuntimeError(
+                    f"the server at {base_url} does not run control_clock = 'client': "
+                    f"{wrong[0]['message']}"
+                )
         finally:
             await client.close()
         logs.append(client.log[:received])
     return {"participant": reg, "logs": logs, "segments": segments, "sent": sent}
 
 
-def replay(path: str | Path, against: str | None = None, token: str | None = None, speed: str = "max",
-           ckpt: Path | None = None, max_mismatches: int = 50, keep_dir: Path | None = None) -> dict[str, Any]:
+def replay(
+    path: str | Path,
+    against: str | None = None,
+    token: str | None = None,
+    speed: str = "max",
+    ckpt: Path | None = None,
+    max_mismatches: int = 50,
+    keep_dir: Path | None = None,
+) -> dict[str, Any]:
     """Replay one recording; returns the report (``match`` is True when nothing differs)."""
     if speed not in ("max", "recorded"):
         raise ValueError(f"--speed must be 'recorded' or 'max', got {speed!r}")
@@ -337,11 +404,22 @@ def replay(path: str | Path, against: str | None = None, token: str | None = Non
     study_name = f"replay-{Path(path).stem[:40]}-{secrets.token_hex(3)}"
     warnings: list[str] = []
     if rec.truncated:
-        warnings.append("the recording ends inside a record (server killed?): replaying what is complete")
-    first = next((ev["msg"] for ev in rec.events if ev["kind"] == "sent" and ev["msg"]["type"] == "progress"), None)
+        warnings.append(
+            "the recording ends inside a record (server killed?): replaying what is complete"
+        )
+    first = next(
+        (
+            ev["msg"]
+            for ev in rec.events
+            if ev["kind"] == "sent" and ev["msg"]["type"] == "progress"
+        ),
+        None,
+    )
     if first and (first.get("block", 0) != 0 or first.get("episodes_done", 0) != 0):
-        warnings.append("the recording starts mid-protocol (the participant had progress before): a fresh "
-                        "participant cannot reproduce its first messages")
+        warnings.append(
+            "the recording starts mid-protocol (the participant had progress before): a fresh "
+            "participant cannot reproduce its first messages"
+        )
     store_report: dict[str, Any] | None = None
     if against is None:
         from server.recording.serving import ServerThread
@@ -353,20 +431,32 @@ def replay(path: str | Path, against: str | None = None, token: str | None = Non
         root.mkdir(parents=True, exist_ok=True)
         db_url = f"sqlite:///{root / 'replay.db'}"
         token = secrets.token_urlsafe(18)
-        settings = Settings(db_url=db_url, token=token, port=0, runs_dir=root / "runs", ckpt=ckpt,
-                            control_clock="client", control_hz=float(rs.get("control_hz") or 5.5),
-                            stale_features_s=float(rs.get("stale_features_s") or 1.0),
-                            max_frame_bytes=int(rs.get("max_frame_bytes") or 2_000_000),
-                            featurizer=str(rs.get("featurizer") or "appearance"),
-                            inter_episode_s=float(rs.get("inter_episode_s", 1.5)))
+        settings = Settings(
+            db_url=db_url,
+            token=token,
+            port=0,
+            runs_dir=root / "runs",
+            ckpt=ckpt,
+            control_clock="client",
+            control_hz=float(rs.get("control_hz") or 5.5),
+            stale_features_s=float(rs.get("stale_features_s") or 1.0),
+            max_frame_bytes=int(rs.get("max_frame_bytes") or 2_000_000),
+            featurizer=str(rs.get("featurizer") or "appearance"),
+            inter_episode_s=float(rs.get("inter_episode_s", 1.5)),
+        )
         try:
             with ServerThread(settings) as srv:
                 played = asyncio.run(_play(rec, srv.base_url, token, speed, study_name))
             # The server died during the last connection if no disconnect follows its connect.
             marks = [e["kind"] for e in rec.events if e["kind"] in ("connect", "disconnect")]
             killed = bool(marks) and marks[-1] == "connect"
-            store_report = compare_store(db_url, rec.header["participant"]["code"], expected_episodes(rec),
-                                         max_mismatches, killed=killed)
+            store_report = compare_store(
+                db_url,
+                rec.header["participant"]["code"],
+                expected_episodes(rec),
+                max_mismatches,
+                killed=killed,
+            )
         finally:
             tmp.cleanup()
         target = "in-process server, fresh temporary SQLite database"
@@ -392,12 +482,25 @@ def replay(path: str | Path, against: str | None = None, token: str | None = Non
     states_got = sum(m.get("type") == "state" for log in played["logs"] for m in log)
     match = total == 0 and (store_report is None or store_report["mismatch_count"] == 0)
     return {
-        "recording": str(path), "format_version": rec.header["format_version"],
-        "protocol": rec.protocol.get("name"), "participant": rec.header["participant"]["code"],
-        "target": target, "speed": speed, "events": counts, "connections": len(played["segments"]),
-        "sent": played["sent"], "warnings": warnings,
-        "messages": {"expected": n_exp, "replayed": n_got, "steps_expected": states_expected,
-                     "steps_replayed": states_got, "mismatch_count": total,
-                     "mismatches": [m.to_dict() for m in mismatches]},
-        "store": store_report, "match": match, "seconds": round(time.monotonic() - t0, 2),
+        "recording": str(path),
+        "format_version": rec.header["format_version"],
+        "protocol": rec.protocol.get("name"),
+        "participant": rec.header["participant"]["code"],
+        "target": target,
+        "speed": speed,
+        "events": counts,
+        "connections": len(played["segments"]),
+        "sent": played["sent"],
+        "warnings": warnings,
+        "messages": {
+            "expected": n_exp,
+            "replayed": n_got,
+            "steps_expected": states_expected,
+            "steps_replayed": states_got,
+            "mismatch_count": total,
+            "mismatches": [m.to_dict() for m in mismatches],
+        },
+        "store": store_report,
+        "match": match,
+        "seconds": round(time.monotonic() - t0, 2),
     }

@@ -40,8 +40,12 @@ BIG_FRAME_BYTES = 20 * 1024 * 1024
 
 def drill_protocol(episodes: int = 1000, max_steps: int = 15) -> dict[str, Any]:
     return {
-        "name": "robustness_drill", "domain": "nav", "seed": 5, "max_steps": max_steps,
-        "calibrate_at_start": True, "counterbalance": False,
+        "name": "robustness_drill",
+        "domain": "nav",
+        "seed": 5,
+        "max_steps": max_steps,
+        "calibrate_at_start": True,
+        "counterbalance": False,
         "calibration": {"frames_per_target": 4, "settle_s": 0.1},
         "phases": [{"id": "A", "interface": "directional", "episodes": episodes, "survey": False}],
     }
@@ -60,16 +64,28 @@ def malformed_messages(rng: random.Random, jpeg: bytes) -> list[tuple[str, str |
         ("json_array", json.dumps([1, 2, {"type": "start"}])),
         ("json_number", str(rng.random())),
         ("json_null", "null"),
-        ("unknown_type", json.dumps({"type": rng.choice(["jump", "admin", "drop_table", "", None, 7])})),
+        (
+            "unknown_type",
+            json.dumps({"type": rng.choice(["jump", "admin", "drop_table", "", None, 7])}),
+        ),
         ("missing_type", json.dumps({"phase": "A"})),
         ("wrong_version", json.dumps({"type": "start", "v": rng.choice([0, 2, "1", None])})),
         ("extra_field", json.dumps({"type": "start", "evil": True})),
-        ("bad_fields", json.dumps({"type": "survey", "phase": "A", "likert": ["x", 99], "text": [1]})),
+        (
+            "bad_fields",
+            json.dumps({"type": "survey", "phase": "A", "likert": ["x", 99], "text": [1]}),
+        ),
         ("bad_ping", json.dumps({"type": "ping", "t": "yesterday"})),
         ("nan_clock", '{"type": "clock", "t": NaN}'),
         ("clock_in_wall_mode", json.dumps({"type": "tick", "t": 1.0})),
-        ("huge_text", json.dumps({"type": "survey", "phase": "A", "likert": [1], "text": ["x" * 200_000]})),
-        ("out_of_order_survey", json.dumps({"type": "survey", "phase": "A", "likert": [1], "text": []})),
+        (
+            "huge_text",
+            json.dumps({"type": "survey", "phase": "A", "likert": [1], "text": ["x" * 200_000]}),
+        ),
+        (
+            "out_of_order_survey",
+            json.dumps({"type": "survey", "phase": "A", "likert": [1], "text": []}),
+        ),
         ("out_of_order_reward", json.dumps({"type": "reward"})),
     ]
     binaries = [
@@ -81,17 +97,44 @@ def malformed_messages(rng: random.Random, jpeg: bytes) -> list[tuple[str, str |
     return texts + binaries
 
 
-async def _expect_answer(c: ParticipantClient, n0: int, binary: bool, timeout: float) -> dict[str, Any]:
+async def _expect_answer(
+    c: ParticipantClient, n0: int, binary: bool, timeout: float
+) -> dict[str, Any]:
     if binary:
         return (await c.wait_type("frame_ack", n0, timeout))[1]
-    return (await c.wait_for(lambda m: m.get("type") in ("error", "pong", "progress", "calibration_target",
-                                                          "episode_start", "survey_saved"), n0, timeout))[1]
+    return (
+        await c.wait_for(
+            lambda m: (
+                m.get("type")
+                in (
+                    "error",
+                    "pong",
+                    "progress",
+                    "calibration_target",
+                    "episode_start",
+                    "survey_saved",
+                )
+            ),
+            n0,
+            timeout,
+        )
+    )[1]
 
 
-async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, big_every: int = 1000,
-                     good_fps: float = 15.0, min_good_episodes: int = 2, log: Any = print) -> dict[str, Any]:
+async def fuzz_async(
+    base_url: str,
+    token: str,
+    n_messages: int,
+    seed: int = 0,
+    big_every: int = 1000,
+    good_fps: float = 15.0,
+    min_good_episodes: int = 2,
+    log: Any = print,
+) -> dict[str, Any]:
     rng = random.Random(seed)
-    reg = await register_participant(base_url, token, f"fuzz-{secrets.token_hex(3)}", drill_protocol(), "GOOD")
+    reg = await register_participant(
+        base_url, token, f"fuzz-{secrets.token_hex(3)}", drill_protocol(), "GOOD"
+    )
     bad_reg = await add_participant(base_url, token, reg["study_id"], "FUZZ")
     actor = GazeActor()
     jpeg = actor.jpeg("right")
@@ -164,8 +207,10 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
                 bad = await ParticipantClient(bad_url).connect()
                 await bad.wait_type("progress")
         if sent % 2000 == 0:
-            log(f"fuzz: {sent}/{n_messages} sent, {sum(unanswered.values())} unanswered, "
-                f"good participant {len(good_p.stats.episodes)} episodes")
+            log(
+                f"fuzz: {sent}/{n_messages} sent, {sum(unanswered.values())} unanswered, "
+                f"good participant {len(good_p.stats.episodes)} episodes"
+            )
     fuzz_s = time.monotonic() - t0
     # The fuzzed session goes on: it still answers a ping and reports its stage.
     await bad.flush()
@@ -181,15 +226,33 @@ async def fuzz_async(base_url: str, token: str, n_messages: int, seed: int = 0, 
     await good.flush()
     await good.close()
     await bad.close()
-    return {"messages": sent, "fuzz_seconds": round(fuzz_s, 2), "answered": dict(answered),
-            "unanswered": dict(unanswered), "answers": {k: dict(v) for k, v in answers.items()},
-            "examples": examples, "big_frames": {"sent": big["sent"], "outcome": dict(big["outcome"]),
-                                                 "reconnected": big["reconnected"]},
-            "fuzzed_session_after": {"stage": prog.get("stage"),
-                                     "episodes": [{k: e.get(k) for k in ("status", "steps", "success")}
-                                                  for e in after_stats.episodes]},
-            "good": {"code": "GOOD", "episodes_seen": [e for e in stats.episodes], "frames": stats.frames,
-                     "errors": stats.errors, "acks": stats.acks, "log": good.log}}
+    return {
+        "messages": sent,
+        "fuzz_seconds": round(fuzz_s, 2),
+        "answered": dict(answered),
+        "unanswered": dict(unanswered),
+        "answers": {k: dict(v) for k, v in answers.items()},
+        "examples": examples,
+        "big_frames": {
+            "sent": big["sent"],
+            "outcome": dict(big["outcome"]),
+            "reconnected": big["reconnected"],
+        },
+        "fuzzed_session_after": {
+            "stage": prog.get("stage"),
+            "episodes": [
+                {k: e.get(k) for k in ("status", "steps", "success")} for e in after_stats.episodes
+            ],
+        },
+        "good": {
+            "code": "GOOD",
+            "episodes_seen": [e for e in stats.episodes],
+            "frames": stats.frames,
+            "errors": stats.errors,
+            "acks": stats.acks,
+            "log": good.log,
+        },
+    }
 
 
 def stored_episodes(db: Path, code: str) -> list[dict[str, Any]]:
@@ -199,15 +262,26 @@ def stored_episodes(db: Path, code: str) -> list[dict[str, Any]]:
         rows = con.execute(
             "SELECT e.id, e.status, e.length, e.meta, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) "
             "FROM episodes e JOIN sessions s ON s.id = e.session_id JOIN participants p ON p.id = s.participant_id "
-            "WHERE p.label = ? ORDER BY e.id", (code,)).fetchall()
+            "WHERE p.label = ? ORDER BY e.id",
+            (code,),
+        ).fetchall()
     finally:
         con.close()
     out = []
     for eid, status, length, meta, nsteps in rows:
         m = json.loads(meta) if isinstance(meta, str) else (meta or {})
-        out.append({"id": eid, "status": status, "length": length, "steps_rows": nsteps,
-                    "block": m.get("block"), "episode_index": m.get("episode_index"), "seed": m.get("seed"),
-                    "abort_reason": m.get("abort_reason")})
+        out.append(
+            {
+                "id": eid,
+                "status": status,
+                "length": length,
+                "steps_rows": nsteps,
+                "block": m.get("block"),
+                "episode_index": m.get("episode_index"),
+                "seed": m.get("seed"),
+                "abort_reason": m.get("abort_reason"),
+            }
+        )
     return out
 
 
@@ -232,14 +306,27 @@ def steps_check(log: list[dict[str, Any]], rows: list[dict[str, Any]]) -> dict[s
             played[int(m["episode_id"])] = steps
     by_id = {r["id"]: r for r in rows}
     missing = [i for i in played if i not in by_id]
-    wrong = [i for i, n in played.items() if i in by_id and not (by_id[i]["length"] == by_id[i]["steps_rows"] == n)]
-    return {"episodes_completed_seen": len(played), "steps_played": sum(played.values()),
-            "steps_stored": sum(by_id[i]["steps_rows"] for i in played if i in by_id),
-            "missing_episodes": missing, "episodes_with_wrong_steps": wrong}
+    wrong = [
+        i
+        for i, n in played.items()
+        if i in by_id and not (by_id[i]["length"] == by_id[i]["steps_rows"] == n)
+    ]
+    return {
+        "episodes_completed_seen": len(played),
+        "steps_played": sum(played.values()),
+        "steps_stored": sum(by_id[i]["steps_rows"] for i in played if i in by_id),
+        "missing_episodes": missing,
+        "episodes_with_wrong_steps": wrong,
+    }
 
 
-def fuzz(n_messages: int, seed: int = 0, big_every: int = 1000, min_good_episodes: int = 2,
-         log: Any = print) -> dict[str, Any]:
+def fuzz(
+    n_messages: int,
+    seed: int = 0,
+    big_every: int = 1000,
+    min_good_episodes: int = 2,
+    log: Any = print,
+) -> dict[str, Any]:
     """Fuzz an in-process server (real uvicorn, real sockets, same ws size limit as `orbit serve`)."""
     from server.recording.serving import ServerThread
     from server.settings import Settings
@@ -247,25 +334,44 @@ def fuzz(n_messages: int, seed: int = 0, big_every: int = 1000, min_good_episode
     with tempfile.TemporaryDirectory(prefix="orbit-fuzz-") as tmp:
         db = Path(tmp) / "fuzz.db"
         token = secrets.token_urlsafe(18)
-        settings = Settings(db_url=f"sqlite:///{db}", token=token, port=0, runs_dir=Path(tmp) / "runs",
-                            inter_episode_s=0.0)
+        settings = Settings(
+            db_url=f"sqlite:///{db}",
+            token=token,
+            port=0,
+            runs_dir=Path(tmp) / "runs",
+            inter_episode_s=0.0,
+        )
         with ServerThread(settings) as srv:
-            res = asyncio.run(fuzz_async(srv.base_url, token, n_messages, seed, big_every,
-                                         min_good_episodes=min_good_episodes, log=log))
+            res = asyncio.run(
+                fuzz_async(
+                    srv.base_url,
+                    token,
+                    n_messages,
+                    seed,
+                    big_every,
+                    min_good_episodes=min_good_episodes,
+                    log=log,
+                )
+            )
             import httpx
 
             alive = httpx.get(srv.base_url + "/api/health", timeout=5).status_code == 200
         good_log = res["good"].pop("log")
         check = steps_check(good_log, stored_episodes(db, "GOOD"))
         res["good"]["episodes_seen"] = len(res["good"]["episodes_seen"])
-        res.update(server_alive=alive, integrity_check=integrity(db), good_participant=check,
-                   lost_steps=check["steps_played"] - check["steps_stored"])
+        res.update(
+            server_alive=alive,
+            integrity_check=integrity(db),
+            good_participant=check,
+            lost_steps=check["steps_played"] - check["steps_stored"],
+        )
     return res
 
 
 # ---- disconnects and kill -9 --------------------------------------------------------------------
-async def _session_until(url: str, actor: GazeActor, rng: random.Random, max_s: float,
-                         fps: float) -> tuple[list[dict], int | None]:
+async def _session_until(
+    url: str, actor: GazeActor, rng: random.Random, max_s: float, fps: float
+) -> tuple[list[dict], int | None]:
     """Connect, check the resume point, play for up to max_s, then drop the TCP connection."""
     c = await ParticipantClient(url).connect()
     p = ScriptedParticipant(c, actor, fps=fps)
@@ -285,24 +391,34 @@ CRASH_REASON = "left open"
 """How store.abort_open_episodes (server start-up) marks the episodes a crash left open."""
 
 
-def killed_episode_check(cycle: int, log: list[dict[str, Any]], before: list[dict[str, Any]],
-                         after: list[dict[str, Any]]) -> dict[str, Any]:
+def killed_episode_check(
+    cycle: int, log: list[dict[str, Any]], before: list[dict[str, Any]], after: list[dict[str, Any]]
+) -> dict[str, Any]:
     """The episode a kill -9 interrupted: after the restart it must be stored as aborted
     (crash reason) with contiguous steps, at least as many as the participant saw but one."""
     known = {r["id"] for r in before}
-    crashed = [r for r in after if r["id"] not in known and r["status"] == "aborted"
-               and str(r.get("abort_reason") or "").startswith(CRASH_REASON)]
+    crashed = [
+        r
+        for r in after
+        if r["id"] not in known
+        and r["status"] == "aborted"
+        and str(r.get("abort_reason") or "").startswith(CRASH_REASON)
+    ]
     starts = [i for i, m in enumerate(log) if m.get("type") == "episode_start"]
     ends = [i for i, m in enumerate(log) if m.get("type") == "episode_end"]
     in_episode = bool(starts) and (not ends or starts[-1] > ends[-1])
-    seen = sum(m.get("type") == "state" for m in log[starts[-1]:]) if in_episode else 0
+    seen = sum(m.get("type") == "state" for m in log[starts[-1] :]) if in_episode else 0
     if in_episode:
         ok = len(crashed) == 1 and crashed[0]["length"] == crashed[0]["steps_rows"] >= seen - 1
     else:  # killed between episodes (or before the page saw episode_start): at most one, empty-ish
         ok = len(crashed) <= 1
-    return {"cycle": cycle, "in_episode": in_episode, "steps_seen": seen,
-            "aborted_rows": [{k: r[k] for k in ("id", "length", "steps_rows")} for r in crashed],
-            "ok": bool(ok)}
+    return {
+        "cycle": cycle,
+        "in_episode": in_episode,
+        "steps_seen": seen,
+        "aborted_rows": [{k: r[k] for k in ("id", "length", "steps_rows")} for r in crashed],
+        "ok": bool(ok),
+    }
 
 
 def settled_episodes(db: Path, code: str, timeout_s: float = 2.0) -> list[dict[str, Any]]:
@@ -319,8 +435,15 @@ def settled_episodes(db: Path, code: str, timeout_s: float = 2.0) -> list[dict[s
         time.sleep(0.05)
 
 
-def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20.0, control_hz: float = 20.0,
-                workdir: Path | None = None, log: Any = print) -> dict[str, Any]:
+def disconnects(
+    n_disconnects: int,
+    n_kills: int,
+    seed: int = 0,
+    fps: float = 20.0,
+    control_hz: float = 20.0,
+    workdir: Path | None = None,
+    log: Any = print,
+) -> dict[str, Any]:
     from server.recording.serving import ServerProcess, free_port
 
     rng = random.Random(seed)
@@ -330,8 +453,14 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
     db = root / "drill.db"
     token = secrets.token_urlsafe(18)
     port = free_port()
-    srv = ServerProcess(db, root / "runs", token, port=port, log_path=root / "server.log",
-                        extra=["--control-hz", str(control_hz)])
+    srv = ServerProcess(
+        db,
+        root / "runs",
+        token,
+        port=port,
+        log_path=root / "server.log",
+        extra=["--control-hz", str(control_hz)],
+    )
     srv.start()
     reg = asyncio.run(register_participant(srv.base_url, token, "drill", drill_protocol(), "D01"))
     url = ws_url(srv.base_url, reg["secret"])
@@ -356,14 +485,19 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
                 srv.kill9()
                 log_, done = await task
                 return log_, done
+
             lg, done = asyncio.run(play_and_kill())
             ok = integrity(db)
             integrity_after_kill.append(ok)
             t_r = time.monotonic()
             srv.start()
             restarts.append(round(time.monotonic() - t_r, 2))
-            killed_episodes.append(killed_episode_check(i, lg, rows_before, stored_episodes(db, "D01")))
-            log(f"drill: kill -9 #{len(restarts)} after cycle {i}; integrity {ok}; restarted in {restarts[-1]} s")
+            killed_episodes.append(
+                killed_episode_check(i, lg, rows_before, stored_episodes(db, "D01"))
+            )
+            log(
+                f"drill: kill -9 #{len(restarts)} after cycle {i}; integrity {ok}; restarted in {restarts[-1]} s"
+            )
         else:
             lg, done = asyncio.run(_session_until(url, actor, rng, rng.uniform(0.4, 2.0), fps))
             forced += 1
@@ -371,7 +505,9 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
             if done == len(before):
                 resume_checks["ok"] += 1
             else:
-                resume_checks["wrong"].append({"cycle": i, "progress_episodes_done": done, "stored": len(before)})
+                resume_checks["wrong"].append(
+                    {"cycle": i, "progress_episodes_done": done, "stored": len(before)}
+                )
         logs.extend(lg)
         if (i + 1) % 20 == 0:
             log(f"drill: {i + 1}/{cycles} connections, {len(before)} complete episodes stored")
@@ -386,17 +522,25 @@ def disconnects(n_disconnects: int, n_kills: int, seed: int = 0, fps: float = 20
     check = steps_check(logs, rows)
     cal = sqlite3.connect(db).execute("SELECT COUNT(*) FROM calibrations").fetchone()[0]
     res = {
-        "forced_disconnects": forced, "kill9_restarts": len(restarts), "restart_seconds": restarts,
-        "integrity_after_each_kill": integrity_after_kill, "integrity_final": integrity(db),
-        "episodes_complete_stored": len(complete), "episodes_aborted_stored": sum(r["status"] == "aborted" for r in rows),
-        "calibrations_stored": cal, "duplicates": dup,
-        "complete_episode_indices_contiguous": sorted(r["episode_index"] for r in complete) == list(range(len(complete))),
-        "resume_checks": resume_checks, "completed_seen_by_participant": check,
+        "forced_disconnects": forced,
+        "kill9_restarts": len(restarts),
+        "restart_seconds": restarts,
+        "integrity_after_each_kill": integrity_after_kill,
+        "integrity_final": integrity(db),
+        "episodes_complete_stored": len(complete),
+        "episodes_aborted_stored": sum(r["status"] == "aborted" for r in rows),
+        "calibrations_stored": cal,
+        "duplicates": dup,
+        "complete_episode_indices_contiguous": sorted(r["episode_index"] for r in complete)
+        == list(range(len(complete))),
+        "resume_checks": resume_checks,
+        "completed_seen_by_participant": check,
         "killed_episodes": killed_episodes,
         "killed_episodes_kept_as_aborted": all(k["ok"] for k in killed_episodes),
         "steps_seen_in_killed_episodes": sum(k["steps_seen"] for k in killed_episodes),
-        "steps_stored_of_killed_episodes": sum(r["steps_rows"] for k in killed_episodes
-                                                for r in k["aborted_rows"]),
+        "steps_stored_of_killed_episodes": sum(
+            r["steps_rows"] for k in killed_episodes for r in k["aborted_rows"]
+        ),
         "seconds": round(time.monotonic() - t0, 1),
     }
     tmp.cleanup()

@@ -23,7 +23,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_healthy(base_url: str, timeout: float = 60.0, proc: subprocess.Popen | None = None) -> dict:
+def wait_healthy(
+    base_url: str, timeout: float = 60.0, proc: subprocess.Popen | None = None
+) -> dict:
     deadline = time.monotonic() + timeout
     last = ""
     while time.monotonic() < deadline:
@@ -52,9 +54,14 @@ class ServerThread:
             settings.port = free_port()
         self.settings = settings
         self.base_url = f"http://127.0.0.1:{settings.port}"
-        cfg = uvicorn.Config(create_app(settings, pipeline_factory), host="127.0.0.1", port=settings.port,
-                             log_level="warning", lifespan="on",
-                             ws_max_size=settings.max_message_bytes)  # as `orbit serve`
+        cfg = uvicorn.Config(
+            create_app(settings, pipeline_factory),
+            host="127.0.0.1",
+            port=settings.port,
+            log_level="warning",
+            lifespan="on",
+            ws_max_size=settings.max_message_bytes,
+        )  # as `orbit serve`
         self.server = uvicorn.Server(cfg)
         self._thread = threading.Thread(target=self.server.run, name="orbit-server", daemon=True)
 
@@ -71,22 +78,42 @@ class ServerThread:
 class ServerProcess:
     """`orbit serve` as a child process (so a test can kill -9 it)."""
 
-    def __init__(self, db: Path, runs_dir: Path, token: str, port: int | None = None,
-                 extra: list[str] | None = None, log_path: Path | None = None,
-                 env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        db: Path,
+        runs_dir: Path,
+        token: str,
+        port: int | None = None,
+        extra: list[str] | None = None,
+        log_path: Path | None = None,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.port = port or free_port()
         self.base_url = f"http://127.0.0.1:{self.port}"
-        self.cmd = [str(Path(sys.executable).with_name("orbit")), "serve", "--db", str(db), "--port",
-                    str(self.port), "--host", "127.0.0.1", "--token", token, "--runs-dir", str(runs_dir),
-                    *(extra or [])]
+        self.cmd = [
+            str(Path(sys.executable).with_name("orbit")),
+            "serve",
+            "--db",
+            str(db),
+            "--port",
+            str(self.port),
+            "--host",
+            "127.0.0.1",
+            "--token",
+            token,
+            "--runs-dir",
+            str(runs_dir),
+            *(extra or []),
+        ]
         self.log_path = log_path
         self.env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 90.0) -> ServerProcess:
         out = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
-        self.proc = subprocess.Popen(self.cmd, stdout=out, stderr=subprocess.STDOUT, env=self.env,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.cmd, stdout=out, stderr=subprocess.STDOUT, env=self.env, start_new_session=True
+        )
         wait_healthy(self.base_url, timeout, self.proc)
         return self
 

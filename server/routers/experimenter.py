@@ -15,7 +15,9 @@ from server.live.context import LiveContext
 from server.routers.export import export_study_zip
 from studies.protocol import ProtocolError, available_protocols, load_protocol, parse_protocol
 
-router = APIRouter(prefix="/api", tags=["experimenter"], dependencies=[Depends(require_experimenter)])
+router = APIRouter(
+    prefix="/api", tags=["experimenter"], dependencies=[Depends(require_experimenter)]
+)
 
 
 # ---- models at the edge -------------------------------------------------------------------------
@@ -48,10 +50,25 @@ async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
         except ProtocolError as e:
             out.append({"name": name, "error": str(e)})
             continue
-        out.append({"name": p.name, "title": p.title, "description": p.description,
-                    "phases": [{"id": ph.id, "interface": ph.interface, "episodes": ph.episodes,
-                                "sessions": ph.sessions, "finetune": ph.finetune} for ph in p.phases],
-                    "counterbalance": p.counterbalance, "total_episodes": p.total_episodes})
+        out.append(
+            {
+                "name": p.name,
+                "title": p.title,
+                "description": p.description,
+                "phases": [
+                    {
+                        "id": ph.id,
+                        "interface": ph.interface,
+                        "episodes": ph.episodes,
+                        "sessions": ph.sessions,
+                        "finetune": ph.finetune,
+                    }
+                    for ph in p.phases
+                ],
+                "counterbalance": p.counterbalance,
+                "total_episodes": p.total_episodes,
+            }
+        )
     return out
 
 
@@ -77,8 +94,15 @@ async def list_studies(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
     out = []
     for s in studies:
         parts = await ctx.db(ctx.records.participants, s["id"])
-        out.append({"id": s["id"], "name": s["name"], "protocol": s["protocol"].get("name"),
-                    "created_at": s["created_at"], "participants": len(parts)})
+        out.append(
+            {
+                "id": s["id"],
+                "name": s["name"],
+                "protocol": s["protocol"].get("name"),
+                "created_at": s["created_at"],
+                "participants": len(parts),
+            }
+        )
     return out
 
 
@@ -97,15 +121,24 @@ async def get_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> dict:
     rows = []
     for p in parts:
         prog = await ctx.db(ctx.records.progress, p, proto.plan(p.order))
-        rows.append({"participant_id": p.participant_id, "code": p.code, "index": p.index,
-                     "order": list(p.order), "episodes_done": sum(b.complete for b in prog),
-                     "successes": sum(b.successes for b in prog), "total_episodes": proto.total_episodes})
+        rows.append(
+            {
+                "participant_id": p.participant_id,
+                "code": p.code,
+                "index": p.index,
+                "order": list(p.order),
+                "episodes_done": sum(b.complete for b in prog),
+                "successes": sum(b.successes for b in prog),
+                "total_episodes": proto.total_episodes,
+            }
+        )
     return {"id": s["id"], "name": s["name"], "protocol": s["protocol"], "participants": rows}
 
 
 @router.post("/studies/{study_id}/participants", status_code=201)
-async def register_participant(study_id: int, body: ParticipantCreate, request: Request,
-                               ctx: LiveContext = Depends(get_ctx)) -> dict:
+async def register_participant(
+    study_id: int, body: ParticipantCreate, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
     await _study_or_404(ctx, study_id)
     proto = await ctx.db(ctx.records.study_protocol, study_id)
     try:
@@ -113,8 +146,14 @@ async def register_participant(study_id: int, body: ParticipantCreate, request: 
     except ValueError as e:
         raise HTTPException(409, detail=str(e)) from None
     base = str(request.base_url).rstrip("/")
-    return {"participant_id": ref.participant_id, "code": ref.code, "index": ref.index,
-            "order": list(ref.order), "secret": secret, "link": f"{base}/p/{secret}"}
+    return {
+        "participant_id": ref.participant_id,
+        "code": ref.code,
+        "index": ref.index,
+        "order": list(ref.order),
+        "secret": secret,
+        "link": f"{base}/p/{secret}",
+    }
 
 
 # ---- live sessions, jobs, exports ------------------------------------------------------------------------
@@ -124,19 +163,23 @@ async def live_sessions(request: Request, study_id: int | None = None) -> list[d
 
 
 @router.post("/studies/{study_id}/pretrain", status_code=202)
-async def start_pretraining(study_id: int, body: PretrainRequest, request: Request,
-                            ctx: LiveContext = Depends(get_ctx)) -> dict:
+async def start_pretraining(
+    study_id: int, body: PretrainRequest, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
     await _study_or_404(ctx, study_id)
     proto = await ctx.db(ctx.records.study_protocol, study_id)
     source = body.source_study or proto.offline_study
     if not source:
-        raise HTTPException(422, detail="no source_study given and the protocol names no offline_study")
+        raise HTTPException(
+            422, detail="no source_study given and the protocol names no offline_study"
+        )
     if await ctx.db(ctx.records.study_by_name, source) is None:
         raise HTTPException(422, detail=f"no study named {source!r} in this database")
     out = ctx.settings.runs_dir / f"study-{study_id}" / "pretrained.pt"
     try:
-        job = request.app.state.jobs.start_pretrain(study_id, ctx.store.url, source, Path(out),
-                                                    body.scale, body.seed)
+        job = request.app.state.jobs.start_pretrain(
+            study_id, ctx.store.url, source, Path(out), body.scale, body.seed
+        )
     except RuntimeError as e:
         raise HTTPException(409, detail=str(e)) from None
     return job.summary()
@@ -152,5 +195,8 @@ async def export_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> Re
     s = await _study_or_404(ctx, study_id)
     data = await ctx.db(export_study_zip, ctx, study_id)
     safe = re.sub(r"[^A-Za-z0-9_-]+", "_", s["name"])
-    return Response(data, media_type="application/zip",
-                    headers={"Content-Disposition": f'attachment; filename="{safe}-export.zip"'})
+    return Response(
+        data,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="{safe}-export.zip"'},
+    )

@@ -1,11 +1,11 @@
 """Export one study as plain files (a zip): JSON, NPZ and CSV.
 
-    study.json         protocol, participants (code, order), sessions, calibrations, counts
-    episodes.npz       TrajectoryDataset.save_npz of the complete episodes (what `orbit pretrain` reads)
-    episodes.csv       one row per episode (complete and aborted)
-    steps.csv          one row per step: episode_id, t, state, next_state, action, reward, command (128)
-    calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
-    surveys.csv        one row per answer
+study.json         protocol, participants (code, order), sessions, calibrations, counts
+episodes.npz       TrajectoryDataset.save_npz of the complete episodes (what `orbit pretrain` reads)
+episodes.csv       one row per episode (complete and aborted)
+steps.csv          one row per step: episode_id, t, state, next_state, action, reward, command (128)
+calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
+surveys.csv        one row per answer
 """
 
 from __future__ import annotations
@@ -45,51 +45,102 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
     ep_rows, step_lines = [], io.StringIO()
     sw = csv.writer(step_lines)
     cd = episodes[0].commands.shape[1] if episodes else 128
-    sw.writerow(["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
-                + [f"x{i}" for i in range(cd)])
+    sw.writerow(
+        ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
+        + [f"x{i}" for i in range(cd)]
+    )
     for e in episodes:
         m = e.meta
-        ep_rows.append({"episode_id": m["episode_id"], "session_id": m["session_id"],
-                        "participant_id": m["participant_id"], "phase": m["phase"], "status": m["status"],
-                        "goal": e.goal, "success": int(e.success), "length": e.length,
-                        "interface_kind": m["interface_kind"], "interface_version": m["interface_version"],
-                        "seed": m["seed"], "started_at": m["started_at"], "ended_at": m["ended_at"]})
+        ep_rows.append(
+            {
+                "episode_id": m["episode_id"],
+                "session_id": m["session_id"],
+                "participant_id": m["participant_id"],
+                "phase": m["phase"],
+                "status": m["status"],
+                "goal": e.goal,
+                "success": int(e.success),
+                "length": e.length,
+                "interface_kind": m["interface_kind"],
+                "interface_version": m["interface_version"],
+                "seed": m["seed"],
+                "started_at": m["started_at"],
+                "ended_at": m["ended_at"],
+            }
+        )
         for t in range(e.length):
-            sw.writerow([m["episode_id"], t, *(f"{v:.7g}" for v in e.states[t][:2]),
-                         *(f"{v:.7g}" for v in e.next_states[t][:2]), int(e.actions[t]), f"{e.rewards[t]:.7g}",
-                         *(f"{v:.7g}" for v in e.commands[t])])
+            sw.writerow(
+                [
+                    m["episode_id"],
+                    t,
+                    *(f"{v:.7g}" for v in e.states[t][:2]),
+                    *(f"{v:.7g}" for v in e.next_states[t][:2]),
+                    int(e.actions[t]),
+                    f"{e.rewards[t]:.7g}",
+                    *(f"{v:.7g}" for v in e.commands[t]),
+                ]
+            )
 
     surveys, cal_arrays, cal_meta = [], {}, []
     for s in sessions:
         for r in store.survey_responses(s["session_id"]):
-            surveys.append({"session_id": s["session_id"], "participant": s["participant"],
-                            "phase": s["phase"], **{k: r.get(k) for k in ("item", "value", "text", "created_at")}})
+            surveys.append(
+                {
+                    "session_id": s["session_id"],
+                    "participant": s["participant"],
+                    "phase": s["phase"],
+                    **{k: r.get(k) for k in ("item", "value", "text", "created_at")},
+                }
+            )
         for c in store.calibrations(s["session_id"]):
             cal_arrays[f"cal{c.id}_features"] = c.features
             if c.targets_xy is not None:
                 cal_arrays[f"cal{c.id}_targets_xy"] = c.targets_xy
             if c.target_labels is not None:
                 cal_arrays[f"cal{c.id}_labels"] = c.target_labels
-            cal_meta.append({"calibration_id": c.id, "session_id": c.session_id, "participant": s["participant"],
-                             "n_samples": int(len(c.features)), "created_at": c.created_at.isoformat()})
+            cal_meta.append(
+                {
+                    "calibration_id": c.id,
+                    "session_id": c.session_id,
+                    "participant": s["participant"],
+                    "n_samples": int(len(c.features)),
+                    "created_at": c.created_at.isoformat(),
+                }
+            )
 
     summary = {
         "study": {"id": study["id"], "name": study["name"], "created_at": study["created_at"]},
         "protocol": study["protocol"],
-        "participants": [{"participant_id": p.participant_id, "code": p.code, "index": p.index,
-                          "order": list(p.order)} for p in parts],
+        "participants": [
+            {
+                "participant_id": p.participant_id,
+                "code": p.code,
+                "index": p.index,
+                "order": list(p.order),
+            }
+            for p in parts
+        ],
         "sessions": sessions,
         "calibrations": cal_meta,
-        "counts": {"episodes": len(episodes), "complete": sum(r["status"] == "complete" for r in ep_rows),
-                   "steps": int(sum(e.length for e in episodes)), "survey_answers": len(surveys)},
+        "counts": {
+            "episodes": len(episodes),
+            "complete": sum(r["status"] == "complete" for r in ep_rows),
+            "steps": int(sum(e.length for e in episodes)),
+            "survey_answers": len(surveys),
+        },
     }
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("study.json", json.dumps(summary, indent=2, default=str))
         z.writestr("episodes.csv", _csv(ep_rows, list(ep_rows[0]) if ep_rows else ["episode_id"]))
         z.writestr("steps.csv", step_lines.getvalue())
-        z.writestr("surveys.csv", _csv(surveys, ["session_id", "participant", "phase", "item", "value", "text",
-                                                 "created_at"]))
+        z.writestr(
+            "surveys.csv",
+            _csv(
+                surveys,
+                ["session_id", "participant", "phase", "item", "value", "text", "created_at"],
+            ),
+        )
         complete = [e for e in episodes if e.meta.get("status") == "complete"]
         if complete:
             npz = io.BytesIO()

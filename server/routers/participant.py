@@ -27,8 +27,12 @@ async def participant_info(secret: str, ctx: LiveContext = Depends(get_ctx)) -> 
     ref = await participant_from_secret(ctx, secret)
     if ref is None:
         raise HTTPException(404, detail="unknown participant link")
-    return {"code": ref.code, "study_id": ref.study_id, "order": list(ref.order),
-            "protocol_version": PROTOCOL_VERSION}
+    return {
+        "code": ref.code,
+        "study_id": ref.study_id,
+        "order": list(ref.order),
+        "protocol_version": PROTOCOL_VERSION,
+    }
 
 
 @router.websocket("/ws/participant/{secret}")
@@ -38,8 +42,14 @@ async def participant_socket(websocket: WebSocket, secret: str) -> None:
     if ref is None:
         # Accept then close with a reason the page can show (a refused handshake has none).
         await websocket.accept()
-        await websocket.send_json({"v": PROTOCOL_VERSION, "type": "error", "code": "unknown_link",
-                                   "message": "this participant link is not valid"})
+        await websocket.send_json(
+            {
+                "v": PROTOCOL_VERSION,
+                "type": "error",
+                "code": "unknown_link",
+                "message": "this participant link is not valid",
+            }
+        )
         await websocket.close(code=4404, reason="unknown participant link")
         return
     session = await websocket.app.state.registry.session_for(ref)

@@ -61,8 +61,18 @@ F32 = np.dtype("<f4")
 """On-disk dtype of every stored array (little-endian float32)."""
 
 RESERVED_META_KEYS = frozenset(
-    {"episode_id", "session_id", "participant_id", "phase", "status", "interface_kind",
-     "interface_version", "seed", "started_at", "ended_at"}
+    {
+        "episode_id",
+        "session_id",
+        "participant_id",
+        "phase",
+        "status",
+        "interface_kind",
+        "interface_version",
+        "seed",
+        "started_at",
+        "ended_at",
+    }
 )
 """Episode.meta keys that the store fills from its own columns on load (not kept in meta JSON)."""
 
@@ -119,7 +129,7 @@ def normalize_url(url_or_path: str | Path) -> str:
         return f"sqlite:///{path}"
     for prefix in ("postgresql://", "postgres://"):
         if s.startswith(prefix):
-            return "postgresql+psycopg://" + s[len(prefix):]
+            return "postgresql+psycopg://" + s[len(prefix) :]
     return s
 
 
@@ -227,14 +237,22 @@ class EpisodeStore:
     writes while the fine-tune worker reads. Use as a context manager or call `close()`.
     """
 
-    def __init__(self, url: str | Path, *, busy_timeout_s: float = 30.0,
-                 sqlite_synchronous: str = "NORMAL", echo: bool = False):
+    def __init__(
+        self,
+        url: str | Path,
+        *,
+        busy_timeout_s: float = 30.0,
+        sqlite_synchronous: str = "NORMAL",
+        echo: bool = False,
+    ):
         """busy_timeout_s: how long a SQLite writer waits for another writer's lock.
         sqlite_synchronous: NORMAL (default) is safe with WAL, never corrupts, and survives
         process crashes; only an OS crash or power cut may lose the last commits. FULL
         syncs every commit (slower) for the most valuable data."""
         if sqlite_synchronous.upper() not in ("NORMAL", "FULL"):
-            raise StoreError(f"sqlite_synchronous must be NORMAL or FULL, got {sqlite_synchronous!r}")
+            raise StoreError(
+                f"sqlite_synchronous must be NORMAL or FULL, got {sqlite_synchronous!r}"
+            )
         self.url = normalize_url(url)
         sa_url = make_url(self.url)
         self.is_sqlite = sa_url.get_backend_name() == "sqlite"
@@ -330,7 +348,8 @@ class EpisodeStore:
         """
         with self._read() as conn:
             if self._has_current_schema(conn) and not (
-                    set(Base.metadata.tables) - set(inspect(conn).get_table_names())):
+                set(Base.metadata.tables) - set(inspect(conn).get_table_names())
+            ):
                 return
         with self._write() as conn:
             if conn.dialect.name == "postgresql":  # SQLite's BEGIN IMMEDIATE already serialises
@@ -346,9 +365,11 @@ class EpisodeStore:
                     made_by = "orbit-hmi"
                 conn.execute(
                     StoreInfo.__table__.insert(),
-                    [{"key": "schema_version", "value": str(SCHEMA_VERSION)},
-                     {"key": "created_by", "value": made_by},
-                     {"key": "created_at", "value": utcnow().isoformat()}],
+                    [
+                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
+                        {"key": "created_by", "value": made_by},
+                        {"key": "created_at", "value": utcnow().isoformat()},
+                    ],
                 )
 
     def _has_current_schema(self, conn: Connection) -> bool:
@@ -360,28 +381,35 @@ class EpisodeStore:
             if clash:
                 raise StoreError(
                     f"{self._safe_url()} has tables {sorted(clash)} but no store_info: "
-                    "not an ORBIT episode store (nothing was changed)")
+                    "not an ORBIT episode store (nothing was changed)"
+                )
             return False
-        row = conn.execute(select(StoreInfo.value).where(StoreInfo.key == "schema_version")
-                           ).scalar_one_or_none()
+        row = conn.execute(
+            select(StoreInfo.value).where(StoreInfo.key == "schema_version")
+        ).scalar_one_or_none()
         if row is None:
             raise SchemaVersionError(f"{self._safe_url()}: store_info has no schema_version row")
         version = int(row)
         if version > SCHEMA_VERSION:
             raise SchemaVersionError(
                 f"{self._safe_url()} has store schema version {version}, newer than this "
-                f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)")
+                f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)"
+            )
         if version < SCHEMA_VERSION:
             raise SchemaVersionError(
                 f"{self._safe_url()} has store schema version {version}, older than this "
-                f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)")
+                f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)"
+            )
         return True
 
     @property
     def schema_version(self) -> int:
         with self._read() as conn:
-            return int(conn.execute(
-                select(StoreInfo.value).where(StoreInfo.key == "schema_version")).scalar_one())
+            return int(
+                conn.execute(
+                    select(StoreInfo.value).where(StoreInfo.key == "schema_version")
+                ).scalar_one()
+            )
 
     # ---- participants, studies, sessions
 
@@ -390,36 +418,61 @@ class EpisodeStore:
         if kind not in PARTICIPANT_KINDS:
             raise StoreError(f"participant kind {kind!r} is not one of {PARTICIPANT_KINDS}")
         with self._write() as conn:
-            res = conn.execute(Participant.__table__.insert().values(
-                kind=kind, label=label, meta=_jsonable(meta or {}, "participant meta"),
-                created_at=utcnow()))
+            res = conn.execute(
+                Participant.__table__.insert().values(
+                    kind=kind,
+                    label=label,
+                    meta=_jsonable(meta or {}, "participant meta"),
+                    created_at=utcnow(),
+                )
+            )
             return int(res.inserted_primary_key[0])
 
     def get_or_add_participant(self, kind: str, label: str, meta: dict | None = None) -> int:
         """The id of the participant with this kind and label, created if absent."""
         with self._read() as conn:
             pid = conn.execute(
-                select(Participant.id).where(Participant.kind == kind, Participant.label == label)
-                .order_by(Participant.id).limit(1)).scalar_one_or_none()
+                select(Participant.id)
+                .where(Participant.kind == kind, Participant.label == label)
+                .order_by(Participant.id)
+                .limit(1)
+            ).scalar_one_or_none()
         return int(pid) if pid is not None else self.add_participant(kind, label, meta)
 
     def add_study(self, name: str, protocol: dict | None = None) -> int:
         with self._write() as conn:
-            res = conn.execute(Study.__table__.insert().values(
-                name=name, protocol=_jsonable(protocol or {}, "study protocol"), created_at=utcnow()))
+            res = conn.execute(
+                Study.__table__.insert().values(
+                    name=name,
+                    protocol=_jsonable(protocol or {}, "study protocol"),
+                    created_at=utcnow(),
+                )
+            )
             return int(res.inserted_primary_key[0])
 
-    def start_session(self, participant_id: int, phase: str, interface_kind: str,
-                      study_id: int | None = None, meta: dict | None = None) -> int:
+    def start_session(
+        self,
+        participant_id: int,
+        phase: str,
+        interface_kind: str,
+        study_id: int | None = None,
+        meta: dict | None = None,
+    ) -> int:
         """A new session (one participant, one interface, one phase). Returns its id."""
         with self._write() as conn:
             self._require(conn, Participant, participant_id, "participant")
             if study_id is not None:
                 self._require(conn, Study, study_id, "study")
-            res = conn.execute(Session.__table__.insert().values(
-                participant_id=participant_id, study_id=study_id, phase=phase,
-                interface_kind=interface_kind, meta=_jsonable(meta or {}, "session meta"),
-                started_at=utcnow()))
+            res = conn.execute(
+                Session.__table__.insert().values(
+                    participant_id=participant_id,
+                    study_id=study_id,
+                    phase=phase,
+                    interface_kind=interface_kind,
+                    meta=_jsonable(meta or {}, "session meta"),
+                    started_at=utcnow(),
+                )
+            )
             return int(res.inserted_primary_key[0])
 
     def end_session(self, session_id: int) -> None:
@@ -429,7 +482,11 @@ class EpisodeStore:
 
     def get_session(self, session_id: int) -> dict:
         with self._read() as conn:
-            row = conn.execute(select(Session.__table__).where(Session.id == session_id)).mappings().first()
+            row = (
+                conn.execute(select(Session.__table__).where(Session.id == session_id))
+                .mappings()
+                .first()
+            )
         if row is None:
             raise StoreError(f"no session with id {session_id}")
         out = dict(row)
@@ -443,9 +500,15 @@ class EpisodeStore:
 
     # ---- calibrations
 
-    def add_calibration(self, session_id: int, interface_kind: str, params: dict,
-                        features: np.ndarray, targets_xy: np.ndarray | None = None,
-                        target_labels: np.ndarray | None = None) -> int:
+    def add_calibration(
+        self,
+        session_id: int,
+        interface_kind: str,
+        params: dict,
+        features: np.ndarray,
+        targets_xy: np.ndarray | None = None,
+        target_labels: np.ndarray | None = None,
+    ) -> int:
         """Store a fitted estimator's params and its labelled samples (one transaction)."""
         feats = np.asarray(features)
         if feats.ndim != 2 or len(feats) == 0:
@@ -463,18 +526,28 @@ class EpisodeStore:
         params_json = _jsonable(params, "calibration params")
         raw = feats.tobytes()
         k = 4 * d
-        rows = [{
-            "idx": i,
-            "target_label": None if labels is None else int(labels[i]),
-            "target_x": None if xy is None else float(xy[i, 0]),
-            "target_y": None if xy is None else float(xy[i, 1]),
-            "feature": raw[i * k:(i + 1) * k],
-        } for i in range(n)]
+        rows = [
+            {
+                "idx": i,
+                "target_label": None if labels is None else int(labels[i]),
+                "target_x": None if xy is None else float(xy[i, 0]),
+                "target_y": None if xy is None else float(xy[i, 1]),
+                "feature": raw[i * k : (i + 1) * k],
+            }
+            for i in range(n)
+        ]
         with self._write() as conn:
             self._require(conn, Session, session_id, "session")
-            res = conn.execute(Calibration.__table__.insert().values(
-                session_id=session_id, interface_kind=interface_kind, params=params_json,
-                n_samples=n, feature_dim=d, created_at=utcnow()))
+            res = conn.execute(
+                Calibration.__table__.insert().values(
+                    session_id=session_id,
+                    interface_kind=interface_kind,
+                    params=params_json,
+                    n_samples=n,
+                    feature_dim=d,
+                    created_at=utcnow(),
+                )
+            )
             cid = int(res.inserted_primary_key[0])
             for r in rows:
                 r["calibration_id"] = cid
@@ -495,29 +568,51 @@ class EpisodeStore:
         cs = CalibrationSample.__table__.c
         out = []
         with self._read() as conn:
-            heads = conn.execute(select(Calibration.__table__).where(where)
-                                 .order_by(Calibration.id)).mappings().all()
+            heads = (
+                conn.execute(select(Calibration.__table__).where(where).order_by(Calibration.id))
+                .mappings()
+                .all()
+            )
             for h in heads:
                 rows = conn.execute(
                     select(cs.target_label, cs.target_x, cs.target_y, cs.feature)
-                    .where(cs.calibration_id == h["id"]).order_by(cs.idx)).all()
+                    .where(cs.calibration_id == h["id"])
+                    .order_by(cs.idx)
+                ).all()
                 labels, xs, ys, feats = zip(*rows, strict=True) if rows else ((), (), (), ())
                 features = np.frombuffer(b"".join(feats), F32).reshape(len(rows), h["feature_dim"])
-                out.append(CalibrationRecord(
-                    id=h["id"], session_id=h["session_id"], interface_kind=h["interface_kind"],
-                    params=h["params"], features=features.astype(np.float32),
-                    targets_xy=None if any(x is None for x in xs)
-                    else np.stack([np.array(xs, np.float64), np.array(ys, np.float64)], axis=1),
-                    target_labels=None if any(v is None for v in labels)
-                    else np.array(labels, np.int64),
-                    created_at=_utc(h["created_at"])))
+                out.append(
+                    CalibrationRecord(
+                        id=h["id"],
+                        session_id=h["session_id"],
+                        interface_kind=h["interface_kind"],
+                        params=h["params"],
+                        features=features.astype(np.float32),
+                        targets_xy=None
+                        if any(x is None for x in xs)
+                        else np.stack([np.array(xs, np.float64), np.array(ys, np.float64)], axis=1),
+                        target_labels=None
+                        if any(v is None for v in labels)
+                        else np.array(labels, np.int64),
+                        created_at=_utc(h["created_at"]),
+                    )
+                )
         return out
 
     # ---- episodes: whole episodes (simulation, offline collection)
 
-    def add_episode(self, episode: Episode, session_id: int, *, status: str = "complete",
-                    interface_kind: str | None = None, interface_version: str | None = None,
-                    seed: int | None = None, started_at: Any = None, ended_at: Any = None) -> int:
+    def add_episode(
+        self,
+        episode: Episode,
+        session_id: int,
+        *,
+        status: str = "complete",
+        interface_kind: str | None = None,
+        interface_version: str | None = None,
+        seed: int | None = None,
+        started_at: Any = None,
+        ended_at: Any = None,
+    ) -> int:
         """Write one episode and all its steps in one transaction. Returns the episode id.
 
         interface_kind/version, seed, started_at and ended_at default to the same keys in
@@ -528,21 +623,40 @@ class EpisodeStore:
             raise StoreError(f"add_episode status must be 'complete' or 'aborted', got {status!r}")
         meta = dict(episode.meta or {})
         header, rows = self._episode_payload(episode, meta, seed)
-        started = _timestamp(started_at if started_at is not None else meta.get("started_at"),
-                             "started_at") or utcnow()
-        ended = _timestamp(ended_at if ended_at is not None else meta.get("ended_at"),
-                           "ended_at") or utcnow()
+        started = (
+            _timestamp(
+                started_at if started_at is not None else meta.get("started_at"), "started_at"
+            )
+            or utcnow()
+        )
+        ended = (
+            _timestamp(ended_at if ended_at is not None else meta.get("ended_at"), "ended_at")
+            or utcnow()
+        )
         with self._write() as conn:
-            sess_kind = conn.execute(select(Session.interface_kind)
-                                     .where(Session.id == session_id)).scalar_one_or_none()
+            sess_kind = conn.execute(
+                select(Session.interface_kind).where(Session.id == session_id)
+            ).scalar_one_or_none()
             if sess_kind is None:
                 raise StoreError(f"no session with id {session_id}")
             kind = interface_kind or meta.get("interface_kind") or sess_kind
-            version = interface_version if interface_version is not None \
+            version = (
+                interface_version
+                if interface_version is not None
                 else str(meta.get("interface_version", ""))
-            res = conn.execute(_INSERT_EPISODE, dict(
-                session_id=session_id, status=status, interface_kind=str(kind),
-                interface_version=version, started_at=started, ended_at=ended, **header))
+            )
+            res = conn.execute(
+                _INSERT_EPISODE,
+                dict(
+                    session_id=session_id,
+                    status=status,
+                    interface_kind=str(kind),
+                    interface_version=version,
+                    started_at=started,
+                    ended_at=ended,
+                    **header,
+                ),
+            )
             eid = int(res.inserted_primary_key[0])
             self._insert_steps(conn, eid, rows)
         return eid
@@ -551,14 +665,17 @@ class EpisodeStore:
         """`add_episode` for each (one transaction each, so a failure keeps the earlier ones)."""
         return [self.add_episode(e, session_id, **kw) for e in episodes]
 
-    def _episode_payload(self, episode: Episode, meta: dict, seed: int | None
-                         ) -> tuple[dict, list[tuple]]:
+    def _episode_payload(
+        self, episode: Episode, meta: dict, seed: int | None
+    ) -> tuple[dict, list[tuple]]:
         """Validated episode-row values and step rows (without episode_id)."""
         t = episode.length
         states = np.asarray(episode.states)
         commands = np.asarray(episode.commands)
         if states.ndim != 2 or commands.ndim != 2:
-            raise StoreError(f"states/commands must be 2-D, got {states.shape} and {commands.shape}")
+            raise StoreError(
+                f"states/commands must be 2-D, got {states.shape} and {commands.shape}"
+            )
         sd, cd = states.shape[1], commands.shape[1]
         s = _f32_bytes(states, "states", (t, sd)).tobytes()
         ns = _f32_bytes(episode.next_states, "next_states", (t, sd)).tobytes()
@@ -567,15 +684,29 @@ class EpisodeStore:
         r = _f32_bytes(episode.rewards, "rewards", (t,)).astype(np.float64).tolist()
         seed = seed if seed is not None else meta.get("seed")
         header = {
-            "domain": str(episode.domain), "goal": int(episode.goal),
-            "success": bool(episode.success), "length": t, "state_dim": sd, "command_dim": cd,
+            "domain": str(episode.domain),
+            "goal": int(episode.goal),
+            "success": bool(episode.success),
+            "length": t,
+            "state_dim": sd,
+            "command_dim": cd,
             "seed": None if seed is None else int(seed),
-            "meta": _jsonable({k: v for k, v in meta.items() if k not in RESERVED_META_KEYS},
-                              "episode meta"),
+            "meta": _jsonable(
+                {k: v for k, v in meta.items() if k not in RESERVED_META_KEYS}, "episode meta"
+            ),
         }
         ks, kc = 4 * sd, 4 * cd
-        rows = [(i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks], c[i * kc:(i + 1) * kc],
-                 a[i], r[i]) for i in range(t)]
+        rows = [
+            (
+                i,
+                s[i * ks : (i + 1) * ks],
+                ns[i * ks : (i + 1) * ks],
+                c[i * kc : (i + 1) * kc],
+                a[i],
+                r[i],
+            )
+            for i in range(t)
+        ]
         return header, rows
 
     _STEP_COLUMNS = ("episode_id", "t", "state", "next_state", "command", "action", "reward")
@@ -592,66 +723,134 @@ class EpisodeStore:
         params = [(episode_id, *r) for r in rows]
         mark = {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
         if mark is None:
-            conn.execute(Step.__table__.insert(),
-                         [dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params])
+            conn.execute(
+                Step.__table__.insert(),
+                [dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params],
+            )
             return
-        sql = (f"INSERT INTO steps ({', '.join(self._STEP_COLUMNS)}) "
-               f"VALUES ({', '.join([mark] * len(self._STEP_COLUMNS))})")
+        sql = (
+            f"INSERT INTO steps ({', '.join(self._STEP_COLUMNS)}) "
+            f"VALUES ({', '.join([mark] * len(self._STEP_COLUMNS))})"
+        )
         conn.exec_driver_sql(sql, params)
 
     # ---- episodes: step by step (the live server)
 
-    def open_episode(self, session_id: int, domain: str, goal: int, state_dim: int,
-                     command_dim: int, *, interface_kind: str | None = None,
-                     interface_version: str = "", seed: int | None = None,
-                     meta: dict | None = None) -> int:
+    def open_episode(
+        self,
+        session_id: int,
+        domain: str,
+        goal: int,
+        state_dim: int,
+        command_dim: int,
+        *,
+        interface_kind: str | None = None,
+        interface_version: str = "",
+        seed: int | None = None,
+        meta: dict | None = None,
+    ) -> int:
         """Start recording an episode (status "open"); add steps with `append_steps`."""
         with self._write() as conn:
-            sess_kind = conn.execute(select(Session.interface_kind)
-                                     .where(Session.id == session_id)).scalar_one_or_none()
+            sess_kind = conn.execute(
+                select(Session.interface_kind).where(Session.id == session_id)
+            ).scalar_one_or_none()
             if sess_kind is None:
                 raise StoreError(f"no session with id {session_id}")
-            res = conn.execute(EpisodeRow.__table__.insert().values(
-                session_id=session_id, domain=domain, goal=int(goal),
-                interface_kind=interface_kind or sess_kind, interface_version=interface_version,
-                status="open", success=False, length=0, state_dim=int(state_dim),
-                command_dim=int(command_dim), seed=None if seed is None else int(seed),
-                meta=_jsonable(meta or {}, "episode meta"), started_at=utcnow()))
+            res = conn.execute(
+                EpisodeRow.__table__.insert().values(
+                    session_id=session_id,
+                    domain=domain,
+                    goal=int(goal),
+                    interface_kind=interface_kind or sess_kind,
+                    interface_version=interface_version,
+                    status="open",
+                    success=False,
+                    length=0,
+                    state_dim=int(state_dim),
+                    command_dim=int(command_dim),
+                    seed=None if seed is None else int(seed),
+                    meta=_jsonable(meta or {}, "episode meta"),
+                    started_at=utcnow(),
+                )
+            )
             return int(res.inserted_primary_key[0])
 
-    def append_steps(self, episode_id: int, t0: int, states: np.ndarray, next_states: np.ndarray,
-                     commands: np.ndarray, actions: np.ndarray, rewards: np.ndarray) -> None:
+    def append_steps(
+        self,
+        episode_id: int,
+        t0: int,
+        states: np.ndarray,
+        next_states: np.ndarray,
+        commands: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+    ) -> None:
         """Append steps t0 .. t0+n-1 to an open episode (one transaction; n may be 1)."""
         with self._write() as conn:
             self._append_rows(conn, episode_id, t0, states, next_states, commands, actions, rewards)
 
-    def _append_rows(self, conn: Connection, episode_id: int, t0: int, states: np.ndarray,
-                     next_states: np.ndarray, commands: np.ndarray, actions: np.ndarray,
-                     rewards: np.ndarray) -> None:
+    def _append_rows(
+        self,
+        conn: Connection,
+        episode_id: int,
+        t0: int,
+        states: np.ndarray,
+        next_states: np.ndarray,
+        commands: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+    ) -> None:
         head = self._open_header(conn, episode_id)
         n = len(np.asarray(actions))
         sd, cd = head["state_dim"], head["command_dim"]
         s = _f32_bytes(np.reshape(states, (n, -1)) if n else states, "states", (n, sd)).tobytes()
-        ns = _f32_bytes(np.reshape(next_states, (n, -1)) if n else next_states,
-                        "next_states", (n, sd)).tobytes()
-        c = _f32_bytes(np.reshape(commands, (n, -1)) if n else commands,
-                       "commands", (n, cd)).tobytes()
+        ns = _f32_bytes(
+            np.reshape(next_states, (n, -1)) if n else next_states, "next_states", (n, sd)
+        ).tobytes()
+        c = _f32_bytes(
+            np.reshape(commands, (n, -1)) if n else commands, "commands", (n, cd)
+        ).tobytes()
         a = _as_int_array(actions, "actions", n).tolist()
         r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
         ks, kc = 4 * sd, 4 * cd
-        rows = [(t0 + i, s[i * ks:(i + 1) * ks], ns[i * ks:(i + 1) * ks],
-                 c[i * kc:(i + 1) * kc], a[i], r[i]) for i in range(n)]
+        rows = [
+            (
+                t0 + i,
+                s[i * ks : (i + 1) * ks],
+                ns[i * ks : (i + 1) * ks],
+                c[i * kc : (i + 1) * kc],
+                a[i],
+                r[i],
+            )
+            for i in range(n)
+        ]
         try:
             self._insert_steps(conn, episode_id, rows)
         except IntegrityError as e:
-            raise StoreError(f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap "
-                             f"steps already stored") from e
+            raise StoreError(
+                f"episode {episode_id}: steps {t0}..{t0 + n - 1} overlap steps already stored"
+            ) from e
 
-    def append_step(self, episode_id: int, t: int, state: np.ndarray, next_state: np.ndarray,
-                    command: np.ndarray, action: int, reward: float) -> None:
+    def append_step(
+        self,
+        episode_id: int,
+        t: int,
+        state: np.ndarray,
+        next_state: np.ndarray,
+        command: np.ndarray,
+        action: int,
+        reward: float,
+    ) -> None:
         """Append one step to an open episode."""
-        self.append_steps(episode_id, t, np.asarray(state)[None], np.asarray(next_state)[None],
-                          np.asarray(command)[None], np.array([action]), np.array([reward]))
+        self.append_steps(
+            episode_id,
+            t,
+            np.asarray(state)[None],
+            np.asarray(next_state)[None],
+            np.asarray(command)[None],
+            np.array([action]),
+            np.array([reward]),
+        )
 
     def finish_episode(self, episode_id: int, success: bool) -> int:
         """Close an open episode as complete. Returns its length (the steps stored)."""
@@ -661,9 +860,17 @@ class EpisodeStore:
         """Close an open episode as aborted, keeping whatever steps it had. Returns its length."""
         return self._close_episode(episode_id, "aborted", success=False, reason=reason)
 
-    def end_episode(self, episode_id: int, status: str, success: bool, *, t0: int = 0,
-                    tail: tuple[np.ndarray, ...] | None = None, meta: dict | None = None,
-                    last_reward: float | None = None) -> int:
+    def end_episode(
+        self,
+        episode_id: int,
+        status: str,
+        success: bool,
+        *,
+        t0: int = 0,
+        tail: tuple[np.ndarray, ...] | None = None,
+        meta: dict | None = None,
+        last_reward: float | None = None,
+    ) -> int:
         """Close an open episode in ONE transaction (the live server's episode end).
 
         `tail` = (states, next_states, commands, actions, rewards) of the steps t0.. not yet
@@ -677,75 +884,135 @@ class EpisodeStore:
             if tail is not None and len(np.asarray(tail[3])):
                 self._append_rows(conn, episode_id, t0, *tail)
             if meta is not None:
-                clean = _jsonable({k: v for k, v in meta.items() if k not in RESERVED_META_KEYS},
-                                  "episode meta")
-                conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(meta=clean))
-            n = self._close_in(conn, episode_id, status, bool(success), reason=meta and meta.get("abort_reason"))
+                clean = _jsonable(
+                    {k: v for k, v in meta.items() if k not in RESERVED_META_KEYS}, "episode meta"
+                )
+                conn.execute(
+                    update(EpisodeRow).where(EpisodeRow.id == episode_id).values(meta=clean)
+                )
+            n = self._close_in(
+                conn, episode_id, status, bool(success), reason=meta and meta.get("abort_reason")
+            )
             if last_reward is not None and n:
-                conn.execute(update(Step).where(Step.episode_id == episode_id, Step.t == n - 1)
-                             .values(reward=float(last_reward)))
+                conn.execute(
+                    update(Step)
+                    .where(Step.episode_id == episode_id, Step.t == n - 1)
+                    .values(reward=float(last_reward))
+                )
             return n
 
     def abort_open_episodes(self, reason: str = "left open (server stopped)") -> list[int]:
         """Mark every still-open episode aborted (call on server start-up). Returns their ids."""
         with self._read() as conn:
-            ids = conn.execute(select(EpisodeRow.id).where(EpisodeRow.status == "open")).scalars().all()
+            ids = (
+                conn.execute(select(EpisodeRow.id).where(EpisodeRow.status == "open"))
+                .scalars()
+                .all()
+            )
         for eid in ids:
             self._close_episode(eid, "aborted", success=False, reason=reason, must_be_open=False)
         return [int(i) for i in ids]
 
     def _open_header(self, conn: Connection, episode_id: int) -> Any:
-        head = conn.execute(select(EpisodeRow.status, EpisodeRow.state_dim, EpisodeRow.command_dim)
-                            .where(EpisodeRow.id == episode_id)).mappings().first()
+        head = (
+            conn.execute(
+                select(EpisodeRow.status, EpisodeRow.state_dim, EpisodeRow.command_dim).where(
+                    EpisodeRow.id == episode_id
+                )
+            )
+            .mappings()
+            .first()
+        )
         if head is None:
             raise StoreError(f"no episode with id {episode_id}")
         if head["status"] != "open":
             raise StoreError(f"episode {episode_id} is {head['status']}, not open")
         return head
 
-    def _close_episode(self, episode_id: int, status: str, success: bool,
-                       reason: str | None = None, must_be_open: bool = True) -> int:
+    def _close_episode(
+        self,
+        episode_id: int,
+        status: str,
+        success: bool,
+        reason: str | None = None,
+        must_be_open: bool = True,
+    ) -> int:
         with self._write() as conn:
             return self._close_in(conn, episode_id, status, success, reason, must_be_open)
 
-    def _close_in(self, conn: Connection, episode_id: int, status: str, success: bool,
-                  reason: str | None = None, must_be_open: bool = True) -> int:
-        head = conn.execute(select(EpisodeRow.status, EpisodeRow.meta)
-                            .where(EpisodeRow.id == episode_id)).first()
+    def _close_in(
+        self,
+        conn: Connection,
+        episode_id: int,
+        status: str,
+        success: bool,
+        reason: str | None = None,
+        must_be_open: bool = True,
+    ) -> int:
+        head = conn.execute(
+            select(EpisodeRow.status, EpisodeRow.meta).where(EpisodeRow.id == episode_id)
+        ).first()
         if head is None:
             raise StoreError(f"no episode with id {episode_id}")
         if head.status != "open":
             if must_be_open:
                 raise StoreError(f"episode {episode_id} is {head.status}, not open")
             return 0
-        n, t_max = conn.execute(select(func.count(), func.max(Step.t))
-                                .where(Step.episode_id == episode_id)).one()
+        n, t_max = conn.execute(
+            select(func.count(), func.max(Step.t)).where(Step.episode_id == episode_id)
+        ).one()
         if n and t_max != n - 1:
-            raise StoreError(f"episode {episode_id} has {n} steps but t runs to {t_max}: "
-                             "steps are missing; abort it instead")
+            raise StoreError(
+                f"episode {episode_id} has {n} steps but t runs to {t_max}: "
+                "steps are missing; abort it instead"
+            )
         meta = dict(head.meta or {})
         if reason:
             meta["abort_reason"] = reason
-        conn.execute(update(EpisodeRow).where(EpisodeRow.id == episode_id).values(
-            status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta))
+        conn.execute(
+            update(EpisodeRow)
+            .where(EpisodeRow.id == episode_id)
+            .values(status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta)
+        )
         return int(n)
 
     # ---- reading
 
-    def _episode_headers(self, conn: Connection, *, domain: str | None = None,
-                         session_ids: Sequence[int] | None = None,
-                         participant_ids: Sequence[int] | None = None,
-                         status: str | Sequence[str] | None = "complete",
-                         phases: Sequence[str] | None = None,
-                         interface_kinds: Sequence[str] | None = None,
-                         episode_ids: Sequence[int] | None = None,
-                         after_id: int | None = None, limit: int | None = None) -> list[Any]:
+    def _episode_headers(
+        self,
+        conn: Connection,
+        *,
+        domain: str | None = None,
+        session_ids: Sequence[int] | None = None,
+        participant_ids: Sequence[int] | None = None,
+        status: str | Sequence[str] | None = "complete",
+        phases: Sequence[str] | None = None,
+        interface_kinds: Sequence[str] | None = None,
+        episode_ids: Sequence[int] | None = None,
+        after_id: int | None = None,
+        limit: int | None = None,
+    ) -> list[Any]:
         e = EpisodeRow.__table__.c
         s = Session.__table__.c
-        q = (select(e.id, e.session_id, s.participant_id, s.phase, e.domain, e.goal,
-                    e.interface_kind, e.interface_version, e.status, e.success, e.length,
-                    e.state_dim, e.command_dim, e.seed, e.meta, e.started_at, e.ended_at)
-             .join(Session.__table__, s.id == e.session_id))
+        q = select(
+            e.id,
+            e.session_id,
+            s.participant_id,
+            s.phase,
+            e.domain,
+            e.goal,
+            e.interface_kind,
+            e.interface_version,
+            e.status,
+            e.success,
+            e.length,
+            e.state_dim,
+            e.command_dim,
+            e.seed,
+            e.meta,
+            e.started_at,
+            e.ended_at,
+        ).join(Session.__table__, s.id == e.session_id)
         statuses = _statuses(status)
         if domain is not None:
             q = q.where(e.domain == domain)
@@ -780,10 +1047,11 @@ class EpisodeStore:
         """
         cols: tuple[list, ...] = ([], [], [], [], [], [], [])
         for i in range(0, len(ids), _IDS_PER_QUERY):
-            chunk = ", ".join(str(int(x)) for x in ids[i:i + _IDS_PER_QUERY])
+            chunk = ", ".join(str(int(x)) for x in ids[i : i + _IDS_PER_QUERY])
             rows = conn.exec_driver_sql(
                 "SELECT episode_id, t, state, next_state, command, action, reward FROM steps "
-                f"WHERE episode_id IN ({chunk}) ORDER BY episode_id, t").all()
+                f"WHERE episode_id IN ({chunk}) ORDER BY episode_id, t"
+            ).all()
             if rows:
                 for col, vals in zip(cols, zip(*rows, strict=True), strict=True):
                     col.extend(vals)
@@ -792,14 +1060,23 @@ class EpisodeStore:
     @staticmethod
     def _meta(h: Any) -> dict:
         meta = dict(h.meta or {})
-        meta.update(episode_id=int(h.id), session_id=int(h.session_id),
-                    participant_id=int(h.participant_id), phase=h.phase, status=h.status,
-                    interface_kind=h.interface_kind, interface_version=h.interface_version,
-                    seed=h.seed, started_at=_iso(h.started_at), ended_at=_iso(h.ended_at))
+        meta.update(
+            episode_id=int(h.id),
+            session_id=int(h.session_id),
+            participant_id=int(h.participant_id),
+            phase=h.phase,
+            status=h.status,
+            interface_kind=h.interface_kind,
+            interface_version=h.interface_version,
+            seed=h.seed,
+            started_at=_iso(h.started_at),
+            ended_at=_iso(h.ended_at),
+        )
         return meta
 
-    def _fetch(self, conn: Connection, heads: Sequence[Any]) -> tuple[np.ndarray, np.ndarray,
-                                                                      tuple[list, ...]]:
+    def _fetch(
+        self, conn: Connection, heads: Sequence[Any]
+    ) -> tuple[np.ndarray, np.ndarray, tuple[list, ...]]:
         """Bulk-read the steps of `heads`; returns (row -> episode index, t, columns) after
         checking that each episode's steps are exactly t = 0..length-1."""
         ids = [int(h.id) for h in heads]
@@ -817,11 +1094,17 @@ class EpisodeStore:
                 raise StoreError(f"episode {h.id}: header says {h.length} steps, store has {n}")
         return ep_index, ts, cols
 
-    def load_dataset(self, domain: str, session_ids: Sequence[int] | None = None,
-                     participant_ids: Sequence[int] | None = None,
-                     status: str | Sequence[str] | None = "complete",
-                     limit: int | None = None, *, phases: Sequence[str] | None = None,
-                     interface_kinds: Sequence[str] | None = None) -> TrajectoryDataset:
+    def load_dataset(
+        self,
+        domain: str,
+        session_ids: Sequence[int] | None = None,
+        participant_ids: Sequence[int] | None = None,
+        status: str | Sequence[str] | None = "complete",
+        limit: int | None = None,
+        *,
+        phases: Sequence[str] | None = None,
+        interface_kinds: Sequence[str] | None = None,
+    ) -> TrajectoryDataset:
         """Episodes of `domain` (filtered, oldest first) as padded arrays.
 
         Values are exactly the float32 values stored. `status=None` takes every status;
@@ -830,21 +1113,35 @@ class EpisodeStore:
         """
         with self._read() as conn:
             heads = self._episode_headers(
-                conn, domain=domain, session_ids=session_ids, participant_ids=participant_ids,
-                status=status, phases=phases, interface_kinds=interface_kinds, limit=limit)
+                conn,
+                domain=domain,
+                session_ids=session_ids,
+                participant_ids=participant_ids,
+                status=status,
+                phases=phases,
+                interface_kinds=interface_kinds,
+                limit=limit,
+            )
             if not heads:
-                raise StoreError(f"no {status or 'stored'} episodes of domain {domain!r} "
-                                 f"match (sessions={session_ids}, participants={participant_ids}, "
-                                 f"phases={phases})")
+                raise StoreError(
+                    f"no {status or 'stored'} episodes of domain {domain!r} "
+                    f"match (sessions={session_ids}, participants={participant_ids}, "
+                    f"phases={phases})"
+                )
             dims = {(h.state_dim, h.command_dim) for h in heads}
             if len(dims) != 1:
-                raise StoreError(f"domain {domain!r} episodes have mixed (state_dim, command_dim) "
-                                 f"{sorted(dims)}; filter them apart")
+                raise StoreError(
+                    f"domain {domain!r} episodes have mixed (state_dim, command_dim) "
+                    f"{sorted(dims)}; filter them apart"
+                )
             ep_index, ts, cols = self._fetch(conn, heads)
         sd, cd = dims.pop()
         n = len(heads)
-        lengths = np.bincount(ep_index, minlength=n).astype(np.int64) if len(ts) \
+        lengths = (
+            np.bincount(ep_index, minlength=n).astype(np.int64)
+            if len(ts)
             else np.zeros(n, np.int64)
+        )
         t_max = int(lengths.max()) if n else 0
         ds = TrajectoryDataset(
             domain=domain,
@@ -866,18 +1163,30 @@ class EpisodeStore:
             ds.rewards[ep_index, ts] = np.asarray(cols[6], np.float64).astype(np.float32)
         return ds
 
-    def iter_episodes(self, domain: str | None = None, session_ids: Sequence[int] | None = None,
-                      participant_ids: Sequence[int] | None = None,
-                      status: str | Sequence[str] | None = "complete", *,
-                      phases: Sequence[str] | None = None, chunk_size: int = 256
-                      ) -> Iterator[Episode]:
+    def iter_episodes(
+        self,
+        domain: str | None = None,
+        session_ids: Sequence[int] | None = None,
+        participant_ids: Sequence[int] | None = None,
+        status: str | Sequence[str] | None = "complete",
+        *,
+        phases: Sequence[str] | None = None,
+        chunk_size: int = 256,
+    ) -> Iterator[Episode]:
         """Matching episodes one by one (oldest first), read `chunk_size` episodes per query."""
         last = None
         while True:
             with self._read() as conn:
                 heads = self._episode_headers(
-                    conn, domain=domain, session_ids=session_ids, participant_ids=participant_ids,
-                    status=status, phases=phases, after_id=last, limit=chunk_size)
+                    conn,
+                    domain=domain,
+                    session_ids=session_ids,
+                    participant_ids=participant_ids,
+                    status=status,
+                    phases=phases,
+                    after_id=last,
+                    limit=chunk_size,
+                )
                 if not heads:
                     return
                 ep_index, _, cols = self._fetch(conn, heads)
@@ -893,42 +1202,62 @@ class EpisodeStore:
             ep_index, _, cols = self._fetch(conn, heads)
         return next(self._decode(heads, ep_index, cols))
 
-    def _decode(self, heads: Sequence[Any], ep_index: np.ndarray, cols: tuple[list, ...]
-                ) -> Iterator[Episode]:
-        counts = np.bincount(ep_index, minlength=len(heads)) if len(ep_index) \
+    def _decode(
+        self, heads: Sequence[Any], ep_index: np.ndarray, cols: tuple[list, ...]
+    ) -> Iterator[Episode]:
+        counts = (
+            np.bincount(ep_index, minlength=len(heads))
+            if len(ep_index)
             else np.zeros(len(heads), np.int64)
+        )
         start = 0
         for h, n in zip(heads, counts, strict=True):
             sl = slice(start, start + int(n))
             start += int(n)
             sd, cd = int(h.state_dim), int(h.command_dim)
             yield Episode(
-                domain=h.domain, goal=int(h.goal),
+                domain=h.domain,
+                goal=int(h.goal),
                 states=np.frombuffer(b"".join(cols[2][sl]), F32).reshape(-1, sd).astype(np.float32),
-                next_states=np.frombuffer(b"".join(cols[3][sl]), F32).reshape(-1, sd)
+                next_states=np.frombuffer(b"".join(cols[3][sl]), F32)
+                .reshape(-1, sd)
                 .astype(np.float32),
-                commands=np.frombuffer(b"".join(cols[4][sl]), F32).reshape(-1, cd)
+                commands=np.frombuffer(b"".join(cols[4][sl]), F32)
+                .reshape(-1, cd)
                 .astype(np.float32),
                 actions=np.asarray(cols[5][sl], np.int64).reshape(-1),
                 rewards=np.asarray(cols[6][sl], np.float64).astype(np.float32).reshape(-1),
-                success=bool(h.success), meta=self._meta(h))
+                success=bool(h.success),
+                meta=self._meta(h),
+            )
 
-    def episode_ids(self, domain: str | None = None, status: str | Sequence[str] | None = None,
-                    session_ids: Sequence[int] | None = None) -> list[int]:
+    def episode_ids(
+        self,
+        domain: str | None = None,
+        status: str | Sequence[str] | None = None,
+        session_ids: Sequence[int] | None = None,
+    ) -> list[int]:
         with self._read() as conn:
-            return [int(h.id) for h in self._episode_headers(
-                conn, domain=domain, status=status, session_ids=session_ids)]
+            return [
+                int(h.id)
+                for h in self._episode_headers(
+                    conn, domain=domain, status=status, session_ids=session_ids
+                )
+            ]
 
     def counts(self) -> dict[str, int]:
         """Rows per table."""
         with self._read() as conn:
-            return {name: int(conn.execute(select(func.count()).select_from(table)).scalar_one())
-                    for name, table in Base.metadata.tables.items()}
+            return {
+                name: int(conn.execute(select(func.count()).select_from(table)).scalar_one())
+                for name, table in Base.metadata.tables.items()
+            }
 
     # ---- surveys
 
-    def add_survey_response(self, session_id: int, item: str, value: float | None = None,
-                            text: str | None = None) -> int:
+    def add_survey_response(
+        self, session_id: int, item: str, value: float | None = None, text: str | None = None
+    ) -> int:
         """One questionnaire answer (a Likert value, free text, or both)."""
         if value is None and text is None:
             raise StoreError(f"survey item {item!r}: give a value or a text")
@@ -936,14 +1265,27 @@ class EpisodeStore:
             raise StoreError(f"survey item {item!r}: value must be finite, got {value}")
         with self._write() as conn:
             self._require(conn, Session, session_id, "session")
-            res = conn.execute(SurveyResponse.__table__.insert().values(
-                session_id=session_id, item=item, value=None if value is None else float(value),
-                text=text, created_at=utcnow()))
+            res = conn.execute(
+                SurveyResponse.__table__.insert().values(
+                    session_id=session_id,
+                    item=item,
+                    value=None if value is None else float(value),
+                    text=text,
+                    created_at=utcnow(),
+                )
+            )
             return int(res.inserted_primary_key[0])
 
     def survey_responses(self, session_id: int) -> list[dict]:
         sr = SurveyResponse.__table__.c
         with self._read() as conn:
-            rows = conn.execute(select(sr.id, sr.item, sr.value, sr.text, sr.created_at)
-                                .where(sr.session_id == session_id).order_by(sr.id)).mappings().all()
+            rows = (
+                conn.execute(
+                    select(sr.id, sr.item, sr.value, sr.text, sr.created_at)
+                    .where(sr.session_id == session_id)
+                    .order_by(sr.id)
+                )
+                .mappings()
+                .all()
+            )
         return [{**dict(r), "created_at": _iso(r["created_at"])} for r in rows]
