@@ -252,7 +252,9 @@ def simulate_study(
         )
 
         # ---- 2. pretraining
-        orbit_cfg = make_config("nav", "orbit", cfg.orbit_scale, **cfg.orbit_overrides)
+        # the live server's preset (server/live/pretrain_job.py): fine-tuning without the
+        # trust region until issue 14 settles it
+        orbit_cfg = make_config("nav", "orbit", cfg.orbit_scale, "tuned", **cfg.orbit_overrides)
         t1 = time.time()
         agent = pretrain(offline, orbit_cfg, seed=cfg.seed, progress=False)
         agent.meta["simulated_study"] = cfg.study_name

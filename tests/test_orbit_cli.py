@@ -96,7 +96,7 @@ def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
         online_episodes=2,
         progress=False,
     )
-    assert first["pretrained_from"] is None and first["beta4"] == 0.0  # nav preset
+    assert first["pretrained_from"] is None and first["beta4"] == 1.0  # the paper's
     held = first["target_heldout_session"]
     assert held["session"] == "offline" and held["orbit_finetuned"]["n_episodes"] == 500
     ckpt = tmp_path / "a" / "pretrained.pt"
@@ -110,16 +110,16 @@ def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
         online_episodes=2,
         progress=False,
         pretrained=ckpt,
-        beta4=1.0,
+        beta4=0.0,
     )
-    assert again["pretrained_from"] == str(ckpt) and again["beta4"] == 1.0
+    assert again["pretrained_from"] == str(ckpt) and again["beta4"] == 0.0
     assert not (tmp_path / "b" / "pretrain.jsonl").exists()  # no second pretraining
     # same checkpoint, same evaluation seed: the same pretrained score
     assert (
         again["orbit_pretrained_target"]["success_rate"]
         == first["orbit_pretrained_target"]["success_rate"]
     )
-    assert json.loads((tmp_path / "b" / "recorded.json").read_text())["beta4"] == 1.0
+    assert json.loads((tmp_path / "b" / "recorded.json").read_text())["beta4"] == 0.0
     # the held-out "pretrained" score is the checkpoint's own (measured before fine-tuning swaps weights)
     from interface.orbit import OrbitAgent
     from interface.orbit.experiments import evaluate_interface, make_user

@@ -54,9 +54,20 @@ def test_q_loss_bootstraps_only_non_terminals():
     assert got.item() == pytest.approx(3.0)
 
 
-def test_awr_weights_exp_beta_a_clipped():
-    w = L.awr_weights(t(0.0, 3 * math.log(2.0), 1000.0), beta2=1 / 3, clip=100.0)
+def test_awr_weights_are_exp_a_over_temperature_clipped():
+    # beta2 = 1/3 is a temperature: A = ln(2) / 3 -> exp(ln 2) = 2; A = -ln(4)/3 -> 1/4;
+    # A = 10 -> e^30, clipped at 100
+    w = L.awr_weights(t(0.0, math.log(2.0) / 3, -math.log(4.0) / 3, 10.0), beta2=1 / 3, clip=100.0)
+    assert w.tolist() == pytest.approx([1.0, 2.0, 0.25, 100.0], rel=1e-5)
+    # lander's 0.02: an advantage of 0.02 * ln 3 weighs 3x (inverse temperature 50, not BC)
+    assert L.awr_weights(t(0.02 * math.log(3.0)), 0.02, 100.0).item() == pytest.approx(3.0)
+
+
+def test_awr_weights_legacy_inverse_temperature_reading():
+    w = L.awr_weights(t(0.0, 3 * math.log(2.0), 1000.0), 1 / 3, 100.0, "inverse_temperature")
     assert w.tolist() == pytest.approx([1.0, 2.0, 100.0], rel=1e-5)
+    with pytest.raises(ValueError, match="convention"):
+        L.awr_weights(t(0.0), 1.0, 100.0, "backwards")
 
 
 def test_awr_loss():

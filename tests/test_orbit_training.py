@@ -15,7 +15,7 @@ from interface.orbit.finetune import half_and_half
 
 @pytest.fixture(scope="module")
 def nav_data():
-    user = make_user("nav", "simulated", 0)
+    user = make_user("nav", "scripted", 0)
     return collect_offline("nav", [user], n_interfaces=2, episodes_per=40, seed=0)
 
 
@@ -84,14 +84,17 @@ def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
 
 
 def with_trust_region(agent: OrbitAgent):
-    """The paper's beta4 = 1 (the nav preset fine-tunes without a trust region)."""
+    """The paper's beta4 = 1 (also the nav "paper" preset's; the "tuned" preset uses 0)."""
     import dataclasses
 
     return dataclasses.replace(agent.cfg, beta4=1.0)
 
 
 def test_finetune_without_trust_region_skips_it(tiny_agent, nav_data):
-    ft = FineTuner(tiny_agent, nav_data, seed=0)
+    import dataclasses
+
+    assert tiny_agent.cfg.beta4 == 1.0  # the paper's nav value
+    ft = FineTuner(tiny_agent, nav_data, dataclasses.replace(tiny_agent.cfg, beta4=0.0), seed=0)
     assert ft.cfg.beta4 == 0.0
     logs = ft.update(nav_data.episode(1), n_steps=2, m_steps=1)
     assert "trust_region" not in logs
@@ -211,7 +214,7 @@ def test_short_training_beats_chance(nav_data):
         def act(self, states, commands):
             return self.rng.integers(0, 4, self.n)
 
-    user = make_user("nav")
+    user = make_user("nav", "scripted")  # the user nav_data was collected with
     chance = evaluate_interface("nav", RandomInterface(), user, 200, seed=3)["success_rate"]
     cfg = make_config(
         "nav",
@@ -251,7 +254,7 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
     """Pushing preset: halves weighting, NDA on positives, success/failure discriminator (App. C)."""
     import json
 
-    user = make_user("pushing", "simulated", 0)
+    user = make_user("pushing", "scripted", 0)
     data = collect_offline("pushing", [user], n_interfaces=1, episodes_per=12, seed=0)
     cfg = make_config(
         "pushing",
@@ -348,11 +351,19 @@ def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
     assert set(result["results"]) == {"orbit", "orbit_greedy"}
 
     ckpt = tmp_path / "ckpt" / "orbit_seed0.pt"
+    ppo = {"user": "ppo"}  # the user that made the training data is part of the training setting
+    greedy = make_config("nav", "orbit", "tiny", greedy=True, extra=ppo)
+    assert reusable_checkpoint(ckpt, greedy).cfg.greedy is True
     assert (
-        reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", greedy=True)).cfg.greedy
-        is True
+        reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", lr=1e-2, extra=ppo)) is None
     )
-    assert reusable_checkpoint(ckpt, make_config("nav", "orbit", "tiny", lr=1e-2)) is None
+    scripted = make_config("nav", "orbit", "tiny", extra={"user": "scripted"})
+    assert reusable_checkpoint(ckpt, scripted) is None
+    # a folder holds one setting: another user's cells are refused, not mixed in
+    with pytest.raises(ValueError, match="another setting"):
+        run_ablation(
+            "nav", "tiny", [0], tmp_path, ["orbit"], 20, progress=False, user_kind="scripted"
+        )
 
 
 @pytest.mark.parametrize("p,short_draws", [(0.01, False), (0.1, False), (0.5, False), (0.1, True)])
@@ -436,3 +447,17 @@ def test_q_network_loads_checkpoints_with_separate_twin_heads():
     x = torch.cat([s, c], -1)
     assert torch.allclose(out1, q1(x), atol=1e-6) and torch.allclose(out2, q2(x), atol=1e-6)
     assert not torch.allclose(out1, out2)
+
+
+def test_version_1_checkpoint_keeps_its_awr_meaning(tiny_agent, tmp_path):
+    """A format-1 checkpoint was trained with exp(beta2 * A): it loads with that convention;
+    a new one records beta2 as a temperature; an unknown version is refused clearly."""
+    ck = tiny_agent.checkpoint()
+    assert ck["format_version"] == 2 and ck["config"]["beta2_convention"] == "temperature"
+    old = dict(ck, format_version=1, config=dict(ck["config"]))
+    del old["config"]["beta2_convention"]
+    torch.save(old, tmp_path / "v1.pt")
+    assert OrbitAgent.load(tmp_path / "v1.pt").cfg.beta2_convention == "inverse_temperature"
+    torch.save(dict(ck, format_version=3), tmp_path / "v3.pt")
+    with pytest.raises(CheckpointError, match="format version 3 is not supported"):
+        OrbitAgent.load(tmp_path / "v3.pt")

@@ -26,7 +26,10 @@ from interface.orbit.networks import (
 )
 
 CHECKPOINT_FORMAT = "orbit-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: beta2 is an AWR temperature (OrbitConfig.beta2_convention). Version 1 checkpoints were
+trained with exp(beta2 * A); they load with beta2_convention = "inverse_temperature"."""
+SUPPORTED_CHECKPOINT_VERSIONS = (1, 2)
 
 POLICY_MODULES = ("policy", "hist_encoder")
 """What the live interface needs (and what FineTuner swaps in atomically)."""
@@ -125,13 +128,17 @@ class OrbitAgent(nn.Module):
             raise CheckpointError(
                 f"{source} is not an ORBIT checkpoint (no format={CHECKPOINT_FORMAT!r})"
             )
-        if ck.get("format_version") != CHECKPOINT_VERSION:
+        version = ck.get("format_version")
+        if version not in SUPPORTED_CHECKPOINT_VERSIONS:
             raise CheckpointError(
                 f"{source}: checkpoint format version {ck.get('format_version')} "
-                f"is not supported (expected {CHECKPOINT_VERSION})"
+                f"is not supported (expected one of {SUPPORTED_CHECKPOINT_VERSIONS})"
             )
         try:
-            cfg = OrbitConfig.from_dict(ck["config"])
+            config = dict(ck["config"])
+            if version == 1:  # trained with exp(beta2 * A): keep that meaning
+                config.setdefault("beta2_convention", "inverse_temperature")
+            cfg = OrbitConfig.from_dict(config)
             agent = cls(cfg)
             agent.load_state_dict(ck["state_dict"], strict=True)
         except (KeyError, ValueError, RuntimeError, TypeError) as e:

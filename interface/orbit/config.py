@@ -113,25 +113,27 @@ class OrbitConfig:
     policy_dropout: float = 0.1
     """Dropout in the policy."""
     beta2: float = 1.0 / 3.0
-    """AWR inverse temperature: weights exp(beta2 * A) (paper: 1/3 nav, 0.5 pushing, 0.02 lander).
-    Nav uses 2.0 here (deviation): beta2 sets the scale of advantages, which depend on the
-    domain's geometry, and our four-rooms (step length 0.06, a reconstruction: the paper gives
-    neither step length nor radius) gives advantages of about -1.6 for a wrong step, so 1/3
-    weighted good and bad actions only 1.7x apart. With the true goal as the embedding
-    (results/diagnostics) success was 65% at 1/3, 92% at 1, 85% at 3; the full pipeline
-    (seed-0 data, cpu scale) gave 81 / 88 / 88 / 88% at 1 / 1.5 / 2 / 2.5."""
+    """AWR temperature: weights min(exp(A / beta2), awr_clip) (paper: 1/3 nav, 0.5 pushing, 0.02
+    lander, i.e. inverse temperatures 3, 2 and 50). The paper writes e^{beta2 A}, but its values
+    are the `beta` of rlkit's IQL trainer, used there as exp(adv / beta) (docs/design.md,
+    "Corrections"). The "tuned" nav preset uses 0.5 (see TUNED_OVERRIDES)."""
+    beta2_convention: str = "temperature"
+    """How beta2 enters the AWR weight: "temperature" exp(A / beta2), what this code trains with;
+    "inverse_temperature" exp(beta2 * A), what checkpoints of format version 1 were trained with
+    (they load with that meaning, so they act and fine-tune as they were trained)."""
     beta3: float = 0.01
     """VIB weight on e_eta (0.01 nav ablations and lander, 0.1 nav user study, 0.02 pushing)."""
     awr_clip: float = 100.0
-    """Clip of exp(beta2 * A) (IQL's value)."""
+    """Clip of the AWR weight (rlkit IQL's clip_score = 100)."""
     greedy: bool = False
     """Act with the policy's argmax instead of sampling. Paper silent (its "we sample actions" is
     about the PPO simulated user). Nav samples: a greedy history-conditioned policy gets stuck on
     walls (nav BC: 4.6% greedy vs 48.8% sampled in our smoke run; cpu-scale ORBIT: see the
     orbit_greedy row of results/ablation_cpu), and the paper's BC (72.5%) matches a sampled policy.
-    Lander acts greedily: at beta2 = 0.02 its AWR is BC, and sampling BC replays the directional
-    interface's decoding errors (quick-scale checkpoints, 500 episodes: greedy 85.0/60.2/73.4% vs
-    sampled 59.4/42.8/55.0% on seeds 0/1/2; results/lander_quick, rows orbit and orbit_greedy)."""
+    Lander acts greedily: when its AWR was BC (beta2 = 0.02 read as an inverse temperature),
+    sampling replayed the directional interface's decoding errors (quick-scale checkpoints, 500
+    validation episodes: greedy 85.0/60.2/73.4% vs sampled 59.4/42.8/55.0% on seeds 0/1/2;
+    results/lander_quick). Tables also show the other action selection as its own row."""
 
     # --- optimisation
     lr: float = 3e-4
@@ -189,19 +191,23 @@ class OrbitConfig:
         return cls(**d)
 
 
+PRESETS = ("paper", "tuned")
+""""paper": the appendix's values, unchanged. "tuned": our deviations (TUNED_OVERRIDES), chosen
+on the validation stream (interface/streams.py) and reported as their own labelled column."""
+
 DOMAIN_PRESETS: dict[str, dict] = {
-    # beta2 and rpe_weighting deviate from the paper's nav values (see their docstrings)
+    # the paper's appendix values per domain
     "nav": dict(
         state_dim=2,
         n_actions=4,
         latent_dim=2,
         history_window=30,
         beta1=0.005,
-        beta2=2.0,
+        beta2=1.0 / 3.0,
         beta3=0.01,
         reward_scheme="neg",
-        rpe_weighting="halves",
-        beta4=0.0,
+        rpe_weighting="thirds",
+        beta4=1.0,
     ),
     "pushing": dict(
         state_dim=4,
@@ -245,20 +251,36 @@ DOMAIN_PRESETS: dict[str, dict] = {
     ),
 }
 
+TUNED_OVERRIDES: dict[str, dict] = {
+    # Chosen on validation episodes (the seeds interface/streams.py calls "validation"), with the
+    # scripted user; results/diagnostics/README.md has the measurements:
+    # - rpe_weighting "halves": under "thirds" e_phi(tau) merged the 4 goals into 2 (nearest-
+    #   centroid goal accuracy 0.57 after 8K steps; "halves" 0.74 after 4K).
+    # - beta2 0.5 (inverse temperature 2): in our four-rooms a wrong step has advantage ~ -1.6;
+    #   full pipeline, seed-0 data, cpu scale: 81 / 88 / 88 / 88 % at inverse temperatures
+    #   1 / 1.5 / 2 / 2.5.
+    # - beta4 0: fine-tuning with the trust region did not adapt to a new person
+    #   (results/diagnostics/finetune).
+    "nav": dict(rpe_weighting="halves", beta2=0.5, beta4=0.0),
+    "lander": dict(),
+    "pushing": dict(),
+}
+TUNED_SHORT_SCALE_LR = 1e-3
+"""The tuned preset's lr below paper scale: with ~2% of the paper's encoder steps, 3e-4 left the
+reward decoder unable to tell matched from permuted latents after 1.5K steps; 1e-3 did by 1K."""
+
 SCALE_STEPS: dict[str, dict] = {
     # paper: appendix B (the domain preset may raise these, e.g. pushing)
     "paper": {},
     # CPU budget (2 shared cores): about 10x fewer steps. Documented in results files.
     # Q10 online-from-scratch: 200 episodes, at most 10 gradient steps per episode (paper: 500
     # episodes, steps = previous episode length).
-    # lr 1e-3 (paper 3e-4): with ~2% of the paper's encoder steps, 3e-4 left the reward
-    # decoder unable to tell matched from permuted latents after 1.5K steps; 1e-3 did by 1K.
+    # Scales change step counts only (the learning rate belongs to the preset).
     "quick": dict(
         encoder_steps=1_000,
         value_steps=6_000,
         policy_steps=6_000,
         history_encoder_steps=3_000,
-        lr=1e-3,
         log_every=250,
         online_episodes=200,
         online_steps_cap=10,
@@ -273,7 +295,6 @@ SCALE_STEPS: dict[str, dict] = {
         value_steps=100_000,
         policy_steps=40_000,
         history_encoder_steps=15_000,
-        lr=1e-3,
         log_every=1000,
         online_episodes=200,
         online_steps_cap=10,
@@ -284,7 +305,6 @@ SCALE_STEPS: dict[str, dict] = {
         value_steps=20_000,
         policy_steps=20_000,
         history_encoder_steps=6_000,
-        lr=1e-3,
         log_every=500,
         policy_batch_trajectories=16,
         online_episodes=200,
@@ -310,8 +330,7 @@ DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
     ("lander", "quick"): dict(
         encoder_steps=400, value_steps=6_000, policy_steps=6_000, history_encoder_steps=400
     ),
-    # lander's beta2 = 0.02 on 0/1 values makes the AWR weights ~1 (e^{+-0.02}), so its policy is
-    # learnt like BC through e_eta: the cpu scale gives e_eta and the policy the steps.
+    # the lander cpu scale gives e_eta and the policy most of the steps
     ("lander", "cpu"): dict(
         encoder_steps=400,
         value_steps=6_000,
@@ -330,9 +349,16 @@ VARIANT_OVERRIDES: dict[str, dict] = {
 
 
 def make_config(
-    domain: str = "nav", variant: str = "orbit", scale: str = "paper", **overrides
+    domain: str = "nav",
+    variant: str = "orbit",
+    scale: str = "paper",
+    preset: str = "paper",
+    **overrides,
 ) -> OrbitConfig:
-    """The preset for (domain, variant, scale), then explicit overrides."""
+    """The domain's values under `preset`, the scale's step counts, the variant's change, then
+    explicit overrides (in that order)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESETS)}")
     if domain not in DOMAIN_PRESETS:
         raise ValueError(f"unknown domain {domain!r}; expected one of {sorted(DOMAIN_PRESETS)}")
     if variant not in VARIANTS:
@@ -341,6 +367,10 @@ def make_config(
         raise ValueError(f"unknown scale {scale!r}; expected one of {list(SCALES)}")
     kw: dict = dict(domain=domain, variant=variant)
     kw.update(DOMAIN_PRESETS[domain])
+    if preset == "tuned":
+        kw.update(TUNED_OVERRIDES[domain])
+        if scale != "paper":
+            kw["lr"] = TUNED_SHORT_SCALE_LR
     steps = dict(SCALE_STEPS[scale])
     if scale == "paper":
         steps = {}
@@ -349,5 +379,5 @@ def make_config(
     kw.update(VARIANT_OVERRIDES.get(variant, {}))
     kw.update(overrides)
     kw.setdefault("extra", {})
-    kw["extra"] = dict(kw["extra"], scale=scale)
+    kw["extra"] = dict(kw["extra"], scale=scale, preset=preset)
     return OrbitConfig(**kw)

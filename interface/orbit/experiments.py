@@ -21,6 +21,7 @@ from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.pretrain import pretrain
+from interface.streams import offline_seed, stream_seed
 
 PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
     # variant: (success mean, success std, length mean, length std), Table I
@@ -61,15 +62,31 @@ OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
 
 
-def make_user(domain: str, user: str = "simulated", participant: int = 0, session: str = "default"):
-    """Simulated user (projection seed = participant) or a recorded X2T participant."""
-    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+USERS = ("ppo", "scripted", "recorded")
+"""Users an experiment can run with: the paper's PPO simulated user, the scripted simulated
+user, or a recorded X2T participant. "simulated" is read as "scripted" (its old meaning)."""
 
-    if user == "simulated":
-        return SimulatedUser(domain, paper_command_config(domain, projection_seed=participant))
+
+def default_user(domain: str) -> str:
+    """The paper's simulated user where one exists (nav, lander: PPO), else the scripted one."""
+    from interface.users.ppo import PAPER_PPO
+
+    return "ppo" if domain in PAPER_PPO else "scripted"
+
+
+def make_user(domain: str, user: str | None = None, participant: int = 0, session: str = "default"):
+    """A simulated user (projection seed = participant) or a recorded X2T participant.
+
+    user: "ppo" | "scripted" | "recorded" (None: default_user(domain))."""
+    from interface.users import RecordedGazeUser
+    from interface.users.simulated import make_simulated_user
+
+    user = default_user(domain) if user is None else ("scripted" if user == "simulated" else user)
+    if user in ("ppo", "scripted"):
+        return make_simulated_user(domain, user, projection_seed=participant)
     if user == "recorded":
         return RecordedGazeUser(domain, participant, session=session)
-    raise ValueError(f"user must be 'simulated' or 'recorded', got {user!r}")
+    raise ValueError(f"user must be one of {USERS}, got {user!r}")
 
 
 def collect_offline(
@@ -84,29 +101,36 @@ def collect_offline(
 
     eps = []
     for i in range(n_interfaces):
-        rng = np.random.default_rng(seed * 1000 + i)
+        rng = np.random.default_rng(offline_seed(seed, i))
         user = users[i % len(users)]
         di = DirectionalInterface.calibrate(domain, user, rng)
-        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": seed * 1000 + i})
+        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": offline_seed(seed, i)})
     return TrajectoryDataset.from_episodes(eps, t_max=200)
 
 
-def evaluate_interface(domain: str, interface: Any, user: Any, episodes: int, seed: int) -> dict:
+def evaluate_interface(
+    domain: str, interface: Any, user: Any, episodes: int, seed: int, stream: str = "test"
+) -> dict:
+    """Success and length on `episodes` evaluation episodes of `stream` (interface/streams.py)."""
     from interface.rollout import evaluate
 
     t0 = time.perf_counter()
-    out = evaluate(domain, interface, user, episodes, np.random.default_rng(10_000 + seed))
+    rng = np.random.default_rng(stream_seed("evaluation", seed, stream))
+    out = evaluate(domain, interface, user, episodes, rng)
     out["wall_s"] = round(time.perf_counter() - t0, 3)
+    out["stream"] = stream
     return out
 
 
-def evaluate_directional(domain: str, user: Any, episodes: int, seed: int) -> dict:
+def evaluate_directional(
+    domain: str, user: Any, episodes: int, seed: int, stream: str = "test"
+) -> dict:
     """A freshly calibrated directional interface (10 samples per direction, as in simulation)."""
     from interface.directional import DirectionalInterface
 
-    rng = np.random.default_rng(20_000 + seed)
+    rng = np.random.default_rng(stream_seed("directional_calibration", seed, stream))
     return evaluate_interface(
-        domain, DirectionalInterface.calibrate(domain, user, rng), user, episodes, seed
+        domain, DirectionalInterface.calibrate(domain, user, rng), user, episodes, seed, stream
     )
 
 
@@ -119,6 +143,7 @@ def run_online(
     seed: int,
     steps_fn: Callable[[int], tuple[int, int]] | None = None,
     progress: bool = True,
+    stream: str = "test",
 ) -> list[dict]:
     """The live loop in simulation: one episode with the current policy, update, swap weights.
 
@@ -129,7 +154,7 @@ def run_online(
     from interface.rollout import rollout
 
     live = agent.as_interface()  # acts with `agent`, whose policy weights are swapped in place
-    rng = np.random.default_rng(30_000 + seed)
+    rng = np.random.default_rng(stream_seed("online", seed, stream))
     curve = []
     prev_len = None
     for k in tqdm(range(episodes), desc="online", disable=not progress, mininterval=2):
@@ -150,7 +175,13 @@ def run_online(
 
 
 def online_from_scratch(
-    cfg: OrbitConfig, domain: str, user: Any, episodes: int, seed: int, progress: bool = True
+    cfg: OrbitConfig,
+    domain: str,
+    user: Any,
+    episodes: int,
+    seed: int,
+    progress: bool = True,
+    stream: str = "test",
 ) -> tuple[OrbitAgent, list[dict]]:
     """Q10: online RL with no offline data (NDA on, decoder trained, beta4 = 0); gradient steps
     per episode = length of the previous episode, capped at cfg.online_steps_cap (CPU budget)."""
@@ -163,7 +194,7 @@ def online_from_scratch(
         k = min(prev_len, cap)
         return k, k
 
-    curve = run_online(agent, tuner, domain, user, episodes, seed, steps, progress)
+    curve = run_online(agent, tuner, domain, user, episodes, seed, steps, progress, stream)
     trained = tuner.agent
     trained.eval()
     return trained, curve
@@ -212,7 +243,13 @@ def reusable_checkpoint(path: Path | None, cfg: OrbitConfig) -> OrbitAgent | Non
 
 
 def evaluate_action_selection(
-    variant: str, domain: str, user: Any, seed: int, episodes: int, ckpt_dir: Path | None
+    variant: str,
+    domain: str,
+    user: Any,
+    seed: int,
+    episodes: int,
+    ckpt_dir: Path | None,
+    stream: str = "test",
 ) -> dict:
     """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
@@ -223,14 +260,22 @@ def evaluate_action_selection(
         )
     agent = OrbitAgent.load(ckpt)
     agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
-    return evaluate_saved(agent, domain, user, seed, episodes, evaluated_checkpoint=ckpt.name)
+    return evaluate_saved(
+        agent, domain, user, seed, episodes, stream, evaluated_checkpoint=ckpt.name
+    )
 
 
 def evaluate_saved(
-    agent: OrbitAgent, domain: str, user: Any, seed: int, episodes: int, **extra: Any
+    agent: OrbitAgent,
+    domain: str,
+    user: Any,
+    seed: int,
+    episodes: int,
+    stream: str = "test",
+    **extra: Any,
 ) -> dict:
     """A cell for an agent trained earlier: its evaluation plus the training facts in its meta."""
-    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
+    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed, stream)
     res.update(
         train_s=float(agent.meta.get("train_time_s", 0.0)),
         greedy=agent.cfg.greedy,
@@ -251,27 +296,41 @@ def ablation_cell(
     progress: bool,
     datasets: dict,
     ckpt_dir: Path | None = None,
+    preset: str = "paper",
+    user_kind: str | None = None,
+    stream: str = "test",
 ) -> dict:
-    """Train one (variant, seed) and evaluate it on `episodes` simulated episodes.
+    """Train one (variant, seed) and evaluate it on `episodes` simulated episodes of `stream`.
 
-    A checkpoint already in ckpt_dir that was trained under the same config (reusable_checkpoint)
-    is evaluated instead of retrained."""
-    user = make_user(domain, "simulated", 0)
+    The simulated user (user_kind, default: the paper's PPO user where one exists) both
+    produces the offline data and is the user at evaluation, with projection seed 0 as in the
+    paper. A checkpoint already in ckpt_dir that was trained under the same config
+    (reusable_checkpoint) is evaluated instead of retrained."""
+    user_kind = user_kind or default_user(domain)
+    user = make_user(domain, user_kind, 0)
+    tags = {"user": user_kind, "preset": preset, "stream": stream}
     if variant == "directional":
-        return evaluate_directional(domain, user, episodes, seed)
+        return {**evaluate_directional(domain, user, episodes, seed, stream), **tags}
     if variant in ACTION_SELECTION_ROWS:
-        return evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir)
-    cfg = make_config(domain, variant, scale)
+        res = evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir, stream)
+        return {**res, **tags}
+    cfg = make_config(domain, variant, scale, preset)
+    cfg.extra["user"] = user_kind
     own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
     reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
     if reused is not None:
-        return evaluate_saved(reused, domain, user, seed, episodes, checkpoint_reused=own_ckpt.name)
+        res = evaluate_saved(
+            reused, domain, user, seed, episodes, stream, checkpoint_reused=own_ckpt.name
+        )
+        return {**res, **tags}
     if seed not in datasets:
         datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
     data = datasets[seed]
     t0 = time.perf_counter()
     if variant == "no_pretraining":
-        agent, curve = online_from_scratch(cfg, domain, user, cfg.online_episodes, seed, progress)
+        agent, curve = online_from_scratch(
+            cfg, domain, user, cfg.online_episodes, seed, progress, stream
+        )
         extra = {"online_success_last100": float(np.mean([c["success"] for c in curve[-100:]]))}
     else:
         if variant in ("offline_500", "offline_100"):
@@ -289,8 +348,9 @@ def ablation_cell(
         agent.meta.update(variant=variant, scale=scale)
         agent.save(own_ckpt)
     train_s = time.perf_counter() - t0
-    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed)
+    res = evaluate_interface(domain, agent.as_interface(), user, episodes, seed, stream)
     res.update(
+        **tags,
         train_s=round(train_s, 1),
         dataset_success_rate=float(data.success.mean()),
         dataset_episodes=int(data.n_episodes),
@@ -343,7 +403,13 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def write_ablation_table(
-    out: Path, domain: str, scale: str, variants: list[str], episodes: int, command: str
+    out: Path,
+    domain: str,
+    scale: str,
+    variants: list[str],
+    episodes: int,
+    command: str,
+    settings: dict | None = None,
 ) -> dict:
     """Aggregate every finished cell under out/cells into ablation.json and ablation.md.
 
@@ -361,11 +427,14 @@ def write_ablation_table(
     command = "; ".join(commands) or command
     agg = aggregate(rows)
     paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
+    settings = settings or read_settings(out) or {}
+    preset = settings.get("preset", "paper")
     steps = {
-        k: getattr(make_config(domain, "orbit", scale), k)
-        for k in ("encoder_steps", "value_steps", "policy_steps")
+        k: getattr(make_config(domain, "orbit", scale, preset), k)
+        for k in ("encoder_steps", "value_steps", "policy_steps", "lr")
     }
     result = {
+        "settings": settings,
         "command": command,
         "commands": commands,
         "domain": domain,
@@ -380,9 +449,12 @@ def write_ablation_table(
     note = (
         "Commands (one process per line, sharing this folder):  \n"
         + "".join(f"`{c}`  \n" for c in commands)
-        + f"Scale: {scale} ({steps}); simulated commands (the paper's "
-        f"sigma and lag); {episodes} evaluation episodes per seed; seeds {seeds} "
-        f"(mean ± std over the seeds finished); training on a shared 2-core CPU."
+        + f"Preset: **{preset}** ({PRESET_NOTES.get(preset, '')}). "
+        f"Simulated user: **{settings.get('user', '?')}** (the paper's sigma, lag and "
+        f"projection; offline data and evaluation). Scale: {scale} ({steps}). "
+        f"Stream: **{settings.get('stream', '?')}** ({episodes} evaluation episodes per seed; "
+        f"interface/streams.py). Seeds {seeds} (mean ± std over the seeds finished); "
+        "training on a shared 2-core CPU."
     )
     title = (
         "Table I: ablations, simulated navigation"
@@ -402,11 +474,25 @@ def run_ablation(
     episodes: int = 500,
     command: str = "",
     progress: bool = True,
+    preset: str = "paper",
+    user_kind: str | None = None,
+    stream: str = "test",
 ) -> dict:
     """Table I (nav) or Table II's lander column: every variant x seed -> JSON + Markdown.
 
     Each finished cell is written to out/cells/<variant>_seed<k>.json at once, so an
-    interrupted run keeps what it finished, and a rerun skips finished cells."""
+    interrupted run keeps what it finished, and a rerun skips finished cells. One folder holds
+    one setting (domain, scale, preset, user, stream, episodes: out/settings.json); a run with
+    another setting is refused rather than mixed into the table."""
+    settings = {
+        "domain": domain,
+        "scale": scale,
+        "preset": preset,
+        "user": user_kind or default_user(domain),
+        "stream": stream,
+        "episodes": episodes,
+    }
+    check_settings(out, settings)
     (out / "cells").mkdir(parents=True, exist_ok=True)
     datasets: dict = {}
     result: dict = {}
@@ -427,11 +513,37 @@ def run_ablation(
                 progress,
                 datasets,
                 ckpt_dir=out / "ckpt",
+                preset=preset,
+                user_kind=settings["user"],
+                stream=stream,
             )
             cell.update(seed=seed, command=command)
+            _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
             _write_atomic(cell_path, json.dumps(cell, indent=2) + "\n")
-            result = write_ablation_table(out, domain, scale, variants, episodes, command)
-    return result or write_ablation_table(out, domain, scale, variants, episodes, command)
+            result = write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+    return result or write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+
+
+PRESET_NOTES = {
+    "paper": "the appendix's values unchanged; beta2 a temperature",
+    "tuned": "our deviations, chosen on the validation stream: interface/orbit/config.py",
+}
+
+
+def read_settings(out: Path) -> dict | None:
+    path = out / "settings.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def check_settings(out: Path, settings: dict) -> None:
+    """Refuse a folder that holds another setting's cells (settings.json is written with the
+    first cell)."""
+    old = read_settings(out)
+    if old is not None and old != settings:
+        diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+        raise ValueError(f"{out} holds cells of another setting (was, now): {diff}")
+    if old is None and (out / "cells").is_dir() and any((out / "cells").iterdir()):
+        raise ValueError(f"{out} holds cells with no settings.json (made by older code)")
 
 
 # ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)
@@ -448,6 +560,8 @@ def run_recorded(
     progress: bool = True,
     pretrained: Path | None = None,
     beta4: float | None = None,
+    preset: str = "paper",
+    stream: str = "test",
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
@@ -471,7 +585,7 @@ def run_recorded(
     if pretrained is None:
         agent = pretrain(
             data,
-            make_config("nav", "orbit", scale),
+            make_config("nav", "orbit", scale, preset),
             seed,
             log_path=out / "pretrain.jsonl",
             progress=progress,
@@ -480,12 +594,11 @@ def run_recorded(
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
 
     def score(interface: Any, u: Any) -> dict:
-        return evaluate_interface("nav", interface, u, 500, seed)
+        return evaluate_interface("nav", interface, u, 500, seed, stream)
 
     def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
-        return score(
-            DirectionalInterface.calibrate("nav", u, np.random.default_rng(40_000 + seed), 20), u
-        )
+        rng = np.random.default_rng(stream_seed("recorded_calibration", seed, stream))
+        return score(DirectionalInterface.calibrate("nav", u, rng, 20), u)
 
     user = make_user("nav", "recorded", target, session="default")
     directional = directional_of(user)
@@ -501,13 +614,17 @@ def run_recorded(
         "orbit_pretrained": score(agent.as_interface(), heldout_user),
     }
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
-    curve = run_online(agent, tuner, "nav", user, online_episodes, seed, progress=progress)
+    curve = run_online(
+        agent, tuner, "nav", user, online_episodes, seed, progress=progress, stream=stream
+    )
     tuned = score(tuner.agent.as_interface(), user)
     heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
     res = {
         "command": command,
         "scale": scale,
+        "preset": agent.cfg.extra.get("preset", preset),
+        "stream": stream,
         "target_participant": target,
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,

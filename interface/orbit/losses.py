@@ -185,9 +185,21 @@ def q_loss(
     return F.mse_loss(q1, target) + F.mse_loss(q2, target)
 
 
-def awr_weights(advantage: torch.Tensor, beta2: float, clip: float) -> torch.Tensor:
-    """exp(beta2 * A) clipped at `clip` (no gradient)."""
-    return torch.exp(beta2 * advantage.detach()).clamp(max=clip)
+def awr_weights(
+    advantage: torch.Tensor, beta2: float, clip: float, convention: str = "temperature"
+) -> torch.Tensor:
+    """min(exp(A / beta2), clip), no gradient (rlkit IQL: exp(adv / beta), clip_score).
+
+    convention "inverse_temperature": exp(beta2 * A), the reading checkpoints of format
+    version 1 were trained with (OrbitConfig.beta2_convention)."""
+    a = advantage.detach()
+    if convention == "temperature":
+        if beta2 <= 0:
+            raise ValueError(f"AWR temperature beta2 must be > 0, got {beta2}")
+        return torch.exp(a / beta2).clamp(max=clip)
+    if convention == "inverse_temperature":
+        return torch.exp(beta2 * a).clamp(max=clip)
+    raise ValueError(f"unknown beta2 convention {convention!r}")
 
 
 def awr_loss(logits: torch.Tensor, actions: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

@@ -284,7 +284,8 @@ def advantage_weights(
     cfg: OrbitConfig,
     chunk: int = 8192,
 ) -> torch.Tensor:
-    """exp(beta2 * A) clipped, for every real step: (M,) aligned with data.flat_b/flat_t.
+    """AWR weights min(exp(A / beta2), clip) for every real step: (M,) aligned with
+    data.flat_b/flat_t.
 
     BC baselines (cond None) weight every step 1.
     """
@@ -299,7 +300,7 @@ def advantage_weights(
         s, a = data.states[b, t], data.actions[b, t]
         q1, q2 = agent.q_target(s, c)
         adv = torch.minimum(q1, q2).gather(1, a[:, None]).squeeze(1) - agent.v(s, c)
-        out.append(L.awr_weights(adv, cfg.beta2, cfg.awr_clip))
+        out.append(L.awr_weights(adv, cfg.beta2, cfg.awr_clip, cfg.beta2_convention))
     agent.train(was)
     return torch.cat(out)
 

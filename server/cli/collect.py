@@ -33,8 +33,10 @@ class CollectConfig:
     """Episodes recorded with each interface (paper: 100)."""
     seed: int = 0
     """Interface i uses seed + i for its calibration draws and its episodes."""
-    user: str = "simulated"
-    """"simulated" (the paper's command model) or "recorded" (real X2T gaze features)."""
+    user: str = "scripted"
+    """"ppo" (the paper's PPO simulated user), "scripted" (shortest-path intent; "simulated" is
+    read as this, its old name), both through the paper's command model, or "recorded" (real X2T
+    gaze features)."""
     participants: list[int] = field(default_factory=lambda: [0])
     """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
@@ -52,20 +54,22 @@ class CollectConfig:
 
 def _make_user(cfg: CollectConfig, participant: int) -> tuple[Any, str]:
     """The user for one interface, and the participant label the store files it under."""
-    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+    from interface.users import RecordedGazeUser
+    from interface.users.simulated import make_simulated_user
 
-    if cfg.user == "simulated":
-        user = SimulatedUser(
-            cfg.domain, paper_command_config(cfg.domain, projection_seed=participant)
-        )
+    if cfg.user in ("simulated", "scripted", "ppo"):
+        intent = "ppo" if cfg.user == "ppo" else "scripted"
+        user = make_simulated_user(cfg.domain, intent, projection_seed=participant)
         c = user.config
-        return user, f"sim-{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
+        tag = "ppo-" if intent == "ppo" else ""  # scripted keeps the labels older stores have
+        label = f"sim-{tag}{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
+        return user, label
     if cfg.user == "recorded":
         return (
             RecordedGazeUser(cfg.domain, participant, session=cfg.gaze_session),
             f"x2t-P{participant}",
         )
-    raise ValueError(f"--user must be 'simulated' or 'recorded', got {cfg.user!r}")
+    raise ValueError(f"--user must be 'ppo', 'scripted' or 'recorded', got {cfg.user!r}")
 
 
 def _calibrate(cfg: CollectConfig, user: Any, rng: Any) -> tuple[Any, Any, Any, Any]:
@@ -140,7 +144,9 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 meta={"seed": seed_i, "interface_index": i},
             )
             t1 = time.perf_counter()
-            pid = store.get_or_add_participant(cfg.user, label, meta=user.describe())
+            pid = store.get_or_add_participant(
+                "recorded" if cfg.user == "recorded" else "simulated", label, meta=user.describe()
+            )
             sid = store.start_session(
                 pid,
                 cfg.phase,
@@ -232,7 +238,9 @@ def collect(
         ..., help="Episode store: SQLite file path or SQLAlchemy URL (appended to)."
     ),
     seed: int = typer.Option(0, help="Base seed; interface i uses seed + i."),
-    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    user: str = typer.Option(
+        "scripted", help="ppo (the paper's simulated user) | scripted | recorded (X2T)."
+    ),
     participant: list[int] = typer.Option(
         [0],
         help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
@@ -300,16 +308,18 @@ def build_eval_user(
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
     Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
-    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+    from interface.users import RecordedGazeUser
+    from interface.users.simulated import make_simulated_user
 
-    if user == "simulated":
+    if user in ("simulated", "scripted", "ppo"):
         proj = seed if participant is None else participant
-        return SimulatedUser(domain, paper_command_config(domain, projection_seed=proj))
+        intent = "ppo" if user == "ppo" else "scripted"
+        return make_simulated_user(domain, intent, projection_seed=proj)
     if user == "recorded":
         return RecordedGazeUser(
             domain, 0 if participant is None else participant, root=gaze_root, session=gaze_session
         )
-    raise ValueError(f"--user must be 'simulated' or 'recorded', got {user!r}")
+    raise ValueError(f"--user must be 'ppo', 'scripted' or 'recorded', got {user!r}")
 
 
 def build_interface(
@@ -405,7 +415,9 @@ def evaluate_cmd(
     domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
     episodes: int = typer.Option(500, help="Episodes per seed."),
     seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
-    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    user: str = typer.Option(
+        "scripted", help="ppo (the paper's simulated user) | scripted | recorded (X2T)."
+    ),
     participant: int | None = typer.Option(
         None,
         help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
@@ -440,7 +452,7 @@ def evaluate_cmd(
             typer.echo(f"orbit evaluate: {e}", err=True)
             raise typer.Exit(2) from e
         interface, opts["ckpt"] = "orbit", ckpt
-        if participant is None and user == "simulated":
+        if participant is None and user in ("simulated", "scripted", "ppo"):
             participant = 0
     try:
         res = run_evaluation(

@@ -1,8 +1,9 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): ORBIT learning.
 
     orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|cpu|paper]
-    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user simulated|recorded
-    orbit ablate   --domain nav --scale cpu --seeds 3 --out results/ablation_cpu
+    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user ppo|scripted|recorded
+    orbit ablate   --domain nav --scale cpu --seeds 3 --out results/ablation_cpu [--preset paper|tuned]
+    orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
 Training itself lives in interface/orbit; these commands parse arguments, read the store
 and write result files.
@@ -36,6 +37,11 @@ ABLATION_ORDER = [
     "orbit_greedy",
     "orbit_sampled",
 ]
+
+
+PRESET_HELP = "paper (the appendix's values) | tuned (our deviations, chosen on validation)."
+USER_HELP = "ppo (the paper's simulated user) | scripted | recorded (default: ppo where the domain has one)."
+STREAM_HELP = "test (reported numbers) | validation (for choices): interface/streams.py."
 
 
 def _threads(n: int) -> None:
@@ -79,13 +85,14 @@ def pretrain_cmd(
     seed: int = typer.Option(0, help="Seed for initialisation and sampling."),
     threads: int = typer.Option(1, help="torch CPU threads."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    preset: str = typer.Option("paper", help=PRESET_HELP),
 ) -> None:
     """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
     from interface.orbit import make_config, pretrain
 
     _threads(threads)
     try:
-        cfg = make_config(domain, variant, scale)
+        cfg = make_config(domain, variant, scale, preset)
         cfg.extra["command"] = _command_line()
         data = _load_offline(db, domain)
         if variant in ("offline_500", "offline_100"):
@@ -105,6 +112,7 @@ def pretrain_cmd(
         "domain": domain,
         "variant": variant,
         "scale": scale,
+        "preset": preset,
         "seed": seed,
         "episodes": data.n_episodes,
         "steps": data.n_steps,
@@ -123,7 +131,7 @@ def finetune_cmd(
         ..., help="Episode store holding the offline data (50/50 batches, trust region)."
     ),
     episodes: int = typer.Option(200, help="Online episodes."),
-    user: str = typer.Option("simulated", help="simulated | recorded."),
+    user: str = typer.Option(None, help=USER_HELP),
     participant: int = typer.Option(
         0, help="Recorded: X2T participant 0..7; simulated: projection seed."
     ),
@@ -135,6 +143,7 @@ def finetune_cmd(
     beta4: float = typer.Option(
         None, help="Trust-region weight (default: the checkpoint's config)."
     ),
+    stream: str = typer.Option("test", help=STREAM_HELP),
 ) -> None:
     """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
     from interface.orbit import FineTuner, OrbitAgent
@@ -152,12 +161,15 @@ def finetune_cmd(
     except (CheckpointError, ValueError, FileNotFoundError) as e:
         typer.echo(f"orbit finetune: {e}", err=True)
         raise typer.Exit(2) from e
-    curve = run_online(agent, tuner, domain, u, episodes, seed, progress=sys.stderr.isatty())
-    directional = evaluate_directional(domain, u, 500, seed)
+    curve = run_online(
+        agent, tuner, domain, u, episodes, seed, progress=sys.stderr.isatty(), stream=stream
+    )
+    directional = evaluate_directional(domain, u, 500, seed, stream)
     res = {
         "command": _command_line(),
         "checkpoint": str(ckpt),
         "user": u.describe(),
+        "stream": stream,
         "beta4": cfg.beta4,
         "episodes": episodes,
         "curve": curve,
@@ -202,6 +214,9 @@ def ablate_cmd(
     table_only: bool = typer.Option(
         False, help="Only rebuild ablation.md/json from the finished cells."
     ),
+    preset: str = typer.Option("paper", help=PRESET_HELP),
+    user: str = typer.Option(None, help="ppo | scripted (default: ppo where the domain has one)."),
+    stream: str = typer.Option("test", help=STREAM_HELP),
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
@@ -228,9 +243,23 @@ def ablate_cmd(
         return
     seed_list = list(only_seed) or list(range(seeds))
     t0 = time.perf_counter()
-    run_ablation(
-        domain, scale, seed_list, out, vs, episodes, _command_line(), progress=sys.stderr.isatty()
-    )
+    try:
+        run_ablation(
+            domain,
+            scale,
+            seed_list,
+            out,
+            vs,
+            episodes,
+            _command_line(),
+            progress=sys.stderr.isatty(),
+            preset=preset,
+            user_kind=user,
+            stream=stream,
+        )
+    except ValueError as e:
+        typer.echo(f"orbit ablate: {e}", err=True)
+        raise typer.Exit(2) from e
     typer.echo((out / "ablation.md").read_text())
     typer.echo(f"wall {time.perf_counter() - t0:.0f} s -> {out}")
 
@@ -260,6 +289,8 @@ def recorded_cmd(
     beta4: float = typer.Option(
         None, help="Fine-tuning trust-region weight (default: the checkpoint's)."
     ),
+    preset: str = typer.Option("paper", help=PRESET_HELP),
+    stream: str = typer.Option("test", help=STREAM_HELP),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
@@ -286,6 +317,8 @@ def recorded_cmd(
             progress=sys.stderr.isatty(),
             pretrained=pretrained,
             beta4=beta4,
+            preset=preset,
+            stream=stream,
         )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
@@ -301,8 +334,40 @@ def recorded_cmd(
     )
 
 
+def user_train_cmd(
+    domain: str = typer.Option("nav", help="nav | lander (pushing keeps its scripted user)."),
+    timesteps: int = typer.Option(
+        None, help="Environment steps (default: the paper's, 3M nav / 1M lander)."
+    ),
+    seed: int = typer.Option(0, help="PPO seed."),
+    out: Path = typer.Option(
+        ...,
+        help="Folder for <domain>.npz/.json, curve.json, curve.png (copy the .npz and .json into "
+        "interface/users/ppo_policies/ to make it the default user).",
+    ),
+    threads: int = typer.Option(1, help="torch CPU threads."),
+) -> None:
+    """Train the paper's PPO simulated user (SB3, 2 x 32 ReLU, entropy 0.01, sampled actions)."""
+    from interface.users.ppo_train import train_ppo_user
+
+    _threads(threads)
+    try:
+        meta = train_ppo_user(domain, timesteps, seed, out, progress=True, command=_command_line())
+    except ValueError as e:
+        typer.echo(f"orbit user train: {e}", err=True)
+        raise typer.Exit(2) from e
+    ev = meta["direct_eval"]
+    typer.echo(
+        f"PPO user {domain}: {meta['timesteps']} steps in {meta['train_wall_s']} s; driving the "
+        f"task directly: success {ev['success_rate']:.3f}, {ev['mean_length']:.1f} steps -> {out}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
+    user_app = typer.Typer(help="Simulated users.", no_args_is_help=True)
+    user_app.command("train")(user_train_cmd)
+    app.add_typer(user_app, name="user")
     app.command("pretrain")(pretrain_cmd)
     app.command("finetune")(finetune_cmd)
     app.command("ablate")(ablate_cmd)

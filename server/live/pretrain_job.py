@@ -21,6 +21,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="checkpoint path to write")
     ap.add_argument("--scale", default="paper", help="interface.orbit.config scale preset")
     ap.add_argument("--seed", type=int, default=0)
+    # The live study keeps the tuned preset (fine-tuning without the trust region, beta4 = 0):
+    # with the paper's beta4 = 1 fine-tuning did not adapt to new people (issue 14,
+    # results/diagnostics/finetune). This is what the server ran before presets existed.
+    ap.add_argument("--preset", default="tuned", help="interface.orbit.config preset")
     a = ap.parse_args(argv)
 
     import torch
@@ -44,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         ]
         data = store.load_dataset("nav", session_ids=sids)
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
-    cfg = make_config("nav", "orbit", a.scale)
+    cfg = make_config("nav", "orbit", a.scale, a.preset)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": a.db}
     agent.save(a.out)
