@@ -5,13 +5,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pytest
 from typer.testing import CliRunner
 
 from interface.dataset import TrajectoryDataset
 from interface.directional import GazeEstimator
 from interface.rollout import rollout
-from interface.users.recorded import DEFAULT_GAZE_ROOT
 from server.cli import app
 from server.cli.collect import CollectConfig, _calibrate, _make_user, run_collection
 from server.store import EpisodeStore
@@ -112,10 +110,6 @@ def test_collect_refuses_bad_input_before_writing(tmp_path):
     assert not db.exists()
 
 
-@pytest.mark.skipif(
-    not (DEFAULT_GAZE_ROOT / "offline" / "2").is_dir(),
-    reason=f"X2T gaze recordings not found under {DEFAULT_GAZE_ROOT}",
-)
 def test_collect_with_recorded_gaze_users(tmp_path):
     cfg = CollectConfig(
         domain="nav",

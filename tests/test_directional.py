@@ -11,12 +11,7 @@ from interface.directional import (
     calibrate_estimator,
     direction_of,
 )
-from interface.users import DEFAULT_GAZE_ROOT, RecordedGazeUser, SimulatedUser
-
-needs_gaze_data = pytest.mark.skipif(
-    not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
-    reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}",
-)
+from interface.users import RecordedGazeUser, SimulatedUser, list_participants
 
 
 def test_estimator_recovers_a_linear_map_and_round_trips_through_json():
@@ -80,8 +75,8 @@ def test_calibration_is_deterministic_under_a_seed():
     assert a == b
 
 
-@needs_gaze_data
-@pytest.mark.parametrize("participant", range(8))
+# `or [0]`: with the data missing the test fails instead of collecting zero cases.
+@pytest.mark.parametrize("participant", list_participants() or [0])
 def test_calibration_beats_chance_on_recorded_users(participant):
     """20 calibration samples per direction, decoded on the separate data.hdf5 recording."""
     user = RecordedGazeUser("nav", participant=participant)

@@ -15,11 +15,6 @@ from interface.users import (
 )
 from interface.users.recorded import load_participant, nearest_target
 
-needs_gaze_data = pytest.mark.skipif(
-    not (DEFAULT_GAZE_ROOT / "default" / "0").is_dir(),
-    reason=f"X2T recordings not at {DEFAULT_GAZE_ROOT}",
-)
-
 
 def nav_states(n=64, seed=0):
     env = make_batch_domain("nav", n)
@@ -95,7 +90,6 @@ def test_nearest_target_uses_y_up_angles():
     assert nearest_target(v).tolist() == [0, 1, 2, 4, 6, 0]
 
 
-@needs_gaze_data
 def test_recorded_user_emits_that_persons_recorded_features():
     data = load_participant(DEFAULT_GAZE_ROOT, 2, "default")
     env, s = nav_states(n=32)
@@ -115,7 +109,6 @@ def test_recorded_user_emits_that_persons_recorded_features():
     assert np.array_equal(x2, data["obses"][g, p - 1])
 
 
-@needs_gaze_data
 def test_recorded_calibration_comes_from_the_calibration_file():
     data = load_participant(DEFAULT_GAZE_ROOT, 0, "offline")
     user = RecordedGazeUser("nav", participant=0, session="offline")
@@ -128,5 +121,5 @@ def test_recorded_calibration_comes_from_the_calibration_file():
 def test_missing_gaze_data_is_a_clear_error(tmp_path):
     with pytest.raises(GazeDataMissing, match="recorded gaze file not found"):
         RecordedGazeUser("nav", participant=0, root=tmp_path)
-    with pytest.raises(ValueError):
-        RecordedGazeUser("nav", participant=9, root=tmp_path)
+    with pytest.raises(ValueError, match=r"one of \[0, 1, 2, 3, 4, 5, 6, 7\]"):
+        RecordedGazeUser("nav", participant=9)

@@ -11,7 +11,16 @@ from interface.users.command_model import (
     CommandModelConfig,
     paper_command_config,
 )
-from interface.users.recorded import DEFAULT_GAZE_ROOT, GazeDataMissing, RecordedGazeUser
+from interface.users.recorded import (
+    DEFAULT_GAZE_ROOT,
+    PACKAGE_GAZE_ROOT,
+    GazeDataMissing,
+    GazeRecording,
+    RecordedGazeUser,
+    ReplayedGazeUser,
+    list_participants,
+    recording_from_episodes,
+)
 from interface.users.simulated import SimulatedUser
 
 __all__ = [
@@ -21,8 +30,13 @@ __all__ = [
     "CommandModel",
     "CommandModelConfig",
     "GazeDataMissing",
+    "GazeRecording",
+    "PACKAGE_GAZE_ROOT",
     "RecordedGazeUser",
+    "ReplayedGazeUser",
     "SimulatedUser",
     "User",
+    "list_participants",
     "paper_command_config",
+    "recording_from_episodes",
 ]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from interface.users import list_participants  # noqa: E402
 from server.cli.collect import run_evaluation  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
@@ -65,7 +66,7 @@ def main() -> None:
         run_evaluation("nav", "directional", 500, list(range(10))),
     )
     recorded = {}
-    for p in range(8):
+    for p in list_participants():
         recorded[p] = save(
             f"nav_recorded_P{p}",
             f"orbit evaluate --interface directional --domain nav --user recorded --participant {p} "
@@ -78,7 +79,7 @@ def main() -> None:
         run_evaluation("pushing", "directional", 500, SEEDS),
     )
     pushing_rec = {}
-    for p in range(8):
+    for p in list_participants():
         pushing_rec[p] = save(
             f"pushing_recorded_P{p}",
             f"orbit evaluate --interface directional --domain pushing --user recorded "

@@ -36,7 +36,7 @@ class CollectConfig:
     user: str = "simulated"
     """"simulated" (the paper's command model) or "recorded" (real X2T gaze features)."""
     participants: list[int] = field(default_factory=lambda: [0])
-    """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
+    """Who the users are, cycled over the interfaces: recorded = participant ids recorded under the gaze data folder (X2T: 0..7);
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
     samples_per_direction: int | None = None
     """Calibration samples per screen direction; None = the paper's 10 for simulated users,
@@ -235,7 +235,7 @@ def collect(
     user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
     participant: list[int] = typer.Option(
         [0],
-        help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
+        help="Repeatable. Recorded: participant id (X2T: 0..7); simulated: projection seed. "
         "Cycled over the interfaces.",
     ),
     samples_per_direction: int | None = typer.Option(
@@ -408,7 +408,7 @@ def evaluate_cmd(
     user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
     participant: int | None = typer.Option(
         None,
-        help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
+        help="Recorded: participant id (X2T: 0..7, default 0); simulated: projection seed "
         "(default: the evaluation seed).",
     ),
     samples_per_direction: int | None = typer.Option(

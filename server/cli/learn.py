@@ -125,7 +125,7 @@ def finetune_cmd(
     episodes: int = typer.Option(200, help="Online episodes."),
     user: str = typer.Option("simulated", help="simulated | recorded."),
     participant: int = typer.Option(
-        0, help="Recorded: X2T participant 0..7; simulated: projection seed."
+        0, help="Recorded: participant id (X2T: 0..7); simulated: projection seed."
     ),
     gaze_session: str = typer.Option("default", help="Recorded: X2T session replayed online."),
     seed: int = typer.Option(0, help="Seed."),
