@@ -299,9 +299,13 @@ def build_eval_user(
 ) -> Any:
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
-    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
+    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`.
+    store:<db-url>#<study>/<code>: that study participant's stored gaze (server/store/replay.py)."""
     from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+    from server.store.replay import is_store_user, store_user
 
+    if is_store_user(user):
+        return store_user(user, domain)
     if user == "simulated":
         proj = seed if participant is None else participant
         return SimulatedUser(domain, paper_command_config(domain, projection_seed=proj))
@@ -355,8 +359,10 @@ def run_evaluation(
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
     if episodes < 1 or not seeds:
         raise ValueError("--episodes must be >= 1 and at least one --seed is needed")
+    from server.store.replay import display_spec, is_store_user
+
     if samples_per_direction is None:  # paper: 10 in simulation, 20 with people
-        samples_per_direction = 20 if user == "recorded" else 10
+        samples_per_direction = 20 if user == "recorded" or is_store_user(user) else 10
     t0 = time.perf_counter()
     per_seed = []
     for seed in seeds:
@@ -385,7 +391,7 @@ def run_evaluation(
     return {
         "interface": interface_kind,
         "domain": domain,
-        "user": user,
+        "user": display_spec(user),
         "participant": participant,
         "episodes_per_seed": episodes,
         "seeds": list(seeds),
@@ -405,7 +411,11 @@ def evaluate_cmd(
     domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
     episodes: int = typer.Option(500, help="Episodes per seed."),
     seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
-    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    user: str = typer.Option(
+        "simulated",
+        help="simulated | recorded (X2T gaze features) | store:<db-url>#<study>/<code> "
+        "(a study participant's stored gaze, see server/store/replay.py).",
+    ),
     participant: int | None = typer.Option(
         None,
         help="Recorded: participant id (X2T: 0..7, default 0); simulated: projection seed "
@@ -466,7 +476,7 @@ def evaluate_cmd(
         typer.echo(json.dumps(res, indent=2))
     else:
         typer.echo(
-            f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
+            f"{interface} on {domain} ({res['user']}), {episodes} episodes x {len(seed)} seeds: "
             f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
             f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}"
         )

@@ -123,7 +123,9 @@ def finetune_cmd(
         ..., help="Episode store holding the offline data (50/50 batches, trust region)."
     ),
     episodes: int = typer.Option(200, help="Online episodes."),
-    user: str = typer.Option("simulated", help="simulated | recorded."),
+    user: str = typer.Option(
+        "simulated", help="simulated | recorded | store:<db-url>#<study>/<code> (stored gaze)."
+    ),
     participant: int = typer.Option(
         0, help="Recorded: participant id (X2T: 0..7); simulated: projection seed."
     ),
@@ -140,13 +142,17 @@ def finetune_cmd(
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
+    from server.store.replay import is_store_user, store_user
 
     _threads(threads)
     try:
         agent = OrbitAgent.load(ckpt)
         domain = agent.cfg.domain
         offline = _load_offline(db, domain)
-        u = make_user(domain, user, participant, gaze_session)
+        if is_store_user(user):  # a study participant's stored gaze (server/store/replay.py)
+            u = store_user(user, domain)
+        else:
+            u = make_user(domain, user, participant, gaze_session)
         cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
         tuner = FineTuner(agent, offline, cfg, seed=seed)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
