@@ -58,7 +58,8 @@ def main() -> None:
     p, d = result["pipeline_ms"], result["decode_only_ms"]
     pc, dc = result["pipeline_cpu_ms"], result["decode_only_cpu_ms"]
     print(
-        f"CPU time: pipeline p50 {pc['p50']:.3f} p95 {pc['p95']:.3f} ms | imdecode p50 {dc['p50']:.3f} "
+        f"CPU time: pipeline p50 {pc['p50']:.3f} p95 {pc['p95']:.3f} ms | imdecode p50 "
+        f"{dc['p50']:.3f} "
         f"p95 {dc['p95']:.3f} ms (load {result['machine']['loadavg_1min']})"
     )
     print(
@@ -69,7 +70,8 @@ def main() -> None:
     for stage, v in result["pipeline_stage_ms"].items():
         print(f"  {stage:<10} p50 {v['p50']:.3f} ms p95 {v['p95']:.3f} ms")
     print(
-        f"  acquire p50 {result['acquire_ms']['p50']:.2f} ms, no-face p50 {result['no_face_ms']['p50']:.2f} ms"
+        f"  acquire p50 {result['acquire_ms']['p50']:.2f} ms, no-face p50 "
+        f"{result['no_face_ms']['p50']:.2f} ms"
     )
     if "itracker_random_weights" in result:
         q = result["itracker_random_weights"]["pipeline_ms"]

@@ -1,6 +1,7 @@
 """Server-side time per frame with 1 and 8 concurrent participants, and beside a fine-tuning update.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py [--seconds 20] [--out results/server/bench.json]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py [--seconds 20]
+        [--out results/server/bench.json]
 
 The real server (create_app + uvicorn, loopback, a temporary SQLite file, the real
 appearance gaze pipeline) runs in this process; the simulated participants run in a child
@@ -49,7 +50,7 @@ TOKEN = "bench-token-0123456789"
 FPS = 15.0
 
 
-# ------------------------------------------------------------------------------ participants (child)
+# ---- participants (child) ------------------------------------------------------------------------
 async def participant(url: str, frames: list[bytes], seconds: float, results: list) -> None:
     from websockets.asyncio.client import connect
 
@@ -128,7 +129,7 @@ def run_participants(urls: list[str], seconds: float) -> None:
     print(json.dumps(results))
 
 
-# ------------------------------------------------------------------------------ server (this process)
+# ---- server (this process) -----------------------------------------------------------------------
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -160,7 +161,8 @@ def main() -> None:
         "--rounds",
         type=int,
         default=4,
-        help="windows per kind; with the most participants, no-fine-tuning and fine-tuning windows alternate",
+        help="windows per kind; with the most participants, no-fine-tuning and fine-tuning "
+        "windows alternate",
     )
     ap.add_argument("--participants", type=int, nargs="+", default=[1, 8])
     ap.add_argument(

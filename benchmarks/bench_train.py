@@ -1,6 +1,7 @@
 """ORBIT training speed on this machine: gradient steps/s per stage, one fine-tuning update.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py [--steps 200] [--threads 1] [--out F]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train.py [--steps 200] [--threads 1]
+        [--out F]
 
 Times the real training functions of interface/orbit/pretrain.py (the same code `orbit
 pretrain` runs: samplers, schedulers, logging, caching) for a few hundred steps each, on the
@@ -83,7 +84,8 @@ def main() -> None:
         lambda c: P.train_values(agent, tt, cond, c, gen, log, c.value_steps, progress=False),
     )
     t_adv, w = timed(lambda: P.advantage_weights(agent, tt, cond, cfg))
-    # e_eta trains jointly for min(history_encoder_steps, policy_steps): every step, warm-up included
+    # e_eta trains jointly for min(history_encoder_steps, policy_steps): every step, warm-up
+    # included
     joint = dataclasses.replace(cfg, policy_steps=2 * S, history_encoder_steps=2 * S)
     t_joint = stage(joint, lambda c: P.train_policy(agent, tt, w, c, gen, log, progress=False))
     t_cache, _ = timed(lambda: P.history_embeddings(agent, tt, cfg))

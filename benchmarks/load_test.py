@@ -1,6 +1,7 @@
 """Load test of the live path: N simulated participants streaming real JPEG face frames.
 
-    python benchmarks/load_test.py --participants 8 --minutes 5 --fps 15 --out results/load/load_8x5.json
+    python benchmarks/load_test.py --participants 8 --minutes 5 --fps 15
+        --out results/load/load_8x5.json
 
 Starts `orbit serve` as a child process on a free loopback port with a temporary SQLite file,
 registers N participants of a directional study, and runs them concurrently (one asyncio

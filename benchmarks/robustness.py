@@ -1,7 +1,8 @@
 """Robustness drills of the live path, full size; each writes a JSON result file.
 
     python benchmarks/robustness.py fuzz --messages 10000 --out results/robustness/fuzz.json
-    python benchmarks/robustness.py disconnects --disconnects 100 --kills 5 --out results/robustness/disconnects.json
+    python benchmarks/robustness.py disconnects --disconnects 100 --kills 5
+        --out results/robustness/disconnects.json
 
 fuzz: malformed WebSocket messages at one participant's session while a well-behaved participant
 streams real JPEG face frames next to it (in-process uvicorn on loopback).

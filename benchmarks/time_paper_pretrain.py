@@ -1,6 +1,7 @@
 """Wall time of a full paper-scale navigation pretraining, through the real CLI.
 
-    .venv/bin/python benchmarks/time_paper_pretrain.py --threads 2 --out results/train/paper_scale_nav.json
+    .venv/bin/python benchmarks/time_paper_pretrain.py --threads 2
+        --out results/train/paper_scale_nav.json
 
 Runs `orbit collect` (the paper's offline data: 10 directional interfaces x 100 episodes),
 `orbit pretrain --scale paper` (50K e_phi / 200K IQL / 200K policy steps, appendix B) and

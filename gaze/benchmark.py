@@ -170,7 +170,8 @@ def run_benchmark(cfg: BenchConfig | None = None) -> dict:
         },
         "timing_note": (
             "*_ms: wall time per frame, minimum over the repeats (other processes' "
-            "bursts filtered out); *_raw_ms: every wall sample; *_cpu_ms: thread CPU time (min over repeats); "
+            "bursts filtered out); *_raw_ms: every wall sample; *_cpu_ms: thread CPU time (min "
+            "over repeats); "
             "pipeline_stage_ms, acquire_ms, no_face_ms: raw wall samples. "
             "The targets are checked on *_ms."
         ),

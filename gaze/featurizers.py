@@ -81,7 +81,8 @@ class AppearanceConfig:
     """Settings of the weight-free appearance featurizer."""
 
     eye_box: tuple[float, float] = (0.30, 0.17)
-    """Eye patch size (width, height) in face widths: the eye opening plus a margin, not the brow."""
+    """Eye patch size (width, height) in face widths: the eye opening plus a margin, not the
+    brow."""
     patch_px: tuple[int, int] = (32, 18)
     """Patch resolution (width, height); must be 8 x 4 by 6 x 3 divisible for the 6 x 8 grid."""
     pupil_threshold: float = 0.7

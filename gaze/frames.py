@@ -24,7 +24,8 @@ class FrameLimits:
     """Largest encoded input accepted (a 640x480 webcam JPEG is ~30-80 KB)."""
     max_pixels: int = 1920 * 1080
     """Largest frame kept after decoding. Bigger JPEGs are decoded at 1/2, 1/4 or 1/8 scale
-    (libjpeg's DCT scaling, so the full image is never held); other formats above this are rejected."""
+    (libjpeg's DCT scaling, so the full image is never held); other formats above this are
+    rejected."""
     max_header_pixels: int = 8192 * 8192
     """Largest image a header may declare at all; beyond this even a 1/8 decode is refused."""
     min_side: int = 48

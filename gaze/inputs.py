@@ -41,7 +41,8 @@ def _square_affine(centre: Point, side: float, out: int) -> np.ndarray:
 
 
 def _matlab_round(v: float) -> int:
-    """MATLAB's round (halves away from zero), as in faceGridFromFaceRect.m; Python rounds to even."""
+    """MATLAB's round (halves away from zero), as in faceGridFromFaceRect.m; Python rounds to
+    even."""
     return int(np.sign(v) * np.floor(abs(v) + 0.5))
 
 

@@ -63,7 +63,8 @@ class TrackerConfig:
     """Detection / tracking settings (defaults tuned for 640x480 webcam frames)."""
 
     face_cascade: str = "haarcascade_frontalface_default.xml"
-    """Face cascade file in cv2.data.haarcascades (``default`` is the fastest of the frontal ones)."""
+    """Face cascade file in cv2.data.haarcascades (``default`` is the fastest of the frontal
+    ones)."""
     eye_cascade: str = "haarcascade_eye.xml"
     """Eye cascade file in cv2.data.haarcascades."""
     detect_width: int = 192
@@ -255,7 +256,8 @@ class FaceTracker:
 
     # ------------------------------------------------------------------ public
     def update(self, frame: np.ndarray | Pyramid) -> FaceObservation | None:
-        """Locate the face in this frame ((H, W) uint8 or its Pyramid); None when there is no face."""
+        """Locate the face in this frame ((H, W) uint8 or its Pyramid); None when there is no
+        face."""
         gray = frame if isinstance(frame, Pyramid) else Pyramid(frame)
         if self._box is not None:
             obs = self._track(gray)

@@ -40,7 +40,8 @@ class Settings:
     featurizer: str = "appearance"
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
-    """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's cores)."""
+    """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's
+    cores)."""
     inline_ticks: bool = True
     """Run each control tick (interface.act + env step, ~0.1-1 ms) on the event loop instead of
     the control thread (measured in benchmarks/bench_server.py)."""
@@ -48,7 +49,8 @@ class Settings:
     """Threads that wait on ORBIT fine-tuning updates and load policies."""
     finetune_process: bool = True
     """Run fine-tuning in a separate low-priority process (no GIL shared with the frame loop);
-    False runs it in a thread of this process (simpler to debug, but slows frames; see the bench)."""
+    False runs it in a thread of this process (simpler to debug, but slows frames; see the
+    bench)."""
     finetune_priority: str = "idle"
     """That process's CPU priority: "idle" (Linux SCHED_IDLE: it only gets cores the live loop
     leaves free) or a nice value like "10" (when other CPU jobs share the machine and would
@@ -69,7 +71,8 @@ class Settings:
     """torch intra-op threads in the server process (2 shared cores: more only oversubscribes)."""
     control_clock: str = "wall"
     """wall: the control loop ticks at control_hz by itself (live). client: the client sets the
-    time and sends the ticks, frames are processed in order (deterministic replay, `orbit replay`)."""
+    time and sends the ticks, frames are processed in order (deterministic replay, `orbit
+    replay`)."""
     record_frames: bool = False
     """Record every session's raw JPEG frames + timing (server/recording; personal data, opt-in;
     a protocol can also ask for it with record_frames = true)."""

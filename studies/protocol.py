@@ -82,7 +82,8 @@ class RewardSpec(_Strict):
     """Where the binary success label comes from."""
 
     mode: Literal["auto", "key"] = "auto"
-    """auto: goal reached (the paper automates it); key: the participant presses `key` on success."""
+    """auto: goal reached (the paper automates it); key: the participant presses `key` on
+    success."""
     key: str = " "
     """Key (KeyboardEvent.key) the participant presses in `key` mode."""
 
@@ -140,7 +141,8 @@ class Protocol(_Strict):
     domain: Literal["nav"] = "nav"
     """The live server renders the four-rooms navigation task (the paper's user study)."""
     seed: int = 0
-    """Base seed: goals/start states of episode k of a block come from (seed, participant, block, k)."""
+    """Base seed: goals/start states of episode k of a block come from (seed, participant, block,
+    k)."""
     max_steps: int = Field(200, ge=1, le=10_000)
     """Episode cut-off (paper: 200)."""
     calibration: CalibrationSpec = CalibrationSpec()
@@ -153,7 +155,8 @@ class Protocol(_Strict):
     counterbalance: bool = False
     """Permute the phase order across participants (participant i gets permutation i mod n!)."""
     offline_study: str | None = None
-    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50 batches)."""
+    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50
+    batches)."""
     record_frames: bool = False
     """Keep every session's raw webcam JPEG frames and their arrival times (server/recording,
     docs/recording.md) so it can be replayed. Frames are personal data: off by default (the

@@ -346,7 +346,8 @@ def simulate_study(
                 store.end_session(sid)
             summary["participants"].append(row)
             log(
-                f"participant x2t-P{x2t}{' (offline user)' if is_expert else ''} order {row['order']}: "
+                f"participant x2t-P{x2t}{' (offline user)' if is_expert else ''} order "
+                f"{row['order']}: "
                 f"directional {row['directional']:.0%}, ORBIT {row['orbit']:.0%} "
                 f"({time.time() - t0:.0f} s)"
             )

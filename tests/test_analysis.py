@@ -242,7 +242,8 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
         ]
         for r in rows.values():
             pid = r["participant_id"]
-            # Independently through the store's filtered loader (phase labels), not the session list.
+            # Independently through the store's filtered loader (phase labels), not the session
+            # list.
             a_phase = store.load_dataset("nav", participant_ids=[pid], phases=["A"])
             b_phase = store.load_dataset("nav", participant_ids=[pid], phases=["B"])
             assert r["n_directional"] == TINY["episodes_a"] and r["n_orbit"] == TINY["episodes_b"]

@@ -158,7 +158,8 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
                     time.sleep(0.02)
                 page.click("#btnCalibrate")
                 page.wait_for_function(
-                    "document.querySelector('#calibWhich').textContent.includes('target 1 of 4 (left)')",
+                    "document.querySelector('#calibWhich').textContent.includes('target 1 of 4 "
+                    "(left)')",
                     timeout=10_000,
                 )
                 page.wait_for_function(
@@ -174,8 +175,10 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
                     timeout=20_000,
                 )
                 page.wait_for_function(
-                    "document.querySelector('#progressText').textContent.includes('1 of 1 episodes')"
-                    " || document.querySelector('#banner').textContent.includes('study is complete')",
+                    "document.querySelector('#progressText').textContent.includes('1 of 1 "
+                    "episodes')"
+                    " || document.querySelector('#banner').textContent.includes('study is "
+                    "complete')",
                     timeout=60_000,
                 )
                 page.wait_for_function(

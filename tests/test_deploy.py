@@ -1,5 +1,6 @@
 """Deployment: the Dockerfile is linted (hadolint) and has the properties the image promises, and
-the image's entry command (`orbit serve` with the image's environment) serves /healthz outside Docker.
+the image's entry command (`orbit serve` with the image's environment) serves /healthz outside
+Docker.
 
 Docker itself cannot run on this machine, so the container is not built here.
 """

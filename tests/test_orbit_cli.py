@@ -120,7 +120,8 @@ def test_recorded_reuses_a_pretrained_checkpoint(tmp_path):
         == first["orbit_pretrained_target"]["success_rate"]
     )
     assert json.loads((tmp_path / "b" / "recorded.json").read_text())["beta4"] == 1.0
-    # the held-out "pretrained" score is the checkpoint's own (measured before fine-tuning swaps weights)
+    # the held-out "pretrained" score is the checkpoint's own (measured before fine-tuning swaps
+    # weights)
     from interface.orbit import OrbitAgent
     from interface.orbit.experiments import evaluate_interface, make_user
 

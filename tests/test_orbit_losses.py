@@ -98,7 +98,8 @@ class SumDecoder:
 
 
 def toy_batch():
-    # traj 0: T=2, success at t'=1; traj 1: T=1, failed. Padding holds junk (9, 5) that must not count.
+    # traj 0: T=2, success at t'=1; traj 1: T=1, failed. Padding holds junk (9, 5) that must not
+    # count.
     z = torch.tensor([[[0.0], [1.0]], [[2.0], [9.0]]])
     s = torch.tensor([[[0.0], [1.0]], [[-1.0], [5.0]]])
     labels = torch.tensor([[0.0, 1.0], [0.0, 0.0]])

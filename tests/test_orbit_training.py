@@ -248,7 +248,8 @@ def test_prefix_sum_history_posterior_matches_windows(nav_data):
 
 
 def test_pushing_pretrain_uses_discriminator(tmp_path):
-    """Pushing preset: halves weighting, NDA on positives, success/failure discriminator (App. C)."""
+    """Pushing preset: halves weighting, NDA on positives, success/failure discriminator (App.
+    C)."""
     import json
 
     user = make_user("pushing", "simulated", 0)
@@ -320,7 +321,8 @@ def test_ablation_table_shows_spread_only_with_several_seeds():
 
 
 def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):
-    """Eval-only rows read ORBIT's checkpoint; a finished checkpoint is re-evaluated, not retrained."""
+    """Eval-only rows read ORBIT's checkpoint; a finished checkpoint is re-evaluated, not
+    retrained."""
     import json
 
     from interface.orbit.experiments import reusable_checkpoint, run_ablation

@@ -134,7 +134,8 @@ def test_bad_recordings_give_clear_errors(tmp_path):
     assert rec.truncated and rec.events, (
         "a file cut mid-record (kill -9) keeps its complete records"
     )
-    # ... and replays: the steps up to the cut match, the episode the dead server never stored is no mismatch
+    # ... and replays: the steps up to the cut match, the episode the dead server never stored is no
+    # mismatch
     cut_mid_episode = tmp_path / "cut70.orbitrec"
     cut_mid_episode.write_bytes(good[: int(len(good) * 0.7)])
     report = replay(cut_mid_episode)

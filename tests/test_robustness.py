@@ -48,7 +48,8 @@ def test_fuzz_every_bad_message_answered_and_good_participant_loses_nothing():
         and res["big_frames"]["sent"] >= 2
     )
     assert res["big_frames"]["reconnected"] == 0
-    # the fuzzed session goes on (a whole episode afterwards); the neighbour saw no error, lost no step
+    # the fuzzed session goes on (a whole episode afterwards); the neighbour saw no error, lost no
+    # step
     assert [e["status"] for e in res["fuzzed_session_after"]["episodes"]] == ["complete"]
     assert res["good"]["errors"] == [] and res["good"]["episodes_seen"] >= 2
     g = res["good_participant"]

@@ -266,7 +266,8 @@ def test_full_protocol_over_websocket(tmp_path, jpegs, offline_assets):
     )
     assert [(ph, kind) for _, ph, kind in sessions] == [("A", "directional"), ("B", "orbit")]
     ((cal_n,),) = q(
-        "SELECT COUNT(*) FROM calibration_samples cs JOIN calibrations c ON c.id = cs.calibration_id "
+        "SELECT COUNT(*) FROM calibration_samples cs JOIN calibrations c ON c.id = "
+        "cs.calibration_id "
         f"WHERE c.session_id = {sessions[0][0]}"
     )
     assert cal_n == 12

@@ -92,7 +92,8 @@ def test_failed_update_keeps_last_good_policy_and_a_good_one_swaps_atomically(
 
 
 class GatedPipeline:
-    """The real gaze pipeline, held at a gate so a frame is still 'in work' when the next arrives."""
+    """The real gaze pipeline, held at a gate so a frame is still 'in work' when the next
+    arrives."""
 
     def __init__(self) -> None:
         self.inner = GazePipeline(featurizer="appearance")
@@ -213,7 +214,8 @@ def test_serve_with_monitor_pushes_every_live_state_into_the_viser_monitor(tmp_p
             end = part.stream_until("episode_end", lambda: "right")
         states = [m for m in part.log if m["type"] == "state"]
         assert end["status"] == "complete" and len(states) == end["steps"] >= 1
-        key = f"study{client.app.state.ctx.records.study_by_name('tiny')['id']}-P01"  # codes repeat across studies
+        # codes repeat across studies: the feed keys tracks by study and code
+        key = f"study{client.app.state.ctx.records.study_by_name('tiny')['id']}-P01"
         track = mon.feed.snapshot().tracks[key]
         goal, points, done, success = track
         assert (

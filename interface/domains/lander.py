@@ -58,9 +58,11 @@ MAX_STEPS = 200
 FRAME_SKIP = 2
 """Physics frames (1/50 s each) per action; see the module docstring."""
 ACTION_VELOCITIES = np.array([[0.0, -1.0], [-1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
-"""(4, 2) intended 2-D velocity of each action: noop down, left engine left, main up, right engine right."""
+"""(4, 2) intended 2-D velocity of each action: noop down, left engine left, main up, right engine
+right."""
 DIRECTION_ACTIONS = np.array([3, 2, 1, 0], dtype=np.int64)
-"""Directional interface: looking right/up/left/down -> right engine / main engine / left engine / noop."""
+"""Directional interface: looking right/up/left/down -> right engine / main engine / left engine /
+noop."""
 
 _INITIAL_RANDOM_LOCK = threading.Lock()
 
@@ -123,7 +125,8 @@ def flat_lunar_lander(**kwargs: Any) -> Any:
 
 
 def heuristic_action(states: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """gymnasium's `heuristic`, vectorised, aiming at each goal zone's centre. (n, 8), (n,) -> (n,)."""
+    """gymnasium's `heuristic`, vectorised, aiming at each goal zone's centre. (n, 8), (n,) ->
+    (n,)."""
     s = np.array(states, dtype=np.float64).reshape(-1, 8)
     x = s[:, 0] - ZONE_CENTRES[np.asarray(goals, dtype=np.int64)]
     angle_targ = np.clip(x * 0.5 + s[:, 2] * 1.0, -0.4, 0.4)

@@ -137,7 +137,8 @@ def move(
 def sample_free_positions(
     rng: np.random.Generator, n: int, avoid: np.ndarray | None = None, avoid_radius: float = 0.0
 ) -> np.ndarray:
-    """n points uniform over free space; optionally outside discs of avoid_radius around avoid (n, 2)."""
+    """n points uniform over free space; optionally outside discs of avoid_radius around avoid (n,
+    2)."""
     out = np.zeros((n, 2))
     todo = np.arange(n)
     while len(todo):

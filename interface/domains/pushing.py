@@ -53,7 +53,8 @@ def _normalize(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def push(
     effector: np.ndarray, puck: np.ndarray, velocity: np.ndarray, step: float = EFFECTOR_STEP
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kinematic push: move effectors (n, 2) by step * velocity (n, 2, unit); returns (effector, puck)."""
+    """Kinematic push: move effectors (n, 2) by step * velocity (n, 2, unit); returns (effector,
+    puck)."""
     e0 = np.asarray(effector, dtype=np.float64)
     p = np.array(puck, dtype=np.float64, copy=True)
     e = np.clip(e0 + step * velocity, -1.0, 1.0)

@@ -61,7 +61,8 @@ class User(ABC):
 
     @abstractmethod
     def calibration_commands(self, direction: int, n: int, rng: np.random.Generator) -> np.ndarray:
-        """(n, 128) features while looking at calibration target `direction` (NAV_ACTIONS indexing)."""
+        """(n, 128) features while looking at calibration target `direction` (NAV_ACTIONS
+        indexing)."""
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:

@@ -31,7 +31,8 @@ class CommandModelConfig:
     sigma: float = 1.0
     """Std of the Gaussian noise added to the intended 2-D velocity (paper: 1 nav, 0.25 lander)."""
     lag_prob: float = 0.75
-    """Probability of repeating the previous command instead of a fresh one (paper: 0.75 nav, 0.25 lander)."""
+    """Probability of repeating the previous command instead of a fresh one (paper: 0.75 nav, 0.25
+    lander)."""
     dim: int = 128
     """Dimension of the command signal (iTracker's last hidden layer has 128 units)."""
     projection_seed: int = 0

@@ -12,7 +12,8 @@ from server.cli import collect, gaze, learn, serve, study
 
 app = typer.Typer(
     name="orbit",
-    help="ORBIT: offline-RL-bootstrapped adaptive gaze interfaces (simulation, training, live studies).",
+    help="ORBIT: offline-RL-bootstrapped adaptive gaze interfaces "
+    "(simulation, training, live studies).",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,

@@ -28,7 +28,8 @@ class CollectConfig:
     db: str = "runs/offline.db"
     """Episode store: a SQLite file path or any SQLAlchemy URL. Existing stores are appended to."""
     interfaces: int = 10
-    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20 lander)."""
+    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20
+    lander)."""
     episodes_per_interface: int = 100
     """Episodes recorded with each interface (paper: 100)."""
     seed: int = 0
@@ -36,14 +37,16 @@ class CollectConfig:
     user: str = "simulated"
     """"simulated" (the paper's command model) or "recorded" (real X2T gaze features)."""
     participants: list[int] = field(default_factory=lambda: [0])
-    """Who the users are, cycled over the interfaces: recorded = participant ids recorded under the gaze data folder (X2T: 0..7);
+    """Who the users are, cycled over the interfaces: recorded = participant ids recorded under the
+    gaze data folder (X2T: 0..7);
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
     samples_per_direction: int | None = None
     """Calibration samples per screen direction; None = the paper's 10 for simulated users,
     20 for recorded people (X2T recorded 20 per target)."""
     gaze_session: str = "offline"
     """Recorded users only: which X2T recording session to replay (offline | default).
-    Offline collection uses the "offline" recording so that "default" stays unseen for evaluation."""
+    Offline collection uses the "offline" recording so that "default" stays unseen for
+    evaluation."""
     batch: int = 500
     """Episodes rolled out in parallel per interface (numpy-batched domain and user)."""
     phase: str = "offline"

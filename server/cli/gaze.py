@@ -1,6 +1,7 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): the webcam gaze pipeline.
 
-    orbit gaze bench [--frames 300] [--featurizer appearance] [--json] [--out results/gaze/bench.json]
+    orbit gaze bench [--frames 300] [--featurizer appearance] [--json]
+        [--out results/gaze/bench.json]
     orbit gaze features IMAGE_OR_VIDEO [--json] [--featurizer appearance|itracker --checkpoint PATH]
 
 The pipeline itself lives in gaze/; these commands parse arguments and print results.
@@ -62,7 +63,8 @@ def bench(
     typer.echo(f"pipeline     p50 {p['p50']:.3f} ms  p95 {p['p95']:.3f} ms  p99 {p['p99']:.3f} ms")
     typer.echo(f"imdecode     p50 {d['p50']:.3f} ms  p95 {d['p95']:.3f} ms")
     typer.echo(
-        f"ratio        p50 {result['ratio_to_decode']['p50']:.2f}x  p95 {result['ratio_to_decode']['p95']:.2f}x"
+        f"ratio        p50 {result['ratio_to_decode']['p50']:.2f}x  p95 "
+        f"{result['ratio_to_decode']['p95']:.2f}x"
     )
     for stage, v in result["pipeline_stage_ms"].items():
         typer.echo(f"  {stage:<10} p50 {v['p50']:.3f} ms  p95 {v['p95']:.3f} ms")

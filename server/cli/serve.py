@@ -33,7 +33,8 @@ def register(app: typer.Typer) -> None:
         offline_npz: Path = typer.Option(
             None,
             "--offline-npz",
-            help="Offline dataset (.npz) for fine-tuning when the protocol's offline study is not in --db.",
+            help="Offline dataset (.npz) for fine-tuning when the protocol's offline study "
+            "is not in --db.",
         ),
         runs_dir: Path = typer.Option(
             Path("runs/server"), "--runs-dir", help="Per-participant checkpoints, job logs."

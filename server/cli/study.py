@@ -206,7 +206,8 @@ def simulate_study(
         typer.echo(json.dumps(summary, indent=1, default=str))
     else:
         typer.echo(
-            f"simulated study {summary['study']!r} (id {summary['study_id']}) in {summary['total_s']} s"
+            f"simulated study {summary['study']!r} (id {summary['study_id']}) in "
+            f"{summary['total_s']} s"
         )
 
 
@@ -233,7 +234,8 @@ def monitor(
         help="Save a PNG of the monitor from headless Chromium (/usr/bin/chromium), then exit.",
     ),
 ) -> None:
-    """Serve the viser monitor: 3-D scene, trajectories, latents, command PCA, success and latency."""
+    """Serve the viser monitor: 3-D scene, trajectories, latents, command PCA, success and
+    latency."""
     from server.monitor.app import Monitor, MonitorConfig
 
     if ckpt is not None and not ckpt.is_file():
@@ -318,7 +320,8 @@ def replay(
     else:
         m = res["messages"]
         typer.echo(
-            f"{'MATCH' if res['match'] else 'MISMATCH'}: {m['steps_replayed']}/{m['steps_expected']} steps, "
+            f"{'MATCH' if res['match'] else 'MISMATCH'}: "
+            f"{m['steps_replayed']}/{m['steps_expected']} steps, "
             f"{m['mismatch_count']} message mismatches"
             + (f", {res['store']['mismatch_count']} stored-row mismatches" if res["store"] else "")
         )

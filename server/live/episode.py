@@ -92,7 +92,8 @@ class EpisodeRun:
         )
 
     def to_episode(self, success: bool, extra_meta: dict | None = None) -> Episode:
-        """The Episode to store; reward 1.0 on the last step when successful (dataset convention)."""
+        """The Episode to store; reward 1.0 on the last step when successful (dataset
+        convention)."""
         t = self.length
         rewards = np.zeros(t, np.float32)
         if success and t:

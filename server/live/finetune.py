@@ -383,7 +383,8 @@ class ParticipantPolicy:
         if finetune:
             if offline is None:
                 raise ValueError(
-                    "fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)"
+                    "fine-tuning needs the offline dataset (protocol.offline_study or "
+                    "--offline-npz)"
                 )
             if isinstance(offline, TrajectoryDataset):
                 offline = OfflineSource(dataset=offline)
@@ -419,7 +420,8 @@ class ParticipantPolicy:
         return self._chain is not None and not self._chain.done()
 
     def submit(self, episode: Episode) -> asyncio.Future | None:
-        """Queue one update on `episode` after any running one; returns its future (UpdateRecord)."""
+        """Queue one update on `episode` after any running one; returns its future
+        (UpdateRecord)."""
         if self.worker is None:
             return None
         loop = asyncio.get_running_loop()

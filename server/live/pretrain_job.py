@@ -1,6 +1,8 @@
-"""Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain -> checkpoint.
+"""Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain ->
+checkpoint.
 
-    python -m server.live.pretrain_job --db sqlite:///orbit.db --study offline_collection --out ck.pt
+    python -m server.live.pretrain_job --db sqlite:///orbit.db --study offline_collection
+        --out ck.pt
 
 Reads the named study's complete episodes straight from the live database.
 """

@@ -790,7 +790,7 @@ class LiveSession:
             await self.refresh()
             self.send_progress()
 
-    # ---- experimenter view ------------------------------------------------------------------------
+    # ---- experimenter view -----------------------------------------------------------------------
     def snapshot(self) -> dict[str, Any]:
         pos = self.position
         ticks = np.asarray(self.tick_ms[-300:], float)

@@ -45,7 +45,8 @@ class Box:
 
 
 def wall_boxes(height: float = WALL_HEIGHT) -> list[Box]:
-    """The six wall segments as boxes as thick as the capsules (2 * WALL_RADIUS), plus the border."""
+    """The six wall segments as boxes as thick as the capsules (2 * WALL_RADIUS), plus the
+    border."""
     out = []
     t = 2 * nav.WALL_RADIUS
     for x1, y1, x2, y2 in nav.WALL_SEGMENTS:
@@ -141,7 +142,8 @@ def pca(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_into_cube(points: np.ndarray, half: float) -> np.ndarray:
-    """Scale (N, d) points about their centre so the largest |coordinate| is `half` (d <= 3, padded to 3)."""
+    """Scale (N, d) points about their centre so the largest |coordinate| is `half` (d <= 3, padded
+    to 3)."""
     p = np.asarray(points, np.float32)
     if len(p) == 0:
         return np.zeros((0, 3), np.float32)

@@ -115,7 +115,8 @@ def drive_live_episodes(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """python -m server.monitor.screenshot --db URL --ckpt PT --out PNG: monitor + live demo + PNG."""
+    """python -m server.monitor.screenshot --db URL --ckpt PT --out PNG: monitor + live demo +
+    PNG."""
     import argparse
 
     from server.monitor.app import Monitor, MonitorConfig

@@ -177,7 +177,8 @@ class GazeActor:
     scale: float = 0.55
     quality: int = 60
     variants: int = 4
-    """Distinct sensor-noise seeds per gaze direction (a recording stores each distinct JPEG once)."""
+    """Distinct sensor-noise seeds per gaze direction (a recording stores each distinct JPEG
+    once)."""
     noise: float = 2.0
     _cache: dict = field(default_factory=dict)
     _k: int = 0
@@ -229,7 +230,8 @@ class RunStats:
 
 class ScriptedParticipant:
     """Goes through the protocol like a cooperative person: calibrate when asked, start each
-    episode, look toward the goal, answer surveys. Frames are paced at `fps` (0 = as fast as acks)."""
+    episode, look toward the goal, answer surveys. Frames are paced at `fps` (0 = as fast as
+    acks)."""
 
     def __init__(
         self,

@@ -130,7 +130,8 @@ def settings_differences(expected: list[dict], got: list[dict]) -> list[str]:
     e = next((m for m in expected if m.get("type") == "welcome"), {})
     g = next((m for m in got if m.get("type") == "welcome"), {})
     return [
-        f"server setting {k}: recorded {e.get(k)!r}, replay server {g.get(k)!r} (does not change the steps)"
+        f"server setting {k}: recorded {e.get(k)!r}, replay server {g.get(k)!r} (does not change "
+        "the steps)"
         for k in WELCOME_SETTINGS
         if e and g and e.get(k) != g.get(k)
     ]

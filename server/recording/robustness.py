@@ -260,8 +260,10 @@ def stored_episodes(db: Path, code: str) -> list[dict[str, Any]]:
     con = sqlite3.connect(db)
     try:
         rows = con.execute(
-            "SELECT e.id, e.status, e.length, e.meta, (SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) "
-            "FROM episodes e JOIN sessions s ON s.id = e.session_id JOIN participants p ON p.id = s.participant_id "
+            "SELECT e.id, e.status, e.length, e.meta, (SELECT COUNT(*) FROM steps s WHERE "
+            "s.episode_id = e.id) "
+            "FROM episodes e JOIN sessions s ON s.id = e.session_id JOIN participants p ON p.id = "
+            "s.participant_id "
             "WHERE p.label = ? ORDER BY e.id",
             (code,),
         ).fetchall()
@@ -327,7 +329,8 @@ def fuzz(
     min_good_episodes: int = 2,
     log: Any = print,
 ) -> dict[str, Any]:
-    """Fuzz an in-process server (real uvicorn, real sockets, same ws size limit as `orbit serve`)."""
+    """Fuzz an in-process server (real uvicorn, real sockets, same ws size limit as `orbit
+    serve`)."""
     from server.recording.serving import ServerThread
     from server.settings import Settings
 
@@ -496,7 +499,8 @@ def disconnects(
                 killed_episode_check(i, lg, rows_before, stored_episodes(db, "D01"))
             )
             log(
-                f"drill: kill -9 #{len(restarts)} after cycle {i}; integrity {ok}; restarted in {restarts[-1]} s"
+                f"drill: kill -9 #{len(restarts)} after cycle {i}; integrity {ok}; restarted in "
+                f"{restarts[-1]} s"
             )
         else:
             lg, done = asyncio.run(_session_until(url, actor, rng, rng.uniform(0.4, 2.0), fps))

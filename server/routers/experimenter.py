@@ -40,7 +40,7 @@ class PretrainRequest(BaseModel):
     seed: int = 0
 
 
-# ---- protocols -------------------------------------------------------------------------------------
+# ---- protocols -----------------------------------------------------------------------------------
 @router.get("/protocols")
 async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
     out = []
@@ -72,7 +72,7 @@ async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
     return out
 
 
-# ---- studies ------------------------------------------------------------------------------------------
+# ---- studies -------------------------------------------------------------------------------------
 @router.post("/studies", status_code=201)
 async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
     try:
@@ -156,7 +156,7 @@ async def register_participant(
     }
 
 
-# ---- live sessions, jobs, exports ------------------------------------------------------------------------
+# ---- live sessions, jobs, exports ----------------------------------------------------------------
 @router.get("/live")
 async def live_sessions(request: Request, study_id: int | None = None) -> list[dict]:
     return request.app.state.registry.snapshots(study_id)
