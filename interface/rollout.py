@@ -16,7 +16,8 @@ from interface.domains import make_batch_domain
 
 
 class Interface(Protocol):
-    """Anything that maps commands to actions, batched over n episodes (CONTRACTS.md)."""
+    """Anything that maps commands to actions, batched over n episodes (docs/design.md,
+    "Interfaces")."""
 
     kind: str
     version: str

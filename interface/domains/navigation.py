@@ -1,6 +1,6 @@
 """Four-rooms point-mass navigation (the paper's user-study task, after GCSL).
 
-Geometry (DESIGN.md): arena [-0.6, 0.6]^2; walls on x = 0 and y = 0, each made
+Geometry (docs/design.md, "Domains"): arena [-0.6, 0.6]^2; walls on x = 0 and y = 0, each made
 of three segments covering [-0.6, -0.4], [-0.2, 0.2] and [0.4, 0.6], thickened
 into capsules of radius 0.03. That leaves four doors, 0.2 wide between segment
 ends (0.14 of free space once the capsule caps are counted), centred at
@@ -16,7 +16,7 @@ projected out and the tangential component is kept: the agent slides along
 walls instead of stopping. The arena border is handled the same way (clipping
 removes the outward component only).
 
-Choices the paper does not make (DESIGN.md asks us to pick them so that the
+Choices the paper does not make (picked, as docs/design.md records, so that the
 simulated directional interface, sigma = 1, lag 0.75, 10 calibration samples
 per direction, lands near the paper's 79.9 % success and 98 mean steps; Table II):
 - STEP_LENGTH = 0.06 and SUCCESS_RADIUS = 0.1: the cell of a sweep (step 0.025..0.06 x

@@ -4,8 +4,8 @@ Paper (appendix, Environments): 4-D state = end-effector xy and puck xy,
 normalised to [-1, 1]; puck and effector both reset to the centre of a
 rectangle whose 4 corners are the possible puck goals; 8 discrete actions
 (unit velocities in the 4 cardinal and 4 diagonal directions); 200 steps.
-The paper ran MuJoCo's Sawyer; DESIGN.md allows a planar kinematic pusher,
-which is what this is (no physics engine, no momentum, no friction model).
+The paper ran MuJoCo's Sawyer; a planar kinematic pusher keeps the task's structure
+(docs/design.md, deviations): no physics engine, no momentum, no friction model.
 
 Our choices (the paper gives none of these numbers):
 - The effector is a point; the puck a disc of radius PUCK_RADIUS = 0.1.

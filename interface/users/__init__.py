@@ -1,4 +1,4 @@
-"""Users: batched over n parallel episodes (CONTRACTS.md).
+"""Users: batched over n parallel episodes (docs/design.md, "Users").
 
 `User.reset(goals, rng)`, `User.command(states) -> (n, 128)`,
 `User.calibration_commands(direction, n, rng) -> (n, 128)`.

@@ -1,4 +1,4 @@
-"""The user contract (CONTRACTS.md): batched over n parallel episodes."""
+"""The user contract (docs/design.md, "Users"): batched over n parallel episodes."""
 
 from __future__ import annotations
 
