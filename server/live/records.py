@@ -24,6 +24,7 @@ from typing import Any
 
 from sqlalchemy import Integer, func, select
 
+from interface.dataset import Episode
 from server.store import EpisodeStore
 from server.store.listing import list_participants, list_sessions, list_studies
 from server.store.models import Calibration, EpisodeRow, Session, SurveyResponse
@@ -220,3 +221,13 @@ class StudyRecords:
             }
             for r in list_sessions(self.store, participant_ids=[participant_id])
         ]
+
+    def orbit_history(self, participant_id: int, domain: str) -> list[Episode]:
+        """The participant's complete ORBIT episodes in `domain`, oldest first: what their
+        fine-tuning has seen, replayed into the online buffer when a session resumes."""
+        sids = [
+            s["session_id"]
+            for s in self.session_summaries(participant_id)
+            if s["interface"] == "orbit"
+        ]
+        return list(self.store.iter_episodes(domain, session_ids=sids)) if sids else []

@@ -448,15 +448,12 @@ class LiveSession:
         """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
         finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
         offline = self.ctx.offline_source(self.protocol.offline_study) if finetune else None
-        online = []
-        if finetune:
-            sids = [
-                s["session_id"]
-                for s in self.ctx.records.session_summaries(self.ref.participant_id)
-                if s["interface"] == "orbit"
-            ]
-            if sids:
-                online = list(self.ctx.store.iter_episodes("nav", session_ids=sids))
+        # The protocol's domain: a resumed lander or pushing participant keeps their history.
+        online = (
+            self.ctx.records.orbit_history(self.ref.participant_id, self.protocol.domain)
+            if finetune
+            else []
+        )
         return ParticipantPolicy(
             base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
             participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)

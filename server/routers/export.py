@@ -3,7 +3,9 @@
 study.json         protocol, participants (code, order), sessions, calibrations, counts
 episodes.npz       TrajectoryDataset.save_npz of the complete episodes (what `orbit pretrain` reads)
 episodes.csv       one row per episode (complete and aborted)
-steps.csv          one row per step: episode_id, t, state, next_state, action, reward, command (128)
+steps.csv          one row per step: episode_id, t, state_0..state_{d-1}, next_state_0..,
+                   action, reward, x0..x127 (every state dimension: nav 2 (x, y), pushing 4,
+                   lander 8)
 calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
 surveys.csv        one row per answer
 """
@@ -45,8 +47,13 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
     ep_rows, step_lines = [], io.StringIO()
     sw = csv.writer(step_lines)
     cd = episodes[0].commands.shape[1] if episodes else 128
+    # A study has one domain, so the first episode's state size fits every row.
+    sd = episodes[0].states.shape[1] if episodes else 2
     sw.writerow(
-        ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
+        ["episode_id", "t"]
+        + [f"state_{i}" for i in range(sd)]
+        + [f"next_state_{i}" for i in range(sd)]
+        + ["action", "reward"]
         + [f"x{i}" for i in range(cd)]
     )
     for e in episodes:
@@ -73,8 +80,8 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
                 [
                     m["episode_id"],
                     t,
-                    *(f"{v:.7g}" for v in e.states[t][:2]),
-                    *(f"{v:.7g}" for v in e.next_states[t][:2]),
+                    *(f"{v:.7g}" for v in e.states[t]),
+                    *(f"{v:.7g}" for v in e.next_states[t]),
                     int(e.actions[t]),
                     f"{e.rewards[t]:.7g}",
                     *(f"{v:.7g}" for v in e.commands[t]),
