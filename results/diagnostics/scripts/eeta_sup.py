@@ -1,12 +1,12 @@
 """Upper bound: can e_eta (product of Gaussians over a 30-step window) infer the goal? Supervised."""
 import sys, pickle, time, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 torch.set_num_threads(1)
 from interface.orbit.config import make_config
 from interface.orbit.data import TrajectoryTensors
 from interface.orbit.networks import HistoryEncoder
 steps = int(sys.argv[1]); lr = float(sys.argv[2])
-data = pickle.load(open("/work/diag/nav_seed0.pkl", "rb"))
+data = nav_seed0()
 cfg = make_config("nav")
 T = TrajectoryTensors.from_dataset(data, cfg)
 goals = torch.as_tensor(data.goals)

@@ -1,6 +1,6 @@
 """Train e_phi/d_psi alone; probe goal separation of e_phi(tau) every K steps."""
 import sys, pickle, time, importlib, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 torch.set_num_threads(1)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import make_config
@@ -10,7 +10,7 @@ from interface.orbit import losses as L
 
 lr = float(sys.argv[1]); steps = int(sys.argv[2]); tag = sys.argv[3]
 extra = dict(a.split("=") for a in sys.argv[4:])
-data = pickle.load(open("/work/diag/nav_seed0.pkl", "rb"))
+data = nav_seed0()
 kw = {k: type(getattr(make_config("nav"), k))(v) for k, v in extra.items()}
 cfg = make_config("nav", "orbit", "paper", lr=lr, encoder_steps=steps, **kw)
 T = TrajectoryTensors.from_dataset(data, cfg)
@@ -37,4 +37,4 @@ for step in range(steps + 1):
     opt.zero_grad(); loss.backward(); opt.step(); sched.step()
     if step % 500 == 0:
         print(tag, step, {k: round(v, 3) for k, v in logs.items() if not k.startswith("_")}, flush=True)
-torch.save(agent.state_dict(), f"/work/diag/ephi_{tag}.pt")
+torch.save(agent.state_dict(), f"{DIAG}/ephi_{tag}.pt")

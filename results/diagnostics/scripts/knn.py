@@ -1,10 +1,10 @@
 import sys, pickle, importlib, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import make_config
 from interface.orbit.data import TrajectoryTensors
 P = importlib.import_module("interface.orbit.pretrain")
-data = pickle.load(open("/work/diag/nav_seed0.pkl", "rb"))
+data = nav_seed0()
 cfg = make_config("nav"); agent = OrbitAgent(cfg); agent.load_state_dict(torch.load(sys.argv[1]))
 T = TrajectoryTensors.from_dataset(data, cfg)
 per = P.embed_trajectories(agent, T); full = P.full_embedding(per, T.lengths).numpy()

@@ -1,6 +1,6 @@
 """Stages 2-3 with an oracle trajectory embedding (true goal position): is value+policy learning the bottleneck?"""
 import sys, pickle, time, importlib, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 torch.set_num_threads(1)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import make_config
@@ -10,7 +10,7 @@ from interface.users.intent import intended_velocity
 from interface.domains.navigation import NAV_ACTIONS, GOALS
 P = importlib.import_module("interface.orbit.pretrain")
 vsteps = int(sys.argv[1]); psteps = int(sys.argv[2]); lr = float(sys.argv[3]); hsteps = int(sys.argv[4]); tag = sys.argv[5]
-data = pickle.load(open("/work/diag/nav_seed0.pkl", "rb"))
+data = nav_seed0()
 import os; cfg = make_config("nav", "orbit", "paper", beta2=float(os.environ.get("BETA2", 1/3)), lr=lr, value_steps=vsteps, policy_steps=psteps, history_encoder_steps=hsteps, log_every=10**9)
 T = TrajectoryTensors.from_dataset(data, cfg)
 torch.manual_seed(0); gen = torch.Generator().manual_seed(0)
@@ -20,7 +20,7 @@ cond = P.ValueConditioning("full", table, T.lengths)
 log = P.JsonlLogger(None)
 t0 = time.time()
 import os
-vpath = f"/work/diag/oracle_values_{vsteps}.pt"
+vpath = f"{DIAG}/oracle_values_{vsteps}.pt"
 if os.path.exists(vpath):
     agent.load_state_dict(torch.load(vpath))
 else:

@@ -1,7 +1,7 @@
 """Diagnostics for an ORBIT nav checkpoint: does e_phi / e_eta encode the goal, do weights favour correct actions."""
 import sys, pickle, numpy as np, torch
 from pathlib import Path
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.data import TrajectoryTensors
 import importlib; P = importlib.import_module("interface.orbit.pretrain")
@@ -9,7 +9,7 @@ from interface.orbit.experiments import collect_offline, make_user
 from interface.users.intent import intended_velocity
 from interface.domains.navigation import NAV_ACTIONS
 
-cache = Path("/work/diag/nav_seed0.pkl")
+cache = DIAG / "nav_seed0.pkl"
 if cache.exists():
     data = pickle.loads(cache.read_bytes())
 else:

@@ -1,6 +1,6 @@
 """Full ORBIT pretrain with config overrides on the seed-0 nav dataset; evaluate sampled + greedy."""
 import sys, pickle, time, json, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import DIAG, nav_seed0  # noqa: E402  (repository on sys.path, cache folder)
 torch.set_num_threads(1)
 from interface.orbit import pretrain
 from interface.orbit.config import make_config
@@ -13,11 +13,11 @@ enc = OrbitAgent.load(os.environ["ENC"]) if os.environ.get("ENC") else None
 base = make_config("nav")
 for a in sys.argv[3:]:
     k, v = a.split("="); kw[k] = type(getattr(base, k))(v) if getattr(base, k) is not None else int(v)
-data = pickle.load(open("/work/diag/nav_seed0.pkl", "rb"))
+data = nav_seed0()
 cfg = make_config("nav", variant, "quick", **kw)
 t0 = time.time()
-agent = pretrain(data, cfg, 0, log_path=f"/work/diag/{tag}.jsonl", progress=False, encoder_from=enc)
-agent.save(f"/work/diag/{tag}.pt")
+agent = pretrain(data, cfg, 0, log_path=f"{DIAG}/{tag}.jsonl", progress=False, encoder_from=enc)
+agent.save(f"{DIAG}/{tag}.pt")
 user = make_user("nav")
 r = evaluate_interface("nav", agent.as_interface(), user, 500, 0)
 agent.cfg.greedy = True

@@ -1,13 +1,13 @@
 """Fine-tuning with a *new simulated user* (projection seed P) from the nav cpu-scale ORBIT
 checkpoint of seed 0 (pretrained on simulated user 0's data). usage: ft_sim.py TAG P [k=v ...]"""
 import sys, json, time, dataclasses, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import REPO  # noqa: E402  (repository on sys.path)
 torch.set_num_threads(1)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.finetune import FineTuner
 from interface.orbit.experiments import collect_offline, make_user, run_online, evaluate_interface, evaluate_directional
 tag, p = sys.argv[1], int(sys.argv[2])
-agent = OrbitAgent.load("/work/main/results/ablation_cpu/ckpt/orbit_seed0.pt")
+agent = OrbitAgent.load(REPO / "results/ablation_cpu/ckpt/orbit_seed0.pt")
 kw = {}
 for a in sys.argv[3:]:
     k, v = a.split("="); kw[k] = type(getattr(agent.cfg, k))(v)

@@ -5,7 +5,7 @@ Loads results/recorded_cpu/pretrained.pt, rebuilds the same offline data, runs 2
 episodes with FineTuner(n, m), evaluates the tuned policy on 500 episodes.
 """
 import sys, json, time, dataclasses, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import REPO  # noqa: E402  (repository on sys.path)
 torch.set_num_threads(1)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.finetune import FineTuner
@@ -13,7 +13,7 @@ from interface.orbit.experiments import collect_offline, make_user, run_online, 
 import os
 tag, n, m = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 seed = int(os.environ.get("SEED", 0))
-agent = OrbitAgent.load("/work/main/results/recorded_cpu/pretrained.pt")
+agent = OrbitAgent.load(REPO / "results/recorded_cpu/pretrained.pt")
 kw = {}
 for a in sys.argv[4:]:
     k, v = a.split("="); kw[k] = type(getattr(agent.cfg, k))(v)

@@ -1,13 +1,13 @@
 """AWR weights on P5's online episodes (pretrained policy, no updates) vs the offline data."""
 import sys, importlib, numpy as np, torch
-sys.path.insert(0, "/work/main")
+from _paths import REPO  # noqa: E402  (repository on sys.path)
 torch.set_num_threads(1)
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.data import TrajectoryTensors
 from interface.orbit.experiments import collect_offline, make_user
 from interface.rollout import rollout
 P = importlib.import_module("interface.orbit.pretrain")
-agent = OrbitAgent.load("/work/main/results/recorded_cpu/pretrained.pt")
+agent = OrbitAgent.load(REPO / "results/recorded_cpu/pretrained.pt")
 cfg = agent.cfg
 user = make_user("nav", "recorded", 5, session="default")
 eps = rollout("nav", agent.as_interface(), user, 60, np.random.default_rng(1))
