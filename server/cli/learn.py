@@ -1,9 +1,7 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): ORBIT learning.
 
-    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V]
-        [--scale quick|cpu|paper]
-    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200
-        --user simulated|recorded
+    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|cpu|paper]
+    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user simulated|recorded
     orbit ablate   --domain nav --scale cpu --seeds 3 --out results/ablation_cpu
 
 Training itself lives in interface/orbit; these commands parse arguments, read the store
@@ -115,8 +113,7 @@ def pretrain_cmd(
     typer.echo(
         json.dumps(summary, indent=2)
         if as_json
-        else f"trained {variant} on {data.n_episodes} {domain} episodes in "
-        f"{summary['train_s']} s -> {out}"
+        else f"trained {variant} on {data.n_episodes} {domain} episodes in {summary['train_s']} s -> {out}"
     )
 
 
@@ -126,11 +123,9 @@ def finetune_cmd(
         ..., help="Episode store holding the offline data (50/50 batches, trust region)."
     ),
     episodes: int = typer.Option(200, help="Online episodes."),
-    user: str = typer.Option(
-        "simulated", help="simulated | recorded | store:<db-url>#<study>/<code> (stored gaze)."
-    ),
+    user: str = typer.Option("simulated", help="simulated | recorded."),
     participant: int = typer.Option(
-        0, help="Recorded: participant id (X2T: 0..7); simulated: projection seed."
+        0, help="Recorded: X2T participant 0..7; simulated: projection seed."
     ),
     gaze_session: str = typer.Option("default", help="Recorded: X2T session replayed online."),
     seed: int = typer.Option(0, help="Seed."),
@@ -141,8 +136,7 @@ def finetune_cmd(
         None, help="Trust-region weight (default: the checkpoint's config)."
     ),
 ) -> None:
-    """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the
-    curve."""
+    """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
@@ -304,10 +298,8 @@ def recorded_cmd(
         f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
         f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
         f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out "
-        "recording: "
-        f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, "
-        "pretrained "
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out recording: "
+        f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, pretrained "
         f"{res['target_heldout_session']['orbit_pretrained']['success_rate']:.3f}, fine-tuned "
         f"{res['target_heldout_session']['orbit_finetuned']['success_rate']:.3f} -> {out}"
     )
