@@ -20,7 +20,74 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gaze.benchmark import BenchConfig, run_benchmark, signal_probe  # noqa: E402
+from gaze.benchmark import BenchConfig, run_benchmark  # noqa: E402
+
+
+def signal_probe(frames: int = 400, seed: int = 0) -> dict:
+    """How much gaze the appearance features carry: a participant holding still (head jitter
+    2 px, 1% size; sensor noise 3; JPEG 85) looks at random points; only the irises move. A
+    ridge map (the directional interface's GazeEstimator) fitted on the first half of the
+    frames is evaluated on the second half: R^2 of the 2-D gaze, and 4-direction accuracy.
+    Here, not in gaze/, because it measures through the directional interface's estimator and
+    gaze/ imports nothing from interface/."""
+    import cv2
+    import numpy as np
+
+    from gaze import GazePipeline, testing
+    from gaze.featurizers import EYE_TERMS, HEAD_TERMS
+    from interface.directional import GazeEstimator
+
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(seed)
+    pipe = GazePipeline()
+    feats, gazes = [], []
+    for i in range(frames):
+        gaze = rng.uniform(-1, 1, 2)
+        r = pipe.process(
+            testing.jpeg(
+                dx=rng.normal(0, 2),
+                dy=rng.normal(0, 2),
+                scale=1 + rng.normal(0, 0.01),
+                gaze=tuple(gaze),
+                noise=3.0,
+                seed=seed * 100_003 + i,
+            )
+        )
+        if r.ok:
+            feats.append(r.features)
+            gazes.append(gaze)
+    x, g = np.asarray(feats), np.asarray(gazes)
+    n = len(x) // 2
+    out = {
+        "frames": frames,
+        "frames_with_face": len(x),
+        "train": n,
+        "test": len(x) - n,
+        "seed": seed,
+    }
+    for name, cols in (
+        ("all_128", slice(0, 128)),
+        ("eye_terms_0_103", EYE_TERMS),
+        ("head_terms_104_127", HEAD_TERMS),
+    ):
+        est = GazeEstimator().fit(x[:n, cols], g[:n])
+        pred = est.predict(x[n:, cols])
+        r2 = 1 - ((pred - g[n:]) ** 2).sum(0) / ((g[n:] - g[n:].mean(0)) ** 2).sum(0)
+        # 4 directions: the dominant axis of the true and the estimated gaze
+        true_dir = np.where(
+            np.abs(g[n:, 0]) > np.abs(g[n:, 1]), np.sign(g[n:, 0]) + 1, np.sign(g[n:, 1]) + 5
+        )
+        pred_dir = np.where(
+            np.abs(pred[:, 0]) > np.abs(pred[:, 1]),
+            np.sign(pred[:, 0]) + 1,
+            np.sign(pred[:, 1]) + 5,
+        )
+        out[name] = {
+            "r2_x": round(float(r2[0]), 4),
+            "r2_y": round(float(r2[1]), 4),
+            "direction_accuracy": round(float((true_dir == pred_dir).mean()), 4),
+        }
+    return out
 
 
 def main() -> None:

@@ -15,7 +15,8 @@ results/gaze/bench.json)::
     frame = testing.face_frame(dx=0, dy=0, scale=1.0, gaze=(0, 0))   # BGR 640x480
     data = testing.jpeg(dx=30, gaze=(-1, 0))                         # JPEG bytes
 
-Calibration (fits ``interface.directional.GazeEstimator``): :mod:`gaze.calibration`.
+Calibration from frames (fits ``interface.directional.GazeEstimator``) is in
+``server/live/frame_calibration.py``: gaze/ imports nothing from interface/.
 Modules: :mod:`gaze.frames` (decoding untrusted input), :mod:`gaze.tracking` (detection and
 tracking), :mod:`gaze.inputs` (iTracker crops and face grid), :mod:`gaze.featurizers` (the
 128-D layouts), :mod:`gaze.itracker` (the network), :mod:`gaze.benchmark`.

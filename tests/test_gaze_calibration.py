@@ -9,8 +9,12 @@ import numpy as np
 import pytest
 
 from gaze import GazePipeline, testing
-from gaze.calibration import calibrate_features, calibrate_frames, direction_targets
 from interface.directional import GazeEstimator, direction_of
+from server.live.frame_calibration import (
+    calibrate_features,
+    calibrate_frames,
+    direction_targets,
+)
 
 
 @pytest.fixture(autouse=True)

@@ -1,12 +1,14 @@
-"""Calibration: webcam frames (or their features) labelled with screen targets -> the 2-D gaze
-position estimator of the directional interface.
+"""Calibration from webcam frames: frames labelled with screen targets -> the 2-D gaze position
+estimator of the directional interface, and how good the fit is.
 
 The paper calibrates once per session: the participant looks at the right, top, left and
 bottom of the screen in turn, 20 webcam images each, and a 2-D gaze position estimator is
 fitted on the command signals. The estimator is ``interface.directional.GazeEstimator``
 (ridge regression on standardised features); this module only turns frames into the
 labelled samples it needs and reports how good the fit is. It does not define a second
-estimator.
+estimator. The live server collects its samples frame by frame (server/live/calibration.py);
+this is the batch form, for a recording's frames at once. It joins gaze/ (frames -> features)
+and interface/ (the estimator), so it lives here: gaze/ imports nothing from interface/.
 
 Screen targets are in the directional interface's convention: unit directions with x to
 the participant's right and **y up** (``interface.users.base.CALIBRATION_DIRECTIONS``,
