@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
@@ -25,8 +24,8 @@ from server.live.protocol import PROTOCOL_VERSION
 from server.live.registry import LiveRegistry
 from server.routers import experimenter, participant
 from server.settings import Settings
+from web import WEB_DIR
 
-WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 log = logging.getLogger("orbit.server")
 
 

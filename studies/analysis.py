@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from interface.dataset import Episode
+from studies.protocol import SURVEY_ITEM_LENGTH
 
 DIRECTIONAL = "directional"
 ORBIT = "orbit"
@@ -894,7 +895,7 @@ def load_study(store, study: str | int | None = None) -> StudyData:
         participants=participants,
         reference_features=reference,
         reference_label=reference_label,
-        items=tuple(i[:128] for i in survey.get("likert", ())),  # stored cut to 128 characters
+        items=tuple(i[:SURVEY_ITEM_LENGTH] for i in survey.get("likert", ())),  # as stored
         simulated=bool(proto.get("simulated"))
         or (bool(participants) and all(p.simulated for p in participants)),
         notes=notes,

@@ -29,6 +29,8 @@ from typing import Literal
 import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from interface.domains.base import MAX_STEPS
+
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 """Where the shipped protocol files live."""
 
@@ -88,6 +90,12 @@ class RewardSpec(_Strict):
     """Key (KeyboardEvent.key) the participant presses in `key` mode."""
 
 
+SURVEY_ITEM_LENGTH = 128
+"""Characters of a survey item kept in the store (the width of `survey_responses.item`, which
+tests/test_constants.py checks): the live server and the simulated study cut items to it,
+the analysis matches the protocol's items cut the same way."""
+
+
 class SurveySpec(_Strict):
     """The questionnaire after a phase (paper Table III plus the free-text prompt)."""
 
@@ -143,7 +151,7 @@ class Protocol(_Strict):
     seed: int = 0
     """Base seed: goals/start states of episode k of a block come from (seed, participant, block,
     k)."""
-    max_steps: int = Field(200, ge=1, le=10_000)
+    max_steps: int = Field(MAX_STEPS, ge=1, le=10_000)
     """Episode cut-off (paper: 200)."""
     calibration: CalibrationSpec = CalibrationSpec()
     rewards: RewardSpec = RewardSpec()

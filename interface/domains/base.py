@@ -12,6 +12,10 @@ from typing import Any
 
 import numpy as np
 
+MAX_STEPS = 200
+"""Episode cut-off: the paper uses 200 steps in every domain. The one definition: the
+domains, the study protocols' default and the monitor read it from here."""
+
 
 @dataclass(frozen=True)
 class StepResult:
@@ -39,7 +43,7 @@ class Domain(ABC):
     """Number of discrete actions."""
     n_goals: int
     """Number of discrete goals the user may intend."""
-    max_steps: int = 200
+    max_steps: int = MAX_STEPS
     """Episode cut-off (the paper uses 200 in every domain)."""
 
     @abstractmethod
@@ -72,7 +76,7 @@ class BatchDomain(ABC):
     state_dim: int
     n_actions: int
     n_goals: int
-    max_steps: int = 200
+    max_steps: int = MAX_STEPS
 
     def __init__(self, n: int) -> None:
         if n < 1:

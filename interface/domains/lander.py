@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from interface.domains.base import BatchDomain, SingleFromBatch
+from interface.domains.base import MAX_STEPS, BatchDomain, SingleFromBatch
 
 N_ZONES = 5
 ZONE_EDGES = np.linspace(-1.0, 1.0, N_ZONES + 1)
@@ -54,7 +54,6 @@ ZONE_EDGES = np.linspace(-1.0, 1.0, N_ZONES + 1)
 ZONE_CENTRES = 0.5 * (ZONE_EDGES[:-1] + ZONE_EDGES[1:])
 REST_SPEED = 0.05
 """At rest: |obs vx|, |obs vy| and |obs angular speed| all below this, both legs down."""
-MAX_STEPS = 200
 FRAME_SKIP = 2
 """Physics frames (1/50 s each) per action; see the module docstring."""
 ACTION_VELOCITIES = np.array([[0.0, -1.0], [-1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])

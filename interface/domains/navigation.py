@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from interface.domains.base import BatchDomain, SingleFromBatch
+from interface.domains.base import MAX_STEPS, BatchDomain, SingleFromBatch
 
 ARENA_HALF = 0.6
 """The arena is [-ARENA_HALF, ARENA_HALF]^2."""
@@ -58,7 +58,6 @@ STEP_LENGTH = 0.06
 """Distance one action moves the agent (tuned, see module docstring)."""
 SUCCESS_RADIUS = 0.1
 """The goal is reached when the agent is within this distance of it (tuned)."""
-MAX_STEPS = 200
 
 NAV_ACTIONS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=np.float64)
 """The 4 unit directions: 0 right, 1 up, 2 left, 3 down."""

@@ -29,12 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from interface.domains.base import BatchDomain, SingleFromBatch
+from interface.domains.base import MAX_STEPS, BatchDomain, SingleFromBatch
 
 PUCK_RADIUS = 0.1
 EFFECTOR_STEP = 0.05
 SUCCESS_RADIUS = 0.1
-MAX_STEPS = 200
 GOALS = np.array([[0.6, 0.4], [-0.6, 0.4], [-0.6, -0.4], [0.6, -0.4]], dtype=np.float64)
 """(4, 2) puck goals: corners of a rectangle, counter-clockwise from top right."""
 _ANG = 2 * np.pi * np.arange(8) / 8

@@ -13,6 +13,10 @@ from interface.domains.navigation import NAV_ACTIONS
 CALIBRATION_DIRECTIONS = NAV_ACTIONS
 """(4, 2) screen directions a user is asked to look at during calibration
 (0 right, 1 up, 2 left, 3 down; y up), as unit gaze positions."""
+CALIBRATION_TARGETS: dict[str, int] = {"right": 0, "top": 1, "left": 2, "bottom": 3}
+"""Calibration targets by the names protocols and the web pages use -> their index into
+CALIBRATION_DIRECTIONS (also the NAV_ACTIONS action of that half of the screen). The one
+definition: the live calibration and the recording client derive theirs from it."""
 
 
 def domain_name(domain: Any) -> str:

@@ -13,16 +13,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Screen positions in [-1, 1]^2 (x right, y up) and the NAV_ACTIONS index of each target
-# (0 right, 1 up, 2 left, 3 down), which is also the action the directional interface
-# takes when the estimated gaze falls on that side.
+from interface.users.base import CALIBRATION_DIRECTIONS, CALIBRATION_TARGETS
+
+# The NAV_ACTIONS index of each target (0 right, 1 up, 2 left, 3 down), which is also the
+# action the directional interface takes when the estimated gaze falls on that side, and
+# its screen position in [-1, 1]^2 (x right, y up): both from interface.users.base.
+TARGET_LABELS: dict[str, int] = dict(CALIBRATION_TARGETS)
 TARGET_POSITIONS: dict[str, tuple[float, float]] = {
-    "right": (1.0, 0.0),
-    "top": (0.0, 1.0),
-    "left": (-1.0, 0.0),
-    "bottom": (0.0, -1.0),
+    name: (float(CALIBRATION_DIRECTIONS[i][0]), float(CALIBRATION_DIRECTIONS[i][1]))
+    for name, i in TARGET_LABELS.items()
 }
-TARGET_LABELS: dict[str, int] = {"right": 0, "top": 1, "left": 2, "bottom": 3}
 
 
 @dataclass

@@ -56,7 +56,7 @@ from server.live.protocol import (
 from server.live.records import BlockProgress, ParticipantRef
 from server.recording.clock import make_clock
 from server.recording.recorder import open_recorder
-from studies.protocol import Block, Protocol
+from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
 
@@ -777,9 +777,11 @@ class LiveSession:
 
             def write() -> None:
                 for item, value in zip(spec.likert, msg.likert, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], value=float(value))
+                    self.ctx.store.add_survey_response(
+                        sid, item[:SURVEY_ITEM_LENGTH], value=float(value)
+                    )
                 for item, text in zip(spec.free_text, msg.text, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], text=text)
+                    self.ctx.store.add_survey_response(sid, item[:SURVEY_ITEM_LENGTH], text=text)
                 self.ctx.store.end_session(sid)
 
             await self.ctx.db(write)

@@ -19,13 +19,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-DIRECTION_VECTORS = {
-    "right": (1.0, 0.0),
-    "top": (0.0, 1.0),
-    "left": (-1.0, 0.0),
-    "bottom": (0.0, -1.0),
-}
-ACTION_DIRECTION = {0: "right", 1: "top", 2: "left", 3: "bottom"}
+from server.live.calibration import TARGET_LABELS, TARGET_POSITIONS
+
+DIRECTION_VECTORS = TARGET_POSITIONS
+"""Where a participant looks for each named direction (screen [-1, 1]^2, y up)."""
+ACTION_DIRECTION = {i: name for name, i in TARGET_LABELS.items()}
 
 
 def ws_url(base_url: str, secret: str) -> str:

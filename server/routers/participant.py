@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from fastapi import APIRouter, Depends, HTTPException, WebSocket
 from fastapi.responses import FileResponse
 
 from server.auth import get_ctx, participant_from_secret, ws_ctx
 from server.live.context import LiveContext
 from server.live.protocol import PROTOCOL_VERSION
+from web import WEB_DIR
 
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 router = APIRouter(tags=["participant"])
 
 
