@@ -30,8 +30,10 @@ from server.store.replay import display_spec, parse_store_user, store_user
 SAMPLES = 20
 
 
-def _record(store: EpisodeStore, study_id: int, code: str, x2t: int, seed: int) -> dict:
-    """One participant: calibrate on X2T person `x2t`, then 40 directional episodes."""
+def _record(
+    store: EpisodeStore, study_id: int, code: str, x2t: int, seed: int, episodes: int = 40
+) -> dict:
+    """One participant: calibrate on X2T person `x2t`, then `episodes` directional episodes."""
     user = RecordedGazeUser("nav", x2t, session="default")
     rng = np.random.default_rng(seed)
     feats, labels = [], []
@@ -45,10 +47,10 @@ def _record(store: EpisodeStore, study_id: int, code: str, x2t: int, seed: int) 
     store.add_calibration(
         sid, "directional", iface.to_dict(), feats, CALIBRATION_DIRECTIONS[labels], labels
     )
-    episodes = rollout("nav", iface, user, 40, rng)
-    store.add_episodes(episodes, sid)
+    recorded = rollout("nav", iface, user, episodes, rng)
+    store.add_episodes(recorded, sid)
     store.end_session(sid)
-    return {"episodes": episodes, "features": feats, "labels": labels, "x2t": x2t}
+    return {"episodes": recorded, "features": feats, "labels": labels, "x2t": x2t}
 
 
 @pytest.fixture(scope="module")
@@ -152,3 +154,17 @@ def test_orbit_finetune_with_a_stored_participant(study, tmp_path: Path):
     assert r.exit_code == 0, r.output
     res = json.loads(out.read_text())
     assert res["user"]["code"] == "P02" and len(res["curve"]) == 2
+
+
+def test_a_stored_participant_replays_the_same_from_sqlite_and_postgresql(store, store_url):
+    """The reference is a URL on either backend (PostgreSQL: a private schema in its query)."""
+    pilot = store.add_study("pilot", {"domain": "nav"})
+    recorded = _record(store, pilot, "P01", 3, 4, episodes=10)
+    r = CliRunner().invoke(
+        app,
+        ["evaluate", "--user", f"store:{store_url}#pilot/P01", "--episodes", "50", "--json"],
+    )
+    assert r.exit_code == 0, r.output
+    got = json.loads(r.output)["per_seed"][0]
+    want = _by_hand(recorded, [0], 50)[0]
+    assert (got["success_rate"], got["mean_length"]) == (want["success_rate"], want["mean_length"])
