@@ -36,6 +36,7 @@ def capture(
 
     Returns {"path", "canvas": (w, h), "webgl": bool}.
     """
+    from playwright.sync_api import Error as PlaywrightError
     from playwright.sync_api import sync_playwright
 
     out = Path(path)
@@ -48,8 +49,13 @@ def capture(
             page.wait_for_selector("canvas", timeout=timeout_s * 1000)
             page.wait_for_timeout(settle_s * 1000)
             # Dismiss viser's "software WebGL rendering" toast so it does not cover the scene.
+            # Cosmetic: a toast that closes or animates away under load must not fail the
+            # capture (an unbounded click waited 30 s for it and raised).
             for btn in page.locator(".mantine-Notification-closeButton").all():
-                btn.click()
+                try:
+                    btn.click(timeout=2000)
+                except PlaywrightError:
+                    pass
             page.wait_for_timeout(500)
             info = page.evaluate(
                 """() => { const cs = [...document.querySelectorAll('canvas')];
