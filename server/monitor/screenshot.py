@@ -64,7 +64,7 @@ def capture(
                            const gl = c.getContext('webgl2') || c.getContext('webgl');
                            return {w: c.width, h: c.height, webgl: !!gl}; }"""
             )
-            page.screenshot(path=str(out))
+            page.screenshot(path=str(out), timeout=timeout_s * 1000)  # fonts load slowly under load
         finally:
             browser.close()
     return {"path": str(out), "canvas": (info["w"], info["h"]), "webgl": bool(info["webgl"])}
