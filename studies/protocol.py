@@ -29,6 +29,8 @@ from typing import Literal
 import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from interface.domains.base import MAX_STEPS
+
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 """Where the shipped protocol files live."""
 
@@ -82,9 +84,16 @@ class RewardSpec(_Strict):
     """Where the binary success label comes from."""
 
     mode: Literal["auto", "key"] = "auto"
-    """auto: goal reached (the paper automates it); key: the participant presses `key` on success."""
+    """auto: goal reached (the paper automates it); key: the participant presses `key` on
+    success."""
     key: str = " "
     """Key (KeyboardEvent.key) the participant presses in `key` mode."""
+
+
+SURVEY_ITEM_LENGTH = 128
+"""Characters of a survey item kept in the store (the width of `survey_responses.item`, which
+tests/test_constants.py checks): the live server and the simulated study cut items to it,
+the analysis matches the protocol's items cut the same way."""
 
 
 class SurveySpec(_Strict):
@@ -140,8 +149,9 @@ class Protocol(_Strict):
     domain: Literal["nav"] = "nav"
     """The live server renders the four-rooms navigation task (the paper's user study)."""
     seed: int = 0
-    """Base seed: goals/start states of episode k of a block come from (seed, participant, block, k)."""
-    max_steps: int = Field(200, ge=1, le=10_000)
+    """Base seed: goals/start states of episode k of a block come from (seed, participant, block,
+    k)."""
+    max_steps: int = Field(MAX_STEPS, ge=1, le=10_000)
     """Episode cut-off (paper: 200)."""
     calibration: CalibrationSpec = CalibrationSpec()
     rewards: RewardSpec = RewardSpec()
@@ -153,7 +163,8 @@ class Protocol(_Strict):
     counterbalance: bool = False
     """Permute the phase order across participants (participant i gets permutation i mod n!)."""
     offline_study: str | None = None
-    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50 batches)."""
+    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50
+    batches)."""
     record_frames: bool = False
     """Keep every session's raw webcam JPEG frames and their arrival times (server/recording,
     docs/recording.md) so it can be replayed. Frames are personal data: off by default (the

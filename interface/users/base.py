@@ -1,4 +1,4 @@
-"""The user contract (CONTRACTS.md): batched over n parallel episodes."""
+"""The user contract (docs/design.md, "Users"): batched over n parallel episodes."""
 
 from __future__ import annotations
 
@@ -13,6 +13,10 @@ from interface.domains.navigation import NAV_ACTIONS
 CALIBRATION_DIRECTIONS = NAV_ACTIONS
 """(4, 2) screen directions a user is asked to look at during calibration
 (0 right, 1 up, 2 left, 3 down; y up), as unit gaze positions."""
+CALIBRATION_TARGETS: dict[str, int] = {"right": 0, "top": 1, "left": 2, "bottom": 3}
+"""Calibration targets by the names protocols and the web pages use -> their index into
+CALIBRATION_DIRECTIONS (also the NAV_ACTIONS action of that half of the screen). The one
+definition: the live calibration and the recording client derive theirs from it."""
 
 
 def domain_name(domain: Any) -> str:
@@ -61,7 +65,8 @@ class User(ABC):
 
     @abstractmethod
     def calibration_commands(self, direction: int, n: int, rng: np.random.Generator) -> np.ndarray:
-        """(n, 128) features while looking at calibration target `direction` (NAV_ACTIONS indexing)."""
+        """(n, 128) features while looking at calibration target `direction` (NAV_ACTIONS
+        indexing)."""
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:

@@ -28,7 +28,8 @@ class CollectConfig:
     db: str = "runs/offline.db"
     """Episode store: a SQLite file path or any SQLAlchemy URL. Existing stores are appended to."""
     interfaces: int = 10
-    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20 lander)."""
+    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20
+    lander)."""
     episodes_per_interface: int = 100
     """Episodes recorded with each interface (paper: 100)."""
     seed: int = 0
@@ -38,14 +39,16 @@ class CollectConfig:
     read as this, its old name), both through the paper's command model, or "recorded" (real X2T
     gaze features)."""
     participants: list[int] = field(default_factory=lambda: [0])
-    """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
+    """Who the users are, cycled over the interfaces: recorded = participant ids recorded under the
+    gaze data folder (X2T: 0..7);
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
     samples_per_direction: int | None = None
     """Calibration samples per screen direction; None = the paper's 10 for simulated users,
     20 for recorded people (X2T recorded 20 per target)."""
     gaze_session: str = "offline"
     """Recorded users only: which X2T recording session to replay (offline | default).
-    Offline collection uses the "offline" recording so that "default" stays unseen for evaluation."""
+    Offline collection uses the "offline" recording so that "default" stays unseen for
+    evaluation."""
     batch: int = 500
     """Episodes rolled out in parallel per interface (numpy-batched domain and user)."""
     phase: str = "offline"
@@ -243,7 +246,7 @@ def collect(
     ),
     participant: list[int] = typer.Option(
         [0],
-        help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
+        help="Repeatable. Recorded: participant id (X2T: 0..7); simulated: projection seed. "
         "Cycled over the interfaces.",
     ),
     samples_per_direction: int | None = typer.Option(
@@ -307,10 +310,14 @@ def build_eval_user(
 ) -> Any:
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
-    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
+    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`.
+    store:<db-url>#<study>/<code>: that study participant's stored gaze (server/store/replay.py)."""
     from interface.users import RecordedGazeUser
     from interface.users.simulated import make_simulated_user
+    from server.store.replay import is_store_user, store_user
 
+    if is_store_user(user):
+        return store_user(user, domain)
     if user in ("simulated", "scripted", "ppo"):
         proj = seed if participant is None else participant
         intent = "ppo" if user == "ppo" else "scripted"
@@ -365,8 +372,10 @@ def run_evaluation(
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
     if episodes < 1 or not seeds:
         raise ValueError("--episodes must be >= 1 and at least one --seed is needed")
+    from server.store.replay import display_spec, is_store_user
+
     if samples_per_direction is None:  # paper: 10 in simulation, 20 with people
-        samples_per_direction = 20 if user == "recorded" else 10
+        samples_per_direction = 20 if user == "recorded" or is_store_user(user) else 10
     t0 = time.perf_counter()
     per_seed = []
     for seed in seeds:
@@ -395,7 +404,7 @@ def run_evaluation(
     return {
         "interface": interface_kind,
         "domain": domain,
-        "user": user,
+        "user": display_spec(user),
         "participant": participant,
         "episodes_per_seed": episodes,
         "seeds": list(seeds),
@@ -416,11 +425,13 @@ def evaluate_cmd(
     episodes: int = typer.Option(500, help="Episodes per seed."),
     seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
     user: str = typer.Option(
-        "scripted", help="ppo (the paper's simulated user) | scripted | recorded (X2T)."
+        "scripted",
+        help="ppo (the paper's simulated user) | scripted | recorded (X2T gaze features) | "
+        "store:<db-url>#<study>/<code> (a participant's stored gaze: server/store/replay.py).",
     ),
     participant: int | None = typer.Option(
         None,
-        help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
+        help="Recorded: participant id (X2T: 0..7, default 0); simulated: projection seed "
         "(default: the evaluation seed).",
     ),
     samples_per_direction: int | None = typer.Option(
@@ -478,7 +489,7 @@ def evaluate_cmd(
         typer.echo(json.dumps(res, indent=2))
     else:
         typer.echo(
-            f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
+            f"{interface} on {domain} ({res['user']}), {episodes} episodes x {len(seed)} seeds: "
             f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
             f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}"
         )

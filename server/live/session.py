@@ -56,7 +56,7 @@ from server.live.protocol import (
 from server.live.records import BlockProgress, ParticipantRef
 from server.recording.clock import make_clock
 from server.recording.recorder import open_recorder
-from studies.protocol import Block, Protocol
+from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
 
@@ -448,15 +448,12 @@ class LiveSession:
         """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
         finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
         offline = self.ctx.offline_source(self.protocol.offline_study) if finetune else None
-        online = []
-        if finetune:
-            sids = [
-                s["session_id"]
-                for s in self.ctx.records.session_summaries(self.ref.participant_id)
-                if s["interface"] == "orbit"
-            ]
-            if sids:
-                online = list(self.ctx.store.iter_episodes("nav", session_ids=sids))
+        # The protocol's domain: a resumed lander or pushing participant keeps their history.
+        online = (
+            self.ctx.records.orbit_history(self.ref.participant_id, self.protocol.domain)
+            if finetune
+            else []
+        )
         return ParticipantPolicy(
             base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
             participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)
@@ -780,9 +777,11 @@ class LiveSession:
 
             def write() -> None:
                 for item, value in zip(spec.likert, msg.likert, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], value=float(value))
+                    self.ctx.store.add_survey_response(
+                        sid, item[:SURVEY_ITEM_LENGTH], value=float(value)
+                    )
                 for item, text in zip(spec.free_text, msg.text, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], text=text)
+                    self.ctx.store.add_survey_response(sid, item[:SURVEY_ITEM_LENGTH], text=text)
                 self.ctx.store.end_session(sid)
 
             await self.ctx.db(write)
@@ -790,7 +789,7 @@ class LiveSession:
             await self.refresh()
             self.send_progress()
 
-    # ---- experimenter view ------------------------------------------------------------------------
+    # ---- experimenter view -----------------------------------------------------------------------
     def snapshot(self) -> dict[str, Any]:
         pos = self.position
         ticks = np.asarray(self.tick_ms[-300:], float)
