@@ -68,10 +68,11 @@ user, or a recorded X2T participant. "simulated" is read as "scripted" (its old 
 
 
 def default_user(domain: str) -> str:
-    """The paper's simulated user where one exists (nav, lander: PPO), else the scripted one."""
-    from interface.users.ppo import PAPER_PPO
+    """The paper's PPO simulated user where a trained one ships (interface/users/ppo_policies/),
+    else the scripted one (pushing has no PPO user in the paper)."""
+    from interface.users.ppo import PAPER_PPO, policy_path
 
-    return "ppo" if domain in PAPER_PPO else "scripted"
+    return "ppo" if domain in PAPER_PPO and policy_path(domain).is_file() else "scripted"
 
 
 def make_user(domain: str, user: str | None = None, participant: int = 0, session: str = "default"):
