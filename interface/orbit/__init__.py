@@ -1,9 +1,10 @@
 """ORBIT (Gao et al.): offline-RL-bootstrapped interfaces, its baselines and ablations.
 
-config.py    OrbitConfig + per-domain presets      networks.py  e_phi, d_psi, e_eta, Q, V, pi
-losses.py    every loss as a small function        data.py      batch sampling from a TrajectoryDataset
-pretrain.py  Alg. 1 lines 1-3 (offline)            finetune.py  Alg. 1 lines 4-17 (FineTuner)
-agent.py     OrbitAgent, checkpoints, Interface    experiments.py  Table I/II, fine-tuning curves
+config.py       OrbitConfig + per-domain presets     networks.py  e_phi, d_psi, e_eta, Q, V, pi
+losses.py       every loss as a small function       data.py      batches from a TrajectoryDataset
+pretrain.py     Alg. 1 lines 1-3 (offline)           finetune.py  Alg. 1 lines 4-17 (FineTuner)
+agent.py        OrbitAgent, checkpoints, Interface
+experiments.py  Table I/II, fine-tuning curves
 """
 
 from interface.orbit.agent import CheckpointError, OrbitAgent, OrbitInterface

@@ -166,7 +166,8 @@ class OrbitConfig:
     37 / 26% (seeds 0 / 1) at beta4 = 1, 47% at 0.1, 24% at 0.01, and 99.6 / 99.0% at 0.
     A new simulated user (projection seed 1; 32% before): 31% at 1, 79% at 0.01, 83% at 0."""
     finetune_pool: int = 64
-    """Trajectories per half (offline/online) whose embeddings are refreshed for the m policy steps."""
+    """Trajectories per half (offline/online) whose embeddings are refreshed for the m policy
+    steps."""
     online_from_scratch: bool = False
     """Q10: online RL without offline pretraining (NDA on, decoder trained, beta4 = 0)."""
     online_steps_cap: int = 200

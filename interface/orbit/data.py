@@ -126,7 +126,8 @@ class TrajectoryTensors:
     def windows(
         self, b: torch.Tensor, t: torch.Tensor, window: int
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """History windows (s_i, x_i) for i in [t-W+1, t]: states (n,W,sd), commands (n,W,cd), mask (n,W)."""
+        """History windows (s_i, x_i) for i in [t-W+1, t]: states (n,W,sd), commands (n,W,cd),
+        mask (n,W)."""
         offs = torch.arange(-window + 1, 1)
         idx = t[:, None] + offs[None, :]
         mask = idx >= 0

@@ -383,7 +383,8 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         "",
         header_note,
         "",
-        "| | Success rate (ours) | Episode length (ours) | seeds | Success rate (paper) | Episode length (paper) |",
+        "| | Success rate (ours) | Episode length (ours) | seeds "
+        "| Success rate (paper) | Episode length (paper) |",
         "|---|---|---|---|---|---|",
     ]
     for v, a in agg.items():
@@ -547,7 +548,7 @@ def check_settings(out: Path, settings: dict) -> None:
         raise ValueError(f"{out} holds cells with no settings.json (made by older code)")
 
 
-# ---------------------------------------------------------------- recorded-gaze users (Fig. 4a setting)
+# ------------------------------------------------------ recorded-gaze users (Fig. 4a setting)
 def run_recorded(
     target: int,
     train_participants: list[int],

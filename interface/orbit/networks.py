@@ -43,7 +43,8 @@ class SparseDropout(nn.Module):
         return (x * (1.0 / (1.0 - p))).reshape(-1).index_fill(0, dropped, 0.0).view(x.shape)
 
     def gaps_per_draw(self, n: int) -> int:
-        """Mean + 6 sd of the number of dropped elements: one draw suffices but ~1e-9 of the time."""
+        """Mean + 6 sd of the number of dropped elements: one draw suffices but ~1e-9 of the
+        time."""
         return int(n * self.p + 6.0 * (n * self.p) ** 0.5) + 16
 
     def extra_repr(self) -> str:
@@ -255,7 +256,8 @@ class HistoryEncoder(nn.Module):
     def combine(
         mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """mu, std (..., W, k); mask (..., W) bool of real steps (>= 1 per row) -> posterior (..., k)."""
+        """mu, std (..., W, k); mask (..., W) bool of real steps (>= 1 per row) -> posterior
+        (..., k)."""
         prec = mask.unsqueeze(-1).to(mu.dtype) / std.pow(2)
         total = prec.sum(-2).clamp_min(1e-8)
         return (prec * mu).sum(-2) / total, total.rsqrt()

@@ -377,7 +377,8 @@ def history_posteriors_prefix(
 def sample_steps_by_trajectory(
     data: TrajectoryTensors, n_traj: int, n_steps: int, gen: torch.Generator
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """n_traj trajectories (prob. proportional to length), n_steps // n_traj steps uniformly in each:
+    """n_traj trajectories (prob. proportional to length), n_steps // n_traj steps uniformly in
+    each:
     every real step is equally likely. Returns traj (n_traj,), row (S,) into traj, t (S,)."""
     traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
     per = max(1, n_steps // n_traj)

@@ -1,8 +1,10 @@
 """Subcommands of `orbit` (see server/cli/__init__.py): ORBIT learning.
 
-    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V] [--scale quick|cpu|paper]
-    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200 --user ppo|scripted|recorded
-    orbit ablate   --domain nav --scale cpu --seeds 3 --out results/ablation_cpu [--preset paper|tuned]
+    orbit pretrain --db runs/offline.db --domain nav --out runs/orbit.pt [--variant V]
+                   [--scale quick|cpu|paper] [--preset paper|tuned]
+    orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200
+                   --user ppo|scripted|recorded|store:...
+    orbit ablate   --domain nav --scale cpu --seeds 3 --out results/table1 [--preset paper|tuned]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
 Training itself lives in interface/orbit; these commands parse arguments, read the store
@@ -40,7 +42,10 @@ ABLATION_ORDER = [
 
 
 PRESET_HELP = "paper (the appendix's values) | tuned (our deviations, chosen on validation)."
-USER_HELP = "ppo (the paper's simulated user) | scripted | recorded (default: ppo where the domain has one)."
+USER_HELP = (
+    "ppo (the paper's simulated user) | scripted | recorded | store:<db-url>#<study>/<code> "
+    "(default: ppo where the domain has one)."
+)
 STREAM_HELP = "test (reported numbers) | validation (for choices): interface/streams.py."
 
 
@@ -121,7 +126,8 @@ def pretrain_cmd(
     typer.echo(
         json.dumps(summary, indent=2)
         if as_json
-        else f"trained {variant} on {data.n_episodes} {domain} episodes in {summary['train_s']} s -> {out}"
+        else f"trained {variant} on {data.n_episodes} {domain} episodes in "
+        f"{summary['train_s']} s -> {out}"
     )
 
 
@@ -145,7 +151,8 @@ def finetune_cmd(
     ),
     stream: str = typer.Option("test", help=STREAM_HELP),
 ) -> None:
-    """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the curve."""
+    """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the
+    curve."""
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
@@ -327,14 +334,15 @@ def recorded_cmd(
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
         raise typer.Exit(2) from e
+    held = res["target_heldout_session"]
     typer.echo(
         f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
         f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
         f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; held-out recording: "
-        f"directional {res['target_heldout_session']['directional']['success_rate']:.3f}, pretrained "
-        f"{res['target_heldout_session']['orbit_pretrained']['success_rate']:.3f}, fine-tuned "
-        f"{res['target_heldout_session']['orbit_finetuned']['success_rate']:.3f} -> {out}"
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; "
+        f"held-out recording: directional {held['directional']['success_rate']:.3f}, "
+        f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
+        f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f} -> {out}"
     )
 
 
