@@ -51,3 +51,20 @@ def offline_seed(seed: int, interface: int) -> int:
             f"[0, {MAX_INTERFACES}), got {seed}, {interface}"
         )
     return int(seed) * MAX_INTERFACES + int(interface)
+
+
+def directional_evaluation_seeds(seed: int, stream: str = "test") -> tuple[object, object]:
+    """(calibration, episodes) seeds for `orbit evaluate` of experiment seed `seed`.
+
+    validation: the SeedSequence(seed) children that `orbit evaluate` drew before the split; the
+    domain's step length and success radius were chosen on them (results/directional/). test: the
+    test stream's directional-calibration and evaluation seeds."""
+    import numpy as np
+
+    if stream == "validation":
+        calib, episodes = np.random.SeedSequence(int(seed)).spawn(2)
+        return calib, episodes
+    return (
+        stream_seed("directional_calibration", seed, stream),
+        stream_seed("evaluation", seed, stream),
+    )

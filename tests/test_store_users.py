@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from interface.directional import CALIBRATION_DIRECTIONS, DirectionalInterface, GazeEstimator
 from interface.rollout import evaluate, rollout
+from interface.streams import directional_evaluation_seeds
 from interface.users import (
     RecordedGazeUser,
     ReplayedGazeUser,
@@ -68,12 +69,13 @@ def study(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 
 def _by_hand(recorded: dict, seeds: list[int], episodes: int) -> list[dict]:
-    """The recordings as the test wrote them, replayed with `orbit evaluate`'s seeding."""
+    """The recordings as the test wrote them, replayed with `orbit evaluate`'s seeding (its
+    default test stream)."""
     rec = recording_from_episodes(recorded["episodes"], recorded["features"], recorded["labels"])
     user = ReplayedGazeUser("nav", rec)
     out = []
     for seed in seeds:
-        calib_ss, rollout_ss = np.random.SeedSequence(seed).spawn(2)
+        calib_ss, rollout_ss = directional_evaluation_seeds(seed, "test")
         iface = DirectionalInterface.calibrate("nav", user, np.random.default_rng(calib_ss), 20)
         out.append(evaluate("nav", iface, user, episodes, np.random.default_rng(rollout_ss)))
     return out

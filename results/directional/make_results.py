@@ -19,6 +19,8 @@ from server.cli.collect import run_evaluation  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
 SEEDS = [0, 1, 2]
+VAL = "validation"  # these files were made before the test stream existed: their draws, and the
+# step-length sweep that chose the domain, are the validation stream (interface/streams.py)
 
 
 def save(name: str, command: str, res: dict) -> dict:
@@ -56,15 +58,16 @@ def main() -> None:
     seeds = " ".join(f"--seed {s}" for s in SEEDS)
     nav = save(
         "nav_directional",
-        f"orbit evaluate --interface directional --domain nav --episodes 500 {seeds} --json",
-        run_evaluation("nav", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain nav --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("nav", "directional", 500, SEEDS, stream=VAL),
     )
     nav10 = save(
         "nav_directional_10seeds",
         "orbit evaluate --interface directional --domain nav --episodes 500 "
         + " ".join(f"--seed {s}" for s in range(10))
-        + " --json",
-        run_evaluation("nav", "directional", 500, list(range(10))),
+        + " --stream validation --json",
+        run_evaluation("nav", "directional", 500, list(range(10)), stream=VAL),
     )
     recorded = {}
     for p in list_participants():
@@ -72,26 +75,33 @@ def main() -> None:
             f"nav_recorded_P{p}",
             "orbit evaluate --interface directional --domain nav --user recorded --participant "
             f"{p} "
-            f"--episodes 500 {seeds} --json",
-            run_evaluation("nav", "directional", 500, SEEDS, user="recorded", participant=p),
+            f"--episodes 500 "
+            f"{seeds} --stream validation --json",
+            run_evaluation(
+                "nav", "directional", 500, SEEDS, user="recorded", participant=p, stream=VAL
+            ),
         )
     pushing = save(
         "pushing_directional",
-        f"orbit evaluate --interface directional --domain pushing --episodes 500 {seeds} --json",
-        run_evaluation("pushing", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain pushing --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("pushing", "directional", 500, SEEDS, stream=VAL),
     )
     pushing_rec = {}
     for p in list_participants():
         pushing_rec[p] = save(
             f"pushing_recorded_P{p}",
             f"orbit evaluate --interface directional --domain pushing --user recorded "
-            f"--participant {p} --episodes 100 --seed 0 --json",
-            run_evaluation("pushing", "directional", 100, [0], user="recorded", participant=p),
+            f"--participant {p} --episodes 100 --seed 0 --stream validation --json",
+            run_evaluation(
+                "pushing", "directional", 100, [0], user="recorded", participant=p, stream=VAL
+            ),
         )
     lander = save(
         "lander_directional",
-        f"orbit evaluate --interface directional --domain lander --episodes 500 {seeds} --json",
-        run_evaluation("lander", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain lander --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("lander", "directional", 500, SEEDS, stream=VAL),
     )
     # The sweep that chose the navigation step length and success radius (10 seeds x 500).
     sweep = []
@@ -103,6 +113,7 @@ def main() -> None:
                 500,
                 list(range(10)),
                 domain_kw={"step_length": step, "success_radius": radius},
+                stream=VAL,
             )
             sweep.append(
                 {

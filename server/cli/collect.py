@@ -359,14 +359,17 @@ def run_evaluation(
     gaze_root: Path | None = None,
     batch: int = 500,
     domain_kw: dict[str, Any] | None = None,
+    stream: str = "test",
     **interface_options: Any,
 ) -> dict[str, Any]:
     """Evaluate one interface kind over several seeds; per seed a fresh user (simulated:
-    new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds."""
+    new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds.
+    stream: which seeds draw the calibration and the episodes (interface/streams.py)."""
     import numpy as np
 
     from interface.domains import DOMAINS
     from interface.rollout import evaluate
+    from interface.streams import directional_evaluation_seeds
 
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
@@ -379,7 +382,7 @@ def run_evaluation(
     t0 = time.perf_counter()
     per_seed = []
     for seed in seeds:
-        calib_ss, rollout_ss = np.random.SeedSequence(seed).spawn(2)
+        calib_ss, rollout_ss = directional_evaluation_seeds(seed, stream)
         u = build_eval_user(domain, user, seed, participant, gaze_session, gaze_root)
         iface = build_interface(
             interface_kind,
@@ -409,6 +412,7 @@ def run_evaluation(
         "episodes_per_seed": episodes,
         "seeds": list(seeds),
         "samples_per_direction": samples_per_direction,
+        "stream": stream,
         "domain_kw": domain_kw or {},
         "success_rate": float(sr.mean()),
         "success_rate_std": float(sr.std()),
@@ -446,6 +450,9 @@ def evaluate_cmd(
         help="ORBIT checkpoint to evaluate (implies --interface orbit and its domain; a "
         "simulated user then defaults to projection seed 0, the collect default).",
     ),
+    stream: str = typer.Option(
+        "test", help="test (reported numbers) | validation (for choices): interface/streams.py."
+    ),
 ) -> None:
     """Evaluate an interface: success rate and mean episode length (timeouts count 200)."""
     from interface.orbit.agent import CheckpointError
@@ -476,6 +483,7 @@ def evaluate_cmd(
             samples_per_direction,
             gaze_session,
             batch=batch,
+            stream=stream,
             **opts,
         )
     except (ValueError, FileNotFoundError, CheckpointError) as e:
