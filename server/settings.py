@@ -35,6 +35,9 @@ class Settings:
     """Per-participant fine-tuned checkpoints, pretraining jobs and exports go under here."""
     protocol_dir: Path = PROTOCOL_DIR
     """Where protocol files are looked up by name."""
+    extra_protocol_dirs: list[Path] = field(default_factory=list)
+    """More protocol folders (`orbit serve --protocols DIR`), searched after protocol_dir: a
+    lab keeps its own protocols outside the source tree."""
     control_hz: float = DEFAULT_CONTROL_HZ
     """Fixed control-loop rate (steps per second), decoupled from the frame rate."""
     featurizer: str = "appearance"
@@ -82,6 +85,11 @@ class Settings:
     """Start the viser monitor (server/monitor) on this port in the server process, fed every
     live state by the sessions (None: no monitor; 0: any free port). Binds `host`."""
 
+    @property
+    def protocol_dirs(self) -> list[Path]:
+        """Every folder protocols are looked up in by name, in order."""
+        return [self.protocol_dir, *self.extra_protocol_dirs]
+
     def __post_init__(self) -> None:
         if self.control_hz <= 0 or self.control_hz > 60:
             raise ValueError(f"control_hz must be in (0, 60], got {self.control_hz}")
@@ -102,6 +110,10 @@ class Settings:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)
         self.protocol_dir = Path(self.protocol_dir)
+        self.extra_protocol_dirs = [Path(d) for d in self.extra_protocol_dirs]
+        for d in self.extra_protocol_dirs:
+            if not d.is_dir():
+                raise ValueError(f"protocol folder not found: {d}")
         if self.ckpt is not None:
             self.ckpt = Path(self.ckpt)
         if self.offline_npz is not None:

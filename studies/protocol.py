@@ -71,6 +71,18 @@ class CalibrationSpec(_Strict):
     """Face frames (with features) recorded per target."""
     settle_s: float = Field(1.0, ge=0.0, le=10.0)
     """Seconds after a target appears before frames count (time to move the eyes)."""
+    validation: tuple[Direction, ...] = ()
+    """Validation targets shown after the calibration targets (as jsPsych/WebGazer studies do):
+    their frames are decoded by the freshly fitted estimator, never fitted on, and the share
+    decoded to the right direction is the calibration's accuracy (stored with it)."""
+    validation_frames: int | None = Field(None, ge=1, le=500)
+    """Frames per validation target (default: frames_per_target)."""
+    min_accuracy: float | None = Field(None, ge=0.0, le=1.0)
+    """Below this validation accuracy the calibration is stored as rejected and the participant
+    is asked to calibrate again (None: any accuracy is accepted)."""
+    stall_timeout_s: float = Field(30.0, ge=1.0, le=600.0)
+    """The participant page cancels a calibration in which no frame counted for this long
+    (no camera, no face) and says why, instead of waiting forever."""
 
     @field_validator("directions")
     @classmethod
@@ -78,6 +90,12 @@ class CalibrationSpec(_Strict):
         if len(set(v)) != len(v) or len(v) < 2:
             raise ValueError("directions must be at least 2 distinct targets")
         return v
+
+    @model_validator(mode="after")
+    def _threshold_needs_validation(self) -> CalibrationSpec:
+        if self.min_accuracy is not None and not self.validation:
+            raise ValueError("min_accuracy needs validation targets (calibration.validation)")
+        return self
 
 
 class RewardSpec(_Strict):
@@ -268,8 +286,23 @@ def _read(path: Path) -> dict:
 
 
 def _explain(source: str, err: ValidationError) -> ProtocolError:
-    lines = [f"{source}: invalid protocol ({err.error_count()} problem(s))"]
-    for e in err.errors():
+    errors = err.errors()
+    # A list whose only item is invalid also gets "should have at least 1 item" from pydantic
+    # (the bad item is dropped before the length check): that follows from the item's own
+    # error, so only the item's error is shown.
+    errors = [
+        e
+        for e in errors
+        if not (
+            e["type"] == "too_short"
+            and any(
+                len(o["loc"]) > len(e["loc"]) and tuple(o["loc"][: len(e["loc"])]) == e["loc"]
+                for o in errors
+            )
+        )
+    ]
+    lines = [f"{source}: invalid protocol ({len(errors)} problem(s))"]
+    for e in errors:
         loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
         lines.append(f"  - {loc}: {e['msg']}")
     return ProtocolError("\n".join(lines))
@@ -285,6 +318,34 @@ def parse_protocol(data: dict, source: str = "<protocol>") -> Protocol:
         return Protocol.model_validate(data)
     except ValidationError as e:
         raise _explain(source, e) from None
+
+
+def parse_protocol_text(text: str, fmt: str = "toml", source: str = "<protocol>") -> Protocol:
+    """Validate a protocol given as TOML or JSON text (pasted or uploaded on the experimenter
+    page): the same errors as a file, with `source` in place of the path."""
+    try:
+        if fmt == "toml":
+            data = tomllib.loads(text)
+        elif fmt == "json":
+            data = json.loads(text)
+        else:
+            raise ProtocolError(f"{source}: format must be 'toml' or 'json', got {fmt!r}")
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ProtocolError(f"{source}: not valid {fmt.upper()}: {e}") from e
+    return parse_protocol(data, source=source)
+
+
+def find_protocol(name: str, directories: list[Path]) -> Protocol:
+    """Load a protocol by name from the first of `directories` that has it (the shipped folder
+    first, then `orbit serve --protocols DIR` folders)."""
+    for d in directories:
+        if name in available_protocols(d):
+            return load_protocol(name, d)
+    known = sorted({n for d in directories for n in available_protocols(d)})
+    where = ", ".join(str(d) for d in directories)
+    raise ProtocolError(
+        f"no protocol named {name!r} in {where} (known: {', '.join(known) or 'none'})"
+    )
 
 
 def load_protocol(name_or_path: str | Path, directory: Path = PROTOCOL_DIR) -> Protocol:

@@ -61,6 +61,12 @@ def register(app: typer.Typer) -> None:
             "--monitor-port",
             help="Also start the viser monitor (live trajectories) on this port; off by default.",
         ),
+        protocols: list[Path] = typer.Option(
+            [],
+            "--protocols",
+            help="A folder of protocol files (.toml/.json) offered besides the shipped ones "
+            "(repeatable).",
+        ),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -84,6 +90,7 @@ def register(app: typer.Typer) -> None:
                 control_clock=control_clock,
                 record_frames=record_frames,
                 monitor_port=monitor_port,
+                extra_protocol_dirs=list(protocols),
                 **kw,
             )
         except ValueError as e:

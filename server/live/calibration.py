@@ -23,6 +23,9 @@ TARGET_POSITIONS: dict[str, tuple[float, float]] = {
     name: (float(CALIBRATION_DIRECTIONS[i][0]), float(CALIBRATION_DIRECTIONS[i][1]))
     for name, i in TARGET_LABELS.items()
 }
+VALIDATION_INSET = 0.7
+"""Validation targets sit this far out (not on the calibration targets' own spots), so the
+accuracy says how well the fitted estimator generalises, not how well it memorised."""
 
 
 @dataclass
@@ -39,19 +42,53 @@ class CalibrationRun:
     labels: list[int] = field(default_factory=list)
     positions: list[tuple[float, float]] = field(default_factory=list)
     collected_for_target: int = 0
+    validation: tuple[str, ...] = ()
+    """Validation targets, shown after `directions`; their frames are only decoded."""
+    validation_frames: int = 0
+    """Frames per validation target (0: frames_per_target)."""
+    val_features: list[np.ndarray] = field(default_factory=list)
+    val_labels: list[int] = field(default_factory=list)
+
+    @property
+    def in_validation(self) -> bool:
+        return self.index >= len(self.directions)
 
     @property
     def direction(self) -> str:
+        if self.in_validation:
+            return self.validation[self.index - len(self.directions)]
         return self.directions[self.index]
 
     @property
     def finished(self) -> bool:
+        return self.index >= len(self.directions) + len(self.validation)
+
+    @property
+    def fit_finished(self) -> bool:
+        """All calibration (fitting) targets are done; validation may follow."""
         return self.index >= len(self.directions)
 
+    @property
+    def needed(self) -> int:
+        if self.in_validation:
+            return self.validation_frames or self.frames_per_target
+        return self.frames_per_target
+
     def target_message(self) -> dict:
+        pos = np.asarray(TARGET_POSITIONS[self.direction], float)
+        if self.in_validation:
+            return {
+                "direction": self.direction,
+                "position": (pos * VALIDATION_INSET).tolist(),
+                "index": self.index - len(self.directions),
+                "of": len(self.validation),
+                "frames": self.needed,
+                "settle_s": self.settle_s,
+                "validation": True,
+            }
         return {
             "direction": self.direction,
-            "position": list(TARGET_POSITIONS[self.direction]),
+            "position": pos.tolist(),
             "index": self.index,
             "of": len(self.directions),
             "frames": self.frames_per_target,
@@ -62,20 +99,31 @@ class CalibrationRun:
         """Add one face frame's features if the current target is collecting; True if used."""
         if self.finished or received_at < self.shown_at + self.settle_s:
             return False
-        self.features.append(np.asarray(features, np.float32).copy())
-        self.labels.append(TARGET_LABELS[self.direction])
-        self.positions.append(TARGET_POSITIONS[self.direction])
+        f = np.asarray(features, np.float32).copy()
+        if self.in_validation:
+            self.val_features.append(f)
+            self.val_labels.append(TARGET_LABELS[self.direction])
+        else:
+            self.features.append(f)
+            self.labels.append(TARGET_LABELS[self.direction])
+            self.positions.append(TARGET_POSITIONS[self.direction])
         self.collected_for_target += 1
         return True
 
     def target_complete(self) -> bool:
-        return self.collected_for_target >= self.frames_per_target
+        return self.collected_for_target >= self.needed
 
     def advance(self, now: float | None = None) -> None:
         """Show the next target; `now` is the session clock (replay gives its own)."""
         self.index += 1
         self.collected_for_target = 0
         self.shown_at = time.monotonic() if now is None else now
+
+    def validation_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(features (M, 128), labels (M,)) of the validation targets."""
+        if not self.val_features:
+            return np.zeros((0, 0), np.float32), np.zeros(0, np.int64)
+        return np.stack(self.val_features).astype(np.float32), np.asarray(self.val_labels, np.int64)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(features (N, 128), positions (N, 2), labels (N,))."""
