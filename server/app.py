@@ -88,5 +88,9 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
     async def experimenter_page() -> FileResponse:
         return FileResponse(WEB_DIR / "experimenter.html", headers={"Cache-Control": "no-store"})
 
+    @app.get("/favicon.ico", include_in_schema=False)
+    async def favicon() -> FileResponse:  # browsers ask for it whatever the pages say
+        return FileResponse(WEB_DIR / "favicon.svg", media_type="image/svg+xml")
+
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app

@@ -13,6 +13,7 @@ Thread pools, and what runs where (the event loop itself only moves messages):
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -76,6 +77,47 @@ class LiveContext:
                 "pretraining from the experimenter page first"
             )
         return Path(ck)
+
+    def pretraining_info(self, study_id: int) -> dict | None:
+        """What the study's pretraining job wrote beside its checkpoint (source study, episodes,
+        scale), or None when the checkpoint came from elsewhere (--ckpt) or does not exist."""
+        path = self.settings.runs_dir / f"study-{study_id}" / "pretrained.json"
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def offline_study(self, study_id: int, protocol_offline_study: str | None) -> str | None:
+        """The study whose episodes are the offline half of the fine-tuning batches: the one
+        the protocol names if this database has it, else the one the study's policy was
+        pretrained on from the experimenter page (any name)."""
+        if protocol_offline_study and self.records.study_by_name(protocol_offline_study):
+            return protocol_offline_study
+        info = self.pretraining_info(study_id)
+        if info and info.get("source_study"):
+            return str(info["source_study"])
+        return protocol_offline_study
+
+    def policy_problem(self, study_id: int, protocol: Any) -> str | None:
+        """Blocking: why orbit phases of this study cannot run now (said to the experimenter;
+        the participant only sees "please wait"), or None when they can."""
+        if not any(p.interface == "orbit" for p in protocol.phases):
+            return None
+        try:
+            self.base_checkpoint(study_id)
+        except FileNotFoundError:
+            return (
+                "no ORBIT checkpoint for this study yet: run pretraining from the experimenter "
+                "page (or start the server with --ckpt PATH)"
+            )
+        finetune = any(p.interface == "orbit" and p.finetune for p in protocol.phases)
+        offline = self.offline_study(study_id, protocol.offline_study)
+        if finetune and self.offline_source(offline) is None:
+            return (
+                "fine-tuning needs offline data: pretrain from a study in this database, "
+                "or start the server with --offline-npz PATH"
+            )
+        return None
 
     def offline_source(self, study_name: str | None) -> OfflineSource | None:
         """Where the fine-tuning worker finds the offline data for 50/50 batches: the named

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,6 +55,16 @@ def main(argv: list[str] | None = None) -> int:
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": a.db}
     agent.save(a.out)
+    # Beside the checkpoint, what it was trained on: the live server takes its offline data for
+    # fine-tuning from the same study when the protocol names none (LiveContext.offline_study).
+    info = {
+        "source_study": a.study,
+        "episodes": data.n_episodes,
+        "steps": data.n_steps,
+        "scale": a.scale,
+        "seed": a.seed,
+    }
+    Path(a.out).with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(json.dumps({"checkpoint": a.out}), flush=True)
     return 0
 

@@ -14,6 +14,7 @@ Browser -> server
   ============== ==================================================================
   ``hello``       ``{"type": "hello", "v": 1}``; optional, the server greets anyway
   ``calibrate``   start (or redo) a calibration: ``{"type": "calibrate"}``
+  ``cancel``      stop the running calibration, storing nothing: ``{"type": "cancel"}``
   ``start``       start the next episode: ``{"type": "start"}``
   ``reward``      user-given success in ``rewards.mode = "key"``: ``{"type": "reward"}``
   ``survey``      ``{"type": "survey", "phase": "A", "likert": [1..7, ...], "text": ["..."]}``
@@ -28,12 +29,19 @@ Server -> browser (JSON text, every message has ``"v": 1`` and a ``type``)
 * ``progress``: where the participant is: ``stage`` is one of ``calibrate`` (a
   calibration is needed; send ``calibrate``), ``ready`` (send ``start`` for the next
   episode), ``episode`` (running), ``survey`` (answer the phase survey, the
-  questions are included), ``done``; plus block, phase, episode counts, successes.
+  questions are included), ``done``; plus block, phase, episode counts, successes, and
+  ``blocked`` (true: ready, but the next episode cannot start until the experimenter acts,
+  e.g. no ORBIT policy yet; ``hello`` asks again).
 * ``frame_ack``: ``{"seq", "status": ok|no_face|invalid_frame|dropped, "reason", "ms"}``.
 * ``calibration_target``: ``{"direction", "position": [x, y] in [-1, 1] screen units
   (x right, y up), "index", "of", "frames"}``; frames count after ``settle_s``.
 * ``calibration_progress``: ``{"direction", "collected", "needed"}``.
-* ``calibration_done``: ``{"calibration_id", "n_samples", "train_accuracy"}``.
+  Validation targets (``calibration.validation``) follow with ``"validation": true`` and
+  their own ``index``/``of``; their frames are decoded, not fitted on.
+* ``calibration_done``: ``{"calibration_id", "n_samples", "train_accuracy"}``, plus
+  ``"validation_accuracy", "min_accuracy", "accepted"`` when the protocol validates; a
+  calibration that is not accepted is stored as rejected and the stage stays ``calibrate``.
+* ``calibration_cancelled``: the calibration was cancelled (nothing stored).
 * ``episode_start``: ``{"episode", "of", "scene"}`` (the full static scene: walls, goal, agent).
 * ``state``: ``{"t", "agent": [x, y], "action"}`` once per control tick while running.
 * ``paused``: ``{"reason"}`` when no usable features arrive (face lost); the agent waits.
@@ -66,6 +74,10 @@ class Hello(_Msg):
 
 class Calibrate(_Msg):
     type: Literal["calibrate"]
+
+
+class Cancel(_Msg):
+    type: Literal["cancel"]
 
 
 class Start(_Msg):
@@ -105,7 +117,8 @@ class Tick(_Msg):
 
 
 ClientMessage = Annotated[
-    Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick, Field(discriminator="type")
+    Hello | Calibrate | Cancel | Start | Reward | Survey | Ping | Clock | Tick,
+    Field(discriminator="type"),
 ]
 _client_adapter: TypeAdapter = TypeAdapter(ClientMessage)
 
@@ -120,7 +133,7 @@ class BadMessage(ValueError):
 
 def parse_client_message(
     text: str,
-) -> Hello | Calibrate | Start | Reward | Survey | Ping | Clock | Tick:
+) -> Hello | Calibrate | Cancel | Start | Reward | Survey | Ping | Clock | Tick:
     """Parse one JSON text message from the browser, or raise BadMessage saying why."""
     try:
         raw = json.loads(text)
@@ -138,7 +151,7 @@ def parse_client_message(
             f"protocol version {raw['v']!r} not supported (server speaks {PROTOCOL_VERSION})",
         )
     kind = raw.get("type")
-    known = ("hello", "calibrate", "start", "reward", "survey", "ping", "clock", "tick")
+    known = ("hello", "calibrate", "cancel", "start", "reward", "survey", "ping", "clock", "tick")
     if kind not in known:
         raise BadMessage(
             "unknown_type", f"unknown message type {kind!r}; expected one of {', '.join(known)}"

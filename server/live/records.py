@@ -30,6 +30,11 @@ from server.store.listing import list_participants, list_sessions, list_studies
 from server.store.models import Calibration, EpisodeRow, Session, SurveyResponse
 from studies.protocol import Block, Protocol, parse_protocol
 
+REJECTED_CALIBRATION = "directional_rejected"
+"""`Calibration.interface_kind` of a calibration whose validation accuracy was below the
+protocol's `calibration.min_accuracy`: kept (with its samples and accuracy) for the analysis,
+but never used to drive an episode nor counted as the block's calibration."""
+
 
 def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode("utf-8")).hexdigest()
@@ -189,7 +194,10 @@ class StudyRecords:
                 n_cal = conn.execute(
                     select(func.count())
                     .select_from(Calibration.__table__)
-                    .where(Calibration.session_id == sid)
+                    .where(
+                        Calibration.session_id == sid,
+                        Calibration.interface_kind != REJECTED_CALIBRATION,
+                    )
                 ).scalar_one()
                 n_survey = conn.execute(
                     select(func.count())
@@ -206,10 +214,46 @@ class StudyRecords:
             return conn.execute(
                 select(c.id)
                 .join(Session.__table__, s.id == c.session_id)
-                .where(s.participant_id == participant_id)
+                .where(s.participant_id == participant_id, c.interface_kind != REJECTED_CALIBRATION)
                 .order_by(c.id.desc())
                 .limit(1)
             ).scalar_one_or_none()
+
+    def latest_calibration_summary(self, participant_id: int) -> dict[str, Any] | None:
+        """The participant's newest calibration attempt (accepted or rejected) with its
+        validation result, for the experimenter's Live sessions table."""
+        c = Calibration.__table__.c
+        s = Session.__table__.c
+        with self.store.engine.connect() as conn:
+            row = conn.execute(
+                select(c.id, c.interface_kind, c.params, c.n_samples)
+                .join(Session.__table__, s.id == c.session_id)
+                .where(s.participant_id == participant_id)
+                .order_by(c.id.desc())
+                .limit(1)
+            ).first()
+        if row is None:
+            return None
+        params = row.params if isinstance(row.params, dict) else {}
+        return {
+            "calibration_id": int(row.id),
+            "accepted": row.interface_kind != REJECTED_CALIBRATION,
+            "n_samples": int(row.n_samples),
+            "validation": params.get("validation"),
+        }
+
+    def complete_episode_counts(self) -> dict[int, dict[str, int]]:
+        """study id -> complete episodes and their steps (what pretraining on it would read)."""
+        e = EpisodeRow.__table__.c
+        s = Session.__table__.c
+        with self.store.engine.connect() as conn:
+            rows = conn.execute(
+                select(s.study_id, func.count(), func.sum(e.length))
+                .select_from(EpisodeRow.__table__.join(Session.__table__, s.id == e.session_id))
+                .where(e.status == "complete", s.study_id.is_not(None))
+                .group_by(s.study_id)
+            ).all()
+        return {int(r[0]): {"episodes": int(r[1]), "steps": int(r[2] or 0)} for r in rows}
 
     def session_summaries(self, participant_id: int) -> list[dict[str, Any]]:
         return [

@@ -35,7 +35,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from gaze.featurizers import FEATURE_DIM
 from interface.directional import DirectionalInterface, GazeEstimator
-from server.live.calibration import CalibrationRun
+from server.live.calibration import TARGET_LABELS, CalibrationRun
 from server.live.context import LiveContext
 from server.live.episode import EpisodeRun
 from server.live.finetune import ParticipantPolicy, UpdateRecord
@@ -43,6 +43,7 @@ from server.live.frames import FrameIntake, FrameOutcome
 from server.live.protocol import (
     BadMessage,
     Calibrate,
+    Cancel,
     Clock,
     Hello,
     Ping,
@@ -53,7 +54,7 @@ from server.live.protocol import (
     parse_client_message,
     server_message,
 )
-from server.live.records import BlockProgress, ParticipantRef
+from server.live.records import REJECTED_CALIBRATION, BlockProgress, ParticipantRef
 from server.recording.clock import make_clock
 from server.recording.recorder import open_recorder
 from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
@@ -69,6 +70,10 @@ class Position:
     """calibrate | ready | episode | calibrating | survey | done"""
     block: Block | None
     progress: BlockProgress | None
+    blocked: str | None = None
+    """Why the next episode cannot start now although the participant is ready (no ORBIT
+    policy yet): said to the experimenter (Live sessions); the participant page only says
+    "please wait for the experimenter" and asks again until it clears."""
 
     def describe(self, protocol: Protocol, plan: list[Block]) -> dict[str, Any]:
         out: dict[str, Any] = {"stage": self.stage, "blocks": len(plan)}
@@ -87,6 +92,7 @@ class Position:
             )
         if self.progress is not None:
             out.update(episodes_done=self.progress.complete, successes=self.progress.successes)
+        out["blocked"] = self.blocked is not None
         if self.stage == "survey":
             out["survey"] = {
                 "phase": self.block.phase.id,
@@ -121,6 +127,14 @@ class LiveSession:
         self._lock = asyncio.Lock()
         """Serialises stage transitions (episode end, calibration end, survey, start)."""
         self.connected_since: float | None = None
+        self._starting = False
+        """An episode start (possibly a 5-7 s policy load) is under way: a second start is
+        answered "busy" instead of queueing behind it."""
+        self._policy_error: tuple[str, tuple] | None = None
+        """(message, checkpoint files' stamp) of the last failed policy load: the session waits
+        for the experimenter until those files change."""
+        self.last_calibration: dict[str, Any] | None = None
+        self._disconnect_code: int | None = None
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
         self.finetune_failures = 0
@@ -184,7 +198,10 @@ class LiveSession:
             ticker.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await ticker
-            await self._abort_running("participant disconnected")
+            # 1012 (service restart) is what uvicorn gives its handlers when the server stops.
+            stopped = self._disconnect_code == 1012
+            await self._abort_running("server stopped" if stopped else "participant disconnected")
+            self._disconnect_code = None
             self.calibration = None
             if self._outbox is not None:
                 self._outbox.put_nowait(None)
@@ -208,9 +225,13 @@ class LiveSession:
         while True:
             try:
                 msg = await ws.receive()
-            except (WebSocketDisconnect, RuntimeError):
+            except WebSocketDisconnect as e:
+                self._disconnect_code = e.code
+                return
+            except RuntimeError:
                 return
             if msg["type"] == "websocket.disconnect":
+                self._disconnect_code = msg.get("code")
                 return
             data, text = msg.get("bytes"), msg.get("text")
             if data is not None:
@@ -267,8 +288,36 @@ class LiveSession:
             pos.stage = "episode"
         elif self.calibration is not None:
             pos.stage = "calibrating"
+        elif pos.stage == "ready" and pos.block.phase.interface == "orbit" and self.policy is None:
+            pos.blocked = await self.ctx.db(self._policy_blocker)
+        if self.last_calibration is None and latest_cal is not None:
+            self.last_calibration = await self.ctx.db(
+                self.ctx.records.latest_calibration_summary, self.ref.participant_id
+            )
         self.position = pos
         return pos
+
+    def _checkpoint_stamp(self) -> tuple:
+        """The policy files' (path, mtime) pairs: a new pretraining run or a replaced
+        checkpoint changes it, which is when a failed load is worth trying again."""
+        out = []
+        paths = [self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt"]
+        with contextlib.suppress(FileNotFoundError):
+            paths.append(self.ctx.base_checkpoint(self.ref.study_id))
+        for p in paths:
+            try:
+                out.append((str(p), p.stat().st_mtime_ns))
+            except OSError:
+                out.append((str(p), None))
+        return tuple(out)
+
+    def _policy_blocker(self) -> str | None:
+        """db thread: why the ORBIT policy cannot be used now, or None."""
+        if self._policy_error is not None:
+            if self._policy_error[1] == self._checkpoint_stamp():
+                return self._policy_error[0]
+            self._policy_error = None
+        return self.ctx.policy_problem(self.ref.study_id, self.protocol)
 
     # ---- incoming messages -------------------------------------------------------------------
     async def _on_text(self, text: str) -> None:
@@ -283,11 +332,17 @@ class LiveSession:
             return
         try:
             if isinstance(msg, Hello):
+                # From the store, not the cached position: a page that waits for the
+                # experimenter (no policy yet) asks again with hello.
+                async with self._lock:
+                    await self.refresh()
                 self.send_progress()
             elif isinstance(msg, Ping):
                 self.send("pong", t=msg.t, server_time=time.time())
             elif isinstance(msg, Calibrate):
                 await self._start_calibration(t_received)
+            elif isinstance(msg, Cancel):
+                await self._cancel_calibration()
             elif isinstance(msg, Start):
                 await self._start_episode()
             elif isinstance(msg, Reward):
@@ -298,7 +353,10 @@ class LiveSession:
             self.send_error(e.code, str(e))
         except Exception as e:  # never let one message kill the session; say what happened
             log.exception("participant %s: %s failed", self.ref.code, type(msg).__name__)
-            self.send_error("server_error", f"{type(e).__name__}: {e}")
+            # The page shows participants a plain text for server errors; the detail is for
+            # the experimenter's console and the log (which has the traceback), and names no
+            # Python exception class.
+            self.send_error("server_error", str(e) or "the server could not do that")
         finally:
             if self.recorder is not None:  # written when its effect is done (replay order)
                 self.recorder.text(t_received, text)
@@ -318,7 +376,7 @@ class LiveSession:
                 await self._tick(self.episode)
             except Exception as e:
                 log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {type(e).__name__}: {e}")
+                self.send_error("server_error", f"control step failed: {e}")
                 await self._abort_running(f"control step failed: {e}")
 
     def _on_frame(self, data: bytes) -> asyncio.Future | None:
@@ -367,6 +425,8 @@ class LiveSession:
                 spec.frames_per_target,
                 spec.settle_s,
                 shown_at=self.clock() if requested_at is None else requested_at,
+                validation=tuple(spec.validation),
+                validation_frames=spec.validation_frames or 0,
             )
             self.position.stage = "calibrating"
             self.send_progress()
@@ -382,7 +442,8 @@ class LiveSession:
             "calibration_progress",
             direction=run.direction,
             collected=run.collected_for_target,
-            needed=run.frames_per_target,
+            needed=run.needed,
+            validation=run.in_validation,
         )
         if not run.target_complete():
             return
@@ -396,6 +457,17 @@ class LiveSession:
             self.calibration = None
             await self._finish_calibration(run)
 
+    async def _cancel_calibration(self) -> None:
+        """The page gave up on a calibration (the participant pressed Cancel, or no frame
+        counted for calibration.stall_timeout_s): nothing is stored."""
+        async with self._lock:
+            if self.calibration is None:
+                raise BadMessage("wrong_stage", "no calibration is running")
+            self.calibration = None
+            await self.refresh()
+            self.send("calibration_cancelled")
+            self.send_progress()
+
     async def _finish_calibration(self, run: CalibrationRun) -> None:
         feats, positions, labels = run.arrays()
         estimator = GazeEstimator().fit(feats, positions)
@@ -403,24 +475,60 @@ class LiveSession:
         from interface.directional import direction_of
 
         train_acc = float(np.mean(direction_of(estimator.predict(feats)) == labels))
+        params = iface.to_dict()
+        spec = self.protocol.calibration
+        accepted, validation = True, None
+        vfeats, vlabels = run.validation_arrays()
+        if len(vlabels):
+            # Decoded with the estimator fitted above on the calibration targets only.
+            hits = direction_of(estimator.predict(vfeats)) == vlabels
+            acc = float(np.mean(hits))
+            accepted = spec.min_accuracy is None or acc >= spec.min_accuracy
+            validation = {
+                "accuracy": round(acc, 4),
+                "n_samples": int(len(vlabels)),
+                "targets": list(spec.validation),
+                "per_target": {
+                    d: round(float(np.mean(hits[vlabels == lab])), 4)
+                    for d in spec.validation
+                    for lab in [TARGET_LABELS[d]]
+                    if np.any(vlabels == lab)
+                },
+                "min_accuracy": spec.min_accuracy,
+                "accepted": accepted,
+            }
+            params["validation"] = validation
         block = self.position.block
         sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
         cal_id = await self.ctx.db(
             self.ctx.store.add_calibration,
             sid,
-            "directional",
-            iface.to_dict(),
+            "directional" if accepted else REJECTED_CALIBRATION,
+            params,
             feats,
             positions,
             labels,
         )
-        self._directional = (cal_id, iface)
-        self.send(
-            "calibration_done",
-            calibration_id=cal_id,
-            n_samples=len(feats),
-            train_accuracy=round(train_acc, 4),
-        )
+        if accepted:
+            self._directional = (cal_id, iface)
+        self.last_calibration = {
+            "calibration_id": cal_id,
+            "accepted": accepted,
+            "n_samples": int(len(feats)),
+            "validation": validation,
+        }
+        done: dict[str, Any] = {
+            "calibration_id": cal_id,
+            "n_samples": len(feats),
+            "train_accuracy": round(train_acc, 4),
+        }
+        if validation is not None:
+            done.update(
+                validation_accuracy=validation["accuracy"],
+                min_accuracy=spec.min_accuracy,
+                accepted=accepted,
+            )
+        self.send("calibration_done", **done)
         await self.refresh()
         self.send_progress()
 
@@ -438,16 +546,30 @@ class LiveSession:
                 self._directional = (cal_id, DirectionalInterface.from_dict(rec.params))
             return self._directional[1]
         if self.policy is None:
+            blocker = await self.ctx.db(self._policy_blocker)
+            if blocker is not None:
+                raise BadMessage("policy_unavailable", blocker)
             self.send("loading", what="ORBIT policy")
-            self.policy = await asyncio.get_running_loop().run_in_executor(
-                self.ctx.finetune_pool, self._load_policy, block
-            )
+            try:
+                self.policy = await asyncio.get_running_loop().run_in_executor(
+                    self.ctx.finetune_pool, self._load_policy, block
+                )
+            except Exception as e:  # unreadable checkpoint, missing offline data, ...
+                log.exception("participant %s: the ORBIT policy could not be loaded", self.ref.code)
+                self._policy_error = (str(e), await self.ctx.db(self._checkpoint_stamp))
+                raise BadMessage("policy_unavailable", str(e)) from None
         return self.policy.interface_for_next_episode()
 
     def _load_policy(self, block: Block) -> ParticipantPolicy:
         """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
         finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
-        offline = self.ctx.offline_source(self.protocol.offline_study) if finetune else None
+        offline = (
+            self.ctx.offline_source(
+                self.ctx.offline_study(self.ref.study_id, self.protocol.offline_study)
+            )
+            if finetune
+            else None
+        )
         # The protocol's domain: a resumed lander or pushing participant keeps their history.
         online = (
             self.ctx.records.orbit_history(self.ref.participant_id, self.protocol.domain)
@@ -467,6 +589,15 @@ class LiveSession:
         )
 
     async def _start_episode(self) -> None:
+        if self._starting:
+            raise BadMessage("busy", "the episode is already starting")
+        self._starting = True
+        try:
+            await self._start_episode_locked()
+        finally:
+            self._starting = False
+
+    async def _start_episode_locked(self) -> None:
         async with self._lock:
             await self.refresh()
             pos = self.position
@@ -683,7 +814,7 @@ class LiveSession:
                 await self._tick(run)
             except Exception as e:
                 log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {type(e).__name__}: {e}")
+                self.send_error("server_error", f"control step failed: {e}")
                 await self._abort_running(f"control step failed: {e}")
 
     async def _tick(self, run: EpisodeRun) -> None:
@@ -808,6 +939,9 @@ class LiveSession:
             "frames": self.intake.stats.summary(),
             "tick_p95_ms": round(float(np.percentile(ticks, 95)), 3) if len(ticks) else None,
             "errors_sent": self.errors_sent,
+            "blocked": pos.blocked,
+            "starting": self._starting,
+            "calibration": self.last_calibration,
         }
         if self.policy is not None:
             out["policy"] = {

@@ -13,7 +13,14 @@ from pydantic import BaseModel, Field
 from server.auth import get_ctx, require_experimenter
 from server.live.context import LiveContext
 from server.routers.export import export_study_zip
-from studies.protocol import ProtocolError, available_protocols, load_protocol, parse_protocol
+from studies.protocol import (
+    Protocol,
+    ProtocolError,
+    available_protocols,
+    find_protocol,
+    parse_protocol,
+    parse_protocol_text,
+)
 
 router = APIRouter(
     prefix="/api", tags=["experimenter"], dependencies=[Depends(require_experimenter)]
@@ -40,44 +47,70 @@ class PretrainRequest(BaseModel):
     seed: int = 0
 
 
-# ---- protocols -----------------------------------------------------------------------------------
+# ---- protocols -------------------------------------------------------------------------------------
+class ProtocolText(BaseModel):
+    text: str = Field(min_length=1, max_length=200_000)
+    """A whole protocol file's text, pasted or uploaded on the experimenter page."""
+    format: str = Field("toml", pattern=r"^(toml|json)$")
+
+
+def protocol_summary(p: Protocol) -> dict:
+    return {
+        "name": p.name,
+        "title": p.title,
+        "description": p.description,
+        "phases": [
+            {
+                "id": ph.id,
+                "interface": ph.interface,
+                "episodes": ph.episodes,
+                "sessions": ph.sessions,
+                "finetune": ph.finetune,
+            }
+            for ph in p.phases
+        ],
+        "counterbalance": p.counterbalance,
+        "total_episodes": p.total_episodes,
+        "offline_study": p.offline_study,
+        "calibration": p.calibration.model_dump(mode="json"),
+    }
+
+
 @router.get("/protocols")
 async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
-    out = []
-    for name in available_protocols(ctx.settings.protocol_dir):
-        try:
-            p = load_protocol(name, ctx.settings.protocol_dir)
-        except ProtocolError as e:
-            out.append({"name": name, "error": str(e)})
-            continue
-        out.append(
-            {
-                "name": p.name,
-                "title": p.title,
-                "description": p.description,
-                "phases": [
-                    {
-                        "id": ph.id,
-                        "interface": ph.interface,
-                        "episodes": ph.episodes,
-                        "sessions": ph.sessions,
-                        "finetune": ph.finetune,
-                    }
-                    for ph in p.phases
-                ],
-                "counterbalance": p.counterbalance,
-                "total_episodes": p.total_episodes,
-            }
-        )
+    out, seen = [], set()
+    for d in ctx.settings.protocol_dirs:
+        for name in available_protocols(d):
+            if name in seen:  # the first folder that has a name wins, as in find_protocol
+                continue
+            seen.add(name)
+            try:
+                p = find_protocol(name, [d])
+            except ProtocolError as e:
+                out.append({"name": name, "error": str(e)})
+                continue
+            out.append({**protocol_summary(p), "folder": str(d)})
     return out
 
 
-# ---- studies -------------------------------------------------------------------------------------
+@router.post("/protocols/check")
+async def check_protocol(body: ProtocolText) -> dict:
+    """Validate a pasted/uploaded protocol without creating anything: 422 with the same
+    messages a file or a posted document gets; else its summary and the validated document
+    (what the page then posts to /api/studies)."""
+    try:
+        p = parse_protocol_text(body.text, body.format, source="posted protocol")
+    except ProtocolError as e:
+        raise HTTPException(422, detail=str(e)) from None
+    return {**protocol_summary(p), "protocol": p.model_dump(mode="json")}
+
+
+# ---- studies ------------------------------------------------------------------------------------------
 @router.post("/studies", status_code=201)
 async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
     try:
         if isinstance(body.protocol, str):
-            proto = load_protocol(body.protocol, ctx.settings.protocol_dir)
+            proto = find_protocol(body.protocol, ctx.settings.protocol_dirs)
         else:
             proto = parse_protocol(body.protocol, source="posted protocol")
     except ProtocolError as e:
@@ -91,9 +124,11 @@ async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -
 @router.get("/studies")
 async def list_studies(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
     studies = await ctx.db(ctx.records.studies)
+    counts = await ctx.db(ctx.records.complete_episode_counts)
     out = []
     for s in studies:
         parts = await ctx.db(ctx.records.participants, s["id"])
+        c = counts.get(s["id"], {"episodes": 0, "steps": 0})
         out.append(
             {
                 "id": s["id"],
@@ -101,6 +136,8 @@ async def list_studies(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
                 "protocol": s["protocol"].get("name"),
                 "created_at": s["created_at"],
                 "participants": len(parts),
+                "complete_episodes": c["episodes"],
+                "complete_steps": c["steps"],
             }
         )
     return out
@@ -132,7 +169,22 @@ async def get_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> dict:
                 "total_episodes": proto.total_episodes,
             }
         )
-    return {"id": s["id"], "name": s["name"], "protocol": s["protocol"], "participants": rows}
+    problem = await ctx.db(ctx.policy_problem, study_id, proto)
+    has_orbit = any(ph.interface == "orbit" for ph in proto.phases)
+    policy = {
+        "needed": has_orbit,
+        "ready": has_orbit and problem is None,
+        "problem": problem,
+        "pretraining": ctx.pretraining_info(study_id),
+        "offline_study": await ctx.db(ctx.offline_study, study_id, proto.offline_study),
+    }
+    return {
+        "id": s["id"],
+        "name": s["name"],
+        "protocol": s["protocol"],
+        "participants": rows,
+        "policy": policy,
+    }
 
 
 @router.post("/studies/{study_id}/participants", status_code=201)
@@ -171,10 +223,18 @@ async def start_pretraining(
     source = body.source_study or proto.offline_study
     if not source:
         raise HTTPException(
-            422, detail="no source_study given and the protocol names no offline_study"
+            422,
+            detail="choose the study whose episodes to pretrain on (source_study): "
+            "this protocol names no offline_study",
         )
-    if await ctx.db(ctx.records.study_by_name, source) is None:
+    src = await ctx.db(ctx.records.study_by_name, source)
+    if src is None:
         raise HTTPException(422, detail=f"no study named {source!r} in this database")
+    counts = await ctx.db(ctx.records.complete_episode_counts)
+    if counts.get(src["id"], {}).get("episodes", 0) == 0:
+        raise HTTPException(
+            422, detail=f"study {source!r} has no complete episodes to pretrain on yet"
+        )
     out = ctx.settings.runs_dir / f"study-{study_id}" / "pretrained.pt"
     try:
         job = request.app.state.jobs.start_pretrain(

@@ -32,6 +32,26 @@ def _csv(rows: list[dict[str, Any]], fields: list[str]) -> str:
     return buf.getvalue()
 
 
+def _empty_dataset(domain: str) -> TrajectoryDataset:
+    """A TrajectoryDataset of zero episodes with the domain's state and command sizes."""
+    from gaze.featurizers import FEATURE_DIM
+    from interface.domains import make_domain
+
+    sd = int(np.asarray(make_domain(domain).reset(np.random.default_rng(0))).shape[-1])
+    return TrajectoryDataset(
+        domain=domain,
+        states=np.zeros((0, 0, sd), np.float32),
+        next_states=np.zeros((0, 0, sd), np.float32),
+        commands=np.zeros((0, 0, FEATURE_DIM), np.float32),
+        actions=np.zeros((0, 0), np.int64),
+        rewards=np.zeros((0, 0), np.float32),
+        lengths=np.zeros(0, np.int64),
+        success=np.zeros(0, bool),
+        goals=np.zeros(0, np.int64),
+        meta=[],
+    )
+
+
 def export_study_zip(ctx: Any, study_id: int) -> bytes:
     """Blocking: the study's rows as a zip archive (bytes)."""
     records, store = ctx.records, ctx.store
@@ -149,10 +169,12 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
             ),
         )
         complete = [e for e in episodes if e.meta.get("status") == "complete"]
+        npz = io.BytesIO()
         if complete:
-            npz = io.BytesIO()
             TrajectoryDataset.from_episodes(complete).save_npz(npz)
-            z.writestr("episodes.npz", npz.getvalue())
+        else:  # always there (the README lists it): the same arrays with zero episodes
+            _empty_dataset(study["protocol"].get("domain", "nav")).save_npz(npz)
+        z.writestr("episodes.npz", npz.getvalue())
         cal = io.BytesIO()
         np.savez_compressed(cal, **cal_arrays)
         z.writestr("calibrations.npz", cal.getvalue())

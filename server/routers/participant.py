@@ -13,6 +13,13 @@ from web import WEB_DIR
 router = APIRouter(tags=["participant"])
 
 
+@router.get("/p", include_in_schema=False)
+@router.get("/p/", include_in_schema=False)
+async def participant_page_without_link() -> FileResponse:
+    """The page itself says that it needs a participant link (instead of raw JSON)."""
+    return FileResponse(WEB_DIR / "participant.html", headers={"Cache-Control": "no-store"})
+
+
 @router.get("/p/{secret}", include_in_schema=False)
 async def participant_page(secret: str) -> FileResponse:
     """The participant page; its script reads the secret from the URL and opens the WebSocket."""
