@@ -1,96 +1,258 @@
-// Experimenter page: studies, participants and their links, live sessions, jobs, export.
-// Every /api call carries the token given at server start-up (kept in sessionStorage).
+// Experimenter page: studies, participants and their links, pretraining, live sessions, jobs,
+// export. Every /api call carries the token given at server start-up (kept in sessionStorage).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 let token = sessionStorage.getItem("orbitToken") || new URLSearchParams(location.hash.slice(1)).get("token") || "";
 let selectedStudy = null;
 let protocols = [];
+let studies = [];
+let studyDetail = null;
+let customProtocol = null;   // the validated document of a pasted/uploaded protocol
+let pollTimer = null;
+let polling = false;
+const rendered = {};         // table id -> JSON of what it shows (re-render only on change)
+
+class AuthError extends Error {}
 
 async function api(path, opts = {}) {
   const res = await fetch(path, {
     ...opts,
     headers: { "Content-Type": "application/json", Authorization: `Bearer ${token}`, ...(opts.headers || {}) },
   });
-  if (res.status === 401) { setAuth(false); throw new Error("the token was refused"); }
+  if (res.status === 401) { setAuth(false); throw new AuthError("the token was refused: enter the token printed when the server started"); }
   const body = res.headers.get("content-type")?.includes("json") ? await res.json() : await res.text();
   if (!res.ok) throw new Error(typeof body === "object" ? (typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail)) : body);
   return body;
 }
 
-function setAuth(ok) { const a = $("authState"); a.className = `pill ${ok ? "ok" : "bad"}`; a.textContent = ok ? "token accepted" : "token refused"; }
+function setAuth(ok) {
+  const a = $("authState"); a.className = `pill ${ok ? "ok" : "bad"}`; a.textContent = ok ? "token accepted" : "token refused";
+  // A refused token stops the 1 s polling: it would only be refused again, forever.
+  if (!ok) stopPolling();
+}
 function showError(e) { $("err").textContent = e ? String(e.message || e) : ""; }
 function cell(row, text, cls) { const c = row.insertCell(); c.textContent = text ?? "–"; if (cls) c.className = cls; return c; }
 const fmt = (v, d = 1) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+const pct = (v) => (v === null || v === undefined ? "–" : `${Math.round(100 * v)}%`);
 
+// Tables are rebuilt only when what they show changed: a rebuild every poll would replace a
+// button between the experimenter's press and release.
+function changed(id, data) {
+  const key = JSON.stringify(data);
+  if (rendered[id] === key) return false;
+  rendered[id] = key;
+  return true;
+}
+
+// ---------------------------------------------------------------- protocols
 async function loadProtocols() {
   protocols = await api("/api/protocols");
+  renderProtocolSelect();
+}
+
+function renderProtocolSelect() {
   const sel = $("protocolSelect");
+  const keep = sel.value;
   sel.innerHTML = "";
-  for (const p of protocols) { const o = document.createElement("option"); o.value = p.name; o.textContent = p.name; sel.appendChild(o); }
+  for (const p of protocols) {
+    const o = document.createElement("option"); o.value = p.name; o.textContent = p.error ? `${p.name} (invalid)` : p.name; o.disabled = !!p.error; sel.appendChild(o);
+  }
+  if (customProtocol) {
+    const o = document.createElement("option"); o.value = "__custom__"; o.textContent = `custom: ${customProtocol.name}`; sel.appendChild(o);
+  }
+  if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
   describeProtocol();
 }
 
-function describeProtocol() {
-  const p = protocols.find((x) => x.name === $("protocolSelect").value);
-  $("protocolInfo").textContent = p ? `${p.title}: ` + p.phases.map((ph) => `${ph.id} = ${ph.interface}${ph.finetune ? " (fine-tuned)" : ""}, ${ph.sessions > 1 ? ph.sessions + " x " : ""}${ph.episodes} episodes`).join("; ") + (p.counterbalance ? "; order counterbalanced" : "") : "";
+function summary(p) {
+  return `${p.title || p.name}: ` + p.phases.map((ph) => `${ph.id} = ${ph.interface}${ph.finetune ? " (fine-tuned)" : ""}, ${ph.sessions > 1 ? ph.sessions + " x " : ""}${ph.episodes} episodes`).join("; ")
+    + (p.counterbalance ? "; order counterbalanced" : "")
+    + (p.calibration && p.calibration.validation && p.calibration.validation.length ? `; calibration validated${p.calibration.min_accuracy !== null ? ` (at least ${pct(p.calibration.min_accuracy)})` : ""}` : "");
 }
 
-async function loadStudies() {
-  const studies = await api("/api/studies");
-  const body = $("studies").tBodies[0];
-  body.innerHTML = "";
-  for (const s of studies) {
-    const r = body.insertRow();
-    cell(r, s.id); cell(r, s.name); cell(r, s.protocol); cell(r, s.participants);
-    const b = document.createElement("button");
-    b.className = "secondary"; b.textContent = selectedStudy === s.id ? "selected" : "open";
-    b.onclick = () => { selectedStudy = s.id; refresh(); };
-    r.insertCell().appendChild(b);
+function describeProtocol() {
+  const v = $("protocolSelect").value;
+  const p = v === "__custom__" ? customProtocol : protocols.find((x) => x.name === v);
+  $("protocolInfo").textContent = p ? summary(p) + (p.folder ? ` · ${p.folder}` : "") : "";
+}
+
+async function checkProtocol() {
+  const out = $("protocolCheck");
+  out.className = "small";
+  out.textContent = "checking…";
+  try {
+    const r = await api("/api/protocols/check", { method: "POST", body: JSON.stringify({ text: $("protocolText").value, format: $("protocolFormat").value }) });
+    customProtocol = { ...r, document: r.protocol };
+    out.className = "small ok-text";
+    out.textContent = `Valid: ${summary(r)}. Choose “custom: ${r.name}” above and create the study.`;
+    renderProtocolSelect();
+    $("protocolSelect").value = "__custom__";
+    describeProtocol();
+  } catch (e) {
+    if (e instanceof AuthError) return showError(e);
+    customProtocol = null;
+    renderProtocolSelect();
+    out.className = "small error";
+    out.textContent = String(e.message || e);   // the API's own validation message
   }
+}
+
+// ---------------------------------------------------------------- studies
+async function loadStudies() {
+  studies = await api("/api/studies");
   if (selectedStudy === null && studies.length) selectedStudy = studies[studies.length - 1].id;
+  const body = $("studies").tBodies[0];
+  if (changed("studies", [studies, selectedStudy])) {
+    body.innerHTML = "";
+    for (const s of studies) {
+      const r = body.insertRow();
+      const sel = selectedStudy === s.id;
+      if (sel) r.className = "selected";
+      cell(r, s.id); cell(r, s.name); cell(r, s.protocol); cell(r, s.participants); cell(r, s.complete_episodes);
+      const b = document.createElement("button");
+      b.type = "button";
+      b.className = sel ? "" : "secondary";
+      b.textContent = sel ? "selected" : "open";
+      b.setAttribute("aria-pressed", String(sel));
+      b.dataset.study = s.id;
+      b.onclick = () => { selectedStudy = s.id; rendered.studies = null; refresh(); };
+      r.insertCell().appendChild(b);
+    }
+  }
+  renderPretrainSource();
+}
+
+function renderPretrainSource() {
+  const sel = $("pretrainSource");
+  const keep = sel.value;
+  const policy = studyDetail && studyDetail.policy;
+  const others = studies.filter((s) => s.id !== selectedStudy);
+  if (changed("pretrainSource", [others.map((s) => [s.name, s.complete_episodes]), policy && policy.offline_study])) {
+    sel.innerHTML = "";
+    for (const s of others) {
+      const o = document.createElement("option");
+      o.value = s.name;
+      o.textContent = `${s.name} (${s.complete_episodes} complete episodes)`;
+      sel.appendChild(o);
+    }
+    if (!others.length) { const o = document.createElement("option"); o.value = ""; o.textContent = "(no other study yet)"; sel.appendChild(o); }
+    const names = others.map((s) => s.name);
+    if (names.includes(keep)) sel.value = keep;
+    else if (policy && names.includes(policy.offline_study)) sel.value = policy.offline_study;
+    else {  // the study with the most complete episodes is the likely offline collection
+      const best = [...others].sort((a, b) => b.complete_episodes - a.complete_episodes)[0];
+      if (best) sel.value = best.name;
+    }
+  }
+  describePretraining();
+}
+
+function describePretraining() {
+  const src = studies.find((s) => s.name === $("pretrainSource").value);
+  const target = studies.find((s) => s.id === selectedStudy);
+  const needed = studyDetail && studyDetail.policy && studyDetail.policy.needed;
+  const btn = $("btnPretrain");
+  btn.disabled = !src || !target || !src.complete_episodes || !needed;
+  const info = $("pretrainInfo");
+  if (!target) { info.textContent = "Create or open a study first."; return; }
+  if (!needed) { info.textContent = `“${target.name}” has no ORBIT phase: nothing to pretrain.`; return; }
+  if (!src) { info.textContent = "Pretraining needs a study with offline episodes (e.g. one on the offline_collection protocol)."; return; }
+  info.textContent = src.complete_episodes
+    ? `Pretrains ORBIT for “${target.name}” on the ${src.complete_episodes} complete episodes (${src.complete_steps} steps) of “${src.name}”, at the ${$("pretrainScale").value} scale; fine-tuning then mixes in the same episodes.`
+    : `“${src.name}” has no complete episodes yet: collect offline episodes first.`;
 }
 
 async function loadStudy() {
   const body = $("participants").tBodies[0];
-  body.innerHTML = "";
-  if (selectedStudy === null) { $("studyTitle").textContent = "Participants (create a study first)"; return; }
-  const s = await api(`/api/studies/${selectedStudy}`);
-  $("studyTitle").textContent = `Participants of “${s.name}” (${s.protocol.name})`;
-  for (const p of s.participants) {
-    const r = body.insertRow();
-    cell(r, p.code); cell(r, p.order.join(" → ")); cell(r, `${p.episodes_done} / ${p.total_episodes}`); cell(r, p.successes);
-    cell(r, "shown once, at registration", "muted small");
+  if (selectedStudy === null) {
+    studyDetail = null;
+    $("studyTitle").textContent = "Participants (create a study first)";
+    body.innerHTML = "";
+    rendered.participants = null;
+    showPolicy(null);
+    return;
   }
+  const s = await api(`/api/studies/${selectedStudy}`);
+  studyDetail = s;
+  $("studyTitle").textContent = `Participants of “${s.name}” (${s.protocol.name})`;
+  if (changed("participants", s.participants)) {
+    body.innerHTML = "";
+    for (const p of s.participants) {
+      const r = body.insertRow();
+      cell(r, p.code); cell(r, p.order.join(" → ")); cell(r, `${p.episodes_done} / ${p.total_episodes}`); cell(r, p.successes);
+      cell(r, "shown once, at registration", "muted small");
+    }
+    if (!s.participants.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 5; c.className = "muted"; c.textContent = "No participant registered yet."; }
+  }
+  showPolicy(s.policy);
   $("exportLink").href = `/api/studies/${selectedStudy}/export?token=${encodeURIComponent(token)}`;
 }
 
-async function loadLive() {
-  const rows = await api("/api/live" + (selectedStudy !== null ? `?study_id=${selectedStudy}` : ""));
-  const body = $("live").tBodies[0];
-  body.innerHTML = "";
-  for (const s of rows) {
-    const r = body.insertRow();
-    cell(r, s.code);
-    r.insertCell().innerHTML = s.connected ? '<span class="pill ok">yes</span>' : '<span class="pill">no</span>';
-    cell(r, s.stage); cell(r, s.phase);
-    cell(r, s.episodes !== null ? `${s.episodes_done} / ${s.episodes}${s.current_episode_steps !== null ? ` (step ${s.current_episode_steps})` : ""}` : "–");
-    cell(r, s.episodes_done ? `${s.successes} / ${s.episodes_done} (${Math.round((100 * s.successes) / s.episodes_done)}%)` : "–");
-    cell(r, fmt(s.frames.fps)); cell(r, `${fmt(s.frames.latency_p50_ms)} / ${fmt(s.frames.latency_p95_ms)}`);
-    cell(r, s.frames.dropped); cell(r, s.frames.no_face); cell(r, fmt(s.tick_p95_ms, 2));
-    cell(r, s.policy ? `${s.policy.updates} updates${s.policy.busy ? " (updating)" : ""}${s.policy.failures ? `, ${s.policy.failures} failed` : ""}` : "–");
+function showPolicy(policy) {
+  const el = $("policyState");
+  if (!policy || !policy.needed) { el.classList.add("hidden"); return; }
+  el.classList.remove("hidden");
+  if (policy.ready) {
+    const pt = policy.pretraining;
+    el.className = "small notice ok";
+    el.textContent = pt
+      ? `ORBIT policy ready: pretrained on ${pt.episodes} episodes of “${pt.source_study}” (${pt.scale} scale).`
+      : "ORBIT policy ready (checkpoint given at server start).";
+  } else {
+    el.className = "small notice warn";
+    el.textContent = `No ORBIT policy yet: ${policy.problem}. Participants who reach an ORBIT phase wait until it exists.`;
   }
-  if (!rows.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 12; c.className = "muted"; c.textContent = "No participant is connected yet."; }
+}
+
+// ---------------------------------------------------------------- live sessions, jobs
+async function loadLive() {
+  const rows = await api("/api/live");
+  const names = Object.fromEntries(studies.map((s) => [s.id, s.name]));
+  const body = $("live").tBodies[0];
+  // All live participants, of every study (not only the selected one), the selected study's first.
+  rows.sort((a, b) => (b.study_id === selectedStudy) - (a.study_id === selectedStudy) || a.study_id - b.study_id || a.code.localeCompare(b.code));
+  if (changed("live", [rows, names, selectedStudy])) {
+    body.innerHTML = "";
+    for (const s of rows) {
+      const r = body.insertRow();
+      if (s.study_id === selectedStudy) r.className = "selected";
+      cell(r, s.code);
+      cell(r, names[s.study_id] || `study ${s.study_id}`);
+      r.insertCell().innerHTML = s.connected ? '<span class="pill ok">yes</span>' : '<span class="pill">no</span>';
+      const st = r.insertCell();
+      st.textContent = s.stage;
+      if (s.blocked) {
+        const w = document.createElement("span");
+        w.className = "pill warn"; w.textContent = "waiting for you"; w.title = s.blocked;
+        st.append(" ", w);
+        const why = document.createElement("div"); why.className = "small warn-text wrap"; why.textContent = s.blocked; st.appendChild(why);
+      }
+      cell(r, s.phase);
+      cell(r, s.episodes !== null ? `${s.episodes_done} / ${s.episodes}${s.current_episode_steps !== null ? ` (step ${s.current_episode_steps})` : ""}` : "–");
+      cell(r, s.episodes_done ? `${s.successes} / ${s.episodes_done} (${Math.round((100 * s.successes) / s.episodes_done)}%)` : "–");
+      const cal = s.calibration;
+      const v = cal && cal.validation;
+      const cc = cell(r, cal ? (v ? `${pct(v.accuracy)} accuracy${cal.accepted ? "" : " (rejected)"}` : `${cal.n_samples} samples`) : "–");
+      if (cal && !cal.accepted) cc.className = "warn-text";
+      cell(r, fmt(s.frames.fps)); cell(r, `${fmt(s.frames.latency_p50_ms)} / ${fmt(s.frames.latency_p95_ms)}`);
+      cell(r, s.frames.dropped); cell(r, s.frames.no_face); cell(r, fmt(s.tick_p95_ms, 2));
+      cell(r, s.policy ? `${s.policy.updates} updates${s.policy.busy ? " (updating)" : ""}${s.policy.failures ? `, ${s.policy.failures} failed` : ""}` : "–");
+    }
+    if (!rows.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 14; c.className = "muted"; c.textContent = "No participant has connected since the server started."; }
+  }
   $("liveStamp").textContent = `updated ${new Date().toLocaleTimeString()}`;
 }
 
 async function loadJobs() {
   const jobs = await api("/api/jobs");
   const body = $("jobs").tBodies[0];
+  const names = Object.fromEntries(studies.map((s) => [s.id, s.name]));
+  if (!changed("jobs", [jobs.map((j) => [j.id, j.status, j.log_tail.slice(-1)]), names])) return;
   body.innerHTML = "";
   for (const j of jobs) {
     const r = body.insertRow();
-    cell(r, j.id); cell(r, j.kind); cell(r, j.study_id);
+    cell(r, j.id); cell(r, j.kind); cell(r, names[j.study_id] || j.study_id);
     r.insertCell().innerHTML = `<span class="pill ${j.status === "done" ? "ok" : j.status === "failed" ? "bad" : "warn"}">${j.status}</span>`;
     cell(r, j.out, "mono"); cell(r, (j.log_tail || []).slice(-1)[0] || "", "mono small");
   }
@@ -99,20 +261,49 @@ async function loadJobs() {
 
 async function refresh() {
   if (!token) return;
-  try { await loadStudies(); await loadStudy(); await loadLive(); await loadJobs(); setAuth(true); showError(null); } catch (e) { showError(e); }
+  try { await loadStudies(); await loadStudy(); renderPretrainSource(); await loadLive(); await loadJobs(); setAuth(true); showError(null); } catch (e) { showError(e); }
 }
 
+// One poll at a time (a slow server must not pile requests up), every second.
+function startPolling() {
+  stopPolling();
+  pollTimer = setInterval(async () => {
+    if (!token || polling) return;
+    polling = true;
+    try { await refresh(); } finally { polling = false; }
+  }, 1000);
+}
+function stopPolling() { if (pollTimer !== null) clearInterval(pollTimer); pollTimer = null; }
+
+async function useToken() {
+  try { await loadProtocols(); await refresh(); if ($("authState").classList.contains("ok")) startPolling(); } catch (e) { showError(e); }
+}
+
+// ---------------------------------------------------------------- actions
 $("tokenForm").onsubmit = async (ev) => {
   ev.preventDefault();
   token = $("token").value.trim();
   sessionStorage.setItem("orbitToken", token);
-  try { await loadProtocols(); await refresh(); } catch (e) { showError(e); }
+  for (const k of Object.keys(rendered)) delete rendered[k];
+  await useToken();
 };
 $("protocolSelect").onchange = describeProtocol;
+$("pretrainSource").onchange = describePretraining;
+$("pretrainScale").onchange = describePretraining;
+$("btnCheckProtocol").onclick = checkProtocol;
+$("protocolFile").onchange = async (ev) => {
+  const f = ev.target.files[0];
+  if (!f) return;
+  $("protocolText").value = await f.text();
+  $("protocolFormat").value = f.name.endsWith(".json") ? "json" : "toml";
+  await checkProtocol();
+};
 $("createStudy").onsubmit = async (ev) => {
   ev.preventDefault();
+  const v = $("protocolSelect").value;
+  const protocol = v === "__custom__" ? customProtocol.document : v;
   try {
-    const s = await api("/api/studies", { method: "POST", body: JSON.stringify({ name: $("studyName").value, protocol: $("protocolSelect").value }) });
+    const s = await api("/api/studies", { method: "POST", body: JSON.stringify({ name: $("studyName").value, protocol }) });
     selectedStudy = s.id; $("studyName").value = ""; await refresh();
   } catch (e) { showError(e); }
 };
@@ -121,14 +312,30 @@ $("addParticipant").onsubmit = async (ev) => {
   if (selectedStudy === null) return showError("create or open a study first");
   try {
     const p = await api(`/api/studies/${selectedStudy}/participants`, { method: "POST", body: JSON.stringify({ code: $("participantCode").value }) });
-    $("newLink").textContent = `Link for ${p.code} (order ${p.order.join(" → ")}): ${p.link}`;
+    $("newLink").textContent = `Link for ${p.code} (order ${p.order.join(" → ")}), shown only now: `;
+    const a = document.createElement("a"); a.href = p.link; a.textContent = p.link; a.target = "_blank"; a.id = "newLinkHref";
+    $("newLink").appendChild(a);
+    $("btnCopyLink").dataset.link = p.link;
+    $("btnCopyLink").textContent = "Copy link";
+    $("newLinkBox").classList.remove("hidden");
     $("participantCode").value = ""; await refresh();
   } catch (e) { showError(e); }
 };
+$("btnCopyLink").onclick = async () => {
+  const link = $("btnCopyLink").dataset.link;
+  try { await navigator.clipboard.writeText(link); $("btnCopyLink").textContent = "Copied"; }
+  catch {  // no clipboard permission (plain http on another host): select it for Ctrl+C
+    const range = document.createRange(); range.selectNodeContents($("newLinkHref"));
+    const sel = getSelection(); sel.removeAllRanges(); sel.addRange(range);
+    $("btnCopyLink").textContent = "Selected: press Ctrl+C";
+  }
+};
 $("btnPretrain").onclick = async () => {
   if (selectedStudy === null) return showError("open a study first");
-  try { await api(`/api/studies/${selectedStudy}/pretrain`, { method: "POST", body: JSON.stringify({ scale: $("pretrainScale").value }) }); await loadJobs(); } catch (e) { showError(e); }
+  try {
+    await api(`/api/studies/${selectedStudy}/pretrain`, { method: "POST", body: JSON.stringify({ source_study: $("pretrainSource").value, scale: $("pretrainScale").value }) });
+    await loadJobs();
+  } catch (e) { showError(e); }
 };
 
-if (token) { $("token").value = token; loadProtocols().then(refresh).catch(showError); }
-setInterval(() => { if (token) loadLive().then(loadJobs).catch(showError); }, 1000);
+if (token) { $("token").value = token; useToken(); }
