@@ -16,7 +16,17 @@ const state = {
   ws: null, stream: null, inFlight: false, lastSent: 0, seq: 0, acks: 0, okFrames: 0,
   progress: null, welcome: null, episodeRunning: false, calibrating: false, retryMs: 500,
   nextTimer: null, rtt: [],
+  starting: false,        // a start was sent; no second one until the server answers
+  autoNextPending: false, // the next "ready" starts an episode by itself (auto-continue)
+  lastResult: "",         // the last episode's result, kept in the banner while ready
+  announcedPhase: null,   // "<phase>/<session>" whose beginning was announced
+  cameraProblem: "",      // why the camera does not deliver (shown instead of the stage)
+  calibTimer: null, stopped: false, lastCalibration: null, autoArmed: false,
 };
+// Participant-facing texts for server errors: the server's own message (which may name files
+// or exceptions) goes to the console for the experimenter, never onto the page.
+const PLAIN_ERROR = "Something went wrong on the study server. Please wait for the experimenter.";
+const WAIT_TEXT = "Please wait for the experimenter: the next part of the study is being prepared.";
 
 // ---------------------------------------------------------------- camera
 async function startCamera() {
@@ -42,14 +52,41 @@ async function startCamera() {
       NotReadableError: "The camera is in use by another program. Close it, then reload.",
     }[err.name] || `The camera could not be started (${err.name}: ${err.message}).`;
     msg.textContent = why;
-    setBanner("bad", "The study needs your camera. " + why);
+    state.cameraProblem = "The study needs your camera. " + why;
+    showStage();
     return;
   }
+  if (state.stopped) { stopCamera(); return; }  // the link was refused while asking
   const video = $("video");
   video.srcObject = state.stream;
   await video.play().catch(() => {});
   msg.classList.add("hidden");
+  showStage();
   captureLoop();
+}
+
+// The camera is released as soon as the study no longer needs it (done, invalid link, the
+// session taken over by another tab): the browser's camera light goes off.
+function stopCamera(text = "Camera off.") {
+  if (state.stream) for (const t of state.stream.getTracks()) t.stop();
+  state.stream = null;
+  const video = $("video");
+  video.pause();
+  video.srcObject = null;
+  $("camMsg").textContent = text;
+  $("camMsg").classList.remove("hidden");
+}
+
+// A state in which the page has nothing more to do: the study UI is replaced by a message.
+function fatal(title, text) {
+  state.stopped = true;
+  stopCamera();
+  clearTimeout(state.nextTimer);
+  hideCalibration();
+  $("stage").classList.add("hidden");
+  $("fatal").classList.remove("hidden");
+  $("fatalTitle").textContent = title;
+  $("fatalText").textContent = text;
 }
 
 const grab = document.createElement("canvas");
@@ -95,9 +132,24 @@ function connect() {
   };
   ws.onclose = (ev) => {
     state.inFlight = false;
-    if (ev.code === 4404) { setConn("bad", "invalid link"); setBanner("bad", "This participant link is not valid. Ask the experimenter for a new one."); return; }
-    if (ev.code === 4000) { setConn("warn", "opened elsewhere"); setBanner("bad", "This session was opened in another window."); return; }
+    if (state.ws !== ws) return;
+    if (ev.code === 4404) { setConn("bad", "invalid link"); fatal("This link is not valid", "This participant link is not valid. Ask the experimenter for a new one."); return; }
+    if (ev.code === 4000) { setConn("warn", "opened elsewhere"); fatal("Opened in another window", "This session was opened in another window or tab, which goes on from here. You can close this one."); return; }
+    if (state.stopped) return;
+    // Whatever ran is over on the server (an interrupted episode is stored as aborted and run
+    // again): drop it here too, so that nothing stale stays on screen while reconnecting.
+    if (state.episodeRunning && $("autoNext").checked) state.autoNextPending = true;
+    if (state.episodeRunning) state.lastResult = "The episode was interrupted; it will be run again.";
+    state.episodeRunning = false;
+    state.starting = false;
+    state.autoArmed = false;
+    clearTimeout(state.nextTimer);
+    hideCalibration();
+    view.scene = null; view.draw();
+    $("btnStart").disabled = true;
+    $("btnCalibrate").disabled = true;
     setConn("warn", "reconnecting…");
+    setBanner("bad", "The connection to the study server was lost. Reconnecting…");
     setTimeout(connect, state.retryMs);   // the server resumes at the right place
     state.retryMs = Math.min(state.retryMs * 2, 8000);
   };
@@ -116,16 +168,23 @@ function handle(msg) {
     case "progress": onProgress(msg); break;
     case "frame_ack": onAck(msg); break;
     case "calibration_target": showTarget(msg); break;
-    case "calibration_progress": $("calibCount").textContent = `${msg.collected} / ${msg.needed}`; break;
-    case "calibration_done":
-      state.calibrating = false;
-      $("calib").classList.add("hidden");
-      setBanner("ok", `Calibration done (${msg.n_samples} samples).`);
+    case "calibration_progress": $("calibCount").textContent = `${msg.collected} / ${msg.needed}`; armCalibrationTimer(); break;
+    case "calibration_cancelled": hideCalibration(); break;
+    case "calibration_done": {
+      hideCalibration();
+      state.lastCalibration = msg;
+      const acc = msg.validation_accuracy !== undefined ? `, accuracy ${Math.round(100 * msg.validation_accuracy)}%` : "";
+      if (msg.accepted === false) setBanner("bad", `The calibration was not accurate enough (${Math.round(100 * msg.validation_accuracy)}%, needs ${Math.round(100 * msg.min_accuracy)}%). Keep your head still, look at each dot, and press Calibrate again.`);
+      else { state.lastResult = `Calibration done (${msg.n_samples} samples${acc}).`; setBanner("ok", state.lastResult); }
       break;
+    }
     case "episode_start":
       state.episodeRunning = true;
+      state.starting = false;
+      state.autoNextPending = false;
       $("btnStart").disabled = true;
       $("btnCalibrate").disabled = true;
+      view.flash = null;
       view.setScene(msg.scene);
       setBanner("info", `Episode ${msg.episode + 1} of ${msg.of}: bring the blue dot to the star.`);
       break;
@@ -136,15 +195,26 @@ function handle(msg) {
     case "policy":
       if (!msg.ok) console.warn("policy update failed", msg.error);
       break;
-    case "loading": setBanner("info", `Loading the ${msg.what}…`); break;
-    case "survey_saved": $("survey").close(); setBanner("ok", "Thank you! Answers saved."); break;
-    case "error":
-      if ($("survey").open && msg.code === "bad_fields") $("surveyError").textContent = msg.message;
-      else if (msg.code !== "wrong_stage" || !state.autoStarted) setBanner("bad", msg.message);
-      console.warn("server error", msg);
-      break;
+    case "loading": setBanner("info", `Loading the ${msg.what}… (a few seconds)`); break;
+    case "survey_saved": $("survey").close(); state.lastResult = "Thank you! Answers saved."; setBanner("ok", state.lastResult); break;
+    case "error": onError(msg); break;
     case "pong": state.rtt.push(performance.now() - msg.t); break;
   }
+}
+
+function onError(msg) {
+  console.warn("server error", msg);   // the detail, for the experimenter's eyes
+  state.starting = false;
+  if ($("survey").open && msg.code === "bad_fields") { $("surveyError").textContent = msg.message; return; }
+  if (["wrong_stage", "busy", "needs_calibration", "policy_unavailable"].includes(msg.code)) {
+    // Our idea of the stage was stale, or the server is not ready for it: ask where we are;
+    // the progress answer puts the right state on screen.
+    send({ type: "hello" });
+    return;
+  }
+  if (msg.code === "replaced" || msg.code === "unknown_link") return;  // the close follows
+  setBanner("bad", PLAIN_ERROR);
+  send({ type: "hello" });
 }
 
 function onAck(msg) {
@@ -169,20 +239,84 @@ function onProgress(p) {
   $("successText").textContent = total && done ? `goal reached in ${p.successes} of ${done}` : "";
   $("instructions").textContent = p.instructions || "";
   $("instructions").classList.toggle("hidden", !p.instructions);
-  $("btnCalibrate").disabled = !["calibrate", "ready"].includes(p.stage);
-  $("btnStart").disabled = p.stage !== "ready";
   const keyMode = p.reward_mode === "key";
   $("rewardHint").classList.toggle("hidden", !keyMode);
   if (keyMode) $("rewardHint").textContent = `Press ${p.reward_key === " " ? "the space bar" : p.reward_key} when the dot has reached your goal.`;
-  if (p.stage === "calibrate") setBanner("info", "First, a short calibration: press Calibrate, then look at each yellow dot.");
+  if (p.stage !== "episode") state.episodeRunning = false;
+  if (p.stage !== "calibrating" && state.calibrating) hideCalibration();
   if (p.stage === "survey") openSurvey(p.survey);
-  if (p.stage === "done") { setBanner("ok", "The study is complete. Thank you for taking part!"); view.scene = null; view.draw(); }
-  if (p.stage === "ready" && !state.episodeRunning && !state.calibrating && state.autoNextPending) {
-    state.autoNextPending = false;
+  showStage();
+}
+
+// The banner and the buttons always say what the server's latest progress says (after a
+// reconnect or a reload too), plus what the page itself knows (camera, last result).
+function showStage() {
+  const p = state.progress;
+  const camOk = !!state.stream;
+  const ready = p && p.stage === "ready" && !p.blocked && !state.starting && !state.episodeRunning;
+  $("btnCalibrate").disabled = !p || !camOk || !["calibrate", "ready"].includes(p.stage) || state.starting;
+  $("btnStart").disabled = !ready || !camOk;
+  if (!p || state.stopped) return;
+  if (p.stage === "done") {
     clearTimeout(state.nextTimer);
-    state.nextTimer = setTimeout(() => { if ($("autoNext").checked && state.progress.stage === "ready") { state.autoStarted = true; send({ type: "start" }); } },
-      1000 * ((state.welcome && state.welcome.inter_episode_s) || 1.5));
+    setBanner("ok", "The study is complete. Thank you for taking part!");
+    view.scene = null; view.draw();
+    stopCamera("The study is complete: the camera is off.");
+    return;
   }
+  if (state.cameraProblem) { setBanner("bad", state.cameraProblem); return; }
+  if (p.stage === "calibrate") {
+    const c = state.lastCalibration;
+    if (!(c && c.accepted === false)) setBanner("info", "First, a short calibration: press Calibrate, then look at each yellow dot.");
+    return;
+  }
+  if (p.stage === "survey") { setBanner("info", "Please answer the questions about this phase."); return; }
+  if (p.stage !== "ready" || state.episodeRunning || state.starting) return;
+  if (p.blocked) {
+    clearTimeout(state.nextTimer);
+    state.autoArmed = false;
+    setBanner("info", WAIT_TEXT);
+    return;
+  }
+  const phaseKey = `${p.phase}/${p.session_index}`;
+  if (p.episodes_done === 0 && state.announcedPhase !== phaseKey) {
+    // A new phase (or session) begins: say so and wait for the participant, even in
+    // auto-continue mode (it used to start 1.5 s after the survey without a word).
+    state.announcedPhase = phaseKey;
+    state.autoNextPending = false;
+    state.autoArmed = false;
+    clearTimeout(state.nextTimer);
+    setBanner("info", `${state.lastResult} ${p.phase_title}${p.sessions > 1 ? `, session ${p.session_index + 1} of ${p.sessions},` : ""} begins: read the instructions, then press Start (or Enter).`.trim());
+    return;
+  }
+  state.announcedPhase = phaseKey;
+  const next = `episode ${p.episodes_done + 1} of ${p.episodes}`;
+  if (state.autoNextPending && $("autoNext").checked) {
+    state.autoNextPending = false;
+    state.autoArmed = true;
+    setBanner(state.lastResult.startsWith("Goal") ? "ok" : "info", `${state.lastResult} The next ${next} starts in a moment…`.trim());
+    clearTimeout(state.nextTimer);
+    state.nextTimer = setTimeout(() => {
+      state.autoArmed = false;
+      const q = state.progress;
+      if ($("autoNext").checked && q.stage === "ready" && !q.blocked && !state.starting && !state.episodeRunning) startEpisode();
+      else showStage();
+    }, 1000 * ((state.welcome && state.welcome.inter_episode_s) || 1.5));
+    return;
+  }
+  if (state.autoArmed) return;  // "starts in a moment" stays until the timer fires
+  setBanner("info", `${state.lastResult} Press Start (or Enter) for ${next}.`.trim());
+}
+
+function startEpisode() {
+  if (state.starting || state.episodeRunning) return;
+  state.starting = true;   // until episode_start or an error: a second press does nothing
+  clearTimeout(state.nextTimer);
+  state.nextTimer = null;
+  state.autoArmed = false;
+  showStage();
+  setBanner("info", "Starting the episode…");
+  send({ type: "start" });
 }
 
 function onEpisodeEnd(msg) {
@@ -190,11 +324,13 @@ function onEpisodeEnd(msg) {
   if (msg.status === "complete") {
     view.flash = msg.success ? "ok" : "bad";
     view.draw();
-    setBanner(msg.success ? "ok" : "bad", msg.success ? `Goal reached in ${msg.steps} steps!` : "Time is up for this episode.");
-    state.autoNextPending = true;  // the progress message that follows decides
+    state.lastResult = msg.success ? `Goal reached in ${msg.steps} steps!` : "Time is up for this episode.";
+    setBanner(msg.success ? "ok" : "bad", state.lastResult);
   } else {
-    setBanner("bad", "The episode was interrupted; it will be run again.");
+    state.lastResult = "The episode was interrupted; it will be run again.";
+    setBanner("bad", state.lastResult);
   }
+  state.autoNextPending = $("autoNext").checked;  // the progress message that follows decides
 }
 
 // ---------------------------------------------------------------- calibration
@@ -205,10 +341,33 @@ function showTarget(t) {
   const margin = 0.06;
   const x = 0.5 + t.position[0] * (0.5 - margin), y = 0.5 - t.position[1] * (0.5 - margin);
   const dot = $("calibTarget");
+  dot.classList.toggle("validation", !!t.validation);
   dot.style.left = `${x * 100}%`;
   dot.style.top = `${y * 100}%`;
   $("calibCount").textContent = `0 / ${t.frames}`;
-  $("calibWhich").textContent = `target ${t.index + 1} of ${t.of} (${t.direction})`;
+  $("calibHint").textContent = t.validation ? "Now a check: look at the blue dot until it moves." : "Look at the yellow dot and keep looking until it moves.";
+  $("calibWhich").textContent = t.validation ? `check ${t.index + 1} of ${t.of} (${t.direction})` : `target ${t.index + 1} of ${t.of} (${t.direction})`;
+  armCalibrationTimer((t.settle_s || 0) * 1000);
+}
+
+// No counted frame for calibration.stall_timeout_s (no camera, no face in view): give up with
+// a reason instead of a full-screen dot that waits forever.
+function armCalibrationTimer(extraMs = 0) {
+  clearTimeout(state.calibTimer);
+  const s = (state.welcome && state.welcome.calibration && state.welcome.calibration.stall_timeout_s) || 30;
+  state.calibTimer = setTimeout(() => {
+    if (!state.calibrating) return;
+    send({ type: "cancel" });
+    hideCalibration();
+    state.lastCalibration = { accepted: false };
+    setBanner("bad", `The calibration stopped: no face was seen for ${Math.round(s)} s. Check that your face is inside the oval and lit, then press Calibrate again.`);
+  }, s * 1000 + extraMs);
+}
+
+function hideCalibration() {
+  state.calibrating = false;
+  clearTimeout(state.calibTimer);
+  $("calib").classList.add("hidden");
 }
 
 // ---------------------------------------------------------------- survey
@@ -250,15 +409,24 @@ function openSurvey(s) {
 function setBanner(kind, text) { const b = $("banner"); b.className = `banner ${kind}`; b.textContent = text; }
 function setConn(kind, text) { const c = $("conn"); c.className = `pill ${kind}`; c.textContent = text; }
 
-$("btnCalibrate").onclick = () => send({ type: "calibrate" });
-$("btnStart").onclick = () => { state.autoStarted = false; send({ type: "start" }); };
+$("btnCalibrate").onclick = () => { state.lastCalibration = null; send({ type: "calibrate" }); };
+$("calibCancel").onclick = () => {
+  send({ type: "cancel" });
+  hideCalibration();
+  state.lastCalibration = { accepted: false };
+  setBanner("info", "Calibration cancelled. Press Calibrate when you are ready.");
+};
+$("btnStart").onclick = startEpisode;
 document.addEventListener("keydown", (ev) => {
   const p = state.progress;
   if (!p || $("survey").open) return;
   if (p.reward_mode === "key" && state.episodeRunning && ev.key === p.reward_key) { ev.preventDefault(); send({ type: "reward" }); }
-  else if (ev.key === "Enter" && p.stage === "ready") send({ type: "start" });
+  else if (ev.key === "Enter" && !$("btnStart").disabled) startEpisode();
 });
 setInterval(() => send({ type: "ping", t: performance.now() }), 5000);
+// While the experimenter prepares the next part (no ORBIT policy yet), ask every 2 s whether
+// it is there: the server's answer clears the waiting state by itself.
+setInterval(() => { if (state.progress && state.progress.blocked) send({ type: "hello" }); }, 2000);
 
-if (!secret) setBanner("bad", "This page needs a participant link from the experimenter.");
+if (!secret) fatal("No participant link", "This page needs a participant link from the experimenter (it looks like /p/ followed by a code).");
 else { connect(); startCamera(); }
