@@ -200,6 +200,12 @@ class LiveSession:
                 await ticker
             # 1012 (service restart) is what uvicorn gives its handlers when the server stops.
             stopped = self._disconnect_code == 1012
+            code = self._disconnect_code
+            # A normal close (page closed, reload, server stop) is routine; others (1006: the
+            # network or the browser dropped it, 1011: keepalive timeout) are worth a look.
+            (log.info if code in (None, 1000, 1001, 1005, 1012) else log.warning)(
+                "participant %s: connection closed (code %s)", self.ref.code, code
+            )
             await self._abort_running("server stopped" if stopped else "participant disconnected")
             self._disconnect_code = None
             self.calibration = None
@@ -576,7 +582,7 @@ class LiveSession:
             if finetune
             else []
         )
-        return ParticipantPolicy(
+        policy = ParticipantPolicy(
             base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
             participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)
             / "orbit_latest.pt",
@@ -587,6 +593,26 @@ class LiveSession:
             worker=self.ctx.finetune_worker,
             key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
         )
+        self._warm_up(policy.interface)
+        return policy
+
+    def _warm_up(self, iface: Any) -> None:
+        """Blocking: one throwaway act() here, in the loading thread, so that the first control
+        tick (on the event loop) does not pay torch's first-call set-up (lazy kernels, JIT
+        caches) while frames and pings wait. The sampling generator is put back, so the
+        episode's actions are the same as without it."""
+        from interface.domains import make_domain
+
+        gen = getattr(iface, "gen", None)
+        saved = gen.get_state() if gen is not None else None
+        try:
+            state = np.asarray(make_domain(self.protocol.domain).reset(np.random.default_rng(0)))
+            iface.reset(1)
+            iface.act(state[None].astype(np.float32), np.zeros((1, FEATURE_DIM), np.float32))
+        finally:
+            if saved is not None:
+                gen.set_state(saved)
+            iface.reset(1)
 
     async def _start_episode(self) -> None:
         if self._starting:
