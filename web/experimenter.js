@@ -201,7 +201,7 @@ function showPolicy(policy) {
       : "ORBIT policy ready (checkpoint given at server start).";
   } else {
     el.className = "small notice warn";
-    el.textContent = `No ORBIT policy yet: ${policy.problem}. Participants who reach an ORBIT phase wait until it exists.`;
+    el.textContent = `ORBIT phases cannot start yet: ${policy.problem}. Participants who reach one see “please wait for the experimenter” until then.`;
   }
 }
 

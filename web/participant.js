@@ -8,7 +8,8 @@ const MAX_FPS = 15;            // frames per second at most (the server acts at 
 const FRAME_W = 640, FRAME_H = 480, JPEG_QUALITY = 0.8;
 
 const $ = (id) => document.getElementById(id);
-const secret = decodeURIComponent(location.pathname.split("/").filter(Boolean).pop() || "");
+// The link is /p/<secret>; a bare /p/ (or /p) has none.
+const secret = decodeURIComponent((location.pathname.match(/^\/p\/([^/]+)/) || [])[1] || "");
 const view = new SceneView($("scene"));
 view.draw();
 
