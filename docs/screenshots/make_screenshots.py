@@ -116,6 +116,19 @@ def main() -> None:
         demo_link = api.post(
             f"/api/studies/{sdemo['id']}/participants", json={"code": "D01"}
         ).json()
+        # ORBIT first and no pretraining yet: the participant waits for the experimenter.
+        wait = {
+            "name": "wait_demo",
+            "calibration": {"frames_per_target": 4, "settle_s": 0.3},
+            "phases": [{"id": "B", "title": "Phase B", "interface": "orbit", "episodes": 5}],
+        }
+        swait = api.post("/api/studies", json={"name": "orbit_first", "protocol": wait}).json()
+        wait_link = api.post(
+            f"/api/studies/{swait['id']}/participants", json={"code": "W01"}
+        ).json()
+
+        def shot(page, name: str, **kw) -> None:
+            page.screenshot(path=str(a.out / f"{name}.png"), **kw)
 
         with sync_playwright() as pw:
             browser = pw.chromium.launch(
@@ -131,35 +144,70 @@ def main() -> None:
             page.wait_for_function(
                 "document.querySelector('#camStats').textContent.includes('frames')", timeout=20_000
             )
+            shot(page, "participant_start")
             page.click("#btnCalibrate")
             page.wait_for_function(
                 "document.querySelector('#calibWhich').textContent.includes('target 2')",
                 timeout=30_000,
             )
             time.sleep(0.8)  # let the dot finish its move and a few frames count
-            page.screenshot(path=str(a.out / "participant_calibration.png"))
+            shot(page, "participant_calibration")
+            page.wait_for_function(
+                "document.querySelector('#calibWhich').textContent.includes('check 2')",
+                timeout=60_000,
+            )
+            time.sleep(0.8)
+            shot(page, "participant_validation")
             page.wait_for_selector("#calib.hidden", state="attached", timeout=60_000)
             page.wait_for_selector("#btnStart:not([disabled])", timeout=20_000)
+            time.sleep(0.5)
+            shot(page, "participant_phase_begins")
             page.click("#btnStart")
             page.wait_for_function(
                 "document.querySelector('#banner').textContent.includes('Episode')", timeout=20_000
             )
             time.sleep(6.0)  # ~33 control steps at 5.5 Hz
-            page.screenshot(path=str(a.out / "participant_episode.png"))
+            shot(page, "participant_episode")
+
+            wait_page = browser.new_context(
+                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+            ).new_page()
+            wait_page.goto(wait_link["link"])
+            wait_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
+            wait_page.click("#btnCalibrate")
+            wait_page.wait_for_function(
+                "document.querySelector('#banner').textContent.includes('wait for the experimenter')",
+                timeout=60_000,
+            )
+            shot(wait_page, "participant_wait")
 
             exp = browser.new_context(
                 viewport={"width": 1280, "height": 860}
             ).new_page()  # own window
             exp.goto(f"{base}/#token={TOKEN}")
             exp.wait_for_function(
-                "document.querySelectorAll('#studies tbody button').length == 3", timeout=20_000
+                "document.querySelectorAll('#studies tbody button').length == 4", timeout=20_000
             )
             exp.locator("#studies tbody button").nth(1).click()  # open pilot_2026
             exp.wait_for_function(
-                "document.querySelector('#live tbody').textContent.includes('P01')", timeout=20_000
+                "document.querySelector('#live tbody').textContent.includes('W01')", timeout=20_000
             )
+            exp.select_option("#pretrainScale", "quick")
             time.sleep(2.5)
-            exp.screenshot(path=str(a.out / "experimenter.png"), full_page=True)
+            shot(exp, "experimenter", full_page=True)
+            exp.set_viewport_size({"width": 1024, "height": 768})
+            exp.click("#customProtocol summary")
+            exp.fill(
+                "#protocolText",
+                'name = "my_protocol"\n[[phases]]\nid = "A"\n'
+                'interface = "directional"\nepisodes = 0\n',
+            )
+            exp.click("#btnCheckProtocol")
+            exp.wait_for_function(
+                "document.querySelector('#protocolCheck').textContent.includes('episodes')"
+            )
+            time.sleep(1.0)
+            shot(exp, "experimenter_1024", full_page=True)
 
             demo_page = browser.new_context(
                 viewport={"width": 1280, "height": 860}, permissions=["camera"]
@@ -171,13 +219,40 @@ def main() -> None:
             demo_page.click("#btnStart")
             demo_page.wait_for_selector("#survey[open]", timeout=60_000)
             demo_page.locator("#likertTable input[value='5']").first.check()
-            demo_page.screenshot(path=str(a.out / "participant_survey.png"))
+            shot(demo_page, "participant_survey")
+            for i in range(8):
+                demo_page.locator(f"#likertTable input[name=q{i}][value='5']").check()
+            demo_page.click("#surveyForm button[type=submit]")
+            demo_page.wait_for_function(
+                "document.querySelector('#banner').textContent.includes('complete')",
+                timeout=20_000,
+            )
+            shot(demo_page, "participant_done")
+
+            bogus = browser.new_context(viewport={"width": 1280, "height": 860}).new_page()
+            bogus.goto(f"{base}/p/not-a-real-link")
+            bogus.wait_for_selector("#fatal:not(.hidden)", timeout=20_000)
+            shot(bogus, "participant_invalid_link")
             browser.close()
+
+            # A browser whose camera prompt is refused (no fake-UI auto-accept).
+            strict = pw.chromium.launch(
+                executable_path="/usr/bin/chromium",
+                args=[x for x in CHROMIUM_ARGS if x != "--use-fake-ui-for-media-stream"],
+            )
+            refused = strict.new_context(viewport={"width": 1280, "height": 860}).new_page()
+            refused.goto(links[1]["link"])
+            refused.wait_for_function(
+                "document.querySelector('#banner').textContent.includes('refused')",
+                timeout=20_000,
+            )
+            shot(refused, "participant_camera_refused")
+            strict.close()
         snap = api.get("/api/live").json()
         print({s["code"]: (s["stage"], s["frames"]) for s in snap})
         server.should_exit = True
         thread.join(10)
-    for f in sorted(a.out.glob("*.png")):
+    for f in sorted(a.out.glob("participant_*.png")) + sorted(a.out.glob("experimenter*.png")):
         print(f)
 
 
