@@ -206,7 +206,7 @@ def test_phase_b_without_a_policy_waits_for_the_experimenter_then_resumes(
             (out / "pretrained.json").write_text('{"source_study": "any_offline_name"}')
             ws.send_json({"type": "hello"})
             prog = page.wait(kind("progress"))
-            assert prog["stage"] == "ready" and prog["blocked"] is False
+            assert prog["stage"] == "ready" and "blocked" not in prog
             ws.send_json({"type": "start"})
             start = page.wait(kind("episode_start"), limit=500)
             assert start["interface"] == "orbit"

@@ -76,6 +76,8 @@ function stopCamera(text = "Camera off.") {
   video.srcObject = null;
   $("camMsg").textContent = text;
   $("camMsg").classList.remove("hidden");
+  $("faceHint").textContent = "";
+  $("guide").classList.remove("found");
 }
 
 // A state in which the page has nothing more to do: the study UI is replaced by a message.
@@ -220,6 +222,7 @@ function onError(msg) {
 
 function onAck(msg) {
   state.inFlight = false;   // the next frame may go now
+  if (!state.stream) return;  // the camera was stopped: a late ack changes nothing on screen
   state.acks++;
   const found = msg.status === "ok";
   if (found) state.okFrames++;

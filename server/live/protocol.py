@@ -30,8 +30,8 @@ Server -> browser (JSON text, every message has ``"v": 1`` and a ``type``)
   calibration is needed; send ``calibrate``), ``ready`` (send ``start`` for the next
   episode), ``episode`` (running), ``survey`` (answer the phase survey, the
   questions are included), ``done``; plus block, phase, episode counts, successes, and
-  ``blocked`` (true: ready, but the next episode cannot start until the experimenter acts,
-  e.g. no ORBIT policy yet; ``hello`` asks again).
+  ``blocked: true`` (only then present: ready, but the next episode cannot start until the
+  experimenter acts, e.g. no ORBIT policy yet; ``hello`` asks again).
 * ``frame_ack``: ``{"seq", "status": ok|no_face|invalid_frame|dropped, "reason", "ms"}``.
 * ``calibration_target``: ``{"direction", "position": [x, y] in [-1, 1] screen units
   (x right, y up), "index", "of", "frames"}``; frames count after ``settle_s``.

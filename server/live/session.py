@@ -62,6 +62,17 @@ from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
 log = logging.getLogger("orbit.server.session")
 
 
+def welcome_calibration(spec: Any) -> dict[str, Any]:
+    """The calibration settings the page gets. Fields added after protocol version 1 shipped
+    (validation, min_accuracy, stall_timeout_s) only when they differ from their defaults, so
+    recordings made by older servers still replay message for message."""
+    out = spec.model_dump()
+    for name in ("validation", "validation_frames", "min_accuracy", "stall_timeout_s"):
+        if out.get(name) == type(spec).model_fields[name].default:
+            out.pop(name, None)
+    return out
+
+
 @dataclass
 class Position:
     """Where the participant is in the plan."""
@@ -92,7 +103,8 @@ class Position:
             )
         if self.progress is not None:
             out.update(episodes_done=self.progress.complete, successes=self.progress.successes)
-        out["blocked"] = self.blocked is not None
+        if self.blocked is not None:  # only then: recordings of older servers replay exactly
+            out["blocked"] = True
         if self.stage == "survey":
             out["survey"] = {
                 "phase": self.block.phase.id,
@@ -178,7 +190,7 @@ class LiveSession:
                 order=list(self.ref.order),
                 control_hz=self.ctx.settings.control_hz,
                 inter_episode_s=self.ctx.settings.inter_episode_s,
-                calibration=self.protocol.calibration.model_dump(),
+                calibration=welcome_calibration(self.protocol.calibration),
             )
             self.send_progress()
             await self._receive_loop(ws)
@@ -444,12 +456,13 @@ class LiveSession:
         run = self.calibration
         if run is None or not run.offer(features, received_at):
             return
+        extra = {"validation": True} if run.in_validation else {}
         self.send(
             "calibration_progress",
             direction=run.direction,
             collected=run.collected_for_target,
             needed=run.needed,
-            validation=run.in_validation,
+            **extra,
         )
         if not run.target_complete():
             return
