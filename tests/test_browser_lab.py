@@ -91,12 +91,15 @@ instructions = "This interface learns how you use your gaze."
 INIT_SCRIPT = """
 window.__texts = new Set();
 const __grab = () => { if (document.body) window.__texts.add(document.body.innerText); };
-new MutationObserver(__grab).observe(document, {subtree: true, childList: true, characterData: true, attributes: true});
+new MutationObserver(__grab).observe(
+  document, {subtree: true, childList: true, characterData: true, attributes: true});
 document.addEventListener('DOMContentLoaded', __grab);
 window.__streams = [];
 if (navigator.mediaDevices && navigator.mediaDevices.getUserMedia) {
   const orig = navigator.mediaDevices.getUserMedia.bind(navigator.mediaDevices);
-  navigator.mediaDevices.getUserMedia = async (c) => { const s = await orig(c); window.__streams.push(s); return s; };
+  navigator.mediaDevices.getUserMedia = async (c) => {
+    const s = await orig(c); window.__streams.push(s); return s;
+  };
 }
 """
 
@@ -623,13 +626,18 @@ COVERED = """
   for (const el of document.querySelectorAll('button, input, select, textarea, a[href], summary')) {
     const r = el.getBoundingClientRect();
     const st = getComputedStyle(el);
-    if (!r.width || !r.height || st.visibility === 'hidden' || el.closest('.hidden, dialog:not([open])')) continue;
+    if (!r.width || !r.height || st.visibility === 'hidden') continue;
+    if (el.closest('.hidden, dialog:not([open])')) continue;
     el.scrollIntoView({block: 'center', inline: 'center'});
     const q = el.getClientRects()[0];  // a link wrapped over lines: its first line's box
     const x = q.left + q.width / 2, y = q.top + q.height / 2;
     const top = document.elementFromPoint(x, y);
-    if (!top || !(top === el || el.contains(top) || top.contains(el) && top.tagName === 'LABEL'))
-      out.push(`${el.tagName}#${el.id || ''}.${el.className} covered by ${top ? top.tagName + '#' + top.id + '.' + top.className : 'nothing'}`);
+    const label = top && top.tagName === 'LABEL' && top.contains(el);
+    const ok = top && (top === el || el.contains(top) || label);
+    if (!ok) {
+      const what = top ? `${top.tagName}#${top.id}.${top.className}` : 'nothing';
+      out.push(`${el.tagName}#${el.id || ''}.${el.className} covered by ${what}`);
+    }
   }
   return out;
 }

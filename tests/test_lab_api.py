@@ -175,7 +175,7 @@ def test_pretraining_takes_the_source_study_from_the_request_and_counts_its_epis
         assert "no ORBIT checkpoint" in detail["policy"]["problem"]
 
 
-# ---- defect 2: phase B without a policy ------------------------------------------------------------
+# ---- defect 2: phase B without a policy ----------------------------------------------------------
 def test_phase_b_without_a_policy_waits_for_the_experimenter_then_resumes(
     tmp_path, jpegs, tiny_checkpoint
 ):
@@ -268,7 +268,7 @@ def test_a_second_start_while_the_first_is_starting_is_busy_not_an_error_over_th
             assert sum(m["type"] == "episode_start" for m in page.log) == 1
 
 
-# ---- calibration validation --------------------------------------------------------------------------
+# ---- calibration validation ----------------------------------------------------------------------
 def validated(min_accuracy: float | None) -> dict:
     return protocol(
         calibration={
@@ -448,7 +448,7 @@ def test_orbit_serve_has_a_protocols_option():
     assert "--protocols" in out.output
 
 
-# ---- defect 8 ---------------------------------------------------------------------------------------------
+# ---- defect 8 ------------------------------------------------------------------------------------
 def test_empty_study_export_has_an_empty_episodes_npz(tmp_path):
     with client_for(tmp_path) as client:
         sid = client.post(

@@ -176,7 +176,8 @@ def main() -> None:
             wait_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
             wait_page.click("#btnCalibrate")
             wait_page.wait_for_function(
-                "document.querySelector('#banner').textContent.includes('wait for the experimenter')",
+                "document.querySelector('#banner').textContent"
+                ".includes('wait for the experimenter')",
                 timeout=60_000,
             )
             shot(wait_page, "participant_wait")

@@ -47,7 +47,7 @@ class PretrainRequest(BaseModel):
     seed: int = 0
 
 
-# ---- protocols -------------------------------------------------------------------------------------
+# ---- protocols -----------------------------------------------------------------------------------
 class ProtocolText(BaseModel):
     text: str = Field(min_length=1, max_length=200_000)
     """A whole protocol file's text, pasted or uploaded on the experimenter page."""
@@ -105,7 +105,7 @@ async def check_protocol(body: ProtocolText) -> dict:
     return {**protocol_summary(p), "protocol": p.model_dump(mode="json")}
 
 
-# ---- studies ------------------------------------------------------------------------------------------
+# ---- studies -------------------------------------------------------------------------------------
 @router.post("/studies", status_code=201)
 async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
     try:
