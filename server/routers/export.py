@@ -5,7 +5,7 @@ episodes.npz       TrajectoryDataset.save_npz of the complete episodes (what `or
 episodes.csv       one row per episode (complete and aborted)
 steps.csv          one row per step: episode_id, t, state_0..state_{d-1}, next_state_0..,
                    action, reward, x0..x127 (every state dimension: nav 2 (x, y), pushing 4,
-                   lander 8)
+                   lander 8); floats with 9 significant digits: every float32 reads back exactly
 calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
 surveys.csv        one row per answer
 """
@@ -80,11 +80,11 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
                 [
                     m["episode_id"],
                     t,
-                    *(f"{v:.7g}" for v in e.states[t]),
-                    *(f"{v:.7g}" for v in e.next_states[t]),
+                    *(f"{v:.9g}" for v in e.states[t]),
+                    *(f"{v:.9g}" for v in e.next_states[t]),
                     int(e.actions[t]),
-                    f"{e.rewards[t]:.7g}",
-                    *(f"{v:.7g}" for v in e.commands[t]),
+                    f"{e.rewards[t]:.9g}",
+                    *(f"{v:.9g}" for v in e.commands[t]),
                 ]
             )
 
