@@ -4,7 +4,7 @@
 - `store_url`: a fresh, empty episode-store database, parametrised over SQLite (a file in
   tmp_path) and PostgreSQL (a private schema on the server named by ORBIT_TEST_POSTGRES_URL;
   `scripts/start-postgres.sh` starts one and prints its URL). Without that variable the
-  PostgreSQL cases are skipped with a message; in CI (CI=true) an unreachable server fails.
+  PostgreSQL cases are skipped with a message; in CI (CI=1/true/yes) an unreachable server fails.
 - `store`: an `EpisodeStore` on `store_url`, closed afterwards.
 """
 
@@ -18,6 +18,11 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 POSTGRES_ENV = "ORBIT_TEST_POSTGRES_URL"
+
+
+def in_ci() -> bool:
+    """CI set to a true value (1, true, yes; any case): missing services fail instead of skip."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -48,7 +53,7 @@ def postgres_url() -> str:
         engine.dispose()
     except Exception as e:  # unreachable, bad credentials, missing driver
         msg = f"PostgreSQL at {POSTGRES_ENV} is not reachable: {e}"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        if in_ci():
             pytest.fail(msg)
         pytest.skip(msg)
     return normalize_url(url)

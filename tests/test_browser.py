@@ -5,7 +5,7 @@ the protocol's order, timed to the calibration (settle time, frames per target),
 page runs one episode. Asserts what the page shows and the rows in SQLite.
 
 Skipped (with the reason) only when /usr/bin/chromium or Playwright is missing outside CI;
-with CI=true it must run.
+with CI set to any true value (1, true, yes, as tests/conftest.py reads it) it must run.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import secrets
 import sqlite3
+import sys
 import time
 from pathlib import Path
 
@@ -20,11 +21,11 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from conftest import in_ci
 
 from server.recording.serving import ServerProcess
 
 CHROMIUM = Path("/usr/bin/chromium")
-IN_CI = os.environ.get("CI", "").lower() == "true"
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -58,9 +59,24 @@ def _need_browser() -> None:
     except ImportError:
         missing.append("the playwright Python package (pip install -e .[dev])")
     if missing:
-        if IN_CI:
-            pytest.fail("CI=true but the browser test cannot run: missing " + ", ".join(missing))
+        if in_ci():
+            ci = os.environ["CI"]
+            pytest.fail(f"CI={ci} but the browser test cannot run: missing " + ", ".join(missing))
         pytest.skip("real-browser test needs " + ", ".join(missing))
+
+
+@pytest.mark.parametrize(
+    "ci,fails",
+    [("true", True), ("1", True), ("yes", True), ("TRUE", True), (" Yes ", True)]
+    + [("", False), ("0", False), ("false", False), ("no", False)],
+)
+def test_missing_browser_fails_in_ci_and_skips_outside(monkeypatch, tmp_path, ci, fails):
+    """Any true CI value makes a missing browser a failure, not a skip."""
+    monkeypatch.setenv("CI", ci)
+    monkeypatch.setattr(sys.modules[__name__], "CHROMIUM", tmp_path / "no-chromium")
+    outcome = pytest.fail.Exception if fails else pytest.skip.Exception
+    with pytest.raises(outcome, match="cannot run: missing" if fails else "test needs"):
+        _need_browser()
 
 
 def face_frames(direction: str | None, n: int, seed: int) -> list[np.ndarray]:

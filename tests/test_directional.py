@@ -81,9 +81,29 @@ def test_calibration_beats_chance_on_recorded_users(participant):
     """20 calibration samples per direction, decoded on the separate data.hdf5 recording."""
     user = RecordedGazeUser("nav", participant=participant)
     iface = DirectionalInterface.calibrate("nav", user, np.random.default_rng(0), 20)
-    accuracy = []
+    accuracy, trials = [], []
     for d in range(4):  # right, up, left, down = recorded targets 0, 2, 4, 6
         x = user._obses[user._groups_of_target[2 * d]].reshape(-1, user.dim)
         accuracy.append(np.mean(iface.act(None, x) == d))
-    # chance is 0.25; the weakest recorded person decodes at about 0.39
-    assert np.mean(accuracy) > 0.33
+        trials.append(len(user._groups_of_target[2 * d]))
+    assert np.mean(accuracy) > chance_bound(trials), (accuracy, trials)
+
+
+def chance_bound(trials: list[int], alpha: float = 1e-3) -> float:
+    """The mean per-direction accuracy that a chance decoder (each trial right with p = 1/4)
+    exceeds with probability `alpha` (one-sided, normal approximation of the binomials).
+
+    A trial (one recorded group of 10 consecutive frames) counts as one sample: its frames
+    are strongly correlated, so counting frames would overstate the evidence. With the
+    recordings' 22-47 trials per direction this is about 0.36."""
+    from scipy.stats import norm
+
+    p = 0.25
+    sd = np.sqrt(sum(p * (1 - p) / n for n in trials)) / len(trials)
+    return p + float(norm.ppf(1 - alpha)) * sd
+
+
+def test_chance_bound():
+    # 4 directions x 100 trials: sd of the mean = sqrt(4 * .1875 / 100) / 4 = 0.0217
+    assert chance_bound([100] * 4) == pytest.approx(0.25 + 3.0902 * 0.02165, abs=1e-4)
+    assert chance_bound([10] * 4) > chance_bound([40] * 4) > 0.25

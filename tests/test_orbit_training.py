@@ -160,9 +160,11 @@ def test_finetune_from_worker_thread_and_swap(tiny_agent, nav_data):
     live = OrbitAgent.from_checkpoint(tiny_agent.checkpoint()).as_interface()
     v0 = live.version
     errors = []
+    acting = threading.Event()
 
     def work():
         try:
+            acting.wait(10)  # train only once the interface is acting
             ft.update(nav_data.episode(2), n_steps=2, m_steps=2)
         except Exception as e:  # pragma: no cover - reported below
             errors.append(e)
@@ -170,10 +172,14 @@ def test_finetune_from_worker_thread_and_swap(tiny_agent, nav_data):
     th = threading.Thread(target=work)
     th.start()
     live.reset(1)
+    acts = 0
     while th.is_alive():  # the interface keeps acting while the worker trains
         live.act(np.zeros((1, 2), np.float32), np.zeros((1, 128), np.float32))
+        acts += 1
+        acting.set()
     th.join()
     assert not errors
+    assert acts >= 2, f"the interface acted {acts} times while the worker trained"
     live.load_policy_state_dict(ft.policy_state_dict())
     assert live.version != v0
 
