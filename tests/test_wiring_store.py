@@ -41,10 +41,10 @@ def _is_last_reward(sql: str) -> bool:
 
 
 FAIL_AT = {
-    "tail insert": _is_tail_insert,
-    "meta update": _is_meta_update,
+    "tail-insert": _is_tail_insert,
+    "meta-update": _is_meta_update,
     "close": _is_close,
-    "last reward": _is_last_reward,
+    "last-reward": _is_last_reward,
 }
 """end_episode's write statements, in the order it runs them."""
 
@@ -129,7 +129,7 @@ def test_end_episode_is_atomic_under_a_statement_failure(live, point):
 TRIGGERS = {
     # (table, column, SQLite WHEN, PostgreSQL WHEN)
     "close": ("episodes", "status", "NEW.status <> 'open'", "(NEW.status <> 'open')"),
-    "last reward": ("steps", "reward", "1", "(true)"),
+    "last-reward": ("steps", "reward", "1", "(true)"),
 }
 
 

@@ -1,0 +1,488 @@
+"""Mutation testing on demand (not part of CI): mutmut over the code whose bugs matter most.
+
+    nice -n 19 python scripts/mutation.py                 # every group, this checkout's tests
+    nice -n 19 python scripts/mutation.py orbit store     # some groups
+    python scripts/mutation.py --list                     # what each group mutates and runs
+
+Each group mutates a few files (or, for the store, only its write path) and runs only the
+fast test files that exercise them, so a group finishes in minutes to tens of minutes on
+two shared cores. It works in a scratch copy of the tracked and untracked-but-not-ignored
+files (`--work`, default /tmp/orbit-mutation/<group>), so the checkout is never touched, and
+writes its report to results/mutation/<group>/ (or `--out`):
+
+    stats.json      mutmut's counts (killed, survived, no_tests, timeout, ...) and the score
+    survivors.txt   every surviving mutant with its diff (`mutmut show`)
+    results.txt     `mutmut results --all true` (each mutant's status)
+
+Score = killed / (killed + survived + no_tests): a mutant no selected test runs counts as a
+survivor, and a timeout counts as killed (the mutant changed behaviour enough to hang).
+Needs `pip install -e .[dev]` (mutmut) and, for the store group's PostgreSQL cases,
+ORBIT_TEST_POSTGRES_URL (without it they are skipped and only SQLite is exercised).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Slow tests of tests/test_orbit_training.py (a module-scoped pretrained agent takes ~20 s to
+# build in every forked mutant, plus whole-pipeline runs): deselected so a mutant takes seconds.
+ORBIT_TRAINING_FAST = (
+    "not (checkpoint_round_trip or finetune_batches or finetune_without_trust "
+    "or finetune_freezes or finetune_from_worker or short_training or ablation_reuses "
+    "or variants_train_and_act or online_from_scratch or pushing_pretrain)"
+)
+
+ORBIT_FUNCTIONS = {
+    # every function and method, less the JSONL logger and the Q8 end-to-end ablation;
+    # mutmut leaves @torch.no_grad() functions alone (advantage_weights, embed_trajectories,
+    # history_embeddings, OrbitInterface.act): --issue-mutants covers those by hand
+    "interface.orbit.pretrain": [
+        "cosine",
+        "soft_update",
+        "encoder_loss",
+        "train_trajectory_encoder",
+        "full_embedding",
+        "ValueConditioning.__call__",
+        "value_conditioning",
+        "iql_losses",
+        "train_values",
+        "policy_step_loss",
+        "history_posteriors_prefix",
+        "sample_steps_by_trajectory",
+        "train_policy",
+        "pretrain",
+    ],
+    "interface.orbit.finetune": ["half_and_half", "FineTuner.*"],
+    "interface.orbit.data": ["TrajectoryTensors.*", "merge"],
+    "interface.orbit.agent": [
+        "uses_history_encoder",
+        "uses_trajectory_encoder",
+        "OrbitAgent.*",
+        "OrbitInterface.*",
+    ],
+    "interface.orbit.losses": ["*"],
+}
+
+
+def mutant_globs(functions: dict[str, list[str]]) -> list[str]:
+    """mutmut's names: module.x_function__mutmut_N and module.xǁClassǁmethod__mutmut_N."""
+    out = []
+    for module, names in functions.items():
+        for name in names:
+            if name == "*":
+                out.append(f"{module}.*__mutmut_*")
+            elif "." in name:
+                cls, meth = name.split(".")
+                out.append(f"{module}.x\u01c1{cls}\u01c1{meth}__mutmut_*")
+            else:
+                out.append(f"{module}.x_{name}__mutmut_*")
+    return out
+
+
+STORE_WRITE_PATH = [
+    "add_participant",
+    "add_study",
+    "start_session",
+    "end_session",
+    "add_calibration",
+    "add_episode",
+    "add_episodes",
+    "_episode_payload",
+    "_insert_steps",
+    "open_episode",
+    "append_steps",
+    "_append_rows",
+    "append_step",
+    "finish_episode",
+    "abort_episode",
+    "end_episode",
+    "abort_open_episodes",
+    "_open_header",
+    "_close_episode",
+    "_close_in",
+    "_write",
+    "add_survey_response",
+]
+
+
+DISABLED = ["string"]
+"""String mutants (error messages, log keys, progress-bar labels) are left out: they were most of
+the mutants and none of them changes what is learnt or stored."""
+
+LOGGING_LINES = [
+    r"^\s*log\.log\(",
+    r"^\s*logs\.update\(",
+    r"^\s*logs\[",
+    r"^\s*enc_logs\[",
+    r"^\s*if step % cfg\.log_every",
+]
+"""Lines that only write training logs (regexes; mutmut skips the statements they start)."""
+
+
+@dataclass
+class Group:
+    files: list[str]
+    tests: list[str]
+    """pytest arguments selecting the tests (files, -k expressions)."""
+    mutants: list[str]
+    """mutmut name globs to run (empty: every mutant of `files`)."""
+    new_tests: list[str]
+    """Test files of this branch (issue 19) added when they exist."""
+
+
+GROUPS: dict[str, Group] = {
+    "orbit": Group(
+        files=[
+            "interface/orbit/pretrain.py",
+            "interface/orbit/finetune.py",
+            "interface/orbit/data.py",
+            "interface/orbit/agent.py",
+            "interface/orbit/losses.py",
+        ],
+        tests=["tests/test_orbit_losses.py", "tests/test_orbit_training.py"],
+        mutants=mutant_globs(ORBIT_FUNCTIONS),
+        new_tests=[
+            "tests/test_wiring_learning.py",
+            "tests/test_wiring_agent.py",
+            "tests/test_wiring_data.py",
+        ],
+    ),
+    "store": Group(
+        files=["server/store/store.py"],
+        tests=["tests/test_store.py"],
+        mutants=[f"server.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH],
+        new_tests=["tests/test_wiring_store.py"],
+    ),
+    "export": Group(
+        files=["server/routers/export.py"],
+        tests=["tests/test_server.py::test_export_contains_every_row"],
+        mutants=[],
+        new_tests=["tests/test_wiring_export.py"],
+    ),
+}
+
+
+ISSUE_MUTANTS = [
+    # (what, file, original text, mutated text, test files run against it)
+    (
+        "advantage sign flipped (V - Q)",
+        "interface/orbit/pretrain.py",
+        "adv = torch.minimum(q1, q2).gather(1, a[:, None]).squeeze(1) - agent.v(s, c)",
+        "adv = agent.v(s, c) - torch.minimum(q1, q2).gather(1, a[:, None]).squeeze(1)",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "maximum instead of minimum over the target twin Q (iql_losses)",
+        "interface/orbit/pretrain.py",
+        "q_tgt = torch.minimum(q1t, q2t)",
+        "q_tgt = torch.maximum(q1t, q2t)",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "maximum instead of minimum over the target twin Q (advantage_weights)",
+        "interface/orbit/pretrain.py",
+        "adv = torch.minimum(q1, q2)",
+        "adv = torch.maximum(q1, q2)",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "expectile loss arguments swapped (iql_losses)",
+        "interface/orbit/pretrain.py",
+        "lv = L.expectile_loss(q_tgt, v_s, cfg.expectile)",
+        "lv = L.expectile_loss(v_s, q_tgt, cfg.expectile)",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "confusion term removed from the encoder loss",
+        "interface/orbit/pretrain.py",
+        "            loss = loss + cfg.discriminator_weight * conf\n",
+        "",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "trust region against the live encoder instead of the frozen one",
+        "interface/orbit/finetune.py",
+        "mu_bar, std_bar, _ = self.frozen_encoder(",
+        "mu_bar, std_bar, _ = self.agent.traj_encoder(",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "decoder dropped from the Q10 optimiser",
+        "interface/orbit/finetune.py",
+        "list(a.decoder.parameters()) if scratch else []",
+        "[]",
+        ["tests/test_wiring_learning.py"],
+    ),
+    (
+        "timeout_bootstraps inverted",
+        "interface/orbit/data.py",
+        "if not cfg.timeout_bootstraps:",
+        "if cfg.timeout_bootstraps:",
+        ["tests/test_wiring_data.py"],
+    ),
+    (
+        '"neg" reward scheme replaced by the binary one',
+        "interface/orbit/data.py",
+        "value_rewards = (labels - 1.0) * mask",
+        "value_rewards = labels.clone()",
+        ["tests/test_wiring_data.py"],
+    ),
+    (
+        "strict=True -> strict=False when loading a checkpoint's state dict",
+        "interface/orbit/agent.py",
+        'agent.load_state_dict(ck["state_dict"], strict=True)',
+        'agent.load_state_dict(ck["state_dict"], strict=False)',
+        ["tests/test_wiring_agent.py"],
+    ),
+    (
+        "act's state window not rolled",
+        "interface/orbit/agent.py",
+        "self.win_s = torch.roll(self.win_s, -1, 1)\n",
+        "\n",
+        ["tests/test_wiring_agent.py"],
+    ),
+    (
+        "end_episode's tail written in its own transaction (before the closing one)",
+        "server/store/store.py",
+        "        with self._write() as conn:\n"
+        "            if tail is not None and len(np.asarray(tail[3])):\n"
+        "                self._append_rows(conn, episode_id, t0, *tail)\n",
+        "        if tail is not None and len(np.asarray(tail[3])):\n"
+        "            self.append_steps(episode_id, t0, *tail)\n"
+        "        with self._write() as conn:\n",
+        ["tests/test_wiring_store.py"],
+    ),
+    (
+        "end_episode's tail written in its own transaction (nested)",
+        "server/store/store.py",
+        "                self._append_rows(conn, episode_id, t0, *tail)",
+        "                self.append_steps(episode_id, t0, *tail)",
+        ["tests/test_wiring_store.py"],
+    ),
+    (
+        "export: next_states written into the state columns",
+        "server/routers/export.py",
+        '*(f"{v:.9g}" for v in e.states[t][:2]),',
+        '*(f"{v:.9g}" for v in e.next_states[t][:2]),',
+        ["tests/test_wiring_export.py"],
+    ),
+    (
+        "export: floats written with 7 significant digits (float32 needs 9)",
+        "server/routers/export.py",
+        '*(f"{v:.9g}" for v in e.commands[t]),',
+        '*(f"{v:.7g}" for v in e.commands[t]),',
+        ["tests/test_wiring_export.py"],
+    ),
+]
+"""The single-line mutations listed in issue 19 (and two found while fixing it)."""
+
+
+def check_issue_mutants(source: Path, work: Path, out: Path) -> None:
+    """Apply each ISSUE_MUTANTS entry in a scratch copy, run its tests, and revert it."""
+    copy_tree(work, source)
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(work))
+    lines, missed = [], []
+    for what, rel, old, new, tests in ISSUE_MUTANTS:
+        path = work / rel
+        original = path.read_text()
+        if original.count(old) != 1:
+            raise SystemExit(f"{what}: {old!r} occurs {original.count(old)} times in {rel}")
+        path.write_text(original.replace(old, new))
+        try:
+            res = subprocess.run(
+                [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests],
+                cwd=work,
+                env=env,
+                capture_output=True,
+                text=True,
+            )
+        finally:
+            path.write_text(original)
+        failed = [
+            ln.split(" ", 1)[1].split(" - ")[0]
+            for ln in res.stdout.splitlines()
+            if ln.startswith(("FAILED", "ERROR"))
+        ]
+        verdict = (
+            "caught" if res.returncode == 1 and failed else f"NOT caught (rc {res.returncode})"
+        )
+        if not failed:
+            missed.append(what)
+        lines.append(f"- {what} ({rel}): {verdict} by")
+        lines += [f"    {f}" for f in failed]
+        print("\n".join(lines[-len(failed) - 1 :]), flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "issue_mutants.txt").write_text("\n".join(lines) + "\n")
+    if missed:
+        raise SystemExit(f"mutants not caught: {missed}")
+
+
+def copy_tree(dst: Path, source: Path) -> None:
+    """`source`'s tracked and untracked-but-not-ignored files, copied to dst."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    files = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=source,
+        check=True,
+        capture_output=True,
+    ).stdout.split(b"\0")
+    for raw in files:
+        if not raw:
+            continue
+        rel = raw.decode()
+        src = source / rel
+        if not src.is_file() or rel.startswith(("results/", "docs/", "benchmarks/")):
+            continue
+        (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst / rel)
+
+
+def toml_list(items: list[str]) -> str:
+    return "[" + ", ".join(json.dumps(i) for i in items) + "]"
+
+
+def test_args(group: Group, with_new: bool) -> list[str]:
+    args: list[str] = []
+    for t in group.tests:
+        args.append(t)
+    if "tests/test_orbit_training.py" in group.tests:
+        args += ["-k", f"not test_orbit_training or ({ORBIT_TRAINING_FAST})"]
+    if with_new:
+        args += [t for t in group.new_tests if (ROOT / t).is_file()]
+    return args
+
+
+def run_group(
+    name: str, group: Group, work: Path, out: Path, with_new: bool, children: int, source: Path
+) -> dict:
+    copy_tree(work, source)
+    tests = test_args(group, with_new)
+    if not [t for t in tests if t.startswith("tests/")]:
+        raise SystemExit(f"group {name}: no test file selected (new tests missing?)")
+    # mutmut reads [tool.mutmut] from pyproject.toml in its working directory
+    pyproject = work / "pyproject.toml"
+    pyproject.write_text(
+        pyproject.read_text()
+        + "\n[tool.mutmut]\n"
+        + 'source_paths = ["interface", "server", "gaze", "studies", "web"]\n'
+        + f"only_mutate = {toml_list(group.files)}\n"
+        + f"pytest_add_cli_args_test_selection = {toml_list(tests)}\n"
+        + 'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q"]\n'
+        + 'process_isolation = "forkserver"\n'
+        + 'disable_mutation_types = ["string"]\n'
+        + f"do_not_mutate_patterns = {toml_list(LOGGING_LINES)}\n"
+        + "timeout_multiplier = 5.0\n"
+        + "timeout_constant = 20.0\n"
+    )
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    mutmut = [sys.executable, "-m", "mutmut"]
+    t0 = time.time()
+    cmd = [*mutmut, "run", "--max-children", str(children), *group.mutants]
+    print(f"[{name}] {' '.join(cmd)}\n[{name}] tests: {' '.join(tests)}", flush=True)
+    subprocess.run(cmd, cwd=work, env=env, check=False)
+    wall = time.time() - t0
+    subprocess.run([*mutmut, "export-cicd-stats"], cwd=work, env=env, check=True)
+    stats = json.loads((work / "mutants" / "mutmut-cicd-stats.json").read_text())
+    res = subprocess.run(
+        [*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True
+    ).stdout
+    wanted = [ln.strip() for ln in res.splitlines() if ln.strip()]
+    if group.mutants:  # the store: only the write path's mutants were run
+        import fnmatch
+
+        wanted = [
+            ln for ln in wanted if any(fnmatch.fnmatch(ln.split(":")[0], g) for g in group.mutants)
+        ]
+    counts: dict[str, int] = {}
+    for ln in wanted:
+        status = ln.rsplit(":", 1)[1].strip()
+        counts[status] = counts.get(status, 0) + 1
+    killed = counts.get("killed", 0) + counts.get("timeout", 0)
+    bad = counts.get("survived", 0) + counts.get("no tests", 0)
+    summary = {
+        "group": name,
+        "files": group.files,
+        "mutants": group.mutants or "all",
+        "tests": tests,
+        "counts": counts,
+        "score": round(100.0 * killed / max(killed + bad, 1), 1),
+        "mutmut_cicd_stats": stats,
+        "wall_s": round(wall, 1),
+        "mutmut": subprocess.run(
+            [sys.executable, "-m", "pip", "show", "mutmut"], capture_output=True, text=True
+        ).stdout.split("\n")[1],
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "stats.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "results.txt").write_text("\n".join(wanted) + "\n")
+    surv = []
+    for ln in wanted:
+        key, status = (s.strip() for s in ln.rsplit(":", 1))
+        if status in ("survived", "no tests"):
+            diff = subprocess.run(
+                [*mutmut, "show", key], cwd=work, env=env, capture_output=True, text=True
+            ).stdout
+            surv.append(diff)
+    (out / "survivors.txt").write_text("\n".join(surv))
+    print(json.dumps(summary, indent=2), flush=True)
+    return summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("groups", nargs="*", default=list(GROUPS))
+    ap.add_argument("--list", action="store_true")
+    ap.add_argument(
+        "--issue-mutants",
+        action="store_true",
+        help="apply each mutation of issue 19 by hand and show the tests that catch it",
+    )
+    ap.add_argument("--without-new-tests", action="store_true", help="the 'before' baseline")
+    ap.add_argument("--work", type=Path, default=Path("/tmp/orbit-mutation"))
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "mutation")
+    ap.add_argument("--children", type=int, default=1, help="mutants run at once")
+    ap.add_argument(
+        "--source",
+        type=Path,
+        default=ROOT,
+        help="checkout to copy (e.g. a worktree of an older commit, for a before/after score)",
+    )
+    args = ap.parse_args()
+    for g in args.groups:
+        if g not in GROUPS:
+            raise SystemExit(f"unknown group {g!r}; expected some of {list(GROUPS)}")
+    if args.issue_mutants:
+        check_issue_mutants(args.source, args.work / "issue", args.out)
+        return
+    if args.list:
+        for g in args.groups:
+            grp = GROUPS[g]
+            print(f"{g}: mutates {grp.files} {grp.mutants or ''}")
+            print(f"    tests: {' '.join(test_args(grp, not args.without_new_tests))}")
+        return
+    for g in args.groups:
+        run_group(
+            g,
+            GROUPS[g],
+            args.work / g,
+            args.out / g,
+            with_new=not args.without_new_tests,
+            children=args.children,
+            source=args.source,
+        )
+
+
+if __name__ == "__main__":
+    main()
