@@ -138,6 +138,19 @@ class Group:
     """mutmut name globs to run (empty: every mutant of `files`)."""
     new_tests: list[str]
     """Test files of this branch (issue 19) added when they exist."""
+    sample: int = 1
+    """Run every mutant whose number is a multiple of this (1, 2, 5 or 10): a systematic sample,
+    the same mutants before and after a change of the tests (`--sample` overrides it)."""
+
+
+SAMPLE_SUFFIX = {1: "*", 2: "*[02468]", 5: "*[05]", 10: "*0"}
+"""Globs on mutmut's mutant number (`name__mutmut_N`) that keep multiples of the sample step."""
+
+
+def sampled(globs: list[str], step: int) -> list[str]:
+    if step not in SAMPLE_SUFFIX:
+        raise SystemExit(f"--sample must be one of {sorted(SAMPLE_SUFFIX)}, got {step}")
+    return [g.removesuffix("__mutmut_*") + "__mutmut_" + SAMPLE_SUFFIX[step] for g in globs]
 
 
 GROUPS: dict[str, Group] = {
@@ -151,6 +164,7 @@ GROUPS: dict[str, Group] = {
         ],
         tests=["tests/test_orbit_losses.py", "tests/test_orbit_training.py"],
         mutants=mutant_globs(ORBIT_FUNCTIONS),
+        sample=5,
         new_tests=[
             "tests/test_wiring_learning.py",
             "tests/test_wiring_agent.py",
@@ -162,11 +176,12 @@ GROUPS: dict[str, Group] = {
         tests=["tests/test_store.py"],
         mutants=[f"server.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH],
         new_tests=["tests/test_wiring_store.py"],
+        sample=5,
     ),
     "export": Group(
         files=["server/routers/export.py"],
         tests=["tests/test_server.py::test_export_contains_every_row"],
-        mutants=[],
+        mutants=["server.routers.export.*__mutmut_*"],
         new_tests=["tests/test_wiring_export.py"],
     ),
 }
@@ -364,7 +379,14 @@ def test_args(group: Group, with_new: bool) -> list[str]:
 
 
 def run_group(
-    name: str, group: Group, work: Path, out: Path, with_new: bool, children: int, source: Path
+    name: str,
+    group: Group,
+    work: Path,
+    out: Path,
+    with_new: bool,
+    children: int,
+    source: Path,
+    sample: int | None = None,
 ) -> dict:
     copy_tree(work, source)
     tests = test_args(group, with_new)
@@ -389,7 +411,8 @@ def run_group(
     env.pop("PYTHONPATH", None)
     mutmut = [sys.executable, "-m", "mutmut"]
     t0 = time.time()
-    cmd = [*mutmut, "run", "--max-children", str(children), *group.mutants]
+    globs = sampled(group.mutants, sample or group.sample)
+    cmd = [*mutmut, "run", "--max-children", str(children), *globs]
     print(f"[{name}] {' '.join(cmd)}\n[{name}] tests: {' '.join(tests)}", flush=True)
     subprocess.run(cmd, cwd=work, env=env, check=False)
     wall = time.time() - t0
@@ -399,12 +422,10 @@ def run_group(
         [*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True
     ).stdout
     wanted = [ln.strip() for ln in res.splitlines() if ln.strip()]
-    if group.mutants:  # the store: only the write path's mutants were run
+    if globs:  # only the mutants run (the functions in scope, the sample)
         import fnmatch
 
-        wanted = [
-            ln for ln in wanted if any(fnmatch.fnmatch(ln.split(":")[0], g) for g in group.mutants)
-        ]
+        wanted = [ln for ln in wanted if any(fnmatch.fnmatch(ln.split(":")[0], g) for g in globs)]
     counts: dict[str, int] = {}
     for ln in wanted:
         status = ln.rsplit(":", 1)[1].strip()
@@ -414,7 +435,8 @@ def run_group(
     summary = {
         "group": name,
         "files": group.files,
-        "mutants": group.mutants or "all",
+        "mutants": globs,
+        "sample": f"every mutant numbered a multiple of {sample or group.sample}",
         "tests": tests,
         "counts": counts,
         "score": round(100.0 * killed / max(killed + bad, 1), 1),
@@ -453,6 +475,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/orbit-mutation"))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mutation")
     ap.add_argument("--children", type=int, default=1, help="mutants run at once")
+    ap.add_argument("--sample", type=int, help="1 (every mutant), 2, 5 or 10; default per group")
     ap.add_argument(
         "--source",
         type=Path,
@@ -481,6 +504,7 @@ def main() -> None:
             with_new=not args.without_new_tests,
             children=args.children,
             source=args.source,
+            sample=args.sample,
         )
 
 
