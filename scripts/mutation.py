@@ -287,8 +287,8 @@ ISSUE_MUTANTS = [
     (
         "export: next_states written into the state columns",
         "server/routers/export.py",
-        '*(f"{v:.9g}" for v in e.states[t][:2]),',
-        '*(f"{v:.9g}" for v in e.next_states[t][:2]),',
+        '*(f"{v:.9g}" for v in e.states[t]),',
+        '*(f"{v:.9g}" for v in e.next_states[t]),',
         ["tests/test_wiring_export.py"],
     ),
     (
