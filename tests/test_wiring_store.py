@@ -162,3 +162,41 @@ def test_end_episode_rolls_back_when_the_database_refuses_a_statement(live, poin
         conn.exec_driver_sql("DROP TRIGGER injected" + ("" if store.is_sqlite else f" ON {table}"))
     assert _end(store, eid, tail) == 8
     _check_ended(store, eid, tail)
+
+
+def test_episode_headers_keep_what_the_writer_gave(store_url):
+    """Seed, interface, version, meta and timestamps given to open_episode / add_episode are
+    what the store gives back (mutants that dropped them survived the store tests)."""
+    from datetime import datetime, timezone
+
+    from interface.dataset import Episode
+
+    store = EpisodeStore(store_url)
+    try:
+        sid = store.start_session(store.add_participant("human", "P7"), "B", "directional")
+        live = store.open_episode(
+            sid,
+            "nav",
+            3,
+            SD,
+            CD,
+            interface_kind="orbit",
+            interface_version="v9",
+            seed=41,
+            meta={"note": "live"},
+        )
+        store.append_steps(live, 0, *_steps(np.random.default_rng(1), 2))
+        assert store.finish_episode(live, success=True) == 2
+        m = store.get_episode(live).meta
+        assert (m["seed"], m["interface_kind"], m["interface_version"]) == (41, "orbit", "v9")
+        assert m["note"] == "live" and m["status"] == "complete" and m["phase"] == "B"
+        t0 = datetime(2026, 1, 2, 3, 4, 5, tzinfo=timezone.utc)
+        s, ns, x, a, r = _steps(np.random.default_rng(2), 3)
+        ep = Episode("nav", 1, s, ns, x, a, r, False, {"seed": 7})
+        eid = store.add_episode(ep, sid, started_at=t0, ended_at=t0.timestamp() + 60)
+        m = store.get_episode(eid).meta
+        assert m["seed"] == 7 and m["interface_kind"] == "directional"
+        assert m["started_at"] == t0.isoformat()
+        assert m["ended_at"] == datetime(2026, 1, 2, 3, 5, 5, tzinfo=timezone.utc).isoformat()
+    finally:
+        store.close()
