@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from interface.orbit import CheckpointError, OrbitAgent, make_config
+from interface.orbit.agent import CHECKPOINT_VERSION
 
 
 @pytest.fixture(scope="module")
@@ -25,13 +26,13 @@ def agent() -> OrbitAgent:
 # ------------------------------------------------------------------------- checkpoints
 def test_checkpoint_with_another_format_version_is_refused(agent, tmp_path):
     ck = agent.checkpoint()
-    ck["format_version"] = 2
-    with pytest.raises(CheckpointError, match="format version 2 is not supported"):
-        OrbitAgent.from_checkpoint(ck, source="v2.pt")
+    ck["format_version"] = 99
+    with pytest.raises(CheckpointError, match="format version 99 is not supported"):
+        OrbitAgent.from_checkpoint(ck, source="v99.pt")
     del ck["format_version"]
     with pytest.raises(CheckpointError, match="format version None is not supported"):
         OrbitAgent.from_checkpoint(ck)
-    ck["format_version"] = 1
+    ck["format_version"] = CHECKPOINT_VERSION
     path = tmp_path / "ok.pt"
     torch.save(ck, path)
     back = OrbitAgent.load(path)  # the same dict with the right version loads

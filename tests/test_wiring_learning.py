@@ -33,8 +33,9 @@ CD = 4
 
 
 def awr_weight(adv: float, cfg) -> float:
-    """The AWR weight convention documented by losses.awr_weights: exp(beta2 * A), clipped."""
-    return min(math.exp(cfg.beta2 * adv), cfg.awr_clip)
+    """The AWR weight, by hand: beta2 is a temperature, min(exp(A / beta2), clip)."""
+    assert cfg.beta2_convention == "temperature"
+    return min(math.exp(adv / cfg.beta2), cfg.awr_clip)
 
 
 def set_constant(linear: torch.nn.Module, bias: list) -> None:
