@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import re
+import time
 import zipfile
 from pathlib import Path
 
@@ -508,7 +509,9 @@ def test_server_stop_is_recorded_as_server_stopped_not_a_participant_disconnect(
                 target = t[-1]["direction"]
             await c.send_json({"type": "start"})
             await c.wait_type("episode_start")
+            deadline = time.monotonic() + 60  # fail, never hang, if no state comes
             while sum(m["type"] == "state" for m in c.log) < 3:
+                assert time.monotonic() < deadline, [m["type"] for m in c.log][-20:]
                 await c.frame(jpegs["right"])
             srv.server.should_exit = True  # what Ctrl-C / docker stop do
             for _ in range(100):
