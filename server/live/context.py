@@ -46,7 +46,11 @@ class LiveContext:
         self.finetune_pool = ThreadPoolExecutor(
             settings.finetune_workers, thread_name_prefix="orbit-finetune"
         )
-        self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
+        self.pipelines = PipelineFactory(
+            settings.featurizer,
+            pipeline_factory,
+            max_pixels=getattr(settings, "max_frame_pixels", None),
+        )
         self.finetune_worker = (
             ProcessWorker(settings.finetune_priority)
             if settings.finetune_process

@@ -41,6 +41,7 @@ from server.live.episode import EpisodeRun
 from server.live.finetune import ParticipantPolicy, UpdateRecord
 from server.live.frames import FrameIntake, FrameOutcome
 from server.live.protocol import (
+    MAX_ECHO,
     BadMessage,
     Calibrate,
     Clock,
@@ -59,6 +60,10 @@ from server.recording.recorder import open_recorder
 from studies.protocol import Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
+
+DROPPABLE = frozenset({"state", "frame_ack", "pong"})
+"""Server messages that may be dropped when a browser's outgoing queue is full: the next one
+supersedes them. Any other message on a full queue closes the connection (1008)."""
 
 
 @dataclass
@@ -123,6 +128,9 @@ class LiveSession:
         self.connected_since: float | None = None
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
+        self.messages_dropped = 0
+        """Droppable messages (state, frame_ack, pong) not sent because the queue was full."""
+        self._overflowed = False
         self.finetune_failures = 0
         self.tick_ms: list[float] = []
         self.action_ms: list[float] = []
@@ -144,7 +152,9 @@ class LiveSession:
                 self.recorder.disconnected(self.clock())
             await self._replace_connection()
         done = asyncio.Event()
-        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(), done
+        self._overflowed = False
+        # Bounded: a client that never reads must not grow the server's memory (send()).
+        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(self._outbox_size()), done
         self.connected_since = time.time()
         if self.recorder is not None:
             self.recorder.connected(self.clock())
@@ -186,10 +196,15 @@ class LiveSession:
                 await ticker
             await self._abort_running("participant disconnected")
             self.calibration = None
-            if self._outbox is not None:
-                self._outbox.put_nowait(None)
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(sender, 2.0)
+            try:
+                if self._outbox is not None:
+                    self._outbox.put_nowait(None)
+            except asyncio.QueueFull:  # a client that stopped reading: nothing to flush
+                sender.cancel()
+                await asyncio.gather(sender, return_exceptions=True)
+            else:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(sender, 2.0)
         finally:
             if self._ws is ws:
                 self._ws, self._outbox, self.connected_since = None, None, None
@@ -213,12 +228,17 @@ class LiveSession:
             if msg["type"] == "websocket.disconnect":
                 return
             data, text = msg.get("bytes"), msg.get("text")
+            if self._overflowed:
+                return  # the outgoing queue overflowed: the connection is being closed
             if data is not None:
                 task = self._on_frame(data)
                 if task is not None and self.clock.client:
                     await task  # client clock: one frame at a time, in order (replay)
             elif text is not None:
                 await self._on_text(text)
+            # Let the sender run: a burst of buffered messages would otherwise be handled
+            # without a yield and fill the bounded outgoing queue even for a reading client.
+            await asyncio.sleep(0)
 
     async def _sender(self, ws: WebSocket, box: asyncio.Queue) -> None:
         while True:
@@ -230,12 +250,32 @@ class LiveSession:
             except Exception:  # the socket is gone; the receive loop will notice
                 return
 
+    def _outbox_size(self) -> int:
+        return int(getattr(self.ctx.settings, "max_outbox", 256))
+
     def send(self, kind: str, **fields: Any) -> None:
-        if self._outbox is not None:
-            msg = server_message(kind, **fields)
-            if self.recorder is not None:
-                self.recorder.sent(self.clock(), msg)
-            self._outbox.put_nowait(msg)
+        box = self._outbox
+        if box is None or self._overflowed:
+            return
+        msg = server_message(kind, **fields)
+        if box.full():
+            if kind in DROPPABLE:
+                self.messages_dropped += 1
+                return
+            # The browser is not reading: close it (1008) rather than queue without bound.
+            self._overflowed = True
+            log.warning("participant %s: outgoing queue full; closing (1008)", self.ref.code)
+            ws = self._ws
+            if ws is not None:
+                asyncio.ensure_future(self._close_overflowed(ws))
+            return
+        if self.recorder is not None:
+            self.recorder.sent(self.clock(), msg)
+        box.put_nowait(msg)
+
+    async def _close_overflowed(self, ws: WebSocket) -> None:
+        with contextlib.suppress(Exception):
+            await ws.close(code=1008, reason="outgoing queue full (client not reading)")
 
     def send_error(self, code: str, message: str) -> None:
         self.errors_sent += 1
@@ -273,6 +313,10 @@ class LiveSession:
     # ---- incoming messages -------------------------------------------------------------------
     async def _on_text(self, text: str) -> None:
         t_received = self.clock()
+        limit = int(getattr(self.ctx.settings, "max_text_chars", 64 * 1024))
+        if len(text) > limit:  # before any parsing (json.loads runs on the event loop)
+            self.send_error("too_large", f"text message of {len(text)} characters exceeds {limit}")
+            return
         try:
             msg = parse_client_message(text)
         except BadMessage as e:
@@ -298,7 +342,7 @@ class LiveSession:
             self.send_error(e.code, str(e))
         except Exception as e:  # never let one message kill the session; say what happened
             log.exception("participant %s: %s failed", self.ref.code, type(msg).__name__)
-            self.send_error("server_error", f"{type(e).__name__}: {e}")
+            self.send_error("server_error", f"{type(e).__name__}: {str(e)[:200]}")
         finally:
             if self.recorder is not None:  # written when its effect is done (replay order)
                 self.recorder.text(t_received, text)
@@ -761,7 +805,8 @@ class LiveSession:
                 raise BadMessage("wrong_stage", f"no survey is due (stage {pos.stage!r})")
             if msg.phase != pos.block.phase.id:
                 raise BadMessage(
-                    "bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}"
+                    "bad_fields",
+                    f"survey is for phase {pos.block.phase.id!r}, got {msg.phase[:MAX_ECHO]!r}",
                 )
             spec = self.protocol.survey
             if len(msg.likert) != len(spec.likert):
@@ -809,6 +854,7 @@ class LiveSession:
             "frames": self.intake.stats.summary(),
             "tick_p95_ms": round(float(np.percentile(ticks, 95)), 3) if len(ticks) else None,
             "errors_sent": self.errors_sent,
+            "messages_dropped": self.messages_dropped,
         }
         if self.policy is not None:
             out["policy"] = {
