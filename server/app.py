@@ -24,6 +24,7 @@ from server.live.jobs import JobRunner
 from server.live.protocol import PROTOCOL_VERSION
 from server.live.registry import LiveRegistry
 from server.routers import experimenter, participant
+from server.security import EdgeGuard, install_log_redaction
 from server.settings import Settings
 
 WEB_DIR = Path(__file__).resolve().parents[1] / "web"
@@ -42,6 +43,7 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
             torch.set_num_threads(settings.torch_threads)
         except ImportError:  # pragma: no cover - torch is a hard dependency
             pass
+        install_log_redaction()  # now: uvicorn has configured its loggers by this point
         ctx = LiveContext(settings, pipeline_factory)
         app.state.ctx = ctx
         app.state.registry = LiveRegistry(ctx)
@@ -61,11 +63,11 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
 
             # Same process, own threads: it reads the store itself and draws the live states
             # the sessions push into its feed (server/live/session.py `_tick`).
-            app.state.monitor = start_monitor(
-                ctx.store.url, port=settings.monitor_port, host=settings.host
-            )
+            # The monitor has no authentication: loopback unless --monitor-host says otherwise.
+            mhost = getattr(settings, "monitor_host", "127.0.0.1")
+            app.state.monitor = start_monitor(ctx.store.url, port=settings.monitor_port, host=mhost)
             ctx.live_feed = app.state.monitor.feed
-            log.info("viser monitor on http://%s:%d/", settings.host, app.state.monitor.port)
+            log.info("viser monitor on http://%s:%d/", mhost, app.state.monitor.port)
         try:
             yield
         finally:
@@ -76,7 +78,21 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
             app.state.jobs.stop_all()
             ctx.close()
 
-    app = FastAPI(title="ORBIT study server", version="0.1.0", lifespan=lifespan)
+    # The API schema is served behind the token (/api/*), and no docs UI (it loads its
+    # scripts from a CDN).
+    app = FastAPI(
+        title="ORBIT study server",
+        version="0.1.0",
+        lifespan=lifespan,
+        openapi_url="/api/openapi.json",
+        docs_url=None,
+        redoc_url=None,
+    )
+    app.add_middleware(
+        EdgeGuard,
+        token=settings.token,
+        max_body_bytes=getattr(settings, "max_body_bytes", 1_000_000),
+    )
     app.include_router(participant.router)
     app.include_router(experimenter.router)
 

@@ -62,8 +62,22 @@ async function loadStudy() {
     cell(r, p.code); cell(r, p.order.join(" → ")); cell(r, `${p.episodes_done} / ${p.total_episodes}`); cell(r, p.successes);
     cell(r, "shown once, at registration", "muted small");
   }
-  $("exportLink").href = `/api/studies/${selectedStudy}/export?token=${encodeURIComponent(token)}`;
 }
+
+// The export is fetched with the Bearer header and saved from a blob: a token in a link
+// would land in the server's access log and the browser's history.
+async function downloadExport() {
+  if (selectedStudy === null) throw new Error("select a study first");
+  const res = await fetch(`/api/studies/${selectedStudy}/export`, { headers: { Authorization: `Bearer ${token}` } });
+  if (res.status === 401) { setAuth(false); throw new Error("the token was refused"); }
+  if (!res.ok) throw new Error(`export failed: ${res.status} ${await res.text()}`);
+  const name = /filename="([^"]+)"/.exec(res.headers.get("content-disposition") || "")?.[1] || "export.zip";
+  const url = URL.createObjectURL(await res.blob());
+  const a = document.createElement("a");
+  a.href = url; a.download = name; document.body.appendChild(a); a.click(); a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10_000);
+}
+$("btnExport").onclick = () => downloadExport().catch(showError);
 
 async function loadLive() {
   const rows = await api("/api/live" + (selectedStudy !== null ? `?study_id=${selectedStudy}` : ""));

@@ -60,6 +60,11 @@ def register(app: typer.Typer) -> None:
             "--monitor-port",
             help="Also start the viser monitor (live trajectories) on this port; off by default.",
         ),
+        monitor_host: str = typer.Option(
+            "127.0.0.1",
+            "--monitor-host",
+            help="Interface the monitor binds (it has no login: loopback unless you mean it).",
+        ),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -83,14 +88,22 @@ def register(app: typer.Typer) -> None:
                 control_clock=control_clock,
                 record_frames=record_frames,
                 monitor_port=monitor_port,
+                monitor_host=monitor_host,
                 **kw,
             )
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
-        typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")
-        typer.echo(f"experimenter token: {settings.token}")
+        from server.store import redacted_url
+
+        # Never the password of a database URL; the token only when it was made here (a
+        # token the user passed in is theirs already, and output ends up in logs).
+        typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {redacted_url(db)})")
+        if token is None:
+            typer.echo(f"experimenter token (generated): {settings.token}")
+        else:
+            typer.echo("experimenter token: as given (--token / ORBIT_TOKEN)")
         if monitor_port is not None:
-            typer.echo(f"viser monitor on http://{host}:{monitor_port}/")
+            typer.echo(f"viser monitor on http://{monitor_host}:{monitor_port}/")
         uvicorn.run(
             create_app(settings),
             host=host,

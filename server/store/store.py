@@ -133,6 +133,17 @@ def normalize_url(url_or_path: str | Path) -> str:
     return s
 
 
+def redacted_url(url_or_path: str | Path) -> str:
+    """The URL with any password masked as ``***`` (for printing, logs, metadata)."""
+    s = str(url_or_path)
+    if "://" not in s:
+        return s
+    try:
+        return make_url(s).render_as_string(hide_password=True)
+    except Exception:  # not a URL SQLAlchemy can parse: show its scheme only
+        return s.split("://", 1)[0] + "://***"
+
+
 def _f32_bytes(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
     a = np.asarray(x)
     if a.shape != shape:
