@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import functools
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -31,6 +33,27 @@ WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 log = logging.getLogger("orbit.server")
 
 
+async def _keep_leases(ctx: LiveContext, ttl_s: float) -> None:
+    """Renew this server's episode leases every ttl/3, and abort episodes whose owner
+    stopped renewing (a crashed server sharing the database)."""
+    while True:
+        await asyncio.sleep(ttl_s / 3.0)
+        try:
+            await ctx.db(ctx.store.heartbeat, ctx.instance_id)
+            gone = await ctx.db(
+                functools.partial(
+                    ctx.store.abort_open_episodes,
+                    "left open (its server stopped renewing the lease)",
+                    stale_after_s=ttl_s,
+                    unowned=False,
+                )
+            )
+            if gone:
+                log.warning("aborted %d episode(s) of a server that stopped: %s", len(gone), gone)
+        except Exception:  # a database hiccup: try again next period
+            log.exception("could not renew episode leases")
+
+
 def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = None) -> FastAPI:
     """The app. `pipeline_factory` builds one gaze pipeline per frame thread (default:
     gaze.GazePipeline(featurizer=settings.featurizer))."""
@@ -49,14 +72,18 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
         app.state.registry = LiveRegistry(ctx)
         app.state.jobs = JobRunner(settings.runs_dir)
         # Episodes left "open" by a crashed server (kill -9, power loss) are kept with the
-        # steps they had, marked aborted; done before any session can open a new one.
-        aborted = ctx.store.abort_open_episodes()
+        # steps they had, marked aborted; done before any session can open a new one. Only
+        # this server's own (same instance id), expired or unowned ones: other live servers
+        # on the same database are recording theirs (docs/deploy.md).
+        ttl = float(getattr(settings, "lease_ttl_s", 30.0))
+        aborted = ctx.store.abort_open_episodes(owner=ctx.instance_id, stale_after_s=ttl)
         if aborted:
             log.warning(
                 "marked %d episode(s) left open by a previous server as aborted: %s",
                 len(aborted),
                 aborted,
             )
+        heartbeat = asyncio.create_task(_keep_leases(ctx, ttl))
         app.state.monitor = None
         if settings.monitor_port is not None:
             from server.monitor import start_monitor
@@ -71,6 +98,7 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
         try:
             yield
         finally:
+            heartbeat.cancel()
             await app.state.registry.drain()
             if app.state.monitor is not None:
                 ctx.live_feed = None

@@ -96,6 +96,14 @@ class Settings:
     """Interface the monitor binds. It has no authentication, so loopback by default even
     when `host` is public (reach it through an SSH tunnel, or set it on purpose)."""
 
+    instance_id: str | None = None
+    """This server's name as the owner of the episodes it records (default: host name and
+    port, so a restarted server finds its own open episodes and aborts them; servers sharing
+    one database must differ in it). See `lease_ttl_s`."""
+    lease_ttl_s: float = 30.0
+    """A server renews the leases of its open episodes every third of this; an open
+    episode whose lease is older is a crashed server's, and any server aborts it."""
+
     def __post_init__(self) -> None:
         if self.control_hz <= 0 or self.control_hz > 60:
             raise ValueError(f"control_hz must be in (0, 60], got {self.control_hz}")
@@ -112,6 +120,8 @@ class Settings:
                 f"monitor_port must be a free TCP port other than the server's "
                 f"({self.port}), got {self.monitor_port}"
             )
+        if self.lease_ttl_s <= 0:
+            raise ValueError(f"lease_ttl_s must be positive, got {self.lease_ttl_s}")
         if self.recordings_dir is not None:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)

@@ -65,6 +65,18 @@ def register(app: typer.Typer) -> None:
             "--monitor-host",
             help="Interface the monitor binds (it has no login: loopback unless you mean it).",
         ),
+        instance_id: str = typer.Option(
+            None,
+            "--instance-id",
+            help="Owner name of this server's open episodes (default HOST:PORT); servers "
+            "sharing one database must differ in it, a restarted one should keep it.",
+        ),
+        lease_ttl: float = typer.Option(
+            30.0,
+            "--lease-ttl",
+            help="Seconds without a lease renewal after which an open episode counts as its "
+            "server's crash and any server sharing the database aborts it.",
+        ),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -89,6 +101,8 @@ def register(app: typer.Typer) -> None:
                 record_frames=record_frames,
                 monitor_port=monitor_port,
                 monitor_host=monitor_host,
+                instance_id=instance_id,
+                lease_ttl_s=lease_ttl,
                 **kw,
             )
         except ValueError as e:

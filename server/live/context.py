@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -36,6 +37,10 @@ class LiveContext:
         self, settings: Settings, pipeline_factory: Callable[[], Any] | None = None
     ) -> None:
         self.settings = settings
+        self.instance_id: str = getattr(settings, "instance_id", None) or (
+            f"{socket.gethostname()}:{settings.port}"
+        )
+        """Owner name of the episodes this server records (store.open_episode owner)."""
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
         self.frames_pool = ThreadPoolExecutor(

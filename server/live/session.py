@@ -584,6 +584,7 @@ class LiveSession:
             interface_version=head.meta["interface_version"],
             seed=run.seed,
             meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")},
+            owner=self.ctx.instance_id,
         )
 
     def _queue_steps(self, run: EpisodeRun) -> None:

@@ -167,6 +167,21 @@ class EpisodeRow(Base):
     ended_at: Mapped[datetime | None]
 
 
+class EpisodeLease(Base):
+    """Which live server is recording an open episode, and when it last said it still is.
+
+    Many servers can share one PostgreSQL: each aborts at start-up only the open episodes it
+    owns (its instance id survives a restart) or whose owner stopped heart-beating. A table
+    of its own, so databases made before it only gain a table (`create_all`), no column."""
+
+    __tablename__ = "episode_leases"
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True
+    )
+    owner: Mapped[str] = mapped_column(String(128), index=True)
+    heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Step(Base):
     """One transition (s_t, x_t, a_t, r_t, s_{t+1}); arrays as float32 bytes."""
 

@@ -20,7 +20,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from sqlalchemy import (
     event,
     func,
     inspect,
+    or_,
     select,
     text,
     update,
@@ -47,6 +48,7 @@ from server.store.models import (
     Base,
     Calibration,
     CalibrationSample,
+    EpisodeLease,
     EpisodeRow,
     Participant,
     Session,
@@ -759,8 +761,12 @@ class EpisodeStore:
         interface_version: str = "",
         seed: int | None = None,
         meta: dict | None = None,
+        owner: str | None = None,
     ) -> int:
-        """Start recording an episode (status "open"); add steps with `append_steps`."""
+        """Start recording an episode (status "open"); add steps with `append_steps`.
+
+        `owner`: the live server instance recording it (see `heartbeat` and
+        `abort_open_episodes`); the lease is written in the same transaction."""
         with self._write() as conn:
             sess_kind = conn.execute(
                 select(Session.interface_kind).where(Session.id == session_id)
@@ -784,7 +790,14 @@ class EpisodeStore:
                     started_at=utcnow(),
                 )
             )
-            return int(res.inserted_primary_key[0])
+            eid = int(res.inserted_primary_key[0])
+            if owner is not None:
+                conn.execute(
+                    EpisodeLease.__table__.insert().values(
+                        episode_id=eid, owner=str(owner)[:128], heartbeat_at=utcnow()
+                    )
+                )
+            return eid
 
     def append_steps(
         self,
@@ -912,14 +925,47 @@ class EpisodeStore:
                 )
             return n
 
-    def abort_open_episodes(self, reason: str = "left open (server stopped)") -> list[int]:
-        """Mark every still-open episode aborted (call on server start-up). Returns their ids."""
-        with self._read() as conn:
-            ids = (
-                conn.execute(select(EpisodeRow.id).where(EpisodeRow.status == "open"))
-                .scalars()
-                .all()
+    def heartbeat(self, owner: str) -> int:
+        """The live server `owner` is still recording its open episodes: renew their leases.
+        Returns how many it holds."""
+        with self._write() as conn:
+            res = conn.execute(
+                update(EpisodeLease)
+                .where(EpisodeLease.owner == owner)
+                .values(heartbeat_at=utcnow())
             )
+            return int(res.rowcount or 0)
+
+    def abort_open_episodes(
+        self,
+        reason: str = "left open (server stopped)",
+        *,
+        owner: str | None = None,
+        stale_after_s: float | None = None,
+        unowned: bool = True,
+    ) -> list[int]:
+        """Mark still-open episodes aborted, keeping their steps. Returns their ids.
+
+        With neither `owner` nor `stale_after_s`: every open episode (one server per
+        database). Otherwise only those owned by `owner` (a restarted server's own), those
+        whose lease was not renewed for `stale_after_s` (a crashed server's), and, if
+        `unowned`, those with no lease at all (written by code that predates leases):
+        never an episode another live server is recording."""
+        e, lease = EpisodeRow.__table__.c, EpisodeLease.__table__.c
+        query = select(e.id).where(e.status == "open")
+        if owner is not None or stale_after_s is not None:
+            query = query.outerjoin(EpisodeLease.__table__, lease.episode_id == e.id)
+            which = []
+            if owner is not None:
+                which.append(lease.owner == owner)
+            if stale_after_s is not None:
+                cutoff = utcnow() - timedelta(seconds=float(stale_after_s))
+                which.append(lease.heartbeat_at < cutoff)
+            if unowned:
+                which.append(lease.episode_id.is_(None))
+            query = query.where(or_(*which))
+        with self._read() as conn:
+            ids = conn.execute(query.order_by(e.id)).scalars().all()
         for eid in ids:
             self._close_episode(eid, "aborted", success=False, reason=reason, must_be_open=False)
         return [int(i) for i in ids]
@@ -985,6 +1031,7 @@ class EpisodeStore:
             .where(EpisodeRow.id == episode_id)
             .values(status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta)
         )
+        conn.execute(EpisodeLease.__table__.delete().where(EpisodeLease.episode_id == episode_id))
         return int(n)
 
     # ---- reading
