@@ -13,7 +13,13 @@ from pydantic import BaseModel, Field
 from server.auth import get_ctx, require_experimenter
 from server.live.context import LiveContext
 from server.routers.export import export_study_zip
-from studies.protocol import ProtocolError, available_protocols, load_protocol, parse_protocol
+from studies.protocol import (
+    ProtocolError,
+    available_protocols,
+    load_protocol,
+    load_protocol_by_name,
+    parse_protocol,
+)
 
 router = APIRouter(
     prefix="/api", tags=["experimenter"], dependencies=[Depends(require_experimenter)]
@@ -76,8 +82,8 @@ async def list_protocols(ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
 @router.post("/studies", status_code=201)
 async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
     try:
-        if isinstance(body.protocol, str):
-            proto = load_protocol(body.protocol, ctx.settings.protocol_dir)
+        if isinstance(body.protocol, str):  # a name only, never a path on this machine
+            proto = load_protocol_by_name(body.protocol, ctx.settings.protocol_dir)
         else:
             proto = parse_protocol(body.protocol, source="posted protocol")
     except ProtocolError as e:
