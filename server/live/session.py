@@ -824,14 +824,20 @@ class LiveSession:
                 )
             sid = pos.progress.session_id
 
-            def write() -> None:
-                for item, value in zip(spec.likert, msg.likert, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], value=float(value))
-                for item, text in zip(spec.free_text, msg.text, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:128], text=text)
-                self.ctx.store.end_session(sid)
-
-            await self.ctx.db(write)
+            answers = [
+                (item[:128], float(value), None)
+                for item, value in zip(spec.likert, msg.likert, strict=True)
+            ] + [
+                (item[:128], None, text)
+                for item, text in zip(spec.free_text, msg.text, strict=True)
+            ]
+            try:  # one transaction: the survey counts as done once one answer exists
+                await self.ctx.db(self.ctx.store.add_survey_answers, sid, answers, True)
+            except Exception as e:
+                log.exception("could not store the survey of %s", self.ref.code)
+                raise BadMessage(
+                    "store_error", "the survey could not be saved; send it again"
+                ) from e
             self.send("survey_saved", phase=msg.phase)
             await self.refresh()
             self.send_progress()

@@ -1334,6 +1334,40 @@ class EpisodeStore:
             )
             return int(res.inserted_primary_key[0])
 
+    def add_survey_answers(
+        self,
+        session_id: int,
+        answers: Sequence[tuple[str, float | None, str | None]],
+        end_session: bool = False,
+    ) -> list[int]:
+        """A whole questionnaire, (item, value, text) per answer, in ONE transaction (and the
+        session's end with it): a survey counts as answered once one answer exists, so a
+        failure half-way must leave none."""
+        for item, value, text_ in answers:
+            if value is None and text_ is None:
+                raise StoreError(f"survey item {item!r}: give a value or a text")
+            if value is not None and not math.isfinite(float(value)):
+                raise StoreError(f"survey item {item!r}: value must be finite, got {value}")
+        with self._write() as conn:
+            self._require(conn, Session, session_id, "session")
+            ids = []
+            for item, value, text_ in answers:
+                res = conn.execute(
+                    SurveyResponse.__table__.insert().values(
+                        session_id=session_id,
+                        item=item,
+                        value=None if value is None else float(value),
+                        text=text_,
+                        created_at=utcnow(),
+                    )
+                )
+                ids.append(int(res.inserted_primary_key[0]))
+            if end_session:
+                conn.execute(
+                    update(Session).where(Session.id == session_id).values(ended_at=utcnow())
+                )
+            return ids
+
     def survey_responses(self, session_id: int) -> list[dict]:
         sr = SurveyResponse.__table__.c
         with self._read() as conn:
