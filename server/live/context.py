@@ -51,6 +51,11 @@ class LiveContext:
         self.finetune_pool = ThreadPoolExecutor(
             settings.finetune_workers, thread_name_prefix="orbit-finetune"
         )
+        self.export_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-export")
+        """Study exports: their own thread (and so their own store connections), never the db
+        thread the live sessions' step writes go through."""
+        self.export_busy = False
+        """One export at a time (checked and set on the event loop)."""
         self.pipelines = PipelineFactory(
             settings.featurizer,
             pipeline_factory,
@@ -96,7 +101,8 @@ class LiveContext:
         return None
 
     def close(self) -> None:
-        for pool in (self.frames_pool, self.control_pool, self.finetune_pool, self.db_pool):
+        pools = (self.frames_pool, self.control_pool, self.finetune_pool, self.export_pool)
+        for pool in (*pools, self.db_pool):
             pool.shutdown(wait=True, cancel_futures=True)
         self.finetune_worker.close()
         self.store.close()

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
+import os
 import re
+import tempfile
 from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import Response
+from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
+from starlette.background import BackgroundTask
 
 from server.auth import get_ctx, require_experimenter
 from server.live.context import LiveContext
-from server.routers.export import export_study_zip
+from server.routers.export import write_study_zip
 from studies.protocol import (
     ProtocolError,
     available_protocols,
@@ -198,11 +202,31 @@ async def list_jobs(request: Request) -> list[dict]:
 
 @router.get("/studies/{study_id}/export")
 async def export_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> Response:
-    s = await _study_or_404(ctx, study_id)
-    data = await ctx.db(export_study_zip, ctx, study_id)
+    if ctx.export_busy:  # one at a time: each reads the whole study
+        raise HTTPException(
+            429, detail="an export is running; try again shortly", headers={"Retry-After": "5"}
+        )
+    ctx.export_busy = True
+    out_dir = ctx.settings.runs_dir / "exports"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f"study-{study_id}-", suffix=".zip", dir=out_dir)
+    os.close(fd)
+    path = Path(name)
+    try:  # all of it on the export thread: a busy db thread does not hold an export up
+        loop = asyncio.get_running_loop()
+        s = await loop.run_in_executor(ctx.export_pool, ctx.records.study, study_id)
+        if s is None:
+            raise HTTPException(404, detail=f"no study with id {study_id}")
+        await loop.run_in_executor(ctx.export_pool, write_study_zip, ctx, study_id, path)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    finally:
+        ctx.export_busy = False
     safe = re.sub(r"[^A-Za-z0-9_-]+", "_", s["name"])
-    return Response(
-        data,
+    return FileResponse(
+        path,
         media_type="application/zip",
-        headers={"Content-Disposition": f'attachment; filename="{safe}-export.zip"'},
+        filename=f"{safe}-export.zip",
+        background=BackgroundTask(path.unlink, missing_ok=True),
     )

@@ -6,6 +6,10 @@ episodes.csv       one row per episode (complete and aborted)
 steps.csv          one row per step: episode_id, t, state, next_state, action, reward, command (128)
 calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
 surveys.csv        one row per answer
+
+The zip is written to a file as the episodes stream from the store (no CSV text or zip
+bytes held in memory), on the export thread, not the db thread the live sessions write
+through; the router runs one export at a time and streams the file back.
 """
 
 from __future__ import annotations
@@ -13,7 +17,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
+import tempfile
 import zipfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +38,23 @@ def _csv(rows: list[dict[str, Any]], fields: list[str]) -> str:
 
 
 def export_study_zip(ctx: Any, study_id: int) -> bytes:
-    """Blocking: the study's rows as a zip archive (bytes)."""
+    """Blocking: the study's rows as a zip archive (bytes; `write_study_zip` streams to a file)."""
+    fd, name = tempfile.mkstemp(suffix=".zip")
+    os.close(fd)
+    try:
+        write_study_zip(ctx, study_id, Path(name))
+        return Path(name).read_bytes()
+    finally:
+        os.unlink(name)
+
+
+def write_study_zip(ctx: Any, study_id: int, out: Path) -> None:
+    """Blocking: write the study's rows as a zip archive to `out`, streaming the steps."""
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
+        _write_zip(ctx, study_id, z)
+
+
+def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
     records, store = ctx.records, ctx.store
     study = records.study(study_id)
     parts = records.participants(study_id)
@@ -41,45 +64,56 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
             sessions.append({**s, "participant": p.code, "participant_id": p.participant_id})
     sids = [s["session_id"] for s in sessions]
 
-    episodes = list(store.iter_episodes(None, session_ids=sids, status=None)) if sids else []
-    ep_rows, step_lines = [], io.StringIO()
-    sw = csv.writer(step_lines)
-    cd = episodes[0].commands.shape[1] if episodes else 128
-    sw.writerow(
-        ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
-        + [f"x{i}" for i in range(cd)]
-    )
-    for e in episodes:
-        m = e.meta
-        ep_rows.append(
-            {
-                "episode_id": m["episode_id"],
-                "session_id": m["session_id"],
-                "participant_id": m["participant_id"],
-                "phase": m["phase"],
-                "status": m["status"],
-                "goal": e.goal,
-                "success": int(e.success),
-                "length": e.length,
-                "interface_kind": m["interface_kind"],
-                "interface_version": m["interface_version"],
-                "seed": m["seed"],
-                "started_at": m["started_at"],
-                "ended_at": m["ended_at"],
-            }
-        )
-        for t in range(e.length):
-            sw.writerow(
-                [
-                    m["episode_id"],
-                    t,
-                    *(f"{v:.7g}" for v in e.states[t][:2]),
-                    *(f"{v:.7g}" for v in e.next_states[t][:2]),
-                    int(e.actions[t]),
-                    f"{e.rewards[t]:.7g}",
-                    *(f"{v:.7g}" for v in e.commands[t]),
-                ]
+    ep_rows: list[dict[str, Any]] = []
+    complete: list[Any] = []
+    n_steps = 0
+    # steps.csv is written row by row while the episodes stream from the store (chunks of 256)
+    with z.open("steps.csv", "w", force_zip64=True) as raw:
+        text = io.TextIOWrapper(raw, encoding="utf-8", newline="")
+        sw = csv.writer(text)
+        header_done = False
+        episodes = store.iter_episodes(None, session_ids=sids, status=None) if sids else iter(())
+        for e in episodes:
+            if not header_done:
+                _steps_header(sw, e.commands.shape[1])
+                header_done = True
+            m = e.meta
+            ep_rows.append(
+                {
+                    "episode_id": m["episode_id"],
+                    "session_id": m["session_id"],
+                    "participant_id": m["participant_id"],
+                    "phase": m["phase"],
+                    "status": m["status"],
+                    "goal": e.goal,
+                    "success": int(e.success),
+                    "length": e.length,
+                    "interface_kind": m["interface_kind"],
+                    "interface_version": m["interface_version"],
+                    "seed": m["seed"],
+                    "started_at": m["started_at"],
+                    "ended_at": m["ended_at"],
+                }
             )
+            n_steps += int(e.length)
+            for t in range(e.length):
+                sw.writerow(
+                    [
+                        m["episode_id"],
+                        t,
+                        *(f"{v:.7g}" for v in e.states[t][:2]),
+                        *(f"{v:.7g}" for v in e.next_states[t][:2]),
+                        int(e.actions[t]),
+                        f"{e.rewards[t]:.7g}",
+                        *(f"{v:.7g}" for v in e.commands[t]),
+                    ]
+                )
+            if m.get("status") == "complete":
+                complete.append(e)
+        if not header_done:
+            _steps_header(sw, 128)
+        text.flush()
+        text.detach()
 
     surveys, cal_arrays, cal_meta = [], {}, []
     for s in sessions:
@@ -123,30 +157,29 @@ def export_study_zip(ctx: Any, study_id: int) -> bytes:
         "sessions": sessions,
         "calibrations": cal_meta,
         "counts": {
-            "episodes": len(episodes),
+            "episodes": len(ep_rows),
             "complete": sum(r["status"] == "complete" for r in ep_rows),
-            "steps": int(sum(e.length for e in episodes)),
+            "steps": n_steps,
             "survey_answers": len(surveys),
         },
     }
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        z.writestr("study.json", json.dumps(summary, indent=2, default=str))
-        z.writestr("episodes.csv", _csv(ep_rows, list(ep_rows[0]) if ep_rows else ["episode_id"]))
-        z.writestr("steps.csv", step_lines.getvalue())
-        z.writestr(
-            "surveys.csv",
-            _csv(
-                surveys,
-                ["session_id", "participant", "phase", "item", "value", "text", "created_at"],
-            ),
-        )
-        complete = [e for e in episodes if e.meta.get("status") == "complete"]
-        if complete:
-            npz = io.BytesIO()
-            TrajectoryDataset.from_episodes(complete).save_npz(npz)
-            z.writestr("episodes.npz", npz.getvalue())
-        cal = io.BytesIO()
-        np.savez_compressed(cal, **cal_arrays)
-        z.writestr("calibrations.npz", cal.getvalue())
-    return buf.getvalue()
+    z.writestr("study.json", json.dumps(summary, indent=2, default=str))
+    z.writestr("episodes.csv", _csv(ep_rows, list(ep_rows[0]) if ep_rows else ["episode_id"]))
+    z.writestr(
+        "surveys.csv",
+        _csv(
+            surveys, ["session_id", "participant", "phase", "item", "value", "text", "created_at"]
+        ),
+    )
+    if complete:
+        with z.open("episodes.npz", "w", force_zip64=True) as f:
+            TrajectoryDataset.from_episodes(complete).save_npz(f)
+    with z.open("calibrations.npz", "w", force_zip64=True) as f:
+        np.savez_compressed(f, **cal_arrays)
+
+
+def _steps_header(sw: Any, cd: int) -> None:
+    sw.writerow(
+        ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
+        + [f"x{i}" for i in range(cd)]
+    )
