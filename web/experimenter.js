@@ -60,8 +60,26 @@ async function loadStudy() {
   for (const p of s.participants) {
     const r = body.insertRow();
     cell(r, p.code); cell(r, p.order.join(" → ")); cell(r, `${p.episodes_done} / ${p.total_episodes}`); cell(r, p.successes);
-    cell(r, "shown once, at registration", "muted small");
+    const c = cell(r, "shown once; ", "muted small");
+    linkButton(c, "new link", async () => {
+      const n = await api(`/api/studies/${selectedStudy}/participants/${p.participant_id}/link`, { method: "POST" });
+      $("newLink").textContent = `New link for ${n.code} (the old one no longer works): ${n.link}`;
+    });
+    linkButton(c, "revoke", async () => {
+      if (!confirm(`Revoke the link of ${p.code}? It stops working at once.`)) return;
+      await api(`/api/studies/${selectedStudy}/participants/${p.participant_id}/revoke`, { method: "POST" });
+      $("newLink").textContent = `The link of ${p.code} is revoked (issue a new one to continue).`;
+    });
   }
+}
+
+// Re-issue / revoke a participant's link (the API keeps only a hash, so a lost link is
+// replaced, never shown again).
+function linkButton(td, label, action) {
+  const b = document.createElement("button");
+  b.type = "button"; b.className = "secondary small"; b.textContent = label;
+  b.onclick = () => action().catch(showError);
+  td.appendChild(b);
 }
 
 // The export is fetched with the Bearer header and saved from a blob: a token in a link

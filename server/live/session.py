@@ -273,6 +273,13 @@ class LiveSession:
             self.recorder.sent(self.clock(), msg)
         box.put_nowait(msg)
 
+    async def disconnect(self, code: int, reason: str) -> None:
+        """Close the current connection, if any (a revoked link)."""
+        ws = self._ws
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                await ws.close(code=code, reason=reason)
+
     async def _close_overflowed(self, ws: WebSocket) -> None:
         with contextlib.suppress(Exception):
             await ws.close(code=1008, reason="outgoing queue full (client not reading)")

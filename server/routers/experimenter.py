@@ -166,6 +166,45 @@ async def register_participant(
     }
 
 
+async def _participant_or_404(ctx: LiveContext, study_id: int, participant_id: int) -> Any:
+    ref = await ctx.db(ctx.records.participant, study_id, participant_id)
+    if ref is None:
+        raise HTTPException(404, detail=f"no participant {participant_id} in study {study_id}")
+    return ref
+
+
+@router.post("/studies/{study_id}/participants/{participant_id}/revoke")
+async def revoke_link(
+    study_id: int, participant_id: int, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
+    """The participant's link opens nothing any more; a connected page is closed (4403)."""
+    ref = await _participant_or_404(ctx, study_id, participant_id)
+    n = await ctx.db(ctx.records.revoke_link, ref)
+    session = request.app.state.registry.get(participant_id)
+    if session is not None:
+        await session.disconnect(4403, "participant link revoked")
+    return {"participant_id": participant_id, "code": ref.code, "revoked": n}
+
+
+@router.post("/studies/{study_id}/participants/{participant_id}/link", status_code=201)
+async def reissue_link(
+    study_id: int, participant_id: int, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
+    """A new link for the participant (the old one is revoked); progress is kept."""
+    ref = await _participant_or_404(ctx, study_id, participant_id)
+    secret = await ctx.db(ctx.records.reissue_link, ref)
+    session = request.app.state.registry.get(participant_id)
+    if session is not None:
+        await session.disconnect(4403, "participant link re-issued")
+    base = str(request.base_url).rstrip("/")
+    return {
+        "participant_id": participant_id,
+        "code": ref.code,
+        "secret": secret,
+        "link": f"{base}/p/{secret}",
+    }
+
+
 # ---- live sessions, jobs, exports ------------------------------------------------------------------------
 @router.get("/live")
 async def live_sessions(request: Request, study_id: int | None = None) -> list[dict]:

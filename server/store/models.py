@@ -83,6 +83,21 @@ class Participant(Base):
     sessions: Mapped[list[Session]] = relationship(back_populates="participant")
 
 
+class ParticipantLink(Base):
+    """A participant link's secret, as its SHA-256 (the secret itself is never stored):
+    looked up by the primary key, so finding a link costs one index probe, not a scan of
+    every participant. A revoked link keeps its row (revoked_at set) and opens nothing.
+    A table of its own: existing databases only gain a table (`create_all`)."""
+
+    __tablename__ = "participant_links"
+    secret_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None]
+
+
 class Study(Base):
     """A study protocol (name + the protocol document as JSON)."""
 

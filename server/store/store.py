@@ -51,6 +51,7 @@ from server.store.models import (
     EpisodeLease,
     EpisodeRow,
     Participant,
+    ParticipantLink,
     Session,
     Step,
     StoreInfo,
@@ -440,6 +441,54 @@ class EpisodeStore:
                 )
             )
             return int(res.inserted_primary_key[0])
+
+    # ---- participant links (hashes of link secrets)
+
+    def add_participant_link(self, participant_id: int, secret_sha256: str) -> None:
+        """Register a link secret's hash for a participant."""
+        with self._write() as conn:
+            self._require(conn, Participant, participant_id, "participant")
+            conn.execute(
+                ParticipantLink.__table__.insert().values(
+                    secret_sha256=secret_sha256, participant_id=participant_id, created_at=utcnow()
+                )
+            )
+
+    def participant_by_link(self, secret_sha256: str) -> int | None:
+        """The participant id of a live (not revoked) link hash, by primary key; else None."""
+        link = ParticipantLink.__table__.c
+        with self._read() as conn:
+            pid = conn.execute(
+                select(link.participant_id).where(
+                    link.secret_sha256 == secret_sha256, link.revoked_at.is_(None)
+                )
+            ).scalar_one_or_none()
+        return None if pid is None else int(pid)
+
+    def revoke_participant_links(self, participant_id: int) -> int:
+        """Revoke every live link of a participant. Returns how many were revoked."""
+        link = ParticipantLink.__table__.c
+        with self._write() as conn:
+            res = conn.execute(
+                update(ParticipantLink)
+                .where(link.participant_id == participant_id, link.revoked_at.is_(None))
+                .values(revoked_at=utcnow())
+            )
+            return int(res.rowcount or 0)
+
+    def participants_without_links(self) -> list[tuple[int, dict]]:
+        """(id, meta) of participants with no link row at all (made before the links table)."""
+        p, link = Participant.__table__.c, ParticipantLink.__table__.c
+        with self._read() as conn:
+            rows = conn.execute(
+                select(p.id, p.meta)
+                .where(
+                    p.kind == "human",
+                    ~select(link.participant_id).where(link.participant_id == p.id).exists(),
+                )
+                .order_by(p.id)
+            ).all()
+        return [(int(r.id), r.meta or {}) for r in rows]
 
     def get_or_add_participant(self, kind: str, label: str, meta: dict | None = None) -> int:
         """The id of the participant with this kind and label, created if absent."""
