@@ -213,3 +213,41 @@ def test_redact_covers_every_secret_shape():
     for s in ("AbC-12_x", "tok123", "S3cr3t", "zz9", "abc.def"):
         assert s not in out
     assert "y=1" in out and "/api/participant/***" in out
+
+
+def test_monitor_binds_loopback_even_when_the_server_is_public(tmp_path):
+    """The viser monitor has no login: `--host 0.0.0.0` alone no longer exposes it."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.recording.serving import free_port
+
+    port = free_port()
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 'm.db'}",
+        host="0.0.0.0",
+        token=TOKEN,
+        runs_dir=tmp_path / "runs",
+        monitor_port=port,
+    )
+    with TestClient(create_app(settings)) as client:
+        mon = client.app.state.monitor
+        assert mon.cfg.host == "127.0.0.1"
+        listening = _listening_addresses(port)
+        assert listening and set(listening) <= {"0100007F", "0" * 24 + "01000000"}, listening
+
+
+def _listening_addresses(port: int) -> list[str]:
+    """Hex local addresses (as /proc/net/tcp{,6} write them) listening on `port`."""
+    out = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            addr, hexport = local.split(":")
+            if state == "0A" and int(hexport, 16) == port:  # 0A = LISTEN
+                out.append(addr)
+    return out
