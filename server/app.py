@@ -120,6 +120,7 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
         EdgeGuard,
         token=settings.token,
         max_body_bytes=getattr(settings, "max_body_bytes", 1_000_000),
+        failure_delay_s=getattr(settings, "auth_failure_delay_s", 0.25),
     )
     app.include_router(participant.router)
     app.include_router(experimenter.router)

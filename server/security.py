@@ -3,9 +3,13 @@
 - `EdgeGuard` (pure ASGI middleware): the experimenter token of ``/api/*`` is checked
   from the headers before a byte of the body is read (a wrong or missing token costs
   the server nothing but the headers); request bodies are capped (413 at
-  ``max_body_bytes``, from Content-Length or while streaming); repeated failed tokens
-  from one client are slowed and then refused (429); every HTTP response gets the
-  usual browser-hardening headers (no framing, a CSP, nosniff, no referrer).
+  ``max_body_bytes``, from Content-Length or while streaming); every wrong token is
+  answered only after a delay, with at most `failure_slots` such answers pending at once,
+  so guessing runs at most slots/delay tries a second however many connections try
+  (a client past `FailedAttempts.limit` a minute is told 429, still after the delay);
+  the right token is never slowed or refused, so guessing cannot lock the experimenter
+  out; every HTTP response gets the usual browser-hardening headers (no framing, a CSP,
+  nosniff, no referrer).
 - `RedactSecrets` (logging filter on uvicorn's loggers): participant link secrets and
   ``token=`` values never reach the access log or the error log.
 """
@@ -84,12 +88,15 @@ class EdgeGuard:
         max_body_bytes: int = 1_000_000,
         failure_delay_s: float = 0.25,
         failures: FailedAttempts | None = None,
+        failure_slots: int = 4,
     ) -> None:
         self.app = app
         self._token = token.encode()
         self.max_body_bytes = max_body_bytes
         self.failure_delay_s = failure_delay_s
         self.failures = failures or FailedAttempts()
+        self.failure_slots = failure_slots
+        self._slots: asyncio.Semaphore | None = None  # made on the server's event loop
 
     @staticmethod
     def _needs_token(path: str) -> bool:
@@ -117,13 +124,17 @@ class EdgeGuard:
 
         headers = scope.get("headers", [])
         if self._needs_token(scope.get("path", "")):
-            client = (scope.get("client") or ("?", 0))[0]
-            if self.failures.blocked(client):
-                await _reply(send_with_headers, 429, "too many failed token attempts; wait")
-                return
             if not self.token_ok(headers):
+                client = (scope.get("client") or ("?", 0))[0]
+                blocked = self.failures.blocked(client)
                 self.failures.record(client)
-                await asyncio.sleep(self.failure_delay_s)  # slows guessing; the loop runs on
+                if self._slots is None:
+                    self._slots = asyncio.Semaphore(self.failure_slots)
+                async with self._slots:  # bounds the guess rate over all connections
+                    await asyncio.sleep(self.failure_delay_s)
+                if blocked:
+                    await _reply(send_with_headers, 429, "too many failed token attempts; wait")
+                    return
                 await _reply(
                     send_with_headers,
                     401,

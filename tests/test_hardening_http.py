@@ -109,23 +109,35 @@ def test_security_headers_and_no_public_api_docs(server):
     assert httpx.get(server.base_url + "/api/openapi.json", headers=AUTH).status_code == 200
 
 
-def test_failed_tokens_are_slowed_then_refused(tmp_path):
+def test_failed_tokens_are_slowed_and_rate_bounded_but_never_lock_out(tmp_path):
     settings = Settings(
-        db_url=f"sqlite:///{tmp_path / 'f.db'}", port=0, token=TOKEN, runs_dir=tmp_path
+        db_url=f"sqlite:///{tmp_path / 'f.db'}",
+        port=0,
+        token=TOKEN,
+        runs_dir=tmp_path,
+        auth_failure_delay_s=0.1,
     )
     with ServerThread(settings) as srv:
+
+        async def guesses(n: int) -> tuple[list[int], float]:
+            async with httpx.AsyncClient(base_url=srv.base_url, timeout=30) as http:
+                t0 = time.monotonic()
+                rs = await asyncio.gather(
+                    *(
+                        http.get("/api/studies", headers={"Authorization": f"Bearer x{i}"})
+                        for i in range(n)
+                    )
+                )
+                return [r.status_code for r in rs], time.monotonic() - t0
+
+        # 24 guesses at once: at most 4 answered per 0.1 s, so >= 0.5 s in all
+        codes, dt = asyncio.run(guesses(24))
+        assert sorted(codes) == [401] * 20 + [429] * 4, codes
+        assert dt >= 0.5
+        # the right token is never slowed or refused (no lock-out by guessing)
         t0 = time.monotonic()
-        codes = [
-            httpx.get(
-                srv.base_url + "/api/studies", headers={"Authorization": f"Bearer x{i}"}
-            ).status_code
-            for i in range(22)
-        ]
-        assert codes[:20] == [401] * 20 and codes[20:] == [429, 429]
-        assert time.monotonic() - t0 >= 20 * 0.2  # each failure waited
-        # even the right token waits out the window from that address; others are fine
-        assert httpx.get(srv.base_url + "/api/studies", headers=AUTH).status_code == 429
-        assert httpx.get(srv.base_url + "/api/health").status_code == 200
+        assert httpx.get(srv.base_url + "/api/studies", headers=AUTH).status_code == 200
+        assert time.monotonic() - t0 < 0.5
 
 
 def test_short_token_refused():
