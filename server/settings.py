@@ -61,8 +61,9 @@ class Settings:
     max_frame_bytes: int = 2_000_000
     """Larger frames are answered with an in-band `invalid_frame` ack naming the limit, and the
     session goes on (a 640x480 JPEG is ~30-80 KB)."""
-    max_frame_pixels: int = 1280 * 720
-    """Frames with more pixels are refused (the page sends 640x480): bounds each decode."""
+    max_frame_pixels: int = 640 * 480
+    """Frames with more pixels are refused: the page's canvas is always 640x480, and this
+    bounds each decode (a 640x480 JPEG of noise, the worst case, decodes in ~15 ms)."""
     max_message_bytes: int = 2_000_000 + 64 * 1024
     """WebSocket transport limit (uvicorn ws_max_size), just above the frame limit: a message
     is buffered whole before the server sees it, so this bounds what one message costs.
@@ -71,9 +72,15 @@ class Settings:
     max_text_chars: int = 64 * 1024
     """Text (JSON) messages longer than this are answered with a `too_large` error without
     being parsed (the largest real one, a survey, is a few KB)."""
+    max_messages_per_s: float = 200.0
+    """Messages one connection may have handled per second (bursts of twice that): more wait,
+    unread, so a flood from one link slows only that link."""
     max_outbox: int = 256
     """Messages queued to one browser. When full (a client that does not read), `state`,
     `frame_ack` and `pong` are dropped; anything else closes the connection with 1008."""
+    auth_failure_delay_s: float = 0.25
+    """Each wrong experimenter token is answered after this delay, at most 4 at a time
+    (server/security.py): at most 16 guesses a second, however many connections."""
     max_body_bytes: int = 1_000_000
     """HTTP request bodies over this are refused with 413 before they are read (a posted
     protocol is a few KB)."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import secrets
+import time
 
 import pytest
 import websockets
@@ -167,5 +168,57 @@ def test_client_that_does_not_read_is_closed_not_buffered(tmp_path):
         biggest = asyncio.run(go())
         assert peer.close_code == 1008
         assert biggest <= 16
+    finally:
+        ctx.close()
+
+
+class ReadingPeer(StalledPeer):
+    """A browser that sends `messages` at once and reads everything (its replies' times)."""
+
+    def __init__(self, messages: list[str]) -> None:
+        super().__init__(messages)
+        self.reply_times: list[float] = []
+
+    async def send_json(self, data: dict) -> None:
+        self.reply_times.append(time.monotonic())
+
+
+def test_a_message_flood_is_paced_per_connection(tmp_path):
+    """600 pings at once from one connection, 100 messages/s allowed (bursts of 200): the
+    last pong comes >= 4 s later, so a flood costs the event loop 100 messages a second,
+    not all of them at once. Old code answered all 600 at once."""
+    from server.live.context import LiveContext
+    from server.live.session import LiveSession
+    from studies.protocol import parse_protocol
+
+    settings = Settings(
+        db_url=f"sqlite:///{tmp_path / 'r.db'}",
+        token=TOKEN,
+        runs_dir=tmp_path,
+        finetune_process=False,
+        max_messages_per_s=100.0,
+        max_outbox=1000,
+    )
+    ctx = LiveContext(settings)
+    try:
+        proto = parse_protocol(PROTOCOL)
+        ref, _ = ctx.records.register_participant(
+            ctx.records.create_study("flood", proto), "P01", proto
+        )
+        session = LiveSession(ctx, ref, proto)
+        peer = ReadingPeer([json.dumps({"type": "ping", "t": i}) for i in range(600)])
+
+        async def go() -> None:
+            task = asyncio.ensure_future(session.run(peer))
+            t0 = time.monotonic()
+            while len(peer.reply_times) < 602 and time.monotonic() - t0 < 30:  # + welcome, progress
+                await asyncio.sleep(0.05)
+            await peer.close()
+            await asyncio.wait_for(task, 10)
+
+        asyncio.run(go())
+        assert len(peer.reply_times) >= 602
+        spread = peer.reply_times[-1] - peer.reply_times[0]
+        assert spread >= 3.5, spread
     finally:
         ctx.close()

@@ -220,7 +220,21 @@ class LiveSession:
                 await asyncio.wait_for(done.wait(), 5.0)
 
     async def _receive_loop(self, ws: WebSocket) -> None:
+        # A token bucket paces how fast one connection's messages are handled (a page sends
+        # ~15 frames and a few texts a second): a flood waits here, in TCP backpressure, and
+        # cannot take the event loop's time from the other participants.
+        rate = float(getattr(self.ctx.settings, "max_messages_per_s", 200.0))
+        if self.clock.client:  # deterministic replay (a local tool) runs as fast as it can
+            rate = float("inf")
+        burst, tokens, last = 2.0 * rate, 2.0 * rate, time.monotonic()
         while True:
+            now = time.monotonic()
+            tokens = min(burst, tokens + (now - last) * rate)
+            last = now
+            if tokens < 1.0 and rate != float("inf"):
+                await asyncio.sleep((1.0 - tokens) / rate)
+                continue
+            tokens -= 1.0
             try:
                 msg = await ws.receive()
             except (WebSocketDisconnect, RuntimeError):
