@@ -96,18 +96,7 @@ def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
                 }
             )
             n_steps += int(e.length)
-            for t in range(e.length):
-                sw.writerow(
-                    [
-                        m["episode_id"],
-                        t,
-                        *(f"{v:.7g}" for v in e.states[t][:2]),
-                        *(f"{v:.7g}" for v in e.next_states[t][:2]),
-                        int(e.actions[t]),
-                        f"{e.rewards[t]:.7g}",
-                        *(f"{v:.7g}" for v in e.commands[t]),
-                    ]
-                )
+            _write_steps(text, m["episode_id"], e)
             if m.get("status") == "complete":
                 complete.append(e)
         if not header_done:
@@ -176,6 +165,25 @@ def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
             TrajectoryDataset.from_episodes(complete).save_npz(f)
     with z.open("calibrations.npz", "w", force_zip64=True) as f:
         np.savez_compressed(f, **cal_arrays)
+
+
+def _write_steps(text: Any, episode_id: int, e: Any) -> None:
+    """The episode's rows of steps.csv: one %-format per row over a float64 block (the
+    float32 values exactly, formatted as f"{v:.7g}" would: both are C printf %.7g)."""
+    n = int(e.length)
+    if n == 0:
+        return
+    cd = int(e.commands.shape[1])
+    block = np.empty((n, 8 + cd), np.float64)
+    block[:, 0] = episode_id
+    block[:, 1] = np.arange(n)
+    block[:, 2:4] = np.asarray(e.states, np.float64)[:, :2]
+    block[:, 4:6] = np.asarray(e.next_states, np.float64)[:, :2]
+    block[:, 6] = np.asarray(e.actions)
+    block[:, 7] = np.asarray(e.rewards, np.float64)
+    block[:, 8:] = np.asarray(e.commands, np.float64)
+    fmt = "%d,%d," + ",".join(["%.7g"] * 4) + ",%d,%.7g" + ",%.7g" * cd + "\r\n"
+    text.write("".join(fmt % tuple(row) for row in block.tolist()))
 
 
 def _steps_header(sw: Any, cd: int) -> None:
