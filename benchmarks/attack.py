@@ -200,8 +200,9 @@ async def not_reading(url: str) -> tuple[float, str]:
     hello = json.dumps({"type": "hello"})
     sent = 0
     try:
-        for sent in range(1, 20_001):
+        while sent < 20_000:
             await asyncio.wait_for(ws.send(hello), 15)
+            sent += 1
         await asyncio.sleep(1.0)
         outcome = "still open after 20000 sends"
     except websockets.ConnectionClosed as e:
@@ -231,7 +232,9 @@ def body_before_token(port: int) -> tuple[float, str]:
         except TimeoutError:
             answers.append("no answer in 10 s")
         s.close()
-    return time.perf_counter() - t0, f"{answers.count('HTTP/1.1 401 Unauthorized')}/50 got 401"
+    n401 = answers.count("HTTP/1.1 401 Unauthorized")
+    n429 = answers.count("HTTP/1.1 429 Too Many Requests")
+    return time.perf_counter() - t0, f"{n401} x 401, {n429} x 429 (past 20 failures a minute)"
 
 
 def big_body(base_url: str, token: str) -> tuple[float, str]:
