@@ -16,7 +16,7 @@ from starlette.background import BackgroundTask
 
 from server.auth import get_ctx, require_experimenter
 from server.live.context import LiveContext
-from server.routers.export import write_study_zip
+from server.routers.export import export_in_child
 from studies.protocol import (
     ProtocolError,
     available_protocols,
@@ -256,7 +256,7 @@ async def export_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> Re
         s = await loop.run_in_executor(ctx.export_pool, ctx.records.study, study_id)
         if s is None:
             raise HTTPException(404, detail=f"no study with id {study_id}")
-        await loop.run_in_executor(ctx.export_pool, write_study_zip, ctx, study_id, path)
+        await loop.run_in_executor(ctx.export_pool, export_in_child, ctx.store.url, study_id, path)
     except BaseException:
         path.unlink(missing_ok=True)
         raise

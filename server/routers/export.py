@@ -8,8 +8,13 @@ calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (
 surveys.csv        one row per answer
 
 The zip is written to a file as the episodes stream from the store (no CSV text or zip
-bytes held in memory), on the export thread, not the db thread the live sessions write
-through; the router runs one export at a time and streams the file back.
+bytes held in memory), by a child process with its own store connection (`export_in_child`:
+formatting 30 000 steps is seconds of CPU that would hold the server's GIL, and its memory
+is given back when the child exits); the router runs one export at a time, waits for it on
+the export thread (never the db thread the live sessions write through), and streams the
+file back.
+
+    ORBIT_EXPORT_DB_URL=sqlite:///orbit.db python -m server.routers.export --study-id 1 --out x.zip
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import csv
 import io
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -52,6 +59,51 @@ def write_study_zip(ctx: Any, study_id: int, out: Path) -> None:
     """Blocking: write the study's rows as a zip archive to `out`, streaming the steps."""
     with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
         _write_zip(ctx, study_id, z)
+
+
+DB_URL_ENV = "ORBIT_EXPORT_DB_URL"
+"""The export child's database URL (the environment, not argv: it may hold a password)."""
+
+
+def export_in_child(db_url: str, study_id: int, out: Path, timeout_s: float = 3600.0) -> None:
+    """Blocking: write the export zip with `python -m server.routers.export` (a nice'd child
+    process). Raises RuntimeError with the child's last output line when it fails."""
+    cmd = [sys.executable, "-m", "server.routers.export", "--study-id", str(study_id)]
+    cmd += ["--out", str(out)]
+    if os.name == "posix" and Path("/usr/bin/nice").exists():
+        cmd = ["/usr/bin/nice", "-n", "5", *cmd]
+    res = subprocess.run(
+        cmd,
+        env={**os.environ, DB_URL_ENV: db_url},
+        cwd=Path(__file__).resolve().parents[2],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    if res.returncode != 0:
+        last = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"export failed ({res.returncode}): {last[0][:300]}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    from types import SimpleNamespace
+
+    from server.live.records import StudyRecords
+    from server.store import EpisodeStore
+
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--study-id", type=int, required=True)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    url = os.environ.get(DB_URL_ENV)
+    if not url:
+        ap.error(f"set {DB_URL_ENV}")
+    with EpisodeStore(url) as store:
+        write_study_zip(
+            SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)
+        )
+    return 0
 
 
 def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
@@ -191,3 +243,7 @@ def _steps_header(sw: Any, cd: int) -> None:
         ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
         + [f"x{i}" for i in range(cd)]
     )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
