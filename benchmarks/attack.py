@@ -6,7 +6,9 @@ Starts `orbit serve` (child process, temp SQLite file, 127.0.0.1 only), register
 and participants, then runs each attack in turn while a probe thread calls /healthz every
 20 ms and samples the server's resident memory (/proc/PID/status). Per attack: the time
 until the server answered it, the worst /healthz latency while it ran, and the server's
-memory growth (peak during the attack minus before it). Bounded: fixed counts and sizes,
+memory growth (peak during the attack minus before it, children included). A second probe
+calls a plain `python -m http.server` at the same time: its worst latency is what the
+machine's own load (other jobs on the same cores) adds. Bounded: fixed counts and sizes,
 loopback only, stops by itself (about a minute). At the end the server log is searched
 for every participant secret and the token.
 """
@@ -59,11 +61,17 @@ def rss_kb(pid: int) -> int:
 
 
 def _children(pid: int) -> list[int]:
+    """Child processes of every thread of `pid` (the export child is started by a thread)."""
+    out: list[int] = []
     try:
-        kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
     except OSError:
-        return []
-    out = [int(k) for k in kids]
+        return out
+    for task in tasks:
+        try:
+            out += [int(k) for k in (task / "children").read_text().split()]
+        except OSError:
+            pass
     for k in list(out):
         out += _children(k)
     return out
@@ -344,6 +352,19 @@ def main() -> None:
     srv.start()
     probe = Probe(srv.base_url, srv.proc.pid)
     probe.start()
+    import subprocess
+
+    from server.recording.serving import free_port
+
+    cport = free_port()
+    control = subprocess.Popen(
+        [sys.executable, "-m", "http.server", str(cport), "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    time.sleep(1.0)
+    control_probe = Probe(f"http://127.0.0.1:{cport}", control.pid)
+    control_probe.start()
     results: list[dict[str, Any]] = []
     secrets_seen = [seeded["secret"]]
     try:
@@ -358,22 +379,26 @@ def main() -> None:
         def run(name: str, fn: Any, *args: Any) -> None:
             time.sleep(0.3)
             probe.window()  # the figures from here on belong to this attack
+            control_probe.window()
             before = rss_kb(srv.proc.pid)
             out = asyncio.run(fn(*args)) if asyncio.iscoroutinefunction(fn) else fn(*args)
             time.sleep(0.2)
             w = probe.window()
+            c = control_probe.window()
             dt, what = out
             row = {
                 "attack": name,
                 "answered_s": round(dt, 4),
                 "answer": what,
                 **w,
+                "control_worst_ms": c["healthz_worst_ms"],
                 "rss_growth_mb": round(max(0.0, (w["rss_peak_mb"] or 0) - before / 1024), 1),
             }
             results.append(row)
             print(
                 f"{name:26s} answered in {dt * 1000:9.1f} ms | healthz worst "
-                f"{w['healthz_worst_ms']:7.1f} ms (p50 {w['healthz_p50_ms']}) | memory "
+                f"{w['healthz_worst_ms']:7.1f} ms (p50 {w['healthz_p50_ms']}, plain server "
+                f"{c['healthz_worst_ms']}) | memory "
                 f"+{row['rss_growth_mb']:6.1f} MB | {what}",
                 flush=True,
             )
@@ -404,6 +429,8 @@ def main() -> None:
         )
     finally:
         probe.stop()
+        control_probe.stop()
+        control.terminate()
         srv.stop()
     log = log_path.read_text(errors="replace")
     leaks = {
