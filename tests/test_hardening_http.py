@@ -115,29 +115,30 @@ def test_failed_tokens_are_slowed_and_rate_bounded_but_never_lock_out(tmp_path):
         port=0,
         token=TOKEN,
         runs_dir=tmp_path,
-        auth_failure_delay_s=0.1,
+        auth_failure_delay_s=0.25,
     )
     with ServerThread(settings) as srv:
 
-        async def guesses(n: int) -> tuple[list[int], float]:
-            async with httpx.AsyncClient(base_url=srv.base_url, timeout=30) as http:
-                t0 = time.monotonic()
-                rs = await asyncio.gather(
-                    *(
-                        http.get("/api/studies", headers={"Authorization": f"Bearer x{i}"})
-                        for i in range(n)
-                    )
-                )
-                return [r.status_code for r in rs], time.monotonic() - t0
+        async def timed(http: httpx.AsyncClient, token: str) -> tuple[int, float]:
+            r = await http.get("/api/studies", headers={"Authorization": f"Bearer {token}"})
+            return r.status_code, time.monotonic()
 
-        # 24 guesses at once: at most 4 answered per 0.1 s, so >= 0.5 s in all
-        codes, dt = asyncio.run(guesses(24))
-        assert sorted(codes) == [401] * 20 + [429] * 4, codes
-        assert dt >= 0.5
-        # the right token is never slowed or refused (no lock-out by guessing)
-        t0 = time.monotonic()
-        assert httpx.get(srv.base_url + "/api/studies", headers=AUTH).status_code == 200
-        assert time.monotonic() - t0 < 0.5
+        async def burst(tokens: list[str]) -> tuple[list[tuple[int, float]], float]:
+            async with httpx.AsyncClient(base_url=srv.base_url, timeout=60) as http:
+                t0 = time.monotonic()
+                return list(await asyncio.gather(*(timed(http, t) for t in tokens))), t0
+
+        # 24 guesses at once: at most 4 answered per 0.25 s, so >= 1.5 s in all; past 20 a
+        # minute from one address they are told 429 (after the same wait)
+        res, t0 = asyncio.run(burst([f"x{i}" for i in range(24)]))
+        assert sorted(c for c, _ in res) == [401] * 20 + [429] * 4, res
+        assert max(t for _, t in res) - t0 >= 1.5
+        # 12 more guesses and the right token at once: the right one is neither refused nor
+        # queued behind them (they need >= 0.75 s; it is answered before the last of them)
+        res, _ = asyncio.run(burst([f"y{i}" for i in range(12)] + [TOKEN]))
+        right_code, right_t = res[-1]
+        assert right_code == 200
+        assert right_t < max(t for _, t in res[:-1])
 
 
 def test_short_token_refused():
