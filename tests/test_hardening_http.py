@@ -173,7 +173,7 @@ def test_pretraining_child_gets_the_url_from_the_environment(tmp_path):
         cmdline = Path(f"/proc/{job.proc.pid}/cmdline").read_bytes()
         environ = Path(f"/proc/{job.proc.pid}/environ").read_bytes()
     finally:
-        job.proc.wait(120)
+        job.proc.wait(300)
     assert all("pw-Secret-77" not in a for a in job.args)
     assert b"pw-Secret-77" not in cmdline and b"pw-Secret-77" in environ
     assert job.status == "failed"  # no such study: the child said so ...

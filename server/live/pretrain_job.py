@@ -36,14 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     if not db_url:
         ap.error(f"give --db or set {DB_URL_ENV}")
 
-    import torch
-
-    from interface.orbit.config import make_config
-    from interface.orbit.pretrain import pretrain
     from server.live.records import StudyRecords
     from server.store import EpisodeStore, redacted_url
 
-    torch.set_num_threads(1)
+    # torch (seconds to import) only once the data is there: a wrong study fails fast
     shown = redacted_url(db_url)
     with EpisodeStore(db_url) as store:
         records = StudyRecords(store)
@@ -58,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
         ]
         data = store.load_dataset("nav", session_ids=sids)
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
+    import torch
+
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+
+    torch.set_num_threads(1)
     cfg = make_config("nav", "orbit", a.scale)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
