@@ -6,6 +6,7 @@ PostgreSQL (ORBIT_TEST_POSTGRES_URL, which CI sets)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 import uuid
 
@@ -93,7 +94,8 @@ def test_two_servers_on_one_postgres_keep_each_others_episodes(tmp_path, pg_sche
     b = ServerProcess(
         pg_schema_url, tmp_path / "b", TOKEN, extra=lease, log_path=tmp_path / "b.log"
     )
-    with a:
+    with contextlib.ExitStack() as cleanup, a:
+        cleanup.callback(b.stop)  # B is started inside; stopped even when an assert fails
 
         async def first_part() -> tuple[str, list]:
             reg = await register_participant(a.base_url, TOKEN, "shared", PROTOCOL)
@@ -149,4 +151,3 @@ def test_two_servers_on_one_postgres_keep_each_others_episodes(tmp_path, pg_sche
         assert len(opened) == 1
         assert row["status"] == "aborted"
         assert "lease" in row["meta"]["abort_reason"]
-    b.stop()
