@@ -92,7 +92,8 @@ def test_token_in_the_url_is_not_accepted(server):
     assert (
         httpx.get(server.base_url + f"/api/studies/{sid}/export?token={TOKEN}").status_code == 401
     )
-    r = httpx.get(server.base_url + f"/api/studies/{sid}/export", headers=AUTH)
+    # the export runs in a child process: allow for its start-up on a loaded machine
+    r = httpx.get(server.base_url + f"/api/studies/{sid}/export", headers=AUTH, timeout=120)
     assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
 
 

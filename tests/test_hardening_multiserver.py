@@ -119,7 +119,7 @@ def test_two_servers_on_one_postgres_keep_each_others_episodes(tmp_path, pg_sche
             # A goes on recording it to the end
             p = ScriptedParticipant(client, GazeActor(), fps=20)
             p._cursor = 0
-            stats = await p.run(max_episodes=1, deadline=time.monotonic() + 60)
+            stats = await p.run(max_episodes=1, deadline=time.monotonic() + 180)
             await client.close()
             return {"open_id": open_rows[0]["id"], "ends": stats.episodes, "errors": stats.errors}
 
@@ -138,7 +138,7 @@ def test_two_servers_on_one_postgres_keep_each_others_episodes(tmp_path, pg_sche
             await p.run(stop_on=lambda m: m.get("type") == "state")
             opened = [r for r in _episodes(pg_schema_url) if r["status"] == "open"]
             await asyncio.to_thread(a.kill9)  # the participant is still connected
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 60  # ttl 3 s, sweep every 1 s: margin for load
             while time.monotonic() < deadline:
                 row = {r["id"]: r for r in _episodes(pg_schema_url)}[opened[0]["id"]]
                 if row["status"] != "open":
