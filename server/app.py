@@ -14,7 +14,6 @@ import functools
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI
@@ -28,8 +27,8 @@ from server.live.registry import LiveRegistry
 from server.routers import experimenter, participant
 from server.security import EdgeGuard, install_log_redaction
 from server.settings import Settings
+from web import WEB_DIR
 
-WEB_DIR = Path(__file__).resolve().parents[1] / "web"
 log = logging.getLogger("orbit.server")
 
 
@@ -133,6 +132,10 @@ def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = 
     @app.get("/", include_in_schema=False)
     async def experimenter_page() -> FileResponse:
         return FileResponse(WEB_DIR / "experimenter.html", headers={"Cache-Control": "no-store"})
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    async def favicon() -> FileResponse:  # browsers ask for it whatever the pages say
+        return FileResponse(WEB_DIR / "favicon.svg", media_type="image/svg+xml")
 
     app.mount("/static", StaticFiles(directory=WEB_DIR), name="static")
     return app

@@ -36,12 +36,16 @@ class Settings:
     """Per-participant fine-tuned checkpoints, pretraining jobs and exports go under here."""
     protocol_dir: Path = PROTOCOL_DIR
     """Where protocol files are looked up by name."""
+    extra_protocol_dirs: list[Path] = field(default_factory=list)
+    """More protocol folders (`orbit serve --protocols DIR`), searched after protocol_dir: a
+    lab keeps its own protocols outside the source tree."""
     control_hz: float = DEFAULT_CONTROL_HZ
     """Fixed control-loop rate (steps per second), decoupled from the frame rate."""
     featurizer: str = "appearance"
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
-    """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's cores)."""
+    """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's
+    cores)."""
     inline_ticks: bool = True
     """Run each control tick (interface.act + env step, ~0.1-1 ms) on the event loop instead of
     the control thread (measured in benchmarks/bench_server.py)."""
@@ -49,7 +53,8 @@ class Settings:
     """Threads that wait on ORBIT fine-tuning updates and load policies."""
     finetune_process: bool = True
     """Run fine-tuning in a separate low-priority process (no GIL shared with the frame loop);
-    False runs it in a thread of this process (simpler to debug, but slows frames; see the bench)."""
+    False runs it in a thread of this process (simpler to debug, but slows frames; see the
+    bench)."""
     finetune_priority: str = "idle"
     """That process's CPU priority: "idle" (Linux SCHED_IDLE: it only gets cores the live loop
     leaves free) or a nice value like "10" (when other CPU jobs share the machine and would
@@ -90,7 +95,8 @@ class Settings:
     """torch intra-op threads in the server process (2 shared cores: more only oversubscribes)."""
     control_clock: str = "wall"
     """wall: the control loop ticks at control_hz by itself (live). client: the client sets the
-    time and sends the ticks, frames are processed in order (deterministic replay, `orbit replay`)."""
+    time and sends the ticks, frames are processed in order (deterministic replay, `orbit
+    replay`)."""
     record_frames: bool = False
     """Record every session's raw JPEG frames + timing (server/recording; personal data, opt-in;
     a protocol can also ask for it with record_frames = true)."""
@@ -110,6 +116,11 @@ class Settings:
     lease_ttl_s: float = 30.0
     """A server renews the leases of its open episodes every third of this; an open
     episode whose lease is older is a crashed server's, and any server aborts it."""
+
+    @property
+    def protocol_dirs(self) -> list[Path]:
+        """Every folder protocols are looked up in by name, in order."""
+        return [self.protocol_dir, *self.extra_protocol_dirs]
 
     def __post_init__(self) -> None:
         if self.control_hz <= 0 or self.control_hz > 60:
@@ -133,6 +144,10 @@ class Settings:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)
         self.protocol_dir = Path(self.protocol_dir)
+        self.extra_protocol_dirs = [Path(d) for d in self.extra_protocol_dirs]
+        for d in self.extra_protocol_dirs:
+            if not d.is_dir():
+                raise ValueError(f"protocol folder not found: {d}")
         if self.ckpt is not None:
             self.ckpt = Path(self.ckpt)
         if self.offline_npz is not None:

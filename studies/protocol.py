@@ -31,6 +31,8 @@ from typing import Literal
 import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from interface.domains.base import MAX_STEPS
+
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 """Where the shipped protocol files live."""
 
@@ -79,6 +81,18 @@ class CalibrationSpec(_Strict):
     """Face frames (with features) recorded per target."""
     settle_s: float = Field(1.0, ge=0.0, le=10.0)
     """Seconds after a target appears before frames count (time to move the eyes)."""
+    validation: tuple[Direction, ...] = ()
+    """Validation targets shown after the calibration targets (as jsPsych/WebGazer studies do):
+    their frames are decoded by the freshly fitted estimator, never fitted on, and the share
+    decoded to the right direction is the calibration's accuracy (stored with it)."""
+    validation_frames: int | None = Field(None, ge=1, le=500)
+    """Frames per validation target (default: frames_per_target)."""
+    min_accuracy: float | None = Field(None, ge=0.0, le=1.0)
+    """Below this validation accuracy the calibration is stored as rejected and the participant
+    is asked to calibrate again (None: any accuracy is accepted)."""
+    stall_timeout_s: float = Field(30.0, ge=1.0, le=600.0)
+    """The participant page cancels a calibration in which no frame counted for this long
+    (no camera, no face) and says why, instead of waiting forever."""
 
     @field_validator("directions")
     @classmethod
@@ -87,14 +101,27 @@ class CalibrationSpec(_Strict):
             raise ValueError("directions must be at least 2 distinct targets")
         return v
 
+    @model_validator(mode="after")
+    def _threshold_needs_validation(self) -> CalibrationSpec:
+        if self.min_accuracy is not None and not self.validation:
+            raise ValueError("min_accuracy needs validation targets (calibration.validation)")
+        return self
+
 
 class RewardSpec(_Strict):
     """Where the binary success label comes from."""
 
     mode: Literal["auto", "key"] = "auto"
-    """auto: goal reached (the paper automates it); key: the participant presses `key` on success."""
+    """auto: goal reached (the paper automates it); key: the participant presses `key` on
+    success."""
     key: str = " "
     """Key (KeyboardEvent.key) the participant presses in `key` mode."""
+
+
+SURVEY_ITEM_LENGTH = 128
+"""Characters of a survey item kept in the store (the width of `survey_responses.item`, which
+tests/test_constants.py checks): the live server and the simulated study cut items to it,
+the analysis matches the protocol's items cut the same way."""
 
 
 class SurveySpec(_Strict):
@@ -150,8 +177,9 @@ class Protocol(_Strict):
     domain: Literal["nav"] = "nav"
     """The live server renders the four-rooms navigation task (the paper's user study)."""
     seed: int = 0
-    """Base seed: goals/start states of episode k of a block come from (seed, participant, block, k)."""
-    max_steps: int = Field(200, ge=1, le=10_000)
+    """Base seed: goals/start states of episode k of a block come from (seed, participant, block,
+    k)."""
+    max_steps: int = Field(MAX_STEPS, ge=1, le=10_000)
     """Episode cut-off (paper: 200)."""
     calibration: CalibrationSpec = CalibrationSpec()
     rewards: RewardSpec = RewardSpec()
@@ -163,7 +191,8 @@ class Protocol(_Strict):
     counterbalance: bool = False
     """Permute the phase order across participants (participant i gets permutation i mod n!)."""
     offline_study: str | None = None
-    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50 batches)."""
+    """Name of the study whose episodes are the offline data for ORBIT fine-tuning (50/50
+    batches)."""
     record_frames: bool = False
     """Keep every session's raw webcam JPEG frames and their arrival times (server/recording,
     docs/recording.md) so it can be replayed. Frames are personal data: off by default (the
@@ -280,8 +309,23 @@ def _read(path: Path) -> dict:
 
 
 def _explain(source: str, err: ValidationError) -> ProtocolError:
-    lines = [f"{source}: invalid protocol ({err.error_count()} problem(s))"]
-    for e in err.errors():
+    errors = err.errors()
+    # A list whose only item is invalid also gets "should have at least 1 item" from pydantic
+    # (the bad item is dropped before the length check): that follows from the item's own
+    # error, so only the item's error is shown.
+    errors = [
+        e
+        for e in errors
+        if not (
+            e["type"] == "too_short"
+            and any(
+                len(o["loc"]) > len(e["loc"]) and tuple(o["loc"][: len(e["loc"])]) == e["loc"]
+                for o in errors
+            )
+        )
+    ]
+    lines = [f"{source}: invalid protocol ({len(errors)} problem(s))"]
+    for e in errors:
         loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
         lines.append(f"  - {loc}: {e['msg']}")
     return ProtocolError("\n".join(lines))
@@ -297,6 +341,44 @@ def parse_protocol(data: dict, source: str = "<protocol>") -> Protocol:
         return Protocol.model_validate(data)
     except ValidationError as e:
         raise _explain(source, e) from None
+
+
+def parse_protocol_text(text: str, fmt: str = "toml", source: str = "<protocol>") -> Protocol:
+    """Validate a protocol given as TOML or JSON text (pasted or uploaded on the experimenter
+    page): the same errors as a file, with `source` in place of the path."""
+    try:
+        if fmt == "toml":
+            data = tomllib.loads(text)
+        elif fmt == "json":
+            data = json.loads(text)
+        else:
+            raise ProtocolError(f"{source}: format must be 'toml' or 'json', got {fmt!r}")
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ProtocolError(f"{source}: not valid {fmt.upper()}: {e}") from e
+    return parse_protocol(data, source=source)
+
+
+def _require_name(name: str) -> None:
+    if not isinstance(name, str) or not re.fullmatch(NAME_PATTERN, name):
+        raise ProtocolError(
+            f"protocol name {str(name)[:40]!r} is not a name (lower-case letters, digits, _; "
+            "at most 64); post the whole protocol document instead of a path"
+        )
+
+
+def find_protocol(name: str, directories: list[Path]) -> Protocol:
+    """Load a protocol by name from the first of `directories` that has it (the shipped folder
+    first, then `orbit serve --protocols DIR` folders). A name only, never a path: a string
+    that is not a name (a path, a name ending in .json/.toml) is refused."""
+    _require_name(name)
+    for d in directories:
+        if name in available_protocols(d):
+            return load_protocol(name, d)
+    known = sorted({n for d in directories for n in available_protocols(d)})
+    where = ", ".join(str(d) for d in directories)
+    raise ProtocolError(
+        f"no protocol named {name!r} in {where} (known: {', '.join(known) or 'none'})"
+    )
 
 
 def load_protocol(name_or_path: str | Path, directory: Path = PROTOCOL_DIR) -> Protocol:
@@ -320,11 +402,7 @@ def load_protocol(name_or_path: str | Path, directory: Path = PROTOCOL_DIR) -> P
 def load_protocol_by_name(name: str, directory: Path = PROTOCOL_DIR) -> Protocol:
     """A protocol from `directory` by its registry name only: a string that is not a name
     (a path, a name ending in .json/.toml) is refused, so callers cannot read other files."""
-    if not isinstance(name, str) or not re.fullmatch(NAME_PATTERN, name):
-        raise ProtocolError(
-            f"protocol name {str(name)[:40]!r} is not a name (lower-case letters, digits, _; "
-            "at most 64); post the whole protocol document instead of a path"
-        )
+    _require_name(name)
     return load_protocol(name, directory)
 
 

@@ -4,8 +4,8 @@ Paper (appendix, Environments): 4-D state = end-effector xy and puck xy,
 normalised to [-1, 1]; puck and effector both reset to the centre of a
 rectangle whose 4 corners are the possible puck goals; 8 discrete actions
 (unit velocities in the 4 cardinal and 4 diagonal directions); 200 steps.
-The paper ran MuJoCo's Sawyer; DESIGN.md allows a planar kinematic pusher,
-which is what this is (no physics engine, no momentum, no friction model).
+The paper ran MuJoCo's Sawyer; a planar kinematic pusher keeps the task's structure
+(docs/design.md, deviations): no physics engine, no momentum, no friction model.
 
 Our choices (the paper gives none of these numbers):
 - The effector is a point; the puck a disc of radius PUCK_RADIUS = 0.1.
@@ -29,12 +29,11 @@ from typing import Any
 
 import numpy as np
 
-from interface.domains.base import BatchDomain, SingleFromBatch
+from interface.domains.base import MAX_STEPS, BatchDomain, SingleFromBatch
 
 PUCK_RADIUS = 0.1
 EFFECTOR_STEP = 0.05
 SUCCESS_RADIUS = 0.1
-MAX_STEPS = 200
 GOALS = np.array([[0.6, 0.4], [-0.6, 0.4], [-0.6, -0.4], [0.6, -0.4]], dtype=np.float64)
 """(4, 2) puck goals: corners of a rectangle, counter-clockwise from top right."""
 _ANG = 2 * np.pi * np.arange(8) / 8
@@ -53,7 +52,8 @@ def _normalize(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def push(
     effector: np.ndarray, puck: np.ndarray, velocity: np.ndarray, step: float = EFFECTOR_STEP
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Kinematic push: move effectors (n, 2) by step * velocity (n, 2, unit); returns (effector, puck)."""
+    """Kinematic push: move effectors (n, 2) by step * velocity (n, 2, unit); returns (effector,
+    puck)."""
     e0 = np.asarray(effector, dtype=np.float64)
     p = np.array(puck, dtype=np.float64, copy=True)
     e = np.clip(e0 + step * velocity, -1.0, 1.0)

@@ -1,6 +1,7 @@
 """Regenerate every figure in results/directional/ (JSON per measurement + RESULTS.md).
 
-Run from the repository root:  OMP_NUM_THREADS=1 .venv/bin/python results/directional/make_results.py
+Run from the repository root:  OMP_NUM_THREADS=1 .venv/bin/python
+results/directional/make_results.py
 Each JSON is exactly what `orbit evaluate ... --json` prints for the command stored in it.
 """
 
@@ -13,10 +14,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from interface.users import list_participants  # noqa: E402
 from server.cli.collect import run_evaluation  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
 SEEDS = [0, 1, 2]
+VAL = "validation"  # these files were made before the test stream existed: their draws, and the
+# step-length sweep that chose the domain, are the validation stream (interface/streams.py)
 
 
 def save(name: str, command: str, res: dict) -> dict:
@@ -54,41 +58,50 @@ def main() -> None:
     seeds = " ".join(f"--seed {s}" for s in SEEDS)
     nav = save(
         "nav_directional",
-        f"orbit evaluate --interface directional --domain nav --episodes 500 {seeds} --json",
-        run_evaluation("nav", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain nav --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("nav", "directional", 500, SEEDS, stream=VAL),
     )
     nav10 = save(
         "nav_directional_10seeds",
         "orbit evaluate --interface directional --domain nav --episodes 500 "
         + " ".join(f"--seed {s}" for s in range(10))
-        + " --json",
-        run_evaluation("nav", "directional", 500, list(range(10))),
+        + " --stream validation --json",
+        run_evaluation("nav", "directional", 500, list(range(10)), stream=VAL),
     )
     recorded = {}
-    for p in range(8):
+    for p in list_participants():
         recorded[p] = save(
             f"nav_recorded_P{p}",
-            f"orbit evaluate --interface directional --domain nav --user recorded --participant {p} "
-            f"--episodes 500 {seeds} --json",
-            run_evaluation("nav", "directional", 500, SEEDS, user="recorded", participant=p),
+            "orbit evaluate --interface directional --domain nav --user recorded --participant "
+            f"{p} "
+            f"--episodes 500 "
+            f"{seeds} --stream validation --json",
+            run_evaluation(
+                "nav", "directional", 500, SEEDS, user="recorded", participant=p, stream=VAL
+            ),
         )
     pushing = save(
         "pushing_directional",
-        f"orbit evaluate --interface directional --domain pushing --episodes 500 {seeds} --json",
-        run_evaluation("pushing", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain pushing --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("pushing", "directional", 500, SEEDS, stream=VAL),
     )
     pushing_rec = {}
-    for p in range(8):
+    for p in list_participants():
         pushing_rec[p] = save(
             f"pushing_recorded_P{p}",
             f"orbit evaluate --interface directional --domain pushing --user recorded "
-            f"--participant {p} --episodes 100 --seed 0 --json",
-            run_evaluation("pushing", "directional", 100, [0], user="recorded", participant=p),
+            f"--participant {p} --episodes 100 --seed 0 --stream validation --json",
+            run_evaluation(
+                "pushing", "directional", 100, [0], user="recorded", participant=p, stream=VAL
+            ),
         )
     lander = save(
         "lander_directional",
-        f"orbit evaluate --interface directional --domain lander --episodes 500 {seeds} --json",
-        run_evaluation("lander", "directional", 500, SEEDS),
+        f"orbit evaluate --interface directional --domain lander --episodes 500 "
+        f"{seeds} --stream validation --json",
+        run_evaluation("lander", "directional", 500, SEEDS, stream=VAL),
     )
     # The sweep that chose the navigation step length and success radius (10 seeds x 500).
     sweep = []
@@ -100,6 +113,7 @@ def main() -> None:
                 500,
                 list(range(10)),
                 domain_kw={"step_length": step, "success_radius": radius},
+                stream=VAL,
             )
             sweep.append(
                 {
@@ -110,7 +124,8 @@ def main() -> None:
                 }
             )
             print(
-                f"sweep step {step} radius {radius}: {r['success_rate']:.3f} {r['mean_length']:.1f}",
+                f"sweep step {step} radius {radius}: {r['success_rate']:.3f} "
+                f"{r['mean_length']:.1f}",
                 flush=True,
             )
     # Selection rule: squared distance to the paper in units of the paper's std over seeds.
@@ -124,9 +139,11 @@ def main() -> None:
     (OUT / "nav_tuning.json").write_text(
         json.dumps(
             {
-                "what": "directional interface, simulated user (sigma 1, lag 0.75, 10 calibration samples/direction), "
+                "what": "directional interface, simulated user (sigma 1, lag 0.75, "
+                "10 calibration samples/direction), "
                 "500 episodes x seeds 0..9 per cell",
-                "rule": "minimise ((success% - 79.9) / 5.8)^2 + ((mean_length - 98) / 8)^2 (paper value and std)",
+                "rule": "minimise ((success% - 79.9) / 5.8)^2 + ((mean_length - 98) / 8)^2 "
+                "(paper value and std)",
                 "best": best,
                 "in_code": {"step_length": STEP_LENGTH, "success_radius": SUCCESS_RADIUS},
                 "paper": {"success_rate": 0.799, "mean_length": 98},
@@ -154,7 +171,8 @@ def main() -> None:
         "# Directional interface: measured figures",
         "",
         "Generated by `results/directional/make_results.py` (do not edit by hand). "
-        "± is the std over seeds (per seed: new simulated person / new calibration draw / new episodes). "
+        "± is the std over seeds (per seed: new simulated person / new calibration draw / new "
+        "episodes). "
         "Mean length counts timeouts as 200 steps.",
         "",
         "| setting | success % | mean length | paper |",
@@ -189,7 +207,8 @@ def main() -> None:
         ),
         "",
         f"Navigation tuning (nav_tuning.json): best cell step {best['step_length']}, radius "
-        f"{best['success_radius']} ({100 * best['success_rate']:.1f} %, {best['mean_length']:.1f} steps over 10 seeds); "
+        f"{best['success_radius']} ({100 * best['success_rate']:.1f} %, {best['mean_length']:.1f} "
+        "steps over 10 seeds); "
         f"in code: step {STEP_LENGTH}, radius {SUCCESS_RADIUS}.",
         "",
         f"Speed: one batched rollout of 500 nav episodes ({rollout_steps} steps) takes "

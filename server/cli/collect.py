@@ -28,22 +28,27 @@ class CollectConfig:
     db: str = "runs/offline.db"
     """Episode store: a SQLite file path or any SQLAlchemy URL. Existing stores are appended to."""
     interfaces: int = 10
-    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20 lander)."""
+    """Number of directional interfaces, each calibrated with its own seed (paper: 10 nav, 20
+    lander)."""
     episodes_per_interface: int = 100
     """Episodes recorded with each interface (paper: 100)."""
     seed: int = 0
     """Interface i uses seed + i for its calibration draws and its episodes."""
-    user: str = "simulated"
-    """"simulated" (the paper's command model) or "recorded" (real X2T gaze features)."""
+    user: str = "scripted"
+    """"ppo" (the paper's PPO simulated user), "scripted" (shortest-path intent; "simulated" is
+    read as this, its old name), both through the paper's command model, or "recorded" (real X2T
+    gaze features)."""
     participants: list[int] = field(default_factory=lambda: [0])
-    """Who the users are, cycled over the interfaces: recorded = X2T participant ids 0..7;
+    """Who the users are, cycled over the interfaces: recorded = participant ids recorded under the
+    gaze data folder (X2T: 0..7);
     simulated = projection seeds (one fixed random 128x2 projection = one simulated person)."""
     samples_per_direction: int | None = None
     """Calibration samples per screen direction; None = the paper's 10 for simulated users,
     20 for recorded people (X2T recorded 20 per target)."""
     gaze_session: str = "offline"
     """Recorded users only: which X2T recording session to replay (offline | default).
-    Offline collection uses the "offline" recording so that "default" stays unseen for evaluation."""
+    Offline collection uses the "offline" recording so that "default" stays unseen for
+    evaluation."""
     batch: int = 500
     """Episodes rolled out in parallel per interface (numpy-batched domain and user)."""
     phase: str = "offline"
@@ -52,20 +57,22 @@ class CollectConfig:
 
 def _make_user(cfg: CollectConfig, participant: int) -> tuple[Any, str]:
     """The user for one interface, and the participant label the store files it under."""
-    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+    from interface.users import RecordedGazeUser
+    from interface.users.simulated import make_simulated_user
 
-    if cfg.user == "simulated":
-        user = SimulatedUser(
-            cfg.domain, paper_command_config(cfg.domain, projection_seed=participant)
-        )
+    if cfg.user in ("simulated", "scripted", "ppo"):
+        intent = "ppo" if cfg.user == "ppo" else "scripted"
+        user = make_simulated_user(cfg.domain, intent, projection_seed=participant)
         c = user.config
-        return user, f"sim-{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
+        tag = "ppo-" if intent == "ppo" else ""  # scripted keeps the labels older stores have
+        label = f"sim-{tag}{cfg.domain}-sigma{c.sigma:g}-lag{c.lag_prob:g}-proj{c.projection_seed}"
+        return user, label
     if cfg.user == "recorded":
         return (
             RecordedGazeUser(cfg.domain, participant, session=cfg.gaze_session),
             f"x2t-P{participant}",
         )
-    raise ValueError(f"--user must be 'simulated' or 'recorded', got {cfg.user!r}")
+    raise ValueError(f"--user must be 'ppo', 'scripted' or 'recorded', got {cfg.user!r}")
 
 
 def _calibrate(cfg: CollectConfig, user: Any, rng: Any) -> tuple[Any, Any, Any, Any]:
@@ -140,7 +147,9 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                 meta={"seed": seed_i, "interface_index": i},
             )
             t1 = time.perf_counter()
-            pid = store.get_or_add_participant(cfg.user, label, meta=user.describe())
+            pid = store.get_or_add_participant(
+                "recorded" if cfg.user == "recorded" else "simulated", label, meta=user.describe()
+            )
             sid = store.start_session(
                 pid,
                 cfg.phase,
@@ -232,10 +241,12 @@ def collect(
         ..., help="Episode store: SQLite file path or SQLAlchemy URL (appended to)."
     ),
     seed: int = typer.Option(0, help="Base seed; interface i uses seed + i."),
-    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    user: str = typer.Option(
+        "scripted", help="ppo (the paper's simulated user) | scripted | recorded (X2T)."
+    ),
     participant: list[int] = typer.Option(
         [0],
-        help="Repeatable. Recorded: X2T participant 0..7; simulated: projection seed. "
+        help="Repeatable. Recorded: participant id (X2T: 0..7); simulated: projection seed. "
         "Cycled over the interfaces.",
     ),
     samples_per_direction: int | None = typer.Option(
@@ -299,17 +310,23 @@ def build_eval_user(
 ) -> Any:
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
-    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`."""
-    from interface.users import RecordedGazeUser, SimulatedUser, paper_command_config
+    Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`.
+    store:<db-url>#<study>/<code>: that study participant's stored gaze (server/store/replay.py)."""
+    from interface.users import RecordedGazeUser
+    from interface.users.simulated import make_simulated_user
+    from server.store.replay import is_store_user, store_user
 
-    if user == "simulated":
+    if is_store_user(user):
+        return store_user(user, domain)
+    if user in ("simulated", "scripted", "ppo"):
         proj = seed if participant is None else participant
-        return SimulatedUser(domain, paper_command_config(domain, projection_seed=proj))
+        intent = "ppo" if user == "ppo" else "scripted"
+        return make_simulated_user(domain, intent, projection_seed=proj)
     if user == "recorded":
         return RecordedGazeUser(
             domain, 0 if participant is None else participant, root=gaze_root, session=gaze_session
         )
-    raise ValueError(f"--user must be 'simulated' or 'recorded', got {user!r}")
+    raise ValueError(f"--user must be 'ppo', 'scripted' or 'recorded', got {user!r}")
 
 
 def build_interface(
@@ -342,25 +359,30 @@ def run_evaluation(
     gaze_root: Path | None = None,
     batch: int = 500,
     domain_kw: dict[str, Any] | None = None,
+    stream: str = "test",
     **interface_options: Any,
 ) -> dict[str, Any]:
     """Evaluate one interface kind over several seeds; per seed a fresh user (simulated:
-    new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds."""
+    new projection), a fresh calibration and fresh episodes. Returns mean and std over seeds.
+    stream: which seeds draw the calibration and the episodes (interface/streams.py)."""
     import numpy as np
 
     from interface.domains import DOMAINS
     from interface.rollout import evaluate
+    from interface.streams import directional_evaluation_seeds
 
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
     if episodes < 1 or not seeds:
         raise ValueError("--episodes must be >= 1 and at least one --seed is needed")
+    from server.store.replay import display_spec, is_store_user
+
     if samples_per_direction is None:  # paper: 10 in simulation, 20 with people
-        samples_per_direction = 20 if user == "recorded" else 10
+        samples_per_direction = 20 if user == "recorded" or is_store_user(user) else 10
     t0 = time.perf_counter()
     per_seed = []
     for seed in seeds:
-        calib_ss, rollout_ss = np.random.SeedSequence(seed).spawn(2)
+        calib_ss, rollout_ss = directional_evaluation_seeds(seed, stream)
         u = build_eval_user(domain, user, seed, participant, gaze_session, gaze_root)
         iface = build_interface(
             interface_kind,
@@ -385,11 +407,12 @@ def run_evaluation(
     return {
         "interface": interface_kind,
         "domain": domain,
-        "user": user,
+        "user": display_spec(user),
         "participant": participant,
         "episodes_per_seed": episodes,
         "seeds": list(seeds),
         "samples_per_direction": samples_per_direction,
+        "stream": stream,
         "domain_kw": domain_kw or {},
         "success_rate": float(sr.mean()),
         "success_rate_std": float(sr.std()),
@@ -405,10 +428,14 @@ def evaluate_cmd(
     domain: str = typer.Option("nav", help="Domain: nav, pushing or lander."),
     episodes: int = typer.Option(500, help="Episodes per seed."),
     seed: list[int] = typer.Option([0], help="Repeatable: --seed 0 --seed 1 --seed 2."),
-    user: str = typer.Option("simulated", help="simulated | recorded (X2T gaze features)."),
+    user: str = typer.Option(
+        "scripted",
+        help="ppo (the paper's simulated user) | scripted | recorded (X2T gaze features) | "
+        "store:<db-url>#<study>/<code> (a participant's stored gaze: server/store/replay.py).",
+    ),
     participant: int | None = typer.Option(
         None,
-        help="Recorded: X2T participant 0..7 (default 0); simulated: projection seed "
+        help="Recorded: participant id (X2T: 0..7, default 0); simulated: projection seed "
         "(default: the evaluation seed).",
     ),
     samples_per_direction: int | None = typer.Option(
@@ -422,6 +449,9 @@ def evaluate_cmd(
         None,
         help="ORBIT checkpoint to evaluate (implies --interface orbit and its domain; a "
         "simulated user then defaults to projection seed 0, the collect default).",
+    ),
+    stream: str = typer.Option(
+        "test", help="test (reported numbers) | validation (for choices): interface/streams.py."
     ),
 ) -> None:
     """Evaluate an interface: success rate and mean episode length (timeouts count 200)."""
@@ -440,7 +470,7 @@ def evaluate_cmd(
             typer.echo(f"orbit evaluate: {e}", err=True)
             raise typer.Exit(2) from e
         interface, opts["ckpt"] = "orbit", ckpt
-        if participant is None and user == "simulated":
+        if participant is None and user in ("simulated", "scripted", "ppo"):
             participant = 0
     try:
         res = run_evaluation(
@@ -453,6 +483,7 @@ def evaluate_cmd(
             samples_per_direction,
             gaze_session,
             batch=batch,
+            stream=stream,
             **opts,
         )
     except (ValueError, FileNotFoundError, CheckpointError) as e:
@@ -466,7 +497,7 @@ def evaluate_cmd(
         typer.echo(json.dumps(res, indent=2))
     else:
         typer.echo(
-            f"{interface} on {domain} ({user}), {episodes} episodes x {len(seed)} seeds: "
+            f"{interface} on {domain} ({res['user']}), {episodes} episodes x {len(seed)} seeds: "
             f"success {res['success_rate']:.3f} +- {res['success_rate_std']:.3f}, "
             f"mean length {res['mean_length']:.1f} +- {res['mean_length_std']:.1f}"
         )

@@ -33,7 +33,8 @@ def register(app: typer.Typer) -> None:
         offline_npz: Path = typer.Option(
             None,
             "--offline-npz",
-            help="Offline dataset (.npz) for fine-tuning when the protocol's offline study is not in --db.",
+            help="Offline dataset (.npz) for fine-tuning when the protocol's offline study "
+            "is not in --db.",
         ),
         runs_dir: Path = typer.Option(
             Path("runs/server"), "--runs-dir", help="Per-participant checkpoints, job logs."
@@ -77,6 +78,12 @@ def register(app: typer.Typer) -> None:
             help="Seconds without a lease renewal after which an open episode counts as its "
             "server's crash and any server sharing the database aborts it.",
         ),
+        protocols: list[Path] = typer.Option(
+            [],
+            "--protocols",
+            help="A folder of protocol files (.toml/.json) offered besides the shipped ones "
+            "(repeatable).",
+        ),
     ) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
@@ -103,6 +110,7 @@ def register(app: typer.Typer) -> None:
                 monitor_host=monitor_host,
                 instance_id=instance_id,
                 lease_ttl_s=lease_ttl,
+                extra_protocol_dirs=list(protocols),
                 **kw,
             )
         except ValueError as e:

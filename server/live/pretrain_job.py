@@ -1,4 +1,5 @@
-"""Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain -> checkpoint.
+"""Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain ->
+checkpoint.
 
     ORBIT_PRETRAIN_DB_URL=sqlite:///orbit.db \
         python -m server.live.pretrain_job --study offline_collection --out ck.pt
@@ -14,6 +15,7 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 DB_URL_ENV = "ORBIT_PRETRAIN_DB_URL"
 
@@ -31,6 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="checkpoint path to write")
     ap.add_argument("--scale", default="paper", help="interface.orbit.config scale preset")
     ap.add_argument("--seed", type=int, default=0)
+    # The live study keeps the tuned preset (fine-tuning without the trust region, beta4 = 0):
+    # with the paper's beta4 = 1 fine-tuning did not adapt to new people (issue 14,
+    # results/diagnostics/finetune). This is what the server ran before presets existed.
+    ap.add_argument("--preset", default="tuned", help="interface.orbit.config preset")
     a = ap.parse_args(argv)
     db_url = a.db or os.environ.get(DB_URL_ENV)
     if not db_url:
@@ -60,10 +66,20 @@ def main(argv: list[str] | None = None) -> int:
     from interface.orbit.pretrain import pretrain
 
     torch.set_num_threads(1)
-    cfg = make_config("nav", "orbit", a.scale)
+    cfg = make_config("nav", "orbit", a.scale, a.preset)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
     agent.save(a.out)
+    # Beside the checkpoint, what it was trained on: the live server takes its offline data for
+    # fine-tuning from the same study when the protocol names none (LiveContext.offline_study).
+    info = {
+        "source_study": a.study,
+        "episodes": data.n_episodes,
+        "steps": data.n_steps,
+        "scale": a.scale,
+        "seed": a.seed,
+    }
+    Path(a.out).with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(json.dumps({"checkpoint": a.out}), flush=True)
     return 0
 

@@ -19,13 +19,11 @@ from typing import Any
 import httpx
 import numpy as np
 
-DIRECTION_VECTORS = {
-    "right": (1.0, 0.0),
-    "top": (0.0, 1.0),
-    "left": (-1.0, 0.0),
-    "bottom": (0.0, -1.0),
-}
-ACTION_DIRECTION = {0: "right", 1: "top", 2: "left", 3: "bottom"}
+from server.live.calibration import TARGET_LABELS, TARGET_POSITIONS
+
+DIRECTION_VECTORS = TARGET_POSITIONS
+"""Where a participant looks for each named direction (screen [-1, 1]^2, y up)."""
+ACTION_DIRECTION = {i: name for name, i in TARGET_LABELS.items()}
 
 
 def ws_url(base_url: str, secret: str) -> str:
@@ -177,7 +175,8 @@ class GazeActor:
     scale: float = 0.55
     quality: int = 60
     variants: int = 4
-    """Distinct sensor-noise seeds per gaze direction (a recording stores each distinct JPEG once)."""
+    """Distinct sensor-noise seeds per gaze direction (a recording stores each distinct JPEG
+    once)."""
     noise: float = 2.0
     _cache: dict = field(default_factory=dict)
     _k: int = 0
@@ -229,7 +228,8 @@ class RunStats:
 
 class ScriptedParticipant:
     """Goes through the protocol like a cooperative person: calibrate when asked, start each
-    episode, look toward the goal, answer surveys. Frames are paced at `fps` (0 = as fast as acks)."""
+    episode, look toward the goal, answer surveys. Frames are paced at `fps` (0 = as fast as
+    acks)."""
 
     def __init__(
         self,

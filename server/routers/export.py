@@ -3,7 +3,9 @@
 study.json         protocol, participants (code, order), sessions, calibrations, counts
 episodes.npz       TrajectoryDataset.save_npz of the complete episodes (what `orbit pretrain` reads)
 episodes.csv       one row per episode (complete and aborted)
-steps.csv          one row per step: episode_id, t, state, next_state, action, reward, command (128)
+steps.csv          one row per step: episode_id, t, state_0..state_{d-1}, next_state_0..,
+                   action, reward, x0..x127 (every state dimension: nav 2 (x, y), pushing 4,
+                   lander 8)
 calibrations.npz   per calibration: features (N,128), targets_xy (N,2), labels (N,)
 surveys.csv        one row per answer
 
@@ -42,6 +44,26 @@ def _csv(rows: list[dict[str, Any]], fields: list[str]) -> str:
     for r in rows:
         w.writerow(r)
     return buf.getvalue()
+
+
+def _empty_dataset(domain: str) -> TrajectoryDataset:
+    """A TrajectoryDataset of zero episodes with the domain's state and command sizes."""
+    from gaze.featurizers import FEATURE_DIM
+    from interface.domains import make_domain
+
+    sd = int(np.asarray(make_domain(domain).reset(np.random.default_rng(0))).shape[-1])
+    return TrajectoryDataset(
+        domain=domain,
+        states=np.zeros((0, 0, sd), np.float32),
+        next_states=np.zeros((0, 0, sd), np.float32),
+        commands=np.zeros((0, 0, FEATURE_DIM), np.float32),
+        actions=np.zeros((0, 0), np.int64),
+        rewards=np.zeros((0, 0), np.float32),
+        lengths=np.zeros(0, np.int64),
+        success=np.zeros(0, bool),
+        goals=np.zeros(0, np.int64),
+        meta=[],
+    )
 
 
 def export_study_zip(ctx: Any, study_id: int) -> bytes:
@@ -127,7 +149,8 @@ def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
         episodes = store.iter_episodes(None, session_ids=sids, status=None) if sids else iter(())
         for e in episodes:
             if not header_done:
-                _steps_header(sw, e.commands.shape[1])
+                # A study has one domain, so the first episode's sizes fit every row.
+                _steps_header(sw, e.states.shape[1], e.commands.shape[1])
                 header_done = True
             m = e.meta
             ep_rows.append(
@@ -152,7 +175,7 @@ def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
             if m.get("status") == "complete":
                 complete.append(e)
         if not header_done:
-            _steps_header(sw, 128)
+            _steps_header(sw, 2, 128)
         text.flush()
         text.detach()
 
@@ -212,9 +235,11 @@ def _write_zip(ctx: Any, study_id: int, z: zipfile.ZipFile) -> None:
             surveys, ["session_id", "participant", "phase", "item", "value", "text", "created_at"]
         ),
     )
-    if complete:
-        with z.open("episodes.npz", "w", force_zip64=True) as f:
+    with z.open("episodes.npz", "w", force_zip64=True) as f:
+        if complete:
             TrajectoryDataset.from_episodes(complete).save_npz(f)
+        else:  # always there (the README lists it): the same arrays with zero episodes
+            _empty_dataset(study["protocol"].get("domain", "nav")).save_npz(f)
     with z.open("calibrations.npz", "w", force_zip64=True) as f:
         np.savez_compressed(f, **cal_arrays)
 
@@ -226,21 +251,25 @@ def _write_steps(text: Any, episode_id: int, e: Any) -> None:
     if n == 0:
         return
     cd = int(e.commands.shape[1])
-    block = np.empty((n, 8 + cd), np.float64)
+    sd = int(e.states.shape[1])  # every state dimension (nav 2, pushing 4, lander 8)
+    block = np.empty((n, 4 + 2 * sd + cd), np.float64)
     block[:, 0] = episode_id
     block[:, 1] = np.arange(n)
-    block[:, 2:4] = np.asarray(e.states, np.float64)[:, :2]
-    block[:, 4:6] = np.asarray(e.next_states, np.float64)[:, :2]
-    block[:, 6] = np.asarray(e.actions)
-    block[:, 7] = np.asarray(e.rewards, np.float64)
-    block[:, 8:] = np.asarray(e.commands, np.float64)
-    fmt = "%d,%d," + ",".join(["%.7g"] * 4) + ",%d,%.7g" + ",%.7g" * cd + "\r\n"
+    block[:, 2 : 2 + sd] = np.asarray(e.states, np.float64)[:n]
+    block[:, 2 + sd : 2 + 2 * sd] = np.asarray(e.next_states, np.float64)[:n]
+    block[:, 2 + 2 * sd] = np.asarray(e.actions)[:n]
+    block[:, 3 + 2 * sd] = np.asarray(e.rewards, np.float64)[:n]
+    block[:, 4 + 2 * sd :] = np.asarray(e.commands, np.float64)[:n]
+    fmt = "%d,%d," + ",".join(["%.7g"] * (2 * sd)) + ",%d,%.7g" + ",%.7g" * cd + "\r\n"
     text.write("".join(fmt % tuple(row) for row in block.tolist()))
 
 
-def _steps_header(sw: Any, cd: int) -> None:
+def _steps_header(sw: Any, sd: int, cd: int) -> None:
     sw.writerow(
-        ["episode_id", "t", "state_x", "state_y", "next_x", "next_y", "action", "reward"]
+        ["episode_id", "t"]
+        + [f"state_{i}" for i in range(sd)]
+        + [f"next_state_{i}" for i in range(sd)]
+        + ["action", "reward"]
         + [f"x{i}" for i in range(cd)]
     )
 

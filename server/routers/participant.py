@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from fastapi import APIRouter, Depends, HTTPException, WebSocket
 from fastapi.responses import FileResponse
 
 from server.auth import get_ctx, participant_from_secret, ws_ctx
 from server.live.context import LiveContext
 from server.live.protocol import PROTOCOL_VERSION
+from web import WEB_DIR
 
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 router = APIRouter(tags=["participant"])
+
+
+@router.get("/p", include_in_schema=False)
+@router.get("/p/", include_in_schema=False)
+async def participant_page_without_link() -> FileResponse:
+    """The page itself says that it needs a participant link (instead of raw JSON)."""
+    return FileResponse(WEB_DIR / "participant.html", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/p/{secret}", include_in_schema=False)
