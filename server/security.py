@@ -225,8 +225,23 @@ class RedactSecrets(logging.Filter):
         except Exception:  # a malformed record: leave it to the handler
             return True
         clean = redact(message)
-        if clean != message:
-            record.msg, record.args = clean, None
+        if clean == message:
+            return True
+        # Redact the arguments in place where that suffices: uvicorn's access formatter
+        # unpacks record.args (client, method, path, version, status), so args=None there
+        # turned every redacted access line into a "Logging error" traceback.
+        if isinstance(record.args, tuple):
+            args = tuple(redact(a) if isinstance(a, str) else a for a in record.args)
+            try:
+                ok = redact(str(record.msg)) == str(record.msg) and (
+                    str(record.msg) % args == clean
+                )
+            except Exception:
+                ok = False
+            if ok:
+                record.args = args
+                return True
+        record.msg, record.args = clean, None
         return True
 
 

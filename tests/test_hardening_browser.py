@@ -69,6 +69,9 @@ def test_pages_work_under_the_csp_and_export_downloads_with_a_header(tmp_path):
                 exp.click("#tokenForm button[type=submit]")
                 _until(exp, "document.querySelector('#authState').textContent.includes('accepted')")
                 _until(exp, "document.querySelectorAll('#participants tbody tr').length > 0")
+                # a whole poll done (the pretraining text above the button is filled in before
+                # the live table): a click during that layout shift can miss the button
+                _until(exp, "document.querySelector('#liveStamp').textContent.includes('updated')")
                 with exp.expect_download(timeout=60_000) as dl:
                     exp.click("#btnExport")
                 path = dl.value.path()
