@@ -65,7 +65,9 @@ def test_export_does_not_wait_for_the_db_thread_and_runs_one_at_a_time(tmp_path)
             assert r.status_code == 200
             with zipfile.ZipFile(io.BytesIO(r.content)) as z:
                 rows = list(csv.reader(io.TextIOWrapper(z.open("steps.csv"), "utf-8")))
-                assert len(rows) == 1 + 20 * 30 and len(rows[0]) == 8 + 128
+                # every state dimension (the seeded states have 4): id, t, 4 + 4, action, reward, x
+                assert len(rows) == 1 + 20 * 30 and len(rows[0]) == 4 + 2 * 4 + 128
+                assert rows[0][2:4] == ["state_0", "state_1"] and rows[0][6] == "next_state_0"
                 assert "episodes.npz" in z.namelist()
             db_gate.set()
             # A second export while one runs is refused (429), the first one completes.
