@@ -152,6 +152,19 @@ def zone_of(x: np.ndarray) -> np.ndarray:
     return np.clip(np.searchsorted(ZONE_EDGES, x, side="right") - 1, 0, N_ZONES - 1)
 
 
+def landing_outcome(env: Any, obs: np.ndarray, terminated: bool) -> tuple[bool, bool]:
+    """(crashed, at rest) after a step: out of bounds or hull contact is a crash; legs down and
+    nearly still, or put to sleep by Box2D, is at rest."""
+    crashed = bool(env.game_over or abs(obs[0]) >= 1.0)
+    at_rest = (
+        not crashed
+        and obs[6] > 0
+        and obs[7] > 0
+        and max(abs(obs[2]), abs(obs[3]), abs(obs[5])) < REST_SPEED
+    ) or (not crashed and terminated)  # Box2D put it to sleep: at rest too
+    return crashed, bool(at_rest)
+
+
 class BatchLander(BatchDomain):
     """n FlatLunarLander episodes; Box2D is not vectorisable, so this loops over n envs."""
 
@@ -197,13 +210,7 @@ class BatchLander(BatchDomain):
                     break
             self.obs[i] = obs
             self.steps[i] += 1
-            crashed = bool(env.game_over or abs(obs[0]) >= 1.0)
-            at_rest = (
-                not crashed
-                and obs[6] > 0
-                and obs[7] > 0
-                and max(abs(obs[2]), abs(obs[3]), abs(obs[5])) < REST_SPEED
-            ) or (not crashed and terminated)  # Box2D put it to sleep: at rest too
+            crashed, at_rest = landing_outcome(env, obs, terminated)
             if at_rest:
                 self.landed[i] = True
                 reached[i] = zone_of(np.array([obs[0]]))[0] == self.goals[i]

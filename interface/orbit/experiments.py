@@ -80,11 +80,12 @@ def make_user(domain: str, user: str | None = None, participant: int = 0, sessio
 
     user: "ppo" | "scripted" | "recorded" (None: default_user(domain))."""
     from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user
+    from interface.users.simulated import make_simulated_user, simulated_intent
 
-    user = default_user(domain) if user is None else ("scripted" if user == "simulated" else user)
-    if user in ("ppo", "scripted"):
-        return make_simulated_user(domain, user, projection_seed=participant)
+    user = default_user(domain) if user is None else user
+    intent = simulated_intent(user)
+    if intent is not None:
+        return make_simulated_user(domain, intent, projection_seed=participant)
     if user == "recorded":
         return RecordedGazeUser(domain, participant, session=session)
     raise ValueError(f"user must be one of {USERS}, got {user!r}")

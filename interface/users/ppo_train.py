@@ -209,7 +209,7 @@ class LanderIntentVecEnv(IntentVecEnv):
         return lander_observation(self.obs, self.goals)
 
     def _step_envs(self, actions: np.ndarray):
-        from interface.domains.lander import REST_SPEED, zone_of
+        from interface.domains.lander import landing_outcome, zone_of
 
         n = self.num_envs
         reward, term, success = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool)
@@ -227,11 +227,7 @@ class LanderIntentVecEnv(IntentVecEnv):
             sh = self._shaping(o, int(self.goals[i]))
             r = sh - self.prev_shaping[i] - fuel
             self.prev_shaping[i] = sh
-            crashed = bool(env.game_over or abs(o[0]) >= 1.0)
-            at_rest = not crashed and (
-                terminated
-                or (o[6] > 0 and o[7] > 0 and max(abs(o[2]), abs(o[3]), abs(o[5])) < REST_SPEED)
-            )
+            crashed, at_rest = landing_outcome(env, o, terminated)
             if crashed:
                 r, term[i] = -100.0, True
             elif at_rest:

@@ -92,6 +92,14 @@ SIMULATED_INTENTS = ("ppo", "scripted")
 """Simulated users: "ppo" (the paper's) and "scripted"."""
 
 
+def simulated_intent(kind: str) -> str | None:
+    """The intent a user kind names ("simulated" is the old name of "scripted"), or None when
+    the kind is not a simulated user."""
+    if kind == "simulated":
+        return "scripted"
+    return kind if kind in SIMULATED_INTENTS else None
+
+
 def make_simulated_user(
     domain: str, intent: str = "ppo", projection_seed: int = 0
 ) -> SimulatedUser:

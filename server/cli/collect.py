@@ -58,10 +58,10 @@ class CollectConfig:
 def _make_user(cfg: CollectConfig, participant: int) -> tuple[Any, str]:
     """The user for one interface, and the participant label the store files it under."""
     from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user
+    from interface.users.simulated import make_simulated_user, simulated_intent
 
-    if cfg.user in ("simulated", "scripted", "ppo"):
-        intent = "ppo" if cfg.user == "ppo" else "scripted"
+    intent = simulated_intent(cfg.user)
+    if intent is not None:
         user = make_simulated_user(cfg.domain, intent, projection_seed=participant)
         c = user.config
         tag = "ppo-" if intent == "ppo" else ""  # scripted keeps the labels older stores have
@@ -313,14 +313,14 @@ def build_eval_user(
     Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`.
     store:<db-url>#<study>/<code>: that study participant's stored gaze (server/store/replay.py)."""
     from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user
+    from interface.users.simulated import make_simulated_user, simulated_intent
     from server.store.replay import is_store_user, store_user
 
     if is_store_user(user):
         return store_user(user, domain)
-    if user in ("simulated", "scripted", "ppo"):
+    intent = simulated_intent(user)
+    if intent is not None:
         proj = seed if participant is None else participant
-        intent = "ppo" if user == "ppo" else "scripted"
         return make_simulated_user(domain, intent, projection_seed=proj)
     if user == "recorded":
         return RecordedGazeUser(
@@ -470,7 +470,9 @@ def evaluate_cmd(
             typer.echo(f"orbit evaluate: {e}", err=True)
             raise typer.Exit(2) from e
         interface, opts["ckpt"] = "orbit", ckpt
-        if participant is None and user in ("simulated", "scripted", "ppo"):
+        from interface.users.simulated import simulated_intent
+
+        if participant is None and simulated_intent(user) is not None:
             participant = 0
     try:
         res = run_evaluation(
