@@ -165,6 +165,10 @@ class OrbitConfig:
     fine-tuning; results/diagnostics/finetune): 500-episode success after fine-tuning was
     37 / 26% (seeds 0 / 1) at beta4 = 1, 47% at 0.1, 24% at 0.01, and 99.6 / 99.0% at 0.
     A new simulated user (projection seed 1; 32% before): 31% at 1, 79% at 0.01, 83% at 0."""
+    trust_region_form: str = "step_mean"
+    """How the trust region KL(e_phi_bar || e_phi) is reduced over the offline half of a batch
+    (losses.TRUST_REGION_FORMS). "step_mean": mean over valid steps of the per-step KL summed
+    over latent dims (Eqn. 7 reads as a sum; the RPE and VIB beside it are means)."""
     finetune_pool: int = 64
     """Trajectories per half (offline/online) whose embeddings are refreshed for the m policy
     steps."""

@@ -23,6 +23,7 @@ import copy
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -31,6 +32,7 @@ from interface.orbit import losses as L
 from interface.orbit.agent import OrbitAgent, uses_history_encoder, uses_trajectory_encoder
 from interface.orbit.config import OrbitConfig
 from interface.orbit.data import TrajectoryTensors, merge
+from interface.orbit.guard import GuardConfig, GuardEvent, PolicyGuard
 from interface.orbit.pretrain import (
     ValueConditioning,
     advantage_weights,
@@ -66,7 +68,10 @@ class FineTuner:
         offline_dataset: TrajectoryDataset | None,
         config: OrbitConfig | None = None,
         seed: int = 0,
+        guard: GuardConfig | None = None,
     ):
+        """guard: keep the best policy and swap back on a collapse (interface/orbit/guard.py);
+        None fine-tunes unguarded, as Alg. 1."""
         cfg = config or agent.cfg
         if not (uses_trajectory_encoder(cfg) and uses_history_encoder(cfg)):
             raise ValueError(
@@ -103,6 +108,15 @@ class FineTuner:
         self._lock = threading.Lock()
         self._policy_sd = a.policy_state_dict()
         self.n_updates = 0
+        self.encoder_probe: Callable[[dict, torch.Tensor, dict], None] | None = None
+        """Called before every encoder step's backward with its terms, total loss and
+        `last_posterior` (scripts/diagnose_trust_region.py measures per-term gradients through
+        it); None in normal use."""
+        self.guard = PolicyGuard(guard) if guard is not None else None
+        self.last_guard_event: GuardEvent | None = None
+        """The guard's swap back or freeze at the last update (None: none happened)."""
+        self.last_posterior: dict[str, torch.Tensor | int] = {}
+        """The last encoder step's mu, std, valid, k (and mu_bar, std_bar with a trust region)."""
 
     @property
     def n_offline(self) -> int:
@@ -131,15 +145,41 @@ class FineTuner:
                 [episode], self.cfg, t_max=max(self.t_max, episode.length)
             )
             self.online = new if self.online is None else merge(self.online, new)
-            logs = self._steps(
-                n_steps if n_steps is not None else self.cfg.finetune_n,
-                m_steps if m_steps is not None else self.cfg.finetune_m,
-            )
+            n = n_steps if n_steps is not None else self.cfg.finetune_n
+            m = m_steps if m_steps is not None else self.cfg.finetune_m
+            event = None
+            if self.guard is not None and (n or m):  # (n = m = 0 only rebuilds a buffer)
+                event = self.guard.observe(bool(episode.success), self)
+                if event is not None or self.guard.frozen:
+                    n = m = 0  # act with the champion exactly; no step from its state now
+            logs = self._steps(n, m)
             self._policy_sd = self.agent.policy_state_dict()
             self.n_updates += 1
             logs["update_s"] = time.perf_counter() - t0
             logs["n_online"] = len(self.online_episodes)
+            if self.guard is not None:
+                logs["guard_swaps"] = float(self.guard.swaps)
+                logs["guard_frozen"] = float(self.guard.frozen)
+            self.last_guard_event = event
             return logs
+
+    def snapshot(self) -> dict:
+        """The whole fine-tuning state (every network, the optimisers' moments, the sampling
+        generator), deep-copied: what the guard keeps of its champion."""
+        return {
+            "agent": {k: v.detach().clone() for k, v in self.agent.state_dict().items()},
+            "optimizers": [copy.deepcopy(o.state_dict()) for o in self._optimizers()],
+        }
+
+    def restore(self, snap: dict) -> None:
+        """Put a `snapshot` back (the online buffer is kept) and publish its policy."""
+        self.agent.load_state_dict(snap["agent"])
+        for opt, sd in zip(self._optimizers(), snap["optimizers"], strict=True):
+            opt.load_state_dict(copy.deepcopy(sd))
+        self._policy_sd = self.agent.policy_state_dict()
+
+    def _optimizers(self) -> list[torch.optim.Optimizer]:
+        return [self.enc_opt, self.v_opt, self.q_opt, self.pi_opt]
 
     # ------------------------------------------------------------------
     def _batch(self, n: int) -> tuple[TrajectoryTensors, int]:
@@ -159,17 +199,12 @@ class FineTuner:
         # ---- lines 8-12: n steps on e_phi (RPE + VIB + TR) and IQL
         for _ in range(n):
             batch, k = self._batch(cfg.encoder_batch)
-            use_nda = cfg.use_nda and batch.n >= 2
-            loss, enc_logs, _, valid = encoder_loss(a, batch, cfg, gen, use_nda)
-            mu, std = enc_logs.pop("_mu"), enc_logs.pop("_std")
-            if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
-                with torch.no_grad():
-                    mu_bar, std_bar, _ = self.frozen_encoder(
-                        batch.states[:k], batch.commands[:k], batch.labels[:k]
-                    )
-                tr = L.trust_region_loss(mu_bar, std_bar, mu[:k], std[:k], valid[:k])
-                loss = loss + cfg.beta4 * tr
-                enc_logs["trust_region"] = tr.item()
+            terms, enc_logs, mu, valid = self.encoder_terms(batch, k)
+            loss = terms["rpe"] + cfg.beta1 * terms["vib"]
+            if "trust_region" in terms:
+                loss = loss + cfg.beta4 * terms["trust_region"]
+            if self.encoder_probe is not None:
+                self.encoder_probe(terms, loss, self.last_posterior)
             self.enc_opt.zero_grad(set_to_none=True)
             loss.backward()
             self.enc_opt.step()
@@ -220,6 +255,35 @@ class FineTuner:
             logs["mean_weight"] = weights.mean().item()
         a.eval()
         return logs
+
+    def encoder_terms(
+        self, batch: TrajectoryTensors, k: int
+    ) -> tuple[dict[str, torch.Tensor], dict[str, float], torch.Tensor, torch.Tensor]:
+        """The unweighted terms of Alg. 1 line 10 on one mini-batch whose first k trajectories are
+        offline: "rpe" (the Appendix-B weighted means), "vib" (beta1's term) and, when beta4 > 0
+        and the batch has offline trajectories, "trust_region" (Eqn. 7 on those k, against the
+        frozen pretrained e_phi_bar). Returns the terms, their float logs, e_phi's mean mu
+        (B,T,k) and the valid-step mask."""
+        cfg = self.cfg
+        use_nda = cfg.use_nda and batch.n >= 2
+        loss, logs, _, valid = encoder_loss(self.agent, batch, cfg, self.gen, use_nda)
+        mu, std = logs.pop("_mu"), logs.pop("_std")
+        terms = {"rpe": logs.pop("_rpe"), "vib": logs.pop("_vib")}
+        if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
+            with torch.no_grad():
+                mu_bar, std_bar, _ = self.frozen_encoder(
+                    batch.states[:k], batch.commands[:k], batch.labels[:k]
+                )
+            tr = L.trust_region_loss(
+                mu_bar, std_bar, mu[:k], std[:k], valid[:k], cfg.trust_region_form
+            )
+            terms["trust_region"] = tr
+            logs["trust_region"] = tr.item()
+            self.last_posterior = dict(mu_bar=mu_bar, std_bar=std_bar)
+        else:
+            self.last_posterior = {}
+        self.last_posterior.update(mu=mu, std=std, valid=valid, k=k)
+        return terms, logs, mu, valid
 
     def _transitions(
         self, batch: TrajectoryTensors, k: int, n: int

@@ -52,9 +52,46 @@ def vib_loss(mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor | None = No
     return kl.mean() if mask is None else masked_mean(kl, mask)
 
 
-def trust_region_loss(mu_bar, std_bar, mu, std, mask) -> torch.Tensor:
-    """Eqn. 7: KL(e_phi_bar(z_t|tau) || e_phi(z_t|tau)), mean over valid steps."""
-    return masked_mean(gaussian_kl(mu_bar, std_bar, mu, std), mask)
+TRUST_REGION_FORMS = ("step_mean", "variance_weighted")
+"""How Eqn. 7's KL(e_phi_bar || e_phi) is reduced (OrbitConfig.trust_region_form)."""
+
+
+def gaussian_kl_per_dim(
+    mu_p: torch.Tensor, std_p: torch.Tensor, mu_q: torch.Tensor, std_q: torch.Tensor
+) -> torch.Tensor:
+    """KL(N_p || N_q) of each latent dim of diagonal Gaussians (not summed)."""
+    var_p, var_q = std_p.pow(2), std_q.pow(2)
+    return 0.5 * (var_p / var_q + (mu_q - mu_p).pow(2) / var_q - 1.0 + (var_q / var_p).log())
+
+
+def trust_region_loss(
+    mu_bar: torch.Tensor,
+    std_bar: torch.Tensor,
+    mu: torch.Tensor,
+    std: torch.Tensor,
+    mask: torch.Tensor,
+    form: str = "step_mean",
+) -> torch.Tensor:
+    """Eqn. 7: KL(e_phi_bar(z_t|tau) || e_phi(z_t|tau)) of the frozen pretrained encoder (bar,
+    no gradient) against the one being fine-tuned, over the valid steps of `mask`.
+
+    form "step_mean": the KL summed over latent dims, averaged over valid steps (as VIB and
+    the RPE means are averages). Its curvature in mu is 1 / sigma^2, so with the small posterior
+    sigmas the VIB leaves it pins e_phi to a fraction of a sigma
+    (results/diagnostics/trust_region).
+    form "variance_weighted": each dim's KL times the frozen posterior's variance sigma_bar^2
+    (a constant), summed over dims, averaged over steps. Same zero and minimiser; near it
+    0.5 (mu - mu_bar)^2 + (sigma - sigma_bar)^2 per dim, the drift in units of z instead of
+    units of each posterior's own sigma; equal to "step_mean" where sigma_bar = 1 (the prior's
+    scale)."""
+    if form not in TRUST_REGION_FORMS:
+        raise ValueError(
+            f"unknown trust-region form {form!r}; expected one of {TRUST_REGION_FORMS}"
+        )
+    kl = gaussian_kl_per_dim(mu_bar, std_bar, mu, std)
+    if form == "variance_weighted":
+        kl = kl * std_bar.detach().pow(2)
+    return masked_mean(kl.sum(-1), mask)
 
 
 def derangement(n: int, generator: torch.Generator | None = None) -> torch.Tensor:

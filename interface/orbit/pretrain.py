@@ -63,7 +63,8 @@ def encoder_loss(
     use_nda: bool,
 ) -> tuple[torch.Tensor, dict, torch.Tensor, torch.Tensor]:
     """RPE (+ NDA) + beta1 VIB on one batch of trajectories. Returns loss, logs, z, valid mask
-    (logs["_mu"], logs["_std"] carry the posterior for callers that need it)."""
+    (logs["_mu"], logs["_std"] carry the posterior, logs["_rpe"], logs["_vib"] the two terms as
+    tensors, for callers that need them)."""
     mu, std, _ = agent.traj_encoder(
         batch.states, batch.commands, batch.labels, lengths=batch.lengths
     )
@@ -84,7 +85,7 @@ def encoder_loss(
     loss = rpe + cfg.beta1 * vib
     logs = {f"rpe_{k}": v.item() for k, v in terms.items()}
     logs["vib"] = vib.item()
-    logs["_mu"], logs["_std"] = mu, std
+    logs["_mu"], logs["_std"], logs["_rpe"], logs["_vib"] = mu, std, rpe, vib
     return loss, logs, z, valid
 
 
@@ -107,7 +108,8 @@ def train_trajectory_encoder(
     ):
         batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
         loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
-        del logs["_mu"], logs["_std"]
+        for key in ("_mu", "_std", "_rpe", "_vib"):
+            del logs[key]
         if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
             succ = batch.success[:, None].expand_as(valid)[valid]
             d_loss = cfg.discriminator_weight * L.discriminator_loss(

@@ -1,0 +1,208 @@
+"""A guard on online fine-tuning: keep the last policy that did well, swap back on a collapse.
+
+Fine-tuning (Alg. 1) publishes new acting weights after every episode, so no single policy
+acts more than one episode. The guard therefore judges a *stretch* of policies by the
+successes of the last `window` online episodes, and keeps one snapshot, the champion: the
+whole fine-tuning state (every network and optimiser moment) at the end of the best window so
+far. The rule, applied after every online episode, before that episode's update:
+
+1. The outcome joins a sliding window of the last `window` episodes (emptied after a swap).
+2. The first champion is the state fine-tuning starts from (the pretrained agent); its record
+   is the first full window.
+3. Once the window is full: if its successes are at least the champion's record, the current
+   state becomes the champion and the window's count its record ("promote").
+4. Otherwise, if a one-sided Fisher exact test says the window's success rate is below the
+   champion's (p < alpha, both counts out of `window` episodes), the guard restores the
+   champion ("swap back"): the next episode acts with the champion's weights exactly, and
+   fine-tuning goes on from the champion's state with every online episode kept in its buffer.
+   This episode's gradient steps are skipped (they would start from the collapsed state).
+5. After `max_swaps` swaps in a row with no promotion between them, fine-tuning has collapsed
+   again every time it was let go on: the guard restores the champion and stops fine-tuning
+   ("freeze"; episodes still join the buffer). A promotion resets the count.
+
+Why this form: a swap is a claim that the policy got worse, so it needs evidence against the
+noise of a `window`-episode success rate (Fisher's test is exact for small counts); freezing
+after repeated swaps stops the guard from resetting fine-tuning forever when every stretch
+collapses. What it cannot see: drops smaller than the test resolves (30 episodes a side, alpha
+0.01: a record of 24/30 is left for 14/30 but not for 15/30; one of 6/30 for nothing), and a
+change of the person's commands that makes the champion just as bad (then it swaps back, finds
+no better, freezes). Because the record is the best window so far, a swap also happens by chance
+on a plateau (the champion is then as good as the current policy, so it costs only progress):
+benchmarks/guard_rule.py measures how often, and how fast real drops are caught.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+
+@dataclass
+class GuardConfig:
+    """The guard's rule (module docstring)."""
+
+    window: int = 30
+    """Online episodes per judged stretch (the champion's record and the current window)."""
+    alpha: float = 0.01
+    """Level of the one-sided Fisher exact test that triggers a swap back."""
+    max_swaps: int = 2
+    """Swaps back in a row (no promotion between) after which fine-tuning is frozen."""
+
+    def __post_init__(self) -> None:
+        if self.window < 2:
+            raise ValueError(f"guard window must be >= 2 episodes, got {self.window}")
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"guard alpha must lie in (0, 1), got {self.alpha}")
+        if self.max_swaps < 1:
+            raise ValueError(f"guard max_swaps must be >= 1, got {self.max_swaps}")
+
+
+def fisher_one_sided_p(k_now: int, n_now: int, k_ref: int, n_ref: int) -> float:
+    """P(X <= k_now) for X ~ Hypergeometric: of the k_now + k_ref successes in n_now + n_ref
+    episodes, how many fall among the n_now current ones if both rates were equal. Small
+    values say the current rate is below the reference one."""
+    total, succ = n_now + n_ref, k_now + k_ref
+    denom = math.comb(total, n_now)
+    lo = max(0, succ - n_ref)
+    return (
+        sum(math.comb(succ, x) * math.comb(total - succ, n_now - x) for x in range(lo, k_now + 1))
+        / denom
+    )
+
+
+@dataclass
+class GuardEvent:
+    """One swap back (or freeze) of the guard, as logged to the store."""
+
+    kind: str
+    """"swap_back" or "freeze" (a swap back that also stops fine-tuning)."""
+    episode: int
+    """Online episodes seen when it happened (1-based: the episode just finished)."""
+    window_successes: int
+    window_episodes: int
+    champion_successes: int
+    champion_episodes: int
+    p_value: float
+    champion_episode: int
+    """Online episodes seen when the restored champion was promoted (0: the starting state)."""
+    consecutive_swaps: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class PolicyGuard:
+    """The guard's state: champion snapshot and record, sliding window, counters.
+
+    `observe` is called by FineTuner.update with each finished episode's outcome; `snapshot`
+    and `restore` are the FineTuner's (whole fine-tuning state)."""
+
+    cfg: GuardConfig = field(default_factory=GuardConfig)
+    champion: dict | None = None
+    """FineTuner.snapshot() of the champion (None until the first observe)."""
+    champion_successes: int | None = None
+    """Its record: successes in its window (None until the first window is full)."""
+    champion_episode: int = 0
+    window: deque = field(default_factory=deque)
+    seen: int = 0
+    promotions: int = 0
+    swaps: int = 0
+    consecutive_swaps: int = 0
+    frozen: bool = False
+    events: list[GuardEvent] = field(default_factory=list)
+
+    def observe(self, success: bool, tuner: Any) -> GuardEvent | None:
+        """Apply the rule to one outcome; restores the champion into `tuner` on a swap."""
+        if self.champion is None:  # rule 2: start from the state fine-tuning starts from
+            self.champion = tuner.snapshot()
+        self.seen += 1
+        self.window.append(bool(success))
+        while len(self.window) > self.cfg.window:
+            self.window.popleft()
+        if self.frozen or len(self.window) < self.cfg.window:
+            return None
+        k_now, n = sum(self.window), self.cfg.window
+        if self.champion_successes is None:  # the first full window is the start's record
+            self.champion_successes = k_now
+            return None
+        if k_now >= self.champion_successes:  # rule 3
+            self.champion = tuner.snapshot()
+            self.champion_successes, self.champion_episode = k_now, self.seen
+            self.promotions += 1
+            self.consecutive_swaps = 0
+            return None
+        p = fisher_one_sided_p(k_now, n, self.champion_successes, n)
+        if p >= self.cfg.alpha:
+            return None
+        self.swaps += 1  # rule 4 (and 5)
+        self.consecutive_swaps += 1
+        self.frozen = self.consecutive_swaps >= self.cfg.max_swaps
+        tuner.restore(self.champion)
+        event = GuardEvent(
+            kind="freeze" if self.frozen else "swap_back",
+            episode=self.seen,
+            window_successes=k_now,
+            window_episodes=n,
+            champion_successes=self.champion_successes,
+            champion_episodes=n,
+            p_value=p,
+            champion_episode=self.champion_episode,
+            consecutive_swaps=self.consecutive_swaps,
+        )
+        self.window.clear()
+        self.events.append(event)
+        return event
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to go on after a restart (torch.save-able; weights_only loads it)."""
+        return {
+            "cfg": asdict(self.cfg),
+            "champion": self.champion,
+            "champion_successes": self.champion_successes,
+            "champion_episode": self.champion_episode,
+            "window": [bool(x) for x in self.window],
+            "seen": self.seen,
+            "promotions": self.promotions,
+            "swaps": self.swaps,
+            "consecutive_swaps": self.consecutive_swaps,
+            "frozen": self.frozen,
+            "events": [e.to_dict() for e in self.events],
+        }
+
+    @classmethod
+    def from_state_dict(cls, sd: dict[str, Any]) -> PolicyGuard:
+        g = cls(GuardConfig(**sd["cfg"]))
+        for k in (
+            "champion",
+            "champion_successes",
+            "champion_episode",
+            "seen",
+            "promotions",
+            "swaps",
+            "consecutive_swaps",
+            "frozen",
+        ):
+            setattr(g, k, sd[k])
+        g.window = deque(bool(x) for x in sd["window"])
+        g.events = [GuardEvent(**e) for e in sd["events"]]
+        return g
+
+    def status(self) -> dict[str, Any]:
+        """What the experimenter page and the monitor show (JSON-able, no weights)."""
+        n = len(self.window)
+        return {
+            "window": self.cfg.window,
+            "alpha": self.cfg.alpha,
+            "episodes_seen": self.seen,
+            "window_successes": sum(self.window),
+            "window_episodes": n,
+            "champion_successes": self.champion_successes,
+            "champion_episode": self.champion_episode,
+            "promotions": self.promotions,
+            "swaps": self.swaps,
+            "frozen": self.frozen,
+            "last_event": self.events[-1].to_dict() if self.events else None,
+        }
