@@ -77,6 +77,15 @@ def test_variance_weighted_scales_each_dims_kl_by_the_frozen_variance():
     assert a.item() == pytest.approx(b.item(), rel=1e-6)
 
 
+def test_pair_mean_divides_the_summed_kl_by_the_rpe_pair_count():
+    mu_bar, std_bar, mu, std = (x.repeat(2, 1, 1) for x in tensors())
+    mask = torch.tensor([[True, False], [True, True]])  # lengths 1 and 2: 1 + 4 (t, t') pairs
+    got = L.trust_region_loss(mu_bar, std_bar, mu, std, mask, "pair_mean")
+    step0 = kl_1d(0.0, 0.5, 0.1, 0.4) + kl_1d(1.0, 0.2, 0.7, 0.3)
+    step1 = kl_1d(5.0, 1.0, -5.0, 3.0) + kl_1d(5.0, 1.0, 9.0, 0.1)
+    assert got.item() == pytest.approx((2 * step0 + step1) / 5, rel=1e-5)
+
+
 def test_unknown_form_is_refused():
     with pytest.raises(ValueError, match="trust-region form"):
         L.trust_region_loss(*tensors(), MASK, "sum")

@@ -52,7 +52,7 @@ def vib_loss(mu: torch.Tensor, std: torch.Tensor, mask: torch.Tensor | None = No
     return kl.mean() if mask is None else masked_mean(kl, mask)
 
 
-TRUST_REGION_FORMS = ("step_mean", "variance_weighted")
+TRUST_REGION_FORMS = ("step_mean", "variance_weighted", "pair_mean")
 """How Eqn. 7's KL(e_phi_bar || e_phi) is reduced (OrbitConfig.trust_region_form)."""
 
 
@@ -83,7 +83,11 @@ def trust_region_loss(
     (a constant), summed over dims, averaged over steps. Same zero and minimiser; near it
     0.5 (mu - mu_bar)^2 + (sigma - sigma_bar)^2 per dim, the drift in units of z instead of
     units of each posterior's own sigma; equal to "step_mean" where sigma_bar = 1 (the prior's
-    scale)."""
+    scale).
+    form "pair_mean": Eqn. 7's sum over every valid step divided by the number of (t, t') pairs
+    Eqn. 1's RPE sum runs over, sum_b T_b^2: the count that turns Eqn. 1 into the mean the RPE
+    term is (appendix B), applied to Eqn. 7 too, so the two keep the paper's relative weight.
+    About "step_mean" / T (T the mean trajectory length)."""
     if form not in TRUST_REGION_FORMS:
         raise ValueError(
             f"unknown trust-region form {form!r}; expected one of {TRUST_REGION_FORMS}"
@@ -91,6 +95,10 @@ def trust_region_loss(
     kl = gaussian_kl_per_dim(mu_bar, std_bar, mu, std)
     if form == "variance_weighted":
         kl = kl * std_bar.detach().pow(2)
+    if form == "pair_mean":
+        m = mask.to(kl.dtype)
+        n_pairs = m.sum(-1).pow(2).sum().clamp_min(1.0)
+        return (kl.sum(-1) * m).sum() / n_pairs
     return masked_mean(kl.sum(-1), mask)
 
 
