@@ -20,6 +20,7 @@ from interface.dataset import TrajectoryDataset
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
+from interface.orbit.guard import GuardConfig
 from interface.orbit.pretrain import pretrain
 from interface.streams import offline_seed, stream_seed
 
@@ -165,15 +166,27 @@ def run_online(
         logs = tuner.update(ep, n, m)
         live.load_policy_state_dict(tuner.policy_state_dict())
         prev_len = ep.length
-        curve.append(
-            {
-                "episode": k,
-                "success": bool(ep.success),
-                "length": ep.length,
-                "update_s": round(logs["update_s"], 4),
-            }
-        )
+        row = {
+            "episode": k,
+            "success": bool(ep.success),
+            "length": ep.length,
+            "update_s": round(logs["update_s"], 4),
+        }
+        if tuner.last_guard_event is not None:  # the guard swapped back after this episode
+            row["guard_event"] = tuner.last_guard_event.to_dict()
+        curve.append(row)
     return curve
+
+
+def guard_summary(tuner: FineTuner) -> dict | None:
+    """The guard's final status and every swap back, for a results file (None: unguarded)."""
+    if tuner.guard is None:
+        return None
+    return {
+        **tuner.guard.status(),
+        "config": dataclasses.asdict(tuner.guard.cfg),
+        "events": [e.to_dict() for e in tuner.guard.events],
+    }
 
 
 def online_from_scratch(
@@ -565,6 +578,10 @@ def run_recorded(
     beta4: float | None = None,
     preset: str = "paper",
     stream: str = "test",
+    guard: GuardConfig | None = None,
+    config_overrides: dict | None = None,
+    trust_region_form: str | None = None,
+    eval_episodes: int = 500,
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
@@ -572,11 +589,15 @@ def run_recorded(
 
     pretrained: skip pretraining and fine-tune this checkpoint (made by an earlier run with the
     same participants, scale and seed: the offline data is rebuilt for the 50/50 batches).
-    beta4: fine-tuning trust-region weight (default: the checkpoint's config)."""
+    beta4, trust_region_form: fine-tuning trust-region weight and form (default: the
+    checkpoint's config).
+    guard: fine-tune under the guard (interface/orbit/guard.py); its swaps are in the result.
+    config_overrides: OrbitConfig fields set on top of scale and preset for pretraining (e.g.
+    fewer steps than the scale's)."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
+    t0, cpu0 = time.time(), time.process_time()
     if pretrained is not None:  # checked before the offline data is collected: fail fast
         agent = OrbitAgent.load(pretrained)
         if agent.cfg.domain != "nav":
@@ -588,16 +609,18 @@ def run_recorded(
     if pretrained is None:
         agent = pretrain(
             data,
-            make_config("nav", "orbit", scale, preset),
+            make_config("nav", "orbit", scale, preset, **(config_overrides or {})),
             seed,
             log_path=out / "pretrain.jsonl",
             progress=progress,
         )
         agent.save(out / "pretrained.pt")
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
+    if trust_region_form is not None:
+        ft_cfg = dataclasses.replace(ft_cfg, trust_region_form=trust_region_form)
 
     def score(interface: Any, u: Any) -> dict:
-        return evaluate_interface("nav", interface, u, 500, seed, stream)
+        return evaluate_interface("nav", interface, u, eval_episodes, seed, stream)
 
     def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
         rng = np.random.default_rng(stream_seed("recorded_calibration", seed, stream))
@@ -616,7 +639,7 @@ def run_recorded(
         "directional": directional_of(heldout_user),
         "orbit_pretrained": score(agent.as_interface(), heldout_user),
     }
-    tuner = FineTuner(agent, data, ft_cfg, seed=seed)
+    tuner = FineTuner(agent, data, ft_cfg, seed=seed, guard=guard)
     curve = run_online(
         agent, tuner, "nav", user, online_episodes, seed, progress=progress, stream=stream
     )
@@ -631,6 +654,7 @@ def run_recorded(
         "target_participant": target,
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,
+        "trust_region_form": ft_cfg.trust_region_form,
         "train_participants": train_participants,
         "offline_episodes": data.n_episodes,
         "offline_success_rate": float(data.success.mean()),
@@ -643,7 +667,9 @@ def run_recorded(
         "online_curve": curve,
         "online_success_smoothed_20": smooth(succ),
         "mean_update_s": float(np.mean([c["update_s"] for c in curve])),
+        "guard": guard_summary(tuner),
         "wall_s": round(time.time() - t0, 1),
+        "cpu_s": round(time.process_time() - cpu0, 1),
     }
     (out / "recorded.json").write_text(json.dumps(res, indent=2) + "\n")
     plot_curve(res, out / "learning_curve.png")
@@ -665,15 +691,263 @@ def plot_curve(res: dict, path: Path) -> None:
         ls="--",
         label="directional interface (same person)",
     )
+    ax.axhline(
+        res["orbit_pretrained_target"]["success_rate"],
+        color="tab:green",
+        ls=":",
+        label="ORBIT before fine-tuning (500-episode eval)",
+    )
+    swaps = [c["episode"] + 1 for c in res["online_curve"] if "guard_event" in c]
+    for i, x in enumerate(swaps):
+        ax.axvline(
+            x, color="tab:red", lw=1, alpha=0.7, label="guard: swap back" if i == 0 else None
+        )
     ax.set_xlabel("online episode")
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.02)
     ax.set_title(
         f"Recorded gaze, participant {res['target_participant']} (pretrained on "
-        f"{res['train_participants']})",
+        f"{res['train_participants']}), beta4 = {res.get('beta4')}",
         fontsize=9,
     )
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+# ------------------------------------------------- leave-one-out over the recorded participants
+CALIBRATION_CARRY_GAP = 0.30
+"""A person's calibration "did not carry over" between their two recording sessions when their
+directional interface's success differs by at least this much between them, with the worse one
+below POOR_DIRECTIONAL (the leave-one-out table marks them)."""
+POOR_DIRECTIONAL = 0.5
+
+
+def calibration_did_not_carry(dir_a: float, dir_b: float) -> bool:
+    return min(dir_a, dir_b) < POOR_DIRECTIONAL and abs(dir_a - dir_b) >= CALIBRATION_CARRY_GAP
+
+
+def leave_one_out_row(res: dict) -> dict:
+    """One person's line of the table, from their run_recorded result."""
+    held = res["target_heldout_session"]
+
+    def sr(d: dict) -> float:
+        return float(d["success_rate"])
+
+    def ln(d: dict) -> float:
+        return float(d["mean_length"])
+
+    row = {"participant": res["target_participant"], "train": res["train_participants"]}
+    for name, dr, pre, ft in (
+        (
+            "tuned_session",
+            res["directional_target"],
+            res["orbit_pretrained_target"],
+            res["orbit_finetuned_target_eval"],
+        ),
+        ("other_session", held["directional"], held["orbit_pretrained"], held["orbit_finetuned"]),
+    ):
+        row[name] = {
+            "directional": sr(dr),
+            "pretrained": sr(pre),
+            "finetuned": sr(ft),
+            "directional_steps": ln(dr),
+            "pretrained_steps": ln(pre),
+            "finetuned_steps": ln(ft),
+            "finetuned_minus_pretrained": sr(ft) - sr(pre),
+        }
+    row["calibration_did_not_carry"] = calibration_did_not_carry(
+        row["tuned_session"]["directional"], row["other_session"]["directional"]
+    )
+    row["online_first50"] = res["online_success_first50"]
+    row["online_last50"] = res["online_success_last50"]
+    g = res.get("guard") or {}
+    row["guard_swaps"] = int(g.get("swaps", 0))
+    row["guard_frozen"] = bool(g.get("frozen", False))
+    row["guard_swap_episodes"] = [e["episode"] for e in g.get("events", [])]
+    return row
+
+
+def leave_one_out_summary(rows: list[dict], max_drop: float = 0.05) -> dict:
+    """Means over people and the issue's two checks."""
+    out: dict = {}
+    for sess in ("tuned_session", "other_session"):
+        out[sess] = {
+            k: float(np.mean([r[sess][k] for r in rows]))
+            for k in ("directional", "pretrained", "finetuned")
+        }
+    worst = min(
+        min(r["tuned_session"]["finetuned_minus_pretrained"] for r in rows),
+        min(r["other_session"]["finetuned_minus_pretrained"] for r in rows),
+    )
+    out["worst_finetuned_minus_pretrained"] = float(worst)
+    out["no_one_ends_more_than_5_points_below_start"] = bool(worst >= -max_drop - 1e-12)
+    both = [r[s] for r in rows for s in ("tuned_session", "other_session")]
+    out["mean_finetuned_at_least_mean_directional"] = bool(
+        np.mean([b["finetuned"] for b in both]) >= np.mean([b["directional"] for b in both])
+    )
+    out["mean_finetuned_both_sessions"] = float(np.mean([b["finetuned"] for b in both]))
+    out["mean_directional_both_sessions"] = float(np.mean([b["directional"] for b in both]))
+    out["calibration_did_not_carry"] = [
+        r["participant"] for r in rows if r["calibration_did_not_carry"]
+    ]
+    return out
+
+
+def leave_one_out_markdown(result: dict) -> str:
+    s = result["settings"]
+    lines = [
+        "# Leave-one-out over the recorded X2T participants",
+        "",
+        f"Command: `{result['command']}`  ",
+        f"Pretraining: scale {s['scale']} with {s['config_overrides'] or 'no overrides'}, preset "
+        f'{s["preset"]}, seed {s["seed"]}, on the other people\'s "offline" recording session '
+        f"({s['interfaces']} directional interfaces x {s['episodes_per_interface']} episodes). "
+        f'Fine-tuning: {s["online_episodes"]} online episodes on the person\'s "default" '
+        f"session, beta4 = {s['beta4']}, trust-region form {s['trust_region_form']}, guard "
+        f"{s['guard'] or 'off'}. Every success rate is over {s['eval_episodes']} evaluation "
+        f"episodes of the {s['stream']} stream; steps are mean episode lengths.",
+        "",
+        "| person | session | directional | pretrained | fine-tuned | fine-tuned - pretrained "
+        "| steps dir / pre / ft | online 1-50 -> 151-200 | guard swaps (episode) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        mark = " ⚑" if r["calibration_did_not_carry"] else ""
+        for sess, label in (("tuned_session", "fine-tuned on"), ("other_session", "other")):
+            d = r[sess]
+            first = sess == "tuned_session"
+            swaps = ", ".join(str(e) for e in r["guard_swap_episodes"]) or "-"
+            online = f"{r['online_first50']:.2f} -> {r['online_last50']:.2f}"
+            if r["guard_frozen"]:
+                swaps += " (frozen)"
+            lines.append(
+                f"| {'P' + str(r['participant']) + mark if first else ''} | {label} "
+                f"| {100 * d['directional']:.1f} | {100 * d['pretrained']:.1f} "
+                f"| **{100 * d['finetuned']:.1f}** | {100 * d['finetuned_minus_pretrained']:+.1f} "
+                f"| {d['directional_steps']:.0f} / {d['pretrained_steps']:.0f} / "
+                f"{d['finetuned_steps']:.0f} "
+                f"| {online if first else ''} "
+                f"| {swaps if first else ''} |"
+            )
+    sm = result["summary"]
+    lines += [
+        "",
+        "| mean | session | directional | pretrained | fine-tuned |",
+        "|---|---|---|---|---|",
+    ]
+    for sess, label in (("tuned_session", "fine-tuned on"), ("other_session", "other")):
+        m = sm[sess]
+        lines.append(
+            f"| all {len(result['rows'])} | {label} | {100 * m['directional']:.1f} "
+            f"| {100 * m['pretrained']:.1f} | {100 * m['finetuned']:.1f} |"
+        )
+    lines += [
+        "",
+        f"⚑ calibration did not carry over: the directional interface is below "
+        f"{100 * POOR_DIRECTIONAL:.0f} % on one session and at least "
+        f"{100 * CALIBRATION_CARRY_GAP:.0f} points better on the other "
+        f"(participants {sm['calibration_did_not_carry'] or 'none'}).",
+        "",
+        f"- No one ends more than 5 points below where fine-tuning started, on either session: "
+        f"**{'yes' if sm['no_one_ends_more_than_5_points_below_start'] else 'no'}** (worst "
+        f"{100 * sm['worst_finetuned_minus_pretrained']:+.1f} points).",
+        f"- Mean fine-tuned success >= mean directional (both sessions): "
+        f"**{'yes' if sm['mean_finetuned_at_least_mean_directional'] else 'no'}** "
+        f"({100 * sm['mean_finetuned_both_sessions']:.1f} % vs "
+        f"{100 * sm['mean_directional_both_sessions']:.1f} %).",
+        "",
+        "Learning curves: `curves/P<k>.png`; every number: `leave_one_out.json` and "
+        "`P<k>/recorded.json`.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def run_leave_one_out(
+    out: Path,
+    participants: list[int],
+    scale: str = "quick",
+    preset: str = "tuned",
+    online_episodes: int = 200,
+    seed: int = 0,
+    command: str = "",
+    progress: bool = True,
+    beta4: float | None = None,
+    trust_region_form: str | None = None,
+    guard: GuardConfig | None = None,
+    stream: str = "test",
+    config_overrides: dict | None = None,
+    interfaces: int = 12,
+    episodes_per: int = 100,
+    eval_episodes: int = 500,
+) -> dict:
+    """For each person: pretrain on the other people (run_recorded), fine-tune on them, and one
+    table of directional / pretrained / fine-tuned on both their sessions.
+
+    Each person's run lives in out/P<k>/ (recorded.json, learning_curve.png, pretrained.pt):
+    a finished person is skipped on a rerun, and a pretrained checkpoint trained under the same
+    config is reused, so an interrupted run resumes. The table is rewritten after each person."""
+    import shutil
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "curves").mkdir(exist_ok=True)
+    overrides = dict(config_overrides or {})
+    settings = {
+        "participants": participants,
+        "scale": scale,
+        "preset": preset,
+        "online_episodes": online_episodes,
+        "seed": seed,
+        "beta4": beta4,
+        "trust_region_form": trust_region_form,
+        "guard": dataclasses.asdict(guard) if guard is not None else None,
+        "stream": stream,
+        "config_overrides": config_overrides,
+        "interfaces": interfaces,
+        "episodes_per_interface": episodes_per,
+        "eval_episodes": eval_episodes,
+    }
+    check_settings(out, settings)
+    _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
+    rows = []
+    for p in participants:
+        cell = out / f"P{p}"
+        done = cell / "recorded.json"
+        if not done.is_file():
+            train = [q for q in participants if q != p]
+            ck = cell / "pretrained.pt"
+            want = make_config("nav", "orbit", scale, preset, **overrides)
+            reuse = ck if reusable_checkpoint(ck, want) is not None else None
+            run_recorded(
+                p,
+                train,
+                cell,
+                scale,
+                interfaces,
+                episodes_per,
+                online_episodes,
+                seed,
+                command,
+                progress,
+                pretrained=reuse,
+                beta4=beta4,
+                preset=preset,
+                stream=stream,
+                guard=guard,
+                config_overrides=overrides,
+                trust_region_form=trust_region_form,
+                eval_episodes=eval_episodes,
+            )
+        res = json.loads(done.read_text())
+        shutil.copyfile(cell / "learning_curve.png", out / "curves" / f"P{p}.png")
+        rows.append(leave_one_out_row(res))
+        result = {
+            "command": command,
+            "settings": settings,
+            "rows": rows,
+            "summary": leave_one_out_summary(rows),
+        }
+        _write_atomic(out / "leave_one_out.json", json.dumps(result, indent=2) + "\n")
+        _write_atomic(out / "leave_one_out.md", leave_one_out_markdown(result))
+    return result

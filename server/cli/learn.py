@@ -55,6 +55,39 @@ def _threads(n: int) -> None:
     torch.set_num_threads(max(1, n))
 
 
+GUARD_HELP = (
+    "Fine-tune under the guard (interface/orbit/guard.py): keep the last policy that did well "
+    "and swap back to it when online success falls clearly below it."
+)
+STORE_LOG_HELP = "Also log the guard's swaps back to this episode store (table policy_events)."
+FORM_HELP = "Trust-region form (losses.TRUST_REGION_FORMS; default: the checkpoint's)."
+
+
+def _log_guard_events(db: str, kind: str, label: str, events: list[dict], meta: dict) -> int:
+    """The guard's events of one offline fine-tuning run -> policy_events rows of a store (one
+    session, phase "finetune", for the run). Returns how many were written."""
+    from server.store import EpisodeStore
+
+    with EpisodeStore(db) as store:
+        pid = store.get_or_add_participant(kind, label)
+        sid = store.start_session(pid, phase="finetune", interface_kind="orbit", meta=meta)
+        for e in events:
+            store.add_policy_event(pid, e["kind"], e["episode"], e, sid)
+        store.end_session(sid)
+    return len(events)
+
+
+def _pretrain_steps(text: str | None) -> dict:
+    """ "E,V,P[,H]" -> encoder/value/policy (/history-encoder) step overrides."""
+    if not text:
+        return {}
+    parts = [int(x) for x in text.split(",")]
+    if len(parts) not in (3, 4) or min(parts) < 1:
+        raise typer.BadParameter("expected E,V,P or E,V,P,H (positive step counts)")
+    names = ("encoder_steps", "value_steps", "policy_steps", "history_encoder_steps")
+    return dict(zip(names, parts, strict=False))
+
+
 def _command_line() -> str:
     return "orbit " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
@@ -149,13 +182,23 @@ def finetune_cmd(
     beta4: float = typer.Option(
         None, help="Trust-region weight (default: the checkpoint's config)."
     ),
+    trust_region_form: str = typer.Option(None, help=FORM_HELP),
+    guard: bool = typer.Option(False, "--guard/--no-guard", help=GUARD_HELP),
+    store: str = typer.Option(None, help=STORE_LOG_HELP),
     stream: str = typer.Option("test", help=STREAM_HELP),
 ) -> None:
     """Online fine-tuning (Alg. 1 lines 4-17) with a simulated or recorded-gaze user; logs the
     curve."""
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
-    from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
+    from interface.orbit.experiments import (
+        evaluate_directional,
+        guard_summary,
+        make_user,
+        run_online,
+        smooth,
+    )
+    from interface.orbit.guard import GuardConfig
     from server.store.replay import is_store_user, store_user
 
     _threads(threads)
@@ -168,7 +211,9 @@ def finetune_cmd(
         else:
             u = make_user(domain, user, participant, gaze_session)
         cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
-        tuner = FineTuner(agent, offline, cfg, seed=seed)
+        if trust_region_form is not None:
+            cfg = dataclasses.replace(cfg, trust_region_form=trust_region_form)
+        tuner = FineTuner(agent, offline, cfg, seed=seed, guard=GuardConfig() if guard else None)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
         typer.echo(f"orbit finetune: {e}", err=True)
         raise typer.Exit(2) from e
@@ -189,12 +234,22 @@ def finetune_cmd(
         "success_last50": sum(c["success"] for c in curve[-50:]) / max(1, min(50, len(curve))),
         "directional_same_user": directional,
         "mean_update_s": sum(c["update_s"] for c in curve) / max(1, len(curve)),
+        "trust_region_form": cfg.trust_region_form,
+        "guard": guard_summary(tuner),
     }
     out = out or ckpt.with_name(ckpt.stem + "_finetune.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2) + "\n")
     if save:
         tuner.agent.save(save)
+    if store and res["guard"] is not None:
+        desc = u.describe()
+        kind = "recorded" if desc.get("kind") == "recorded" else "simulated"
+        label = f"{kind}-{json.dumps(desc, sort_keys=True)}"[:128]
+        n = _log_guard_events(
+            store, kind, label, res["guard"]["events"], {"command": res["command"]}
+        )
+        typer.echo(f"guard: {n} swap(s) back logged to {store}")
     typer.echo(
         f"fine-tuned {episodes} episodes: success first50 {res['success_first50']:.2f}, last50 "
         f"{res['success_last50']:.2f} (directional {directional['success_rate']:.2f}) -> {out}"
@@ -302,12 +357,73 @@ def recorded_cmd(
     ),
     preset: str = typer.Option("paper", help=PRESET_HELP),
     stream: str = typer.Option("test", help=STREAM_HELP),
+    trust_region_form: str = typer.Option(None, help=FORM_HELP),
+    guard: bool = typer.Option(False, "--guard/--no-guard", help=GUARD_HELP),
+    store: str = typer.Option(None, help=STORE_LOG_HELP),
+    pretrain_steps: str = typer.Option(
+        None,
+        help="E,V,P[,H]: encoder / value / policy (/ joint history-encoder) pretraining steps "
+        "instead of the scale's.",
+    ),
+    leave_one_out: bool = typer.Option(
+        False,
+        "--leave-one-out",
+        help="For each of --participants: pretrain on the others, fine-tune on them; one table "
+        "(out/leave_one_out.md/.json, out/curves/P<k>.png). Ignores --target/--train.",
+    ),
+    participants: str = typer.Option(
+        "0,1,2,3,4,5,6,7", help="--leave-one-out: the participants (each held out once)."
+    ),
+    episodes_per: int = typer.Option(100, help="Offline episodes per directional interface."),
+    eval_episodes: int = typer.Option(500, help="Evaluation episodes per score."),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
-    from interface.orbit.experiments import run_recorded
+    from interface.orbit.experiments import run_leave_one_out, run_recorded
+    from interface.orbit.guard import GuardConfig
 
     _threads(threads)
+    overrides = _pretrain_steps(pretrain_steps)
+    guard_cfg = GuardConfig() if guard else None
+    if leave_one_out:
+        group = [int(p) for p in participants.split(",") if p.strip()]
+        if len(group) < 2 or len(set(group)) != len(group):
+            typer.echo("orbit recorded: --participants needs 2+ distinct ids", err=True)
+            raise typer.Exit(2)
+        try:
+            res = run_leave_one_out(
+                out,
+                group,
+                scale,
+                preset,
+                episodes,
+                seed,
+                _command_line(),
+                progress=sys.stderr.isatty(),
+                beta4=beta4,
+                trust_region_form=trust_region_form,
+                guard=guard_cfg,
+                stream=stream,
+                config_overrides=overrides or None,
+                interfaces=interfaces,
+                episodes_per=episodes_per,
+                eval_episodes=eval_episodes,
+            )
+        except (CheckpointError, ValueError) as e:
+            typer.echo(f"orbit recorded: {e}", err=True)
+            raise typer.Exit(2) from e
+        if store:
+            n = 0
+            for r in res["rows"]:
+                k = r["participant"]
+                run = json.loads((out / f"P{k}" / "recorded.json").read_text())
+                events = (run.get("guard") or {}).get("events", [])
+                n += _log_guard_events(
+                    store, "recorded", f"x2t-P{k}", events, {"command": res["command"]}
+                )
+            typer.echo(f"guard: {n} swap(s) back logged to {store}")
+        typer.echo((out / "leave_one_out.md").read_text())
+        return
     people = [int(p) for p in train.split(",") if p.strip()]
     if target in people or not people:
         typer.echo(
@@ -321,7 +437,7 @@ def recorded_cmd(
             out,
             scale,
             interfaces,
-            100,
+            episodes_per,
             episodes,
             seed,
             _command_line(),
@@ -330,10 +446,19 @@ def recorded_cmd(
             beta4=beta4,
             preset=preset,
             stream=stream,
+            guard=guard_cfg,
+            config_overrides=overrides or None,
+            trust_region_form=trust_region_form,
+            eval_episodes=eval_episodes,
         )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
         raise typer.Exit(2) from e
+    if store and res["guard"] is not None:
+        n = _log_guard_events(
+            store, "recorded", f"x2t-P{target}", res["guard"]["events"], {"command": res["command"]}
+        )
+        typer.echo(f"guard: {n} swap(s) back logged to {store}")
     held = res["target_heldout_session"]
     typer.echo(
         f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
