@@ -58,6 +58,10 @@ class Settings:
     """That process's CPU priority: "idle" (Linux SCHED_IDLE: it only gets cores the live loop
     leaves free) or a nice value like "10" (when other CPU jobs share the machine and would
     starve an idle-priority worker)."""
+    finetune_guard: bool = True
+    """Guard fine-tuning (interface/orbit/guard.py, GuardConfig's rule): keep the last policy
+    that did well and swap back to it when online success falls clearly below it; each swap is
+    a `policy_events` row and shows on the experimenter page and the monitor."""
     stale_features_s: float = 1.0
     """The agent pauses (and the page says "face not found") when the newest usable features are
     older than this. The paper does not say what happens when tracking drops; pausing avoids

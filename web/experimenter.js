@@ -237,11 +237,44 @@ async function loadLive() {
       if (cal && !cal.accepted) cc.className = "warn-text";
       cell(r, fmt(s.frames.fps)); cell(r, `${fmt(s.frames.latency_p50_ms)} / ${fmt(s.frames.latency_p95_ms)}`);
       cell(r, s.frames.dropped); cell(r, s.frames.no_face); cell(r, fmt(s.tick_p95_ms, 2));
-      cell(r, s.policy ? `${s.policy.updates} updates${s.policy.busy ? " (updating)" : ""}${s.policy.failures ? `, ${s.policy.failures} failed` : ""}` : "–");
+      const pc = cell(r, s.policy ? `${s.policy.updates} updates${s.policy.busy ? " (updating)" : ""}${s.policy.failures ? `, ${s.policy.failures} failed` : ""}` : "–");
+      const g = s.policy && s.policy.guard;
+      if (g) {
+        const d = document.createElement("div");
+        d.className = "small" + (g.swaps ? " warn-text" : " muted");
+        d.dataset.guard = "1";
+        d.textContent = guardText(g);
+        pc.appendChild(d);
+      }
     }
     if (!rows.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 14; c.className = "muted"; c.textContent = "No participant has connected since the server started."; }
   }
   $("liveStamp").textContent = `updated ${new Date().toLocaleTimeString()}`;
+}
+
+// The fine-tuning guard (interface/orbit/guard.py): its record, and whether it swapped back.
+function guardText(g) {
+  const best = g.champion_successes === null ? "best: first window pending" : `best ${g.champion_successes}/${g.window} (kept at episode ${g.champion_episode})`;
+  const now = `last ${g.window_episodes}: ${g.window_successes}/${g.window_episodes}`;
+  const swaps = g.swaps ? `, ${g.swaps} swap${g.swaps > 1 ? "s" : ""} back` : "";
+  return `guard: ${now}, ${best}${swaps}${g.frozen ? ", fine-tuning frozen" : ""}`;
+}
+
+async function loadGuardEvents() {
+  const body = $("guardEvents").tBodies[0];
+  const rows = selectedStudy === null ? [] : await api(`/api/studies/${selectedStudy}/policy-events`);
+  if (!changed("guardEvents", rows)) return;
+  body.innerHTML = "";
+  for (const e of rows) {
+    const r = body.insertRow();
+    const d = e.details || {};
+    cell(r, e.code); cell(r, e.kind === "freeze" ? "swap back + freeze" : "swap back");
+    cell(r, e.online_episode);
+    cell(r, `${d.window_successes}/${d.window_episodes} vs ${d.champion_successes}/${d.champion_episodes}`);
+    cell(r, d.p_value !== undefined ? d.p_value.toExponential(1) : "–");
+    cell(r, d.champion_episode); cell(r, e.created_at ? new Date(e.created_at).toLocaleString() : "–");
+  }
+  if (!rows.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 7; c.className = "muted"; c.textContent = "No swap back: fine-tuning has not fallen clearly below its best."; }
 }
 
 async function loadJobs() {
@@ -261,7 +294,7 @@ async function loadJobs() {
 
 async function refresh() {
   if (!token) return;
-  try { await loadStudies(); await loadStudy(); renderPretrainSource(); await loadLive(); await loadJobs(); setAuth(true); showError(null); } catch (e) { showError(e); }
+  try { await loadStudies(); await loadStudy(); renderPretrainSource(); await loadLive(); await loadGuardEvents(); await loadJobs(); setAuth(true); showError(null); } catch (e) { showError(e); }
 }
 
 // One poll at a time (a slow server must not pile requests up), every second.

@@ -61,6 +61,12 @@ def register(app: typer.Typer) -> None:
             "--monitor-port",
             help="Also start the viser monitor (live trajectories) on this port; off by default.",
         ),
+        finetune_guard: bool = typer.Option(
+            True,
+            "--finetune-guard/--no-finetune-guard",
+            help="Keep the last policy that did well and swap back to it when online success "
+            "falls clearly below it (interface/orbit/guard.py).",
+        ),
         protocols: list[Path] = typer.Option(
             [],
             "--protocols",
@@ -91,6 +97,7 @@ def register(app: typer.Typer) -> None:
                 record_frames=record_frames,
                 monitor_port=monitor_port,
                 extra_protocol_dirs=list(protocols),
+                finetune_guard=finetune_guard,
                 **kw,
             )
         except ValueError as e:

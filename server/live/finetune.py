@@ -23,6 +23,13 @@ After every good update the training agent is checkpointed (atomic file replace)
 participant's own path, so a server restart resumes from the newest fine-tuned policy
 (the FineTuner is anchored on the pretrained agent again, and its online buffer is
 rebuilt from the episodes in the store).
+
+With a guard (interface/orbit/guard.py, on by default: `Settings.finetune_guard`), the
+FineTuner keeps the last policy that did well and swaps back to it when online success falls
+clearly below it; the update's result then carries the event (the session logs it to the
+store's `policy_events` and shows it to the experimenter), and the staged weights are the
+champion's. The guard's state (champion included) is saved beside the participant's
+checkpoint (`<name>_guard.pt`) after every update, so a restart keeps it.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from interface.dataset import Episode, TrajectoryDataset
+from interface.orbit.guard import GuardConfig, PolicyGuard
 
 log = logging.getLogger("orbit.server.finetune")
 
@@ -55,6 +63,10 @@ class UpdateRecord:
     seconds: float
     losses: dict[str, float] = field(default_factory=dict)
     error: str = ""
+    guard_event: dict | None = None
+    """The guard's swap back / freeze at this update (GuardEvent.to_dict()), if any."""
+    guard: dict | None = None
+    """PolicyGuard.status() after this update (None without a guard)."""
 
 
 @dataclass(frozen=True)
@@ -134,10 +146,17 @@ class TrainerCore:
         participant_checkpoint: str | Path,
         offline: TrajectoryDataset,
         online_history: list[Episode] | None = None,
+        guard: GuardConfig | None = None,
     ) -> None:
+        import torch
+
         from interface.orbit.agent import OrbitAgent
 
         self.participant_checkpoint = Path(participant_checkpoint)
+        self.guard_path = self.participant_checkpoint.with_name(
+            self.participant_checkpoint.stem + "_guard.pt"
+        )
+        self._guard_cfg = guard
         self._base = OrbitAgent.load(base_checkpoint)
         resumed = self.participant_checkpoint.is_file()
         start = OrbitAgent.load(self.participant_checkpoint) if resumed else self._base
@@ -148,20 +167,29 @@ class TrainerCore:
         ]
         """Episodes the fine-tuner has trained on (a restart rebuilds the buffer from the store)."""
         self._last_good = _copy_state(start)
-        self.finetuner = self._new_finetuner(self._last_good)
+        saved_guard = None
+        if guard is not None and resumed and self.guard_path.is_file():
+            saved_guard = PolicyGuard.from_state_dict(
+                torch.load(self.guard_path, map_location="cpu", weights_only=True)
+            )
+            saved_guard.cfg = guard  # the server's current rule, the kept record
+        self.finetuner = self._new_finetuner(self._last_good, saved_guard)
 
-    def _new_finetuner(self, state: dict) -> Any:
+    def _new_finetuner(self, state: dict, guard: PolicyGuard | None = None) -> Any:
         """A FineTuner anchored on the *pretrained* agent (its frozen e_phi is the trust region's
         reference, Alg. 1), carrying the weights `state` and the online buffer `self._online`.
 
         Used at start (state = pretrained or the participant's checkpoint) and after a failed
         update: rebuilding drops the offending episode from the online buffer and the optimiser
-        moments that may hold its NaN, through the FineTuner's public API only.
+        moments that may hold its NaN, through the FineTuner's public API only. `guard`: the
+        guard state to carry on with (a fresh one when None and the server guards).
         """
         from interface.orbit.finetune import FineTuner
 
-        ft = FineTuner(self._base, self._offline, self._base.cfg)
+        ft = FineTuner(self._base, self._offline, self._base.cfg, guard=self._guard_cfg)
         ft.agent.load_state_dict(state)
+        if guard is not None:
+            ft.guard = guard
         # FineTuner has no "add without training" call; an update with zero steps adds the
         # episode to its online buffer and changes no weight.
         for ep in self._online:
@@ -193,7 +221,7 @@ class TrainerCore:
             # last good weights without this episode (it stays in the store, like every episode).
             error = f"{type(e).__name__}: {e}"
             try:
-                self.finetuner = self._new_finetuner(self._last_good)
+                self.finetuner = self._new_finetuner(self._last_good, self.finetuner.guard)
             except Exception as e2:  # pragma: no cover - rebuilding from good weights
                 error += f"; rebuilding the fine-tuner failed too: {e2}"
             log.warning(
@@ -206,8 +234,11 @@ class TrainerCore:
                 "losses": {},
                 "error": error,
                 "policy_state_dict": None,
+                "guard_event": None,
+                "guard": self.guard_status(),
             }
         sd = self.finetuner.policy_state_dict()
+        event = self.finetuner.last_guard_event
         self._online.append(episode)
         self._last_good = _copy_state(agent)
         self.updates_done = index
@@ -216,6 +247,9 @@ class TrainerCore:
             agent.save(self.participant_checkpoint)
         except Exception as e:  # the update still counts; the next one tries to save again
             log.error("could not checkpoint %s: %s", self.participant_checkpoint, e)
+        self._save_guard()
+        if event is not None:
+            log.warning("fine-tuning guard: %s at online episode %d", event.kind, event.episode)
         return {
             "ok": True,
             "index": index,
@@ -223,7 +257,27 @@ class TrainerCore:
             "losses": losses,
             "error": "",
             "policy_state_dict": sd,
+            "guard_event": event.to_dict() if event is not None else None,
+            "guard": self.guard_status(),
         }
+
+    def guard_status(self) -> dict | None:
+        guard = self.finetuner.guard
+        return guard.status() if guard is not None else None
+
+    def _save_guard(self) -> None:
+        """The guard's state beside the participant's checkpoint (atomic replace)."""
+        import torch
+
+        guard = self.finetuner.guard
+        if guard is None:
+            return
+        tmp = self.guard_path.with_suffix(".tmp")
+        try:
+            torch.save(guard.state_dict(), tmp)
+            tmp.replace(self.guard_path)
+        except Exception as e:  # like the checkpoint: the next update tries again
+            log.error("could not save the guard state %s: %s", self.guard_path, e)
 
 
 def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
@@ -236,6 +290,7 @@ def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
         spec["participant_checkpoint"],
         offline_cache[key],
         spec.get("online_history"),
+        spec.get("guard"),
     )
 
 
@@ -250,7 +305,11 @@ class ThreadWorker:
     def init(self, key: str, spec: dict[str, Any]) -> dict[str, Any]:
         with self._lock:
             t = self._trainers[key] = _init_trainer(spec, self._offline)
-            return {"updates_done": t.updates_done, "n_online": t.n_online}
+            return {
+                "updates_done": t.updates_done,
+                "n_online": t.n_online,
+                "guard": t.guard_status(),
+            }
 
     def update(self, key: str, episode: Episode) -> dict[str, Any]:
         with self._lock:
@@ -365,7 +424,9 @@ class ParticipantPolicy:
         online_history: list[Episode] | None = None,
         worker: ThreadWorker | ProcessWorker | None = None,
         key: str | None = None,
+        guard: GuardConfig | None = None,
     ) -> None:
+        """guard: the fine-tuning guard's rule (None: fine-tune unguarded)."""
         from interface.orbit.agent import OrbitAgent
 
         self.participant_checkpoint = Path(participant_checkpoint)
@@ -380,6 +441,8 @@ class ParticipantPolicy:
         self._chain: asyncio.Future | None = None
         self.worker = None
         self.key = key or str(self.participant_checkpoint)
+        self.guard: dict | None = None
+        """The fine-tuning guard's latest status (PolicyGuard.status()), None without one."""
         if finetune:
             if offline is None:
                 raise ValueError(
@@ -396,9 +459,11 @@ class ParticipantPolicy:
                     "participant_checkpoint": str(self.participant_checkpoint),
                     "offline": offline,
                     "online_history": list(online_history or []),
+                    "guard": guard,
                 },
             )
             self.n_online = int(info["n_online"])
+            self.guard = info.get("guard")
 
     @property
     def finetune(self) -> bool:
@@ -449,7 +514,11 @@ class ParticipantPolicy:
                 float(res["seconds"]),
                 dict(res["losses"]),
                 str(res["error"]),
+                res.get("guard_event"),
+                res.get("guard"),
             )
+            if rec.guard is not None:
+                self.guard = rec.guard
             if rec.ok:
                 self._staged = res["policy_state_dict"]
                 self.updates_done = rec.index

@@ -275,3 +275,13 @@ class StudyRecords:
             if s["interface"] == "orbit"
         ]
         return list(self.store.iter_episodes(domain, session_ids=sids)) if sids else []
+
+    def log_guard_event(self, participant_id: int, event: dict, session_id: int | None) -> int:
+        """One fine-tuning guard event (GuardEvent.to_dict()) -> a `policy_events` row."""
+        return self.store.add_policy_event(
+            participant_id, event["kind"], int(event["episode"]), event, session_id
+        )
+
+    def guard_events(self, participant_ids: list[int]) -> list[dict[str, Any]]:
+        """The guard events of these participants, oldest first."""
+        return self.store.policy_events(participant_ids=participant_ids)

@@ -35,6 +35,7 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from gaze.featurizers import FEATURE_DIM
 from interface.directional import DirectionalInterface, GazeEstimator
+from interface.orbit.guard import GuardConfig
 from server.live.calibration import TARGET_LABELS, CalibrationRun
 from server.live.context import LiveContext
 from server.live.episode import EpisodeRun
@@ -150,6 +151,8 @@ class LiveSession:
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
         self.finetune_failures = 0
+        self._tasks: set[asyncio.Future] = set()
+        """Background store writes (kept referenced until done; asyncio holds tasks weakly)."""
         self.tick_ms: list[float] = []
         self.action_ms: list[float] = []
         """Per action: receive -> features of the frame used, plus the tick's act + step."""
@@ -605,6 +608,7 @@ class LiveSession:
             online_history=online,
             worker=self.ctx.finetune_worker,
             key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
+            guard=GuardConfig() if self.ctx.settings.finetune_guard else None,
         )
         self._warm_up(policy.interface)
         return policy
@@ -809,14 +813,16 @@ class LiveSession:
             ):
                 fut = self.policy.submit(episode)
                 if fut is not None:
-                    fut.add_done_callback(self._update_done)
+                    fut.add_done_callback(lambda f, sid=sid: self._update_done(f, sid))
             self.send_progress()
 
-    def _update_done(self, fut: asyncio.Future) -> None:
+    def _update_done(self, fut: asyncio.Future, session_id: int | None = None) -> None:
         if fut.cancelled():
             return
         exc = fut.exception()
         rec: UpdateRecord | None = None if exc else fut.result()
+        if rec is not None and rec.guard_event is not None:
+            self._log_guard_event(rec.guard_event, session_id)
         if rec is None or not rec.ok:
             self.finetune_failures += 1
             self.send(
@@ -833,6 +839,32 @@ class LiveSession:
             seconds=round(rec.seconds, 3),
             losses={k: round(v, 5) for k, v in rec.losses.items()},
         )
+
+    def _log_guard_event(self, event: dict, session_id: int | None) -> None:
+        """The fine-tuning guard swapped back (or froze): a `policy_events` row in the store
+        (the experimenter page lists them), and a line in the server log."""
+        log.warning(
+            "participant %s: fine-tuning guard %s at online episode %s (window %s/%s vs %s/%s)",
+            self.ref.code,
+            event["kind"],
+            event["episode"],
+            event["window_successes"],
+            event["window_episodes"],
+            event["champion_successes"],
+            event["champion_episodes"],
+        )
+
+        async def write() -> None:
+            try:
+                await self.ctx.db(
+                    self.ctx.records.log_guard_event, self.ref.participant_id, event, session_id
+                )
+            except Exception:
+                log.exception("could not store the guard event of %s", self.ref.code)
+
+        task = asyncio.ensure_future(write())
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     # ---- control loop ---------------------------------------------------------------------------
     async def _control_loop(self) -> None:
@@ -989,5 +1021,6 @@ class LiveSession:
                 "busy": self.policy.busy,
                 "failures": self.finetune_failures,
                 "resumed_from": self.policy.resumed_from,
+                "guard": self.policy.guard,
             }
         return out

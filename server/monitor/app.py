@@ -21,7 +21,8 @@ What it shows (all read through `EpisodeStore`):
   needs `--ckpt` (an ORBIT checkpoint);
 - left: the 128-D commands projected by PCA to 3-D, coloured by intended goal;
 - side panel: counts, per-interface rolling success and step latency (live
-  latencies from the feed; otherwise each stored episode's wall time per step).
+  latencies from the feed; otherwise each stored episode's wall time per step), and the
+  fine-tuning guard's swaps back (the store's `policy_events`, newest first).
 
 The monitor only reads; it never writes to the store.
 """
@@ -188,6 +189,7 @@ class Monitor:
                 self._draw_plots()
             self._draw_live(force=True)
             self._draw_summary()
+            self._draw_guard()
 
     # ---- GUI
     def _build_gui(self) -> None:
@@ -213,6 +215,8 @@ class Monitor:
             self._pca_dims = gui.add_dropdown("command PCA", ("3-D", "2-D"), initial_value="3-D")
             self._latent_note = gui.add_markdown("")
             self._command_note = gui.add_markdown("")
+        with gui.add_folder("Fine-tuning guard"):
+            self._guard_note = gui.add_markdown("no swap back yet")
         self._refresh_button = gui.add_button("Refresh now")
         self._success_plot = None
         self._latency_plot = None
@@ -513,6 +517,9 @@ class Monitor:
             self._latency_plot.data = data
             self._latency_plot.series = series
 
+    def _draw_guard(self) -> None:
+        self._guard_note.content = guard_markdown(self.store.policy_events())
+
     def _draw_summary(self) -> None:
         kinds: dict[str, list[bool]] = {}
         for e in self.episodes:
@@ -530,6 +537,28 @@ class Monitor:
                 f"(last 10: {np.mean(s[-10:]):.0%})"
             )
         self._summary.content = "\n".join(lines)
+
+
+GUARD_EVENTS_SHOWN = 8
+"""Newest guard events listed in the side panel."""
+
+
+def guard_markdown(events: list[dict]) -> str:
+    """The side panel's text for the store's policy events (newest first)."""
+    if not events:
+        return "no swap back yet: fine-tuning has not fallen clearly below its best"
+    lines = [f"{len(events)} swap(s) back; newest first:", ""]
+    for e in reversed(events[-GUARD_EVENTS_SHOWN:]):
+        d = e.get("details") or {}
+        who = e.get("participant_label") or f"participant {e['participant_id']}"
+        what = "swap back + freeze" if e["kind"] == "freeze" else "swap back"
+        lines.append(
+            f"- **{who}**: {what} at online episode {e['online_episode']} "
+            f"({d.get('window_successes')}/{d.get('window_episodes')} vs best "
+            f"{d.get('champion_successes')}/{d.get('champion_episodes')}, "
+            f"p = {float(d.get('p_value', float('nan'))):.1e})"
+        )
+    return "\n".join(lines)
 
 
 def start_monitor(

@@ -208,6 +208,17 @@ async def register_participant(
     }
 
 
+@router.get("/studies/{study_id}/policy-events")
+async def policy_events(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> list[dict]:
+    """The fine-tuning guard's swaps back and freezes (store table `policy_events`) of this
+    study's participants, oldest first, each with the participant's code."""
+    await _study_or_404(ctx, study_id)
+    parts = await ctx.db(ctx.records.participants, study_id)
+    codes = {p.participant_id: p.code for p in parts}
+    rows = await ctx.db(ctx.records.guard_events, list(codes))
+    return [{**r, "code": codes.get(r["participant_id"])} for r in rows]
+
+
 # ---- live sessions, jobs, exports ----------------------------------------------------------------
 @router.get("/live")
 async def live_sessions(request: Request, study_id: int | None = None) -> list[dict]:

@@ -5,6 +5,7 @@ One schema serves live sessions, simulated collection and training alike:
     participants --< sessions --< episodes --< steps
          studies --<     |    --< calibrations --< calibration_samples
                          |    --< survey_responses
+                         |    --< policy_events   (fine-tuning guard: swaps back, freezes)
 
 Arrays are stored as raw little-endian float32 bytes (`LargeBinary`: BLOB in SQLite,
 BYTEA in PostgreSQL), one row per step, so a reload gives back exactly the float32
@@ -12,7 +13,10 @@ values that were written and a bulk select + `np.frombuffer` rebuilds 100K steps
 without building an ORM object per row. Timestamps are UTC.
 
 Bump `SCHEMA_VERSION` whenever a table or column changes; `EpisodeStore` refuses a
-database written by a newer schema instead of silently misreading it.
+database written by a newer schema instead of silently misreading it. A table that is only
+added (no existing table changes) does not bump it: opening an older file of the same version
+creates the missing table (`create_all` makes only what is missing), and older code never reads
+it. `policy_events` came that way.
 """
 
 from __future__ import annotations
@@ -40,6 +44,9 @@ SCHEMA_VERSION = 1
 
 PARTICIPANT_KINDS = ("simulated", "recorded", "human")
 """simulated: a command model; recorded: replayed real gaze features (x2t-gaze); human: live."""
+POLICY_EVENT_KINDS = ("swap_back", "freeze")
+"""Fine-tuning guard events (interface/orbit/guard.py): the champion policy was restored;
+"freeze" also stopped fine-tuning."""
 EPISODE_STATUSES = ("open", "complete", "aborted")
 """open: being recorded by the live server; complete: finished normally; aborted: interrupted
 (kept with whatever steps it had, excluded from the default loader)."""
@@ -192,4 +199,25 @@ class SurveyResponse(Base):
     item: Mapped[str] = mapped_column(String(128))
     value: Mapped[float | None] = mapped_column(Double)
     text: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class PolicyEvent(Base):
+    """One fine-tuning guard event of one participant's ORBIT policy (interface/orbit/guard.py):
+    the guard restored the last policy that did well ("swap_back"), and maybe stopped
+    fine-tuning ("freeze")."""
+
+    __tablename__ = "policy_events"
+    __table_args__ = (
+        CheckConstraint(_in("kind", POLICY_EVENT_KINDS), name="ck_policy_events_kind"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    session_id: Mapped[int | None] = mapped_column(ForeignKey("sessions.id"), index=True)
+    """The session whose episode triggered it (None when fine-tuning ran outside a session)."""
+    kind: Mapped[str] = mapped_column(String(16))
+    online_episode: Mapped[int] = mapped_column(Integer)
+    """Online episodes the guard had seen (the one that triggered it included)."""
+    details: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    """GuardEvent.to_dict(): both windows' counts, the p-value, when the champion was kept."""
     created_at: Mapped[datetime] = mapped_column(default=utcnow)

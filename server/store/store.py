@@ -43,12 +43,14 @@ from interface.dataset import Episode, TrajectoryDataset
 from server.store.models import (
     EPISODE_STATUSES,
     PARTICIPANT_KINDS,
+    POLICY_EVENT_KINDS,
     SCHEMA_VERSION,
     Base,
     Calibration,
     CalibrationSample,
     EpisodeRow,
     Participant,
+    PolicyEvent,
     Session,
     Step,
     StoreInfo,
@@ -1288,4 +1290,61 @@ class EpisodeStore:
                 .mappings()
                 .all()
             )
+        return [{**dict(r), "created_at": _iso(r["created_at"])} for r in rows]
+
+    # ---- fine-tuning guard events
+
+    def add_policy_event(
+        self,
+        participant_id: int,
+        kind: str,
+        online_episode: int,
+        details: dict | None = None,
+        session_id: int | None = None,
+    ) -> int:
+        """Log one guard event (interface/orbit/guard.py: swap_back | freeze). Returns its id."""
+        if kind not in POLICY_EVENT_KINDS:
+            raise StoreError(f"policy event kind {kind!r} is not one of {POLICY_EVENT_KINDS}")
+        with self._write() as conn:
+            self._require(conn, Participant, participant_id, "participant")
+            if session_id is not None:
+                self._require(conn, Session, session_id, "session")
+            res = conn.execute(
+                PolicyEvent.__table__.insert().values(
+                    participant_id=participant_id,
+                    session_id=session_id,
+                    kind=kind,
+                    online_episode=int(online_episode),
+                    details=_jsonable(details or {}, "policy event details"),
+                    created_at=utcnow(),
+                )
+            )
+            return int(res.inserted_primary_key[0])
+
+    def policy_events(
+        self, participant_id: int | None = None, participant_ids: Sequence[int] | None = None
+    ) -> list[dict]:
+        """Guard events, oldest first: of one participant, of several, or all (each with the
+        participant's label, e.g. a study participant's code)."""
+        pe, pa = PolicyEvent.__table__.c, Participant.__table__.c
+        q = (
+            select(
+                pe.id,
+                pe.participant_id,
+                pa.label.label("participant_label"),
+                pe.session_id,
+                pe.kind,
+                pe.online_episode,
+                pe.details,
+                pe.created_at,
+            )
+            .join_from(PolicyEvent.__table__, Participant.__table__, pe.participant_id == pa.id)
+            .order_by(pe.id)
+        )
+        if participant_id is not None:
+            q = q.where(pe.participant_id == participant_id)
+        if participant_ids is not None:
+            q = q.where(pe.participant_id.in_([int(i) for i in participant_ids]))
+        with self._read() as conn:
+            rows = conn.execute(q).mappings().all()
         return [{**dict(r), "created_at": _iso(r["created_at"])} for r in rows]

@@ -1,0 +1,154 @@
+"""The fine-tuning guard (interface/orbit/guard.py): its test statistic, its rule on a scripted
+collapse with real fine-tuning, and its events in the store, the live trainer and the API.
+
+The collapse: a low-noise scripted user whose commands flip meaning (intended velocity
+negated) for a stretch of episodes and then return. The agent (tests/fixtures/guard_nav_agent.pt,
+95 % with this user, 0 % with the flipped one) is fine-tuned with a large learning rate, so the
+flipped episodes also damage it; the guard must swap back to the policy it kept from before
+the flip and keep it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from interface.orbit.agent import OrbitAgent
+from interface.orbit.experiments import collect_offline
+from interface.orbit.finetune import FineTuner
+from interface.orbit.guard import GuardConfig, PolicyGuard, fisher_one_sided_p
+from interface.rollout import rollout
+from interface.users.command_model import CommandModelConfig
+from interface.users.simulated import ScriptedIntent, SimulatedUser
+
+FIXTURE = Path(__file__).parent / "fixtures" / "guard_nav_agent.pt"
+GUARD = GuardConfig(window=8, alpha=0.01, max_swaps=2)
+
+
+class FlippableIntent(ScriptedIntent):
+    """The scripted intent, negated while `flipped`: the same commands now mean the opposite."""
+
+    flipped = False
+
+    def velocity(self, states, goals, rng):
+        v = super().velocity(states, goals, rng)
+        return -v if self.flipped else v
+
+
+def flippable_user() -> tuple[SimulatedUser, FlippableIntent]:
+    intent = FlippableIntent("nav")
+    cfg = CommandModelConfig(sigma=0.1, lag_prob=0.0, projection_seed=0)
+    return SimulatedUser("nav", cfg, intent), intent
+
+
+@pytest.fixture(scope="module")
+def agent_and_offline():
+    agent = OrbitAgent.load(FIXTURE)
+    user, _ = flippable_user()
+    return agent, collect_offline("nav", [user], 1, 16, 0)
+
+
+def same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+# ------------------------------------------------------------------ the test statistic
+def test_fisher_one_sided_p_by_hand():
+    # 0/3 now vs 3/3 before: of C(6,3) = 20 ways to place the 3 successes, one puts none in
+    # the current window -> 1/20
+    assert fisher_one_sided_p(0, 3, 3, 3) == pytest.approx(1 / 20)
+    # 1/4 vs 3/4: P(X <= 1) with 4 successes among 8, 4 drawn = (C(4,0)C(4,4) + C(4,1)C(4,3))
+    # / C(8,4) = (1 + 16) / 70
+    assert fisher_one_sided_p(1, 4, 3, 4) == pytest.approx(17 / 70)
+    assert fisher_one_sided_p(5, 5, 0, 5) == pytest.approx(1.0)  # not below at all
+    # the docstring's resolution claims: 30 episodes a side, alpha 0.01
+    assert fisher_one_sided_p(14, 30, 24, 30) < 0.01 < fisher_one_sided_p(15, 30, 24, 30)
+    assert fisher_one_sided_p(0, 30, 6, 30) > 0.01
+
+
+# ------------------------------------------------------------------ the rule, real fine-tuning
+def run_scripted_collapse(agent, offline, guard: GuardConfig | None):
+    """12 normal episodes, 16 with flipped commands, 10 normal again (at most 80 steps each, to
+    keep the test short); returns the tuner, each episode's success, and the acting weights
+    after every update."""
+    user, intent = flippable_user()
+    cfg = dataclasses.replace(agent.cfg, finetune_lr=3e-3, finetune_n=3, finetune_m=3, beta4=0.0)
+    torch.manual_seed(0)  # dropout draws from torch's global generator: same for both runs
+    tuner = FineTuner(agent, offline, cfg, seed=0, guard=guard)
+    live = OrbitAgent.from_checkpoint(agent.checkpoint()).as_interface()
+    rng = np.random.default_rng(7)
+    successes, published = [], []
+    for k in range(38):
+        intent.flipped = 12 <= k < 28
+        ep = rollout("nav", live, user, 1, rng, domain_kw={"max_steps": 80})[0]
+        tuner.update(ep)
+        live.load_policy_state_dict(tuner.policy_state_dict())
+        successes.append(bool(ep.success))
+        published.append(tuner.policy_state_dict())
+    return tuner, successes, published
+
+
+def test_guard_swaps_back_on_a_scripted_collapse_and_keeps_the_better_policy(agent_and_offline):
+    agent, offline = agent_and_offline
+    tuner, succ, published = run_scripted_collapse(agent, offline, GUARD)
+    g = tuner.guard
+    assert sum(succ[:12]) >= 9, succ  # the agent works for this user ...
+    assert sum(succ[12:28]) <= 2, succ  # ... and not while the commands mean the opposite
+    # two swaps back, both during the flipped stretch; the second freezes fine-tuning
+    assert [e.kind for e in g.events] == ["swap_back", "freeze"], g.events
+    first, second = g.events
+    assert 12 < first.episode <= 12 + GUARD.window and first.champion_episode <= 12
+    assert first.p_value < GUARD.alpha and first.champion_successes >= GUARD.window - 1
+    assert second.episode == first.episode + GUARD.window
+    # after the first swap the acting weights are the champion's exactly
+    champion_policy = {
+        k: v for k, v in g.champion["agent"].items() if k in published[first.episode - 1]
+    }
+    assert same_weights(published[first.episode - 1], champion_policy)
+    # frozen: the champion keeps acting, unchanged, to the end (no gradient step any more)
+    assert all(same_weights(p, champion_policy) for p in published[second.episode - 1 :])
+    assert g.frozen
+    # the policy it keeps is the better one by the evidence: the champion kept from before the
+    # flip (its window nearly all successes) against the window that triggered the swap ...
+    assert first.window_successes <= 1 < first.champion_successes
+    # ... and back to normal commands, it succeeds again
+    assert sum(succ[28:]) >= 7, succ[28:]
+
+
+def test_guard_does_not_swap_while_fine_tuning_holds(agent_and_offline):
+    agent, offline = agent_and_offline
+    user, _ = flippable_user()
+    cfg = dataclasses.replace(agent.cfg, finetune_n=2, finetune_m=2)
+    tuner = FineTuner(agent, offline, cfg, seed=0, guard=GUARD)
+    live = agent.as_interface()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        ep = rollout("nav", live, user, 1, rng, domain_kw={"max_steps": 80})[0]
+        tuner.update(ep)
+        live.load_policy_state_dict(tuner.policy_state_dict())
+    g = tuner.guard
+    assert g.events == [] and not g.frozen and g.promotions > 0, g.status()
+    assert g.champion_successes is not None and g.champion_episode > GUARD.window
+
+
+def test_guard_state_round_trips_through_torch_save(agent_and_offline, tmp_path):
+    agent, offline = agent_and_offline
+    tuner, _, _ = run_scripted_collapse(agent, offline, GUARD)
+    path = tmp_path / "guard.pt"
+    torch.save(tuner.guard.state_dict(), path)
+    back = PolicyGuard.from_state_dict(torch.load(path, weights_only=True))
+    assert back.status() == tuner.guard.status()
+    assert same_weights(back.champion["agent"], tuner.guard.champion["agent"])
+    assert [e.to_dict() for e in back.events] == [e.to_dict() for e in tuner.guard.events]
+
+
+def test_guard_config_is_checked():
+    for bad in (dict(window=1), dict(alpha=0.0), dict(alpha=1.0), dict(max_swaps=0)):
+        with pytest.raises(ValueError):
+            GuardConfig(**bad)
+    assert not math.isnan(fisher_one_sided_p(0, 2, 0, 2))
