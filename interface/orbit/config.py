@@ -164,7 +164,10 @@ class OrbitConfig:
     Recorded gaze, participant 5, cpu-scale checkpoint pretrained on the other 7 (58% before
     fine-tuning; results/diagnostics/finetune): 500-episode success after fine-tuning was
     37 / 26% (seeds 0 / 1) at beta4 = 1, 47% at 0.1, 24% at 0.01, and 99.6 / 99.0% at 0.
-    A new simulated user (projection seed 1; 32% before): 31% at 1, 79% at 0.01, 83% at 0."""
+    A new simulated user (projection seed 1; 32% before): 31% at 1, 79% at 0.01, 83% at 0.
+    Why (results/diagnostics/trust_region): the KL's 1 / sigma^2 curvature makes its gradient
+    3-6x the RPE's from the first step, holding e_phi near e_phi_bar; with the paper preset's cpu
+    checkpoint and a new PPO user, that was the best setting (67% vs 37% at 0)."""
     trust_region_form: str = "step_mean"
     """How the trust region KL(e_phi_bar || e_phi) is reduced over the offline half of a batch
     (losses.TRUST_REGION_FORMS). "step_mean": mean over valid steps of the per-step KL summed
