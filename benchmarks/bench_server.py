@@ -21,10 +21,19 @@ Measured on the server (all frames of the measurement window, pooled over partic
   ``features_age_at_tick_ms``);
 - ``loop_lag_ms``: how late a 10 ms asyncio sleep wakes up (is the event loop blocked?).
 
-With the most participants, measurement windows alternate between no fine-tuning and ORBIT
-FineTuner updates (n = m = 20 gradient steps each, on the offline data of a small pretrained
-agent) running back to back in the server's own fine-tuning worker, so both kinds of window
-see the same (shared, varying) machine load; each kind is pooled over its windows.
+With the most participants (or at every count, --finetune-at all), measurement windows
+alternate between no fine-tuning and ORBIT FineTuner updates (n = m = 20 gradient steps each,
+on the offline data of a small pretrained agent) running back to back in the server's own
+fine-tuning worker, so both kinds of window see the same (shared, varying) machine load; each
+kind is pooled over its windows.
+
+The capacity curve (results/server/capacity.json and .png):
+
+    .venv/bin/python benchmarks/bench_server.py --participants 1 4 8 16 24 32 \
+        --finetune-at all --out results/server/capacity.json --plot results/server/capacity.png
+
+adds `capacity`: the most participants whose receive-to-action p95 (and frame p95) stayed
+under 25 ms, with and without fine-tuning.
 """
 
 from __future__ import annotations
@@ -180,6 +189,14 @@ def main() -> None:
     ap.add_argument(
         "--finetune-priority", default="idle", help='"idle" (SCHED_IDLE) or a nice value'
     )
+    ap.add_argument(
+        "--finetune-at",
+        choices=("max", "all"),
+        default="max",
+        help="alternate fine-tuning windows at the largest participant count only, or at all",
+    )
+    ap.add_argument("--budget-ms", type=float, default=25.0, help="p95 budget for `capacity`")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of p95 against participants")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "server" / "bench.json")
     a = ap.parse_args()
     if a.participants == ["child"]:
@@ -382,7 +399,9 @@ def main() -> None:
 
     results = []
     for n in a.participants:
-        results += scenario(n, a.rounds, with_finetune=(n == max(a.participants)))
+        ft_here = a.finetune_at == "all" or n == max(a.participants)
+        results += scenario(n, a.rounds, with_finetune=ft_here)
+        print(f"load average {os.getloadavg()}", flush=True)
     base = next(
         r for r in results if r["participants"] == max(a.participants) and not r["finetune_running"]
     )
@@ -424,10 +443,78 @@ def main() -> None:
             ),
         },
     }
+    summary["capacity"] = capacity(results, a.budget_ms)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary["targets"], indent=2))
+    print(json.dumps(summary["capacity"], indent=2))
+    if a.plot:
+        plot_capacity(summary, a.budget_ms, a.plot)
     server.should_exit = True
+
+
+def capacity(results: list[dict], budget_ms: float) -> dict:
+    """The most participants held under budget_ms at p95, with and without fine-tuning: every
+    count up to it must be under budget too (a curve that dips back under is not capacity)."""
+    out: dict = {"budget_ms": budget_ms}
+    for ft_on in (False, True):
+        rows = sorted(
+            (r for r in results if r["finetune_running"] is ft_on), key=lambda r: r["participants"]
+        )
+        if not rows:
+            continue
+        key = "with_finetune" if ft_on else "without_finetune"
+        for metric in ("receive_to_action_ms_p95", "frame_ms_p95", "tick_ms_p95"):
+            held = 0
+            for r in rows:
+                if r[metric] is None or r[metric] >= budget_ms:
+                    break
+                held = r["participants"]
+            out.setdefault(key, {})[f"participants_under_budget_by_{metric}"] = held
+        out[key]["counts_measured"] = [r["participants"] for r in rows]
+    return out
+
+
+def plot_capacity(summary: dict, budget_ms: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    styles = {False: "-", True: "--"}
+    for ft_on in (False, True):
+        rows = sorted(
+            (r for r in summary["scenarios"] if r["finetune_running"] is ft_on),
+            key=lambda r: r["participants"],
+        )
+        if not rows:
+            continue
+        n = [r["participants"] for r in rows]
+        tag = "fine-tuning running" if ft_on else "no fine-tuning"
+        for metric, colour in (
+            ("receive_to_action_ms_p95", "C0"),
+            ("frame_ms_p95", "C1"),
+            ("tick_ms_p95", "C2"),
+        ):
+            label = f"{metric.replace('_ms_p95', '').replace('_', ' ')} p95, {tag}"
+            ax.plot(
+                n, [r[metric] for r in rows], styles[ft_on], color=colour, marker="o", label=label
+            )
+    ax.axhline(budget_ms, color="k", lw=0.8, ls=":", label=f"{budget_ms:g} ms budget")
+    load = summary["machine"]["loadavg_at_end"]
+    ax.set_xlabel(f"participants streaming at {FPS:g} fps")
+    ax.set_ylabel("server time, ms (p95)")
+    ax.set_yscale("log")
+    ax.set_title(
+        f"One {summary['machine']['cpus']}-core server, shared machine (load {load[0]:.1f} at end)",
+        fontsize=9,
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -7,5 +7,6 @@ python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 # The CPU wheel first: a bare `torch` requirement could pull a multi-GB CUDA build.
 .venv/bin/pip install -q torch==2.13.0
-.venv/bin/pip install -q -e ".[dev,postgres,stats]"
+# cluster: Ray, so that CI runs tests/test_ablation_ray.py (about 40 s and 250 MB more)
+.venv/bin/pip install -q -e ".[dev,postgres,stats,cluster]"
 bash scripts/system-deps.sh

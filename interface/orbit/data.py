@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -30,8 +31,9 @@ class TrajectoryTensors:
     def flat_index(self) -> torch.Tensor:
         """(N,T) position of step (b, t) in flat_b/flat_t (-1 on padding)."""
         if getattr(self, "_flat_index", None) is None:
-            idx = torch.full(self.labels.shape, -1, dtype=torch.int64)
-            idx[self.flat_b, self.flat_t] = torch.arange(self.n_steps)
+            dev = self.labels.device
+            idx = torch.full(self.labels.shape, -1, dtype=torch.int64, device=dev)
+            idx[self.flat_b, self.flat_t] = torch.arange(self.n_steps, device=dev)
             self._flat_index = idx
         return self._flat_index
 
@@ -95,11 +97,18 @@ class TrajectoryTensors:
     ) -> TrajectoryTensors:
         return cls.from_dataset(TrajectoryDataset.from_episodes(episodes, t_max=t_max), cfg)
 
+    def to(self, device: str | torch.device) -> TrajectoryTensors:
+        """Every tensor on `device` (itself when they are there already)."""
+        if self.lengths.device == torch.device(device):
+            return self
+        fields = {f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)}
+        return TrajectoryTensors(**fields)
+
     def subset(self, idx: torch.Tensor) -> TrajectoryTensors:
         """Trajectories idx, cropped to their longest length (cheaper GRU passes)."""
         lengths = self.lengths[idx]
         T = int(lengths.max())
-        mask = torch.arange(T)[None, :] < lengths[:, None]
+        mask = torch.arange(T, device=lengths.device)[None, :] < lengths[:, None]
         fb, ft = mask.nonzero(as_tuple=True)
         return TrajectoryTensors(
             states=self.states[idx, :T],
@@ -116,11 +125,11 @@ class TrajectoryTensors:
         )
 
     def sample_trajectories(self, n: int, gen: torch.Generator) -> torch.Tensor:
-        return torch.randint(0, self.n, (n,), generator=gen)
+        return torch.randint(0, self.n, (n,), generator=gen, device=gen.device)
 
     def sample_steps(self, n: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """n (b, t) pairs uniformly over all real steps."""
-        i = torch.randint(0, self.n_steps, (n,), generator=gen)
+        i = torch.randint(0, self.n_steps, (n,), generator=gen, device=gen.device)
         return self.flat_b[i], self.flat_t[i]
 
     def windows(
@@ -128,7 +137,7 @@ class TrajectoryTensors:
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """History windows (s_i, x_i) for i in [t-W+1, t]: states (n,W,sd), commands (n,W,cd),
         mask (n,W)."""
-        offs = torch.arange(-window + 1, 1)
+        offs = torch.arange(-window + 1, 1, device=t.device)
         idx = t[:, None] + offs[None, :]
         mask = idx >= 0
         idx = idx.clamp_min(0)

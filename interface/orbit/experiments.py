@@ -60,6 +60,8 @@ PAPER_TABLE_II_LANDER = {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
 
 OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
+OFFLINE_EPISODES_PER_INTERFACE = 100
+"""Episodes per directional interface in the paper's offline data (App. C)."""
 
 
 USERS = ("ppo", "scripted", "recorded")
@@ -301,6 +303,8 @@ def ablation_cell(
     preset: str = "paper",
     user_kind: str | None = None,
     stream: str = "test",
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+    device: str = "cpu",
 ) -> dict:
     """Train one (variant, seed) and evaluate it on `episodes` simulated episodes of `stream`.
 
@@ -326,7 +330,9 @@ def ablation_cell(
         )
         return {**res, **tags}
     if seed not in datasets:
-        datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
+        datasets[seed] = collect_offline(
+            domain, [user], OFFLINE_INTERFACES[domain], offline_episodes, seed
+        )
     data = datasets[seed]
     t0 = time.perf_counter()
     if variant == "no_pretraining":
@@ -344,7 +350,9 @@ def ablation_cell(
         shared = None
         if variant in ENCODER_SHARING and orbit_ckpt is not None and orbit_ckpt.exists():
             shared = OrbitAgent.load(orbit_ckpt)
-        agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
+        agent = pretrain(
+            data, cfg, seed, log_path=log, progress=progress, encoder_from=shared, device=device
+        )
         extra = {"encoder_shared_with_orbit": shared is not None}
     if own_ckpt is not None:
         agent.meta.update(variant=variant, scale=scale)
@@ -468,6 +476,48 @@ def write_ablation_table(
     return result
 
 
+def ablation_plan(out: Path, seeds: list[int], variants: list[str]) -> list[tuple[int, str]]:
+    """The (seed, variant) cells of a sweep not yet on disk (out/cells/<variant>_seed<k>.json),
+    in the order the serial sweep runs them: seed by seed, evaluation-only rows (which read
+    ORBIT's checkpoint of the same seed) after the variants they depend on."""
+    ordered = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
+    return [
+        (seed, v)
+        for seed in seeds
+        for v in ordered
+        if not (out / "cells" / f"{v}_seed{seed}.json").exists()
+    ]
+
+
+def sweep_settings(
+    domain: str,
+    scale: str,
+    preset: str,
+    user_kind: str | None,
+    stream: str,
+    episodes: int,
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+) -> dict:
+    """What one ablation folder pins (out/settings.json). The offline episodes per interface
+    appear only when they differ from the paper's 100, so folders made before the option
+    existed still match."""
+    settings = {
+        "domain": domain,
+        "scale": scale,
+        "preset": preset,
+        "user": user_kind or default_user(domain),
+        "stream": stream,
+        "episodes": episodes,
+    }
+    if offline_episodes != OFFLINE_EPISODES_PER_INTERFACE:
+        settings["offline_episodes_per_interface"] = offline_episodes
+    return settings
+
+
+CellReport = Callable[[int, int, int, str, dict], None]
+"""Progress callback: (cells finished, cells in this run, seed, variant, the cell's result)."""
+
+
 def run_ablation(
     domain: str,
     scale: str,
@@ -480,50 +530,62 @@ def run_ablation(
     preset: str = "paper",
     user_kind: str | None = None,
     stream: str = "test",
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+    ray_address: str | None = None,
+    threads: int = 1,
+    report: CellReport | None = None,
+    device: str = "cpu",
 ) -> dict:
     """Table I (nav) or Table II's lander column: every variant x seed -> JSON + Markdown.
 
     Each finished cell is written to out/cells/<variant>_seed<k>.json at once, so an
     interrupted run keeps what it finished, and a rerun skips finished cells. One folder holds
     one setting (domain, scale, preset, user, stream, episodes: out/settings.json); a run with
-    another setting is refused rather than mixed into the table."""
-    settings = {
-        "domain": domain,
-        "scale": scale,
-        "preset": preset,
-        "user": user_kind or default_user(domain),
-        "stream": stream,
-        "episodes": episodes,
-    }
+    another setting is refused rather than mixed into the table.
+
+    ray_address: run each cell as a Ray task (interface/orbit/cluster.py) instead of one after
+    the other here: "auto" (a running cluster, or the Ray this process already started),
+    "local" (start one on this machine) or a cluster address. The cells, checkpoints and logs
+    are the same files either way; on a cluster `out` must be a folder every node sees.
+    threads: torch threads per Ray task (the serial run uses the caller's setting).
+    device: where the offline stages train (pretrain's `device`; Q10's online run stays on the
+    CPU). With Ray, "cuda" asks one GPU per task."""
+    settings = sweep_settings(domain, scale, preset, user_kind, stream, episodes, offline_episodes)
     check_settings(out, settings)
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    datasets: dict = {}
+    plan = ablation_plan(out, seeds, variants)
     result: dict = {}
-    # evaluation-only rows read ORBIT's checkpoint of the same seed, so they run after it
-    variants = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
-    for seed in seeds:
-        for v in variants:
-            cell_path = out / "cells" / f"{v}_seed{seed}.json"
-            if cell_path.exists():
-                continue
-            cell = ablation_cell(
-                v,
-                domain,
-                scale,
-                seed,
-                episodes,
-                out / "logs",
-                progress,
-                datasets,
-                ckpt_dir=out / "ckpt",
-                preset=preset,
-                user_kind=settings["user"],
-                stream=stream,
-            )
-            cell.update(seed=seed, command=command)
-            _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
-            _write_atomic(cell_path, json.dumps(cell, indent=2) + "\n")
-            result = write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+
+    def finished(k: int, seed: int, v: str, cell: dict) -> None:
+        nonlocal result
+        cell.update(seed=seed, command=command)
+        _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
+        _write_atomic(out / "cells" / f"{v}_seed{seed}.json", json.dumps(cell, indent=2) + "\n")
+        result = write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+        if report is not None:
+            report(k, len(plan), seed, v, cell)
+
+    cell_kwargs = dict(
+        domain=domain,
+        scale=scale,
+        episodes=episodes,
+        log_dir=out / "logs",
+        progress=progress,
+        ckpt_dir=out / "ckpt",
+        preset=preset,
+        user_kind=settings["user"],
+        stream=stream,
+        offline_episodes=offline_episodes,
+        device=device,
+    )
+    if ray_address is not None:
+        from interface.orbit.cluster import run_cells_on_ray
+
+        run_cells_on_ray(plan, cell_kwargs, ray_address, threads, finished)
+    else:
+        datasets: dict = {}
+        for k, (seed, v) in enumerate(plan, 1):
+            finished(k, seed, v, ablation_cell(v, seed=seed, datasets=datasets, **cell_kwargs))
     return result or write_ablation_table(out, domain, scale, variants, episodes, command, settings)
 
 

@@ -61,7 +61,8 @@ def derangement(n: int, generator: torch.Generator | None = None) -> torch.Tenso
     """A random permutation with no fixed point (for n >= 2): shuffle, then shift by one."""
     if n < 2:
         raise ValueError("NDA needs at least 2 trajectories per batch")
-    p = torch.randperm(n, generator=generator)
+    dev = generator.device if generator is not None else None
+    p = torch.randperm(n, generator=generator, device=dev)
     out = torch.empty_like(p)
     out[p] = p.roll(1)
     return out

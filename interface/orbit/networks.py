@@ -35,9 +35,10 @@ class SparseDropout(nn.Module):
             return x
         n, p = x.numel(), self.p
         chunk = self.gaps_per_draw(n)
-        positions = torch.empty(chunk, dtype=torch.float64).geometric_(p).cumsum_(0)  # 1-based
+        f64 = dict(dtype=torch.float64, device=x.device)
+        positions = torch.empty(chunk, **f64).geometric_(p).cumsum_(0)  # 1-based
         while positions[-1].item() <= n:  # rare: draw more gaps
-            more = torch.empty(chunk, dtype=torch.float64).geometric_(p).cumsum_(0)
+            more = torch.empty(chunk, **f64).geometric_(p).cumsum_(0)
             positions = torch.cat([positions, more.add_(positions[-1])])
         dropped = positions[positions <= n].long().sub_(1)
         return (x * (1.0 / (1.0 - p))).reshape(-1).index_fill(0, dropped, 0.0).view(x.shape)
@@ -135,12 +136,12 @@ matmul dominates and torch's BLAS does it faster than the one numba calls."""
 def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """Hidden states of a 1-layer `gru` from h0 = 0 over packed float32 CPU sequences:
     x (N,D) = x_grid[valid] with N = lengths.sum() -> (N,H) in the same rows."""
-    if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN:
+    if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN and not x.is_cuda:  # the loops are CPU code
         return _PackedGRU.apply(
             x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0
         )
     B, T = len(lengths), int(lengths.max()) if len(lengths) else 0
-    valid = torch.arange(T)[None, :] < lengths[:, None]
+    valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
     grid, _ = gru(
         x.new_zeros(B, T, x.shape[1]).index_put((valid,), x)
     )  # padding comes last: causal
@@ -184,8 +185,8 @@ class TrajectoryEncoder(nn.Module):
         """Training: every layer on the real steps only (the GRU through packed_gru)."""
         B, T = rewards.shape
         if lengths is None:
-            lengths = torch.full((B,), T, dtype=torch.int64)
-        valid = torch.arange(T)[None, :] < lengths[:, None]
+            lengths = torch.full((B,), T, dtype=torch.int64, device=states.device)
+        valid = torch.arange(T, device=states.device)[None, :] < lengths[:, None]
         e = self.dropout(F.relu(self.embed(torch.cat([states[valid], commands[valid]], -1))))
         out = packed_gru(self.gru, torch.cat([e, rewards[valid].unsqueeze(-1)], -1), lengths)
         head = self.head(out)

@@ -44,6 +44,21 @@ class JsonlLogger:
             f.write(json.dumps(rec) + "\n")
 
 
+def resolve_device(device: str, here: bool = True) -> str:
+    """ "auto" -> "cuda" if torch sees a GPU, else "cpu"; "cpu" and "cuda[:k]" as they are.
+
+    here=False only checks the name (a sweep whose tasks run on other machines)."""
+    if device not in ("auto", "cpu", "cuda") and not device.startswith("cuda:"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {device!r}")
+    if not here:
+        return device
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but torch sees no CUDA device")
+    return device
+
+
 def cosine(total: int) -> Callable[[int], float]:
     """LambdaLR factor: cosine from 1 to 0 over `total` steps (then stays at 0)."""
     return lambda step: 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
@@ -67,8 +82,8 @@ def encoder_loss(
     mu, std, _ = agent.traj_encoder(
         batch.states, batch.commands, batch.labels, lengths=batch.lengths
     )
-    z = mu + std * torch.randn(mu.shape, generator=gen)
-    valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
+    z = mu + std * torch.randn(mu.shape, generator=gen, device=mu.device)
+    valid = torch.arange(batch.t_max, device=mu.device)[None, :] < batch.lengths[:, None]
     terms = L.rpe_pair_terms(
         agent.decoder,
         z,
@@ -146,7 +161,7 @@ def embed_trajectories(
 
 def full_embedding(per_step: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """e_phi(tau): the mean embedding after the last real step, (N, k)."""
-    return per_step[torch.arange(len(lengths)), (lengths - 1).clamp_min(0)]
+    return per_step[torch.arange(len(lengths), device=lengths.device), (lengths - 1).clamp_min(0)]
 
 
 class ValueConditioning:
@@ -257,9 +272,9 @@ def train_encoder_end_to_end(
         mu, std, _ = agent.traj_encoder(
             batch.states, batch.commands, batch.labels, lengths=batch.lengths
         )
-        valid = torch.arange(batch.t_max)[None, :] < batch.lengths[:, None]
+        valid = torch.arange(batch.t_max, device=mu.device)[None, :] < batch.lengths[:, None]
         z_tau = full_embedding(mu, batch.lengths)
-        i = torch.randint(0, batch.n_steps, (cfg.batch_size,), generator=gen)
+        i = torch.randint(0, batch.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
         b, t = batch.flat_b[i], batch.flat_t[i]
         lv, lq = iql_losses(agent, batch, b, t, z_tau[b], z_tau[b], cfg)
         vib = L.vib_loss(mu, std, valid)
@@ -290,7 +305,7 @@ def advantage_weights(
     BC baselines (cond None) weight every step 1.
     """
     if cond is None:
-        return torch.ones(data.n_steps)
+        return torch.ones(data.n_steps, device=data.lengths.device)
     was = agent.training
     agent.eval()
     out = []
@@ -316,7 +331,7 @@ def history_embeddings(
     mu, std = agent.hist_encoder.factors(data.states, data.commands)  # (N,T,k)
     out = []
     W = cfg.history_window
-    offs = torch.arange(-W + 1, 1)
+    offs = torch.arange(-W + 1, 1, device=mu.device)
     for i in range(0, data.n_steps, chunk):
         b, t = data.flat_b[i : i + chunk], data.flat_t[i : i + chunk]
         idx = t[:, None] + offs[None, :]
@@ -342,9 +357,9 @@ def policy_step_loss(
     s, a = data.states[b, t], data.actions[b, t]
     logs = {}
     if cached_cond is not None:
-        cond, vib = cached_cond, torch.zeros(())
+        cond, vib = cached_cond, s.new_zeros(())
     elif cfg.variant == "vanilla_iql":
-        cond, vib = data.commands[b, t], torch.zeros(())
+        cond, vib = data.commands[b, t], s.new_zeros(())
     else:
         ws, wx, mask = data.windows(b, t, cfg.history_window)
         cond, std = agent.hist_encoder(ws, wx, mask)
@@ -364,7 +379,8 @@ def history_posteriors_prefix(
     means, so each window is a difference of two prefix sums (same numbers as combine())."""
     T = int(data.lengths[traj].max())
     mu, std = agent.hist_encoder.factors(data.states[traj, :T], data.commands[traj, :T])
-    valid = (torch.arange(T)[None, :] < data.lengths[traj][:, None]).unsqueeze(-1).to(mu.dtype)
+    steps = torch.arange(T, device=mu.device)
+    valid = (steps[None, :] < data.lengths[traj][:, None]).unsqueeze(-1).to(mu.dtype)
     prec = valid / std.pow(2)
     cp, cpm = prec.cumsum(1), (prec * mu).cumsum(1)
     if window < T:
@@ -382,8 +398,10 @@ def sample_steps_by_trajectory(
     every real step is equally likely. Returns traj (n_traj,), row (S,) into traj, t (S,)."""
     traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
     per = max(1, n_steps // n_traj)
-    t = (torch.rand(n_traj, per, generator=gen) * data.lengths[traj][:, None]).long()
-    row = torch.arange(n_traj)[:, None].expand(-1, per)
+    t = (
+        torch.rand(n_traj, per, generator=gen, device=gen.device) * data.lengths[traj][:, None]
+    ).long()
+    row = torch.arange(n_traj, device=gen.device)[:, None].expand(-1, per)
     return traj, row.reshape(-1), t.reshape(-1)
 
 
@@ -433,7 +451,7 @@ def train_policy(
             )
             loss, logs = bc + cfg.beta3 * vib, {"awr": bc.item(), "vib_eta": vib.item()}
         else:
-            i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen)
+            i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
             b, t = data.flat_b[i], data.flat_t[i]
             loss, logs = policy_step_loss(
                 agent, data, b, t, weights[i], cfg, None if cache is None else cache[i]
@@ -456,11 +474,16 @@ def pretrain(
     log_path: str | Path | None = None,
     progress: bool = True,
     encoder_from: OrbitAgent | None = None,
+    device: str = "cpu",
 ) -> OrbitAgent:
-    """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode).
+    """Alg. 1 lines 1-3 for `config.variant`. Returns the trained agent (eval mode, on the CPU).
 
     encoder_from: reuse that agent's trained e_phi and d_psi and skip stage 1 (Q6 and Q7 change
-    only stages 2-3, so the ablation trains ORBIT's encoder once per seed and shares it)."""
+    only stages 2-3, so the ablation trains ORBIT's encoder once per seed and shares it).
+    device: where to train: "cpu", "cuda" or "auto" (cuda when torch sees one). The weights
+    start from the same CPU initialisation either way; the sampling streams are per device, so
+    a CUDA run is not the CPU run's numbers (and e_phi's GRU is nn.GRU's there, not the
+    compiled CPU loops)."""
     cfg = config
     if cfg.variant == "no_pretraining":
         raise ValueError(
@@ -468,16 +491,17 @@ def pretrain(
         )
     if dataset.domain != cfg.domain:
         raise ValueError(f"dataset is for domain {dataset.domain!r}, config for {cfg.domain!r}")
+    dev = torch.device(resolve_device(device))
     torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator(device=dev).manual_seed(seed)
     log = JsonlLogger(log_path)
     if cfg.variant == "filtered_bc":
         keep = [i for i in range(dataset.n_episodes) if dataset.success[i]]
         if not keep:
             raise ValueError("filtered BC needs at least one successful episode")
         dataset = dataset.subset(keep)
-    data = TrajectoryTensors.from_dataset(dataset, cfg)
-    agent = OrbitAgent(cfg)
+    data = TrajectoryTensors.from_dataset(dataset, cfg).to(dev)
+    agent = OrbitAgent(cfg).to(dev)  # initialised on the CPU (same weights), then moved
     t0 = time.time()
 
     if cfg.variant in ("bc", "filtered_bc"):
@@ -509,6 +533,7 @@ def pretrain(
         "n_steps": dataset.n_steps,
         "train_time_s": round(time.time() - t0, 1),
         "dataset_success_rate": float(dataset.success.mean()),
+        "device": str(dev),
     }
     log.log("done", 0, train_time_s=time.time() - t0)
-    return agent.eval()
+    return agent.to("cpu").eval()

@@ -5,6 +5,7 @@
     orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200
                    --user ppo|scripted|recorded|store:...
     orbit ablate   --domain nav --scale cpu --seeds 3 --out results/table1 [--preset paper|tuned]
+                   [--ray auto|local|ADDRESS]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
 Training itself lives in interface/orbit; these commands parse arguments, read the store
@@ -47,6 +48,7 @@ USER_HELP = (
     "(default: ppo where the domain has one)."
 )
 STREAM_HELP = "test (reported numbers) | validation (for choices): interface/streams.py."
+DEVICE_HELP = "auto (cuda when torch sees a GPU) | cpu | cuda: where the offline stages train."
 
 
 def _threads(n: int) -> None:
@@ -91,12 +93,15 @@ def pretrain_cmd(
     threads: int = typer.Option(1, help="torch CPU threads."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     preset: str = typer.Option("paper", help=PRESET_HELP),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
 ) -> None:
     """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
     from interface.orbit import make_config, pretrain
+    from interface.orbit.pretrain import resolve_device
 
     _threads(threads)
     try:
+        device = resolve_device(device)  # before reading the store: a bad --device fails fast
         cfg = make_config(domain, variant, scale, preset)
         cfg.extra["command"] = _command_line()
         data = _load_offline(db, domain)
@@ -104,7 +109,12 @@ def pretrain_cmd(
             data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
         t0 = time.perf_counter()
         agent = pretrain(
-            data, cfg, seed, log_path=out.with_suffix(".jsonl"), progress=sys.stderr.isatty()
+            data,
+            cfg,
+            seed,
+            log_path=out.with_suffix(".jsonl"),
+            progress=sys.stderr.isatty(),
+            device=device,
         )
     except ValueError as e:
         typer.echo(f"orbit pretrain: {e}", err=True)
@@ -121,6 +131,7 @@ def pretrain_cmd(
         "seed": seed,
         "episodes": data.n_episodes,
         "steps": data.n_steps,
+        "device": agent.meta["device"],
         "train_s": round(time.perf_counter() - t0, 1),
     }
     typer.echo(
@@ -228,6 +239,18 @@ def ablate_cmd(
     preset: str = typer.Option("paper", help=PRESET_HELP),
     user: str = typer.Option(None, help="ppo | scripted (default: ppo where the domain has one)."),
     stream: str = typer.Option("test", help=STREAM_HELP),
+    ray: str = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run each (variant, seed) as a Ray task: auto (a running cluster), local (start "
+        "one here) or the head's address. Needs the 'cluster' extra; on several machines --out "
+        "must be a shared folder (docs/deploy.md).",
+    ),
+    offline_episodes: int = typer.Option(
+        100, help="Offline episodes per directional interface (paper: 100; fewer for smoke runs)."
+    ),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
@@ -253,7 +276,29 @@ def ablate_cmd(
         typer.echo((out / "ablation.md").read_text())
         return
     seed_list = list(only_seed) or list(range(seeds))
+    if ray is not None:
+        try:
+            import ray as _ray  # noqa: F401
+        except ImportError:
+            typer.echo('orbit ablate: --ray needs Ray: pip install -e ".[cluster]"', err=True)
+            raise typer.Exit(2) from None
+    from interface.orbit.pretrain import resolve_device
+
+    try:
+        resolve_device(device, here=ray is None)
+    except ValueError as e:
+        typer.echo(f"orbit ablate: {e}", err=True)
+        raise typer.Exit(2) from e
     t0 = time.perf_counter()
+
+    def report(k: int, total: int, seed: int, variant: str, cell: dict) -> None:
+        typer.echo(
+            f"[{k}/{total}] {variant} seed {seed}: success {cell['success_rate']:.3f}, "
+            f"length {cell['mean_length']:.1f}, train {cell.get('train_s', 0):.0f} s "
+            f"({time.perf_counter() - t0:.0f} s in)",
+            err=True,
+        )
+
     try:
         run_ablation(
             domain,
@@ -267,6 +312,11 @@ def ablate_cmd(
             preset=preset,
             user_kind=user,
             stream=stream,
+            offline_episodes=offline_episodes,
+            ray_address=ray,
+            threads=threads,
+            report=report,
+            device=device,
         )
     except ValueError as e:
         typer.echo(f"orbit ablate: {e}", err=True)
