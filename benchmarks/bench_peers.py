@@ -49,11 +49,14 @@ ROOT = Path(__file__).resolve().parent.parent
 PEERS_VENV = ROOT / ".venv-peers"
 PEERS_TORCH = "torch==2.13.0"  # the local CPU wheel: installed first so no CUDA build is pulled
 PEERS_D3RLPY = "d3rlpy==2.8.1"
+ROUND_TAG = "ROUND "
 
 
 # ------------------------------------------------------------------ d3rlpy side (its own venv)
-def d3rlpy_worker(npz: Path, steps: int, threads: int, seed: int) -> dict:
-    """Steps/s of d3rlpy's IQL on the transitions in `npz` (run inside .venv-peers)."""
+def d3rlpy_worker(npz: Path, steps: int, threads: int, seed: int) -> None:
+    """Steps/s of d3rlpy's IQL on the transitions in `npz` (run inside .venv-peers): one round
+    (one JSON line on stdout) per line read from stdin, so that the driver can alternate rounds
+    with our side without paying d3rlpy's import and set-up each time."""
     import d3rlpy
     import numpy as np
     import torch
@@ -106,17 +109,18 @@ def d3rlpy_worker(npz: Path, steps: int, threads: int, seed: int) -> dict:
     def actor() -> None:
         impl.update_actor(torch_batch())
 
-    out = {}
-    for name, fn in (("iql_step", full), ("critic_step", critic), ("actor_step", actor)):
-        for _ in range(20):  # warm-up
-            fn()
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            fn()
-        out[name] = steps / (time.perf_counter() - t0)
-    out["versions"] = {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
-    out["threads"] = torch.get_num_threads()
-    return out
+    for _ in sys.stdin:
+        out = {}
+        for name, fn in (("iql_step", full), ("critic_step", critic), ("actor_step", actor)):
+            for _ in range(20):  # warm-up
+                fn()
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                fn()
+            out[name] = steps / (time.perf_counter() - t0)
+        out["versions"] = {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__}
+        out["threads"] = torch.get_num_threads()
+        print(ROUND_TAG + json.dumps(out), flush=True)  # d3rlpy logs to stdout too
 
 
 def ensure_peers_venv() -> Path:
@@ -133,13 +137,31 @@ def ensure_peers_venv() -> Path:
     return py
 
 
-def run_d3rlpy(py: Path, npz: Path, steps: int, threads: int, seed: int) -> dict:
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
-    env.pop("PYTHONPATH", None)  # the worker must not see this project's packages
-    cmd = [str(py), __file__, "--d3rlpy-worker", str(npz), "--steps", str(steps)]
-    cmd += ["--threads", str(threads), "--seed", str(seed)]
-    res = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
-    return json.loads(res.stdout.strip().splitlines()[-1])
+class D3rlpyWorker:
+    """The d3rlpy side as a child process of .venv-peers's Python; round() runs one round."""
+
+    def __init__(self, py: Path, npz: Path, steps: int, threads: int, seed: int):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+        env.pop("PYTHONPATH", None)  # the worker must not see this project's packages
+        cmd = [str(py), __file__, "--d3rlpy-worker", str(npz), "--steps", str(steps)]
+        cmd += ["--threads", str(threads), "--seed", str(seed)]
+        self.proc = subprocess.Popen(
+            cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
+
+    def round(self) -> dict:
+        self.proc.stdin.write("go\n")
+        self.proc.stdin.flush()
+        while True:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"the d3rlpy worker exited with {self.proc.wait()}")
+            if line.startswith(ROUND_TAG):
+                return json.loads(line[len(ROUND_TAG) :])
+
+    def close(self) -> None:
+        self.proc.stdin.close()
+        self.proc.wait(timeout=60)
 
 
 # ------------------------------------------------------------------ our side
@@ -277,7 +299,7 @@ def main() -> None:
     ap.add_argument("--d3rlpy-worker", type=Path, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.d3rlpy_worker is not None:
-        print(json.dumps(d3rlpy_worker(args.d3rlpy_worker, args.steps, args.threads, args.seed)))
+        d3rlpy_worker(args.d3rlpy_worker, args.steps, args.threads, args.seed)
         return
 
     import torch
@@ -303,9 +325,11 @@ def main() -> None:
             npz = Path(tmp) / f"{domain}.npz"
             info = ours.transitions(npz)
             mine, peer = [], []
+            worker = D3rlpyWorker(py, npz, args.steps, args.threads, args.seed)
             for _ in range(args.rounds):
                 mine.append(ours.rates(args.steps))
-                peer.append(run_d3rlpy(py, npz, args.steps, args.threads, args.seed))
+                peer.append(worker.round())
+            worker.close()
             cfg = ours.cfg
             result["domains"][domain] = {
                 "offline_data": {

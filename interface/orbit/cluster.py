@@ -62,8 +62,23 @@ def _cell_task(
             f"{out} does not exist on this node: with workers on other machines, --out must be "
             "a folder shared by every node, at the same path (docs/deploy.md)"
         )
-    datasets = {} if data is None else {seed: data}
+    datasets = {} if data is None else {seed: writable(data)}
     return ablation_cell(variant, seed=seed, datasets=datasets, **kwargs)
+
+
+def writable(data):
+    """The dataset with its own copy of every array Ray handed over read-only (objects from the
+    object store are zero-copy views; torch.as_tensor would share them, and warns)."""
+    import dataclasses
+
+    import numpy as np
+
+    copies = {
+        f.name: np.array(v)
+        for f in dataclasses.fields(data)
+        if isinstance(v := getattr(data, f.name), np.ndarray) and not v.flags.writeable
+    }
+    return dataclasses.replace(data, **copies)
 
 
 def connect(address: str) -> None:
