@@ -57,6 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 TOKEN = "bench-token-0123456789"
 FPS = 15.0
+STOP = threading.Event()
+"""Child: set when the server side writes a line to our stdin (its measurement is done)."""
 
 
 # ---- participants (child) ------------------------------------------------------------------------
@@ -97,10 +99,14 @@ async def participant(url: str, frames: list[bytes], seconds: float, results: li
         while not flags["calibrated"].is_set():
             await send_frame()
         end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
+        while time.perf_counter() < end and not STOP.is_set():
             flags["episode_end"].clear()
             await ws.send(json.dumps({"type": "start"}))
-            while not flags["episode_end"].is_set() and time.perf_counter() < end:
+            while (
+                not flags["episode_end"].is_set()
+                and time.perf_counter() < end
+                and not STOP.is_set()
+            ):
                 await send_frame()
         rtask.cancel()
     results.append(
@@ -117,6 +123,7 @@ def run_participants(urls: list[str], seconds: float) -> None:
 
     gazes = [(-1, 0), (1, 0), (0, -1), (0, 1), (0.5, 0.3)]
     results: list = []
+    threading.Thread(target=lambda: (sys.stdin.readline(), STOP.set()), daemon=True).start()
 
     async def main():
         tasks = []
@@ -303,14 +310,29 @@ def main() -> None:
             if a.client_nice and Path("/usr/bin/nice").exists()
             else []
         )
+        t_child = time.time()
         child = subprocess.Popen(
-            [*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total)],
+            [*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total + 240)],
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
             env={**os.environ, "OMP_NUM_THREADS": "1"},
         )
         time.sleep(warm)
-        sessions = [app.state.registry.get(p["participant_id"]) for p in links]
+        # on a loaded machine the (niced) clients may take longer than `warm` to connect and
+        # calibrate: wait until every participant is in an episode (the child's run is timed
+        # from its own start, so it is given that extra time too)
+        deadline = time.time() + 240
+        while True:
+            sessions = [app.state.registry.get(p["participant_id"]) for p in links]
+            if all(s is not None and s.episode is not None for s in sessions):
+                break
+            if time.time() > deadline:  # the machine cannot even start them: a count not held
+                child.communicate("stop\n", timeout=300)
+                print(json.dumps({"participants": n, "not_started_in_s": 240}), flush=True)
+                return []
+            time.sleep(0.25)
+        waited = time.time() - t_child
         pooled = {
             k: {
                 "frame": [],
@@ -346,6 +368,7 @@ def main() -> None:
                 s.action_ms.clear()
             lag.lags.clear()
             received0 = sum(s.intake.stats.received for s in sessions)
+            cpu0 = time.process_time()  # CPU of every thread of this (the server's) process
             t_end = time.time() + a.seconds
             while time.time() < t_end:  # how old are the newest features when a tick could use them
                 for s in sessions:
@@ -358,11 +381,12 @@ def main() -> None:
             P["r2a"] += [x for s in sessions for x in list(s.action_ms)]
             P["lag"] += list(lag.lags)
             P["received"] += sum(s.intake.stats.received for s in sessions) - received0
+            P["cpu_s"] = P.get("cpu_s", 0.0) + time.process_time() - cpu0
             stop.set()
             if ft_on:
                 ft_thread.join(60)
             time.sleep(1.0)
-        out, _ = child.communicate(timeout=300)
+        out, _ = child.communicate("stop\n", timeout=300)  # the windows are done: stop
         clients = json.loads(out.strip().splitlines()[-1])
         drops = sum(s.intake.stats.dropped for s in sessions)
         results = []
@@ -375,6 +399,10 @@ def main() -> None:
                 "measured_s": window,
                 "frames": len(P["frame"]),
                 "frames_per_s_per_participant": round(P["received"] / window / n, 2),
+                # load-independent cost: server CPU per received frame (frames, ticks, the
+                # event loop and the store), and how many cores it kept busy
+                "server_cpu_ms_per_frame": round(1000 * P["cpu_s"] / max(P["received"], 1), 3),
+                "server_cores_busy": round(P["cpu_s"] / window, 3),
                 "frame_ms_p50": pct(P["frame"], 50),
                 "frame_ms_p95": pct(P["frame"], 95),
                 "tick_ms_p50": pct(P["tick"], 50),
@@ -386,6 +414,7 @@ def main() -> None:
                 "loop_lag_ms_p50": pct(P["lag"], 50),
                 "loop_lag_ms_p95": pct(P["lag"], 95),
                 "dropped_frames_whole_run": drops,
+                "clients_start_s": round(waited, 1),
                 "client_rtt_ms_p95_mean_whole_run": round(
                     float(np.mean([c["client_rtt_p95_ms"] for c in clients])), 2
                 ),
@@ -398,14 +427,21 @@ def main() -> None:
         return results
 
     results = []
+    not_started = []
     for n in a.participants:
         ft_here = a.finetune_at == "all" or n == max(a.participants)
-        results += scenario(n, a.rounds, with_finetune=ft_here)
+        rows = scenario(n, a.rounds, with_finetune=ft_here)
         print(f"load average {os.getloadavg()}", flush=True)
-    base = next(
-        r for r in results if r["participants"] == max(a.participants) and not r["finetune_running"]
-    )
-    ft = next(r for r in results if r["finetune_running"])
+        if not rows:  # more participants will not start either
+            not_started = [m for m in a.participants if m >= n]
+            break
+        results += rows
+        partial = a.out.with_suffix(".partial.json")
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps(results, indent=2) + "\n")  # kept if a later count fails
+    most = max(r["participants"] for r in results)
+    base = next(r for r in results if r["participants"] == most and not r["finetune_running"])
+    ft = next(r for r in results if r["finetune_running"] and r["participants"] == most)
     summary = {
         "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py "
         + " ".join(sys.argv[1:]),
@@ -444,13 +480,30 @@ def main() -> None:
         },
     }
     summary["capacity"] = capacity(results, a.budget_ms)
+    summary["capacity"]["counts_not_started_within_240_s"] = not_started
+    summary["capacity"]["cpu_bound_participants_by_count_measured_at"] = cpu_bound_participants(
+        results, os.cpu_count() or 1
+    )
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(summary, indent=2) + "\n")
+    a.out.with_suffix(".partial.json").unlink(missing_ok=True)
     print(json.dumps(summary["targets"], indent=2))
     print(json.dumps(summary["capacity"], indent=2))
     if a.plot:
         plot_capacity(summary, a.budget_ms, a.plot)
     server.should_exit = True
+
+
+def cpu_bound_participants(results: list[dict], cores: int, fps: float = FPS) -> dict:
+    """What the CPU alone allows: cores / (server CPU per frame x fps), from the measured cost
+    per frame at each count (an upper bound: it assumes the cores are the server's alone and
+    ignores queueing, which is what makes a p95 grow before the cores are full)."""
+    out = {}
+    for r in results:
+        if r["finetune_running"] or not r["server_cpu_ms_per_frame"]:
+            continue
+        out[r["participants"]] = round(cores / (r["server_cpu_ms_per_frame"] / 1000 * fps), 1)
+    return out
 
 
 def capacity(results: list[dict], budget_ms: float) -> dict:
