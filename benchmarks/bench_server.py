@@ -251,8 +251,10 @@ def main() -> None:
     loop = loop_holder["loop"]
     lag = LoopLag()
     asyncio.run_coroutine_threadsafe(lag.run(), loop)
-    api = httpx.Client(
-        base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}
+    api = httpx.Client(  # a long timeout: on a loaded machine creating a study took > 5 s
+        base_url=f"http://127.0.0.1:{port}",
+        headers={"Authorization": f"Bearer {TOKEN}"},
+        timeout=60.0,
     )
     proto = {
         "name": "bench",
