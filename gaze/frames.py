@@ -2,10 +2,17 @@
 
 Every problem becomes :class:`InvalidFrame` with a reason a person can read; nothing
 here allocates more than ``max_pixels`` worth of image, whatever the header claims.
+
+JPEG input must be what a browser's ``canvas.toBlob("image/jpeg")`` makes: baseline (or
+extended sequential) Huffman coding with ONE scan holding every component. The structure
+is checked before libjpeg sees a byte: a progressive JPEG can repeat its scans so that
+libjpeg runs each one over every block (a ~2 MB file held a decoder for minutes), and
+a single-scan baseline decode costs time linear in the bytes.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import cv2
@@ -23,11 +30,13 @@ class FrameLimits:
     max_bytes: int = 16 * 1024 * 1024
     """Largest encoded input accepted (a 640x480 webcam JPEG is ~30-80 KB)."""
     max_pixels: int = 1920 * 1080
-    """Largest frame kept after decoding. Bigger JPEGs are decoded at 1/2, 1/4 or 1/8 scale
-    (libjpeg's DCT scaling, so the full image is never held); other formats above this are
-    rejected."""
+    """Largest encoded image accepted (JPEG and PNG are refused above this, not shrunk: a
+    reduced decode still reads every byte). Arrays above it are downscaled (local callers)."""
     max_header_pixels: int = 8192 * 8192
-    """Largest image a header may declare at all; beyond this even a 1/8 decode is refused."""
+    """Kept for callers that set it; encoded images are now limited by ``max_pixels``."""
+    max_jpeg_segments: int = 64
+    """Marker segments allowed before the scan (a browser's JPEG has about 10); bounds the
+    header walk whatever the bytes."""
     min_side: int = 48
     """Smallest width/height accepted: below this no face can be found."""
 
@@ -48,6 +57,10 @@ class Frame:
 
 
 _SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_SEQUENTIAL_SOF = {0xC0, 0xC1}
+"""Baseline and extended sequential Huffman: what browsers and webcams write."""
+_NEXT_MARKER = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
+"""Inside entropy-coded data a 0xFF is followed by 0x00 (stuffing), a restart marker or fill."""
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -75,6 +88,76 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             return None
         i += 2 + seg_len
     return None
+
+
+def check_jpeg(data: bytes, max_segments: int = 64) -> tuple[int, int]:
+    """(width, height) of a JPEG that has the structure of a browser's JPEG, else InvalidFrame.
+
+    Walks the marker segments (at most `max_segments`) up to the one start-of-scan, then
+    finds the next marker after the scan's data with one C-speed regex search: it must be
+    the end-of-image (anything after EOI, as some cameras append, is ignored). Costs
+    microseconds for any input, and decodes nothing.
+    """
+    n = len(data)
+    i, segments, size, components = 2, 0, None, 0
+    while True:
+        if i + 4 > n:
+            raise InvalidFrame("truncated JPEG (header ends before the scan)")
+        if data[i] != 0xFF:
+            raise InvalidFrame("corrupt JPEG header (expected a marker)")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        segments += 1
+        if segments > max_segments:
+            raise InvalidFrame(f"JPEG has more than {max_segments} header segments")
+        if marker == 0xD8 or marker == 0x01 or 0xD0 <= marker <= 0xD7:
+            raise InvalidFrame("corrupt JPEG header (stray marker)")
+        if marker == 0xD9:
+            raise InvalidFrame("JPEG ends before its scan")
+        seg_len = int.from_bytes(data[i + 2 : i + 4], "big")
+        if seg_len < 2 or i + 2 + seg_len > n:
+            raise InvalidFrame("truncated JPEG (a header segment runs past the end)")
+        if marker in _SOF_MARKERS:
+            if marker not in _SEQUENTIAL_SOF:
+                kind = (
+                    "progressive" if marker in (0xC2, 0xC6, 0xCA, 0xCE) else "lossless/arithmetic"
+                )
+                raise InvalidFrame(
+                    f"{kind} JPEG (SOF 0x{marker:02X}) not accepted; send a baseline JPEG "
+                    "(canvas.toBlob('image/jpeg'))"
+                )
+            if size is not None:
+                raise InvalidFrame("JPEG has more than one frame header")
+            if seg_len < 8:
+                raise InvalidFrame("corrupt JPEG frame header")
+            height = int.from_bytes(data[i + 5 : i + 7], "big")
+            width = int.from_bytes(data[i + 7 : i + 9], "big")
+            components = data[i + 9]
+            if components not in (1, 3) or seg_len != 8 + 3 * components:
+                raise InvalidFrame(f"JPEG with {components} components not accepted (1 or 3)")
+            size = (width, height)
+        if marker == 0xDA:  # start of scan
+            if size is None:
+                raise InvalidFrame("JPEG header has no frame size (corrupt or truncated JPEG)")
+            if data[i + 4] != components:
+                raise InvalidFrame(
+                    "JPEG with more than one scan not accepted (its first scan does not hold "
+                    "every component); send a baseline JPEG"
+                )
+            scan = i + 2 + seg_len
+            break
+        i += 2 + seg_len
+    m = _NEXT_MARKER.search(data, scan)
+    if m is None:
+        raise InvalidFrame("truncated JPEG (no end-of-image marker after the scan)")
+    if data[m.end() - 1] != 0xD9:
+        raise InvalidFrame(
+            "JPEG with more than one scan (or a marker inside its scan) not accepted; "
+            "send a baseline JPEG"
+        )
+    return size
 
 
 def png_size(data: bytes) -> tuple[int, int] | None:
@@ -112,25 +195,13 @@ def decode_frame(
 
     downscale = 1
     if data[:2] == b"\xff\xd8":
-        size = jpeg_size(data)
-        if size is None:
-            raise InvalidFrame("JPEG header has no frame size (corrupt or truncated JPEG)")
-        # A complete JPEG has its end-of-image marker after the last start-of-scan (inside
-        # scan data 0xFF is always stuffed, so neither marker can appear there by chance;
-        # trailing bytes some cameras append after EOI are fine). A truncated one would be
-        # decoded by libjpeg with the missing rows filled grey: half a face, featurized.
-        if data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda") or b"\xff\xda" not in data:
-            raise InvalidFrame("truncated JPEG (no end-of-image marker after the last scan)")
-        width, height = size
+        width, height = check_jpeg(data, limits.max_jpeg_segments)
         _check_size(width, height, limits)
-        if width * height > limits.max_header_pixels:
+        # Refused, not decoded reduced: libjpeg's DCT scaling still reads every byte.
+        if width * height > limits.max_pixels:
             raise InvalidFrame(
-                f"image too large ({width}x{height}); limit {limits.max_header_pixels} pixels"
+                f"image too large ({width}x{height}); limit {limits.max_pixels} pixels"
             )
-        while width * height > limits.max_pixels * downscale * downscale and downscale < 8:
-            downscale *= 2
-        if width * height > limits.max_pixels * downscale * downscale:
-            raise InvalidFrame(f"image too large ({width}x{height}) even at 1/8 scale")
     elif data[:8] == b"\x89PNG\r\n\x1a\n":
         size = png_size(data)
         if size is None:

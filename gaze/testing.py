@@ -185,3 +185,25 @@ def blank_frame(value: int = 128, size: tuple[int, int] = FRAME_SIZE) -> np.ndar
     """A uniform grey BGR frame (no face)."""
     width, height = size
     return np.full((height, width, 3), value, dtype=np.uint8)
+
+
+def progressive_bomb(extra_scans: int = 1000, size: tuple[int, int] = (1920, 1080)) -> bytes:
+    """A valid progressive JPEG whose smallest scan is repeated `extra_scans` more times.
+
+    libjpeg runs every scan over every block of the image, so each ~16-byte copy costs a
+    full pass: 1000 copies (~35 KB) hold a decoder for about a second, 125 000 (~2 MB) for
+    minutes. What gaze.frames must refuse before decoding (issue 15, item 1)."""
+    import re
+
+    w, h = size
+    img = np.random.default_rng(0).integers(0, 255, (h, w), np.uint8)
+    img = cv2.GaussianBlur(img, (31, 31), 10)
+    ok, buf = cv2.imencode(
+        ".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 50, cv2.IMWRITE_JPEG_PROGRESSIVE, 1]
+    )
+    assert ok
+    data = buf.tobytes()
+    starts = [m.start() for m in re.finditer(rb"\xff\xda", data)]
+    scans = [data[a:b] for a, b in zip(starts, starts[1:] + [len(data) - 2], strict=True)]
+    smallest = min(scans[1:], key=len)
+    return data[: len(data) - 2] + smallest * extra_scans + b"\xff\xd9"

@@ -1,8 +1,9 @@
 """Who may call what.
 
 - Experimenter routes (/api/...) need the token set when the server starts
-  (`orbit serve --token ...`), sent as ``Authorization: Bearer <token>`` or, for
-  plain download links, ``?token=<token>``.
+  (`orbit serve --token ...`), sent as ``Authorization: Bearer <token>`` (never in the
+  URL: URLs land in logs and browser history). server/security.py checks it before the
+  body is read; the dependency here checks it again for each route.
 - A participant link carries its own secret (/p/<secret>, /ws/participant/<secret>);
   the secret is stored only as a SHA-256 hash and reaches only that participant's
   session. No token is needed for it, and it grants nothing else.
@@ -25,11 +26,7 @@ def get_ctx(request: Request) -> LiveContext:
 def require_experimenter(request: Request, ctx: LiveContext = Depends(get_ctx)) -> None:
     """Dependency: 401 unless the request carries the experimenter token."""
     header = request.headers.get("authorization", "")
-    given = (
-        header[7:].strip()
-        if header.lower().startswith("bearer ")
-        else request.query_params.get("token", "")
-    )
+    given = header[7:].strip() if header.lower().startswith("bearer ") else ""
     if not given or not hmac.compare_digest(given.encode(), ctx.settings.token.encode()):
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,

@@ -25,7 +25,8 @@ class Settings:
     port: int = 8000
     """TCP port."""
     token: str = field(default_factory=lambda: secrets.token_urlsafe(18))
-    """Experimenter token: required (Bearer header or ?token=) by every /api/ experimenter route."""
+    """Experimenter token: required as ``Authorization: Bearer`` by every /api/ experimenter
+    route, checked before the request body is read (server/security.py)."""
     ckpt: Path | None = None
     """Pretrained ORBIT checkpoint for orbit phases, unless a study has its own (pretrain job)."""
     offline_npz: Path | None = None
@@ -65,9 +66,29 @@ class Settings:
     max_frame_bytes: int = 2_000_000
     """Larger frames are answered with an in-band `invalid_frame` ack naming the limit, and the
     session goes on (a 640x480 JPEG is ~30-80 KB)."""
-    max_message_bytes: int = 32 * 1024 * 1024
-    """WebSocket transport limit (uvicorn ws_max_size). Messages up to this size arrive and get the
-    in-band error above; only larger ones make the connection close with code 1009."""
+    max_frame_pixels: int = 640 * 480
+    """Frames with more pixels are refused: the page's canvas is always 640x480, and this
+    bounds each decode (a 640x480 JPEG of noise, the worst case, decodes in ~15 ms)."""
+    max_message_bytes: int = 2_000_000 + 64 * 1024
+    """WebSocket transport limit (uvicorn ws_max_size), just above the frame limit: a message
+    is buffered whole before the server sees it, so this bounds what one message costs.
+    Frames between max_frame_bytes and this get the in-band error above; larger messages
+    close the connection with code 1009."""
+    max_text_chars: int = 64 * 1024
+    """Text (JSON) messages longer than this are answered with a `too_large` error without
+    being parsed (the largest real one, a survey, is a few KB)."""
+    max_messages_per_s: float = 200.0
+    """Messages one connection may have handled per second (bursts of twice that): more wait,
+    unread, so a flood from one link slows only that link."""
+    max_outbox: int = 256
+    """Messages queued to one browser. When full (a client that does not read), `state`,
+    `frame_ack` and `pong` are dropped; anything else closes the connection with 1008."""
+    auth_failure_delay_s: float = 0.25
+    """Each wrong experimenter token is answered after this delay, at most 4 at a time
+    (server/security.py): at most 16 guesses a second, however many connections."""
+    max_body_bytes: int = 1_000_000
+    """HTTP request bodies over this are refused with 413 before they are read (a posted
+    protocol is a few KB)."""
     inter_episode_s: float = 1.5
     """The page shows the episode result this long before asking for the next episode."""
     torch_threads: int = 1
@@ -83,7 +104,18 @@ class Settings:
     """Where recordings go (default runs_dir/recordings)."""
     monitor_port: int | None = None
     """Start the viser monitor (server/monitor) on this port in the server process, fed every
-    live state by the sessions (None: no monitor; 0: any free port). Binds `host`."""
+    live state by the sessions (None: no monitor; 0: any free port). Binds `monitor_host`."""
+    monitor_host: str = "127.0.0.1"
+    """Interface the monitor binds. It has no authentication, so loopback by default even
+    when `host` is public (reach it through an SSH tunnel, or set it on purpose)."""
+
+    instance_id: str | None = None
+    """This server's name as the owner of the episodes it records (default: host name and
+    port, so a restarted server finds its own open episodes and aborts them; servers sharing
+    one database must differ in it). See `lease_ttl_s`."""
+    lease_ttl_s: float = 30.0
+    """A server renews the leases of its open episodes every third of this; an open
+    episode whose lease is older is a crashed server's, and any server aborts it."""
 
     @property
     def protocol_dirs(self) -> list[Path]:
@@ -93,8 +125,8 @@ class Settings:
     def __post_init__(self) -> None:
         if self.control_hz <= 0 or self.control_hz > 60:
             raise ValueError(f"control_hz must be in (0, 60], got {self.control_hz}")
-        if not self.token or len(self.token) < 8:
-            raise ValueError("the experimenter token must have at least 8 characters")
+        if not self.token or len(self.token) < 16:  # a guessable token guards every study
+            raise ValueError("the experimenter token must have at least 16 characters")
         if self.control_clock not in ("wall", "client"):
             raise ValueError(
                 f"control_clock must be 'wall' or 'client', got {self.control_clock!r}"
@@ -106,6 +138,8 @@ class Settings:
                 f"monitor_port must be a free TCP port other than the server's "
                 f"({self.port}), got {self.monitor_port}"
             )
+        if self.lease_ttl_s <= 0:
+            raise ValueError(f"lease_ttl_s must be positive, got {self.lease_ttl_s}")
         if self.recordings_dir is not None:
             self.recordings_dir = Path(self.recordings_dir)
         self.runs_dir = Path(self.runs_dir)

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -33,6 +35,14 @@ from interface.domains.base import MAX_STEPS
 
 PROTOCOL_DIR = Path(__file__).resolve().parent / "protocols"
 """Where the shipped protocol files live."""
+
+NAME_PATTERN = r"^[a-z0-9_]{1,64}$"
+"""A protocol's registry name (its file stem). The server's API takes names like this or
+whole documents, never paths (`load_protocol_by_name`)."""
+MAX_PHASES = 8
+"""At most 8 phases: 8! = 40 320 counterbalanced orders (order i is computed directly)."""
+MAX_TOTAL_EPISODES = 100_000
+"""Sessions x episodes over all phases (the paper's offline collection is 1 200)."""
 
 SCHEMA_VERSION = 1
 """Version of the protocol file format this loader reads."""
@@ -160,7 +170,7 @@ class Protocol(_Strict):
 
     schema_version: int = SCHEMA_VERSION
     """File format version (this loader reads 1)."""
-    name: str = Field(pattern=r"^[a-z0-9_]{1,64}$")
+    name: str = Field(pattern=NAME_PATTERN)
     """Registry name (the file stem)."""
     title: str = ""
     description: str = ""
@@ -174,7 +184,7 @@ class Protocol(_Strict):
     calibration: CalibrationSpec = CalibrationSpec()
     rewards: RewardSpec = RewardSpec()
     survey: SurveySpec = SurveySpec()
-    phases: tuple[PhaseSpec, ...] = Field(min_length=1)
+    phases: tuple[PhaseSpec, ...] = Field(min_length=1, max_length=MAX_PHASES)
     calibrate_at_start: bool = True
     """Calibrate before the first block whatever its interface (paper: "once at the start of each
     study"); the features also give the participant's calibration mean for Fig. 4c."""
@@ -202,6 +212,11 @@ class Protocol(_Strict):
         ids = [p.id for p in self.phases]
         if len(set(ids)) != len(ids):
             raise ValueError(f"phase ids must be unique, got {ids}")
+        if self.total_episodes > MAX_TOTAL_EPISODES:
+            raise ValueError(
+                f"sessions x episodes over all phases is {self.total_episodes}, more than "
+                f"{MAX_TOTAL_EPISODES}"
+            )
         return self
 
     # ---- plan -------------------------------------------------------------------------
@@ -213,9 +228,17 @@ class Protocol(_Strict):
         return [tuple(o) for o in itertools.permutations(ids)]
 
     def order_for(self, participant_index: int) -> tuple[str, ...]:
-        """Counterbalanced assignment: the i-th registered participant gets order i mod n!."""
-        orders = self.orders()
-        return orders[participant_index % len(orders)]
+        """Counterbalanced assignment: the i-th registered participant gets order i mod n!,
+        the same order as `orders()[i % n!]`, decoded from i without listing the n! orders."""
+        ids = [p.id for p in self.phases]
+        if not self.counterbalance:
+            return tuple(ids)
+        k = participant_index % math.factorial(len(ids))
+        out = []
+        for i in range(len(ids), 0, -1):  # factorial number system: lexicographic rank k
+            digit, k = divmod(k, math.factorial(i - 1))
+            out.append(ids.pop(digit))
+        return tuple(out)
 
     def phase(self, phase_id: str) -> PhaseSpec:
         for p in self.phases:
@@ -335,9 +358,19 @@ def parse_protocol_text(text: str, fmt: str = "toml", source: str = "<protocol>"
     return parse_protocol(data, source=source)
 
 
+def _require_name(name: str) -> None:
+    if not isinstance(name, str) or not re.fullmatch(NAME_PATTERN, name):
+        raise ProtocolError(
+            f"protocol name {str(name)[:40]!r} is not a name (lower-case letters, digits, _; "
+            "at most 64); post the whole protocol document instead of a path"
+        )
+
+
 def find_protocol(name: str, directories: list[Path]) -> Protocol:
     """Load a protocol by name from the first of `directories` that has it (the shipped folder
-    first, then `orbit serve --protocols DIR` folders)."""
+    first, then `orbit serve --protocols DIR` folders). A name only, never a path: a string
+    that is not a name (a path, a name ending in .json/.toml) is refused."""
+    _require_name(name)
     for d in directories:
         if name in available_protocols(d):
             return load_protocol(name, d)
@@ -364,6 +397,13 @@ def load_protocol(name_or_path: str | Path, directory: Path = PROTOCOL_DIR) -> P
     if proto.name != p.stem:
         raise ProtocolError(f"{p}: name = {proto.name!r} must match the file name {p.stem!r}")
     return proto
+
+
+def load_protocol_by_name(name: str, directory: Path = PROTOCOL_DIR) -> Protocol:
+    """A protocol from `directory` by its registry name only: a string that is not a name
+    (a path, a name ending in .json/.toml) is refused, so callers cannot read other files."""
+    _require_name(name)
+    return load_protocol(name, directory)
 
 
 def available_protocols(directory: Path = PROTOCOL_DIR) -> list[str]:

@@ -151,7 +151,10 @@ def test_participant_page_calibrates_and_plays_an_episode(tmp_path):
                 args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"],
             )
             try:
-                page = browser.new_page(viewport={"width": 1280, "height": 860})
+                # bypass_csp: Playwright's wait_for_function evals its predicate in the page,
+                # which the server's CSP (no unsafe-eval) forbids; the pages themselves run
+                # under the CSP in tests/test_hardening_browser.py.
+                page = browser.new_page(viewport={"width": 1280, "height": 860}, bypass_csp=True)
                 console: list[str] = []
                 page.on("console", lambda m: console.append(m.text))
                 page.goto(f"{srv.base_url}/p/{part['secret']}")

@@ -161,8 +161,13 @@ def serve(
 
 
 def page_in(browser, width: int = 1280, height: int = 860, camera: bool = True):
+    # bypass_csp: the server's Content-Security-Policy (no 'unsafe-eval') would block the
+    # predicates wait_for_function evaluates in the page; the pages themselves need no eval.
     ctx = browser.new_context(
-        viewport={"width": width, "height": height}, permissions=["camera"] if camera else []
+        viewport={"width": width, "height": height},
+        permissions=["camera"] if camera else [],
+        bypass_csp=True,
+        accept_downloads=True,
     )
     page = ctx.new_page()
     page.add_init_script(INIT_SCRIPT)
@@ -339,7 +344,7 @@ def test_a_fresh_experimenter_runs_the_whole_study_from_the_pages(tmp_path, brow
 
             # -- export from the page, checked against the database
             with exp.expect_download() as dl:
-                exp.click("#exportLink")
+                exp.click("#btnExport")  # fetch with the Bearer header, saved from a blob
             archive = zipfile.ZipFile(dl.value.path())
             texts = seen_texts(par) + seen_texts(off)
             main_sid = study_id(api, "pilot_lab_b")

@@ -80,17 +80,17 @@ def test_bad_arrays(pipe, array, words):
     assert r.status == "invalid_frame" and words in r.reason
 
 
-def test_huge_jpeg_is_decoded_reduced_not_in_full():
-    # An 8000x8000 JPEG (64 Mpx): decoded by libjpeg at 1/8 scale (1000x1000), never in full.
+def test_huge_jpeg_is_refused_not_decoded():
+    # An 8000x8000 JPEG (64 Mpx): refused by its header (a reduced decode would still read
+    # every byte; issue 15 item 1), with the size in the reason.
     big = np.full((8000, 8000), 120, np.uint8)
     cv2.putText(big, "ORBIT", (500, 4000), cv2.FONT_HERSHEY_SIMPLEX, 40, 30, 60)
     data = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 50])[1].tobytes()
     del big
-    frame = decode_frame(data)
-    assert frame.downscale == 8 and frame.size == (1000, 1000)
+    with pytest.raises(InvalidFrame, match="too large"):
+        decode_frame(data)
     r = GazePipeline().process(data)
-    assert r.status == "no_face"
-    assert r.frame_size == (8000, 8000)  # reported in the caller's pixels
+    assert r.status == "invalid_frame" and "8000x8000" in r.reason
 
 
 def test_header_claiming_absurd_size_is_rejected_before_decoding(face_jpeg):
@@ -147,11 +147,8 @@ def test_png_and_grey_arrays_work(face_jpeg):
 def test_jpeg_with_bytes_after_the_end_marker_is_accepted(face_jpeg):
     # Some cameras append data after EOI; that is a complete image, not a truncated one.
     assert GazePipeline().process(face_jpeg + b"\x00\x00TRAILER" * 10).status == "ok"
-    # Progressive JPEGs (several scans) are checked after their last scan.
-    prog = cv2.imencode(".jpg", testing.face_frame(), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[
-        1
-    ].tobytes()
-    assert GazePipeline().process(prog).status == "ok"
-    cut = prog[: int(len(prog) * 0.8)]
+    # Progressive JPEGs are refused outright (tests/test_hardening_frames.py); a truncated
+    # baseline one has no end-of-image marker after its scan.
+    cut = face_jpeg[: int(len(face_jpeg) * 0.8)]
     r = GazePipeline().process(cut)
     assert r.status == "invalid_frame" and "truncated" in r.reason

@@ -185,13 +185,13 @@ def test_cli_replay_json(tmp_path):
 def test_raw_frames_are_not_recorded_by_default(tmp_path):
     proto = parse_protocol({**tiny_protocol(), "record_frames": False})
     ref = SimpleNamespace(code="P1", study_id=1, index=0, order=("A",))
-    ctx = SimpleNamespace(settings=Settings(runs_dir=tmp_path, token="x" * 12))
+    ctx = SimpleNamespace(settings=Settings(runs_dir=tmp_path, token="x" * 16))
     assert open_recorder(ctx, ref, proto) is None
     assert not any(tmp_path.rglob("*.orbitrec"))
     rec = open_recorder(ctx, ref, parse_protocol(tiny_protocol()))
     assert rec is not None and rec.path.is_file()
     rec.close()
-    ctx2 = SimpleNamespace(settings=Settings(runs_dir=tmp_path, token="x" * 12, record_frames=True))
+    ctx2 = SimpleNamespace(settings=Settings(runs_dir=tmp_path, token="x" * 16, record_frames=True))
     assert open_recorder(ctx2, ref, proto) is not None
 
 

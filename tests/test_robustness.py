@@ -126,11 +126,13 @@ def tiny_ckpt(tmp_path_factory) -> Path:
     return path
 
 
-@pytest.mark.parametrize("case", ["missing", "corrupt_base", "corrupt_participant"])
+# An unreadable *participant* checkpoint is no error any more: the session falls back to the
+# base checkpoint with a warning (issue 15 item 13, tests/test_hardening_finetune.py).
+@pytest.mark.parametrize("case", ["missing", "corrupt_base"])
 def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case):
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"\x80\x02 not a torch file" + bytes(300))
-    ckpt = {"missing": None, "corrupt_base": garbage, "corrupt_participant": tiny_ckpt}[case]
+    ckpt = {"missing": None, "corrupt_base": garbage}[case]
     token = secrets.token_urlsafe(18)
     settings = Settings(
         db_url=f"sqlite:///{tmp_path / 's.db'}",
@@ -144,10 +146,6 @@ def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case)
 
     async def scenario(base: str) -> tuple[dict, list, list]:
         orbit = await register_participant(base, token, "orbit", _orbit_protocol(), "O1")
-        if case == "corrupt_participant":
-            d = tmp_path / "runs" / f"study-{orbit['study_id']}" / "participant-O1"
-            d.mkdir(parents=True)
-            (d / "orbit_latest.pt").write_bytes(garbage.read_bytes()[:50])
         direc = await register_participant(base, token, "dir", drill_protocol(episodes=1), "D1")
         a = await ParticipantClient(ws_url(base, orbit["secret"])).connect()
         b = await ParticipantClient(ws_url(base, direc["secret"])).connect()
@@ -168,10 +166,8 @@ def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case)
     msg = out["error"]["message"]
     if case == "missing":
         assert "no ORBIT checkpoint" in msg and "--ckpt" in msg
-    elif case == "corrupt_base":
-        assert str(garbage) in msg and "not a readable torch checkpoint" in msg
     else:
-        assert "orbit_latest.pt" in msg and "not a readable torch checkpoint" in msg
+        assert str(garbage) in msg and "not a readable torch checkpoint" in msg
     assert out["progress"]["stage"] == "ready"
     assert [e["status"] for e in episodes] == ["complete"] and errors == []
 

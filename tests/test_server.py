@@ -406,7 +406,9 @@ def test_auth_token_and_participant_links(tmp_path):
             ).status_code
             == 401
         )
-        assert client.get(f"/api/studies?token={TOKEN}").status_code == 200
+        # a token in the URL is refused (it would land in logs; issue 15 item 4)
+        assert client.get(f"/api/studies?token={TOKEN}").status_code == 401
+        assert client.get("/api/studies", headers=AUTH).status_code == 200
         p = register(client, tiny_protocol())
         # the participant secret is no experimenter token
         assert (

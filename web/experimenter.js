@@ -181,13 +181,47 @@ async function loadStudy() {
     for (const p of s.participants) {
       const r = body.insertRow();
       cell(r, p.code); cell(r, p.order.join(" → ")); cell(r, `${p.episodes_done} / ${p.total_episodes}`); cell(r, p.successes);
-      cell(r, "shown once, at registration", "muted small");
+      const c = cell(r, "shown once; ", "muted small");
+      linkButton(c, "new link", async () => {
+        const n = await api(`/api/studies/${selectedStudy}/participants/${p.participant_id}/link`, { method: "POST" });
+        showLink(`New link for ${n.code} (the old one no longer works), shown only now: `, n.link);
+      });
+      linkButton(c, "revoke", async () => {
+        if (!confirm(`Revoke the link of ${p.code}? It stops working at once.`)) return;
+        await api(`/api/studies/${selectedStudy}/participants/${p.participant_id}/revoke`, { method: "POST" });
+        $("newLinkBox").classList.remove("hidden");
+        $("newLink").textContent = `The link of ${p.code} is revoked (issue a new one to continue).`;
+        $("btnCopyLink").classList.add("hidden");
+      });
     }
     if (!s.participants.length) { const r = body.insertRow(); const c = r.insertCell(); c.colSpan = 5; c.className = "muted"; c.textContent = "No participant registered yet."; }
   }
   showPolicy(s.policy);
-  $("exportLink").href = `/api/studies/${selectedStudy}/export?token=${encodeURIComponent(token)}`;
 }
+
+// Re-issue / revoke a participant's link (the API keeps only a hash, so a lost link is
+// replaced, never shown again).
+function linkButton(td, label, action) {
+  const b = document.createElement("button");
+  b.type = "button"; b.className = "secondary small"; b.textContent = label;
+  b.onclick = () => action().catch(showError);
+  td.appendChild(b);
+}
+
+// The export is fetched with the Bearer header and saved from a blob: a token in a link
+// would land in the server's access log and the browser's history.
+async function downloadExport() {
+  if (selectedStudy === null) throw new Error("select a study first");
+  const res = await fetch(`/api/studies/${selectedStudy}/export`, { headers: { Authorization: `Bearer ${token}` } });
+  if (res.status === 401) { setAuth(false); throw new Error("the token was refused"); }
+  if (!res.ok) throw new Error(`export failed: ${res.status} ${await res.text()}`);
+  const name = /filename="([^"]+)"/.exec(res.headers.get("content-disposition") || "")?.[1] || "export.zip";
+  const url = URL.createObjectURL(await res.blob());
+  const a = document.createElement("a");
+  a.href = url; a.download = name; document.body.appendChild(a); a.click(); a.remove();
+  setTimeout(() => URL.revokeObjectURL(url), 10_000);
+}
+$("btnExport").onclick = () => downloadExport().catch(showError);
 
 function showPolicy(policy) {
   const el = $("policyState");
@@ -312,15 +346,20 @@ $("addParticipant").onsubmit = async (ev) => {
   if (selectedStudy === null) return showError("create or open a study first");
   try {
     const p = await api(`/api/studies/${selectedStudy}/participants`, { method: "POST", body: JSON.stringify({ code: $("participantCode").value }) });
-    $("newLink").textContent = `Link for ${p.code} (order ${p.order.join(" → ")}), shown only now: `;
-    const a = document.createElement("a"); a.href = p.link; a.textContent = p.link; a.target = "_blank"; a.id = "newLinkHref";
-    $("newLink").appendChild(a);
-    $("btnCopyLink").dataset.link = p.link;
-    $("btnCopyLink").textContent = "Copy link";
-    $("newLinkBox").classList.remove("hidden");
+    showLink(`Link for ${p.code} (order ${p.order.join(" → ")}), shown only now: `, p.link);
     $("participantCode").value = ""; await refresh();
   } catch (e) { showError(e); }
 };
+// A participant link, shown once (at registration or re-issue), with its copy button.
+function showLink(text, link) {
+  $("newLink").textContent = text;
+  const a = document.createElement("a"); a.href = link; a.textContent = link; a.target = "_blank"; a.id = "newLinkHref";
+  $("newLink").appendChild(a);
+  $("btnCopyLink").dataset.link = link;
+  $("btnCopyLink").textContent = "Copy link";
+  $("btnCopyLink").classList.remove("hidden");
+  $("newLinkBox").classList.remove("hidden");
+}
 $("btnCopyLink").onclick = async () => {
   const link = $("btnCopyLink").dataset.link;
   try { await navigator.clipboard.writeText(link); $("btnCopyLink").textContent = "Copied"; }

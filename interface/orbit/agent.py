@@ -6,6 +6,8 @@ import copy
 import hashlib
 import importlib.metadata as md
 import io
+import os
+import tempfile
 import threading
 from pathlib import Path
 
@@ -101,12 +103,30 @@ class OrbitAgent(nn.Module):
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write atomically (temp file + rename) so a crash never leaves half a checkpoint."""
+        """Write atomically so neither a crash nor a power cut leaves half a checkpoint: a
+        unique temporary file in the same directory (two writers never share one), fsync'd,
+        renamed over `path`, then the directory fsync'd (the rename itself is durable)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(self.checkpoint(), tmp)
-        tmp.replace(path)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        tmp = Path(tmp_name)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(self.checkpoint(), f)
+                f.flush()
+                os.fsync(f.fileno())
+            tmp.replace(path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        try:
+            dir_fd = os.open(path.parent, os.O_RDONLY)
+        except OSError:  # no directory handles (some platforms): the rename is done anyway
+            return path
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
         return path
 
     @classmethod

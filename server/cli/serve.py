@@ -61,6 +61,23 @@ def register(app: typer.Typer) -> None:
             "--monitor-port",
             help="Also start the viser monitor (live trajectories) on this port; off by default.",
         ),
+        monitor_host: str = typer.Option(
+            "127.0.0.1",
+            "--monitor-host",
+            help="Interface the monitor binds (it has no login: loopback unless you mean it).",
+        ),
+        instance_id: str = typer.Option(
+            None,
+            "--instance-id",
+            help="Owner name of this server's open episodes (default HOST:PORT); servers "
+            "sharing one database must differ in it, a restarted one should keep it.",
+        ),
+        lease_ttl: float = typer.Option(
+            30.0,
+            "--lease-ttl",
+            help="Seconds without a lease renewal after which an open episode counts as its "
+            "server's crash and any server sharing the database aborts it.",
+        ),
         protocols: list[Path] = typer.Option(
             [],
             "--protocols",
@@ -90,15 +107,25 @@ def register(app: typer.Typer) -> None:
                 control_clock=control_clock,
                 record_frames=record_frames,
                 monitor_port=monitor_port,
+                monitor_host=monitor_host,
+                instance_id=instance_id,
+                lease_ttl_s=lease_ttl,
                 extra_protocol_dirs=list(protocols),
                 **kw,
             )
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
-        typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {db})")
-        typer.echo(f"experimenter token: {settings.token}")
+        from server.store import redacted_url
+
+        # Never the password of a database URL; the token only when it was made here (a
+        # token the user passed in is theirs already, and output ends up in logs).
+        typer.echo(f"ORBIT study server on http://{host}:{port}/  (store: {redacted_url(db)})")
+        if token is None:
+            typer.echo(f"experimenter token (generated): {settings.token}")
+        else:
+            typer.echo("experimenter token: as given (--token / ORBIT_TOKEN)")
         if monitor_port is not None:
-            typer.echo(f"viser monitor on http://{host}:{monitor_port}/")
+            typer.echo(f"viser monitor on http://{monitor_host}:{monitor_port}/")
         uvicorn.run(
             create_app(settings),
             host=host,

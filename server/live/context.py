@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -37,6 +38,10 @@ class LiveContext:
         self, settings: Settings, pipeline_factory: Callable[[], Any] | None = None
     ) -> None:
         self.settings = settings
+        self.instance_id: str = getattr(settings, "instance_id", None) or (
+            f"{socket.gethostname()}:{settings.port}"
+        )
+        """Owner name of the episodes this server records (store.open_episode owner)."""
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
         self.frames_pool = ThreadPoolExecutor(
@@ -47,7 +52,16 @@ class LiveContext:
         self.finetune_pool = ThreadPoolExecutor(
             settings.finetune_workers, thread_name_prefix="orbit-finetune"
         )
-        self.pipelines = PipelineFactory(settings.featurizer, pipeline_factory)
+        self.export_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-export")
+        """Study exports: their own thread (and so their own store connections), never the db
+        thread the live sessions' step writes go through."""
+        self.export_busy = False
+        """One export at a time (checked and set on the event loop)."""
+        self.pipelines = PipelineFactory(
+            settings.featurizer,
+            pipeline_factory,
+            max_pixels=getattr(settings, "max_frame_pixels", None),
+        )
         self.finetune_worker = (
             ProcessWorker(settings.finetune_priority)
             if settings.finetune_process
@@ -129,7 +143,8 @@ class LiveContext:
         return None
 
     def close(self) -> None:
-        for pool in (self.frames_pool, self.control_pool, self.finetune_pool, self.db_pool):
+        pools = (self.frames_pool, self.control_pool, self.finetune_pool, self.export_pool)
+        for pool in (*pools, self.db_pool):
             pool.shutdown(wait=True, cancel_futures=True)
         self.finetune_worker.close()
         self.store.close()

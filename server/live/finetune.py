@@ -80,7 +80,7 @@ class OfflineSource:
                 rec = StudyRecords(store)
                 study = rec.study_by_name(self.study)
                 if study is None:
-                    raise LookupError(f"offline study {self.study!r} is not in {self.db_url}")
+                    raise LookupError(f"offline study {self.study!r} is not in {store.display_url}")
                 sids = [
                     s["session_id"]
                     for p in rec.participants(study["id"])
@@ -90,6 +90,26 @@ class OfflineSource:
         raise ValueError(
             "fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)"
         )
+
+
+def load_resumable(participant_checkpoint: Path, base_checkpoint: str | Path) -> tuple[Any, bool]:
+    """(agent, resumed): the participant's own checkpoint if it is there and readable, else
+    the base one. An unreadable participant checkpoint (a torn write on an old version, a
+    disk error) is logged and skipped, not raised: it would block every later start."""
+    from interface.orbit.agent import OrbitAgent
+
+    if participant_checkpoint.is_file():
+        try:
+            return OrbitAgent.load(participant_checkpoint), True
+        except Exception as e:
+            log.warning(
+                "participant checkpoint %s is unreadable (%s); starting from the base "
+                "checkpoint %s",
+                participant_checkpoint,
+                e,
+                base_checkpoint,
+            )
+    return OrbitAgent.load(base_checkpoint), False
 
 
 def _finite_losses(losses: dict[str, Any]) -> dict[str, float]:
@@ -139,8 +159,7 @@ class TrainerCore:
 
         self.participant_checkpoint = Path(participant_checkpoint)
         self._base = OrbitAgent.load(base_checkpoint)
-        resumed = self.participant_checkpoint.is_file()
-        start = OrbitAgent.load(self.participant_checkpoint) if resumed else self._base
+        start, resumed = load_resumable(self.participant_checkpoint, base_checkpoint)
         self.updates_done = int(start.meta.get("finetune_updates", 0)) if resumed else 0
         self._offline = offline
         self._online: list[Episode] = [
@@ -303,36 +322,81 @@ class ProcessWorker:
         self._conn = None
         self._proc = None
         self._lock = threading.Lock()
+        self._specs: dict[str, dict[str, Any]] = {}
+        """key -> the init spec of each participant's trainer, with the episodes trained on
+        since appended: a respawned worker (the old one was killed, e.g. by the OOM killer)
+        re-initialises every trainer from these and the participant checkpoints."""
+        self.respawns = 0
+
+    def _spawn(self) -> None:
+        ctx = mp.get_context("spawn")  # fork is unsafe in a threaded server
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_worker_main,
+            args=(child, self._priority),
+            daemon=True,
+            name="orbit-finetune-worker",
+        )
+        self._proc.start()
+        child.close()
+        self._conn = parent
+
+    def _send(self, msg: tuple) -> tuple[str, Any]:
+        self._conn.send(msg)
+        return self._conn.recv()
+
+    def _ensure_alive(self) -> None:
+        """Start the worker, or a fresh one after a death, with every known trainer inited."""
+        if self._proc is not None and self._proc.is_alive():
+            return
+        respawn = self._proc is not None
+        self._spawn()
+        if respawn:
+            self.respawns += 1
+            log.warning(
+                "fine-tuning worker restarted; re-initialising %d trainer(s)", len(self._specs)
+            )
+        for key, spec in self._specs.items():
+            status, result = self._send(("init", key, spec))
+            if status != "ok":
+                log.error("re-initialising trainer %s failed: %s", key, result)
 
     def _call(self, *msg: Any) -> Any:
         with self._lock:
-            if self._proc is None or not self._proc.is_alive():
-                ctx = mp.get_context("spawn")  # fork is unsafe in a threaded server
-                parent, child = ctx.Pipe()
-                self._proc = ctx.Process(
-                    target=_worker_main,
-                    args=(child, self._priority),
-                    daemon=True,
-                    name="orbit-finetune-worker",
-                )
-                self._proc.start()
-                child.close()
-                self._conn = parent
-            try:
-                self._conn.send(msg)
-                status, result = self._conn.recv()
-            except (EOFError, OSError) as e:
-                self._proc = None  # it died; the next call starts a fresh one (state is re-inited)
-                raise RuntimeError(f"the fine-tuning worker process died ({e})") from e
+            for attempt in (1, 2):
+                self._ensure_alive()
+                try:
+                    status, result = self._send(msg)
+                    break
+                except (EOFError, OSError) as e:
+                    # It died (during this call or before it): start a fresh one with the
+                    # trainers re-inited and try once more; a second death is an error.
+                    if self._proc is not None:
+                        if self._proc.is_alive():
+                            self._proc.terminate()
+                        self._proc.join(5)
+                    if attempt == 2:
+                        self._proc = None
+                        raise RuntimeError(f"the fine-tuning worker process died ({e})") from e
         if status != "ok":
             raise RuntimeError(result)
         return result
 
     def init(self, key: str, spec: dict[str, Any]) -> dict[str, Any]:
-        return self._call("init", key, spec)
+        spec = {**spec, "online_history": list(spec.get("online_history") or [])}
+        result = self._call("init", key, spec)
+        with self._lock:
+            self._specs[key] = spec
+        return result
 
     def update(self, key: str, episode: Episode) -> dict[str, Any]:
-        return self._call("update", key, episode)
+        result = self._call("update", key, episode)
+        if result.get("ok"):
+            with self._lock:  # a respawn rebuilds the online buffer with this episode too
+                spec = self._specs.get(key)
+                if spec is not None:
+                    spec["online_history"].append(episode)
+        return result
 
     def close(self) -> None:
         with self._lock:
@@ -366,11 +430,8 @@ class ParticipantPolicy:
         worker: ThreadWorker | ProcessWorker | None = None,
         key: str | None = None,
     ) -> None:
-        from interface.orbit.agent import OrbitAgent
-
         self.participant_checkpoint = Path(participant_checkpoint)
-        resumed = self.participant_checkpoint.is_file()
-        self.acting = OrbitAgent.load(self.participant_checkpoint if resumed else base_checkpoint)
+        self.acting, resumed = load_resumable(self.participant_checkpoint, base_checkpoint)
         self.resumed_from = str(self.participant_checkpoint) if resumed else None
         self.interface = self.acting.as_interface()
         self.updates_done = int(self.acting.meta.get("finetune_updates", 0)) if resumed else 0

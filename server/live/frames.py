@@ -27,10 +27,15 @@ class PipelineFactory:
     all sharing one featurizer instance (stateless; weights loaded once)."""
 
     def __init__(
-        self, featurizer: str = "appearance", make: Callable[[], Any] | None = None
+        self,
+        featurizer: str = "appearance",
+        make: Callable[[], Any] | None = None,
+        max_pixels: int | None = None,
     ) -> None:
         self._name = featurizer
         self._make = make
+        self._max_pixels = max_pixels
+        """Frames over this many pixels are refused by the decoder (None: gaze's default)."""
         self._featurizer: Any = None
         self._lock = threading.Lock()
 
@@ -38,11 +43,16 @@ class PipelineFactory:
         if self._make is not None:
             return self._make()
         from gaze import GazePipeline, make_featurizer  # lazy: gaze pulls in OpenCV
+        from gaze.frames import FrameLimits
+        from gaze.pipeline import PipelineConfig
 
         with self._lock:
             if self._featurizer is None:
                 self._featurizer = make_featurizer(self._name)
-        return GazePipeline(featurizer=self._featurizer)
+        config = PipelineConfig()
+        if self._max_pixels is not None:
+            config.limits = FrameLimits(max_pixels=self._max_pixels)
+        return GazePipeline(featurizer=self._featurizer, config=config)
 
 
 @dataclass

@@ -16,6 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+DB_URL_ENV = "ORBIT_PRETRAIN_DB_URL"
+"""Environment variable that hands the pretraining child its database URL."""
+
 
 @dataclass
 class Job:
@@ -86,12 +89,12 @@ class JobRunner:
         job_id = len(self.jobs) + 1
         log_path = self.runs_dir / f"study-{study_id}" / f"pretrain-job{job_id}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
+        # The database URL (with its password) goes through the environment, not argv:
+        # any user on the machine can read a process's command line (ps).
         args = [
             sys.executable,
             "-m",
             "server.live.pretrain_job",
-            "--db",
-            db_url,
             "--study",
             source_study,
             "--out",
@@ -106,7 +109,11 @@ class JobRunner:
         job = Job(job_id, "pretrain", study_id, args, log_path, Path(out_path))
         with open(log_path, "w") as log:
             job.proc = subprocess.Popen(
-                args, stdout=log, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[2]
+                args,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=Path(__file__).resolve().parents[2],
+                env={**os.environ, DB_URL_ENV: db_url},
             )
         self.jobs[job_id] = job
         return job

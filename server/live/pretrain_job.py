@@ -1,23 +1,32 @@
 """Child process of a pretraining job: store -> TrajectoryDataset -> interface.orbit.pretrain ->
 checkpoint.
 
-    python -m server.live.pretrain_job --db sqlite:///orbit.db --study offline_collection
-        --out ck.pt
+    ORBIT_PRETRAIN_DB_URL=sqlite:///orbit.db \
+        python -m server.live.pretrain_job --study offline_collection --out ck.pt
 
-Reads the named study's complete episodes straight from the live database.
+Reads the named study's complete episodes straight from the live database. The URL comes
+from the environment (a password on the command line is visible to every user in `ps`);
+`--db` still works for a URL without one. Logs and checkpoint metadata get the redacted URL.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+
+DB_URL_ENV = "ORBIT_PRETRAIN_DB_URL"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--db", required=True, help="SQLAlchemy URL of the episode store")
+    ap.add_argument(
+        "--db",
+        default=None,
+        help=f"SQLAlchemy URL of the episode store (default: ${DB_URL_ENV})",
+    )
     ap.add_argument(
         "--study", required=True, help="name of the study whose episodes are the offline data"
     )
@@ -29,20 +38,20 @@ def main(argv: list[str] | None = None) -> int:
     # results/diagnostics/finetune). This is what the server ran before presets existed.
     ap.add_argument("--preset", default="tuned", help="interface.orbit.config preset")
     a = ap.parse_args(argv)
+    db_url = a.db or os.environ.get(DB_URL_ENV)
+    if not db_url:
+        ap.error(f"give --db or set {DB_URL_ENV}")
 
-    import torch
-
-    from interface.orbit.config import make_config
-    from interface.orbit.pretrain import pretrain
     from server.live.records import StudyRecords
-    from server.store import EpisodeStore
+    from server.store import EpisodeStore, redacted_url
 
-    torch.set_num_threads(1)
-    with EpisodeStore(a.db) as store:
+    # torch (seconds to import) only once the data is there: a wrong study fails fast
+    shown = redacted_url(db_url)
+    with EpisodeStore(db_url) as store:
         records = StudyRecords(store)
         study = records.study_by_name(a.study)
         if study is None:
-            print(f"error: no study named {a.study!r} in {a.db}", file=sys.stderr)
+            print(f"error: no study named {a.study!r} in {shown}", file=sys.stderr)
             return 2
         sids = [
             s["session_id"]
@@ -51,9 +60,15 @@ def main(argv: list[str] | None = None) -> int:
         ]
         data = store.load_dataset("nav", session_ids=sids)
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
+    import torch
+
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+
+    torch.set_num_threads(1)
     cfg = make_config("nav", "orbit", a.scale, a.preset)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
-    agent.meta = {**agent.meta, "source_study": a.study, "db": a.db}
+    agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
     agent.save(a.out)
     # Beside the checkpoint, what it was trained on: the live server takes its offline data for
     # fine-tuning from the same study when the protocol names none (LiveContext.offline_study).

@@ -67,9 +67,19 @@ class _Msg(BaseModel):
     v: int = PROTOCOL_VERSION
 
 
+MAX_ECHO = 40
+"""Characters of client input quoted back in an error (bad input is never echoed whole)."""
+
+
+def short(value: Any, limit: int = MAX_ECHO) -> str:
+    """repr(value), cut to `limit` characters: error replies name bad input, never copy it."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 3] + "..."
+
+
 class Hello(_Msg):
     type: Literal["hello"]
-    client: str = ""
+    client: str = Field("", max_length=200)
 
 
 class Calibrate(_Msg):
@@ -90,14 +100,15 @@ class Reward(_Msg):
 
 class Survey(_Msg):
     type: Literal["survey"]
-    phase: str
-    likert: list[Annotated[int, Field(ge=1, le=11)]]
-    text: list[Annotated[str, Field(max_length=10_000)]] = []
+    phase: str = Field(max_length=32)
+    likert: list[Annotated[int, Field(ge=1, le=11)]] = Field(max_length=64)
+    text: list[Annotated[str, Field(max_length=10_000)]] = Field([], max_length=16)
 
 
 class Ping(_Msg):
     type: Literal["ping"]
-    t: float = 0.0
+    t: float = Field(0.0, allow_inf_nan=False)
+    """Echoed in the pong: NaN there would make the reply invalid JSON."""
 
 
 class Clock(_Msg):
@@ -131,12 +142,24 @@ class BadMessage(ValueError):
         self.code = code
 
 
+MAX_TEXT_CHARS = 64 * 1024
+"""Longest text message parsed (Settings.max_text_bytes checks the bytes first)."""
+
+
+def _no_constants(name: str) -> Any:
+    raise BadMessage("bad_json", f"{name} is not a JSON number")
+
+
 def parse_client_message(
     text: str,
 ) -> Hello | Calibrate | Cancel | Start | Reward | Survey | Ping | Clock | Tick:
     """Parse one JSON text message from the browser, or raise BadMessage saying why."""
+    if len(text) > MAX_TEXT_CHARS:
+        raise BadMessage(
+            "too_large", f"text message of {len(text)} characters exceeds {MAX_TEXT_CHARS}"
+        )
     try:
-        raw = json.loads(text)
+        raw = json.loads(text, parse_constant=_no_constants)
     except json.JSONDecodeError as e:
         raise BadMessage("bad_json", f"message is not JSON: {e.msg} at position {e.pos}") from None
     except RecursionError:  # e.g. "[[[[..." 50k deep: json's C scanner recurses (found by fuzzing)
@@ -148,22 +171,27 @@ def parse_client_message(
     if "v" in raw and raw["v"] != PROTOCOL_VERSION:
         raise BadMessage(
             "bad_version",
-            f"protocol version {raw['v']!r} not supported (server speaks {PROTOCOL_VERSION})",
+            f"protocol version {short(raw['v'])} not supported (server speaks {PROTOCOL_VERSION})",
         )
     kind = raw.get("type")
     known = ("hello", "calibrate", "cancel", "start", "reward", "survey", "ping", "clock", "tick")
     if kind not in known:
         raise BadMessage(
-            "unknown_type", f"unknown message type {kind!r}; expected one of {', '.join(known)}"
+            "unknown_type",
+            f"unknown message type {short(kind)}; expected one of {', '.join(known)}",
         )
     try:
         return _client_adapter.validate_python(raw)
     except ValidationError as e:
+        # Field names come from the client (extra keys): cut each, and name at most 5 problems.
+        errs = e.errors(include_input=False, include_url=False)
         problems = "; ".join(
-            f"{'.'.join(str(x) for x in err['loc'][1:]) or 'message'}: {err['msg']}"
-            for err in e.errors()
+            f"{'.'.join(str(x)[:MAX_ECHO] for x in err['loc'][1:]) or 'message'}: "
+            f"{str(err['msg'])[:200]}"
+            for err in errs[:5]
         )
-        raise BadMessage("bad_fields", f"{kind}: {problems}") from None
+        more = f" (and {len(errs) - 5} more)" if len(errs) > 5 else ""
+        raise BadMessage("bad_fields", f"{kind}: {problems}{more}") from None
 
 
 def server_message(kind: str, **fields: Any) -> dict[str, Any]:

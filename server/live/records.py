@@ -8,8 +8,10 @@ so the two read-only aggregate selects in `progress` and `latest_calibration_id`
 its engine and ORM models directly (the smallest piece the server needed; they change
 nothing in the store).
 
-Study membership and the link secret live in `Participant.meta` (the schema has no
-study column on participants): ``{"study_id", "index", "order", "link_sha256"}``.
+Study membership lives in `Participant.meta` (the schema has no study column on
+participants): ``{"study_id", "index", "order"}``; the link secret's SHA-256 is a row of
+`participant_links` (indexed, revocable; older participants' ``link_sha256`` in meta is
+copied there once).
 A participant's block sessions carry ``{"block": i, "phase_session": s}`` in
 `Session.meta`, which is how a reconnecting link finds its place in the plan.
 """
@@ -17,7 +19,6 @@ A participant's block sessions carry ``{"block": i, "phase_session": s}`` in
 from __future__ import annotations
 
 import hashlib
-import hmac
 import secrets
 from dataclasses import dataclass
 from typing import Any
@@ -75,6 +76,21 @@ class StudyRecords:
 
     def __init__(self, store: EpisodeStore) -> None:
         self.store = store
+        self._migrated = False
+
+    def _migrate_links(self) -> None:
+        """Participants registered before the links table keep their link: their meta hash
+        is copied into it once (a participant with any link row, even revoked, is skipped)."""
+        if self._migrated:
+            return
+        for pid, meta in self.store.participants_without_links():
+            digest = meta.get("link_sha256")
+            if digest:
+                try:
+                    self.store.add_participant_link(pid, str(digest))
+                except Exception:  # another server migrated it at the same moment
+                    pass
+        self._migrated = True
 
     # ---- studies ------------------------------------------------------------------------
     def create_study(self, name: str, protocol: Protocol) -> int:
@@ -130,26 +146,42 @@ class StudyRecords:
             raise ValueError(f"participant {code!r} is already registered in study {study_id}")
         index = len(existing)
         order = protocol.order_for(index)
+        self._migrate_links()
         secret = new_secret()
         pid = self.store.add_participant(
-            "human",
-            code,
-            {
-                "study_id": study_id,
-                "index": index,
-                "order": list(order),
-                "link_sha256": hash_secret(secret),
-            },
+            "human", code, {"study_id": study_id, "index": index, "order": list(order)}
         )
+        self.store.add_participant_link(pid, hash_secret(secret))
         return ParticipantRef(pid, study_id, code, index, tuple(order)), secret
 
     def participant_by_secret(self, secret: str) -> ParticipantRef | None:
-        digest = hash_secret(secret)
-        for r in self._human_participants():
-            stored = r["meta"].get("link_sha256", "")
-            if stored and hmac.compare_digest(stored, digest):
-                return self._ref(r)
-        return None
+        """One primary-key probe of the links table (the hash of a random 192-bit secret:
+        an equality lookup on it leaks nothing a timing attack could use)."""
+        self._migrate_links()
+        pid = self.store.participant_by_link(hash_secret(secret))
+        if pid is None:
+            return None
+        rows = list_participants(self.store, ids=[pid])
+        return self._ref(rows[0]) if rows and rows[0]["kind"] == "human" else None
+
+    def participant(self, study_id: int, participant_id: int) -> ParticipantRef | None:
+        rows = list_participants(self.store, ids=[participant_id])
+        if not rows or rows[0]["kind"] != "human":
+            return None
+        ref = self._ref(rows[0])
+        return ref if ref.study_id == study_id else None
+
+    def revoke_link(self, ref: ParticipantRef) -> int:
+        """Revoke the participant's link(s): they open nothing any more."""
+        self._migrate_links()
+        return self.store.revoke_participant_links(ref.participant_id)
+
+    def reissue_link(self, ref: ParticipantRef) -> str:
+        """Revoke the participant's link(s) and make a new one; returns the new secret."""
+        self.revoke_link(ref)
+        secret = new_secret()
+        self.store.add_participant_link(ref.participant_id, hash_secret(secret))
+        return secret
 
     # ---- sessions (one per block) ------------------------------------------------------------
     def block_sessions(self, participant_id: int) -> dict[int, int]:

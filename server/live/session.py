@@ -41,6 +41,7 @@ from server.live.episode import EpisodeRun
 from server.live.finetune import ParticipantPolicy, UpdateRecord
 from server.live.frames import FrameIntake, FrameOutcome
 from server.live.protocol import (
+    MAX_ECHO,
     BadMessage,
     Calibrate,
     Cancel,
@@ -60,6 +61,10 @@ from server.recording.recorder import open_recorder
 from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
+
+DROPPABLE = frozenset({"state", "frame_ack", "pong"})
+"""Server messages that may be dropped when a browser's outgoing queue is full: the next one
+supersedes them. Any other message on a full queue closes the connection (1008)."""
 
 
 def welcome_calibration(spec: Any) -> dict[str, Any]:
@@ -149,6 +154,9 @@ class LiveSession:
         self._disconnect_code: int | None = None
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
+        self.messages_dropped = 0
+        """Droppable messages (state, frame_ack, pong) not sent because the queue was full."""
+        self._overflowed = False
         self.finetune_failures = 0
         self.tick_ms: list[float] = []
         self.action_ms: list[float] = []
@@ -170,7 +178,9 @@ class LiveSession:
                 self.recorder.disconnected(self.clock())
             await self._replace_connection()
         done = asyncio.Event()
-        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(), done
+        self._overflowed = False
+        # Bounded: a client that never reads must not grow the server's memory (send()).
+        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(self._outbox_size()), done
         self.connected_since = time.time()
         if self.recorder is not None:
             self.recorder.connected(self.clock())
@@ -221,10 +231,15 @@ class LiveSession:
             await self._abort_running("server stopped" if stopped else "participant disconnected")
             self._disconnect_code = None
             self.calibration = None
-            if self._outbox is not None:
-                self._outbox.put_nowait(None)
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(sender, 2.0)
+            try:
+                if self._outbox is not None:
+                    self._outbox.put_nowait(None)
+            except asyncio.QueueFull:  # a client that stopped reading: nothing to flush
+                sender.cancel()
+                await asyncio.gather(sender, return_exceptions=True)
+            else:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(sender, 2.0)
         finally:
             if self._ws is ws:
                 self._ws, self._outbox, self.connected_since = None, None, None
@@ -240,7 +255,21 @@ class LiveSession:
                 await asyncio.wait_for(done.wait(), 5.0)
 
     async def _receive_loop(self, ws: WebSocket) -> None:
+        # A token bucket paces how fast one connection's messages are handled (a page sends
+        # ~15 frames and a few texts a second): a flood waits here, in TCP backpressure, and
+        # cannot take the event loop's time from the other participants.
+        rate = float(getattr(self.ctx.settings, "max_messages_per_s", 200.0))
+        if self.clock.client:  # deterministic replay (a local tool) runs as fast as it can
+            rate = float("inf")
+        burst, tokens, last = 2.0 * rate, 2.0 * rate, time.monotonic()
         while True:
+            now = time.monotonic()
+            tokens = min(burst, tokens + (now - last) * rate)
+            last = now
+            if tokens < 1.0 and rate != float("inf"):
+                await asyncio.sleep((1.0 - tokens) / rate)
+                continue
+            tokens -= 1.0
             try:
                 msg = await ws.receive()
             except WebSocketDisconnect as e:
@@ -252,12 +281,17 @@ class LiveSession:
                 self._disconnect_code = msg.get("code")
                 return
             data, text = msg.get("bytes"), msg.get("text")
+            if self._overflowed:
+                return  # the outgoing queue overflowed: the connection is being closed
             if data is not None:
                 task = self._on_frame(data)
                 if task is not None and self.clock.client:
                     await task  # client clock: one frame at a time, in order (replay)
             elif text is not None:
                 await self._on_text(text)
+            # Let the sender run: a burst of buffered messages would otherwise be handled
+            # without a yield and fill the bounded outgoing queue even for a reading client.
+            await asyncio.sleep(0)
 
     async def _sender(self, ws: WebSocket, box: asyncio.Queue) -> None:
         while True:
@@ -269,12 +303,39 @@ class LiveSession:
             except Exception:  # the socket is gone; the receive loop will notice
                 return
 
+    def _outbox_size(self) -> int:
+        return int(getattr(self.ctx.settings, "max_outbox", 256))
+
     def send(self, kind: str, **fields: Any) -> None:
-        if self._outbox is not None:
-            msg = server_message(kind, **fields)
-            if self.recorder is not None:
-                self.recorder.sent(self.clock(), msg)
-            self._outbox.put_nowait(msg)
+        box = self._outbox
+        if box is None or self._overflowed:
+            return
+        msg = server_message(kind, **fields)
+        if box.full():
+            if kind in DROPPABLE:
+                self.messages_dropped += 1
+                return
+            # The browser is not reading: close it (1008) rather than queue without bound.
+            self._overflowed = True
+            log.warning("participant %s: outgoing queue full; closing (1008)", self.ref.code)
+            ws = self._ws
+            if ws is not None:
+                asyncio.ensure_future(self._close_overflowed(ws))
+            return
+        if self.recorder is not None:
+            self.recorder.sent(self.clock(), msg)
+        box.put_nowait(msg)
+
+    async def disconnect(self, code: int, reason: str) -> None:
+        """Close the current connection, if any (a revoked link)."""
+        ws = self._ws
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                await ws.close(code=code, reason=reason)
+
+    async def _close_overflowed(self, ws: WebSocket) -> None:
+        with contextlib.suppress(Exception):
+            await ws.close(code=1008, reason="outgoing queue full (client not reading)")
 
     def send_error(self, code: str, message: str) -> None:
         self.errors_sent += 1
@@ -340,6 +401,10 @@ class LiveSession:
     # ---- incoming messages -------------------------------------------------------------------
     async def _on_text(self, text: str) -> None:
         t_received = self.clock()
+        limit = int(getattr(self.ctx.settings, "max_text_chars", 64 * 1024))
+        if len(text) > limit:  # before any parsing (json.loads runs on the event loop)
+            self.send_error("too_large", f"text message of {len(text)} characters exceeds {limit}")
+            return
         try:
             msg = parse_client_message(text)
         except BadMessage as e:
@@ -373,8 +438,8 @@ class LiveSession:
             log.exception("participant %s: %s failed", self.ref.code, type(msg).__name__)
             # The page shows participants a plain text for server errors; the detail is for
             # the experimenter's console and the log (which has the traceback), and names no
-            # Python exception class.
-            self.send_error("server_error", str(e) or "the server could not do that")
+            # Python exception class. Cut short: no long copies of bad input in replies.
+            self.send_error("server_error", str(e)[:200] or "the server could not do that")
         finally:
             if self.recorder is not None:  # written when its effect is done (replay order)
                 self.recorder.text(t_received, text)
@@ -707,6 +772,7 @@ class LiveSession:
             interface_version=head.meta["interface_version"],
             seed=run.seed,
             meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")},
+            owner=self.ctx.instance_id,
         )
 
     def _queue_steps(self, run: EpisodeRun) -> None:
@@ -928,7 +994,8 @@ class LiveSession:
                 raise BadMessage("wrong_stage", f"no survey is due (stage {pos.stage!r})")
             if msg.phase != pos.block.phase.id:
                 raise BadMessage(
-                    "bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}"
+                    "bad_fields",
+                    f"survey is for phase {pos.block.phase.id!r}, got {msg.phase[:MAX_ECHO]!r}",
                 )
             spec = self.protocol.survey
             if len(msg.likert) != len(spec.likert):
@@ -945,16 +1012,20 @@ class LiveSession:
                 )
             sid = pos.progress.session_id
 
-            def write() -> None:
-                for item, value in zip(spec.likert, msg.likert, strict=True):
-                    self.ctx.store.add_survey_response(
-                        sid, item[:SURVEY_ITEM_LENGTH], value=float(value)
-                    )
-                for item, text in zip(spec.free_text, msg.text, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:SURVEY_ITEM_LENGTH], text=text)
-                self.ctx.store.end_session(sid)
-
-            await self.ctx.db(write)
+            answers = [
+                (item[:SURVEY_ITEM_LENGTH], float(value), None)
+                for item, value in zip(spec.likert, msg.likert, strict=True)
+            ] + [
+                (item[:SURVEY_ITEM_LENGTH], None, text)
+                for item, text in zip(spec.free_text, msg.text, strict=True)
+            ]
+            try:  # one transaction: the survey counts as done once one answer exists
+                await self.ctx.db(self.ctx.store.add_survey_answers, sid, answers, True)
+            except Exception as e:
+                log.exception("could not store the survey of %s", self.ref.code)
+                raise BadMessage(
+                    "store_error", "the survey could not be saved; send it again"
+                ) from e
             self.send("survey_saved", phase=msg.phase)
             await self.refresh()
             self.send_progress()
@@ -978,6 +1049,7 @@ class LiveSession:
             "frames": self.intake.stats.summary(),
             "tick_p95_ms": round(float(np.percentile(ticks, 95)), 3) if len(ticks) else None,
             "errors_sent": self.errors_sent,
+            "messages_dropped": self.messages_dropped,
             "blocked": pos.blocked,
             "starting": self._starting,
             "calibration": self.last_calibration,

@@ -35,7 +35,8 @@ from server.recording.client import (
     ws_url,
 )
 
-BIG_FRAME_BYTES = 20 * 1024 * 1024
+BIG_FRAME_BYTES = 2_000_000 + 32 * 1024
+"""Over the frame limit (2 MB), under the transport limit: answered in band, not closed."""
 
 
 def drill_protocol(episodes: int = 1000, max_steps: int = 15) -> dict[str, Any]:

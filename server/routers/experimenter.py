@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import asyncio
+import os
 import re
+import tempfile
 from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import Response
+from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
+from starlette.background import BackgroundTask
 
 from server.auth import get_ctx, require_experimenter
 from server.live.context import LiveContext
-from server.routers.export import export_study_zip
+from server.routers.export import export_in_child
 from studies.protocol import (
     Protocol,
     ProtocolError,
@@ -109,7 +113,7 @@ async def check_protocol(body: ProtocolText) -> dict:
 @router.post("/studies", status_code=201)
 async def create_study(body: StudyCreate, ctx: LiveContext = Depends(get_ctx)) -> dict:
     try:
-        if isinstance(body.protocol, str):
+        if isinstance(body.protocol, str):  # a name only, never a path on this machine
             proto = find_protocol(body.protocol, ctx.settings.protocol_dirs)
         else:
             proto = parse_protocol(body.protocol, source="posted protocol")
@@ -208,6 +212,45 @@ async def register_participant(
     }
 
 
+async def _participant_or_404(ctx: LiveContext, study_id: int, participant_id: int) -> Any:
+    ref = await ctx.db(ctx.records.participant, study_id, participant_id)
+    if ref is None:
+        raise HTTPException(404, detail=f"no participant {participant_id} in study {study_id}")
+    return ref
+
+
+@router.post("/studies/{study_id}/participants/{participant_id}/revoke")
+async def revoke_link(
+    study_id: int, participant_id: int, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
+    """The participant's link opens nothing any more; a connected page is closed (4403)."""
+    ref = await _participant_or_404(ctx, study_id, participant_id)
+    n = await ctx.db(ctx.records.revoke_link, ref)
+    session = request.app.state.registry.get(participant_id)
+    if session is not None:
+        await session.disconnect(4403, "participant link revoked")
+    return {"participant_id": participant_id, "code": ref.code, "revoked": n}
+
+
+@router.post("/studies/{study_id}/participants/{participant_id}/link", status_code=201)
+async def reissue_link(
+    study_id: int, participant_id: int, request: Request, ctx: LiveContext = Depends(get_ctx)
+) -> dict:
+    """A new link for the participant (the old one is revoked); progress is kept."""
+    ref = await _participant_or_404(ctx, study_id, participant_id)
+    secret = await ctx.db(ctx.records.reissue_link, ref)
+    session = request.app.state.registry.get(participant_id)
+    if session is not None:
+        await session.disconnect(4403, "participant link re-issued")
+    base = str(request.base_url).rstrip("/")
+    return {
+        "participant_id": participant_id,
+        "code": ref.code,
+        "secret": secret,
+        "link": f"{base}/p/{secret}",
+    }
+
+
 # ---- live sessions, jobs, exports ----------------------------------------------------------------
 @router.get("/live")
 async def live_sessions(request: Request, study_id: int | None = None) -> list[dict]:
@@ -252,11 +295,31 @@ async def list_jobs(request: Request) -> list[dict]:
 
 @router.get("/studies/{study_id}/export")
 async def export_study(study_id: int, ctx: LiveContext = Depends(get_ctx)) -> Response:
-    s = await _study_or_404(ctx, study_id)
-    data = await ctx.db(export_study_zip, ctx, study_id)
+    if ctx.export_busy:  # one at a time: each reads the whole study
+        raise HTTPException(
+            429, detail="an export is running; try again shortly", headers={"Retry-After": "5"}
+        )
+    ctx.export_busy = True
+    out_dir = ctx.settings.runs_dir / "exports"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f"study-{study_id}-", suffix=".zip", dir=out_dir)
+    os.close(fd)
+    path = Path(name)
+    try:  # all of it on the export thread: a busy db thread does not hold an export up
+        loop = asyncio.get_running_loop()
+        s = await loop.run_in_executor(ctx.export_pool, ctx.records.study, study_id)
+        if s is None:
+            raise HTTPException(404, detail=f"no study with id {study_id}")
+        await loop.run_in_executor(ctx.export_pool, export_in_child, ctx.store.url, study_id, path)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
+    finally:
+        ctx.export_busy = False
     safe = re.sub(r"[^A-Za-z0-9_-]+", "_", s["name"])
-    return Response(
-        data,
+    return FileResponse(
+        path,
         media_type="application/zip",
-        headers={"Content-Disposition": f'attachment; filename="{safe}-export.zip"'},
+        filename=f"{safe}-export.zip",
+        background=BackgroundTask(path.unlink, missing_ok=True),
     )

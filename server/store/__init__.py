@@ -22,6 +22,7 @@ from server.store.store import (
     SchemaVersionError,
     StoreError,
     normalize_url,
+    redacted_url,
 )
 
 __all__ = [
@@ -31,4 +32,5 @@ __all__ = [
     "SchemaVersionError",
     "StoreError",
     "normalize_url",
+    "redacted_url",
 ]

@@ -83,6 +83,21 @@ class Participant(Base):
     sessions: Mapped[list[Session]] = relationship(back_populates="participant")
 
 
+class ParticipantLink(Base):
+    """A participant link's secret, as its SHA-256 (the secret itself is never stored):
+    looked up by the primary key, so finding a link costs one index probe, not a scan of
+    every participant. A revoked link keeps its row (revoked_at set) and opens nothing.
+    A table of its own: existing databases only gain a table (`create_all`)."""
+
+    __tablename__ = "participant_links"
+    secret_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None]
+
+
 class Study(Base):
     """A study protocol (name + the protocol document as JSON)."""
 
@@ -165,6 +180,21 @@ class EpisodeRow(Base):
     meta: Mapped[dict[str, Any]] = mapped_column(default=dict)
     started_at: Mapped[datetime] = mapped_column(default=utcnow)
     ended_at: Mapped[datetime | None]
+
+
+class EpisodeLease(Base):
+    """Which live server is recording an open episode, and when it last said it still is.
+
+    Many servers can share one PostgreSQL: each aborts at start-up only the open episodes it
+    owns (its instance id survives a restart) or whose owner stopped heart-beating. A table
+    of its own, so databases made before it only gain a table (`create_all`), no column."""
+
+    __tablename__ = "episode_leases"
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("episodes.id", ondelete="CASCADE"), primary_key=True
+    )
+    owner: Mapped[str] = mapped_column(String(128), index=True)
+    heartbeat_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class Step(Base):

@@ -20,7 +20,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from sqlalchemy import (
     event,
     func,
     inspect,
+    or_,
     select,
     text,
     update,
@@ -47,8 +48,10 @@ from server.store.models import (
     Base,
     Calibration,
     CalibrationSample,
+    EpisodeLease,
     EpisodeRow,
     Participant,
+    ParticipantLink,
     Session,
     Step,
     StoreInfo,
@@ -131,6 +134,17 @@ def normalize_url(url_or_path: str | Path) -> str:
         if s.startswith(prefix):
             return "postgresql+psycopg://" + s[len(prefix) :]
     return s
+
+
+def redacted_url(url_or_path: str | Path) -> str:
+    """The URL with any password masked as ``***`` (for printing, logs, metadata)."""
+    s = str(url_or_path)
+    if "://" not in s:
+        return s
+    try:
+        return make_url(s).render_as_string(hide_password=True)
+    except Exception:  # not a URL SQLAlchemy can parse: show its scheme only
+        return s.split("://", 1)[0] + "://***"
 
 
 def _f32_bytes(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -427,6 +441,54 @@ class EpisodeStore:
                 )
             )
             return int(res.inserted_primary_key[0])
+
+    # ---- participant links (hashes of link secrets)
+
+    def add_participant_link(self, participant_id: int, secret_sha256: str) -> None:
+        """Register a link secret's hash for a participant."""
+        with self._write() as conn:
+            self._require(conn, Participant, participant_id, "participant")
+            conn.execute(
+                ParticipantLink.__table__.insert().values(
+                    secret_sha256=secret_sha256, participant_id=participant_id, created_at=utcnow()
+                )
+            )
+
+    def participant_by_link(self, secret_sha256: str) -> int | None:
+        """The participant id of a live (not revoked) link hash, by primary key; else None."""
+        link = ParticipantLink.__table__.c
+        with self._read() as conn:
+            pid = conn.execute(
+                select(link.participant_id).where(
+                    link.secret_sha256 == secret_sha256, link.revoked_at.is_(None)
+                )
+            ).scalar_one_or_none()
+        return None if pid is None else int(pid)
+
+    def revoke_participant_links(self, participant_id: int) -> int:
+        """Revoke every live link of a participant. Returns how many were revoked."""
+        link = ParticipantLink.__table__.c
+        with self._write() as conn:
+            res = conn.execute(
+                update(ParticipantLink)
+                .where(link.participant_id == participant_id, link.revoked_at.is_(None))
+                .values(revoked_at=utcnow())
+            )
+            return int(res.rowcount or 0)
+
+    def participants_without_links(self) -> list[tuple[int, dict]]:
+        """(id, meta) of participants with no link row at all (made before the links table)."""
+        p, link = Participant.__table__.c, ParticipantLink.__table__.c
+        with self._read() as conn:
+            rows = conn.execute(
+                select(p.id, p.meta)
+                .where(
+                    p.kind == "human",
+                    ~select(link.participant_id).where(link.participant_id == p.id).exists(),
+                )
+                .order_by(p.id)
+            ).all()
+        return [(int(r.id), r.meta or {}) for r in rows]
 
     def get_or_add_participant(self, kind: str, label: str, meta: dict | None = None) -> int:
         """The id of the participant with this kind and label, created if absent."""
@@ -748,8 +810,12 @@ class EpisodeStore:
         interface_version: str = "",
         seed: int | None = None,
         meta: dict | None = None,
+        owner: str | None = None,
     ) -> int:
-        """Start recording an episode (status "open"); add steps with `append_steps`."""
+        """Start recording an episode (status "open"); add steps with `append_steps`.
+
+        `owner`: the live server instance recording it (see `heartbeat` and
+        `abort_open_episodes`); the lease is written in the same transaction."""
         with self._write() as conn:
             sess_kind = conn.execute(
                 select(Session.interface_kind).where(Session.id == session_id)
@@ -773,7 +839,14 @@ class EpisodeStore:
                     started_at=utcnow(),
                 )
             )
-            return int(res.inserted_primary_key[0])
+            eid = int(res.inserted_primary_key[0])
+            if owner is not None:
+                conn.execute(
+                    EpisodeLease.__table__.insert().values(
+                        episode_id=eid, owner=str(owner)[:128], heartbeat_at=utcnow()
+                    )
+                )
+            return eid
 
     def append_steps(
         self,
@@ -901,14 +974,47 @@ class EpisodeStore:
                 )
             return n
 
-    def abort_open_episodes(self, reason: str = "left open (server stopped)") -> list[int]:
-        """Mark every still-open episode aborted (call on server start-up). Returns their ids."""
-        with self._read() as conn:
-            ids = (
-                conn.execute(select(EpisodeRow.id).where(EpisodeRow.status == "open"))
-                .scalars()
-                .all()
+    def heartbeat(self, owner: str) -> int:
+        """The live server `owner` is still recording its open episodes: renew their leases.
+        Returns how many it holds."""
+        with self._write() as conn:
+            res = conn.execute(
+                update(EpisodeLease)
+                .where(EpisodeLease.owner == owner)
+                .values(heartbeat_at=utcnow())
             )
+            return int(res.rowcount or 0)
+
+    def abort_open_episodes(
+        self,
+        reason: str = "left open (server stopped)",
+        *,
+        owner: str | None = None,
+        stale_after_s: float | None = None,
+        unowned: bool = True,
+    ) -> list[int]:
+        """Mark still-open episodes aborted, keeping their steps. Returns their ids.
+
+        With neither `owner` nor `stale_after_s`: every open episode (one server per
+        database). Otherwise only those owned by `owner` (a restarted server's own), those
+        whose lease was not renewed for `stale_after_s` (a crashed server's), and, if
+        `unowned`, those with no lease at all (written by code that predates leases):
+        never an episode another live server is recording."""
+        e, lease = EpisodeRow.__table__.c, EpisodeLease.__table__.c
+        query = select(e.id).where(e.status == "open")
+        if owner is not None or stale_after_s is not None:
+            query = query.outerjoin(EpisodeLease.__table__, lease.episode_id == e.id)
+            which = []
+            if owner is not None:
+                which.append(lease.owner == owner)
+            if stale_after_s is not None:
+                cutoff = utcnow() - timedelta(seconds=float(stale_after_s))
+                which.append(lease.heartbeat_at < cutoff)
+            if unowned:
+                which.append(lease.episode_id.is_(None))
+            query = query.where(or_(*which))
+        with self._read() as conn:
+            ids = conn.execute(query.order_by(e.id)).scalars().all()
         for eid in ids:
             self._close_episode(eid, "aborted", success=False, reason=reason, must_be_open=False)
         return [int(i) for i in ids]
@@ -974,6 +1080,7 @@ class EpisodeStore:
             .where(EpisodeRow.id == episode_id)
             .values(status=status, success=success, length=int(n), ended_at=utcnow(), meta=meta)
         )
+        conn.execute(EpisodeLease.__table__.delete().where(EpisodeLease.episode_id == episode_id))
         return int(n)
 
     # ---- reading
@@ -1275,6 +1382,40 @@ class EpisodeStore:
                 )
             )
             return int(res.inserted_primary_key[0])
+
+    def add_survey_answers(
+        self,
+        session_id: int,
+        answers: Sequence[tuple[str, float | None, str | None]],
+        end_session: bool = False,
+    ) -> list[int]:
+        """A whole questionnaire, (item, value, text) per answer, in ONE transaction (and the
+        session's end with it): a survey counts as answered once one answer exists, so a
+        failure half-way must leave none."""
+        for item, value, text_ in answers:
+            if value is None and text_ is None:
+                raise StoreError(f"survey item {item!r}: give a value or a text")
+            if value is not None and not math.isfinite(float(value)):
+                raise StoreError(f"survey item {item!r}: value must be finite, got {value}")
+        with self._write() as conn:
+            self._require(conn, Session, session_id, "session")
+            ids = []
+            for item, value, text_ in answers:
+                res = conn.execute(
+                    SurveyResponse.__table__.insert().values(
+                        session_id=session_id,
+                        item=item,
+                        value=None if value is None else float(value),
+                        text=text_,
+                        created_at=utcnow(),
+                    )
+                )
+                ids.append(int(res.inserted_primary_key[0]))
+            if end_session:
+                conn.execute(
+                    update(Session).where(Session.id == session_id).values(ended_at=utcnow())
+                )
+            return ids
 
     def survey_responses(self, session_id: int) -> list[dict]:
         sr = SurveyResponse.__table__.c
