@@ -508,15 +508,19 @@ def test_server_stop_is_recorded_as_server_stopped_not_a_participant_disconnect(
                 t = [m for m in c.log if m["type"] == "calibration_target"]
                 target = t[-1]["direction"]
             await c.send_json({"type": "start"})
-            await c.wait_type("episode_start")
+            scene = (await c.wait_type("episode_start"))[1]["scene"]
+            # Steer away from the goal: the episode must still be running when the server
+            # stops (a start two steps from the goal once ended it before the stop).
+            away = jpegs["left" if scene["goal"][0] > scene["agent"][0] else "right"]
             deadline = time.monotonic() + 60  # fail, never hang, if no state comes
             while sum(m["type"] == "state" for m in c.log) < 3:
                 assert time.monotonic() < deadline, [m["type"] for m in c.log][-20:]
-                await c.frame(jpegs["right"])
+                await c.frame(away)
+            assert not any(m["type"] == "episode_end" for m in c.log), "ended before the stop"
             srv.server.should_exit = True  # what Ctrl-C / docker stop do
             for _ in range(100):
                 try:
-                    await c.frame(jpegs["right"])
+                    await c.frame(away)
                 except (ConnectionError, OSError, asyncio.TimeoutError):
                     return
                 await asyncio.sleep(0.05)
