@@ -384,7 +384,11 @@ def test_no_face_pauses_the_agent_and_logs_no_steps(tmp_path, jpegs):
             ws.send_json({"type": "start"})
             part.until("episode_start")
             paused = part.stream_until("paused", lambda: "none")
-            assert "face" in paused["reason"]
+            if "face" not in paused["reason"]:  # under load the stale timer can fire first
+                assert paused["reason"] == "waiting for camera frames", paused
+                part.frame("none")  # the no-face frame then tells the real cause
+                paused = part.until("paused")
+            assert "face" in paused["reason"], paused
             n_states = sum(m["type"] == "state" for m in part.log)
             time.sleep(0.3)
             part.frame("none")

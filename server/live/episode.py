@@ -33,6 +33,8 @@ class EpisodeRun:
     env_success: bool = False
     done: bool = False
     paused: bool = False
+    paused_reason: str = ""
+    """What the last "paused" message told the participant (a new one goes out when it changes)."""
     paused_ticks: int = 0
     tick_ms: list[float] = field(default_factory=list)
     episode_id: int | None = None

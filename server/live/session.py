@@ -62,6 +62,9 @@ from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
 
+HELLO_REFRESH_S = 0.25
+"""A hello re-reads the participant's position from the store at most this often."""
+
 DROPPABLE = frozenset({"state", "frame_ack", "pong"})
 """Server messages that may be dropped when a browser's outgoing queue is full: the next one
 supersedes them. Any other message on a full queue closes the connection (1008)."""
@@ -154,6 +157,7 @@ class LiveSession:
         self._disconnect_code: int | None = None
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
+        self._last_hello_refresh = -float("inf")
         self.messages_dropped = 0
         """Droppable messages (state, frame_ack, pong) not sent because the queue was full."""
         self._overflowed = False
@@ -416,7 +420,15 @@ class LiveSession:
         try:
             if isinstance(msg, Hello):
                 # From the store, not the cached position: a page that waits for the
-                # experimenter (no policy yet) asks again with hello.
+                # experimenter (no policy yet) asks again with hello. At most one store
+                # read per HELLO_REFRESH_S: a flood of hellos (two selects each) held the
+                # database thread and the GIL and slowed every other request
+                # (benchmarks/attack.py, ws_client_not_reading). A hello that comes sooner
+                # waits (this connection's receive loop, nobody else's), then reads.
+                wait = self._last_hello_refresh + HELLO_REFRESH_S - time.monotonic()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                self._last_hello_refresh = time.monotonic()
                 async with self._lock:
                     await self.refresh()
                 self.send_progress()
@@ -931,14 +943,16 @@ class LiveSession:
         stale = feats is None or self.intake.age(self.clock()) > self.ctx.settings.stale_features_s
         if stale:
             run.paused_ticks += 1
-            if not run.paused:
-                run.paused = True
-                self.send(
-                    "paused",
-                    reason="face not found: centre your face in the camera view"
-                    if self.intake.latest_status == "no_face"
-                    else "waiting for camera frames",
-                )
+            reason = (
+                "face not found: centre your face in the camera view"
+                if self.intake.latest_status == "no_face"
+                else "waiting for camera frames"
+            )
+            # Sent again when the reason changes: frames that stop arriving pause with
+            # "waiting", and the no-face frame processed after that tells the real cause.
+            if not run.paused or reason != run.paused_reason:
+                run.paused, run.paused_reason = True, reason
+                self.send("paused", reason=reason)
             return
         if run.paused:
             run.paused = False
