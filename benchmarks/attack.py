@@ -307,8 +307,8 @@ def seed_steps(db: Path, token: str, n_episodes: int, steps: int) -> dict:
     the server starts."""
     from interface.dataset import Episode
     from server.live.records import StudyRecords
-    from server.store import EpisodeStore
     from studies.protocol import parse_protocol
+    from studies.store import EpisodeStore
 
     rng = np.random.default_rng(0)
     with EpisodeStore(f"sqlite:///{db}") as store:

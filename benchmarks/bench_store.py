@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from interface.dataset import Episode
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 
 def make_episodes(n: int, steps: int, seed: int = 0) -> list[Episode]:
@@ -124,7 +124,7 @@ def main() -> None:
     if args.postgres:
         import sqlalchemy as sa
 
-        from server.store import normalize_url
+        from studies.store import normalize_url
 
         base = os.environ.get("ORBIT_TEST_POSTGRES_URL")
         if not base:

@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--hz", type=float, default=5.5)
     ap.add_argument("--seconds", type=float, default=20.0)
     a = ap.parse_args()
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp, EpisodeStore(Path(tmp) / "bench.db") as store:

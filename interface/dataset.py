@@ -2,7 +2,7 @@
 
 An `Episode` is one trajectory as the interface lived it. A `TrajectoryDataset`
 is a set of episodes stored as padded arrays, which is what the learning code
-slices batches from. The episode store (server/store) returns a
+slices batches from. The episode store (studies/store) returns a
 `TrajectoryDataset`; simulated collection builds one directly.
 
 Reward convention: `rewards[t]` is the *user's* binary label for entering

@@ -113,6 +113,8 @@ STORE_WRITE_PATH = [
     "_write",
     "add_survey_response",
 ]
+STORE_CODEC_WRITE = ["f32_array", "int_array", "pack_vectors", "pack_steps"]
+"""The write half of the store's codec (studies/store/codec.py; split out of store.py)."""
 
 
 DISABLED = ["string"]
@@ -172,9 +174,11 @@ GROUPS: dict[str, Group] = {
         ],
     ),
     "store": Group(
-        files=["server/store/store.py"],
+        files=["studies/store/store.py", "studies/store/codec.py", "studies/store/engine.py"],
         tests=["tests/test_store.py"],
-        mutants=[f"server.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH],
+        mutants=[f"studies.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH]
+        + [f"studies.store.codec.x_{name}__mutmut_*" for name in STORE_CODEC_WRITE]
+        + ["studies.store.engine.x_write_transaction__mutmut_*"],
         new_tests=["tests/test_wiring_store.py"],
         sample=5,
     ),
@@ -268,7 +272,7 @@ ISSUE_MUTANTS = [
     ),
     (
         "end_episode's tail written in its own transaction (before the closing one)",
-        "server/store/store.py",
+        "studies/store/store.py",
         "        with self._write() as conn:\n"
         "            if tail is not None and len(np.asarray(tail[3])):\n"
         "                self._append_rows(conn, episode_id, t0, *tail)\n",
@@ -279,7 +283,7 @@ ISSUE_MUTANTS = [
     ),
     (
         "end_episode's tail written in its own transaction (nested)",
-        "server/store/store.py",
+        "studies/store/store.py",
         "                self._append_rows(conn, episode_id, t0, *tail)",
         "                self.append_steps(episode_id, t0, *tail)",
         ["tests/test_wiring_store.py"],

@@ -800,7 +800,7 @@ def load_study(store, study: str | int | None = None) -> StudyData:
     calibration features are Fig. 4c's reference, and if they also took part in
     this study they are marked `is_offline_user`.
     """
-    from server.store.listing import find_study, list_participants, list_sessions, list_studies
+    from studies.store.listing import find_study, list_participants, list_sessions, list_studies
 
     if study is None:  # the newest study that compares both interfaces (not an offline collection)
         for cand in reversed(list_studies(store)):
@@ -911,7 +911,7 @@ def analyze(
 ) -> dict[str, Any]:
     """`orbit analyze`: read the study from the store at db_url and write the report into
     out_dir."""
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore(db_url) as store:
         data = load_study(store, study)

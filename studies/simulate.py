@@ -190,8 +190,8 @@ def simulate_study(
     from interface.orbit.pretrain import pretrain
     from interface.rollout import rollout
     from interface.users import DEFAULT_GAZE_ROOT, RecordedGazeUser
-    from server.store import EpisodeStore
     from studies.protocol import load_protocol
+    from studies.store import EpisodeStore
 
     t0 = time.time()
     root = cfg.gaze_root or DEFAULT_GAZE_ROOT

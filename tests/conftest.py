@@ -44,7 +44,7 @@ def postgres_url() -> str:
         )
     import sqlalchemy as sa
 
-    from server.store import normalize_url
+    from studies.store import normalize_url
 
     try:
         engine = sa.create_engine(normalize_url(url))
@@ -83,7 +83,7 @@ def store_url(request: pytest.FixtureRequest, tmp_path):
 
 @pytest.fixture
 def store(store_url):
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     s = EpisodeStore(store_url)
     yield s

@@ -148,8 +148,8 @@ def sim_db(tmp_path_factory):
 
 
 def _sessions(path):
-    from server.store import EpisodeStore
-    from server.store.listing import find_study, list_participants, list_sessions
+    from studies.store import EpisodeStore
+    from studies.store.listing import find_study, list_participants, list_sessions
 
     store = EpisodeStore(path)
     study = find_study(store, "simulated_user_study")
@@ -192,7 +192,7 @@ def test_simulated_study_follows_the_counterbalanced_protocol(sim_db):
 
 
 def test_simulated_study_is_deterministic(tmp_path):
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     small = dict(
         participants=1,
@@ -224,7 +224,7 @@ def test_analysis_of_the_simulated_study_matches_the_store(sim_db, tmp_path):
     )
     store, study, sessions, people = _sessions(path)
     try:
-        from server.store.listing import find_study, list_sessions
+        from studies.store.listing import find_study, list_sessions
 
         off_study = find_study(store, "simulated_user_study_offline")
         ref = np.concatenate(

@@ -12,7 +12,7 @@ from interface.directional import GazeEstimator
 from interface.rollout import rollout
 from server.cli import app
 from server.cli.collect import CollectConfig, _calibrate, _make_user, run_collection
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 
 def regenerate(cfg: CollectConfig) -> tuple[list, list]:

@@ -28,7 +28,7 @@ def test_every_domain_and_the_protocol_default_use_the_200_step_limit():
 
 
 def test_survey_items_are_cut_to_the_store_column():
-    from server.store.models import SurveyResponse
+    from studies.store.models import SurveyResponse
 
     assert SurveyResponse.__table__.c.item.type.length == SURVEY_ITEM_LENGTH
 

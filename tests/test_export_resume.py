@@ -17,7 +17,7 @@ from interface.rollout import rollout
 from interface.users import SimulatedUser
 from server.live.records import StudyRecords
 from server.routers.export import export_study_zip
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 
 @pytest.fixture

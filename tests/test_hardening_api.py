@@ -15,8 +15,8 @@ from interface.dataset import Episode
 from server.app import create_app
 from server.live.records import StudyRecords
 from server.settings import Settings
-from server.store import EpisodeStore
 from studies.protocol import MAX_PHASES, ProtocolError, parse_protocol
+from studies.store import EpisodeStore
 
 TOKEN = "api-hardening-" + "a" * 20
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

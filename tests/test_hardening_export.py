@@ -17,7 +17,7 @@ from interface.dataset import Episode
 from server.app import create_app
 from server.live.records import StudyRecords
 from server.settings import Settings
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 TOKEN = "export-hardening-" + "e" * 20
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -10,7 +10,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.app import create_app
 from server.settings import Settings
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 TOKEN = "links-hardening-" + "l" * 20
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

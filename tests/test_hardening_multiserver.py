@@ -22,7 +22,7 @@ from server.recording.client import (
     ws_url,
 )
 from server.recording.serving import ServerProcess
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 TOKEN = "multi-server-" + "m" * 20
 

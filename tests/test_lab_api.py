@@ -332,7 +332,7 @@ def test_calibration_below_min_accuracy_is_stored_rejected_and_asks_again(tmp_pa
             ws.send_json({"type": "start"})
             assert page.wait(kind("error"))["code"] == "wrong_stage"
         store = client.app.state.ctx.store
-        from server.store.models import Calibration
+        from studies.store.models import Calibration
 
         with store.engine.connect() as conn:
             kinds = [r[0] for r in conn.execute(Calibration.__table__.select()).all()]
@@ -524,7 +524,7 @@ def test_server_stop_is_recorded_as_server_stopped_not_a_participant_disconnect(
         asyncio.run(run())
     finally:
         srv.__exit__(None, None, None)
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore(settings.db_url) as store:
         (ep,) = list(store.iter_episodes(None, status="aborted"))

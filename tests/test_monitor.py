@@ -131,7 +131,7 @@ def test_episode_latents_equal_the_encoder_run_on_each_unpadded_episode(tiny_age
 
 @pytest.fixture
 def nav_store(tmp_path):
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     path = tmp_path / "m.db"
     with EpisodeStore(path) as store:
@@ -145,7 +145,7 @@ def test_monitor_serves_the_scene_and_shows_live_states(nav_store, tiny_agent):
     import numpy as np
 
     from server.monitor.app import Monitor, MonitorConfig
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     _, ckpt = tiny_agent
     feed = LiveFeed()
@@ -272,7 +272,7 @@ def test_pushing_latents_coloured_by_success_for_the_discriminator_diagnostic(tm
     from interface.rollout import rollout
     from interface.users import SimulatedUser, paper_command_config
     from server.monitor.app import Monitor, MonitorConfig
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

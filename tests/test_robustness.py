@@ -240,7 +240,7 @@ def test_kill9_mid_episode_keeps_the_episode_as_aborted_with_its_steps(tmp_path)
     next attempt's seed; the dataset (complete only) does not include it."""
     from server.recording.robustness import stored_episodes
     from server.recording.serving import ServerProcess
-    from server.store import EpisodeStore, StoreError
+    from studies.store import EpisodeStore, StoreError
 
     token = secrets.token_urlsafe(18)
     db = tmp_path / "k.db"

@@ -29,7 +29,7 @@ from interface.users.command_model import CommandModelConfig
 from interface.users.simulated import SimulatedUser
 from server.app import create_app
 from server.settings import Settings
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 torch.set_num_threads(1)
 TOKEN = "test-token-0123456789"

@@ -10,7 +10,7 @@ import pytest
 import sqlalchemy as sa
 
 from interface.dataset import Episode, TrajectoryDataset
-from server.store import SCHEMA_VERSION, EpisodeStore, SchemaVersionError, StoreError
+from studies.store import SCHEMA_VERSION, EpisodeStore, SchemaVersionError, StoreError
 
 STATE_DIM, COMMAND_DIM = 2, 128
 
@@ -412,7 +412,7 @@ def test_concurrent_writers_queue_instead_of_failing(store_url):
 
 
 def test_postgres_urls_select_psycopg3():
-    from server.store import normalize_url
+    from studies.store import normalize_url
 
     assert normalize_url("postgresql://u@h:5/db") == "postgresql+psycopg://u@h:5/db"
     assert normalize_url("postgres://u@h/db") == "postgresql+psycopg://u@h/db"

@@ -25,8 +25,8 @@ from interface.users import (
 )
 from interface.users.recorded import load_participant
 from server.cli import app
-from server.store import EpisodeStore
-from server.store.replay import display_spec, parse_store_user, store_user
+from studies.store import EpisodeStore
+from studies.store.replay import display_spec, parse_store_user, store_user
 
 SAMPLES = 20
 

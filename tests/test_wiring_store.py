@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 SD, CD = 2, 5
 

@@ -12,7 +12,7 @@ Two sources, one replay (`ReplayedGazeUser`, built from a `GazeRecording` of arr
     2*pi*k/8, y up).
   - calibration_data.hdf5: signals (160, 128) with gaze_labels (160, 2) in pixels
     (y up, radius 300): 20 samples at each of the 8 targets.
-- A participant of a study in the episode store: server/store/replay.py reads their
+- A participant of a study in the episode store: studies/store/replay.py reads their
   calibration samples and episodes and hands them to `recording_from_episodes`.
 
 Per step the user maps its intended 2-D velocity (the same domain intent as the

@@ -102,7 +102,7 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
 
     from interface.domains import DOMAINS
     from interface.rollout import rollout, summarize
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     if cfg.domain not in DOMAINS:
         raise ValueError(f"unknown domain {cfg.domain!r}; known: {sorted(DOMAINS)}")
@@ -201,14 +201,12 @@ def run_collection(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     import importlib.metadata as md
     import platform
 
-    import sqlalchemy
-
     summary: dict[str, Any] = {
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "versions": {
             "orbit-hmi": md.version("orbit-hmi"),
             "numpy": np.__version__,
-            "sqlalchemy": sqlalchemy.__version__,
+            "sqlalchemy": md.version("sqlalchemy"),
             "python": platform.python_version(),
         },
         "config": asdict(cfg),
@@ -258,7 +256,7 @@ def collect(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Record offline data: K calibrated directional interfaces x M episodes into the store."""
-    from server.store import StoreError
+    from studies.store import StoreError
 
     cfg = CollectConfig(
         domain=domain,
@@ -311,10 +309,11 @@ def build_eval_user(
     """The user to evaluate with. Simulated: the paper's command model, projection seed =
     participant if given, else the evaluation seed (one seed = one simulated person).
     Recorded: X2T participant `participant` (default 0) replayed from `gaze_session`.
-    store:<db-url>#<study>/<code>: that study participant's stored gaze (server/store/replay.py)."""
+    store:<db-url>#<study>/<code>: that study participant's stored gaze
+    (studies/store/replay.py)."""
     from interface.users import RecordedGazeUser
     from interface.users.simulated import make_simulated_user, simulated_intent
-    from server.store.replay import is_store_user, store_user
+    from studies.store.replay import is_store_user, store_user
 
     if is_store_user(user):
         return store_user(user, domain)
@@ -375,7 +374,7 @@ def run_evaluation(
         raise ValueError(f"unknown domain {domain!r}; known: {sorted(DOMAINS)}")
     if episodes < 1 or not seeds:
         raise ValueError("--episodes must be >= 1 and at least one --seed is needed")
-    from server.store.replay import display_spec, is_store_user
+    from studies.store.replay import display_spec, is_store_user
 
     if samples_per_direction is None:  # paper: 10 in simulation, 20 with people
         samples_per_direction = 20 if user == "recorded" or is_store_user(user) else 10
@@ -431,7 +430,7 @@ def evaluate_cmd(
     user: str = typer.Option(
         "scripted",
         help="ppo (the paper's simulated user) | scripted | recorded (X2T gaze features) | "
-        "store:<db-url>#<study>/<code> (a participant's stored gaze: server/store/replay.py).",
+        "store:<db-url>#<study>/<code> (a participant's stored gaze: studies/store/replay.py).",
     ),
     participant: int | None = typer.Option(
         None,

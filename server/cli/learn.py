@@ -60,7 +60,7 @@ def _command_line() -> str:
 
 
 def _load_offline(db: str, domain: str, participants: list[int] | None = None):
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore(db) as store:
         kw = {}
@@ -156,14 +156,14 @@ def finetune_cmd(
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
-    from server.store.replay import is_store_user, store_user
+    from studies.store.replay import is_store_user, store_user
 
     _threads(threads)
     try:
         agent = OrbitAgent.load(ckpt)
         domain = agent.cfg.domain
         offline = _load_offline(db, domain)
-        if is_store_user(user):  # a study participant's stored gaze (server/store/replay.py)
+        if is_store_user(user):  # a study participant's stored gaze (studies/store/replay.py)
             u = store_user(user, domain)
         else:
             u = make_user(domain, user, participant, gaze_session)

@@ -115,7 +115,7 @@ def register(app: typer.Typer) -> None:
             )
         except ValueError as e:
             raise typer.BadParameter(str(e)) from None
-        from server.store import redacted_url
+        from studies.store import redacted_url
 
         # Never the password of a database URL; the token only when it was made here (a
         # token the user passed in is theirs already, and output ends up in logs).

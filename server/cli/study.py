@@ -40,9 +40,9 @@ def analyze(
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Write the user-study report (Fig. 4a-c, Fig. 5, Table III) from an episode store."""
-    from server.store import StoreError
     from studies.analysis import AnalysisConfig
     from studies.analysis import analyze as run
+    from studies.store import StoreError
 
     if window < 1 or orbit_last < 1:
         _fail("--window and --orbit-last must be >= 1")

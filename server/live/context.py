@@ -25,7 +25,7 @@ from server.live.finetune import OfflineSource, ProcessWorker, ThreadWorker
 from server.live.frames import PipelineFactory
 from server.live.records import StudyRecords
 from server.settings import Settings
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 log = logging.getLogger("orbit.server")
 T = TypeVar("T")

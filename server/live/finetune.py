@@ -74,7 +74,7 @@ class OfflineSource:
             return TrajectoryDataset.load_npz(self.npz)
         if self.db_url and self.study:
             from server.live.records import StudyRecords
-            from server.store import EpisodeStore
+            from studies.store import EpisodeStore
 
             with EpisodeStore(self.db_url) as store:
                 rec = StudyRecords(store)

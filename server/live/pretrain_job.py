@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"give --db or set {DB_URL_ENV}")
 
     from server.live.records import StudyRecords
-    from server.store import EpisodeStore, redacted_url
+    from studies.store import EpisodeStore, redacted_url
 
     # torch (seconds to import) only once the data is there: a wrong study fails fast
     shown = redacted_url(db_url)

@@ -1,12 +1,9 @@
 """What the live server reads and writes in the episode store, in one place.
 
-Writes go through `EpisodeStore`'s own methods (participants, studies, sessions,
-calibrations, episodes in one transaction, survey answers) and listings through
-server/store/listing.py. The store has no per-session counts (episodes by status,
-successes, calibrations, survey answers) nor "latest calibration of a participant",
-so the two read-only aggregate selects in `progress` and `latest_calibration_id` use
-its engine and ORM models directly (the smallest piece the server needed; they change
-nothing in the store).
+Everything goes through `EpisodeStore`'s own methods (participants, studies, sessions,
+calibrations, episodes in one transaction, survey answers, the per-session counts and a
+participant's latest calibration) and the listings of studies/store/listing.py: no SQL
+here.
 
 Study membership lives in `Participant.meta` (the schema has no study column on
 participants): ``{"study_id", "index", "order"}``; the link secret's SHA-256 is a row of
@@ -23,13 +20,10 @@ import secrets
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Integer, func, select
-
 from interface.dataset import Episode
-from server.store import EpisodeStore
-from server.store.listing import list_participants, list_sessions, list_studies
-from server.store.models import Calibration, EpisodeRow, Session, SurveyResponse
 from studies.protocol import Block, Protocol, parse_protocol
+from studies.store import EpisodeStore
+from studies.store.listing import list_participants, list_sessions, list_studies
 
 REJECTED_CALIBRATION = "directional_rejected"
 """`Calibration.interface_kind` of a calibration whose validation accuracy was below the
@@ -207,85 +201,52 @@ class StudyRecords:
 
     def progress(self, ref: ParticipantRef, blocks: list[Block]) -> list[BlockProgress]:
         sessions = self.block_sessions(ref.participant_id)
+        counts = self.store.session_counts(
+            [sessions[b.index] for b in blocks if b.index in sessions],
+            skip_calibration_kinds=[REJECTED_CALIBRATION],
+        )
         out = []
-        with self.store.engine.connect() as conn:
-            for b in blocks:
-                sid = sessions.get(b.index)
-                if sid is None:
-                    out.append(BlockProgress(None))
-                    continue
-                e = EpisodeRow.__table__.c
-                rows = conn.execute(
-                    select(e.status, func.count(), func.sum(e.success.cast(Integer)))
-                    .where(e.session_id == sid)
-                    .group_by(e.status)
-                ).all()
-                by = {r[0]: (int(r[1]), int(r[2] or 0)) for r in rows}
-                complete, succ = by.get("complete", (0, 0))
-                attempts = complete + by.get("aborted", (0, 0))[0] + by.get("open", (0, 0))[0]
-                n_cal = conn.execute(
-                    select(func.count())
-                    .select_from(Calibration.__table__)
-                    .where(
-                        Calibration.session_id == sid,
-                        Calibration.interface_kind != REJECTED_CALIBRATION,
-                    )
-                ).scalar_one()
-                n_survey = conn.execute(
-                    select(func.count())
-                    .select_from(SurveyResponse.__table__)
-                    .where(SurveyResponse.session_id == sid)
-                ).scalar_one()
-                out.append(BlockProgress(sid, complete, succ, attempts, n_cal > 0, n_survey > 0))
+        for b in blocks:
+            sid = sessions.get(b.index)
+            if sid is None:
+                out.append(BlockProgress(None))
+                continue
+            c = counts[sid]
+            complete = c.episodes.get("complete", 0)
+            attempts = complete + c.episodes.get("aborted", 0) + c.episodes.get("open", 0)
+            out.append(
+                BlockProgress(
+                    sid,
+                    complete,
+                    c.successes.get("complete", 0),
+                    attempts,
+                    c.calibrations > 0,
+                    c.survey_answers > 0,
+                )
+            )
         return out
 
     def latest_calibration_id(self, participant_id: int) -> int | None:
-        c = Calibration.__table__.c
-        s = Session.__table__.c
-        with self.store.engine.connect() as conn:
-            return conn.execute(
-                select(c.id)
-                .join(Session.__table__, s.id == c.session_id)
-                .where(s.participant_id == participant_id, c.interface_kind != REJECTED_CALIBRATION)
-                .order_by(c.id.desc())
-                .limit(1)
-            ).scalar_one_or_none()
+        cal = self.store.latest_calibration(participant_id, skip_kinds=[REJECTED_CALIBRATION])
+        return None if cal is None else cal["id"]
 
     def latest_calibration_summary(self, participant_id: int) -> dict[str, Any] | None:
         """The participant's newest calibration attempt (accepted or rejected) with its
         validation result, for the experimenter's Live sessions table."""
-        c = Calibration.__table__.c
-        s = Session.__table__.c
-        with self.store.engine.connect() as conn:
-            row = conn.execute(
-                select(c.id, c.interface_kind, c.params, c.n_samples)
-                .join(Session.__table__, s.id == c.session_id)
-                .where(s.participant_id == participant_id)
-                .order_by(c.id.desc())
-                .limit(1)
-            ).first()
-        if row is None:
+        cal = self.store.latest_calibration(participant_id)
+        if cal is None:
             return None
-        params = row.params if isinstance(row.params, dict) else {}
+        params = cal["params"] if isinstance(cal["params"], dict) else {}
         return {
-            "calibration_id": int(row.id),
-            "accepted": row.interface_kind != REJECTED_CALIBRATION,
-            "n_samples": int(row.n_samples),
+            "calibration_id": cal["id"],
+            "accepted": cal["interface_kind"] != REJECTED_CALIBRATION,
+            "n_samples": cal["n_samples"],
             "validation": params.get("validation"),
         }
 
     def complete_episode_counts(self) -> dict[int, dict[str, int]]:
         """study id -> complete episodes and their steps (what pretraining on it would read)."""
-        e = EpisodeRow.__table__.c
-        s = Session.__table__.c
-        with self.store.engine.connect() as conn:
-            rows = conn.execute(
-                select(s.study_id, func.count(), func.sum(e.length))
-                .select_from(EpisodeRow.__table__.join(Session.__table__, s.id == e.session_id))
-                .where(e.status == "complete", s.study_id.is_not(None))
-                .group_by(s.study_id)
-            ).all()
-        return {int(r[0]): {"episodes": int(r[1]), "steps": int(r[2] or 0)} for r in rows}
+        return self.store.complete_episodes_by_study()
 
     def session_summaries(self, participant_id: int) -> list[dict[str, Any]]:
         return [

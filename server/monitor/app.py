@@ -81,7 +81,7 @@ class Monitor:
     """A viser server that draws the episode store and the live feed."""
 
     def __init__(self, cfg: MonitorConfig, feed: LiveFeed | None = None) -> None:
-        from server.store import EpisodeStore
+        from studies.store import EpisodeStore
 
         self.cfg = cfg
         self.feed = feed if feed is not None else LIVE_FEED

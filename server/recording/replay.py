@@ -249,8 +249,8 @@ def compare_store(
     `killed`: the original server died mid-session (no final disconnect), so the episode it was
     running has no episode_end in the recording (its own store kept it as aborted, steps and
     all, at its restart); the replay's aborted copy of it is not a mismatch."""
-    from server.store import EpisodeStore
-    from server.store.listing import list_participants, list_sessions
+    from studies.store import EpisodeStore
+    from studies.store.listing import list_participants, list_sessions
 
     mismatches: list[Mismatch] = []
     total = 0

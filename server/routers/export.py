@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     from types import SimpleNamespace
 
     from server.live.records import StudyRecords
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--study-id", type=int, required=True)

@@ -1,6 +1,6 @@
 """The episode store: one SQLAlchemy schema for live sessions, simulated collection and training.
 
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore("runs/study.db") as store:          # or "postgresql://user@host/db"
         pid = store.add_participant("human")              # simulated | recorded | human
@@ -12,14 +12,19 @@
 Step by step (the live server): `open_episode` -> `append_step(s)` -> `finish_episode` or
 `abort_episode` (aborted episodes keep their steps; `load_dataset` skips them unless
 `status="aborted"` or `status=None`); `abort_open_episodes()` on start-up closes leftovers.
-Schema: server/store/models.py. Figures: benchmarks/bench_store.py, results/collect/.
+Files: models.py (the schema), engine.py (URL, SQLite pragmas, transactions, schema check),
+codec.py (arrays <-> rows: `pack_steps` / `unpack_steps`), store.py (`EpisodeStore`),
+listing.py (studies, sessions, participants), replay.py (a stored participant as a
+recorded-gaze user). SQL lives in this package only (tests/test_layering.py). Figures:
+benchmarks/bench_store.py, results/collect/.
 """
 
-from server.store.models import SCHEMA_VERSION
-from server.store.store import (
+from studies.store.models import SCHEMA_VERSION
+from studies.store.store import (
     CalibrationRecord,
     EpisodeStore,
     SchemaVersionError,
+    SessionCounts,
     StoreError,
     normalize_url,
     redacted_url,
@@ -29,6 +34,7 @@ __all__ = [
     "SCHEMA_VERSION",
     "CalibrationRecord",
     "EpisodeStore",
+    "SessionCounts",
     "SchemaVersionError",
     "StoreError",
     "normalize_url",

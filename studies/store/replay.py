@@ -28,8 +28,8 @@ import numpy as np
 from sqlalchemy.engine import make_url
 
 from interface.users import GazeRecording, ReplayedGazeUser, recording_from_episodes
-from server.store.listing import find_study, list_participants, list_sessions
-from server.store.store import EpisodeStore, StoreError, normalize_url
+from studies.store.listing import find_study, list_participants, list_sessions
+from studies.store.store import EpisodeStore, StoreError, normalize_url
 
 STORE_PREFIX = "store:"
 

@@ -1,50 +1,50 @@
 """`EpisodeStore`: write episodes, calibrations and survey answers; read `TrajectoryDataset`s back.
 
-Any SQLAlchemy URL works; a bare path means a SQLite file (the default). For SQLite the
-store turns on WAL (readers never block the live writer), foreign keys, and real
-transactions: pysqlite's implicit transaction handling is switched off and the store
-emits BEGIN itself (BEGIN IMMEDIATE for writes, so two writers queue on the busy
-timeout instead of failing on a lock upgrade), as SQLAlchemy's SQLite notes advise.
-
-Writes are Core bulk statements inside one transaction per episode: the episode row
-and all its steps land together or not at all. Reads of steps are one ordered bulk
-select per chunk of episodes, decoded with `np.frombuffer`; no ORM object per step.
+The engine (URL, SQLite settings, transactions, schema check) is studies/store/engine.py;
+how arrays become rows and back is studies/store/codec.py. Writes are Core bulk statements
+inside one transaction per episode: the episode row and all its steps land together or not
+at all. Reads of steps are one ordered bulk select per chunk of episodes, decoded by the
+codec with `np.frombuffer`; no ORM object per step.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sqlite3
-import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from sqlalchemy import (
-    Connection,
-    Engine,
-    create_engine,
-    event,
-    func,
-    inspect,
-    or_,
-    select,
-    text,
-    update,
-)
+from sqlalchemy import Connection, Engine, Integer, func, or_, select, update
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import DatabaseError, IntegrityError
+from sqlalchemy.exc import IntegrityError
 
 from interface.dataset import Episode, TrajectoryDataset
-from server.store.models import (
+from studies.store.codec import (
+    int_array,
+    pack_steps,
+    pack_vectors,
+    unpack_steps,
+    unpack_vectors,
+)
+from studies.store.engine import (
+    close_engine,
+    is_sqlite,
+    normalize_url,
+    open_engine,
+    read_transaction,
+    redacted_url,
+    schema_version,
+    write_transaction,
+)
+from studies.store.errors import SchemaVersionError, StoreError
+from studies.store.models import (
     EPISODE_STATUSES,
     PARTICIPANT_KINDS,
-    SCHEMA_VERSION,
     Base,
     Calibration,
     CalibrationSample,
@@ -54,14 +54,20 @@ from server.store.models import (
     ParticipantLink,
     Session,
     Step,
-    StoreInfo,
     Study,
     SurveyResponse,
     utcnow,
 )
 
-F32 = np.dtype("<f4")
-"""On-disk dtype of every stored array (little-endian float32)."""
+__all__ = [
+    "CalibrationRecord",
+    "EpisodeStore",
+    "SessionCounts",
+    "SchemaVersionError",
+    "StoreError",
+    "normalize_url",
+    "redacted_url",
+]
 
 RESERVED_META_KEYS = frozenset(
     {
@@ -82,19 +88,20 @@ RESERVED_META_KEYS = frozenset(
 _INSERT_EPISODE = EpisodeRow.__table__.insert()
 """Built once: executing one statement object with parameters skips per-call .values() coercion."""
 
-_SCHEMA_LOCK_KEY = 0x4F52424954
-"""PostgreSQL advisory lock held while creating the schema (concurrent first opens)."""
-
 _IDS_PER_QUERY = 2000
 """Episode ids per bulk step select (inlined as integer literals; keeps each statement short)."""
 
 
-class StoreError(RuntimeError):
-    """The store refused an operation (bad input, unknown id, corrupt or foreign database)."""
+@dataclass
+class SessionCounts:
+    """What one session holds (`EpisodeStore.session_counts`)."""
 
-
-class SchemaVersionError(StoreError):
-    """The database was written by a different schema version than this code understands."""
+    episodes: dict[str, int]
+    """status -> number of episodes (statuses with none are absent)."""
+    successes: dict[str, int]
+    """status -> number of those episodes that succeeded."""
+    calibrations: int
+    survey_answers: int
 
 
 @dataclass
@@ -115,55 +122,6 @@ class CalibrationRecord:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def normalize_url(url_or_path: str | Path) -> str:
-    """A SQLAlchemy URL from a URL or a SQLite file path.
-
-    `postgresql://` / `postgres://` select psycopg 3 (the driver this project installs)
-    rather than SQLAlchemy's psycopg2 default.
-    """
-    s = str(url_or_path)
-    if "://" not in s:
-        path = Path(s).expanduser()
-        if path.is_dir():
-            raise StoreError(f"{path} is a directory; give a database file path or URL")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return f"sqlite:///{path}"
-    for prefix in ("postgresql://", "postgres://"):
-        if s.startswith(prefix):
-            return "postgresql+psycopg://" + s[len(prefix) :]
-    return s
-
-
-def redacted_url(url_or_path: str | Path) -> str:
-    """The URL with any password masked as ``***`` (for printing, logs, metadata)."""
-    s = str(url_or_path)
-    if "://" not in s:
-        return s
-    try:
-        return make_url(s).render_as_string(hide_password=True)
-    except Exception:  # not a URL SQLAlchemy can parse: show its scheme only
-        return s.split("://", 1)[0] + "://***"
-
-
-def _f32_bytes(x: np.ndarray, name: str, shape: tuple[int, ...]) -> np.ndarray:
-    a = np.asarray(x)
-    if a.shape != shape:
-        raise StoreError(f"{name} has shape {a.shape}, expected {shape}")
-    return np.ascontiguousarray(a, dtype=F32)
-
-
-def _as_int_array(x: np.ndarray, name: str, n: int) -> np.ndarray:
-    a = np.asarray(x)
-    if a.shape != (n,):
-        raise StoreError(f"{name} has shape {a.shape}, expected ({n},)")
-    if a.dtype.kind not in "iub":
-        if a.dtype.kind == "f" and np.all(np.isfinite(a)) and np.all(a == np.round(a)):
-            a = a.astype(np.int64)
-        else:
-            raise StoreError(f"{name} must hold integers, got dtype {a.dtype}")
-    return a.astype(np.int64)
 
 
 def _jsonable(obj: Any, what: str) -> Any:
@@ -227,23 +185,6 @@ def _statuses(status: str | Sequence[str] | None) -> tuple[str, ...] | None:
 # --------------------------------------------------------------------------- the store
 
 
-def _enable_wal(cur: sqlite3.Cursor, timeout_s: float) -> None:
-    """PRAGMA journal_mode=WAL, retried while another connection holds the lock.
-
-    Switching a new file to WAL needs an exclusive lock, and SQLite reports "database is locked"
-    at once instead of waiting on the busy timeout: several connections opening a fresh store
-    together (threads or processes) failed about 1 time in 10 without this."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            cur.execute("PRAGMA journal_mode=WAL")
-            return
-        except sqlite3.OperationalError as e:
-            if "locked" not in str(e) or time.monotonic() >= deadline:
-                raise
-            time.sleep(0.01)
-
-
 class EpisodeStore:
     """The episode store. `EpisodeStore("runs/study.db")` or `EpisodeStore("postgresql://...")`.
 
@@ -259,44 +200,22 @@ class EpisodeStore:
         sqlite_synchronous: str = "NORMAL",
         echo: bool = False,
     ):
-        """busy_timeout_s: how long a SQLite writer waits for another writer's lock.
-        sqlite_synchronous: NORMAL (default) is safe with WAL, never corrupts, and survives
-        process crashes; only an OS crash or power cut may lose the last commits. FULL
-        syncs every commit (slower) for the most valuable data."""
-        if sqlite_synchronous.upper() not in ("NORMAL", "FULL"):
-            raise StoreError(
-                f"sqlite_synchronous must be NORMAL or FULL, got {sqlite_synchronous!r}"
-            )
+        """busy_timeout_s, sqlite_synchronous: see `studies.store.engine.open_engine`."""
         self.url = normalize_url(url)
-        sa_url = make_url(self.url)
-        self.is_sqlite = sa_url.get_backend_name() == "sqlite"
-        kwargs: dict[str, Any] = {"echo": echo}
-        if self.is_sqlite:
-            kwargs["connect_args"] = {"timeout": busy_timeout_s, "check_same_thread": False}
-        try:
-            self.engine: Engine = create_engine(self.url, **kwargs)
-        except Exception as e:  # bad URL, missing driver
-            raise StoreError(f"cannot open store {self._safe_url()}: {e}") from e
-        if self.is_sqlite:
-            self._install_sqlite_hooks(self.engine, sqlite_synchronous.upper(), busy_timeout_s)
-        try:
-            self._check_and_create_schema()
-        except DatabaseError as e:
-            self.engine.dispose()
-            raise StoreError(f"cannot open store {self._safe_url()}: {e.orig}") from e
-        except Exception:
-            self.engine.dispose()
-            raise
+        self.is_sqlite = is_sqlite(self.url)
+        self.engine: Engine = open_engine(
+            self.url,
+            busy_timeout_s=busy_timeout_s,
+            sqlite_synchronous=sqlite_synchronous,
+            echo=echo,
+        )
 
     # ---- lifecycle
-
-    def _safe_url(self) -> str:
-        return make_url(self.url).render_as_string(hide_password=True)
 
     @property
     def display_url(self) -> str:
         """The URL with any password masked (for logs and result files)."""
-        return self._safe_url()
+        return redacted_url(self.url)
 
     @property
     def file_path(self) -> Path | None:
@@ -305,7 +224,7 @@ class EpisodeStore:
         return Path(db) if self.is_sqlite and db and db != ":memory:" else None
 
     def __repr__(self) -> str:
-        return f"EpisodeStore({self._safe_url()!r})"
+        return f"EpisodeStore({self.display_url!r})"
 
     def __enter__(self) -> EpisodeStore:
         return self
@@ -315,115 +234,19 @@ class EpisodeStore:
 
     def close(self) -> None:
         """Checkpoint the SQLite WAL into the main file and release all connections."""
-        if self.is_sqlite:
-            try:
-                with self.engine.connect() as conn:
-                    conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
-            except DatabaseError:
-                pass  # another process holds the WAL; it will checkpoint itself
-        self.engine.dispose()
+        close_engine(self.engine)
 
-    @staticmethod
-    def _install_sqlite_hooks(engine: Engine, synchronous: str, busy_timeout_s: float) -> None:
-        @event.listens_for(engine, "connect")
-        def _on_connect(dbapi_conn: Any, _record: Any) -> None:
-            dbapi_conn.isolation_level = None  # the store emits BEGIN itself (see "begin")
-            cur = dbapi_conn.cursor()
-            cur.execute("PRAGMA foreign_keys=ON")
-            _enable_wal(cur, busy_timeout_s)
-            cur.execute(f"PRAGMA synchronous={synchronous}")
-            cur.close()
-
-        @event.listens_for(engine, "begin")
-        def _on_begin(conn: Connection) -> None:
-            write = conn.get_execution_options().get("orbit_write", False)
-            conn.exec_driver_sql("BEGIN IMMEDIATE" if write else "BEGIN")
-
-    @contextmanager
-    def _write(self) -> Iterator[Connection]:
+    def _write(self) -> AbstractContextManager[Connection]:
         """One write transaction (committed on success, rolled back on any exception)."""
-        with self.engine.connect().execution_options(orbit_write=True) as conn:
-            with conn.begin():
-                yield conn
+        return write_transaction(self.engine)
 
-    @contextmanager
-    def _read(self) -> Iterator[Connection]:
+    def _read(self) -> AbstractContextManager[Connection]:
         """One read transaction (a consistent snapshot in SQLite WAL)."""
-        with self.engine.connect() as conn:
-            with conn.begin():
-                yield conn
-
-    def _check_and_create_schema(self) -> None:
-        """Check an existing store's schema version, or create the schema on first open.
-
-        An up-to-date store is only read. Creation runs in one write transaction (DDL is
-        transactional in SQLite and PostgreSQL) that re-checks first, so two processes
-        opening a new file at once do not both create it.
-        """
-        with self._read() as conn:
-            if self._has_current_schema(conn) and not (
-                set(Base.metadata.tables) - set(inspect(conn).get_table_names())
-            ):
-                return
-        with self._write() as conn:
-            if conn.dialect.name == "postgresql":  # SQLite's BEGIN IMMEDIATE already serialises
-                conn.execute(text("select pg_advisory_xact_lock(:key)"), {"key": _SCHEMA_LOCK_KEY})
-            created = not self._has_current_schema(conn)
-            Base.metadata.create_all(conn)  # only the missing tables
-            if created:
-                import importlib.metadata as md
-
-                try:
-                    made_by = f"orbit-hmi {md.version('orbit-hmi')}"
-                except md.PackageNotFoundError:
-                    made_by = "orbit-hmi"
-                conn.execute(
-                    StoreInfo.__table__.insert(),
-                    [
-                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
-                        {"key": "created_by", "value": made_by},
-                        {"key": "created_at", "value": utcnow().isoformat()},
-                    ],
-                )
-
-    def _has_current_schema(self, conn: Connection) -> bool:
-        """True for a store of this schema version, False for an empty database; raises for
-        a newer/older store or a database holding other tables under our names."""
-        existing = set(inspect(conn).get_table_names())
-        if "store_info" not in existing:
-            clash = existing & set(Base.metadata.tables)
-            if clash:
-                raise StoreError(
-                    f"{self._safe_url()} has tables {sorted(clash)} but no store_info: "
-                    "not an ORBIT episode store (nothing was changed)"
-                )
-            return False
-        row = conn.execute(
-            select(StoreInfo.value).where(StoreInfo.key == "schema_version")
-        ).scalar_one_or_none()
-        if row is None:
-            raise SchemaVersionError(f"{self._safe_url()}: store_info has no schema_version row")
-        version = int(row)
-        if version > SCHEMA_VERSION:
-            raise SchemaVersionError(
-                f"{self._safe_url()} has store schema version {version}, newer than this "
-                f"code's {SCHEMA_VERSION}; upgrade orbit-hmi to read it (nothing was changed)"
-            )
-        if version < SCHEMA_VERSION:
-            raise SchemaVersionError(
-                f"{self._safe_url()} has store schema version {version}, older than this "
-                f"code's {SCHEMA_VERSION}, and no migration exists (nothing was changed)"
-            )
-        return True
+        return read_transaction(self.engine)
 
     @property
     def schema_version(self) -> int:
-        with self._read() as conn:
-            return int(
-                conn.execute(
-                    select(StoreInfo.value).where(StoreInfo.key == "schema_version")
-                ).scalar_one()
-            )
+        return schema_version(self.engine)
 
     # ---- participants, studies, sessions
 
@@ -576,25 +399,23 @@ class EpisodeStore:
         if feats.ndim != 2 or len(feats) == 0:
             raise StoreError(f"calibration features must be (N>0, D), got shape {feats.shape}")
         n, d = feats.shape
-        feats = _f32_bytes(feats, "calibration features", (n, d))
+        vectors = pack_vectors(feats, "calibration features", (n, d))
         xy = None
         if targets_xy is not None:
             xy = np.asarray(targets_xy, dtype=np.float64)
             if xy.shape != (n, 2):
                 raise StoreError(f"targets_xy has shape {xy.shape}, expected ({n}, 2)")
-        labels = None if target_labels is None else _as_int_array(target_labels, "target_labels", n)
+        labels = None if target_labels is None else int_array(target_labels, "target_labels", n)
         if xy is None and labels is None:
             raise StoreError("calibration samples need targets_xy or target_labels (or both)")
         params_json = _jsonable(params, "calibration params")
-        raw = feats.tobytes()
-        k = 4 * d
         rows = [
             {
                 "idx": i,
                 "target_label": None if labels is None else int(labels[i]),
                 "target_x": None if xy is None else float(xy[i, 0]),
                 "target_y": None if xy is None else float(xy[i, 1]),
-                "feature": raw[i * k : (i + 1) * k],
+                "feature": vectors[i],
             }
             for i in range(n)
         ]
@@ -642,7 +463,7 @@ class EpisodeStore:
                     .order_by(cs.idx)
                 ).all()
                 labels, xs, ys, feats = zip(*rows, strict=True) if rows else ((), (), (), ())
-                features = np.frombuffer(b"".join(feats), F32).reshape(len(rows), h["feature_dim"])
+                features = unpack_vectors(feats, h["feature_dim"])
                 out.append(
                     CalibrationRecord(
                         id=h["id"],
@@ -739,11 +560,15 @@ class EpisodeStore:
                 f"states/commands must be 2-D, got {states.shape} and {commands.shape}"
             )
         sd, cd = states.shape[1], commands.shape[1]
-        s = _f32_bytes(states, "states", (t, sd)).tobytes()
-        ns = _f32_bytes(episode.next_states, "next_states", (t, sd)).tobytes()
-        c = _f32_bytes(commands, "commands", (t, cd)).tobytes()
-        a = _as_int_array(episode.actions, "actions", t).tolist()
-        r = _f32_bytes(episode.rewards, "rewards", (t,)).astype(np.float64).tolist()
+        rows = pack_steps(
+            states,
+            episode.next_states,
+            commands,
+            episode.actions,
+            episode.rewards,
+            state_dim=sd,
+            command_dim=cd,
+        )
         seed = seed if seed is not None else meta.get("seed")
         header = {
             "domain": str(episode.domain),
@@ -757,18 +582,6 @@ class EpisodeStore:
                 {k: v for k, v in meta.items() if k not in RESERVED_META_KEYS}, "episode meta"
             ),
         }
-        ks, kc = 4 * sd, 4 * cd
-        rows = [
-            (
-                i,
-                s[i * ks : (i + 1) * ks],
-                ns[i * ks : (i + 1) * ks],
-                c[i * kc : (i + 1) * kc],
-                a[i],
-                r[i],
-            )
-            for i in range(t)
-        ]
         return header, rows
 
     _STEP_COLUMNS = ("episode_id", "t", "state", "next_state", "command", "action", "reward")
@@ -875,28 +688,20 @@ class EpisodeStore:
     ) -> None:
         head = self._open_header(conn, episode_id)
         n = len(np.asarray(actions))
-        sd, cd = head["state_dim"], head["command_dim"]
-        s = _f32_bytes(np.reshape(states, (n, -1)) if n else states, "states", (n, sd)).tobytes()
-        ns = _f32_bytes(
-            np.reshape(next_states, (n, -1)) if n else next_states, "next_states", (n, sd)
-        ).tobytes()
-        c = _f32_bytes(
-            np.reshape(commands, (n, -1)) if n else commands, "commands", (n, cd)
-        ).tobytes()
-        a = _as_int_array(actions, "actions", n).tolist()
-        r = _f32_bytes(rewards, "rewards", (n,)).astype(np.float64).tolist()
-        ks, kc = 4 * sd, 4 * cd
-        rows = [
-            (
-                t0 + i,
-                s[i * ks : (i + 1) * ks],
-                ns[i * ks : (i + 1) * ks],
-                c[i * kc : (i + 1) * kc],
-                a[i],
-                r[i],
-            )
-            for i in range(n)
-        ]
+        # one step may come as flat vectors: each array is read as n rows
+        states, next_states, commands = (
+            np.reshape(x, (n, -1)) if n else x for x in (states, next_states, commands)
+        )
+        rows = pack_steps(
+            states,
+            next_states,
+            commands,
+            actions,
+            rewards,
+            state_dim=head["state_dim"],
+            command_dim=head["command_dim"],
+            t0=t0,
+        )
         try:
             self._insert_steps(conn, episode_id, rows)
         except IntegrityError as e:
@@ -1263,11 +1068,12 @@ class EpisodeStore:
             meta=[self._meta(h) for h in heads],
         )
         if len(ts):
-            ds.states[ep_index, ts] = np.frombuffer(b"".join(cols[2]), F32).reshape(-1, sd)
-            ds.next_states[ep_index, ts] = np.frombuffer(b"".join(cols[3]), F32).reshape(-1, sd)
-            ds.commands[ep_index, ts] = np.frombuffer(b"".join(cols[4]), F32).reshape(-1, cd)
-            ds.actions[ep_index, ts] = np.asarray(cols[5], np.int64)
-            ds.rewards[ep_index, ts] = np.asarray(cols[6], np.float64).astype(np.float32)
+            steps = unpack_steps(*cols[2:], state_dim=sd, command_dim=cd)
+            ds.states[ep_index, ts] = steps.states
+            ds.next_states[ep_index, ts] = steps.next_states
+            ds.commands[ep_index, ts] = steps.commands
+            ds.actions[ep_index, ts] = steps.actions
+            ds.rewards[ep_index, ts] = steps.rewards
         return ds
 
     def iter_episodes(
@@ -1321,19 +1127,20 @@ class EpisodeStore:
         for h, n in zip(heads, counts, strict=True):
             sl = slice(start, start + int(n))
             start += int(n)
-            sd, cd = int(h.state_dim), int(h.command_dim)
+            steps = unpack_steps(
+                *(col[sl] for col in cols[2:]),
+                state_dim=int(h.state_dim),
+                command_dim=int(h.command_dim),
+                copy=True,
+            )
             yield Episode(
                 domain=h.domain,
                 goal=int(h.goal),
-                states=np.frombuffer(b"".join(cols[2][sl]), F32).reshape(-1, sd).astype(np.float32),
-                next_states=np.frombuffer(b"".join(cols[3][sl]), F32)
-                .reshape(-1, sd)
-                .astype(np.float32),
-                commands=np.frombuffer(b"".join(cols[4][sl]), F32)
-                .reshape(-1, cd)
-                .astype(np.float32),
-                actions=np.asarray(cols[5][sl], np.int64).reshape(-1),
-                rewards=np.asarray(cols[6][sl], np.float64).astype(np.float32).reshape(-1),
+                states=steps.states,
+                next_states=steps.next_states,
+                commands=steps.commands,
+                actions=steps.actions,
+                rewards=steps.rewards,
                 success=bool(h.success),
                 meta=self._meta(h),
             )
@@ -1359,6 +1166,84 @@ class EpisodeStore:
                 name: int(conn.execute(select(func.count()).select_from(table)).scalar_one())
                 for name, table in Base.metadata.tables.items()
             }
+
+    # ---- per-session and per-study aggregates (the live server's progress views)
+
+    def session_counts(
+        self, session_ids: Sequence[int], *, skip_calibration_kinds: Sequence[str] = ()
+    ) -> dict[int, SessionCounts]:
+        """What each session holds, counted in one read transaction: episodes and their
+        successes by status, calibrations (those of `skip_calibration_kinds` not counted),
+        survey answers."""
+        e = EpisodeRow.__table__.c
+        c = Calibration.__table__.c
+        sr = SurveyResponse.__table__.c
+        skip = list(skip_calibration_kinds)
+        out: dict[int, SessionCounts] = {}
+        with self._read() as conn:
+            for sid in session_ids:
+                rows = conn.execute(
+                    select(e.status, func.count(), func.sum(e.success.cast(Integer)))
+                    .where(e.session_id == sid)
+                    .group_by(e.status)
+                ).all()
+                n_cal = conn.execute(
+                    select(func.count())
+                    .select_from(Calibration.__table__)
+                    .where(c.session_id == sid, c.interface_kind.not_in(skip))
+                ).scalar_one()
+                n_survey = conn.execute(
+                    select(func.count())
+                    .select_from(SurveyResponse.__table__)
+                    .where(sr.session_id == sid)
+                ).scalar_one()
+                out[int(sid)] = SessionCounts(
+                    episodes={r[0]: int(r[1]) for r in rows},
+                    successes={r[0]: int(r[2] or 0) for r in rows},
+                    calibrations=int(n_cal),
+                    survey_answers=int(n_survey),
+                )
+        return out
+
+    def latest_calibration(
+        self, participant_id: int, *, skip_kinds: Sequence[str] = ()
+    ) -> dict[str, Any] | None:
+        """The participant's newest calibration over all their sessions (those of
+        `skip_kinds` passed over), without its samples: {id, interface_kind, params,
+        n_samples}; None when they have none."""
+        c = Calibration.__table__.c
+        s = Session.__table__.c
+        skip = list(skip_kinds)
+        with self._read() as conn:
+            row = conn.execute(
+                select(c.id, c.interface_kind, c.params, c.n_samples)
+                .join(Session.__table__, s.id == c.session_id)
+                .where(s.participant_id == participant_id, c.interface_kind.not_in(skip))
+                .order_by(c.id.desc())
+                .limit(1)
+            ).first()
+        if row is None:
+            return None
+        return {
+            "id": int(row.id),
+            "interface_kind": row.interface_kind,
+            "params": row.params,
+            "n_samples": int(row.n_samples),
+        }
+
+    def complete_episodes_by_study(self) -> dict[int, dict[str, int]]:
+        """study id -> {"episodes", "steps"} of its complete episodes (sessions in no study
+        are not counted)."""
+        e = EpisodeRow.__table__.c
+        s = Session.__table__.c
+        with self._read() as conn:
+            rows = conn.execute(
+                select(s.study_id, func.count(), func.sum(e.length))
+                .select_from(EpisodeRow.__table__.join(Session.__table__, s.id == e.session_id))
+                .where(e.status == "complete", s.study_id.is_not(None))
+                .group_by(s.study_id)
+            ).all()
+        return {int(r[0]): {"episodes": int(r[1]), "steps": int(r[2] or 0)} for r in rows}
 
     # ---- surveys
 

@@ -3,8 +3,7 @@
 `EpisodeStore` reads episodes, calibrations and survey answers by session; the
 analysis (studies/analysis.py) and the monitor also need to find *which* sessions
 belong to a study and who the participants are. These few selects live here, in
-server/store, so nothing outside the store package touches SQL. They only read.
-(Added by the analysis/monitor engineer; the store's own files are unchanged.)
+studies/store, so nothing outside the store package touches SQL. They only read.
 """
 
 from __future__ import annotations
@@ -14,8 +13,8 @@ from typing import Any
 
 from sqlalchemy import select
 
-from server.store.models import Participant, Session, Study
-from server.store.store import EpisodeStore, StoreError
+from studies.store.models import Participant, Session, Study
+from studies.store.store import EpisodeStore, StoreError
 
 
 def _iso(v: Any) -> str | None:
