@@ -38,6 +38,10 @@ CHROMIUM_ARGS = [
     "--use-fake-ui-for-media-stream",
     "--use-fake-device-for-media-stream",
 ]
+CONTEXT = {"bypass_csp": True}
+"""Browser-context options: the server's Content-Security-Policy (no 'unsafe-eval') would block
+the predicates Playwright's wait_for_function evaluates in the page; the pages need no eval
+themselves (tests/test_hardening_browser.py runs them under the CSP)."""
 
 
 def write_face_y4m(path: Path, fps: int = 10, seconds_per_gaze: float = 2.0) -> None:
@@ -72,7 +76,7 @@ def start_server(db: Path, runs: Path, port: int):
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    for _ in range(100):
+    for _ in range(1200):  # up to 2 min: app start-up takes tens of seconds on a loaded machine
         if server.started:
             return server, thread
         time.sleep(0.1)
@@ -136,7 +140,7 @@ def main() -> None:
                 args=[*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"],
             )
             ctx = browser.new_context(
-                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+                viewport={"width": 1280, "height": 860}, permissions=["camera"], **CONTEXT
             )
             page = ctx.new_page()
             page.goto(links[0]["link"])
@@ -170,7 +174,7 @@ def main() -> None:
             shot(page, "participant_episode")
 
             wait_page = browser.new_context(
-                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+                viewport={"width": 1280, "height": 860}, permissions=["camera"], **CONTEXT
             ).new_page()
             wait_page.goto(wait_link["link"])
             wait_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
@@ -183,7 +187,7 @@ def main() -> None:
             shot(wait_page, "participant_wait")
 
             exp = browser.new_context(
-                viewport={"width": 1280, "height": 860}
+                viewport={"width": 1280, "height": 860}, **CONTEXT
             ).new_page()  # own window
             exp.goto(f"{base}/#token={TOKEN}")
             exp.wait_for_function(
@@ -211,7 +215,7 @@ def main() -> None:
             shot(exp, "experimenter_1024", full_page=True)
 
             demo_page = browser.new_context(
-                viewport={"width": 1280, "height": 860}, permissions=["camera"]
+                viewport={"width": 1280, "height": 860}, permissions=["camera"], **CONTEXT
             ).new_page()
             demo_page.goto(demo_link["link"])
             demo_page.wait_for_selector("#btnCalibrate:not([disabled])", timeout=20_000)
@@ -230,7 +234,9 @@ def main() -> None:
             )
             shot(demo_page, "participant_done")
 
-            bogus = browser.new_context(viewport={"width": 1280, "height": 860}).new_page()
+            bogus = browser.new_context(
+                viewport={"width": 1280, "height": 860}, **CONTEXT
+            ).new_page()
             bogus.goto(f"{base}/p/not-a-real-link")
             bogus.wait_for_selector("#fatal:not(.hidden)", timeout=20_000)
             shot(bogus, "participant_invalid_link")
@@ -241,7 +247,9 @@ def main() -> None:
                 executable_path="/usr/bin/chromium",
                 args=[x for x in CHROMIUM_ARGS if x != "--use-fake-ui-for-media-stream"],
             )
-            refused = strict.new_context(viewport={"width": 1280, "height": 860}).new_page()
+            refused = strict.new_context(
+                viewport={"width": 1280, "height": 860}, **CONTEXT
+            ).new_page()
             refused.goto(links[1]["link"])
             refused.wait_for_function(
                 "document.querySelector('#banner').textContent.includes('refused')",
