@@ -538,9 +538,14 @@ class EpisodeStore:
             return int(res.inserted_primary_key[0])
 
     def end_session(self, session_id: int) -> None:
+        """Mark the session ended now; ending it again keeps the first end time."""
         with self._write() as conn:
             self._require(conn, Session, session_id, "session")
-            conn.execute(update(Session).where(Session.id == session_id).values(ended_at=utcnow()))
+            conn.execute(
+                update(Session)
+                .where(Session.id == session_id, Session.ended_at.is_(None))
+                .values(ended_at=utcnow())
+            )
 
     def get_session(self, session_id: int) -> dict:
         with self._read() as conn:
