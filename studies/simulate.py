@@ -68,7 +68,14 @@ class SimulationConfig:
     calibration_samples: int = 20
     """Calibration samples per direction (paper, with people: 20)."""
     orbit_scale: str = "quick"
-    """OrbitConfig step preset for pretraining ("paper", "quick", "tiny")."""
+    """OrbitConfig step scale for pretraining ("paper", "cpu", "medium", "quick", "tiny")."""
+    orbit_preset: str = "tuned"
+    """OrbitConfig preset ("paper" or "tuned"); default the live server's (pretrain_job.py):
+    "tuned" fine-tunes without the trust region (beta4 = 0, results/diagnostics/finetune)."""
+    stream: str = "test"
+    """Which seeds draw the study's calibrations, episodes and fine-tuning batches
+    (interface/streams.py): "test" for reported numbers, "validation" for choices. The offline
+    data are training data and belong to neither."""
     orbit_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra OrbitConfig fields (e.g. fewer steps), recorded in the report."""
     finetune: bool = True
@@ -103,6 +110,10 @@ class SimulationConfig:
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        from interface.streams import STREAMS
+
+        if self.stream not in STREAMS:
+            raise ValueError(f"stream must be one of {STREAMS}, got {self.stream!r}")
 
 
 def simulated_likert(item: str, kind: str, success: np.ndarray, rng: np.random.Generator) -> int:
@@ -189,6 +200,7 @@ def simulate_study(
     from interface.orbit.config import make_config
     from interface.orbit.pretrain import pretrain
     from interface.rollout import rollout
+    from interface.streams import stream_seed
     from interface.users import DEFAULT_GAZE_ROOT, RecordedGazeUser
     from server.store import EpisodeStore
     from studies.protocol import load_protocol
@@ -254,14 +266,17 @@ def simulate_study(
         )
 
         # ---- 2. pretraining
-        # the live server's preset (server/live/pretrain_job.py): fine-tuning without the
-        # trust region until issue 14 settles it
-        orbit_cfg = make_config("nav", "orbit", cfg.orbit_scale, "tuned", **cfg.orbit_overrides)
+        orbit_cfg = make_config(
+            "nav", "orbit", cfg.orbit_scale, cfg.orbit_preset, **cfg.orbit_overrides
+        )
         t1 = time.time()
         agent = pretrain(offline, orbit_cfg, seed=cfg.seed, progress=False)
         agent.meta["simulated_study"] = cfg.study_name
         pretrain_s = time.time() - t1
-        log(f"pretrained ORBIT ({cfg.orbit_scale}) in {pretrain_s:.0f} s")
+        log(
+            f"pretrained ORBIT ({cfg.orbit_scale} scale, {cfg.orbit_preset} preset) in "
+            f"{pretrain_s:.0f} s"
+        )
         if cfg.checkpoint_dir is not None:
             agent.save(Path(cfg.checkpoint_dir) / "pretrained.pt")
 
@@ -302,7 +317,8 @@ def simulate_study(
             row = {"x2t_participant": x2t, "order": "".join(order), "offline_user": is_expert}
             for block in proto.plan(order):
                 ph = block.phase
-                rng = _rng(cfg.seed, 2, index, block.index)
+                # the study's draws (calibration, episodes, survey noise) come from the stream
+                rng = _rng(stream_seed("evaluation", cfg.seed, cfg.stream), index, block.index)
                 sid = store.start_session(
                     pid,
                     ph.id,
@@ -333,7 +349,7 @@ def simulate_study(
                         rng,
                         meta,
                         finetune=cfg.finetune and ph.finetune,
-                        seed=cfg.seed * 1000 + index,
+                        seed=stream_seed("online", cfg.seed, cfg.stream) * 1000 + index,
                     )
                 success = np.array([e.success for e in eps], np.float64)
                 row[ph.interface] = float(success.mean())

@@ -134,7 +134,15 @@ def simulate_study(
         0, help="X2T participant who plays the expert (offline data)."
     ),
     include_offline_user: bool = typer.Option(True, help="Also run the expert through the study."),
-    scale: str = typer.Option("quick", help="ORBIT pretraining preset: paper, quick or tiny."),
+    scale: str = typer.Option(
+        "quick", help="ORBIT pretraining scale: paper, cpu, medium, quick or tiny."
+    ),
+    preset: str = typer.Option(
+        "tuned", help="ORBIT preset: paper | tuned (the live server's, beta4 = 0)."
+    ),
+    stream: str = typer.Option(
+        "test", help="test (reported numbers) | validation (for choices): interface/streams.py."
+    ),
     encoder_steps: int | None = typer.Option(None, help="Override the preset's encoder steps."),
     value_steps: int | None = typer.Option(None, help="Override the preset's value steps."),
     policy_steps: int | None = typer.Option(None, help="Override the preset's policy steps."),
@@ -183,6 +191,8 @@ def simulate_study(
             offline_user=offline_user,
             include_offline_user=include_offline_user,
             orbit_scale=scale,
+            orbit_preset=preset,
+            stream=stream,
             orbit_overrides=overrides,
             finetune=not no_finetune,
             study_name=study_name,
