@@ -175,7 +175,11 @@ GROUPS: dict[str, Group] = {
         files=["server/store/store.py"],
         tests=["tests/test_store.py"],
         mutants=[f"server.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH],
-        new_tests=["tests/test_wiring_store.py", "tests/test_store_records.py"],
+        new_tests=[
+            "tests/test_wiring_store.py",
+            "tests/test_store_records.py",
+            "tests/test_store_episode_fields.py",
+        ],
         sample=5,
     ),
     "export": Group(
