@@ -11,6 +11,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 import pytest
+import sqlalchemy as sa
 
 from interface.dataset import Episode
 from server.store import EpisodeStore, StoreError
@@ -59,6 +60,32 @@ def test_several_steps_appended_in_one_call_read_back_exactly(store, sid):
     assert store.finish_episode(eid, success=True) == 8
     ep = store.get_episode(eid)
     _assert_steps(ep, tuple(np.concatenate([x, y]) for x, y in zip(first, second, strict=True)))
+
+
+def test_each_step_row_holds_its_own_step(store, sid):
+    # The episode loaders join a whole episode's rows, so rows cut at the wrong offsets but
+    # tiling the same bytes would still read back right; one row, read by SQL, would not.
+    eid = store.open_episode(sid, "nav", 1, SD, CD)
+    s, ns, c, a, r = _steps(3, 4)
+    store.append_steps(eid, 0, s, ns, c, a, r)
+    with store.engine.connect() as conn:
+        rows = (
+            conn.execute(
+                sa.text(
+                    "select t, state, next_state, command, action, reward from steps "
+                    "where episode_id = :e order by t"
+                ),
+                {"e": eid},
+            )
+            .mappings()
+            .all()
+        )  # mappings: Row.t is SQLAlchemy's tuple accessor, not the column
+    assert [row["t"] for row in rows] == [0, 1, 2, 3]
+    for t, row in enumerate(rows):
+        np.testing.assert_array_equal(np.frombuffer(row["state"], np.float32), s[t])
+        np.testing.assert_array_equal(np.frombuffer(row["next_state"], np.float32), ns[t])
+        np.testing.assert_array_equal(np.frombuffer(row["command"], np.float32), c[t])
+        assert (row["action"], np.float32(row["reward"])) == (a[t], r[t])
 
 
 def test_overlapping_steps_are_refused_with_the_range_they_cover(store, sid):
