@@ -441,9 +441,12 @@ def main() -> None:
         partial = a.out.with_suffix(".partial.json")
         partial.parent.mkdir(parents=True, exist_ok=True)
         partial.write_text(json.dumps(results, indent=2) + "\n")  # kept if a later count fails
-    most = max(r["participants"] for r in results)
+    # the targets compare the largest count that has both kinds of window (with --finetune-at
+    # max and that count not started, no fine-tuning row exists: compare the base with itself)
+    with_ft = [r["participants"] for r in results if r["finetune_running"]]
+    most = max(with_ft or [r["participants"] for r in results])
     base = next(r for r in results if r["participants"] == most and not r["finetune_running"])
-    ft = next(r for r in results if r["finetune_running"] and r["participants"] == most)
+    ft = next((r for r in results if r["finetune_running"] and r["participants"] == most), base)
     summary = {
         "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py "
         + " ".join(sys.argv[1:]),
