@@ -40,8 +40,8 @@ def _phase(store, phase: str):
 
 
 def test_the_stream_changes_the_study_draws_but_not_the_offline_data(tmp_path):
-    from server.store import EpisodeStore
-    from server.store.listing import list_sessions
+    from studies.store import EpisodeStore
+    from studies.store.listing import list_sessions
 
     runs = {s: _run(tmp_path / f"{s}.db", stream=s) for s in ("test", "validation")}
     assert {s: r["orbit_config"]["extra"]["preset"] for s, r in runs.items()} == {
