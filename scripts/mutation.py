@@ -186,7 +186,7 @@ GROUPS: dict[str, Group] = {
         files=["server/routers/export.py"],
         tests=["tests/test_server.py::test_export_contains_every_row"],
         mutants=["server.routers.export.*__mutmut_*"],
-        new_tests=["tests/test_wiring_export.py"],
+        new_tests=["tests/test_wiring_export.py", "tests/test_export_contents.py"],
     ),
 }
 
