@@ -14,7 +14,7 @@ import pytest
 import sqlalchemy as sa
 
 from interface.dataset import Episode
-from server.store import EpisodeStore, StoreError
+from studies.store import EpisodeStore, StoreError
 
 SD, CD = 2, 6
 

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import sqlalchemy as sa
 
-from server.store import EpisodeStore, StoreError
-from server.store.listing import find_study, list_participants, list_sessions, list_studies
+from studies.store import EpisodeStore, StoreError
+from studies.store.listing import find_study, list_participants, list_sessions, list_studies
 
 
 def _rows(store: EpisodeStore, table: str) -> int:
