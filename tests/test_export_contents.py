@@ -20,8 +20,8 @@ import pytest
 from interface.dataset import Episode, TrajectoryDataset
 from server.live.records import StudyRecords
 from server.routers.export import export_in_child, export_study_zip
-from server.store import EpisodeStore
 from studies.protocol import parse_protocol
+from studies.store import EpisodeStore
 
 CD = 5
 

@@ -232,6 +232,11 @@ def main() -> None:
                 "document.querySelector('#banner').textContent.includes('complete')",
                 timeout=20_000,
             )
+            # The done screen must not keep the camera's last status ("Face found ...", which
+            # an earlier participant_done.png showed): the camera is off by then.
+            hint = demo_page.text_content("#faceHint")
+            if hint:
+                raise SystemExit(f"done screen still shows a camera status: {hint!r}")
             shot(demo_page, "participant_done")
 
             bogus = browser.new_context(
