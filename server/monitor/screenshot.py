@@ -56,6 +56,9 @@ def capture(
                     btn.click(timeout=2000)
                 except PlaywrightError:
                     pass
+            # A toast whose close click timed out (seen at load 5) would still cover the
+            # top-left of the scene: hide any that are left.
+            page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
             page.wait_for_timeout(500)
             info = page.evaluate(
                 """() => { const cs = [...document.querySelectorAll('canvas')];
