@@ -26,6 +26,7 @@ from interface.orbit.networks import (
     VNetwork,
     value_cond_dim,
 )
+from interface.orbit.variants import variant_spec
 
 CHECKPOINT_FORMAT = "orbit-checkpoint"
 CHECKPOINT_VERSION = 2
@@ -51,11 +52,11 @@ def _versions() -> dict[str, str]:
 
 
 def uses_history_encoder(cfg: OrbitConfig) -> bool:
-    return cfg.variant not in ("vanilla_iql", "no_history_encoder")
+    return variant_spec(cfg).history_encoder
 
 
 def uses_trajectory_encoder(cfg: OrbitConfig) -> bool:
-    return cfg.variant not in ("vanilla_iql", "bc", "filtered_bc")
+    return variant_spec(cfg).trajectory_encoder
 
 
 class OrbitAgent(nn.Module):
@@ -70,7 +71,7 @@ class OrbitAgent(nn.Module):
             self.decoder = RewardDecoder(cfg)
         if cfg.use_discriminator:
             self.discriminator = Discriminator(cfg)
-        if cfg.variant not in ("bc", "filtered_bc"):
+        if variant_spec(cfg).has_values:
             self.q = QNetwork(cfg, cond)
             self.q_target = copy.deepcopy(self.q).requires_grad_(False)
             self.v = VNetwork(cfg, cond)
@@ -181,7 +182,7 @@ class OrbitAgent(nn.Module):
                 for k, v in self.state_dict().items()
                 if k.split(".")[0] in POLICY_MODULES
                 or k.startswith("traj_encoder.")
-                and self.cfg.variant == "no_history_encoder"
+                and variant_spec(self.cfg).acts_on == "trajectory_gru"
             }
 
     def load_policy_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
@@ -206,6 +207,7 @@ class OrbitInterface:
         self.agent = agent
         self.gen = torch.Generator().manual_seed(seed)  # action sampling: same seed, same actions
         self.cfg = agent.cfg
+        self.acts_on = variant_spec(self.cfg).acts_on
         self.kind = "orbit" if self.cfg.variant == "orbit" else f"orbit:{self.cfg.variant}"
         self.version = agent.fingerprint()
         self.n = 0
@@ -232,9 +234,9 @@ class OrbitInterface:
             was_training = a.training
             a.eval()
             try:
-                if self.cfg.variant == "vanilla_iql":
+                if self.acts_on == "command":
                     cond = x
-                elif self.cfg.variant == "no_history_encoder":
+                elif self.acts_on == "trajectory_gru":
                     mu, _, self.h = a.traj_encoder(
                         s[:, None], x[:, None], torch.zeros(self.n, 1), self.h
                     )

@@ -9,21 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-VARIANTS = (
-    "orbit",
-    "bc",
-    "filtered_bc",
-    "vanilla_iql",
-    "no_nda",
-    "no_vib",
-    "no_history_encoder",
-    "partial_traj_embedding",
-    "end_to_end_encoder",
-    "offline_500",
-    "offline_100",
-    "no_pretraining",
-)
-"""Every `--variant` (the directional baseline is not a learned agent; see experiments.py)."""
+from interface.orbit.variants import TRAINED_VARIANTS, get_variant
 
 SCALES = ("tiny", "quick", "medium", "cpu", "paper")
 
@@ -35,7 +21,7 @@ class OrbitConfig:
     domain: str = "nav"
     """Domain registry name ("nav", "pushing", "lander")."""
     variant: str = "orbit"
-    """Which algorithm/ablation (see VARIANTS)."""
+    """Which algorithm/ablation (interface/orbit/variants.py)."""
     state_dim: int = 2
     """Environment state size."""
     n_actions: int = 4
@@ -341,13 +327,6 @@ DOMAIN_SCALE_STEPS: dict[tuple[str, str], dict] = {
     ),
 }
 
-VARIANT_OVERRIDES: dict[str, dict] = {
-    "no_nda": dict(use_nda=False),
-    "no_vib": dict(beta1=0.0, beta3=0.0),
-    "end_to_end_encoder": dict(beta1=0.05),  # App. B: beta1 = 0.05 for Q8
-    "no_pretraining": dict(online_from_scratch=True, beta4=0.0),
-}
-
 
 def make_config(
     domain: str = "nav",
@@ -362,8 +341,8 @@ def make_config(
         raise ValueError(f"unknown preset {preset!r}; expected one of {list(PRESETS)}")
     if domain not in DOMAIN_PRESETS:
         raise ValueError(f"unknown domain {domain!r}; expected one of {sorted(DOMAIN_PRESETS)}")
-    if variant not in VARIANTS:
-        raise ValueError(f"unknown variant {variant!r}; expected one of {list(VARIANTS)}")
+    if variant not in TRAINED_VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {list(TRAINED_VARIANTS)}")
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; expected one of {list(SCALES)}")
     kw: dict = dict(domain=domain, variant=variant)
@@ -377,7 +356,7 @@ def make_config(
         steps = {}
     kw.update(steps)
     kw.update(DOMAIN_SCALE_STEPS.get((domain, scale), {}))
-    kw.update(VARIANT_OVERRIDES.get(variant, {}))
+    kw.update(get_variant(variant).config)
     kw.update(overrides)
     kw.setdefault("extra", {})
     kw["extra"] = dict(kw["extra"], scale=scale, preset=preset)

@@ -21,42 +21,8 @@ from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.pretrain import pretrain
+from interface.orbit.variants import VARIANTS, get_variant, offline_subset, paper_table
 from interface.streams import offline_seed, stream_seed
-
-PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
-    # variant: (success mean, success std, length mean, length std), Table I
-    "directional": (79.9, 5.8, 98, 8),
-    "bc": (72.5, 0.3, 117, 1),
-    "filtered_bc": (90.0, 0.2, 95, 1),
-    "vanilla_iql": (28.5, 0.3, 147, 1),
-    "orbit": (95.2, 1.0, 66, 2),
-    "no_nda": (29.7, 1.3, 146, 2),
-    "no_vib": (35.9, 3.9, 139, 4),
-    "no_history_encoder": (68.9, 1.9, 95, 4),
-    "partial_traj_embedding": (66.9, 3.8, 106, 4),
-    "end_to_end_encoder": (27.9, 0.6, 148, 1),
-    "offline_500": (89.5, 2.1, 77, 3),
-    "offline_100": (69.3, 11.7, 103, 11),
-    "no_pretraining": (17.9, 0.3, 176, 1),
-}
-ROW_NAMES = {
-    "directional": "Directional Interface (Baseline)",
-    "bc": "Behavior Cloning (Baseline) (Q1)",
-    "filtered_bc": "Filtered Behavior Cloning (Baseline) (Q2)",
-    "vanilla_iql": "Vanilla IQL (Baseline) (Q3)",
-    "orbit": "**ORBIT (Ours)**",
-    "orbit_greedy": "ORBIT, greedy actions (same checkpoint)",
-    "orbit_sampled": "ORBIT, sampled actions (same checkpoint)",
-    "no_nda": "ORBIT w/o NDA (Q4)",
-    "no_vib": "ORBIT w/o VIB (Q5)",
-    "no_history_encoder": "ORBIT w/o Separate History Encoder (Q6)",
-    "partial_traj_embedding": "ORBIT w/ Partial Trajectory Embedding (Q7)",
-    "end_to_end_encoder": "ORBIT w/ End-to-End Trajectory Encoder (Q8)",
-    "offline_500": "ORBIT w/ 500 Offline Trajectories (Q9)",
-    "offline_100": "ORBIT w/ 100 Offline Trajectories (Q9)",
-    "no_pretraining": "ORBIT w/o Offline Pre-Training (Q10)",
-}
-PAPER_TABLE_II_LANDER = {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
 
 OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
@@ -213,13 +179,10 @@ def smooth(xs: list[float], window: int = 20) -> list[float]:
 
 
 # ---------------------------------------------------------------- Table I
-ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
-"""Variants whose stage 1 is ORBIT's exactly: they reuse ORBIT's trained e_phi of the same seed."""
-
-ACTION_SELECTION_ROWS = {"orbit_greedy": True, "orbit_sampled": False}
-"""Evaluation-only rows: ORBIT's checkpoint of the same seed acting by argmax (True) or by
-sampling (False), whatever the domain preset says. The paper does not say how its interface
-picks an action, so the tables show both."""
+# The rows (interface/orbit/variants.py): trained variants, the directional baseline, and the
+# evaluation-only rows `orbit_greedy` / `orbit_sampled` (ORBIT's checkpoint of the same seed
+# acting by argmax or by sampling, whatever the preset says: the paper does not say how its
+# interface picks an action, so the tables show both).
 
 EVAL_ONLY_FIELDS = ("greedy",)
 """OrbitConfig fields that change acting, not training: a checkpoint trained under a config that
@@ -253,7 +216,8 @@ def evaluate_action_selection(
     ckpt_dir: Path | None,
     stream: str = "test",
 ) -> dict:
-    """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
+    """An evaluation-only row (`Variant.greedy` set): evaluate ORBIT's saved checkpoint of
+    `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
     if ckpt is None or not ckpt.exists():
         raise FileNotFoundError(
@@ -261,7 +225,7 @@ def evaluate_action_selection(
             f"({ckpt}): run variant 'orbit' for that seed first"
         )
     agent = OrbitAgent.load(ckpt)
-    agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
+    agent.cfg.greedy = get_variant(variant).greedy
     return evaluate_saved(
         agent, domain, user, seed, episodes, stream, evaluated_checkpoint=ckpt.name
     )
@@ -308,18 +272,19 @@ def ablation_cell(
     produces the offline data and is the user at evaluation, with projection seed 0 as in the
     paper. A checkpoint already in ckpt_dir that was trained under the same config
     (reusable_checkpoint) is evaluated instead of retrained."""
+    spec = get_variant(variant)
     user_kind = user_kind or default_user(domain)
     user = make_user(domain, user_kind, 0)
     tags = {"user": user_kind, "preset": preset, "stream": stream}
-    if variant == "directional":
+    if not spec.learned:
         return {**evaluate_directional(domain, user, episodes, seed, stream), **tags}
-    if variant in ACTION_SELECTION_ROWS:
+    if spec.greedy is not None:
         res = evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir, stream)
         return {**res, **tags}
     cfg = make_config(domain, variant, scale, preset)
     cfg.extra["user"] = user_kind
     own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
-    reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
+    reused = reusable_checkpoint(own_ckpt, cfg) if spec.offline_stage else None
     if reused is not None:
         res = evaluate_saved(
             reused, domain, user, seed, episodes, stream, checkpoint_reused=own_ckpt.name
@@ -329,20 +294,17 @@ def ablation_cell(
         datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
     data = datasets[seed]
     t0 = time.perf_counter()
-    if variant == "no_pretraining":
+    if not spec.offline_stage:
         agent, curve = online_from_scratch(
             cfg, domain, user, cfg.online_episodes, seed, progress, stream
         )
         extra = {"online_success_last100": float(np.mean([c["success"] for c in curve[-100:]]))}
     else:
-        if variant in ("offline_500", "offline_100"):
-            n = int(variant.split("_")[1])
-            idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
-            data = data.subset(np.sort(idx))
+        data = offline_subset(data, spec, seed)
         log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
         orbit_ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
         shared = None
-        if variant in ENCODER_SHARING and orbit_ckpt is not None and orbit_ckpt.exists():
+        if spec.shares_orbit_encoder and orbit_ckpt is not None and orbit_ckpt.exists():
             shared = OrbitAgent.load(orbit_ckpt)
         agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
         extra = {"encoder_shared_with_orbit": shared is not None}
@@ -395,7 +357,8 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         one = a["n_seeds"] == 1  # a single seed has no spread to show
         sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")
         ln = f"{a['length_mean']:.0f}" + ("" if one else f" ± {a['length_std']:.0f}")
-        lines.append(f"| {ROW_NAMES.get(v, v)} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
+        row = VARIANTS[v].row if v in VARIANTS else v
+        lines.append(f"| {row} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
     return "\n".join(lines) + "\n"
 
 
@@ -419,7 +382,7 @@ def write_ablation_table(
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    order = list(ROW_NAMES)  # the paper's row order, whatever order the cells ran in
+    order = list(VARIANTS)  # the paper's row order, whatever order the cells ran in
     present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
     for v in sorted(
         present | set(variants), key=lambda v: order.index(v) if v in order else len(order)
@@ -429,7 +392,7 @@ def write_ablation_table(
     commands = sorted({c.get("command", "") for cells in rows.values() for c in cells} - {""})
     command = "; ".join(commands) or command
     agg = aggregate(rows)
-    paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
+    paper = paper_table(domain)
     settings = settings or read_settings(out) or {}
     preset = settings.get("preset", "paper")
     steps = {
@@ -500,7 +463,7 @@ def run_ablation(
     datasets: dict = {}
     result: dict = {}
     # evaluation-only rows read ORBIT's checkpoint of the same seed, so they run after it
-    variants = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
+    variants = sorted(variants, key=lambda v: get_variant(v).greedy is not None)
     for seed in seeds:
         for v in variants:
             cell_path = out / "cells" / f"{v}_seed{seed}.json"

@@ -9,6 +9,7 @@ from torch import nn
 
 from interface.orbit import gru_kernels
 from interface.orbit.config import OrbitConfig
+from interface.orbit.variants import variant_spec
 
 MIN_STD = 1e-3
 """Floor on predicted standard deviations (numerical safety; paper silent)."""
@@ -365,4 +366,4 @@ class Discriminator(nn.Module):
 
 def value_cond_dim(cfg: OrbitConfig) -> int:
     """What Q/V/pi are conditioned on besides s: z (ORBIT variants) or x_t (vanilla IQL)."""
-    return cfg.command_dim if cfg.variant == "vanilla_iql" else cfg.latent_dim
+    return cfg.command_dim if variant_spec(cfg).acts_on == "command" else cfg.latent_dim

@@ -4,7 +4,8 @@ Stage 1  e_phi, d_psi  <- RPE + NDA + beta1 VIB         (train_trajectory_encode
 Stage 2  Q, V          <- IQL on (s, a; e_phi(tau))      (train_values)
 Stage 3  pi, e_eta     <- AWR + beta3 VIB                (train_policy)
 
-Variants change one thing each (see config.VARIANTS); they are dispatched in `pretrain`.
+Variants change one thing each; `pretrain` reads what from their spec
+(interface/orbit/variants.py).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from interface.orbit import losses as L
 from interface.orbit.agent import OrbitAgent, uses_history_encoder
 from interface.orbit.config import OrbitConfig
 from interface.orbit.data import TrajectoryTensors
+from interface.orbit.variants import variant_spec
 
 
 class JsonlLogger:
@@ -166,10 +168,11 @@ class ValueConditioning:
 def value_conditioning(
     agent: OrbitAgent, data: TrajectoryTensors, cfg: OrbitConfig
 ) -> ValueConditioning:
-    if cfg.variant == "vanilla_iql":
+    values_on = variant_spec(cfg).values_on
+    if values_on == "command":
         return ValueConditioning("per_step", data.commands, data.lengths)
     per_step = embed_trajectories(agent, data)
-    if cfg.variant == "partial_traj_embedding":
+    if values_on == "prefix":
         return ValueConditioning("per_step", per_step, data.lengths)
     return ValueConditioning("full", full_embedding(per_step, data.lengths), data.lengths)
 
@@ -343,7 +346,7 @@ def policy_step_loss(
     logs = {}
     if cached_cond is not None:
         cond, vib = cached_cond, torch.zeros(())
-    elif cfg.variant == "vanilla_iql":
+    elif variant_spec(cfg).acts_on == "command":
         cond, vib = data.commands[b, t], torch.zeros(())
     else:
         ws, wx, mask = data.windows(b, t, cfg.history_window)
@@ -462,16 +465,17 @@ def pretrain(
     encoder_from: reuse that agent's trained e_phi and d_psi and skip stage 1 (Q6 and Q7 change
     only stages 2-3, so the ablation trains ORBIT's encoder once per seed and shares it)."""
     cfg = config
-    if cfg.variant == "no_pretraining":
+    spec = variant_spec(cfg)
+    if not spec.offline_stage:
         raise ValueError(
-            "variant no_pretraining has no offline stage: use orbit.finetune.online_from_scratch"
+            f"variant {cfg.variant} has no offline stage: use orbit.finetune.online_from_scratch"
         )
     if dataset.domain != cfg.domain:
         raise ValueError(f"dataset is for domain {dataset.domain!r}, config for {cfg.domain!r}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     log = JsonlLogger(log_path)
-    if cfg.variant == "filtered_bc":
+    if spec.successes_only:
         keep = [i for i in range(dataset.n_episodes) if dataset.success[i]]
         if not keep:
             raise ValueError("filtered BC needs at least one successful episode")
@@ -480,26 +484,24 @@ def pretrain(
     agent = OrbitAgent(cfg)
     t0 = time.time()
 
-    if cfg.variant in ("bc", "filtered_bc"):
+    if not spec.has_values:  # behaviour cloning: every step weighted alike
         weights = advantage_weights(agent, data, None, cfg)
         train_policy(agent, data, weights, cfg, gen, log, progress)
     else:
-        if cfg.variant == "end_to_end_encoder":
+        if spec.end_to_end_encoder:
             train_encoder_end_to_end(agent, data, cfg, gen, log, progress)
         elif encoder_from is not None:
             agent.traj_encoder.load_state_dict(encoder_from.traj_encoder.state_dict())
             agent.decoder.load_state_dict(encoder_from.decoder.state_dict())
             log.log("encoder_reused", 0)
-        elif cfg.variant != "vanilla_iql":
+        elif spec.trajectory_encoder:
             train_trajectory_encoder(agent, data, cfg, gen, log, progress)
         cond = value_conditioning(agent, data, cfg)
-        remaining = cfg.value_steps - (
-            cfg.encoder_steps if cfg.variant == "end_to_end_encoder" else 0
-        )
+        remaining = cfg.value_steps - (cfg.encoder_steps if spec.end_to_end_encoder else 0)
         train_values(agent, data, cond, cfg, gen, log, max(remaining, 0), progress)
         weights = advantage_weights(agent, data, cond, cfg)
         zero_r = None
-        if cfg.variant == "no_history_encoder":
+        if spec.acts_on == "trajectory_gru":  # Q6: pi sees e_phi of the history, rewards zeroed
             per_step = embed_trajectories(agent, data, zero_rewards=True)
             zero_r = per_step[data.flat_b, data.flat_t]
         train_policy(agent, data, weights, cfg, gen, log, progress, zero_reward_cond=zero_r)

@@ -22,25 +22,6 @@ from pathlib import Path
 
 import typer
 
-ABLATION_ORDER = [
-    "directional",
-    "bc",
-    "filtered_bc",
-    "vanilla_iql",
-    "orbit",
-    "no_nda",
-    "no_vib",
-    "no_history_encoder",
-    "partial_traj_embedding",
-    "end_to_end_encoder",
-    "offline_500",
-    "offline_100",
-    "no_pretraining",
-    "orbit_greedy",
-    "orbit_sampled",
-]
-
-
 PRESET_HELP = "paper (the appendix's values) | tuned (our deviations, chosen on validation)."
 USER_HELP = (
     "ppo (the paper's simulated user) | scripted | recorded | store:<db-url>#<study>/<code> "
@@ -81,7 +62,7 @@ def pretrain_cmd(
         ..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."
     ),
     variant: str = typer.Option(
-        "orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."
+        "orbit", help="orbit or a baseline/ablation (see interface/orbit/variants.py)."
     ),
     scale: str = typer.Option(
         "quick",
@@ -93,15 +74,14 @@ def pretrain_cmd(
     preset: str = typer.Option("paper", help=PRESET_HELP),
 ) -> None:
     """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
-    from interface.orbit import make_config, pretrain
+    from interface.orbit import get_variant, make_config, pretrain
+    from interface.orbit.variants import offline_subset
 
     _threads(threads)
     try:
         cfg = make_config(domain, variant, scale, preset)
         cfg.extra["command"] = _command_line()
-        data = _load_offline(db, domain)
-        if variant in ("offline_500", "offline_100"):
-            data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
+        data = offline_subset(_load_offline(db, domain), get_variant(variant), seed)
         t0 = time.perf_counter()
         agent = pretrain(
             data, cfg, seed, log_path=out.with_suffix(".jsonl"), progress=sys.stderr.isatty()
@@ -231,19 +211,14 @@ def ablate_cmd(
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
+    from interface.orbit.variants import VARIANTS, default_ablation
 
     _threads(threads)
-    # defaults: every nav row (ORBIT's preset samples, so "orbit_sampled" would repeat "orbit");
-    # lander: Table II's two rows, plus sampling (its preset acts greedily)
-    vs = [v for v in variants.split(",") if v] or (
-        [v for v in ABLATION_ORDER if v != "orbit_sampled"]
-        if domain == "nav"
-        else ["directional", "orbit", "orbit_sampled"]
-    )
-    bad = [v for v in vs if v not in ABLATION_ORDER]
+    vs = [v for v in variants.split(",") if v] or default_ablation(domain)
+    bad = [v for v in vs if v not in VARIANTS]
     if bad:
         typer.echo(
-            f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True
+            f"orbit ablate: unknown variants {bad}; expected some of {list(VARIANTS)}", err=True
         )
         raise typer.Exit(2)
     if table_only:
