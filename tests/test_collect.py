@@ -7,11 +7,13 @@ import json
 import numpy as np
 from typer.testing import CliRunner
 
+from interface.collection import calibrate_directional
 from interface.dataset import TrajectoryDataset
 from interface.directional import GazeEstimator
 from interface.rollout import rollout
+from interface.users import make_user
 from server.cli import app
-from server.cli.collect import CollectConfig, _calibrate, _make_user, run_collection
+from studies.collection import CollectConfig, run_collection
 from studies.store import EpisodeStore
 
 
@@ -19,9 +21,12 @@ def regenerate(cfg: CollectConfig) -> tuple[list, list]:
     """Re-run the collection's draws outside the store: (episodes, calibration samples)."""
     episodes, calibrations = [], []
     for i in range(cfg.interfaces):
-        user, _ = _make_user(cfg, cfg.participants[i % len(cfg.participants)])
-        rng = np.random.default_rng(cfg.seed + i)
-        interface, feats, targets, labels = _calibrate(cfg, user, rng)
+        participant = cfg.participants[i % len(cfg.participants)]
+        user = make_user(cfg.domain, cfg.user, participant, session=cfg.gaze_session)
+        rng = np.random.default_rng(cfg.seed * 1000 + i)  # interface.streams.offline_seed
+        interface, feats, targets, labels = calibrate_directional(
+            cfg.domain, user, rng, cfg.samples_per_direction
+        )
         calibrations.append((feats, targets, labels))
         episodes += rollout(
             cfg.domain, interface, user, cfg.episodes_per_interface, rng, batch=cfg.batch
@@ -37,7 +42,7 @@ def test_collect_stores_exactly_what_was_rolled_out(store_url):
     assert summary["config"]["samples_per_direction"] == 10  # the paper's, in simulation
     assert summary["rows_added"]["calibration_samples"] == 3 * 4 * 10
     assert summary["rows_added"]["steps"] == summary["n_steps"]
-    assert [p["seed"] for p in summary["per_interface"]] == [5, 6, 7]
+    assert [p["seed"] for p in summary["per_interface"]] == [5000, 5001, 5002]
 
     want_eps, want_cal = regenerate(CollectConfig(**summary["config"]))
     want = TrajectoryDataset.from_episodes(want_eps)
@@ -54,7 +59,7 @@ def test_collect_stores_exactly_what_was_rolled_out(store_url):
         sessions = [p["session_id"] for p in summary["per_interface"]]
         assert [m["session_id"] for m in got.meta] == [s for s in sessions for _ in range(5)]
         assert {m["interface_kind"] for m in got.meta} == {"directional"}
-        assert [m["seed"] for m in got.meta[::5]] == [5, 6, 7]
+        assert [m["seed"] for m in got.meta[::5]] == [5000, 5001, 5002]
         for (feats, targets, labels), p in zip(want_cal, summary["per_interface"], strict=True):
             rec = store.get_calibration(p["calibration_id"])
             assert np.array_equal(rec.features.view(np.uint32), feats.view(np.uint32))

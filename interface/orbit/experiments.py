@@ -1,7 +1,9 @@
 """The paper's simulation experiments: offline data, evaluation, fine-tuning curves, Table I/II.
 
-Everything here composes the foundation's rollout/users/directional code with ORBIT; the
-CLI (server/cli/learn.py) only parses arguments and writes files.
+Everything here composes the foundation's rollout/users/directional code with ORBIT: users
+from interface/users/factory.py, the offline data from interface/collection.py, variants
+from interface/orbit/variants.py. The CLI (server/cli/learn.py) only parses arguments and
+prints.
 """
 
 from __future__ import annotations
@@ -16,64 +18,17 @@ from typing import Any
 import numpy as np
 import torch
 
-from interface.dataset import TrajectoryDataset
+from interface.collection import collect_offline  # re-exported: scripts import it from here
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.pretrain import pretrain
 from interface.orbit.variants import VARIANTS, get_variant, offline_subset, paper_table
-from interface.streams import offline_seed, stream_seed
+from interface.streams import stream_seed
+from interface.users.factory import USERS, default_user, make_user  # noqa: F401 (re-exported)
 
 OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
-
-
-USERS = ("ppo", "scripted", "recorded")
-"""Users an experiment can run with: the paper's PPO simulated user, the scripted simulated
-user, or a recorded X2T participant. "simulated" is read as "scripted" (its old meaning)."""
-
-
-def default_user(domain: str) -> str:
-    """The paper's PPO simulated user where a trained one ships (interface/users/ppo_policies/),
-    else the scripted one (pushing has no PPO user in the paper)."""
-    from interface.users.ppo import PAPER_PPO, policy_path
-
-    return "ppo" if domain in PAPER_PPO and policy_path(domain).is_file() else "scripted"
-
-
-def make_user(domain: str, user: str | None = None, participant: int = 0, session: str = "default"):
-    """A simulated user (projection seed = participant) or a recorded X2T participant.
-
-    user: "ppo" | "scripted" | "recorded" (None: default_user(domain))."""
-    from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user, simulated_intent
-
-    user = default_user(domain) if user is None else user
-    intent = simulated_intent(user)
-    if intent is not None:
-        return make_simulated_user(domain, intent, projection_seed=participant)
-    if user == "recorded":
-        return RecordedGazeUser(domain, participant, session=session)
-    raise ValueError(f"user must be one of {USERS}, got {user!r}")
-
-
-def collect_offline(
-    domain: str, users: list[Any], n_interfaces: int, episodes_per: int, seed: int
-) -> TrajectoryDataset:
-    """The paper's offline data: n_interfaces directional interfaces (seed + i), episodes_per each.
-
-    Same recipe as `orbit collect` (which writes to the store); here straight to memory for
-    the experiments that need a fresh dataset per seed."""
-    from interface.directional import DirectionalInterface
-    from interface.rollout import rollout
-
-    eps = []
-    for i in range(n_interfaces):
-        rng = np.random.default_rng(offline_seed(seed, i))
-        user = users[i % len(users)]
-        di = DirectionalInterface.calibrate(domain, user, rng)
-        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": offline_seed(seed, i)})
-    return TrajectoryDataset.from_episodes(eps, t_max=200)
 
 
 def evaluate_interface(
@@ -528,6 +483,10 @@ def run_recorded(
     beta4: float | None = None,
     preset: str = "paper",
     stream: str = "test",
+    target_user: Any | None = None,
+    heldout_user: Any | None = None,
+    target_name: str | None = None,
+    eval_episodes: int = 500,
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
@@ -535,7 +494,11 @@ def run_recorded(
 
     pretrained: skip pretraining and fine-tune this checkpoint (made by an earlier run with the
     same participants, scale and seed: the offline data is rebuilt for the 50/50 batches).
-    beta4: fine-tuning trust-region weight (default: the checkpoint's config)."""
+    beta4: fine-tuning trust-region weight (default: the checkpoint's config).
+    target_user: the person fine-tuned with instead of X2T participant `target` (e.g. a stored
+    study participant, studies/store/replay.py), named `target_name` in the result; then
+    heldout_user is that person's other recording (None: no held-out evaluation).
+    eval_episodes: evaluation episodes of each score (directional, pretrained, fine-tuned)."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
@@ -560,38 +523,45 @@ def run_recorded(
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
 
     def score(interface: Any, u: Any) -> dict:
-        return evaluate_interface("nav", interface, u, 500, seed, stream)
+        return evaluate_interface("nav", interface, u, eval_episodes, seed, stream)
 
     def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
         rng = np.random.default_rng(stream_seed("recorded_calibration", seed, stream))
         return score(DirectionalInterface.calibrate("nav", u, rng, 20), u)
 
-    user = make_user("nav", "recorded", target, session="default")
+    if target_user is None:
+        user = make_user("nav", "recorded", target, session="default")
+        heldout_user = make_user("nav", "recorded", target, session="offline")
+    else:
+        user = target_user
     directional = directional_of(user)
     offline_only = score(agent.as_interface(), user)
     # The online user replays the target's "default" recording, so the evaluations on `user`
     # draw from the gaze samples fine-tuning sees. Their "offline" recording is never used (the
     # target is not among the training people): scores there tell adapting to the person from
     # memorising their samples.
-    heldout_user = make_user("nav", "recorded", target, session="offline")
-    heldout = {
-        "session": "offline",
-        "directional": directional_of(heldout_user),
-        "orbit_pretrained": score(agent.as_interface(), heldout_user),
-    }
+    heldout = None
+    if heldout_user is not None:
+        heldout = {
+            "session": "offline" if target_user is None else heldout_user.describe(),
+            "directional": directional_of(heldout_user),
+            "orbit_pretrained": score(agent.as_interface(), heldout_user),
+        }
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(
         agent, tuner, "nav", user, online_episodes, seed, progress=progress, stream=stream
     )
     tuned = score(tuner.agent.as_interface(), user)
-    heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
+    if heldout is not None:
+        heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
     res = {
         "command": command,
         "scale": scale,
         "preset": agent.cfg.extra.get("preset", preset),
         "stream": stream,
-        "target_participant": target,
+        "target_participant": target if target_user is None else target_name,
+        "target_user": user.describe(),
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,
         "train_participants": train_participants,

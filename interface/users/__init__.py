@@ -11,6 +11,7 @@ from interface.users.command_model import (
     CommandModelConfig,
     paper_command_config,
 )
+from interface.users.factory import USERS, calibration_samples, default_user, make_user
 from interface.users.recorded import (
     DEFAULT_GAZE_ROOT,
     PACKAGE_GAZE_ROOT,
@@ -35,8 +36,12 @@ __all__ = [
     "RecordedGazeUser",
     "ReplayedGazeUser",
     "SimulatedUser",
+    "USERS",
     "User",
+    "calibration_samples",
+    "default_user",
     "list_participants",
+    "make_user",
     "paper_command_config",
     "recording_from_episodes",
 ]

@@ -14,8 +14,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from interface.evaluation import run_evaluation  # noqa: E402
 from interface.users import list_participants  # noqa: E402
-from server.cli.collect import run_evaluation  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
 SEEDS = [0, 1, 2]

@@ -5,10 +5,11 @@
     orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200
                    --user ppo|scripted|recorded|store:...
     orbit ablate   --domain nav --scale cpu --seeds 3 --out results/table1 [--preset paper|tuned]
+    orbit recorded --target 5 --train 0,1,2,3,4,6,7 [--user store:<db-url>#<study>/<code>]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
-Training itself lives in interface/orbit; these commands parse arguments, read the store
-and write result files.
+Training itself lives in interface/orbit; these commands parse arguments (a `store:` user
+is resolved by studies/store/replay.py), read the store and write result files.
 """
 
 from __future__ import annotations
@@ -135,7 +136,8 @@ def finetune_cmd(
     curve."""
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
-    from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
+    from interface.orbit.experiments import evaluate_directional, run_online, smooth
+    from interface.users import make_user
     from studies.store.replay import is_store_user, store_user
 
     _threads(threads)
@@ -146,7 +148,7 @@ def finetune_cmd(
         if is_store_user(user):  # a study participant's stored gaze (studies/store/replay.py)
             u = store_user(user, domain)
         else:
-            u = make_user(domain, user, participant, gaze_session)
+            u = make_user(domain, user, participant, session=gaze_session)
         cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
         tuner = FineTuner(agent, offline, cfg, seed=seed)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
@@ -277,19 +279,47 @@ def recorded_cmd(
     ),
     preset: str = typer.Option("paper", help=PRESET_HELP),
     stream: str = typer.Option("test", help=STREAM_HELP),
+    user: str = typer.Option(
+        None,
+        help="store:<db-url>#<study>/<code>: fine-tune with that study participant's stored gaze "
+        "instead of X2T participant --target.",
+    ),
+    heldout_user: str = typer.Option(
+        None,
+        help="With --user: the same person's other recording (store:...), evaluated but never "
+        "fine-tuned on (default: no held-out evaluation).",
+    ),
+    eval_episodes: int = typer.Option(500, help="Evaluation episodes of each score."),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import run_recorded
+    from studies.store.replay import display_spec, is_store_user, store_user
 
     _threads(threads)
     people = [int(p) for p in train.split(",") if p.strip()]
-    if target in people or not people:
+    if not people or (user is None and target in people):
         typer.echo(
             "orbit recorded: --target must not be among --train (and --train is needed)", err=True
         )
         raise typer.Exit(2)
+    if any(u is not None and not is_store_user(u) for u in (user, heldout_user)) or (
+        heldout_user is not None and user is None
+    ):
+        typer.echo(
+            "orbit recorded: --user and --heldout-user take store:<db-url>#<study>/<code> "
+            "(--heldout-user only with --user)",
+            err=True,
+        )
+        raise typer.Exit(2)
     try:
+        people_kw = {}
+        if user is not None:
+            people_kw = dict(
+                target_user=store_user(user, "nav"),
+                heldout_user=None if heldout_user is None else store_user(heldout_user, "nav"),
+                target_name=display_spec(user),
+            )
         res = run_recorded(
             target,
             people,
@@ -305,19 +335,27 @@ def recorded_cmd(
             beta4=beta4,
             preset=preset,
             stream=stream,
+            eval_episodes=eval_episodes,
+            **people_kw,
         )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
         raise typer.Exit(2) from e
     held = res["target_heldout_session"]
+    who = f"P{target}" if user is None else res["target_participant"]
     typer.echo(
-        f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
+        f"{who}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
         f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
         f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; "
-        f"held-out recording: directional {held['directional']['success_rate']:.3f}, "
-        f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
-        f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f} -> {out}"
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}"
+        + (
+            f"; held-out recording: directional {held['directional']['success_rate']:.3f}, "
+            f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
+            f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f}"
+            if held
+            else ""
+        )
+        + f" -> {out}"
     )
 
 
