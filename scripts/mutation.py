@@ -179,7 +179,11 @@ GROUPS: dict[str, Group] = {
         mutants=[f"studies.store.store.x*{name}__mutmut_*" for name in STORE_WRITE_PATH]
         + [f"studies.store.codec.x_{name}__mutmut_*" for name in STORE_CODEC_WRITE]
         + ["studies.store.engine.x_write_transaction__mutmut_*"],
-        new_tests=["tests/test_wiring_store.py"],
+        new_tests=[
+            "tests/test_wiring_store.py",
+            "tests/test_store_records.py",
+            "tests/test_store_episode_fields.py",
+        ],
         sample=5,
     ),
     "export": Group(
