@@ -24,6 +24,7 @@ import itertools
 import json
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -133,6 +134,25 @@ class SurveySpec(_Strict):
     """Points on the scale (1 = strongly disagree ... scale = strongly agree)."""
     free_text: tuple[str, ...] = (PAPER_FREE_TEXT,)
     """Open questions."""
+
+    def answers(
+        self, likert: Sequence[int], text: Sequence[str]
+    ) -> list[tuple[str, float | None, str | None]]:
+        """One participant's answers as store rows, (item, value, text) in the order of the
+        items, each item cut to SURVEY_ITEM_LENGTH; ValueError when they do not fit."""
+        if len(likert) != len(self.likert):
+            raise ValueError(f"expected {len(self.likert)} Likert answers, got {len(likert)}")
+        if any(not 1 <= v <= self.scale for v in likert):
+            raise ValueError(f"Likert answers must be 1..{self.scale}")
+        if len(text) != len(self.free_text):
+            raise ValueError(f"expected {len(self.free_text)} text answers, got {len(text)}")
+        return [
+            (item[:SURVEY_ITEM_LENGTH], float(value), None)
+            for item, value in zip(self.likert, likert, strict=True)
+        ] + [
+            (item[:SURVEY_ITEM_LENGTH], None, answer)
+            for item, answer in zip(self.free_text, text, strict=True)
+        ]
 
 
 class PhaseSpec(_Strict):

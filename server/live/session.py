@@ -7,12 +7,11 @@ sessions, how many complete episodes, calibrations and survey answers each has),
 reconnecting link, or a restarted server, resumes at the right place. An episode that
 is interrupted (disconnect, server stop) is stored as aborted and run again.
 
-Crash safety: an episode's row is opened (status "open") when it starts, every step is
-appended as it happens (one small transaction per control tick, on the db thread: the
-tick only queues it), and the end writes the last steps, the final reward, meta and
-status in one transaction. After a kill -9 the server's start-up marks the episodes left
-open as aborted (store.abort_open_episodes), keeping their steps: at most the step of the
-tick being written is lost.
+The seams: writing an episode into the store (open, queue steps, end) is
+server/live/episode_writer.py, with its crash-safety notes; making the participant's ORBIT
+policy (and remembering why it failed) is server/live/policy_loader.py; a survey is checked
+against the protocol's own survey spec (`SurveySpec.answers`); both clock paths (the fixed
+rate control loop, and the client's ticks in deterministic replay) run one guarded tick.
 
 Concurrency: the receive loop never waits for a frame to be featurised (it hands the
 frame to the FrameIntake and goes back to reading), the control loop ticks at a fixed
@@ -38,8 +37,10 @@ from interface.directional import DirectionalInterface, GazeEstimator
 from server.live.calibration import TARGET_LABELS, CalibrationRun
 from server.live.context import LiveContext
 from server.live.episode import EpisodeRun
+from server.live.episode_writer import EpisodeWriter
 from server.live.finetune import ParticipantPolicy, UpdateRecord
 from server.live.frames import FrameIntake, FrameOutcome
+from server.live.policy_loader import PolicyLoader
 from server.live.protocol import (
     MAX_ECHO,
     BadMessage,
@@ -58,7 +59,7 @@ from server.live.protocol import (
 from server.live.records import REJECTED_CALIBRATION, BlockProgress, ParticipantRef
 from server.recording.clock import make_clock
 from server.recording.recorder import open_recorder
-from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
+from studies.protocol import Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
 
@@ -140,6 +141,8 @@ class LiveSession:
         self.calibration: CalibrationRun | None = None
         self.episode: EpisodeRun | None = None
         self.policy: ParticipantPolicy | None = None
+        self.policies = PolicyLoader(ctx, ref, protocol, self.plan)
+        self.writer = EpisodeWriter(ctx.store, ctx.db_pool, ctx.instance_id, ref.code)
         self._directional: tuple[int, DirectionalInterface] | None = None
         self._ws: WebSocket | None = None
         self._outbox: asyncio.Queue | None = None
@@ -150,9 +153,6 @@ class LiveSession:
         self._starting = False
         """An episode start (possibly a 5-7 s policy load) is under way: a second start is
         answered "busy" instead of queueing behind it."""
-        self._policy_error: tuple[str, tuple] | None = None
-        """(message, checkpoint files' stamp) of the last failed policy load: the session waits
-        for the experimenter until those files change."""
         self.last_calibration: dict[str, Any] | None = None
         self._disconnect_code: int | None = None
         self._cleanup: asyncio.Future | None = None
@@ -372,35 +372,13 @@ class LiveSession:
         elif self.calibration is not None:
             pos.stage = "calibrating"
         elif pos.stage == "ready" and pos.block.phase.interface == "orbit" and self.policy is None:
-            pos.blocked = await self.ctx.db(self._policy_blocker)
+            pos.blocked = await self.ctx.db(self.policies.blocker)
         if self.last_calibration is None and latest_cal is not None:
             self.last_calibration = await self.ctx.db(
                 self.ctx.records.latest_calibration_summary, self.ref.participant_id
             )
         self.position = pos
         return pos
-
-    def _checkpoint_stamp(self) -> tuple:
-        """The policy files' (path, mtime) pairs: a new pretraining run or a replaced
-        checkpoint changes it, which is when a failed load is worth trying again."""
-        out = []
-        paths = [self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt"]
-        with contextlib.suppress(FileNotFoundError):
-            paths.append(self.ctx.base_checkpoint(self.ref.study_id))
-        for p in paths:
-            try:
-                out.append((str(p), p.stat().st_mtime_ns))
-            except OSError:
-                out.append((str(p), None))
-        return tuple(out)
-
-    def _policy_blocker(self) -> str | None:
-        """db thread: why the ORBIT policy cannot be used now, or None."""
-        if self._policy_error is not None:
-            if self._policy_error[1] == self._checkpoint_stamp():
-                return self._policy_error[0]
-            self._policy_error = None
-        return self.ctx.policy_problem(self.ref.study_id, self.protocol)
 
     # ---- incoming messages -------------------------------------------------------------------
     async def _on_text(self, text: str) -> None:
@@ -467,12 +445,7 @@ class LiveSession:
             return
         self.clock.set(msg.t, getattr(msg, "done", None))
         if isinstance(msg, Tick) and self.episode is not None:
-            try:
-                await self._tick(self.episode)
-            except Exception as e:
-                log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {e}")
-                await self._abort_running(f"control step failed: {e}")
+            await self._guarded_tick(self.episode)
 
     def _on_frame(self, data: bytes) -> asyncio.Future | None:
         received_at = self.clock()
@@ -642,67 +615,19 @@ class LiveSession:
                 self._directional = (cal_id, DirectionalInterface.from_dict(rec.params))
             return self._directional[1]
         if self.policy is None:
-            blocker = await self.ctx.db(self._policy_blocker)
+            blocker = await self.ctx.db(self.policies.blocker)
             if blocker is not None:
                 raise BadMessage("policy_unavailable", blocker)
             self.send("loading", what="ORBIT policy")
             try:
                 self.policy = await asyncio.get_running_loop().run_in_executor(
-                    self.ctx.finetune_pool, self._load_policy, block
+                    self.ctx.finetune_pool, self.policies.load, block
                 )
             except Exception as e:  # unreadable checkpoint, missing offline data, ...
                 log.exception("participant %s: the ORBIT policy could not be loaded", self.ref.code)
-                self._policy_error = (str(e), await self.ctx.db(self._checkpoint_stamp))
+                self.policies.failed(str(e), await self.ctx.db(self.policies.checkpoint_stamp))
                 raise BadMessage("policy_unavailable", str(e)) from None
         return self.policy.interface_for_next_episode()
-
-    def _load_policy(self, block: Block) -> ParticipantPolicy:
-        """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
-        finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
-        offline = (
-            self.ctx.offline_source(
-                self.ctx.offline_study(self.ref.study_id, self.protocol.offline_study)
-            )
-            if finetune
-            else None
-        )
-        # The protocol's domain: a resumed lander or pushing participant keeps their history.
-        online = (
-            self.ctx.records.orbit_history(self.ref.participant_id, self.protocol.domain)
-            if finetune
-            else []
-        )
-        policy = ParticipantPolicy(
-            base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
-            participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)
-            / "orbit_latest.pt",
-            offline=offline,
-            finetune=finetune,
-            executor=self.ctx.finetune_pool,
-            online_history=online,
-            worker=self.ctx.finetune_worker,
-            key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
-        )
-        self._warm_up(policy.interface)
-        return policy
-
-    def _warm_up(self, iface: Any) -> None:
-        """Blocking: one throwaway act() here, in the loading thread, so that the first control
-        tick (on the event loop) does not pay torch's first-call set-up (lazy kernels, JIT
-        caches) while frames and pings wait. The sampling generator is put back, so the
-        episode's actions are the same as without it."""
-        from interface.domains import make_domain
-
-        gen = getattr(iface, "gen", None)
-        saved = gen.get_state() if gen is not None else None
-        try:
-            state = np.asarray(make_domain(self.protocol.domain).reset(np.random.default_rng(0)))
-            iface.reset(1)
-            iface.act(state[None].astype(np.float32), np.zeros((1, FEATURE_DIM), np.float32))
-        finally:
-            if saved is not None:
-                gen.set_state(saved)
-            iface.reset(1)
 
     async def _start_episode(self) -> None:
         if self._starting:
@@ -757,7 +682,9 @@ class LiveSession:
                     "calibration_id": self._directional[0] if self._directional else None,
                 },
             )
-            run.episode_id = await self.ctx.db(self._open_row, run, sid)
+            latest = self.intake.latest
+            cd = latest.shape[-1] if latest is not None else FEATURE_DIM
+            run.episode_id = await self.ctx.db(self.writer.open, run, sid, cd)
             self.episode = run
             self.position.stage = "episode"
             self.send(
@@ -769,69 +696,6 @@ class LiveSession:
                 policy_version=str(getattr(iface, "version", "")),
                 scene=run.scene(),
             )
-
-    def _open_row(self, run: EpisodeRun, sid: int) -> int:
-        """db thread: the episode's row, status "open", with the meta known at its start."""
-        head = run.to_episode(False)
-        cd = self.intake.latest.shape[-1] if self.intake.latest is not None else FEATURE_DIM
-        return self.ctx.store.open_episode(
-            sid,
-            run.domain_name,
-            run.goal,
-            int(np.asarray(run.state).shape[-1]),
-            int(cd),
-            interface_kind=head.meta["interface_kind"],
-            interface_version=head.meta["interface_version"],
-            seed=run.seed,
-            meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")},
-            owner=self.ctx.instance_id,
-        )
-
-    def _queue_steps(self, run: EpisodeRun) -> None:
-        """Hand the steps not yet queued to the db thread (no wait: the control loop goes on).
-        The db thread is one FIFO thread, so these appends and the end run in order."""
-        t0, t1 = run.steps_queued, run.length
-        if run.episode_id is None or t1 <= t0:
-            return
-        run.steps_queued = t1
-        rows = run.step_rows(t0, t1)
-
-        def append() -> None:
-            if run.steps_stored != t0:
-                return  # an earlier append failed: the end writes everything from steps_stored
-            try:
-                self.ctx.store.append_steps(run.episode_id, t0, *rows)
-                run.steps_stored = t1
-            except Exception:  # the episode end retries these steps in its own transaction
-                log.exception("could not append steps %d..%d of %s", t0, t1 - 1, self.ref.code)
-
-        try:
-            asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
-        except (
-            RuntimeError
-        ):  # the db pool is shut down (server stopping): the end, if any, writes them
-            run.steps_queued = t0
-
-    def _write_end(self, run: EpisodeRun, episode: Any, sid: int, status: str) -> int:
-        """db thread: the episode's end, one transaction (or the whole episode when its row
-        could not be opened)."""
-        if run.episode_id is None:
-            return self.ctx.store.add_episode(episode, sid, status=status)
-        t0, t1 = (
-            run.steps_stored,
-            episode.length,
-        )  # the steps of `episode`, even if a late tick added one
-        n = self.ctx.store.end_episode(
-            run.episode_id,
-            status,
-            episode.success,
-            t0=t0,
-            tail=run.step_rows(t0, t1),
-            meta=episode.meta,
-            last_reward=float(episode.rewards[-1]) if t1 else None,
-        )
-        run.steps_stored = n
-        return run.episode_id
 
     async def _user_reward(self) -> None:
         if self.protocol.rewards.mode != "key":
@@ -863,7 +727,7 @@ class LiveSession:
             block = self.plan[run.block_index]
             sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
             try:
-                episode_id = await self.ctx.db(self._write_end, run, episode, sid, status)
+                episode_id = await self.ctx.db(self.writer.end, run, episode, sid, status)
             except Exception as e:
                 log.exception("could not store episode of %s", self.ref.code)
                 self.send_error("store_error", f"the episode could not be saved: {e}")
@@ -925,14 +789,18 @@ class LiveSession:
             if loop.time() - next_tick > period:  # fell behind (e.g. suspended): skip, do not burst
                 next_tick = loop.time() + period
             run = self.episode
-            if run is None:
-                continue
-            try:
-                await self._tick(run)
-            except Exception as e:
-                log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {e}")
-                await self._abort_running(f"control step failed: {e}")
+            if run is not None:
+                await self._guarded_tick(run)
+
+    async def _guarded_tick(self, run: EpisodeRun) -> None:
+        """One control tick of either clock; a tick that fails aborts the episode (said to the
+        page), never the session."""
+        try:
+            await self._tick(run)
+        except Exception as e:
+            log.exception("control tick failed for %s", self.ref.code)
+            self.send_error("server_error", f"control step failed: {e}")
+            await self._abort_running(f"control step failed: {e}")
 
     async def _tick(self, run: EpisodeRun) -> None:
         if self.recorder is not None:
@@ -976,7 +844,7 @@ class LiveSession:
             del self.action_ms[:300]
         if self.episode is not run:
             return
-        self._queue_steps(run)
+        self.writer.queue_steps(run)
         agent = [float(v) for v in run.state[:2]]
         self.send("state", t=run.length, agent=agent, action=action)
         feed = self.ctx.live_feed
@@ -1011,28 +879,11 @@ class LiveSession:
                     "bad_fields",
                     f"survey is for phase {pos.block.phase.id!r}, got {msg.phase[:MAX_ECHO]!r}",
                 )
-            spec = self.protocol.survey
-            if len(msg.likert) != len(spec.likert):
-                raise BadMessage(
-                    "bad_fields",
-                    f"expected {len(spec.likert)} Likert answers, got {len(msg.likert)}",
-                )
-            if any(v > spec.scale for v in msg.likert):
-                raise BadMessage("bad_fields", f"Likert answers must be 1..{spec.scale}")
-            if len(msg.text) != len(spec.free_text):
-                raise BadMessage(
-                    "bad_fields",
-                    f"expected {len(spec.free_text)} text answers, got {len(msg.text)}",
-                )
+            try:
+                answers = self.protocol.survey.answers(msg.likert, msg.text)
+            except ValueError as e:
+                raise BadMessage("bad_fields", str(e)) from None
             sid = pos.progress.session_id
-
-            answers = [
-                (item[:SURVEY_ITEM_LENGTH], float(value), None)
-                for item, value in zip(spec.likert, msg.likert, strict=True)
-            ] + [
-                (item[:SURVEY_ITEM_LENGTH], None, text)
-                for item, text in zip(spec.free_text, msg.text, strict=True)
-            ]
             try:  # one transaction: the survey counts as done once one answer exists
                 await self.ctx.db(self.ctx.store.add_survey_answers, sid, answers, True)
             except Exception as e:
