@@ -22,18 +22,19 @@ from collections.abc import Callable
 from pathlib import Path
 
 from interface.orbit.experiments import (
-    ACTION_SELECTION_ROWS,
-    ENCODER_SHARING,
     OFFLINE_INTERFACES,
     ablation_cell,
     collect_offline,
     make_user,
 )
+from interface.orbit.variants import VARIANTS
 
-READS_ORBIT_CHECKPOINT = (*ACTION_SELECTION_ROWS, *ENCODER_SHARING)
+READS_ORBIT_CHECKPOINT = tuple(
+    name for name, v in VARIANTS.items() if v.greedy is not None or v.shares_orbit_encoder
+)
 """Cells that read ORBIT's checkpoint of their seed when it exists."""
 
-NO_OFFLINE_DATA = ("directional", *ACTION_SELECTION_ROWS)
+NO_OFFLINE_DATA = tuple(name for name, v in VARIANTS.items() if not v.trains)
 """Cells that never read the offline dataset."""
 
 

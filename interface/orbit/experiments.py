@@ -1,7 +1,9 @@
 """The paper's simulation experiments: offline data, evaluation, fine-tuning curves, Table I/II.
 
-Everything here composes the foundation's rollout/users/directional code with ORBIT; the
-CLI (server/cli/learn.py) only parses arguments and writes files.
+Everything here composes the foundation's rollout/users/directional code with ORBIT: users
+from interface/users/factory.py, the offline data from interface/collection.py, variants
+from interface/orbit/variants.py. The CLI (server/cli/learn.py) only parses arguments and
+prints.
 """
 
 from __future__ import annotations
@@ -16,100 +18,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from interface.dataset import TrajectoryDataset
+from interface.collection import collect_offline  # re-exported: scripts import it from here
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.pretrain import pretrain
-from interface.streams import offline_seed, stream_seed
-
-PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
-    # variant: (success mean, success std, length mean, length std), Table I
-    "directional": (79.9, 5.8, 98, 8),
-    "bc": (72.5, 0.3, 117, 1),
-    "filtered_bc": (90.0, 0.2, 95, 1),
-    "vanilla_iql": (28.5, 0.3, 147, 1),
-    "orbit": (95.2, 1.0, 66, 2),
-    "no_nda": (29.7, 1.3, 146, 2),
-    "no_vib": (35.9, 3.9, 139, 4),
-    "no_history_encoder": (68.9, 1.9, 95, 4),
-    "partial_traj_embedding": (66.9, 3.8, 106, 4),
-    "end_to_end_encoder": (27.9, 0.6, 148, 1),
-    "offline_500": (89.5, 2.1, 77, 3),
-    "offline_100": (69.3, 11.7, 103, 11),
-    "no_pretraining": (17.9, 0.3, 176, 1),
-}
-ROW_NAMES = {
-    "directional": "Directional Interface (Baseline)",
-    "bc": "Behavior Cloning (Baseline) (Q1)",
-    "filtered_bc": "Filtered Behavior Cloning (Baseline) (Q2)",
-    "vanilla_iql": "Vanilla IQL (Baseline) (Q3)",
-    "orbit": "**ORBIT (Ours)**",
-    "orbit_greedy": "ORBIT, greedy actions (same checkpoint)",
-    "orbit_sampled": "ORBIT, sampled actions (same checkpoint)",
-    "no_nda": "ORBIT w/o NDA (Q4)",
-    "no_vib": "ORBIT w/o VIB (Q5)",
-    "no_history_encoder": "ORBIT w/o Separate History Encoder (Q6)",
-    "partial_traj_embedding": "ORBIT w/ Partial Trajectory Embedding (Q7)",
-    "end_to_end_encoder": "ORBIT w/ End-to-End Trajectory Encoder (Q8)",
-    "offline_500": "ORBIT w/ 500 Offline Trajectories (Q9)",
-    "offline_100": "ORBIT w/ 100 Offline Trajectories (Q9)",
-    "no_pretraining": "ORBIT w/o Offline Pre-Training (Q10)",
-}
-PAPER_TABLE_II_LANDER = {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
+from interface.orbit.variants import VARIANTS, get_variant, offline_subset, paper_table
+from interface.streams import stream_seed
+from interface.users.factory import USERS, default_user, make_user  # noqa: F401 (re-exported)
 
 OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
 OFFLINE_EPISODES_PER_INTERFACE = 100
 """Episodes per directional interface in the paper's offline data (App. C)."""
-
-
-USERS = ("ppo", "scripted", "recorded")
-"""Users an experiment can run with: the paper's PPO simulated user, the scripted simulated
-user, or a recorded X2T participant. "simulated" is read as "scripted" (its old meaning)."""
-
-
-def default_user(domain: str) -> str:
-    """The paper's PPO simulated user where a trained one ships (interface/users/ppo_policies/),
-    else the scripted one (pushing has no PPO user in the paper)."""
-    from interface.users.ppo import PAPER_PPO, policy_path
-
-    return "ppo" if domain in PAPER_PPO and policy_path(domain).is_file() else "scripted"
-
-
-def make_user(domain: str, user: str | None = None, participant: int = 0, session: str = "default"):
-    """A simulated user (projection seed = participant) or a recorded X2T participant.
-
-    user: "ppo" | "scripted" | "recorded" (None: default_user(domain))."""
-    from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user, simulated_intent
-
-    user = default_user(domain) if user is None else user
-    intent = simulated_intent(user)
-    if intent is not None:
-        return make_simulated_user(domain, intent, projection_seed=participant)
-    if user == "recorded":
-        return RecordedGazeUser(domain, participant, session=session)
-    raise ValueError(f"user must be one of {USERS}, got {user!r}")
-
-
-def collect_offline(
-    domain: str, users: list[Any], n_interfaces: int, episodes_per: int, seed: int
-) -> TrajectoryDataset:
-    """The paper's offline data: n_interfaces directional interfaces (seed + i), episodes_per each.
-
-    Same recipe as `orbit collect` (which writes to the store); here straight to memory for
-    the experiments that need a fresh dataset per seed."""
-    from interface.directional import DirectionalInterface
-    from interface.rollout import rollout
-
-    eps = []
-    for i in range(n_interfaces):
-        rng = np.random.default_rng(offline_seed(seed, i))
-        user = users[i % len(users)]
-        di = DirectionalInterface.calibrate(domain, user, rng)
-        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": offline_seed(seed, i)})
-    return TrajectoryDataset.from_episodes(eps, t_max=200)
 
 
 def evaluate_interface(
@@ -215,13 +136,10 @@ def smooth(xs: list[float], window: int = 20) -> list[float]:
 
 
 # ---------------------------------------------------------------- Table I
-ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
-"""Variants whose stage 1 is ORBIT's exactly: they reuse ORBIT's trained e_phi of the same seed."""
-
-ACTION_SELECTION_ROWS = {"orbit_greedy": True, "orbit_sampled": False}
-"""Evaluation-only rows: ORBIT's checkpoint of the same seed acting by argmax (True) or by
-sampling (False), whatever the domain preset says. The paper does not say how its interface
-picks an action, so the tables show both."""
+# The rows (interface/orbit/variants.py): trained variants, the directional baseline, and the
+# evaluation-only rows `orbit_greedy` / `orbit_sampled` (ORBIT's checkpoint of the same seed
+# acting by argmax or by sampling, whatever the preset says: the paper does not say how its
+# interface picks an action, so the tables show both).
 
 EVAL_ONLY_FIELDS = ("greedy",)
 """OrbitConfig fields that change acting, not training: a checkpoint trained under a config that
@@ -255,7 +173,8 @@ def evaluate_action_selection(
     ckpt_dir: Path | None,
     stream: str = "test",
 ) -> dict:
-    """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
+    """An evaluation-only row (`Variant.greedy` set): evaluate ORBIT's saved checkpoint of
+    `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
     if ckpt is None or not ckpt.exists():
         raise FileNotFoundError(
@@ -263,7 +182,7 @@ def evaluate_action_selection(
             f"({ckpt}): run variant 'orbit' for that seed first"
         )
     agent = OrbitAgent.load(ckpt)
-    agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
+    agent.cfg.greedy = get_variant(variant).greedy
     return evaluate_saved(
         agent, domain, user, seed, episodes, stream, evaluated_checkpoint=ckpt.name
     )
@@ -312,18 +231,19 @@ def ablation_cell(
     produces the offline data and is the user at evaluation, with projection seed 0 as in the
     paper. A checkpoint already in ckpt_dir that was trained under the same config
     (reusable_checkpoint) is evaluated instead of retrained."""
+    spec = get_variant(variant)
     user_kind = user_kind or default_user(domain)
     user = make_user(domain, user_kind, 0)
     tags = {"user": user_kind, "preset": preset, "stream": stream}
-    if variant == "directional":
+    if not spec.learned:
         return {**evaluate_directional(domain, user, episodes, seed, stream), **tags}
-    if variant in ACTION_SELECTION_ROWS:
+    if spec.greedy is not None:
         res = evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir, stream)
         return {**res, **tags}
     cfg = make_config(domain, variant, scale, preset)
     cfg.extra["user"] = user_kind
     own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
-    reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
+    reused = reusable_checkpoint(own_ckpt, cfg) if spec.offline_stage else None
     if reused is not None:
         res = evaluate_saved(
             reused, domain, user, seed, episodes, stream, checkpoint_reused=own_ckpt.name
@@ -335,20 +255,17 @@ def ablation_cell(
         )
     data = datasets[seed]
     t0 = time.perf_counter()
-    if variant == "no_pretraining":
+    if not spec.offline_stage:
         agent, curve = online_from_scratch(
             cfg, domain, user, cfg.online_episodes, seed, progress, stream
         )
         extra = {"online_success_last100": float(np.mean([c["success"] for c in curve[-100:]]))}
     else:
-        if variant in ("offline_500", "offline_100"):
-            n = int(variant.split("_")[1])
-            idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
-            data = data.subset(np.sort(idx))
+        data = offline_subset(data, spec, seed)
         log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
         orbit_ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
         shared = None
-        if variant in ENCODER_SHARING and orbit_ckpt is not None and orbit_ckpt.exists():
+        if spec.shares_orbit_encoder and orbit_ckpt is not None and orbit_ckpt.exists():
             shared = OrbitAgent.load(orbit_ckpt)
         agent = pretrain(
             data, cfg, seed, log_path=log, progress=progress, encoder_from=shared, device=device
@@ -403,7 +320,8 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         one = a["n_seeds"] == 1  # a single seed has no spread to show
         sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")
         ln = f"{a['length_mean']:.0f}" + ("" if one else f" ± {a['length_std']:.0f}")
-        lines.append(f"| {ROW_NAMES.get(v, v)} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
+        row = VARIANTS[v].row if v in VARIANTS else v
+        lines.append(f"| {row} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
     return "\n".join(lines) + "\n"
 
 
@@ -427,7 +345,7 @@ def write_ablation_table(
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    order = list(ROW_NAMES)  # the paper's row order, whatever order the cells ran in
+    order = list(VARIANTS)  # the paper's row order, whatever order the cells ran in
     present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
     for v in sorted(
         present | set(variants), key=lambda v: order.index(v) if v in order else len(order)
@@ -437,7 +355,7 @@ def write_ablation_table(
     commands = sorted({c.get("command", "") for cells in rows.values() for c in cells} - {""})
     command = "; ".join(commands) or command
     agg = aggregate(rows)
-    paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
+    paper = paper_table(domain)
     settings = settings or read_settings(out) or {}
     preset = settings.get("preset", "paper")
     steps = {
@@ -480,7 +398,7 @@ def ablation_plan(out: Path, seeds: list[int], variants: list[str]) -> list[tupl
     """The (seed, variant) cells of a sweep not yet on disk (out/cells/<variant>_seed<k>.json),
     in the order the serial sweep runs them: seed by seed, evaluation-only rows (which read
     ORBIT's checkpoint of the same seed) after the variants they depend on."""
-    ordered = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
+    ordered = sorted(variants, key=lambda v: get_variant(v).greedy is not None)
     return [
         (seed, v)
         for seed in seeds
@@ -627,6 +545,10 @@ def run_recorded(
     beta4: float | None = None,
     preset: str = "paper",
     stream: str = "test",
+    target_user: Any | None = None,
+    heldout_user: Any | None = None,
+    target_name: str | None = None,
+    eval_episodes: int = 500,
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
@@ -634,7 +556,11 @@ def run_recorded(
 
     pretrained: skip pretraining and fine-tune this checkpoint (made by an earlier run with the
     same participants, scale and seed: the offline data is rebuilt for the 50/50 batches).
-    beta4: fine-tuning trust-region weight (default: the checkpoint's config)."""
+    beta4: fine-tuning trust-region weight (default: the checkpoint's config).
+    target_user: the person fine-tuned with instead of X2T participant `target` (e.g. a stored
+    study participant, studies/store/replay.py), named `target_name` in the result; then
+    heldout_user is that person's other recording (None: no held-out evaluation).
+    eval_episodes: evaluation episodes of each score (directional, pretrained, fine-tuned)."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
@@ -659,38 +585,45 @@ def run_recorded(
     ft_cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
 
     def score(interface: Any, u: Any) -> dict:
-        return evaluate_interface("nav", interface, u, 500, seed, stream)
+        return evaluate_interface("nav", interface, u, eval_episodes, seed, stream)
 
     def directional_of(u: Any) -> dict:  # that person's own interface, 20 samples per direction
         rng = np.random.default_rng(stream_seed("recorded_calibration", seed, stream))
         return score(DirectionalInterface.calibrate("nav", u, rng, 20), u)
 
-    user = make_user("nav", "recorded", target, session="default")
+    if target_user is None:
+        user = make_user("nav", "recorded", target, session="default")
+        heldout_user = make_user("nav", "recorded", target, session="offline")
+    else:
+        user = target_user
     directional = directional_of(user)
     offline_only = score(agent.as_interface(), user)
     # The online user replays the target's "default" recording, so the evaluations on `user`
     # draw from the gaze samples fine-tuning sees. Their "offline" recording is never used (the
     # target is not among the training people): scores there tell adapting to the person from
     # memorising their samples.
-    heldout_user = make_user("nav", "recorded", target, session="offline")
-    heldout = {
-        "session": "offline",
-        "directional": directional_of(heldout_user),
-        "orbit_pretrained": score(agent.as_interface(), heldout_user),
-    }
+    heldout = None
+    if heldout_user is not None:
+        heldout = {
+            "session": "offline" if target_user is None else heldout_user.describe(),
+            "directional": directional_of(heldout_user),
+            "orbit_pretrained": score(agent.as_interface(), heldout_user),
+        }
     tuner = FineTuner(agent, data, ft_cfg, seed=seed)
     curve = run_online(
         agent, tuner, "nav", user, online_episodes, seed, progress=progress, stream=stream
     )
     tuned = score(tuner.agent.as_interface(), user)
-    heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
+    if heldout is not None:
+        heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
     res = {
         "command": command,
         "scale": scale,
         "preset": agent.cfg.extra.get("preset", preset),
         "stream": stream,
-        "target_participant": target,
+        "target_participant": target if target_user is None else target_name,
+        "target_user": user.describe(),
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,
         "train_participants": train_participants,

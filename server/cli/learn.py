@@ -6,10 +6,11 @@
                    --user ppo|scripted|recorded|store:...
     orbit ablate   --domain nav --scale cpu --seeds 3 --out results/table1 [--preset paper|tuned]
                    [--ray auto|local|ADDRESS]
+    orbit recorded --target 5 --train 0,1,2,3,4,6,7 [--user store:<db-url>#<study>/<code>]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
-Training itself lives in interface/orbit; these commands parse arguments, read the store
-and write result files.
+Training itself lives in interface/orbit; these commands parse arguments (a `store:` user
+is resolved by studies/store/replay.py), read the store and write result files.
 """
 
 from __future__ import annotations
@@ -22,25 +23,6 @@ import time
 from pathlib import Path
 
 import typer
-
-ABLATION_ORDER = [
-    "directional",
-    "bc",
-    "filtered_bc",
-    "vanilla_iql",
-    "orbit",
-    "no_nda",
-    "no_vib",
-    "no_history_encoder",
-    "partial_traj_embedding",
-    "end_to_end_encoder",
-    "offline_500",
-    "offline_100",
-    "no_pretraining",
-    "orbit_greedy",
-    "orbit_sampled",
-]
-
 
 PRESET_HELP = "paper (the appendix's values) | tuned (our deviations, chosen on validation)."
 USER_HELP = (
@@ -83,7 +65,7 @@ def pretrain_cmd(
         ..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."
     ),
     variant: str = typer.Option(
-        "orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."
+        "orbit", help="orbit or a baseline/ablation (see interface/orbit/variants.py)."
     ),
     scale: str = typer.Option(
         "quick",
@@ -96,17 +78,16 @@ def pretrain_cmd(
     device: str = typer.Option("cpu", help=DEVICE_HELP),
 ) -> None:
     """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
-    from interface.orbit import make_config, pretrain
+    from interface.orbit import get_variant, make_config, pretrain
     from interface.orbit.pretrain import resolve_device
+    from interface.orbit.variants import offline_subset
 
     _threads(threads)
     try:
         device = resolve_device(device)  # before reading the store: a bad --device fails fast
         cfg = make_config(domain, variant, scale, preset)
         cfg.extra["command"] = _command_line()
-        data = _load_offline(db, domain)
-        if variant in ("offline_500", "offline_100"):
-            data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
+        data = offline_subset(_load_offline(db, domain), get_variant(variant), seed)
         t0 = time.perf_counter()
         agent = pretrain(
             data,
@@ -166,7 +147,8 @@ def finetune_cmd(
     curve."""
     from interface.orbit import FineTuner, OrbitAgent
     from interface.orbit.agent import CheckpointError
-    from interface.orbit.experiments import evaluate_directional, make_user, run_online, smooth
+    from interface.orbit.experiments import evaluate_directional, run_online, smooth
+    from interface.users import make_user
     from studies.store.replay import is_store_user, store_user
 
     _threads(threads)
@@ -177,7 +159,7 @@ def finetune_cmd(
         if is_store_user(user):  # a study participant's stored gaze (studies/store/replay.py)
             u = store_user(user, domain)
         else:
-            u = make_user(domain, user, participant, gaze_session)
+            u = make_user(domain, user, participant, session=gaze_session)
         cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
         tuner = FineTuner(agent, offline, cfg, seed=seed)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
@@ -254,19 +236,14 @@ def ablate_cmd(
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
+    from interface.orbit.variants import VARIANTS, default_ablation
 
     _threads(threads)
-    # defaults: every nav row (ORBIT's preset samples, so "orbit_sampled" would repeat "orbit");
-    # lander: Table II's two rows, plus sampling (its preset acts greedily)
-    vs = [v for v in variants.split(",") if v] or (
-        [v for v in ABLATION_ORDER if v != "orbit_sampled"]
-        if domain == "nav"
-        else ["directional", "orbit", "orbit_sampled"]
-    )
-    bad = [v for v in vs if v not in ABLATION_ORDER]
+    vs = [v for v in variants.split(",") if v] or default_ablation(domain)
+    bad = [v for v in vs if v not in VARIANTS]
     if bad:
         typer.echo(
-            f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True
+            f"orbit ablate: unknown variants {bad}; expected some of {list(VARIANTS)}", err=True
         )
         raise typer.Exit(2)
     if table_only:
@@ -352,19 +329,47 @@ def recorded_cmd(
     ),
     preset: str = typer.Option("paper", help=PRESET_HELP),
     stream: str = typer.Option("test", help=STREAM_HELP),
+    user: str = typer.Option(
+        None,
+        help="store:<db-url>#<study>/<code>: fine-tune with that study participant's stored gaze "
+        "instead of X2T participant --target.",
+    ),
+    heldout_user: str = typer.Option(
+        None,
+        help="With --user: the same person's other recording (store:...), evaluated but never "
+        "fine-tuned on (default: no held-out evaluation).",
+    ),
+    eval_episodes: int = typer.Option(500, help="Evaluation episodes of each score."),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import run_recorded
+    from studies.store.replay import display_spec, is_store_user, store_user
 
     _threads(threads)
     people = [int(p) for p in train.split(",") if p.strip()]
-    if target in people or not people:
+    if not people or (user is None and target in people):
         typer.echo(
             "orbit recorded: --target must not be among --train (and --train is needed)", err=True
         )
         raise typer.Exit(2)
+    if any(u is not None and not is_store_user(u) for u in (user, heldout_user)) or (
+        heldout_user is not None and user is None
+    ):
+        typer.echo(
+            "orbit recorded: --user and --heldout-user take store:<db-url>#<study>/<code> "
+            "(--heldout-user only with --user)",
+            err=True,
+        )
+        raise typer.Exit(2)
     try:
+        people_kw = {}
+        if user is not None:
+            people_kw = dict(
+                target_user=store_user(user, "nav"),
+                heldout_user=None if heldout_user is None else store_user(heldout_user, "nav"),
+                target_name=display_spec(user),
+            )
         res = run_recorded(
             target,
             people,
@@ -380,19 +385,27 @@ def recorded_cmd(
             beta4=beta4,
             preset=preset,
             stream=stream,
+            eval_episodes=eval_episodes,
+            **people_kw,
         )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
         raise typer.Exit(2) from e
     held = res["target_heldout_session"]
+    who = f"P{target}" if user is None else res["target_participant"]
     typer.echo(
-        f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
+        f"{who}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
         f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
         f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; "
-        f"held-out recording: directional {held['directional']['success_rate']:.3f}, "
-        f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
-        f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f} -> {out}"
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}"
+        + (
+            f"; held-out recording: directional {held['directional']['success_rate']:.3f}, "
+            f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
+            f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f}"
+            if held
+            else ""
+        )
+        + f" -> {out}"
     )
 
 
