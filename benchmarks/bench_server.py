@@ -21,10 +21,19 @@ Measured on the server (all frames of the measurement window, pooled over partic
   ``features_age_at_tick_ms``);
 - ``loop_lag_ms``: how late a 10 ms asyncio sleep wakes up (is the event loop blocked?).
 
-With the most participants, measurement windows alternate between no fine-tuning and ORBIT
-FineTuner updates (n = m = 20 gradient steps each, on the offline data of a small pretrained
-agent) running back to back in the server's own fine-tuning worker, so both kinds of window
-see the same (shared, varying) machine load; each kind is pooled over its windows.
+With the most participants (or at every count, --finetune-at all), measurement windows
+alternate between no fine-tuning and ORBIT FineTuner updates (n = m = 20 gradient steps each,
+on the offline data of a small pretrained agent) running back to back in the server's own
+fine-tuning worker, so both kinds of window see the same (shared, varying) machine load; each
+kind is pooled over its windows.
+
+The capacity curve (results/server/capacity.json and .png):
+
+    .venv/bin/python benchmarks/bench_server.py --participants 1 4 8 16 24 32 \
+        --finetune-at all --out results/server/capacity.json --plot results/server/capacity.png
+
+adds `capacity`: the most participants whose receive-to-action p95 (and frame p95) stayed
+under 25 ms, with and without fine-tuning.
 """
 
 from __future__ import annotations
@@ -48,6 +57,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 TOKEN = "bench-token-0123456789"
 FPS = 15.0
+STOP = threading.Event()
+"""Child: set when the server side writes a line to our stdin (its measurement is done)."""
 
 
 # ---- participants (child) ------------------------------------------------------------------------
@@ -88,10 +99,14 @@ async def participant(url: str, frames: list[bytes], seconds: float, results: li
         while not flags["calibrated"].is_set():
             await send_frame()
         end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
+        while time.perf_counter() < end and not STOP.is_set():
             flags["episode_end"].clear()
             await ws.send(json.dumps({"type": "start"}))
-            while not flags["episode_end"].is_set() and time.perf_counter() < end:
+            while (
+                not flags["episode_end"].is_set()
+                and time.perf_counter() < end
+                and not STOP.is_set()
+            ):
                 await send_frame()
         rtask.cancel()
     results.append(
@@ -108,6 +123,7 @@ def run_participants(urls: list[str], seconds: float) -> None:
 
     gazes = [(-1, 0), (1, 0), (0, -1), (0, 1), (0.5, 0.3)]
     results: list = []
+    threading.Thread(target=lambda: (sys.stdin.readline(), STOP.set()), daemon=True).start()
 
     async def main():
         tasks = []
@@ -180,6 +196,14 @@ def main() -> None:
     ap.add_argument(
         "--finetune-priority", default="idle", help='"idle" (SCHED_IDLE) or a nice value'
     )
+    ap.add_argument(
+        "--finetune-at",
+        choices=("max", "all"),
+        default="max",
+        help="alternate fine-tuning windows at the largest participant count only, or at all",
+    )
+    ap.add_argument("--budget-ms", type=float, default=25.0, help="p95 budget for `capacity`")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of p95 against participants")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "server" / "bench.json")
     a = ap.parse_args()
     if a.participants == ["child"]:
@@ -227,8 +251,10 @@ def main() -> None:
     loop = loop_holder["loop"]
     lag = LoopLag()
     asyncio.run_coroutine_threadsafe(lag.run(), loop)
-    api = httpx.Client(
-        base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"}
+    api = httpx.Client(  # a long timeout: on a loaded machine creating a study took > 5 s
+        base_url=f"http://127.0.0.1:{port}",
+        headers={"Authorization": f"Bearer {TOKEN}"},
+        timeout=60.0,
     )
     proto = {
         "name": "bench",
@@ -286,14 +312,29 @@ def main() -> None:
             if a.client_nice and Path("/usr/bin/nice").exists()
             else []
         )
+        t_child = time.time()
         child = subprocess.Popen(
-            [*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total)],
+            [*nice, sys.executable, __file__, "--child", json.dumps(urls), str(total + 240)],
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
             env={**os.environ, "OMP_NUM_THREADS": "1"},
         )
         time.sleep(warm)
-        sessions = [app.state.registry.get(p["participant_id"]) for p in links]
+        # on a loaded machine the (niced) clients may take longer than `warm` to connect and
+        # calibrate: wait until every participant is in an episode (the child's run is timed
+        # from its own start, so it is given that extra time too)
+        deadline = time.time() + 240
+        while True:
+            sessions = [app.state.registry.get(p["participant_id"]) for p in links]
+            if all(s is not None and s.episode is not None for s in sessions):
+                break
+            if time.time() > deadline:  # the machine cannot even start them: a count not held
+                child.communicate("stop\n", timeout=300)
+                print(json.dumps({"participants": n, "not_started_in_s": 240}), flush=True)
+                return []
+            time.sleep(0.25)
+        waited = time.time() - t_child
         pooled = {
             k: {
                 "frame": [],
@@ -329,6 +370,7 @@ def main() -> None:
                 s.action_ms.clear()
             lag.lags.clear()
             received0 = sum(s.intake.stats.received for s in sessions)
+            cpu0 = time.process_time()  # CPU of every thread of this (the server's) process
             t_end = time.time() + a.seconds
             while time.time() < t_end:  # how old are the newest features when a tick could use them
                 for s in sessions:
@@ -341,11 +383,12 @@ def main() -> None:
             P["r2a"] += [x for s in sessions for x in list(s.action_ms)]
             P["lag"] += list(lag.lags)
             P["received"] += sum(s.intake.stats.received for s in sessions) - received0
+            P["cpu_s"] = P.get("cpu_s", 0.0) + time.process_time() - cpu0
             stop.set()
             if ft_on:
                 ft_thread.join(60)
             time.sleep(1.0)
-        out, _ = child.communicate(timeout=300)
+        out, _ = child.communicate("stop\n", timeout=300)  # the windows are done: stop
         clients = json.loads(out.strip().splitlines()[-1])
         drops = sum(s.intake.stats.dropped for s in sessions)
         results = []
@@ -358,6 +401,10 @@ def main() -> None:
                 "measured_s": window,
                 "frames": len(P["frame"]),
                 "frames_per_s_per_participant": round(P["received"] / window / n, 2),
+                # load-independent cost: server CPU per received frame (frames, ticks, the
+                # event loop and the store), and how many cores it kept busy
+                "server_cpu_ms_per_frame": round(1000 * P["cpu_s"] / max(P["received"], 1), 3),
+                "server_cores_busy": round(P["cpu_s"] / window, 3),
                 "frame_ms_p50": pct(P["frame"], 50),
                 "frame_ms_p95": pct(P["frame"], 95),
                 "tick_ms_p50": pct(P["tick"], 50),
@@ -369,6 +416,7 @@ def main() -> None:
                 "loop_lag_ms_p50": pct(P["lag"], 50),
                 "loop_lag_ms_p95": pct(P["lag"], 95),
                 "dropped_frames_whole_run": drops,
+                "clients_start_s": round(waited, 1),
                 "client_rtt_ms_p95_mean_whole_run": round(
                     float(np.mean([c["client_rtt_p95_ms"] for c in clients])), 2
                 ),
@@ -381,12 +429,24 @@ def main() -> None:
         return results
 
     results = []
+    not_started = []
     for n in a.participants:
-        results += scenario(n, a.rounds, with_finetune=(n == max(a.participants)))
-    base = next(
-        r for r in results if r["participants"] == max(a.participants) and not r["finetune_running"]
-    )
-    ft = next(r for r in results if r["finetune_running"])
+        ft_here = a.finetune_at == "all" or n == max(a.participants)
+        rows = scenario(n, a.rounds, with_finetune=ft_here)
+        print(f"load average {os.getloadavg()}", flush=True)
+        if not rows:  # more participants will not start either
+            not_started = [m for m in a.participants if m >= n]
+            break
+        results += rows
+        partial = a.out.with_suffix(".partial.json")
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps(results, indent=2) + "\n")  # kept if a later count fails
+    # the targets compare the largest count that has both kinds of window (with --finetune-at
+    # max and that count not started, no fine-tuning row exists: compare the base with itself)
+    with_ft = [r["participants"] for r in results if r["finetune_running"]]
+    most = max(with_ft or [r["participants"] for r in results])
+    base = next(r for r in results if r["participants"] == most and not r["finetune_running"])
+    ft = next((r for r in results if r["finetune_running"] and r["participants"] == most), base)
     summary = {
         "command": "OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_server.py "
         + " ".join(sys.argv[1:]),
@@ -424,10 +484,95 @@ def main() -> None:
             ),
         },
     }
+    summary["capacity"] = capacity(results, a.budget_ms)
+    summary["capacity"]["counts_not_started_within_240_s"] = not_started
+    summary["capacity"]["cpu_bound_participants_by_count_measured_at"] = cpu_bound_participants(
+        results, os.cpu_count() or 1
+    )
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(summary, indent=2) + "\n")
+    a.out.with_suffix(".partial.json").unlink(missing_ok=True)
     print(json.dumps(summary["targets"], indent=2))
+    print(json.dumps(summary["capacity"], indent=2))
+    if a.plot:
+        plot_capacity(summary, a.budget_ms, a.plot)
     server.should_exit = True
+
+
+def cpu_bound_participants(results: list[dict], cores: int, fps: float = FPS) -> dict:
+    """What the CPU alone allows: cores / (server CPU per frame x fps), from the measured cost
+    per frame at each count (an upper bound: it assumes the cores are the server's alone and
+    ignores queueing, which is what makes a p95 grow before the cores are full)."""
+    out = {}
+    for r in results:
+        if r["finetune_running"] or not r["server_cpu_ms_per_frame"]:
+            continue
+        out[r["participants"]] = round(cores / (r["server_cpu_ms_per_frame"] / 1000 * fps), 1)
+    return out
+
+
+def capacity(results: list[dict], budget_ms: float) -> dict:
+    """The most participants held under budget_ms at p95, with and without fine-tuning: every
+    count up to it must be under budget too (a curve that dips back under is not capacity)."""
+    out: dict = {"budget_ms": budget_ms}
+    for ft_on in (False, True):
+        rows = sorted(
+            (r for r in results if r["finetune_running"] is ft_on), key=lambda r: r["participants"]
+        )
+        if not rows:
+            continue
+        key = "with_finetune" if ft_on else "without_finetune"
+        for metric in ("receive_to_action_ms_p95", "frame_ms_p95", "tick_ms_p95"):
+            held = 0
+            for r in rows:
+                if r[metric] is None or r[metric] >= budget_ms:
+                    break
+                held = r["participants"]
+            out.setdefault(key, {})[f"participants_under_budget_by_{metric}"] = held
+        out[key]["counts_measured"] = [r["participants"] for r in rows]
+    return out
+
+
+def plot_capacity(summary: dict, budget_ms: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4))
+    styles = {False: "-", True: "--"}
+    for ft_on in (False, True):
+        rows = sorted(
+            (r for r in summary["scenarios"] if r["finetune_running"] is ft_on),
+            key=lambda r: r["participants"],
+        )
+        if not rows:
+            continue
+        n = [r["participants"] for r in rows]
+        tag = "fine-tuning running" if ft_on else "no fine-tuning"
+        for metric, colour in (
+            ("receive_to_action_ms_p95", "C0"),
+            ("frame_ms_p95", "C1"),
+            ("tick_ms_p95", "C2"),
+        ):
+            label = f"{metric.replace('_ms_p95', '').replace('_', ' ')} p95, {tag}"
+            ax.plot(
+                n, [r[metric] for r in rows], styles[ft_on], color=colour, marker="o", label=label
+            )
+    ax.axhline(budget_ms, color="k", lw=0.8, ls=":", label=f"{budget_ms:g} ms budget")
+    load = summary["machine"]["loadavg_at_end"]
+    ax.set_xlabel(f"participants streaming at {FPS:g} fps")
+    ax.set_ylabel("server time, ms (p95)")
+    ax.set_yscale("log")
+    ax.set_title(
+        f"One {summary['machine']['cpus']}-core server, shared machine (load {load[0]:.1f} at end)",
+        fontsize=9,
+    )
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

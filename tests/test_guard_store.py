@@ -24,7 +24,7 @@ from server.live.finetune import TrainerCore
 from server.live.records import StudyRecords
 from server.monitor.app import guard_markdown
 from server.settings import Settings
-from server.store import EpisodeStore, StoreError
+from studies.store import EpisodeStore, StoreError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "guard_nav_agent.pt"
 

@@ -15,7 +15,7 @@ from interface.orbit.experiments import (
     leave_one_out_summary,
 )
 from server.cli import app
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 TINY = [
     "recorded",

@@ -29,7 +29,7 @@ from interface.users.command_model import CommandModelConfig
 from interface.users.simulated import SimulatedUser
 from server.app import create_app
 from server.settings import Settings
-from server.store import EpisodeStore
+from studies.store import EpisodeStore
 
 torch.set_num_threads(1)
 TOKEN = "test-token-0123456789"
@@ -384,7 +384,11 @@ def test_no_face_pauses_the_agent_and_logs_no_steps(tmp_path, jpegs):
             ws.send_json({"type": "start"})
             part.until("episode_start")
             paused = part.stream_until("paused", lambda: "none")
-            assert "face" in paused["reason"]
+            if "face" not in paused["reason"]:  # under load the stale timer can fire first
+                assert paused["reason"] == "waiting for camera frames", paused
+                part.frame("none")  # the no-face frame then tells the real cause
+                paused = part.until("paused")
+            assert "face" in paused["reason"], paused
             n_states = sum(m["type"] == "state" for m in part.log)
             time.sleep(0.3)
             part.frame("none")
@@ -406,7 +410,9 @@ def test_auth_token_and_participant_links(tmp_path):
             ).status_code
             == 401
         )
-        assert client.get(f"/api/studies?token={TOKEN}").status_code == 200
+        # a token in the URL is refused (it would land in logs; issue 15 item 4)
+        assert client.get(f"/api/studies?token={TOKEN}").status_code == 401
+        assert client.get("/api/studies", headers=AUTH).status_code == 200
         p = register(client, tiny_protocol())
         # the participant secret is no experimenter token
         assert (

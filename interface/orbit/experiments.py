@@ -1,7 +1,9 @@
 """The paper's simulation experiments: offline data, evaluation, fine-tuning curves, Table I/II.
 
-Everything here composes the foundation's rollout/users/directional code with ORBIT; the
-CLI (server/cli/learn.py) only parses arguments and writes files.
+Everything here composes the foundation's rollout/users/directional code with ORBIT: users
+from interface/users/factory.py, the offline data from interface/collection.py, variants
+from interface/orbit/variants.py. The CLI (server/cli/learn.py) only parses arguments and
+prints.
 """
 
 from __future__ import annotations
@@ -16,99 +18,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from interface.dataset import TrajectoryDataset
+from interface.collection import collect_offline  # re-exported: scripts import it from here
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
 from interface.orbit.guard import GuardConfig
 from interface.orbit.pretrain import pretrain
-from interface.streams import offline_seed, stream_seed
-
-PAPER_TABLE_I: dict[str, tuple[float, float, float, float]] = {
-    # variant: (success mean, success std, length mean, length std), Table I
-    "directional": (79.9, 5.8, 98, 8),
-    "bc": (72.5, 0.3, 117, 1),
-    "filtered_bc": (90.0, 0.2, 95, 1),
-    "vanilla_iql": (28.5, 0.3, 147, 1),
-    "orbit": (95.2, 1.0, 66, 2),
-    "no_nda": (29.7, 1.3, 146, 2),
-    "no_vib": (35.9, 3.9, 139, 4),
-    "no_history_encoder": (68.9, 1.9, 95, 4),
-    "partial_traj_embedding": (66.9, 3.8, 106, 4),
-    "end_to_end_encoder": (27.9, 0.6, 148, 1),
-    "offline_500": (89.5, 2.1, 77, 3),
-    "offline_100": (69.3, 11.7, 103, 11),
-    "no_pretraining": (17.9, 0.3, 176, 1),
-}
-ROW_NAMES = {
-    "directional": "Directional Interface (Baseline)",
-    "bc": "Behavior Cloning (Baseline) (Q1)",
-    "filtered_bc": "Filtered Behavior Cloning (Baseline) (Q2)",
-    "vanilla_iql": "Vanilla IQL (Baseline) (Q3)",
-    "orbit": "**ORBIT (Ours)**",
-    "orbit_greedy": "ORBIT, greedy actions (same checkpoint)",
-    "orbit_sampled": "ORBIT, sampled actions (same checkpoint)",
-    "no_nda": "ORBIT w/o NDA (Q4)",
-    "no_vib": "ORBIT w/o VIB (Q5)",
-    "no_history_encoder": "ORBIT w/o Separate History Encoder (Q6)",
-    "partial_traj_embedding": "ORBIT w/ Partial Trajectory Embedding (Q7)",
-    "end_to_end_encoder": "ORBIT w/ End-to-End Trajectory Encoder (Q8)",
-    "offline_500": "ORBIT w/ 500 Offline Trajectories (Q9)",
-    "offline_100": "ORBIT w/ 100 Offline Trajectories (Q9)",
-    "no_pretraining": "ORBIT w/o Offline Pre-Training (Q10)",
-}
-PAPER_TABLE_II_LANDER = {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
+from interface.orbit.variants import VARIANTS, get_variant, offline_subset, paper_table
+from interface.streams import stream_seed
+from interface.users.factory import USERS, default_user, make_user  # noqa: F401 (re-exported)
 
 OFFLINE_INTERFACES = {"nav": 10, "lander": 20, "pushing": 12}
 """Directional interfaces used for the offline data (paper App. C), 100 episodes each."""
-
-
-USERS = ("ppo", "scripted", "recorded")
-"""Users an experiment can run with: the paper's PPO simulated user, the scripted simulated
-user, or a recorded X2T participant. "simulated" is read as "scripted" (its old meaning)."""
-
-
-def default_user(domain: str) -> str:
-    """The paper's PPO simulated user where a trained one ships (interface/users/ppo_policies/),
-    else the scripted one (pushing has no PPO user in the paper)."""
-    from interface.users.ppo import PAPER_PPO, policy_path
-
-    return "ppo" if domain in PAPER_PPO and policy_path(domain).is_file() else "scripted"
-
-
-def make_user(domain: str, user: str | None = None, participant: int = 0, session: str = "default"):
-    """A simulated user (projection seed = participant) or a recorded X2T participant.
-
-    user: "ppo" | "scripted" | "recorded" (None: default_user(domain))."""
-    from interface.users import RecordedGazeUser
-    from interface.users.simulated import make_simulated_user, simulated_intent
-
-    user = default_user(domain) if user is None else user
-    intent = simulated_intent(user)
-    if intent is not None:
-        return make_simulated_user(domain, intent, projection_seed=participant)
-    if user == "recorded":
-        return RecordedGazeUser(domain, participant, session=session)
-    raise ValueError(f"user must be one of {USERS}, got {user!r}")
-
-
-def collect_offline(
-    domain: str, users: list[Any], n_interfaces: int, episodes_per: int, seed: int
-) -> TrajectoryDataset:
-    """The paper's offline data: n_interfaces directional interfaces (seed + i), episodes_per each.
-
-    Same recipe as `orbit collect` (which writes to the store); here straight to memory for
-    the experiments that need a fresh dataset per seed."""
-    from interface.directional import DirectionalInterface
-    from interface.rollout import rollout
-
-    eps = []
-    for i in range(n_interfaces):
-        rng = np.random.default_rng(offline_seed(seed, i))
-        user = users[i % len(users)]
-        di = DirectionalInterface.calibrate(domain, user, rng)
-        eps += rollout(domain, di, user, episodes_per, rng, meta={"seed": offline_seed(seed, i)})
-    return TrajectoryDataset.from_episodes(eps, t_max=200)
+OFFLINE_EPISODES_PER_INTERFACE = 100
+"""Episodes per directional interface in the paper's offline data (App. C)."""
 
 
 def evaluate_interface(
@@ -226,13 +149,10 @@ def smooth(xs: list[float], window: int = 20) -> list[float]:
 
 
 # ---------------------------------------------------------------- Table I
-ENCODER_SHARING = ("no_history_encoder", "partial_traj_embedding")
-"""Variants whose stage 1 is ORBIT's exactly: they reuse ORBIT's trained e_phi of the same seed."""
-
-ACTION_SELECTION_ROWS = {"orbit_greedy": True, "orbit_sampled": False}
-"""Evaluation-only rows: ORBIT's checkpoint of the same seed acting by argmax (True) or by
-sampling (False), whatever the domain preset says. The paper does not say how its interface
-picks an action, so the tables show both."""
+# The rows (interface/orbit/variants.py): trained variants, the directional baseline, and the
+# evaluation-only rows `orbit_greedy` / `orbit_sampled` (ORBIT's checkpoint of the same seed
+# acting by argmax or by sampling, whatever the preset says: the paper does not say how its
+# interface picks an action, so the tables show both).
 
 EVAL_ONLY_FIELDS = ("greedy",)
 """OrbitConfig fields that change acting, not training: a checkpoint trained under a config that
@@ -266,7 +186,8 @@ def evaluate_action_selection(
     ckpt_dir: Path | None,
     stream: str = "test",
 ) -> dict:
-    """An ACTION_SELECTION_ROWS row: evaluate ORBIT's saved checkpoint of `seed` (no training)."""
+    """An evaluation-only row (`Variant.greedy` set): evaluate ORBIT's saved checkpoint of
+    `seed` (no training)."""
     ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
     if ckpt is None or not ckpt.exists():
         raise FileNotFoundError(
@@ -274,7 +195,7 @@ def evaluate_action_selection(
             f"({ckpt}): run variant 'orbit' for that seed first"
         )
     agent = OrbitAgent.load(ckpt)
-    agent.cfg.greedy = ACTION_SELECTION_ROWS[variant]
+    agent.cfg.greedy = get_variant(variant).greedy
     return evaluate_saved(
         agent, domain, user, seed, episodes, stream, evaluated_checkpoint=ckpt.name
     )
@@ -314,6 +235,8 @@ def ablation_cell(
     preset: str = "paper",
     user_kind: str | None = None,
     stream: str = "test",
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+    device: str = "cpu",
 ) -> dict:
     """Train one (variant, seed) and evaluate it on `episodes` simulated episodes of `stream`.
 
@@ -321,43 +244,45 @@ def ablation_cell(
     produces the offline data and is the user at evaluation, with projection seed 0 as in the
     paper. A checkpoint already in ckpt_dir that was trained under the same config
     (reusable_checkpoint) is evaluated instead of retrained."""
+    spec = get_variant(variant)
     user_kind = user_kind or default_user(domain)
     user = make_user(domain, user_kind, 0)
     tags = {"user": user_kind, "preset": preset, "stream": stream}
-    if variant == "directional":
+    if not spec.learned:
         return {**evaluate_directional(domain, user, episodes, seed, stream), **tags}
-    if variant in ACTION_SELECTION_ROWS:
+    if spec.greedy is not None:
         res = evaluate_action_selection(variant, domain, user, seed, episodes, ckpt_dir, stream)
         return {**res, **tags}
     cfg = make_config(domain, variant, scale, preset)
     cfg.extra["user"] = user_kind
     own_ckpt = ckpt_dir / f"{variant}_seed{seed}.pt" if ckpt_dir else None
-    reused = reusable_checkpoint(own_ckpt, cfg) if variant != "no_pretraining" else None
+    reused = reusable_checkpoint(own_ckpt, cfg) if spec.offline_stage else None
     if reused is not None:
         res = evaluate_saved(
             reused, domain, user, seed, episodes, stream, checkpoint_reused=own_ckpt.name
         )
         return {**res, **tags}
     if seed not in datasets:
-        datasets[seed] = collect_offline(domain, [user], OFFLINE_INTERFACES[domain], 100, seed)
+        datasets[seed] = collect_offline(
+            domain, [user], OFFLINE_INTERFACES[domain], offline_episodes, seed
+        )
     data = datasets[seed]
     t0 = time.perf_counter()
-    if variant == "no_pretraining":
+    if not spec.offline_stage:
         agent, curve = online_from_scratch(
             cfg, domain, user, cfg.online_episodes, seed, progress, stream
         )
         extra = {"online_success_last100": float(np.mean([c["success"] for c in curve[-100:]]))}
     else:
-        if variant in ("offline_500", "offline_100"):
-            n = int(variant.split("_")[1])
-            idx = np.random.default_rng(seed).choice(data.n_episodes, n, replace=False)
-            data = data.subset(np.sort(idx))
+        data = offline_subset(data, spec, seed)
         log = (log_dir / f"{variant}_seed{seed}.jsonl") if log_dir else None
         orbit_ckpt = ckpt_dir / f"orbit_seed{seed}.pt" if ckpt_dir else None
         shared = None
-        if variant in ENCODER_SHARING and orbit_ckpt is not None and orbit_ckpt.exists():
+        if spec.shares_orbit_encoder and orbit_ckpt is not None and orbit_ckpt.exists():
             shared = OrbitAgent.load(orbit_ckpt)
-        agent = pretrain(data, cfg, seed, log_path=log, progress=progress, encoder_from=shared)
+        agent = pretrain(
+            data, cfg, seed, log_path=log, progress=progress, encoder_from=shared, device=device
+        )
         extra = {"encoder_shared_with_orbit": shared is not None}
     if own_ckpt is not None:
         agent.meta.update(variant=variant, scale=scale)
@@ -408,7 +333,8 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         one = a["n_seeds"] == 1  # a single seed has no spread to show
         sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")
         ln = f"{a['length_mean']:.0f}" + ("" if one else f" ± {a['length_std']:.0f}")
-        lines.append(f"| {ROW_NAMES.get(v, v)} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
+        row = VARIANTS[v].row if v in VARIANTS else v
+        lines.append(f"| {row} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
     return "\n".join(lines) + "\n"
 
 
@@ -432,7 +358,7 @@ def write_ablation_table(
     Several `orbit ablate` processes (e.g. one per seed) may share `out`: each cell is its own
     file, and the table is rebuilt from all of them after every cell."""
     rows: dict[str, list[dict]] = {}
-    order = list(ROW_NAMES)  # the paper's row order, whatever order the cells ran in
+    order = list(VARIANTS)  # the paper's row order, whatever order the cells ran in
     present = {f.name.rsplit("_seed", 1)[0] for f in (out / "cells").glob("*_seed*.json")}
     for v in sorted(
         present | set(variants), key=lambda v: order.index(v) if v in order else len(order)
@@ -442,7 +368,7 @@ def write_ablation_table(
     commands = sorted({c.get("command", "") for cells in rows.values() for c in cells} - {""})
     command = "; ".join(commands) or command
     agg = aggregate(rows)
-    paper = PAPER_TABLE_I if domain == "nav" else {k: v for k, v in PAPER_TABLE_II_LANDER.items()}
+    paper = paper_table(domain)
     settings = settings or read_settings(out) or {}
     preset = settings.get("preset", "paper")
     steps = {
@@ -481,6 +407,48 @@ def write_ablation_table(
     return result
 
 
+def ablation_plan(out: Path, seeds: list[int], variants: list[str]) -> list[tuple[int, str]]:
+    """The (seed, variant) cells of a sweep not yet on disk (out/cells/<variant>_seed<k>.json),
+    in the order the serial sweep runs them: seed by seed, evaluation-only rows (which read
+    ORBIT's checkpoint of the same seed) after the variants they depend on."""
+    ordered = sorted(variants, key=lambda v: get_variant(v).greedy is not None)
+    return [
+        (seed, v)
+        for seed in seeds
+        for v in ordered
+        if not (out / "cells" / f"{v}_seed{seed}.json").exists()
+    ]
+
+
+def sweep_settings(
+    domain: str,
+    scale: str,
+    preset: str,
+    user_kind: str | None,
+    stream: str,
+    episodes: int,
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+) -> dict:
+    """What one ablation folder pins (out/settings.json). The offline episodes per interface
+    appear only when they differ from the paper's 100, so folders made before the option
+    existed still match."""
+    settings = {
+        "domain": domain,
+        "scale": scale,
+        "preset": preset,
+        "user": user_kind or default_user(domain),
+        "stream": stream,
+        "episodes": episodes,
+    }
+    if offline_episodes != OFFLINE_EPISODES_PER_INTERFACE:
+        settings["offline_episodes_per_interface"] = offline_episodes
+    return settings
+
+
+CellReport = Callable[[int, int, int, str, dict], None]
+"""Progress callback: (cells finished, cells in this run, seed, variant, the cell's result)."""
+
+
 def run_ablation(
     domain: str,
     scale: str,
@@ -493,50 +461,62 @@ def run_ablation(
     preset: str = "paper",
     user_kind: str | None = None,
     stream: str = "test",
+    offline_episodes: int = OFFLINE_EPISODES_PER_INTERFACE,
+    ray_address: str | None = None,
+    threads: int = 1,
+    report: CellReport | None = None,
+    device: str = "cpu",
 ) -> dict:
     """Table I (nav) or Table II's lander column: every variant x seed -> JSON + Markdown.
 
     Each finished cell is written to out/cells/<variant>_seed<k>.json at once, so an
     interrupted run keeps what it finished, and a rerun skips finished cells. One folder holds
     one setting (domain, scale, preset, user, stream, episodes: out/settings.json); a run with
-    another setting is refused rather than mixed into the table."""
-    settings = {
-        "domain": domain,
-        "scale": scale,
-        "preset": preset,
-        "user": user_kind or default_user(domain),
-        "stream": stream,
-        "episodes": episodes,
-    }
+    another setting is refused rather than mixed into the table.
+
+    ray_address: run each cell as a Ray task (interface/orbit/cluster.py) instead of one after
+    the other here: "auto" (a running cluster, or the Ray this process already started),
+    "local" (start one on this machine) or a cluster address. The cells, checkpoints and logs
+    are the same files either way; on a cluster `out` must be a folder every node sees.
+    threads: torch threads per Ray task (the serial run uses the caller's setting).
+    device: where the offline stages train (pretrain's `device`; Q10's online run stays on the
+    CPU). With Ray, "cuda" asks one GPU per task."""
+    settings = sweep_settings(domain, scale, preset, user_kind, stream, episodes, offline_episodes)
     check_settings(out, settings)
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    datasets: dict = {}
+    plan = ablation_plan(out, seeds, variants)
     result: dict = {}
-    # evaluation-only rows read ORBIT's checkpoint of the same seed, so they run after it
-    variants = sorted(variants, key=lambda v: v in ACTION_SELECTION_ROWS)
-    for seed in seeds:
-        for v in variants:
-            cell_path = out / "cells" / f"{v}_seed{seed}.json"
-            if cell_path.exists():
-                continue
-            cell = ablation_cell(
-                v,
-                domain,
-                scale,
-                seed,
-                episodes,
-                out / "logs",
-                progress,
-                datasets,
-                ckpt_dir=out / "ckpt",
-                preset=preset,
-                user_kind=settings["user"],
-                stream=stream,
-            )
-            cell.update(seed=seed, command=command)
-            _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
-            _write_atomic(cell_path, json.dumps(cell, indent=2) + "\n")
-            result = write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+
+    def finished(k: int, seed: int, v: str, cell: dict) -> None:
+        nonlocal result
+        cell.update(seed=seed, command=command)
+        _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
+        _write_atomic(out / "cells" / f"{v}_seed{seed}.json", json.dumps(cell, indent=2) + "\n")
+        result = write_ablation_table(out, domain, scale, variants, episodes, command, settings)
+        if report is not None:
+            report(k, len(plan), seed, v, cell)
+
+    cell_kwargs = dict(
+        domain=domain,
+        scale=scale,
+        episodes=episodes,
+        log_dir=out / "logs",
+        progress=progress,
+        ckpt_dir=out / "ckpt",
+        preset=preset,
+        user_kind=settings["user"],
+        stream=stream,
+        offline_episodes=offline_episodes,
+        device=device,
+    )
+    if ray_address is not None:
+        from interface.orbit.cluster import run_cells_on_ray
+
+        run_cells_on_ray(plan, cell_kwargs, ray_address, threads, finished)
+    else:
+        datasets: dict = {}
+        for k, (seed, v) in enumerate(plan, 1):
+            finished(k, seed, v, ablation_cell(v, seed=seed, datasets=datasets, **cell_kwargs))
     return result or write_ablation_table(out, domain, scale, variants, episodes, command, settings)
 
 
@@ -581,6 +561,9 @@ def run_recorded(
     guard: GuardConfig | None = None,
     config_overrides: dict | None = None,
     trust_region_form: str | None = None,
+    target_user: Any | None = None,
+    heldout_user: Any | None = None,
+    target_name: str | None = None,
     eval_episodes: int = 500,
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
@@ -593,7 +576,11 @@ def run_recorded(
     checkpoint's config).
     guard: fine-tune under the guard (interface/orbit/guard.py); its swaps are in the result.
     config_overrides: OrbitConfig fields set on top of scale and preset for pretraining (e.g.
-    fewer steps than the scale's)."""
+    fewer steps than the scale's).
+    target_user: the person fine-tuned with instead of X2T participant `target` (e.g. a stored
+    study participant, studies/store/replay.py), named `target_name` in the result; then
+    heldout_user is that person's other recording (None: no held-out evaluation).
+    eval_episodes: evaluation episodes of each score (directional, pretrained, fine-tuned)."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
@@ -626,32 +613,39 @@ def run_recorded(
         rng = np.random.default_rng(stream_seed("recorded_calibration", seed, stream))
         return score(DirectionalInterface.calibrate("nav", u, rng, 20), u)
 
-    user = make_user("nav", "recorded", target, session="default")
+    if target_user is None:
+        user = make_user("nav", "recorded", target, session="default")
+        heldout_user = make_user("nav", "recorded", target, session="offline")
+    else:
+        user = target_user
     directional = directional_of(user)
     offline_only = score(agent.as_interface(), user)
     # The online user replays the target's "default" recording, so the evaluations on `user`
     # draw from the gaze samples fine-tuning sees. Their "offline" recording is never used (the
     # target is not among the training people): scores there tell adapting to the person from
     # memorising their samples.
-    heldout_user = make_user("nav", "recorded", target, session="offline")
-    heldout = {
-        "session": "offline",
-        "directional": directional_of(heldout_user),
-        "orbit_pretrained": score(agent.as_interface(), heldout_user),
-    }
+    heldout = None
+    if heldout_user is not None:
+        heldout = {
+            "session": "offline" if target_user is None else heldout_user.describe(),
+            "directional": directional_of(heldout_user),
+            "orbit_pretrained": score(agent.as_interface(), heldout_user),
+        }
     tuner = FineTuner(agent, data, ft_cfg, seed=seed, guard=guard)
     curve = run_online(
         agent, tuner, "nav", user, online_episodes, seed, progress=progress, stream=stream
     )
     tuned = score(tuner.agent.as_interface(), user)
-    heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
+    if heldout is not None:
+        heldout["orbit_finetuned"] = score(tuner.agent.as_interface(), heldout_user)
     succ = [c["success"] for c in curve]
     res = {
         "command": command,
         "scale": scale,
         "preset": agent.cfg.extra.get("preset", preset),
         "stream": stream,
-        "target_participant": target,
+        "target_participant": target if target_user is None else target_name,
+        "target_user": user.describe(),
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,
         "trust_region_form": ft_cfg.trust_region_form,

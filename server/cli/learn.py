@@ -5,10 +5,12 @@
     orbit finetune --ckpt runs/orbit.pt --db runs/offline.db --episodes 200
                    --user ppo|scripted|recorded|store:...
     orbit ablate   --domain nav --scale cpu --seeds 3 --out results/table1 [--preset paper|tuned]
+                   [--ray auto|local|ADDRESS]
+    orbit recorded --target 5 --train 0,1,2,3,4,6,7 [--user store:<db-url>#<study>/<code>]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
 
-Training itself lives in interface/orbit; these commands parse arguments, read the store
-and write result files.
+Training itself lives in interface/orbit; these commands parse arguments (a `store:` user
+is resolved by studies/store/replay.py), read the store and write result files.
 """
 
 from __future__ import annotations
@@ -22,31 +24,13 @@ from pathlib import Path
 
 import typer
 
-ABLATION_ORDER = [
-    "directional",
-    "bc",
-    "filtered_bc",
-    "vanilla_iql",
-    "orbit",
-    "no_nda",
-    "no_vib",
-    "no_history_encoder",
-    "partial_traj_embedding",
-    "end_to_end_encoder",
-    "offline_500",
-    "offline_100",
-    "no_pretraining",
-    "orbit_greedy",
-    "orbit_sampled",
-]
-
-
 PRESET_HELP = "paper (the appendix's values) | tuned (our deviations, chosen on validation)."
 USER_HELP = (
     "ppo (the paper's simulated user) | scripted | recorded | store:<db-url>#<study>/<code> "
     "(default: ppo where the domain has one)."
 )
 STREAM_HELP = "test (reported numbers) | validation (for choices): interface/streams.py."
+DEVICE_HELP = "auto (cuda when torch sees a GPU) | cpu | cuda: where the offline stages train."
 
 
 def _threads(n: int) -> None:
@@ -66,7 +50,7 @@ FORM_HELP = "Trust-region form (losses.TRUST_REGION_FORMS; default: the checkpoi
 def _log_guard_events(db: str, kind: str, label: str, events: list[dict], meta: dict) -> int:
     """The guard's events of one offline fine-tuning run -> policy_events rows of a store (one
     session, phase "finetune", for the run). Returns how many were written."""
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore(db) as store:
         pid = store.get_or_add_participant(kind, label)
@@ -93,7 +77,7 @@ def _command_line() -> str:
 
 
 def _load_offline(db: str, domain: str, participants: list[int] | None = None):
-    from server.store import EpisodeStore
+    from studies.store import EpisodeStore
 
     with EpisodeStore(db) as store:
         kw = {}
@@ -114,7 +98,7 @@ def pretrain_cmd(
         ..., help="Checkpoint path to write (a .jsonl loss log goes beside it)."
     ),
     variant: str = typer.Option(
-        "orbit", help="orbit or a baseline/ablation (see interface/orbit/config.py)."
+        "orbit", help="orbit or a baseline/ablation (see interface/orbit/variants.py)."
     ),
     scale: str = typer.Option(
         "quick",
@@ -124,20 +108,27 @@ def pretrain_cmd(
     threads: int = typer.Option(1, help="torch CPU threads."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     preset: str = typer.Option("paper", help=PRESET_HELP),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
 ) -> None:
     """Offline pretraining (Alg. 1 lines 1-3) from the episode store -> checkpoint."""
-    from interface.orbit import make_config, pretrain
+    from interface.orbit import get_variant, make_config, pretrain
+    from interface.orbit.pretrain import resolve_device
+    from interface.orbit.variants import offline_subset
 
     _threads(threads)
     try:
+        device = resolve_device(device)  # before reading the store: a bad --device fails fast
         cfg = make_config(domain, variant, scale, preset)
         cfg.extra["command"] = _command_line()
-        data = _load_offline(db, domain)
-        if variant in ("offline_500", "offline_100"):
-            data = data.subset(range(min(data.n_episodes, int(variant.split("_")[1]))))
+        data = offline_subset(_load_offline(db, domain), get_variant(variant), seed)
         t0 = time.perf_counter()
         agent = pretrain(
-            data, cfg, seed, log_path=out.with_suffix(".jsonl"), progress=sys.stderr.isatty()
+            data,
+            cfg,
+            seed,
+            log_path=out.with_suffix(".jsonl"),
+            progress=sys.stderr.isatty(),
+            device=device,
         )
     except ValueError as e:
         typer.echo(f"orbit pretrain: {e}", err=True)
@@ -154,6 +145,7 @@ def pretrain_cmd(
         "seed": seed,
         "episodes": data.n_episodes,
         "steps": data.n_steps,
+        "device": agent.meta["device"],
         "train_s": round(time.perf_counter() - t0, 1),
     }
     typer.echo(
@@ -194,22 +186,22 @@ def finetune_cmd(
     from interface.orbit.experiments import (
         evaluate_directional,
         guard_summary,
-        make_user,
         run_online,
         smooth,
     )
     from interface.orbit.guard import GuardConfig
-    from server.store.replay import is_store_user, store_user
+    from interface.users import make_user
+    from studies.store.replay import is_store_user, store_user
 
     _threads(threads)
     try:
         agent = OrbitAgent.load(ckpt)
         domain = agent.cfg.domain
         offline = _load_offline(db, domain)
-        if is_store_user(user):  # a study participant's stored gaze (server/store/replay.py)
+        if is_store_user(user):  # a study participant's stored gaze (studies/store/replay.py)
             u = store_user(user, domain)
         else:
-            u = make_user(domain, user, participant, gaze_session)
+            u = make_user(domain, user, participant, session=gaze_session)
         cfg = agent.cfg if beta4 is None else dataclasses.replace(agent.cfg, beta4=beta4)
         if trust_region_form is not None:
             cfg = dataclasses.replace(cfg, trust_region_form=trust_region_form)
@@ -283,22 +275,29 @@ def ablate_cmd(
     preset: str = typer.Option("paper", help=PRESET_HELP),
     user: str = typer.Option(None, help="ppo | scripted (default: ppo where the domain has one)."),
     stream: str = typer.Option("test", help=STREAM_HELP),
+    ray: str = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run each (variant, seed) as a Ray task: auto (a running cluster), local (start "
+        "one here) or the head's address. Needs the 'cluster' extra; on several machines --out "
+        "must be a shared folder (docs/deploy.md).",
+    ),
+    offline_episodes: int = typer.Option(
+        100, help="Offline episodes per directional interface (paper: 100; fewer for smoke runs)."
+    ),
+    device: str = typer.Option("cpu", help=DEVICE_HELP),
 ) -> None:
     """Reproduce the ablation table: every variant x seeds, trained offline and evaluated."""
     from interface.orbit.experiments import run_ablation
+    from interface.orbit.variants import VARIANTS, default_ablation
 
     _threads(threads)
-    # defaults: every nav row (ORBIT's preset samples, so "orbit_sampled" would repeat "orbit");
-    # lander: Table II's two rows, plus sampling (its preset acts greedily)
-    vs = [v for v in variants.split(",") if v] or (
-        [v for v in ABLATION_ORDER if v != "orbit_sampled"]
-        if domain == "nav"
-        else ["directional", "orbit", "orbit_sampled"]
-    )
-    bad = [v for v in vs if v not in ABLATION_ORDER]
+    vs = [v for v in variants.split(",") if v] or default_ablation(domain)
+    bad = [v for v in vs if v not in VARIANTS]
     if bad:
         typer.echo(
-            f"orbit ablate: unknown variants {bad}; expected some of {ABLATION_ORDER}", err=True
+            f"orbit ablate: unknown variants {bad}; expected some of {list(VARIANTS)}", err=True
         )
         raise typer.Exit(2)
     if table_only:
@@ -308,7 +307,29 @@ def ablate_cmd(
         typer.echo((out / "ablation.md").read_text())
         return
     seed_list = list(only_seed) or list(range(seeds))
+    if ray is not None:
+        try:
+            import ray as _ray  # noqa: F401
+        except ImportError:
+            typer.echo('orbit ablate: --ray needs Ray: pip install -e ".[cluster]"', err=True)
+            raise typer.Exit(2) from None
+    from interface.orbit.pretrain import resolve_device
+
+    try:
+        resolve_device(device, here=ray is None)
+    except ValueError as e:
+        typer.echo(f"orbit ablate: {e}", err=True)
+        raise typer.Exit(2) from e
     t0 = time.perf_counter()
+
+    def report(k: int, total: int, seed: int, variant: str, cell: dict) -> None:
+        typer.echo(
+            f"[{k}/{total}] {variant} seed {seed}: success {cell['success_rate']:.3f}, "
+            f"length {cell['mean_length']:.1f}, train {cell.get('train_s', 0):.0f} s "
+            f"({time.perf_counter() - t0:.0f} s in)",
+            err=True,
+        )
+
     try:
         run_ablation(
             domain,
@@ -322,6 +343,11 @@ def ablate_cmd(
             preset=preset,
             user_kind=user,
             stream=stream,
+            offline_episodes=offline_episodes,
+            ray_address=ray,
+            threads=threads,
+            report=report,
+            device=device,
         )
     except ValueError as e:
         typer.echo(f"orbit ablate: {e}", err=True)
@@ -375,12 +401,23 @@ def recorded_cmd(
         "0,1,2,3,4,5,6,7", help="--leave-one-out: the participants (each held out once)."
     ),
     episodes_per: int = typer.Option(100, help="Offline episodes per directional interface."),
-    eval_episodes: int = typer.Option(500, help="Evaluation episodes per score."),
+    user: str = typer.Option(
+        None,
+        help="store:<db-url>#<study>/<code>: fine-tune with that study participant's stored gaze "
+        "instead of X2T participant --target.",
+    ),
+    heldout_user: str = typer.Option(
+        None,
+        help="With --user: the same person's other recording (store:...), evaluated but never "
+        "fine-tuned on (default: no held-out evaluation).",
+    ),
+    eval_episodes: int = typer.Option(500, help="Evaluation episodes of each score."),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
     from interface.orbit.experiments import run_leave_one_out, run_recorded
     from interface.orbit.guard import GuardConfig
+    from studies.store.replay import display_spec, is_store_user, store_user
 
     _threads(threads)
     overrides = _pretrain_steps(pretrain_steps)
@@ -425,12 +462,28 @@ def recorded_cmd(
         typer.echo((out / "leave_one_out.md").read_text())
         return
     people = [int(p) for p in train.split(",") if p.strip()]
-    if target in people or not people:
+    if not people or (user is None and target in people):
         typer.echo(
             "orbit recorded: --target must not be among --train (and --train is needed)", err=True
         )
         raise typer.Exit(2)
+    if any(u is not None and not is_store_user(u) for u in (user, heldout_user)) or (
+        heldout_user is not None and user is None
+    ):
+        typer.echo(
+            "orbit recorded: --user and --heldout-user take store:<db-url>#<study>/<code> "
+            "(--heldout-user only with --user)",
+            err=True,
+        )
+        raise typer.Exit(2)
     try:
+        people_kw = {}
+        if user is not None:
+            people_kw = dict(
+                target_user=store_user(user, "nav"),
+                heldout_user=None if heldout_user is None else store_user(heldout_user, "nav"),
+                target_name=display_spec(user),
+            )
         res = run_recorded(
             target,
             people,
@@ -450,6 +503,7 @@ def recorded_cmd(
             config_overrides=overrides or None,
             trust_region_form=trust_region_form,
             eval_episodes=eval_episodes,
+            **people_kw,
         )
     except (CheckpointError, ValueError) as e:
         typer.echo(f"orbit recorded: {e}", err=True)
@@ -460,14 +514,20 @@ def recorded_cmd(
         )
         typer.echo(f"guard: {n} swap(s) back logged to {store}")
     held = res["target_heldout_session"]
+    who = f"P{target}" if user is None else res["target_participant"]
     typer.echo(
-        f"P{target}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
+        f"{who}: directional {res['directional_target']['success_rate']:.3f}, ORBIT pretrained "
         f"{res['orbit_pretrained_target']['success_rate']:.3f}, online first50 "
         f"{res['online_success_first50']:.2f} -> last50 {res['online_success_last50']:.2f}, "
-        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}; "
-        f"held-out recording: directional {held['directional']['success_rate']:.3f}, "
-        f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
-        f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f} -> {out}"
+        f"fine-tuned eval {res['orbit_finetuned_target_eval']['success_rate']:.3f}"
+        + (
+            f"; held-out recording: directional {held['directional']['success_rate']:.3f}, "
+            f"pretrained {held['orbit_pretrained']['success_rate']:.3f}, "
+            f"fine-tuned {held['orbit_finetuned']['success_rate']:.3f}"
+            if held
+            else ""
+        )
+        + f" -> {out}"
     )
 
 

@@ -7,12 +7,11 @@ sessions, how many complete episodes, calibrations and survey answers each has),
 reconnecting link, or a restarted server, resumes at the right place. An episode that
 is interrupted (disconnect, server stop) is stored as aborted and run again.
 
-Crash safety: an episode's row is opened (status "open") when it starts, every step is
-appended as it happens (one small transaction per control tick, on the db thread: the
-tick only queues it), and the end writes the last steps, the final reward, meta and
-status in one transaction. After a kill -9 the server's start-up marks the episodes left
-open as aborted (store.abort_open_episodes), keeping their steps: at most the step of the
-tick being written is lost.
+The seams: writing an episode into the store (open, queue steps, end) is
+server/live/episode_writer.py, with its crash-safety notes; making the participant's ORBIT
+policy (and remembering why it failed) is server/live/policy_loader.py; a survey is checked
+against the protocol's own survey spec (`SurveySpec.answers`); both clock paths (the fixed
+rate control loop, and the client's ticks in deterministic replay) run one guarded tick.
 
 Concurrency: the receive loop never waits for a frame to be featurised (it hands the
 frame to the FrameIntake and goes back to reading), the control loop ticks at a fixed
@@ -35,13 +34,15 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from gaze.featurizers import FEATURE_DIM
 from interface.directional import DirectionalInterface, GazeEstimator
-from interface.orbit.guard import GuardConfig
 from server.live.calibration import TARGET_LABELS, CalibrationRun
 from server.live.context import LiveContext
 from server.live.episode import EpisodeRun
+from server.live.episode_writer import EpisodeWriter
 from server.live.finetune import ParticipantPolicy, UpdateRecord
 from server.live.frames import FrameIntake, FrameOutcome
+from server.live.policy_loader import PolicyLoader
 from server.live.protocol import (
+    MAX_ECHO,
     BadMessage,
     Calibrate,
     Cancel,
@@ -58,9 +59,16 @@ from server.live.protocol import (
 from server.live.records import REJECTED_CALIBRATION, BlockProgress, ParticipantRef
 from server.recording.clock import make_clock
 from server.recording.recorder import open_recorder
-from studies.protocol import SURVEY_ITEM_LENGTH, Block, Protocol
+from studies.protocol import Block, Protocol
 
 log = logging.getLogger("orbit.server.session")
+
+HELLO_REFRESH_S = 0.25
+"""A hello re-reads the participant's position from the store at most this often."""
+
+DROPPABLE = frozenset({"state", "frame_ack", "pong"})
+"""Server messages that may be dropped when a browser's outgoing queue is full: the next one
+supersedes them. Any other message on a full queue closes the connection (1008)."""
 
 
 def welcome_calibration(spec: Any) -> dict[str, Any]:
@@ -133,6 +141,8 @@ class LiveSession:
         self.calibration: CalibrationRun | None = None
         self.episode: EpisodeRun | None = None
         self.policy: ParticipantPolicy | None = None
+        self.policies = PolicyLoader(ctx, ref, protocol, self.plan)
+        self.writer = EpisodeWriter(ctx.store, ctx.db_pool, ctx.instance_id, ref.code)
         self._directional: tuple[int, DirectionalInterface] | None = None
         self._ws: WebSocket | None = None
         self._outbox: asyncio.Queue | None = None
@@ -143,13 +153,14 @@ class LiveSession:
         self._starting = False
         """An episode start (possibly a 5-7 s policy load) is under way: a second start is
         answered "busy" instead of queueing behind it."""
-        self._policy_error: tuple[str, tuple] | None = None
-        """(message, checkpoint files' stamp) of the last failed policy load: the session waits
-        for the experimenter until those files change."""
         self.last_calibration: dict[str, Any] | None = None
         self._disconnect_code: int | None = None
         self._cleanup: asyncio.Future | None = None
         self.errors_sent = 0
+        self._last_hello_refresh = -float("inf")
+        self.messages_dropped = 0
+        """Droppable messages (state, frame_ack, pong) not sent because the queue was full."""
+        self._overflowed = False
         self.finetune_failures = 0
         self._tasks: set[asyncio.Future] = set()
         """Background store writes (kept referenced until done; asyncio holds tasks weakly)."""
@@ -173,7 +184,9 @@ class LiveSession:
                 self.recorder.disconnected(self.clock())
             await self._replace_connection()
         done = asyncio.Event()
-        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(), done
+        self._overflowed = False
+        # Bounded: a client that never reads must not grow the server's memory (send()).
+        self._ws, self._outbox, self._conn_done = ws, asyncio.Queue(self._outbox_size()), done
         self.connected_since = time.time()
         if self.recorder is not None:
             self.recorder.connected(self.clock())
@@ -224,10 +237,15 @@ class LiveSession:
             await self._abort_running("server stopped" if stopped else "participant disconnected")
             self._disconnect_code = None
             self.calibration = None
-            if self._outbox is not None:
-                self._outbox.put_nowait(None)
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(sender, 2.0)
+            try:
+                if self._outbox is not None:
+                    self._outbox.put_nowait(None)
+            except asyncio.QueueFull:  # a client that stopped reading: nothing to flush
+                sender.cancel()
+                await asyncio.gather(sender, return_exceptions=True)
+            else:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(sender, 2.0)
         finally:
             if self._ws is ws:
                 self._ws, self._outbox, self.connected_since = None, None, None
@@ -243,7 +261,21 @@ class LiveSession:
                 await asyncio.wait_for(done.wait(), 5.0)
 
     async def _receive_loop(self, ws: WebSocket) -> None:
+        # A token bucket paces how fast one connection's messages are handled (a page sends
+        # ~15 frames and a few texts a second): a flood waits here, in TCP backpressure, and
+        # cannot take the event loop's time from the other participants.
+        rate = float(getattr(self.ctx.settings, "max_messages_per_s", 200.0))
+        if self.clock.client:  # deterministic replay (a local tool) runs as fast as it can
+            rate = float("inf")
+        burst, tokens, last = 2.0 * rate, 2.0 * rate, time.monotonic()
         while True:
+            now = time.monotonic()
+            tokens = min(burst, tokens + (now - last) * rate)
+            last = now
+            if tokens < 1.0 and rate != float("inf"):
+                await asyncio.sleep((1.0 - tokens) / rate)
+                continue
+            tokens -= 1.0
             try:
                 msg = await ws.receive()
             except WebSocketDisconnect as e:
@@ -255,12 +287,17 @@ class LiveSession:
                 self._disconnect_code = msg.get("code")
                 return
             data, text = msg.get("bytes"), msg.get("text")
+            if self._overflowed:
+                return  # the outgoing queue overflowed: the connection is being closed
             if data is not None:
                 task = self._on_frame(data)
                 if task is not None and self.clock.client:
                     await task  # client clock: one frame at a time, in order (replay)
             elif text is not None:
                 await self._on_text(text)
+            # Let the sender run: a burst of buffered messages would otherwise be handled
+            # without a yield and fill the bounded outgoing queue even for a reading client.
+            await asyncio.sleep(0)
 
     async def _sender(self, ws: WebSocket, box: asyncio.Queue) -> None:
         while True:
@@ -272,12 +309,39 @@ class LiveSession:
             except Exception:  # the socket is gone; the receive loop will notice
                 return
 
+    def _outbox_size(self) -> int:
+        return int(getattr(self.ctx.settings, "max_outbox", 256))
+
     def send(self, kind: str, **fields: Any) -> None:
-        if self._outbox is not None:
-            msg = server_message(kind, **fields)
-            if self.recorder is not None:
-                self.recorder.sent(self.clock(), msg)
-            self._outbox.put_nowait(msg)
+        box = self._outbox
+        if box is None or self._overflowed:
+            return
+        msg = server_message(kind, **fields)
+        if box.full():
+            if kind in DROPPABLE:
+                self.messages_dropped += 1
+                return
+            # The browser is not reading: close it (1008) rather than queue without bound.
+            self._overflowed = True
+            log.warning("participant %s: outgoing queue full; closing (1008)", self.ref.code)
+            ws = self._ws
+            if ws is not None:
+                asyncio.ensure_future(self._close_overflowed(ws))
+            return
+        if self.recorder is not None:
+            self.recorder.sent(self.clock(), msg)
+        box.put_nowait(msg)
+
+    async def disconnect(self, code: int, reason: str) -> None:
+        """Close the current connection, if any (a revoked link)."""
+        ws = self._ws
+        if ws is not None:
+            with contextlib.suppress(Exception):
+                await ws.close(code=code, reason=reason)
+
+    async def _close_overflowed(self, ws: WebSocket) -> None:
+        with contextlib.suppress(Exception):
+            await ws.close(code=1008, reason="outgoing queue full (client not reading)")
 
     def send_error(self, code: str, message: str) -> None:
         self.errors_sent += 1
@@ -310,7 +374,7 @@ class LiveSession:
         elif self.calibration is not None:
             pos.stage = "calibrating"
         elif pos.stage == "ready" and pos.block.phase.interface == "orbit" and self.policy is None:
-            pos.blocked = await self.ctx.db(self._policy_blocker)
+            pos.blocked = await self.ctx.db(self.policies.blocker)
         if self.last_calibration is None and latest_cal is not None:
             self.last_calibration = await self.ctx.db(
                 self.ctx.records.latest_calibration_summary, self.ref.participant_id
@@ -318,31 +382,13 @@ class LiveSession:
         self.position = pos
         return pos
 
-    def _checkpoint_stamp(self) -> tuple:
-        """The policy files' (path, mtime) pairs: a new pretraining run or a replaced
-        checkpoint changes it, which is when a failed load is worth trying again."""
-        out = []
-        paths = [self.ctx.participant_dir(self.ref.study_id, self.ref.code) / "orbit_latest.pt"]
-        with contextlib.suppress(FileNotFoundError):
-            paths.append(self.ctx.base_checkpoint(self.ref.study_id))
-        for p in paths:
-            try:
-                out.append((str(p), p.stat().st_mtime_ns))
-            except OSError:
-                out.append((str(p), None))
-        return tuple(out)
-
-    def _policy_blocker(self) -> str | None:
-        """db thread: why the ORBIT policy cannot be used now, or None."""
-        if self._policy_error is not None:
-            if self._policy_error[1] == self._checkpoint_stamp():
-                return self._policy_error[0]
-            self._policy_error = None
-        return self.ctx.policy_problem(self.ref.study_id, self.protocol)
-
     # ---- incoming messages -------------------------------------------------------------------
     async def _on_text(self, text: str) -> None:
         t_received = self.clock()
+        limit = int(getattr(self.ctx.settings, "max_text_chars", 64 * 1024))
+        if len(text) > limit:  # before any parsing (json.loads runs on the event loop)
+            self.send_error("too_large", f"text message of {len(text)} characters exceeds {limit}")
+            return
         try:
             msg = parse_client_message(text)
         except BadMessage as e:
@@ -354,7 +400,15 @@ class LiveSession:
         try:
             if isinstance(msg, Hello):
                 # From the store, not the cached position: a page that waits for the
-                # experimenter (no policy yet) asks again with hello.
+                # experimenter (no policy yet) asks again with hello. At most one store
+                # read per HELLO_REFRESH_S: a flood of hellos (two selects each) held the
+                # database thread and the GIL and slowed every other request
+                # (benchmarks/attack.py, ws_client_not_reading). A hello that comes sooner
+                # waits (this connection's receive loop, nobody else's), then reads.
+                wait = self._last_hello_refresh + HELLO_REFRESH_S - time.monotonic()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+                self._last_hello_refresh = time.monotonic()
                 async with self._lock:
                     await self.refresh()
                 self.send_progress()
@@ -376,8 +430,8 @@ class LiveSession:
             log.exception("participant %s: %s failed", self.ref.code, type(msg).__name__)
             # The page shows participants a plain text for server errors; the detail is for
             # the experimenter's console and the log (which has the traceback), and names no
-            # Python exception class.
-            self.send_error("server_error", str(e) or "the server could not do that")
+            # Python exception class. Cut short: no long copies of bad input in replies.
+            self.send_error("server_error", str(e)[:200] or "the server could not do that")
         finally:
             if self.recorder is not None:  # written when its effect is done (replay order)
                 self.recorder.text(t_received, text)
@@ -393,12 +447,7 @@ class LiveSession:
             return
         self.clock.set(msg.t, getattr(msg, "done", None))
         if isinstance(msg, Tick) and self.episode is not None:
-            try:
-                await self._tick(self.episode)
-            except Exception as e:
-                log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {e}")
-                await self._abort_running(f"control step failed: {e}")
+            await self._guarded_tick(self.episode)
 
     def _on_frame(self, data: bytes) -> asyncio.Future | None:
         received_at = self.clock()
@@ -568,68 +617,19 @@ class LiveSession:
                 self._directional = (cal_id, DirectionalInterface.from_dict(rec.params))
             return self._directional[1]
         if self.policy is None:
-            blocker = await self.ctx.db(self._policy_blocker)
+            blocker = await self.ctx.db(self.policies.blocker)
             if blocker is not None:
                 raise BadMessage("policy_unavailable", blocker)
             self.send("loading", what="ORBIT policy")
             try:
                 self.policy = await asyncio.get_running_loop().run_in_executor(
-                    self.ctx.finetune_pool, self._load_policy, block
+                    self.ctx.finetune_pool, self.policies.load, block
                 )
             except Exception as e:  # unreadable checkpoint, missing offline data, ...
                 log.exception("participant %s: the ORBIT policy could not be loaded", self.ref.code)
-                self._policy_error = (str(e), await self.ctx.db(self._checkpoint_stamp))
+                self.policies.failed(str(e), await self.ctx.db(self.policies.checkpoint_stamp))
                 raise BadMessage("policy_unavailable", str(e)) from None
         return self.policy.interface_for_next_episode()
-
-    def _load_policy(self, block: Block) -> ParticipantPolicy:
-        """Blocking: the participant's own ORBIT copy (resumed from their checkpoint if any)."""
-        finetune = any(b.phase.interface == "orbit" and b.phase.finetune for b in self.plan)
-        offline = (
-            self.ctx.offline_source(
-                self.ctx.offline_study(self.ref.study_id, self.protocol.offline_study)
-            )
-            if finetune
-            else None
-        )
-        # The protocol's domain: a resumed lander or pushing participant keeps their history.
-        online = (
-            self.ctx.records.orbit_history(self.ref.participant_id, self.protocol.domain)
-            if finetune
-            else []
-        )
-        policy = ParticipantPolicy(
-            base_checkpoint=self.ctx.base_checkpoint(self.ref.study_id),
-            participant_checkpoint=self.ctx.participant_dir(self.ref.study_id, self.ref.code)
-            / "orbit_latest.pt",
-            offline=offline,
-            finetune=finetune,
-            executor=self.ctx.finetune_pool,
-            online_history=online,
-            worker=self.ctx.finetune_worker,
-            key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
-            guard=GuardConfig() if self.ctx.settings.finetune_guard else None,
-        )
-        self._warm_up(policy.interface)
-        return policy
-
-    def _warm_up(self, iface: Any) -> None:
-        """Blocking: one throwaway act() here, in the loading thread, so that the first control
-        tick (on the event loop) does not pay torch's first-call set-up (lazy kernels, JIT
-        caches) while frames and pings wait. The sampling generator is put back, so the
-        episode's actions are the same as without it."""
-        from interface.domains import make_domain
-
-        gen = getattr(iface, "gen", None)
-        saved = gen.get_state() if gen is not None else None
-        try:
-            state = np.asarray(make_domain(self.protocol.domain).reset(np.random.default_rng(0)))
-            iface.reset(1)
-            iface.act(state[None].astype(np.float32), np.zeros((1, FEATURE_DIM), np.float32))
-        finally:
-            if saved is not None:
-                gen.set_state(saved)
-            iface.reset(1)
 
     async def _start_episode(self) -> None:
         if self._starting:
@@ -684,7 +684,9 @@ class LiveSession:
                     "calibration_id": self._directional[0] if self._directional else None,
                 },
             )
-            run.episode_id = await self.ctx.db(self._open_row, run, sid)
+            latest = self.intake.latest
+            cd = latest.shape[-1] if latest is not None else FEATURE_DIM
+            run.episode_id = await self.ctx.db(self.writer.open, run, sid, cd)
             self.episode = run
             self.position.stage = "episode"
             self.send(
@@ -696,68 +698,6 @@ class LiveSession:
                 policy_version=str(getattr(iface, "version", "")),
                 scene=run.scene(),
             )
-
-    def _open_row(self, run: EpisodeRun, sid: int) -> int:
-        """db thread: the episode's row, status "open", with the meta known at its start."""
-        head = run.to_episode(False)
-        cd = self.intake.latest.shape[-1] if self.intake.latest is not None else FEATURE_DIM
-        return self.ctx.store.open_episode(
-            sid,
-            run.domain_name,
-            run.goal,
-            int(np.asarray(run.state).shape[-1]),
-            int(cd),
-            interface_kind=head.meta["interface_kind"],
-            interface_version=head.meta["interface_version"],
-            seed=run.seed,
-            meta={k: v for k, v in head.meta.items() if k not in ("started_at", "ended_at")},
-        )
-
-    def _queue_steps(self, run: EpisodeRun) -> None:
-        """Hand the steps not yet queued to the db thread (no wait: the control loop goes on).
-        The db thread is one FIFO thread, so these appends and the end run in order."""
-        t0, t1 = run.steps_queued, run.length
-        if run.episode_id is None or t1 <= t0:
-            return
-        run.steps_queued = t1
-        rows = run.step_rows(t0, t1)
-
-        def append() -> None:
-            if run.steps_stored != t0:
-                return  # an earlier append failed: the end writes everything from steps_stored
-            try:
-                self.ctx.store.append_steps(run.episode_id, t0, *rows)
-                run.steps_stored = t1
-            except Exception:  # the episode end retries these steps in its own transaction
-                log.exception("could not append steps %d..%d of %s", t0, t1 - 1, self.ref.code)
-
-        try:
-            asyncio.get_running_loop().run_in_executor(self.ctx.db_pool, append)
-        except (
-            RuntimeError
-        ):  # the db pool is shut down (server stopping): the end, if any, writes them
-            run.steps_queued = t0
-
-    def _write_end(self, run: EpisodeRun, episode: Any, sid: int, status: str) -> int:
-        """db thread: the episode's end, one transaction (or the whole episode when its row
-        could not be opened)."""
-        if run.episode_id is None:
-            return self.ctx.store.add_episode(episode, sid, status=status)
-        t0, t1 = (
-            run.steps_stored,
-            episode.length,
-        )  # the steps of `episode`, even if a late tick added one
-        n = self.ctx.store.end_episode(
-            run.episode_id,
-            status,
-            episode.success,
-            t0=t0,
-            tail=run.step_rows(t0, t1),
-            meta=episode.meta,
-            last_reward=float(episode.rewards[-1]) if t1 else None,
-        )
-        run.steps_stored = n
-        return run.episode_id
 
     async def _user_reward(self) -> None:
         if self.protocol.rewards.mode != "key":
@@ -789,7 +729,7 @@ class LiveSession:
             block = self.plan[run.block_index]
             sid = await self.ctx.db(self.ctx.records.ensure_block_session, self.ref, block)
             try:
-                episode_id = await self.ctx.db(self._write_end, run, episode, sid, status)
+                episode_id = await self.ctx.db(self.writer.end, run, episode, sid, status)
             except Exception as e:
                 log.exception("could not store episode of %s", self.ref.code)
                 self.send_error("store_error", f"the episode could not be saved: {e}")
@@ -879,14 +819,18 @@ class LiveSession:
             if loop.time() - next_tick > period:  # fell behind (e.g. suspended): skip, do not burst
                 next_tick = loop.time() + period
             run = self.episode
-            if run is None:
-                continue
-            try:
-                await self._tick(run)
-            except Exception as e:
-                log.exception("control tick failed for %s", self.ref.code)
-                self.send_error("server_error", f"control step failed: {e}")
-                await self._abort_running(f"control step failed: {e}")
+            if run is not None:
+                await self._guarded_tick(run)
+
+    async def _guarded_tick(self, run: EpisodeRun) -> None:
+        """One control tick of either clock; a tick that fails aborts the episode (said to the
+        page), never the session."""
+        try:
+            await self._tick(run)
+        except Exception as e:
+            log.exception("control tick failed for %s", self.ref.code)
+            self.send_error("server_error", f"control step failed: {e}")
+            await self._abort_running(f"control step failed: {e}")
 
     async def _tick(self, run: EpisodeRun) -> None:
         if self.recorder is not None:
@@ -897,14 +841,16 @@ class LiveSession:
         stale = feats is None or self.intake.age(self.clock()) > self.ctx.settings.stale_features_s
         if stale:
             run.paused_ticks += 1
-            if not run.paused:
-                run.paused = True
-                self.send(
-                    "paused",
-                    reason="face not found: centre your face in the camera view"
-                    if self.intake.latest_status == "no_face"
-                    else "waiting for camera frames",
-                )
+            reason = (
+                "face not found: centre your face in the camera view"
+                if self.intake.latest_status == "no_face"
+                else "waiting for camera frames"
+            )
+            # Sent again when the reason changes: frames that stop arriving pause with
+            # "waiting", and the no-face frame processed after that tells the real cause.
+            if not run.paused or reason != run.paused_reason:
+                run.paused, run.paused_reason = True, reason
+                self.send("paused", reason=reason)
             return
         if run.paused:
             run.paused = False
@@ -928,7 +874,7 @@ class LiveSession:
             del self.action_ms[:300]
         if self.episode is not run:
             return
-        self._queue_steps(run)
+        self.writer.queue_steps(run)
         agent = [float(v) for v in run.state[:2]]
         self.send("state", t=run.length, agent=agent, action=action)
         feed = self.ctx.live_feed
@@ -960,33 +906,21 @@ class LiveSession:
                 raise BadMessage("wrong_stage", f"no survey is due (stage {pos.stage!r})")
             if msg.phase != pos.block.phase.id:
                 raise BadMessage(
-                    "bad_fields", f"survey is for phase {pos.block.phase.id!r}, got {msg.phase!r}"
-                )
-            spec = self.protocol.survey
-            if len(msg.likert) != len(spec.likert):
-                raise BadMessage(
                     "bad_fields",
-                    f"expected {len(spec.likert)} Likert answers, got {len(msg.likert)}",
+                    f"survey is for phase {pos.block.phase.id!r}, got {msg.phase[:MAX_ECHO]!r}",
                 )
-            if any(v > spec.scale for v in msg.likert):
-                raise BadMessage("bad_fields", f"Likert answers must be 1..{spec.scale}")
-            if len(msg.text) != len(spec.free_text):
-                raise BadMessage(
-                    "bad_fields",
-                    f"expected {len(spec.free_text)} text answers, got {len(msg.text)}",
-                )
+            try:
+                answers = self.protocol.survey.answers(msg.likert, msg.text)
+            except ValueError as e:
+                raise BadMessage("bad_fields", str(e)) from None
             sid = pos.progress.session_id
-
-            def write() -> None:
-                for item, value in zip(spec.likert, msg.likert, strict=True):
-                    self.ctx.store.add_survey_response(
-                        sid, item[:SURVEY_ITEM_LENGTH], value=float(value)
-                    )
-                for item, text in zip(spec.free_text, msg.text, strict=True):
-                    self.ctx.store.add_survey_response(sid, item[:SURVEY_ITEM_LENGTH], text=text)
-                self.ctx.store.end_session(sid)
-
-            await self.ctx.db(write)
+            try:  # one transaction: the survey counts as done once one answer exists
+                await self.ctx.db(self.ctx.store.add_survey_answers, sid, answers, True)
+            except Exception as e:
+                log.exception("could not store the survey of %s", self.ref.code)
+                raise BadMessage(
+                    "store_error", "the survey could not be saved; send it again"
+                ) from e
             self.send("survey_saved", phase=msg.phase)
             await self.refresh()
             self.send_progress()
@@ -1010,6 +944,7 @@ class LiveSession:
             "frames": self.intake.stats.summary(),
             "tick_p95_ms": round(float(np.percentile(ticks, 95)), 3) if len(ticks) else None,
             "errors_sent": self.errors_sent,
+            "messages_dropped": self.messages_dropped,
             "blocked": pos.blocked,
             "starting": self._starting,
             "calibration": self.last_calibration,
