@@ -77,8 +77,9 @@ def test_half_and_half_mix():
 def test_finetune_batches_are_half_offline(tiny_agent, nav_data):
     ft = FineTuner(tiny_agent, nav_data, seed=0)
     ft.update(nav_data.episode(0), n_steps=1, m_steps=0)
-    batch, k = ft._batch(16)
-    assert k == 8 and batch.n == 16
+    batch, off = ft._batch(16)
+    k = len(off)
+    assert k == 8 and batch.n == 16 and off.max() < nav_data.n_episodes
     b, _ = ft._transitions(batch, k, 256)
     assert int((b < k).sum()) == 128  # transitions: exactly half from the offline trajectories
 

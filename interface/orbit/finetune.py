@@ -15,6 +15,14 @@ Choices the paper leaves open (documented here):
 * For the m policy steps the embeddings of a pool of `finetune_pool` offline trajectories
   and the `finetune_pool` most recent online ones are refreshed once per update.
 * Learning rates are constant (user-study appendix: "a constant learning rate of 3e-4").
+* The trust region's targets e_phi_bar(tau) are computed once per offline trajectory and cached
+  (the frozen encoder and the offline data never change, so these are the numbers a GRU pass per
+  step would give, without that pass).
+* With `policy_batch_trajectories` > 0 (lander, pushing) the m policy steps draw their 256 steps
+  as pretraining does: that many trajectories, half offline and half online (each with
+  probability proportional to its length), an equal share of uniform steps in each, and e_eta's
+  windows from prefix sums. Still uniform over steps within each half; 200x fewer factor
+  evaluations for the lander's 200-step window.
 """
 
 from __future__ import annotations
@@ -38,6 +46,8 @@ from interface.orbit.pretrain import (
     full_embedding,
     iql_losses,
     policy_step_loss,
+    prefix_policy_loss,
+    sample_steps_by_trajectory,
     soft_update,
 )
 
@@ -103,6 +113,7 @@ class FineTuner:
         self._lock = threading.Lock()
         self._policy_sd = a.policy_state_dict()
         self.n_updates = 0
+        self._frozen_cache: dict[str, torch.Tensor] = {}  # e_phi_bar on offline trajectories
 
     @property
     def n_offline(self) -> int:
@@ -142,15 +153,40 @@ class FineTuner:
             return logs
 
     # ------------------------------------------------------------------
-    def _batch(self, n: int) -> tuple[TrajectoryTensors, int]:
-        """A mini-batch of trajectories: first `k` offline, the rest online."""
+    def _batch(self, n: int) -> tuple[TrajectoryTensors, torch.Tensor]:
+        """A mini-batch of trajectories: first the offline ones (indices `off` into the offline
+        data), then the online ones."""
         off, on = half_and_half(n, self.n_offline, self.online.n, self.gen)
         parts = []
         if len(off):
             parts.append(self.offline.subset(off))
         parts.append(self.online.subset(on))
         batch = parts[0] if len(parts) == 1 else merge(*parts)
-        return batch, len(off)
+        return batch, off
+
+    def _frozen_posteriors(self, off: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """e_phi_bar's posterior (mean, std) on offline trajectories `off`, (len(off), T, k).
+
+        Each offline trajectory is encoded by the frozen encoder (eval mode: no dropout) the
+        first time a batch draws it and cached; steps past its length are mean 0, std 1 (the
+        trust region masks them out)."""
+        c = self._frozen_cache
+        if not c:
+            shape = (self.offline.n, self.offline.t_max, self.cfg.latent_dim)
+            c["mu"], c["std"] = torch.zeros(shape), torch.ones(shape)
+            c["done"] = torch.zeros(self.offline.n, dtype=torch.bool)
+        todo = off[~c["done"][off]].unique()
+        if len(todo):
+            sub = self.offline.subset(todo)
+            with torch.no_grad():
+                mu, std, _ = self.frozen_encoder(sub.states, sub.commands, sub.labels)
+            c["mu"][todo, : sub.t_max], c["std"][todo, : sub.t_max] = mu, std
+            c["done"][todo] = True
+        mu, std = c["mu"][off], c["std"][off]
+        if T <= mu.shape[1]:
+            return mu[:, :T], std[:, :T]
+        pad = (0, 0, 0, T - mu.shape[1])
+        return torch.nn.functional.pad(mu, pad), torch.nn.functional.pad(std, pad, value=1.0)
 
     def _steps(self, n: int, m: int) -> dict:
         cfg, a, gen = self.cfg, self.agent, self.gen
@@ -158,15 +194,13 @@ class FineTuner:
         a.train()
         # ---- lines 8-12: n steps on e_phi (RPE + VIB + TR) and IQL
         for _ in range(n):
-            batch, k = self._batch(cfg.encoder_batch)
+            batch, off = self._batch(cfg.encoder_batch)
+            k = len(off)
             use_nda = cfg.use_nda and batch.n >= 2
             loss, enc_logs, _, valid = encoder_loss(a, batch, cfg, gen, use_nda)
             mu, std = enc_logs.pop("_mu"), enc_logs.pop("_std")
             if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
-                with torch.no_grad():
-                    mu_bar, std_bar, _ = self.frozen_encoder(
-                        batch.states[:k], batch.commands[:k], batch.labels[:k]
-                    )
+                mu_bar, std_bar = self._frozen_posteriors(off, batch.t_max)
                 tr = L.trust_region_loss(mu_bar, std_bar, mu[:k], std[:k], valid[:k])
                 loss = loss + cfg.beta4 * tr
                 enc_logs["trust_region"] = tr.item()
@@ -203,6 +237,13 @@ class FineTuner:
             idx_off = offline_steps.nonzero().squeeze(1)
             idx_on = (~offline_steps).nonzero().squeeze(1)
             for _ in range(m):
+                if cfg.policy_batch_trajectories > 0:
+                    loss, pol_logs = self._policy_loss_by_trajectory(pool, k, weights)
+                    self.pi_opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    self.pi_opt.step()
+                    logs.update(pol_logs, policy_loss=loss.item())
+                    continue
                 half = cfg.batch_size // 2 if len(idx_off) else 0
                 sel = [
                     idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]
@@ -220,6 +261,24 @@ class FineTuner:
             logs["mean_weight"] = weights.mean().item()
         a.eval()
         return logs
+
+    def _policy_loss_by_trajectory(
+        self, pool: TrajectoryTensors, k: int, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, dict]:
+        """One policy step's loss on `policy_batch_trajectories` trajectories of the pool (half
+        from its first k, offline, half from the rest; all online when k = 0)."""
+        cfg, n_traj, n_steps = self.cfg, self.cfg.policy_batch_trajectories, self.cfg.batch_size
+        halves = [(torch.arange(k, pool.n), n_traj - n_traj // 2, n_steps - n_steps // 2)]
+        if k:
+            halves.append((torch.arange(k), n_traj // 2, n_steps // 2))
+        trajs, rows, ts = [], [], []
+        for among, nt, ns in halves:
+            traj, row, t = sample_steps_by_trajectory(pool, nt, ns, self.gen, among=among)
+            rows.append(row + sum(len(x) for x in trajs))
+            trajs.append(traj)
+            ts.append(t)
+        traj, row, t = torch.cat(trajs), torch.cat(rows), torch.cat(ts)
+        return prefix_policy_loss(self.agent, pool, traj, row, t, weights, cfg)
 
     def _transitions(
         self, batch: TrajectoryTensors, k: int, n: int

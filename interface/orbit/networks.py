@@ -126,21 +126,98 @@ class _PackedGRU(torch.autograd.Function):
         return d_gi @ w_ih, None, d_gi.t() @ x, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
 
 
+class _TimeMajorGRU(torch.autograd.Function):
+    """The same packed 1-layer GRU for large H, in torch ops: rows are reordered time-major
+    (sequences sorted by length, so the sequences still running at step t are one contiguous
+    prefix, as in torch's PackedSequence) and each step is one (a_t, H) x (H, 3H) matmul on
+    those a_t sequences only. Backward runs the recurrence for dh only and takes the weight
+    gradients as one matmul over every real step at the end (nn.GRU's CPU backward accumulates
+    them step by step at M = 16 rows). Work is proportional to the real steps."""
+
+    @staticmethod
+    def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
+        lens = lengths.to(torch.int64).numpy()
+        if int(lens.sum()) != x.shape[0]:
+            raise ValueError(
+                f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}"
+            )
+        H, N = w_hh.shape[1], x.shape[0]
+        start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        order = np.argsort(-lens, kind="stable")
+        lens_sorted, start_sorted = lens[order], start[order]
+        T = int(lens_sorted[0]) if len(lens) else 0
+        active = [int((lens_sorted > t).sum()) for t in range(T)]
+        perm = np.concatenate([start_sorted[:a] + t for t, a in enumerate(active)] or [[]])
+        perm = torch.from_numpy(perm.astype(np.int64))
+        offs = np.concatenate([[0], np.cumsum(active)]).astype(np.int64).tolist()
+        gi = torch.addmm(b_ih, x[perm], w_ih.t())  # (N, 3H), time-major
+        w_hh_t = w_hh.t().contiguous()
+        out, rz, n, ghn = (x.new_empty(N, H), x.new_empty(N, 2 * H), x.new_empty(N, H),
+                           x.new_empty(N, H))  # fmt: skip
+        for t, a in enumerate(active):
+            sl = slice(offs[t], offs[t] + a)
+            hp = out[offs[t - 1] : offs[t - 1] + a] if t else x.new_zeros(a, H)
+            gh = torch.addmm(b_hh, hp, w_hh_t)
+            torch.sigmoid(gi[sl, : 2 * H] + gh[:, : 2 * H], out=rz[sl])
+            ghn[sl] = gh[:, 2 * H :]
+            torch.tanh(torch.addcmul(gi[sl, 2 * H :], rz[sl, :H], ghn[sl]), out=n[sl])
+            torch.lerp(n[sl], hp, rz[sl, H:], out=out[sl])  # (1 - z) n + z h
+        ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, ghn, perm)
+        ctx.active, ctx.offs = active, offs
+        inv = torch.empty_like(perm)
+        inv[perm] = torch.arange(N)
+        ctx.inv = inv
+        return out[inv]
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x, w_ih, w_hh, out, rz, n, ghn, perm = ctx.saved_tensors
+        active, offs, H = ctx.active, ctx.offs, w_hh.shape[1]
+        g = grad_out[perm]  # time-major
+        d_gi, d_gh = g.new_empty(g.shape[0], 3 * H), g.new_empty(g.shape[0], 3 * H)
+        h_prev = g.new_zeros(g.shape[0], H)
+        carry = None  # dL/dh_t flowing back from step t + 1, for its a_{t+1} sequences
+        for t in range(len(active) - 1, -1, -1):
+            a, sl = active[t], slice(offs[t], offs[t] + active[t])
+            dh = g[sl].clone()
+            if carry is not None:
+                dh[: carry.shape[0]] += carry
+            r, z, nt = rz[sl, :H], rz[sl, H:], n[sl]
+            hp = out[offs[t - 1] : offs[t - 1] + a] if t else None
+            if hp is not None:
+                h_prev[sl] = hp
+            d_n = dh * (1 - z) * (1 - nt * nt)  # through tanh: d(gi_n + r * gh_n)
+            d_z = dh * ((hp if hp is not None else 0) - nt) * z * (1 - z)
+            d_r = d_n * ghn[sl] * r * (1 - r)
+            d_gi[sl, :H], d_gi[sl, H : 2 * H], d_gi[sl, 2 * H :] = d_r, d_z, d_n
+            d_gh[sl, : 2 * H] = d_gi[sl, : 2 * H]
+            torch.mul(d_n, r, out=d_gh[sl, 2 * H :])
+            carry = torch.addmm(dh * z, d_gh[sl], w_hh) if t else None
+        x_tm = x[perm]
+        dx = torch.empty_like(x)
+        dx[perm] = d_gi @ w_ih
+        return dx, None, d_gi.t() @ x_tm, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
+
+
 COMPILED_GRU_MAX_HIDDEN = 128
 """Largest GRU hidden size that takes the compiled loops. Measured on the 2-core CPU, one
 forward + backward of 16 sequences of 300 steps (benchmarks/bench_train.py has the stage
 figures): H = 64 (navigation) 2.3 ms compiled vs ~17 ms before; H = 512 (lander, pushing)
 390 ms compiled vs 289 ms for nn.GRU's own autograd, because there the per-step W_hh
-matmul dominates and torch's BLAS does it faster than the one numba calls."""
+matmul dominates and torch's BLAS does it faster than the one numba calls. Above it,
+_TimeMajorGRU: H = 512, 16 sequences of 1-200 steps (1510 real of 3200), forward + backward
+295-418 ms against 533-772 ms for nn.GRU on the padded grid (one run each at 1 and 2 threads,
+same machine, same minute; gradients equal to 1e-6 relative: tests/test_gru_time_major.py)."""
 
 
 def packed_gru(gru: nn.GRU, x: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
     """Hidden states of a 1-layer `gru` from h0 = 0 over packed float32 CPU sequences:
     x (N,D) = x_grid[valid] with N = lengths.sum() -> (N,H) in the same rows."""
-    if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN and not x.is_cuda:  # the loops are CPU code
-        return _PackedGRU.apply(
-            x, lengths, gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0
-        )
+    weights = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    if not x.is_cuda:  # both are CPU code
+        if gru.hidden_size <= COMPILED_GRU_MAX_HIDDEN:
+            return _PackedGRU.apply(x, lengths, *weights)
+        return _TimeMajorGRU.apply(x, lengths.cpu(), *weights)
     B, T = len(lengths), int(lengths.max()) if len(lengths) else 0
     valid = torch.arange(T, device=x.device)[None, :] < lengths[:, None]
     grid, _ = gru(

@@ -393,13 +393,46 @@ def history_posteriors_prefix(
     return cpm / total, total.rsqrt()
 
 
+def prefix_policy_loss(
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    traj: torch.Tensor,
+    row: torch.Tensor,
+    t: torch.Tensor,
+    weights: torch.Tensor,
+    cfg: OrbitConfig,
+) -> tuple[torch.Tensor, dict]:
+    """policy_step_loss for steps drawn by sample_steps_by_trajectory: e_eta's factors once per
+    trajectory, every window from prefix sums (W times fewer factor evaluations). weights (M,)
+    over data's real steps."""
+    mu, std = history_posteriors_prefix(agent, data, traj, cfg.history_window)
+    b = traj[row]
+    cond = mu[row, t]
+    vib = L.gaussian_kl_standard(cond, std[row, t]).mean()
+    bc = L.awr_loss(
+        agent.policy(data.states[b, t], cond), data.actions[b, t], weights[data.flat_index[b, t]]
+    )
+    return bc + cfg.beta3 * vib, {"awr": bc.item(), "vib_eta": vib.item()}
+
+
 def sample_steps_by_trajectory(
-    data: TrajectoryTensors, n_traj: int, n_steps: int, gen: torch.Generator
+    data: TrajectoryTensors,
+    n_traj: int,
+    n_steps: int,
+    gen: torch.Generator,
+    among: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """n_traj trajectories (prob. proportional to length), n_steps // n_traj steps uniformly in
-    each:
-    every real step is equally likely. Returns traj (n_traj,), row (S,) into traj, t (S,)."""
-    traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
+    each: every real step is equally likely. among: draw only from these trajectory indices
+    (fine-tuning's offline and online halves). Returns traj (n_traj,), row (S,) into traj,
+    t (S,)."""
+    if among is None:
+        traj = torch.multinomial(data.lengths.float(), n_traj, replacement=True, generator=gen)
+    else:
+        pick = torch.multinomial(
+            data.lengths[among].float(), n_traj, replacement=True, generator=gen
+        )
+        traj = among[pick]
     per = max(1, n_steps // n_traj)
     t = (
         torch.rand(n_traj, per, generator=gen, device=gen.device) * data.lengths[traj][:, None]
@@ -443,16 +476,7 @@ def train_policy(
             traj, row, t = sample_steps_by_trajectory(
                 data, cfg.policy_batch_trajectories, cfg.batch_size, gen
             )
-            mu, std = history_posteriors_prefix(agent, data, traj, cfg.history_window)
-            b = traj[row]
-            cond = mu[row, t]
-            vib = L.gaussian_kl_standard(cond, std[row, t]).mean()
-            bc = L.awr_loss(
-                agent.policy(data.states[b, t], cond),
-                data.actions[b, t],
-                weights[data.flat_index[b, t]],
-            )
-            loss, logs = bc + cfg.beta3 * vib, {"awr": bc.item(), "vib_eta": vib.item()}
+            loss, logs = prefix_policy_loss(agent, data, traj, row, t, weights, cfg)
         else:
             i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
             b, t = data.flat_b[i], data.flat_t[i]

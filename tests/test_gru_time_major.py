@@ -1,0 +1,46 @@
+"""The time-major packed GRU (hidden sizes above COMPILED_GRU_MAX_HIDDEN) is nn.GRU: same outputs
+and the same gradients for every input and weight, on sequences of mixed lengths."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, _TimeMajorGRU, packed_gru
+
+
+@pytest.mark.parametrize("lengths", [[5, 1, 9, 9, 3], [1], [4, 4, 4], [7, 0, 2]])
+def test_time_major_gru_matches_nn_gru(lengths):
+    torch.manual_seed(0)
+    H, D = COMPILED_GRU_MAX_HIDDEN + 16, 6  # takes the time-major path in packed_gru
+    gru = torch.nn.GRU(D, H, batch_first=True)
+    lens = torch.tensor(lengths)
+    B, T = len(lengths), max(lengths)
+    valid = torch.arange(T)[None] < lens[:, None]
+    x = torch.randn(int(lens.sum()), D, requires_grad=True)
+    out = packed_gru(gru, x, lens)
+    ref_grid, _ = gru(torch.zeros(B, T, D).index_put((valid,), x))
+    ref = ref_grid[valid]
+    assert torch.allclose(out, ref, atol=1e-6)
+    w = torch.randn_like(out)
+    params = [x, *gru.parameters()]
+    got = torch.autograd.grad((out * w).sum(), params)
+    want = torch.autograd.grad((ref * w).sum(), params)
+    for g, r in zip(got, want, strict=True):
+        assert torch.allclose(g, r, rtol=1e-4, atol=1e-5), (g - r).abs().max()
+
+
+def test_time_major_gru_checks_the_row_count():
+    gru = torch.nn.GRU(3, 8)
+    w = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    with pytest.raises(ValueError, match="lengths sum"):
+        _TimeMajorGRU.apply(torch.zeros(5, 3), torch.tensor([2, 2]), *w)
+
+
+def test_time_major_gru_passes_gradcheck_in_double():
+    torch.manual_seed(1)
+    gru = torch.nn.GRU(3, 5).double()
+    x = torch.randn(6, 3, dtype=torch.float64, requires_grad=True)
+    w = [p.detach().clone().requires_grad_(True) for p in gru.parameters()]
+    lens = torch.tensor([4, 2])
+    assert torch.autograd.gradcheck(lambda *a: _TimeMajorGRU.apply(a[0], lens, *a[1:]), (x, *w))
