@@ -179,7 +179,9 @@ class FineTuner:
         if len(todo):
             sub = self.offline.subset(todo)
             with torch.no_grad():
-                mu, std, _ = self.frozen_encoder(sub.states, sub.commands, sub.labels)
+                mu, std, _ = self.frozen_encoder(
+                    sub.states, sub.commands, sub.labels, lengths=sub.lengths
+                )
             c["mu"][todo, : sub.t_max], c["std"][todo, : sub.t_max] = mu, std
             c["done"][todo] = True
         mu, std = c["mu"][off], c["std"][off]
@@ -229,7 +231,9 @@ class FineTuner:
             with torch.no_grad():
                 was = a.training
                 a.eval()
-                mu, _, _ = a.traj_encoder(pool.states, pool.commands, pool.labels)
+                mu, _, _ = a.traj_encoder(
+                    pool.states, pool.commands, pool.labels, lengths=pool.lengths
+                )
                 a.train(was)
             cond = ValueConditioning("full", full_embedding(mu, pool.lengths), pool.lengths)
             weights = advantage_weights(a, pool, cond, cfg)  # (M,) over pool's real steps

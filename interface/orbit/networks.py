@@ -249,10 +249,11 @@ class TrajectoryEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """states (B,T,sd), commands (B,T,cd), rewards (B,T) -> mu, std (B,T,k), last hidden.
 
-        lengths (B,), when given, skips the work on padding while training; mu and std past a
-        length are then 0 and softplus(0) (callers mask them out anyway).
+        lengths (B,), when given, skips the work on padding (training, or any call that passes
+        them); mu and std past a length are then 0 and softplus(0) (callers mask them out).
         """
-        if h0 is None and torch.is_grad_enabled() and states.dtype == torch.float32:
+        packed_ok = h0 is None and states.dtype == torch.float32
+        if packed_ok and (torch.is_grad_enabled() or lengths is not None):
             return self._forward_packed(states, commands, rewards, lengths)
         e = self.dropout(F.relu(self.embed(torch.cat([states, commands], -1))))
         out, h = self.gru(torch.cat([e, rewards.unsqueeze(-1)], -1), h0)
