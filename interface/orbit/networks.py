@@ -152,8 +152,8 @@ class _TimeMajorGRU(torch.autograd.Function):
         offs = np.concatenate([[0], np.cumsum(active)]).astype(np.int64).tolist()
         gi = torch.addmm(b_ih, x[perm], w_ih.t())  # (N, 3H), time-major
         w_hh_t = w_hh.t().contiguous()
-        out, rz, n, ghn = (x.new_empty(N, H), x.new_empty(N, 2 * H), x.new_empty(N, H),
-                           x.new_empty(N, H))  # fmt: skip
+        out, n, ghn = x.new_empty(N, H), x.new_empty(N, H), x.new_empty(N, H)
+        rz = x.new_empty(N, 2 * H)  # reset and update gates, kept for backward
         for t, a in enumerate(active):
             sl = slice(offs[t], offs[t] + a)
             hp = out[offs[t - 1] : offs[t - 1] + a] if t else x.new_zeros(a, H)
@@ -166,8 +166,7 @@ class _TimeMajorGRU(torch.autograd.Function):
         ctx.active, ctx.offs = active, offs
         inv = torch.empty_like(perm)
         inv[perm] = torch.arange(N)
-        ctx.inv = inv
-        return out[inv]
+        return out[inv]  # back to the caller's row order
 
     @staticmethod
     def backward(ctx, grad_out):
