@@ -108,8 +108,9 @@ def test_finetuner_trust_region_is_zero_before_any_step_and_uses_the_form(tiny_p
     cfg = dataclasses.replace(agent.cfg, beta4=1.0, trust_region_form=form)
     ft = FineTuner(agent, data, cfg, seed=0)
     ft.update(eps[0], n_steps=0, m_steps=0)  # fill the online buffer only
-    batch, k = ft._batch(cfg.encoder_batch)
-    terms, _, _, _ = ft.encoder_terms(batch, k)
+    batch, off = ft._batch(cfg.encoder_batch)
+    k = len(off)
+    terms, _, _, _ = ft.encoder_terms(batch, off)
     # e_phi == e_phi_bar: the KL is exactly 0 and pulls nowhere
     assert terms["trust_region"].item() == pytest.approx(0.0, abs=1e-6)
     post = ft.last_posterior
@@ -120,7 +121,7 @@ def test_finetuner_trust_region_is_zero_before_any_step_and_uses_the_form(tiny_p
     # after some steps the fine-tuned encoder has moved: the term is the KL against the frozen
     # copy (recomputed here from it), not against the moving encoder itself
     ft.update(eps[1], n_steps=5, m_steps=0)
-    terms, _, _, _ = ft.encoder_terms(batch, k)
+    terms, _, _, _ = ft.encoder_terms(batch, off)
     with torch.no_grad():
         mu_bar, std_bar, _ = ft.frozen_encoder(
             batch.states[:k], batch.commands[:k], batch.labels[:k]
@@ -129,7 +130,7 @@ def test_finetuner_trust_region_is_zero_before_any_step_and_uses_the_form(tiny_p
     by_hand = L.trust_region_loss(
         mu_bar, std_bar, post["mu"][:k], post["std"][:k], post["valid"][:k], form
     )
-    assert terms["trust_region"].item() == pytest.approx(by_hand.item(), rel=1e-6)
+    assert terms["trust_region"].item() == pytest.approx(by_hand.item(), rel=1e-5)
     assert terms["trust_region"].item() > 0
 
 

@@ -15,6 +15,14 @@ Choices the paper leaves open (documented here):
 * For the m policy steps the embeddings of a pool of `finetune_pool` offline trajectories
   and the `finetune_pool` most recent online ones are refreshed once per update.
 * Learning rates are constant (user-study appendix: "a constant learning rate of 3e-4").
+* The trust region's targets e_phi_bar(tau) are computed once per offline trajectory and cached
+  (the frozen encoder and the offline data never change, so these are the numbers a GRU pass per
+  step would give, without that pass).
+* With `policy_batch_trajectories` > 0 (lander, pushing) the m policy steps draw their 256 steps
+  as pretraining does: that many trajectories, half offline and half online (each with
+  probability proportional to its length), an equal share of uniform steps in each, and e_eta's
+  windows from prefix sums. Still uniform over steps within each half; 200x fewer factor
+  evaluations for the lander's 200-step window.
 """
 
 from __future__ import annotations
@@ -40,6 +48,8 @@ from interface.orbit.pretrain import (
     full_embedding,
     iql_losses,
     policy_step_loss,
+    prefix_policy_loss,
+    sample_steps_by_trajectory,
     soft_update,
 )
 
@@ -117,6 +127,7 @@ class FineTuner:
         """The guard's swap back or freeze at the last update (None: none happened)."""
         self.last_posterior: dict[str, torch.Tensor | int] = {}
         """The last encoder step's mu, std, valid, k (and mu_bar, std_bar with a trust region)."""
+        self._frozen_cache: dict[str, torch.Tensor] = {}  # e_phi_bar on offline trajectories
 
     @property
     def n_offline(self) -> int:
@@ -182,15 +193,42 @@ class FineTuner:
         return [self.enc_opt, self.v_opt, self.q_opt, self.pi_opt]
 
     # ------------------------------------------------------------------
-    def _batch(self, n: int) -> tuple[TrajectoryTensors, int]:
-        """A mini-batch of trajectories: first `k` offline, the rest online."""
+    def _batch(self, n: int) -> tuple[TrajectoryTensors, torch.Tensor]:
+        """A mini-batch of trajectories: first the offline ones (indices `off` into the offline
+        data), then the online ones."""
         off, on = half_and_half(n, self.n_offline, self.online.n, self.gen)
         parts = []
         if len(off):
             parts.append(self.offline.subset(off))
         parts.append(self.online.subset(on))
         batch = parts[0] if len(parts) == 1 else merge(*parts)
-        return batch, len(off)
+        return batch, off
+
+    def _frozen_posteriors(self, off: torch.Tensor, T: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """e_phi_bar's posterior (mean, std) on offline trajectories `off`, (len(off), T, k).
+
+        Each offline trajectory is encoded by the frozen encoder (eval mode: no dropout) the
+        first time a batch draws it and cached; steps past its length are mean 0, std 1 (the
+        trust region masks them out)."""
+        c = self._frozen_cache
+        if not c:
+            shape = (self.offline.n, self.offline.t_max, self.cfg.latent_dim)
+            c["mu"], c["std"] = torch.zeros(shape), torch.ones(shape)
+            c["done"] = torch.zeros(self.offline.n, dtype=torch.bool)
+        todo = off[~c["done"][off]].unique()
+        if len(todo):
+            sub = self.offline.subset(todo)
+            with torch.no_grad():
+                mu, std, _ = self.frozen_encoder(
+                    sub.states, sub.commands, sub.labels, lengths=sub.lengths
+                )
+            c["mu"][todo, : sub.t_max], c["std"][todo, : sub.t_max] = mu, std
+            c["done"][todo] = True
+        mu, std = c["mu"][off], c["std"][off]
+        if T <= mu.shape[1]:
+            return mu[:, :T], std[:, :T]
+        pad = (0, 0, 0, T - mu.shape[1])
+        return torch.nn.functional.pad(mu, pad), torch.nn.functional.pad(std, pad, value=1.0)
 
     def _steps(self, n: int, m: int) -> dict:
         cfg, a, gen = self.cfg, self.agent, self.gen
@@ -198,8 +236,8 @@ class FineTuner:
         a.train()
         # ---- lines 8-12: n steps on e_phi (RPE + VIB + TR) and IQL
         for _ in range(n):
-            batch, k = self._batch(cfg.encoder_batch)
-            terms, enc_logs, mu, valid = self.encoder_terms(batch, k)
+            batch, off = self._batch(cfg.encoder_batch)
+            terms, enc_logs, mu, valid = self.encoder_terms(batch, off)
             loss = terms["rpe"] + cfg.beta1 * terms["vib"]
             if "trust_region" in terms:
                 loss = loss + cfg.beta4 * terms["trust_region"]
@@ -213,7 +251,7 @@ class FineTuner:
             # IQL on z_tau of the same trajectories (this step's forward pass, detached: one
             # encoder update stale, which saves a second GRU pass per step)
             z_tau = full_embedding(mu.detach(), batch.lengths)
-            b, t = self._transitions(batch, k, cfg.batch_size)
+            b, t = self._transitions(batch, len(off), cfg.batch_size)
             lv, lq = iql_losses(a, batch, b, t, z_tau[b], z_tau[b], cfg)
             self.v_opt.zero_grad(set_to_none=True)
             lv.backward()
@@ -230,7 +268,9 @@ class FineTuner:
             with torch.no_grad():
                 was = a.training
                 a.eval()
-                mu, _, _ = a.traj_encoder(pool.states, pool.commands, pool.labels)
+                mu, _, _ = a.traj_encoder(
+                    pool.states, pool.commands, pool.labels, lengths=pool.lengths
+                )
                 a.train(was)
             cond = ValueConditioning("full", full_embedding(mu, pool.lengths), pool.lengths)
             weights = advantage_weights(a, pool, cond, cfg)  # (M,) over pool's real steps
@@ -238,6 +278,13 @@ class FineTuner:
             idx_off = offline_steps.nonzero().squeeze(1)
             idx_on = (~offline_steps).nonzero().squeeze(1)
             for _ in range(m):
+                if cfg.policy_batch_trajectories > 0:
+                    loss, pol_logs = self._policy_loss_by_trajectory(pool, k, weights)
+                    self.pi_opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    self.pi_opt.step()
+                    logs.update(pol_logs, policy_loss=loss.item())
+                    continue
                 half = cfg.batch_size // 2 if len(idx_off) else 0
                 sel = [
                     idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]
@@ -257,23 +304,21 @@ class FineTuner:
         return logs
 
     def encoder_terms(
-        self, batch: TrajectoryTensors, k: int
+        self, batch: TrajectoryTensors, off: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, float], torch.Tensor, torch.Tensor]:
-        """The unweighted terms of Alg. 1 line 10 on one mini-batch whose first k trajectories are
-        offline: "rpe" (the Appendix-B weighted means), "vib" (beta1's term) and, when beta4 > 0
-        and the batch has offline trajectories, "trust_region" (Eqn. 7 on those k, against the
-        frozen pretrained e_phi_bar). Returns the terms, their float logs, e_phi's mean mu
-        (B,T,k) and the valid-step mask."""
-        cfg = self.cfg
+        """The unweighted terms of Alg. 1 line 10 on one mini-batch whose first len(off)
+        trajectories are the offline ones `off` (indices into the offline data, as `_batch`
+        returns them): "rpe" (the Appendix-B weighted means), "vib" (beta1's term) and, when
+        beta4 > 0 and the batch has offline trajectories, "trust_region" (Eqn. 7 on those,
+        against the frozen pretrained e_phi_bar, whose posteriors are cached). Returns the
+        terms, their float logs, e_phi's mean mu (B,T,k) and the valid-step mask."""
+        cfg, k = self.cfg, len(off)
         use_nda = cfg.use_nda and batch.n >= 2
         loss, logs, _, valid = encoder_loss(self.agent, batch, cfg, self.gen, use_nda)
         mu, std = logs.pop("_mu"), logs.pop("_std")
         terms = {"rpe": logs.pop("_rpe"), "vib": logs.pop("_vib")}
         if cfg.beta4 > 0 and k > 0:  # trust region on the offline half of the batch
-            with torch.no_grad():
-                mu_bar, std_bar, _ = self.frozen_encoder(
-                    batch.states[:k], batch.commands[:k], batch.labels[:k]
-                )
+            mu_bar, std_bar = self._frozen_posteriors(off, batch.t_max)
             tr = L.trust_region_loss(
                 mu_bar, std_bar, mu[:k], std[:k], valid[:k], cfg.trust_region_form
             )
@@ -284,6 +329,24 @@ class FineTuner:
             self.last_posterior = {}
         self.last_posterior.update(mu=mu, std=std, valid=valid, k=k)
         return terms, logs, mu, valid
+
+    def _policy_loss_by_trajectory(
+        self, pool: TrajectoryTensors, k: int, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, dict]:
+        """One policy step's loss on `policy_batch_trajectories` trajectories of the pool (half
+        from its first k, offline, half from the rest; all online when k = 0)."""
+        cfg, n_traj, n_steps = self.cfg, self.cfg.policy_batch_trajectories, self.cfg.batch_size
+        halves = [(torch.arange(k, pool.n), n_traj - n_traj // 2, n_steps - n_steps // 2)]
+        if k:
+            halves.append((torch.arange(k), n_traj // 2, n_steps // 2))
+        trajs, rows, ts = [], [], []
+        for among, nt, ns in halves:
+            traj, row, t = sample_steps_by_trajectory(pool, nt, ns, self.gen, among=among)
+            rows.append(row + sum(len(x) for x in trajs))
+            trajs.append(traj)
+            ts.append(t)
+        traj, row, t = torch.cat(trajs), torch.cat(rows), torch.cat(ts)
+        return prefix_policy_loss(self.agent, pool, traj, row, t, weights, cfg)
 
     def _transitions(
         self, batch: TrajectoryTensors, k: int, n: int
