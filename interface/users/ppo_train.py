@@ -268,10 +268,14 @@ def train_ppo_user(
     progress: bool = True,
     command: str = "",
     progress_log: Path | None = None,
+    checkpoint_every: int = 0,
 ) -> dict:
     """Train the paper's PPO user; write <out>/<domain>.npz (+ .json), curve.json, curve.png.
 
-    progress_log: append "timesteps success" every 20 updates (for runs in the background)."""
+    progress_log: append "timesteps success" about every 40K steps (for runs in the background).
+    checkpoint_every: also save the actor every this many PPO updates (0: never) as
+    <out>/checkpoints/<domain>_<timesteps>.npz (+ .json, no direct_eval) with the curve so far,
+    so a run cut short still leaves a real policy to evaluate."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
@@ -292,6 +296,7 @@ def train_ppo_user(
         verbose=0,
     )
     curve: list[dict] = []
+    log_every = max(1, 40_960 // (st.n_envs * st.n_steps))  # updates between log lines
 
     class Curve(BaseCallback):
         """Success and return of the episodes finished in each rollout."""
@@ -309,7 +314,7 @@ def train_ppo_user(
             return True
 
         def _on_rollout_end(self) -> None:
-            if self.s and progress_log is not None and len(curve) % 20 == 0:
+            if self.s and progress_log is not None and len(curve) % log_every == 0:
                 with open(progress_log, "a") as f:
                     f.write(f"{self.num_timesteps} {np.mean(self.s):.3f}\n")
             if self.s:
@@ -322,23 +327,34 @@ def train_ppo_user(
                     }
                 )
             self.s, self.r = [], []
+            if checkpoint_every and len(curve) % checkpoint_every == 0:
+                self._checkpoint()
+
+        def _checkpoint(self) -> None:
+            steps = int(self.num_timesteps)
+            ckpt = out / "checkpoints"
+            meta = {**base_meta(), "timesteps": steps, "train_wall_s": round(time.time() - t0, 1)}
+            PPOPolicy.from_sb3(self.model, meta).save(ckpt / f"{domain}_{steps}.npz")
+            (ckpt / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
+
+    def base_meta() -> dict:
+        return {
+            "name": f"ppo-{domain}-seed{seed}",
+            "domain": domain,
+            "seed": seed,
+            "timesteps": total,
+            "n_envs": st.n_envs,
+            "n_steps": st.n_steps,
+            "ent_coef": st.ent_coef,
+            "net_arch": list(st.net_arch),
+            "activation": "relu",
+            "command": command,
+        }
 
     t0 = time.time()
     model.learn(total, callback=Curve(), progress_bar=progress)
     wall = time.time() - t0
-    meta = {
-        "name": f"ppo-{domain}-seed{seed}",
-        "domain": domain,
-        "seed": seed,
-        "timesteps": total,
-        "n_envs": st.n_envs,
-        "n_steps": st.n_steps,
-        "ent_coef": st.ent_coef,
-        "net_arch": list(st.net_arch),
-        "activation": "relu",
-        "train_wall_s": round(wall, 1),
-        "command": command,
-    }
+    meta = {**base_meta(), "train_wall_s": round(wall, 1)}
     policy = PPOPolicy.from_sb3(model, meta)
     policy.meta["direct_eval"] = evaluate_policy_success(domain, policy, 1000, seed=10_000 + seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -346,6 +362,34 @@ def train_ppo_user(
     (out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
     plot_ppo_curve(curve, domain, out / "curve.png")
     return policy.meta
+
+
+def finish_checkpoint(checkpoint: Path, out: Path, episodes: int = 1000, command: str = "") -> dict:
+    """Make a run's saved checkpoint the run's result, as `train_ppo_user` would have at the end.
+
+    For a run stopped before its timesteps (a CPU budget): loads
+    <run>/checkpoints/<domain>_<steps>.npz, measures `direct_eval` over `episodes` episodes
+    (the same seeds as at the end of training), and writes <out>/<domain>.npz (+ .json, noting
+    `stopped_at`), curve.json and curve.png with the curve up to that checkpoint."""
+    policy = PPOPolicy.load(checkpoint)
+    meta = policy.meta
+    domain, steps = meta["domain"], int(meta["timesteps"])
+    curve = json.loads((checkpoint.parent / "curve.json").read_text())
+    curve = [c for c in curve if c["timesteps"] <= steps]
+    meta["stopped_at"] = {
+        "timesteps": steps,
+        "checkpoint": checkpoint.name,
+        "train_wall_s": meta["train_wall_s"],
+        "finished_with": command,
+    }
+    meta["direct_eval"] = evaluate_policy_success(
+        domain, policy, episodes, seed=10_000 + meta["seed"]
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save(out / f"{domain}.npz")
+    (out / "curve.json").write_text(json.dumps(curve, indent=1) + "\n")
+    plot_ppo_curve(curve, domain, out / "curve.png")
+    return meta
 
 
 def plot_ppo_curve(curve: list[dict], domain: str, path: Path) -> None:

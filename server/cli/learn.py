@@ -8,6 +8,7 @@
                    [--ray auto|local|ADDRESS]
     orbit recorded --target 5 --train 0,1,2,3,4,6,7 [--user store:<db-url>#<study>/<code>]
     orbit user train --domain nav --timesteps 3000000 --seed 0 --out runs/ppo_nav
+    orbit user finish --checkpoint runs/ppo_nav/checkpoints/nav_600000.npz --out runs/ppo_nav
 
 Training itself lives in interface/orbit; these commands parse arguments (a `store:` user
 is resolved by studies/store/replay.py), read the store and write result files.
@@ -421,13 +422,30 @@ def user_train_cmd(
         "interface/users/ppo_policies/ to make it the default user).",
     ),
     threads: int = typer.Option(1, help="torch CPU threads."),
+    checkpoint_every: int = typer.Option(
+        0, help="Also save the policy every N PPO updates under <out>/checkpoints/ (0: never)."
+    ),
+    log: Path = typer.Option(
+        None,
+        help="Append 'timesteps success' about every 40K steps to this file, no progress bar "
+        "(for runs in the background).",
+    ),
 ) -> None:
     """Train the paper's PPO simulated user (SB3, 2 x 32 ReLU, entropy 0.01, sampled actions)."""
     from interface.users.ppo_train import train_ppo_user
 
     _threads(threads)
     try:
-        meta = train_ppo_user(domain, timesteps, seed, out, progress=True, command=_command_line())
+        meta = train_ppo_user(
+            domain,
+            timesteps,
+            seed,
+            out,
+            progress=log is None,
+            command=_command_line(),
+            progress_log=log,
+            checkpoint_every=checkpoint_every,
+        )
     except ValueError as e:
         typer.echo(f"orbit user train: {e}", err=True)
         raise typer.Exit(2) from e
@@ -438,10 +456,33 @@ def user_train_cmd(
     )
 
 
+def user_finish_cmd(
+    checkpoint: Path = typer.Option(
+        ..., help="A run's <out>/checkpoints/<domain>_<steps>.npz (from --checkpoint-every)."
+    ),
+    out: Path = typer.Option(..., help="Folder for <domain>.npz/.json, curve.json, curve.png."),
+    episodes: int = typer.Option(1000, help="Episodes of the direct evaluation."),
+) -> None:
+    """Make a stopped run's checkpoint its result: direct evaluation, policy files and curve."""
+    from interface.users.ppo_train import finish_checkpoint
+
+    try:
+        meta = finish_checkpoint(checkpoint, out, episodes, command=_command_line())
+    except (FileNotFoundError, KeyError) as e:
+        typer.echo(f"orbit user finish: {e}", err=True)
+        raise typer.Exit(2) from e
+    ev = meta["direct_eval"]
+    typer.echo(
+        f"PPO user {meta['domain']} at {meta['timesteps']} steps: driving the task directly: "
+        f"success {ev['success_rate']:.3f}, {ev['mean_length']:.1f} steps -> {out}"
+    )
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's subcommands to the root app."""
     user_app = typer.Typer(help="Simulated users.", no_args_is_help=True)
     user_app.command("train")(user_train_cmd)
+    user_app.command("finish")(user_finish_cmd)
     app.add_typer(user_app, name="user")
     app.command("pretrain")(pretrain_cmd)
     app.command("finetune")(finetune_cmd)
