@@ -11,9 +11,7 @@ from interface.users.simulated import make_simulated_user
 
 @pytest.mark.parametrize("domain", sorted(PAPER_PPO))
 def test_committed_policy_loads_from_the_package(domain):
-    path = POLICY_DIR / f"{domain}.npz"
-    if domain == "lander" and not path.exists():
-        pytest.skip("no committed lander PPO user (see interface/users/ppo_policies/README.md)")
+    assert (POLICY_DIR / f"{domain}.npz").is_file(), "every domain with PPO settings ships a user"
     pol = load_policy(domain)
     assert pol.meta["domain"] == domain and pol.meta["net_arch"] == [32, 32]
     assert pol.meta["ent_coef"] == 0.01
