@@ -96,6 +96,20 @@ def _push_out_of_walls(p: np.ndarray, prev: np.ndarray) -> np.ndarray:
     Two passes over the six segments resolve the junction at the centre where
     two capsules meet.
     """
+    # Only points near a wall can move, and each point's push depends on that point alone, so
+    # the loop runs on those points only (the margin keeps rounding differences between the two
+    # distance computations from ever leaving a push out). Most sub-steps end clear of every
+    # wall: one vectorised check, then ~60 small numpy calls fewer.
+    near = distance_to_walls(p) < WALL_RADIUS + 1e-9
+    if not near.any():
+        return p
+    if not near.all():
+        p[near] = _push_out_of_walls_loop(p[near], prev[near])
+        return p
+    return _push_out_of_walls_loop(p, prev)
+
+
+def _push_out_of_walls_loop(p: np.ndarray, prev: np.ndarray) -> np.ndarray:
     for _ in range(2):
         for x1, y1, x2, y2 in WALL_SEGMENTS:
             a = np.array([x1, y1])

@@ -232,7 +232,8 @@ class OrbitInterface:
         a = self.agent
         with a._lock:
             was_training = a.training
-            a.eval()
+            if was_training:  # acting agents are in eval mode already: skip the module walk
+                a.eval()
             try:
                 if self.acts_on == "command":
                     cond = x
@@ -257,5 +258,6 @@ class OrbitInterface:
                         torch.softmax(logits, -1), 1, generator=self.gen
                     ).squeeze(1)
             finally:
-                a.train(was_training)
+                if was_training:
+                    a.train(True)
         return act.numpy().astype(np.int64)
