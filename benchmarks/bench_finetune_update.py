@@ -8,8 +8,9 @@ Each tree runs in its own subprocess (its own imports), in the order given, `--r
 collect the domain's offline data (the scripted user, the paper's offline interfaces, 100
 episodes each), a paper-config ORBIT agent (untrained: the update's cost does not depend on the
 weights), a FineTuner with the paper's beta4 = 1, one warm-up update, then updates on offline
-episodes: full (n = m = 20), n only, m only. Prints the seconds of each and writes JSON with
-the load average.
+episodes: full (n = m = 20), n only, m only; then 20 steps of pretraining's stage 1 (e_phi and
+d_psi, `train_trajectory_encoder`) on the same data. Prints the seconds of each update and the
+stage-1 steps per second, and writes JSON with the load average.
 """
 
 from __future__ import annotations
@@ -44,6 +45,15 @@ for i, (name, n, m) in enumerate([("full", None, None), ("n_only", 20, 0), ("m_o
         ft.update(ep, n, m)
         ts.append(round(time.perf_counter() - t, 3))
     out[name] = ts
+# pretraining's stage 1 on the same data: e_phi (+ d_psi) steps per second
+import importlib
+P = importlib.import_module("interface.orbit.pretrain")
+agent, gen, log = OrbitAgent(cfg), torch.Generator().manual_seed(0), P.JsonlLogger(None)
+tt = F.TrajectoryTensors.from_dataset(data, cfg)
+P.train_trajectory_encoder(agent, tt, dataclasses.replace(cfg, encoder_steps=2), gen, log, False)
+t = time.perf_counter()
+P.train_trajectory_encoder(agent, tt, dataclasses.replace(cfg, encoder_steps=20), gen, log, False)
+out["pretrain_encoder_steps_per_s"] = round(20 / (time.perf_counter() - t), 3)
 print(json.dumps(out))
 """
 
