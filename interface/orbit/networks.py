@@ -78,6 +78,17 @@ def split_gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mu, F.softplus(pre) + MIN_STD
 
 
+def _packed_layout(x: torch.Tensor, lengths: torch.Tensor) -> tuple[np.ndarray, ...]:
+    """Lengths, first row of each sequence and the longest-first order of packed rows x."""
+    lens = lengths.to(torch.int64).numpy()
+    if int(lens.sum()) != x.shape[0]:
+        raise ValueError(
+            f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}"
+        )
+    start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+    return lens, start, np.argsort(-lens, kind="stable")
+
+
 class _PackedGRU(torch.autograd.Function):
     """One-layer GRU from h0 = 0 over packed sequences (x[valid] of a (B,T) mask of real steps,
     so sequence b is rows start[b] .. start[b] + lengths[b] - 1), with compiled forward and
@@ -87,13 +98,7 @@ class _PackedGRU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
-        lens = lengths.to(torch.int64).numpy()
-        if int(lens.sum()) != x.shape[0]:
-            raise ValueError(
-                f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}"
-            )
-        start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
-        order = np.argsort(-lens, kind="stable")
+        lens, start, order = _packed_layout(x, lengths)
         gi = torch.addmm(b_ih, x, w_ih.t())
         out, *gates = gru_kernels.gru_forward(
             gi.detach().numpy(),
@@ -136,14 +141,8 @@ class _TimeMajorGRU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
-        lens = lengths.to(torch.int64).numpy()
-        if int(lens.sum()) != x.shape[0]:
-            raise ValueError(
-                f"packed GRU input has {x.shape[0]} rows but the lengths sum to {int(lens.sum())}"
-            )
+        lens, start, order = _packed_layout(x, lengths)
         H, N = w_hh.shape[1], x.shape[0]
-        start = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
-        order = np.argsort(-lens, kind="stable")
         lens_sorted, start_sorted = lens[order], start[order]
         T = int(lens_sorted[0]) if len(lens) else 0
         active = [int((lens_sorted > t).sum()) for t in range(T)]
