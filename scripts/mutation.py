@@ -141,11 +141,11 @@ class Group:
     new_tests: list[str]
     """Test files of this branch (issue 19) added when they exist."""
     sample: int = 1
-    """Run every mutant whose number is a multiple of this (1, 2, 5 or 10): a systematic sample,
-    the same mutants before and after a change of the tests (`--sample` overrides it)."""
+    """Run every mutant whose number is a multiple of this (1, 2, 5, 10, 20 or 50): a systematic
+    sample, the same mutants before and after a change of the tests (`--sample` overrides it)."""
 
 
-SAMPLE_SUFFIX = {1: "*", 2: "*[02468]", 5: "*[05]", 10: "*0"}
+SAMPLE_SUFFIX = {1: "*", 2: "*[02468]", 5: "*[05]", 10: "*0", 20: "*[02468]0", 50: "*[05]0"}
 """Globs on mutmut's mutant number (`name__mutmut_N`) that keep multiples of the sample step."""
 
 
@@ -183,6 +183,7 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_store.py",
             "tests/test_store_records.py",
             "tests/test_store_episode_fields.py",
+            "tests/test_store_error_messages.py",
         ],
         sample=5,
     ),
@@ -295,15 +296,15 @@ ISSUE_MUTANTS = [
     (
         "export: next_states written into the state columns",
         "server/routers/export.py",
-        '*(f"{v:.9g}" for v in e.states[t]),',
-        '*(f"{v:.9g}" for v in e.next_states[t]),',
+        "block[:, 2 : 2 + sd] = np.asarray(e.states, np.float64)[:n]",
+        "block[:, 2 : 2 + sd] = np.asarray(e.next_states, np.float64)[:n]",
         ["tests/test_wiring_export.py"],
     ),
     (
         "export: floats written with 7 significant digits (float32 needs 9)",
         "server/routers/export.py",
-        '*(f"{v:.9g}" for v in e.commands[t]),',
-        '*(f"{v:.7g}" for v in e.commands[t]),',
+        '",%d,%.9g" + ",%.9g" * cd',
+        '",%d,%.9g" + ",%.7g" * cd',
         ["tests/test_wiring_export.py"],
     ),
 ]
@@ -371,6 +372,18 @@ def copy_tree(dst: Path, source: Path) -> None:
         shutil.copy2(src, dst / rel)
 
 
+def dirty(source: Path) -> bool:
+    """Whether `source` has changes to tracked files (the copy holds them, the commit does not)."""
+    return bool(
+        subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=source,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    )
+
+
 def toml_list(items: list[str]) -> str:
     return "[" + ", ".join(json.dumps(i) for i in items) + "]"
 
@@ -395,11 +408,18 @@ def run_group(
     children: int,
     source: Path,
     sample: int | None = None,
+    report_only: bool = False,
 ) -> dict:
-    copy_tree(work, source)
     tests = test_args(group, with_new)
     if not [t for t in tests if t.startswith("tests/")]:
         raise SystemExit(f"group {name}: no test file selected (new tests missing?)")
+    globs = sampled(group.mutants, sample or group.sample)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    mutmut = [sys.executable, "-m", "mutmut"]
+    if report_only:  # an interrupted run: report what its scratch copy holds
+        return report(name, group, work, out, tests, globs, sample, None, env)
+    copy_tree(work, source)
     # mutmut reads [tool.mutmut] from pyproject.toml in its working directory
     pyproject = work / "pyproject.toml"
     pyproject.write_text(
@@ -415,15 +435,37 @@ def run_group(
         + "timeout_multiplier = 5.0\n"
         + "timeout_constant = 20.0\n"
     )
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env.pop("PYTHONPATH", None)
-    mutmut = [sys.executable, "-m", "mutmut"]
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=source, capture_output=True, text=True
+    ).stdout.strip()
+    run_info = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "source": f"{source} at {commit}" + (" (uncommitted changes)" if dirty(source) else ""),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "loadavg_1_5_15_at_start": [round(x, 2) for x in os.getloadavg()],
+    }
+    (work / "mutation-run.json").write_text(json.dumps(run_info, indent=2) + "\n")
     t0 = time.time()
-    globs = sampled(group.mutants, sample or group.sample)
     cmd = [*mutmut, "run", "--max-children", str(children), *globs]
     print(f"[{name}] {' '.join(cmd)}\n[{name}] tests: {' '.join(tests)}", flush=True)
     subprocess.run(cmd, cwd=work, env=env, check=False)
     wall = time.time() - t0
+    return report(name, group, work, out, tests, globs, sample, wall, env)
+
+
+def report(
+    name: str,
+    group: Group,
+    work: Path,
+    out: Path,
+    tests: list[str],
+    globs: list[str],
+    sample: int | None,
+    wall: float | None,
+    env: dict[str, str],
+) -> dict:
+    """stats.json, results.txt and survivors.txt from mutmut's state in `work`."""
+    mutmut = [sys.executable, "-m", "mutmut"]
     subprocess.run([*mutmut, "export-cicd-stats"], cwd=work, env=env, check=True)
     stats = json.loads((work / "mutants" / "mutmut-cicd-stats.json").read_text())
     res = subprocess.run(
@@ -440,7 +482,11 @@ def run_group(
         counts[status] = counts.get(status, 0) + 1
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
     bad = counts.get("survived", 0) + counts.get("no tests", 0)
+    info = work / "mutation-run.json"
     summary = {
+        **(json.loads(info.read_text()) if info.is_file() else {}),
+        "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "loadavg_1_5_15_at_end": [round(x, 2) for x in os.getloadavg()],
         "group": name,
         "files": group.files,
         "mutants": globs,
@@ -449,7 +495,8 @@ def run_group(
         "counts": counts,
         "score": round(100.0 * killed / max(killed + bad, 1), 1),
         "mutmut_cicd_stats": stats,
-        "wall_s": round(wall, 1),
+        "wall_s": None if wall is None else round(wall, 1),
+        "complete": not counts.get("not checked", 0),
         "mutmut": subprocess.run(
             [sys.executable, "-m", "pip", "show", "mutmut"], capture_output=True, text=True
         ).stdout.split("\n")[1],
@@ -483,7 +530,14 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/orbit-mutation"))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mutation")
     ap.add_argument("--children", type=int, default=1, help="mutants run at once")
-    ap.add_argument("--sample", type=int, help="1 (every mutant), 2, 5 or 10; default per group")
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write the report of an interrupted run from its scratch copy (--work); runs nothing",
+    )
+    ap.add_argument(
+        "--sample", type=int, help="1 (every mutant), 2, 5, 10, 20 or 50; default per group"
+    )
     ap.add_argument(
         "--source",
         type=Path,
@@ -513,6 +567,7 @@ def main() -> None:
             children=args.children,
             source=args.source,
             sample=args.sample,
+            report_only=args.report_only,
         )
 
 
