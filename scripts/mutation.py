@@ -184,6 +184,7 @@ GROUPS: dict[str, Group] = {
             "tests/test_store_records.py",
             "tests/test_store_episode_fields.py",
             "tests/test_store_error_messages.py",
+            "tests/test_store_insert_paths.py",
         ],
         sample=5,
     ),
@@ -311,12 +312,70 @@ ISSUE_MUTANTS = [
 """The single-line mutations listed in issue 19 (and two found while fixing it)."""
 
 
-def check_issue_mutants(source: Path, work: Path, out: Path) -> None:
-    """Apply each ISSUE_MUTANTS entry in a scratch copy, run its tests, and revert it."""
+KILLED_SURVIVORS = [
+    # survivors of results/mutation/<group>/ (mutmut's name), each killed by a test written after
+    # that run: (what, file, original text, mutated text, test files)
+    (
+        "store add_calibration__mutmut_40: the no-targets message replaced by None",
+        "studies/store/store.py",
+        'raise StoreError("calibration samples need targets_xy or target_labels (or both)")',
+        "raise StoreError(None)",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store add_survey_response__mutmut_10: the non-finite message replaced by None",
+        "studies/store/store.py",
+        "\n        if value is not None and not math.isfinite(float(value)):\n"
+        '            raise StoreError(f"survey item {item!r}: value must be finite, got {value}")',
+        "\n        if value is not None and not math.isfinite(float(value)):\n"
+        "            raise StoreError(None)",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store codec pack_steps__mutmut_5: the states array unnamed in its shape error",
+        "studies/store/codec.py",
+        's = pack_vectors(states, "states", (n, state_dim))',
+        "s = pack_vectors(states, None, (n, state_dim))",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_5: SQLite/PostgreSQL sent down the Core path, others down "
+        "the driver path",
+        "studies/store/store.py",
+        "        if mark is None:\n            conn.execute(",
+        "        if mark is not None:\n            conn.execute(",
+        ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_10: the Core path builds dict(None)",
+        "studies/store/store.py",
+        "[dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params]",
+        "[dict(None) for p in params]",
+        ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_15: the Core path zips the columns without the values",
+        "studies/store/store.py",
+        "[dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params]",
+        "[dict(zip(self._STEP_COLUMNS, strict=True)) for p in params]",
+        ["tests/test_store_insert_paths.py"],
+    ),
+]
+"""Survivors of the runs in results/mutation/ that a test written after the run kills."""
+
+
+def check_issue_mutants(
+    source: Path,
+    work: Path,
+    out: Path,
+    mutants: list[tuple[str, str, str, str, list[str]]] | None = None,
+    report_name: str = "issue_mutants.txt",
+) -> None:
+    """Apply each mutant (default: ISSUE_MUTANTS) in a scratch copy, run its tests, revert it."""
     copy_tree(work, source)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(work))
     lines, missed = [], []
-    for what, rel, old, new, tests in ISSUE_MUTANTS:
+    for what, rel, old, new, tests in ISSUE_MUTANTS if mutants is None else mutants:
         path = work / rel
         original = path.read_text()
         if original.count(old) != 1:
@@ -346,7 +405,7 @@ def check_issue_mutants(source: Path, work: Path, out: Path) -> None:
         lines += [f"    {f}" for f in failed]
         print("\n".join(lines[-len(failed) - 1 :]), flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "issue_mutants.txt").write_text("\n".join(lines) + "\n")
+    (out / report_name).write_text("\n".join(lines) + "\n")
     if missed:
         raise SystemExit(f"mutants not caught: {missed}")
 
@@ -526,6 +585,11 @@ def main() -> None:
         action="store_true",
         help="apply each mutation of issue 19 by hand and show the tests that catch it",
     )
+    ap.add_argument(
+        "--killed-survivors",
+        action="store_true",
+        help="apply each survivor of a run that a later test kills, by hand, as --issue-mutants",
+    )
     ap.add_argument("--without-new-tests", action="store_true", help="the 'before' baseline")
     ap.add_argument("--work", type=Path, default=Path("/tmp/orbit-mutation"))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mutation")
@@ -550,6 +614,15 @@ def main() -> None:
             raise SystemExit(f"unknown group {g!r}; expected some of {list(GROUPS)}")
     if args.issue_mutants:
         check_issue_mutants(args.source, args.work / "issue", args.out)
+        return
+    if args.killed_survivors:
+        check_issue_mutants(
+            args.source,
+            args.work / "survivors",
+            args.out,
+            KILLED_SURVIVORS,
+            "killed_survivors.txt",
+        )
         return
     if args.list:
         for g in args.groups:

@@ -125,6 +125,8 @@ def test_open_episode_refusals_name_the_episode_and_its_state(store, sid):
     _refused(store, lambda: store.end_episode(eid, "open", True), "'open'", "end_episode")
     s, ns, c, a, r = _steps(1)
     _refused(store, lambda: store.append_steps(eid, 2, s, ns, c[:, :2], a, r), "commands")
+    wide = np.ones((1, SD + 1), np.float32)
+    _refused(store, lambda: store.append_steps(eid, 2, wide, ns, c, a, r), "states has shape")
     gap = store.open_episode(sid, "nav", 0, SD, CD)
     store.append_steps(gap, 1, *_steps(1))  # t = 1 without t = 0
     _refused(store, lambda: store.finish_episode(gap, True), f"episode {gap}", "missing")
