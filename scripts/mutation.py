@@ -192,7 +192,11 @@ GROUPS: dict[str, Group] = {
         files=["server/routers/export.py"],
         tests=["tests/test_server.py::test_export_contains_every_row"],
         mutants=["server.routers.export.*__mutmut_*"],
-        new_tests=["tests/test_wiring_export.py", "tests/test_export_contents.py"],
+        new_tests=[
+            "tests/test_wiring_export.py",
+            "tests/test_export_contents.py",
+            "tests/test_export_main.py",
+        ],
     ),
 }
 
@@ -359,6 +363,48 @@ KILLED_SURVIVORS = [
         "[dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params]",
         "[dict(zip(self._STEP_COLUMNS, strict=True)) for p in params]",
         ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "export main__mutmut_5: --study-id made optional",
+        "server/routers/export.py",
+        'ap.add_argument("--study-id", type=int, required=True)',
+        'ap.add_argument("--study-id", type=int, required=None)',
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_10: the --out option unnamed",
+        "server/routers/export.py",
+        'ap.add_argument("--out", required=True)',
+        "ap.add_argument(None, required=True)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_15: the arguments not parsed",
+        "server/routers/export.py",
+        "a = ap.parse_args(argv)",
+        "a = None",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_20: the missing-database message replaced by None",
+        "server/routers/export.py",
+        'ap.error(f"set {DB_URL_ENV}")',
+        "ap.error(None)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_25: the store and records not passed",
+        "server/routers/export.py",
+        "SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)",
+        "a.study_id, Path(a.out)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_30: the store not passed",
+        "server/routers/export.py",
+        "SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)",
+        "SimpleNamespace(records=StudyRecords(store)), a.study_id, Path(a.out)",
+        ["tests/test_export_main.py"],
     ),
 ]
 """Survivors of the runs in results/mutation/ that a test written after the run kills."""
