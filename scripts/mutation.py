@@ -241,8 +241,10 @@ ISSUE_MUTANTS = [
     (
         "trust region against the live encoder instead of the frozen one",
         "interface/orbit/finetune.py",
-        "mu_bar, std_bar, _ = self.frozen_encoder(",
-        "mu_bar, std_bar, _ = self.agent.traj_encoder(",
+        # main caches the frozen posteriors (FineTuner._frozen_posteriors): the live encoder
+        # there is the issue's mutation now
+        "mu, std, _ = self.frozen_encoder(",
+        "mu, std, _ = self.agent.traj_encoder(",
         ["tests/test_wiring_learning.py"],
     ),
     (
