@@ -196,6 +196,7 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_export.py",
             "tests/test_export_contents.py",
             "tests/test_export_main.py",
+            "tests/test_export_empty_study.py",
         ],
     ),
 }
@@ -407,6 +408,34 @@ KILLED_SURVIVORS = [
         "SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)",
         "SimpleNamespace(records=StudyRecords(store)), a.study_id, Path(a.out)",
         ["tests/test_export_main.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_35: the empty states given one step",
+        "server/routers/export.py",
+        "\n        states=np.zeros((0, 0, sd), np.float32),",
+        "\n        states=np.zeros((0, 1, sd), np.float32),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_40: the empty next_states given one episode",
+        "server/routers/export.py",
+        "next_states=np.zeros((0, 0, sd), np.float32),",
+        "next_states=np.zeros((1, 0, sd), np.float32),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_45: the empty commands float64",
+        "server/routers/export.py",
+        "commands=np.zeros((0, 0, FEATURE_DIM), np.float32),",
+        "commands=np.zeros((0, 0, FEATURE_DIM), ),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_55: the empty rewards float64",
+        "server/routers/export.py",
+        "rewards=np.zeros((0, 0), np.float32),",
+        "rewards=np.zeros((0, 0), None),",
+        ["tests/test_export_empty_study.py"],
     ),
 ]
 """Survivors of the runs in results/mutation/ that a test written after the run kills."""
