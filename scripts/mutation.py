@@ -171,6 +171,7 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_learning.py",
             "tests/test_wiring_agent.py",
             "tests/test_wiring_data.py",
+            "tests/test_wiring_encoder_vib.py",
         ],
     ),
     "store": Group(
@@ -436,6 +437,13 @@ KILLED_SURVIVORS = [
         "rewards=np.zeros((0, 0), np.float32),",
         "rewards=np.zeros((0, 0), None),",
         ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "orbit encoder_loss__mutmut_50: the VIB over every step, padding included",
+        "interface/orbit/pretrain.py",
+        "vib = L.vib_loss(mu, std, valid)",
+        "vib = L.vib_loss(mu, std, None)",
+        ["tests/test_wiring_encoder_vib.py"],
     ),
 ]
 """Survivors of the runs in results/mutation/ that a test written after the run kills."""
