@@ -441,8 +441,8 @@ KILLED_SURVIVORS = [
     (
         "orbit encoder_loss__mutmut_50: the VIB over every step, padding included",
         "interface/orbit/pretrain.py",
-        "vib = L.vib_loss(mu, std, valid)",
-        "vib = L.vib_loss(mu, std, None)",
+        "    vib = L.vib_loss(mu, std, valid)\n    loss = rpe + cfg.beta1 * vib",
+        "    vib = L.vib_loss(mu, std, None)\n    loss = rpe + cfg.beta1 * vib",
         ["tests/test_wiring_encoder_vib.py"],
     ),
 ]
