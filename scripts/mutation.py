@@ -141,11 +141,11 @@ class Group:
     new_tests: list[str]
     """Test files of this branch (issue 19) added when they exist."""
     sample: int = 1
-    """Run every mutant whose number is a multiple of this (1, 2, 5 or 10): a systematic sample,
-    the same mutants before and after a change of the tests (`--sample` overrides it)."""
+    """Run every mutant whose number is a multiple of this (1, 2, 5, 10, 20 or 50): a systematic
+    sample, the same mutants before and after a change of the tests (`--sample` overrides it)."""
 
 
-SAMPLE_SUFFIX = {1: "*", 2: "*[02468]", 5: "*[05]", 10: "*0"}
+SAMPLE_SUFFIX = {1: "*", 2: "*[02468]", 5: "*[05]", 10: "*0", 20: "*[02468]0", 50: "*[05]0"}
 """Globs on mutmut's mutant number (`name__mutmut_N`) that keep multiples of the sample step."""
 
 
@@ -171,6 +171,7 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_learning.py",
             "tests/test_wiring_agent.py",
             "tests/test_wiring_data.py",
+            "tests/test_wiring_encoder_vib.py",
         ],
     ),
     "store": Group(
@@ -183,6 +184,8 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_store.py",
             "tests/test_store_records.py",
             "tests/test_store_episode_fields.py",
+            "tests/test_store_error_messages.py",
+            "tests/test_store_insert_paths.py",
         ],
         sample=5,
     ),
@@ -190,7 +193,12 @@ GROUPS: dict[str, Group] = {
         files=["server/routers/export.py"],
         tests=["tests/test_server.py::test_export_contains_every_row"],
         mutants=["server.routers.export.*__mutmut_*"],
-        new_tests=["tests/test_wiring_export.py", "tests/test_export_contents.py"],
+        new_tests=[
+            "tests/test_wiring_export.py",
+            "tests/test_export_contents.py",
+            "tests/test_export_main.py",
+            "tests/test_export_empty_study.py",
+        ],
     ),
 }
 
@@ -235,8 +243,10 @@ ISSUE_MUTANTS = [
     (
         "trust region against the live encoder instead of the frozen one",
         "interface/orbit/finetune.py",
-        "mu_bar, std_bar, _ = self.frozen_encoder(",
-        "mu_bar, std_bar, _ = self.agent.traj_encoder(",
+        # main caches the frozen posteriors (FineTuner._frozen_posteriors): the live encoder
+        # there is the issue's mutation now
+        "mu, std, _ = self.frozen_encoder(",
+        "mu, std, _ = self.agent.traj_encoder(",
         ["tests/test_wiring_learning.py"],
     ),
     (
@@ -295,27 +305,162 @@ ISSUE_MUTANTS = [
     (
         "export: next_states written into the state columns",
         "server/routers/export.py",
-        '*(f"{v:.9g}" for v in e.states[t]),',
-        '*(f"{v:.9g}" for v in e.next_states[t]),',
+        "block[:, 2 : 2 + sd] = np.asarray(e.states, np.float64)[:n]",
+        "block[:, 2 : 2 + sd] = np.asarray(e.next_states, np.float64)[:n]",
         ["tests/test_wiring_export.py"],
     ),
     (
         "export: floats written with 7 significant digits (float32 needs 9)",
         "server/routers/export.py",
-        '*(f"{v:.9g}" for v in e.commands[t]),',
-        '*(f"{v:.7g}" for v in e.commands[t]),',
+        '",%d,%.9g" + ",%.9g" * cd',
+        '",%d,%.9g" + ",%.7g" * cd',
         ["tests/test_wiring_export.py"],
     ),
 ]
 """The single-line mutations listed in issue 19 (and two found while fixing it)."""
 
 
-def check_issue_mutants(source: Path, work: Path, out: Path) -> None:
-    """Apply each ISSUE_MUTANTS entry in a scratch copy, run its tests, and revert it."""
+KILLED_SURVIVORS = [
+    # survivors of results/mutation/<group>/ (mutmut's name), each killed by a test written after
+    # that run: (what, file, original text, mutated text, test files)
+    (
+        "store add_calibration__mutmut_40: the no-targets message replaced by None",
+        "studies/store/store.py",
+        'raise StoreError("calibration samples need targets_xy or target_labels (or both)")',
+        "raise StoreError(None)",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store add_survey_response__mutmut_10: the non-finite message replaced by None",
+        "studies/store/store.py",
+        "\n        if value is not None and not math.isfinite(float(value)):\n"
+        '            raise StoreError(f"survey item {item!r}: value must be finite, got {value}")',
+        "\n        if value is not None and not math.isfinite(float(value)):\n"
+        "            raise StoreError(None)",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store codec pack_steps__mutmut_5: the states array unnamed in its shape error",
+        "studies/store/codec.py",
+        's = pack_vectors(states, "states", (n, state_dim))',
+        "s = pack_vectors(states, None, (n, state_dim))",
+        ["tests/test_store_error_messages.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_5: SQLite/PostgreSQL sent down the Core path, others down "
+        "the driver path",
+        "studies/store/store.py",
+        "        if mark is None:\n            conn.execute(",
+        "        if mark is not None:\n            conn.execute(",
+        ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_10: the Core path builds dict(None)",
+        "studies/store/store.py",
+        "[dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params]",
+        "[dict(None) for p in params]",
+        ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "store _insert_steps__mutmut_15: the Core path zips the columns without the values",
+        "studies/store/store.py",
+        "[dict(zip(self._STEP_COLUMNS, p, strict=True)) for p in params]",
+        "[dict(zip(self._STEP_COLUMNS, strict=True)) for p in params]",
+        ["tests/test_store_insert_paths.py"],
+    ),
+    (
+        "export main__mutmut_5: --study-id made optional",
+        "server/routers/export.py",
+        'ap.add_argument("--study-id", type=int, required=True)',
+        'ap.add_argument("--study-id", type=int, required=None)',
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_10: the --out option unnamed",
+        "server/routers/export.py",
+        'ap.add_argument("--out", required=True)',
+        "ap.add_argument(None, required=True)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_15: the arguments not parsed",
+        "server/routers/export.py",
+        "a = ap.parse_args(argv)",
+        "a = None",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_20: the missing-database message replaced by None",
+        "server/routers/export.py",
+        'ap.error(f"set {DB_URL_ENV}")',
+        "ap.error(None)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_25: the store and records not passed",
+        "server/routers/export.py",
+        "SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)",
+        "a.study_id, Path(a.out)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export main__mutmut_30: the store not passed",
+        "server/routers/export.py",
+        "SimpleNamespace(store=store, records=StudyRecords(store)), a.study_id, Path(a.out)",
+        "SimpleNamespace(records=StudyRecords(store)), a.study_id, Path(a.out)",
+        ["tests/test_export_main.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_35: the empty states given one step",
+        "server/routers/export.py",
+        "\n        states=np.zeros((0, 0, sd), np.float32),",
+        "\n        states=np.zeros((0, 1, sd), np.float32),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_40: the empty next_states given one episode",
+        "server/routers/export.py",
+        "next_states=np.zeros((0, 0, sd), np.float32),",
+        "next_states=np.zeros((1, 0, sd), np.float32),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_45: the empty commands float64",
+        "server/routers/export.py",
+        "commands=np.zeros((0, 0, FEATURE_DIM), np.float32),",
+        "commands=np.zeros((0, 0, FEATURE_DIM), ),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "export _empty_dataset__mutmut_55: the empty rewards float64",
+        "server/routers/export.py",
+        "rewards=np.zeros((0, 0), np.float32),",
+        "rewards=np.zeros((0, 0), None),",
+        ["tests/test_export_empty_study.py"],
+    ),
+    (
+        "orbit encoder_loss__mutmut_50: the VIB over every step, padding included",
+        "interface/orbit/pretrain.py",
+        "    vib = L.vib_loss(mu, std, valid)\n    loss = rpe + cfg.beta1 * vib",
+        "    vib = L.vib_loss(mu, std, None)\n    loss = rpe + cfg.beta1 * vib",
+        ["tests/test_wiring_encoder_vib.py"],
+    ),
+]
+"""Survivors of the runs in results/mutation/ that a test written after the run kills."""
+
+
+def check_issue_mutants(
+    source: Path,
+    work: Path,
+    out: Path,
+    mutants: list[tuple[str, str, str, str, list[str]]] | None = None,
+    report_name: str = "issue_mutants.txt",
+) -> None:
+    """Apply each mutant (default: ISSUE_MUTANTS) in a scratch copy, run its tests, revert it."""
     copy_tree(work, source)
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(work))
     lines, missed = [], []
-    for what, rel, old, new, tests in ISSUE_MUTANTS:
+    for what, rel, old, new, tests in ISSUE_MUTANTS if mutants is None else mutants:
         path = work / rel
         original = path.read_text()
         if original.count(old) != 1:
@@ -345,7 +490,7 @@ def check_issue_mutants(source: Path, work: Path, out: Path) -> None:
         lines += [f"    {f}" for f in failed]
         print("\n".join(lines[-len(failed) - 1 :]), flush=True)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "issue_mutants.txt").write_text("\n".join(lines) + "\n")
+    (out / report_name).write_text("\n".join(lines) + "\n")
     if missed:
         raise SystemExit(f"mutants not caught: {missed}")
 
@@ -369,6 +514,18 @@ def copy_tree(dst: Path, source: Path) -> None:
             continue
         (dst / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, dst / rel)
+
+
+def dirty(source: Path) -> bool:
+    """Whether `source` has changes to tracked files (the copy holds them, the commit does not)."""
+    return bool(
+        subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=source,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    )
 
 
 def toml_list(items: list[str]) -> str:
@@ -395,11 +552,18 @@ def run_group(
     children: int,
     source: Path,
     sample: int | None = None,
+    report_only: bool = False,
 ) -> dict:
-    copy_tree(work, source)
     tests = test_args(group, with_new)
     if not [t for t in tests if t.startswith("tests/")]:
         raise SystemExit(f"group {name}: no test file selected (new tests missing?)")
+    globs = sampled(group.mutants, sample or group.sample)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("PYTHONPATH", None)
+    mutmut = [sys.executable, "-m", "mutmut"]
+    if report_only:  # an interrupted run: report what its scratch copy holds
+        return report(name, group, work, out, tests, globs, sample, None, env)
+    copy_tree(work, source)
     # mutmut reads [tool.mutmut] from pyproject.toml in its working directory
     pyproject = work / "pyproject.toml"
     pyproject.write_text(
@@ -415,15 +579,37 @@ def run_group(
         + "timeout_multiplier = 5.0\n"
         + "timeout_constant = 20.0\n"
     )
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    env.pop("PYTHONPATH", None)
-    mutmut = [sys.executable, "-m", "mutmut"]
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=source, capture_output=True, text=True
+    ).stdout.strip()
+    run_info = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "source": f"{source} at {commit}" + (" (uncommitted changes)" if dirty(source) else ""),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "loadavg_1_5_15_at_start": [round(x, 2) for x in os.getloadavg()],
+    }
+    (work / "mutation-run.json").write_text(json.dumps(run_info, indent=2) + "\n")
     t0 = time.time()
-    globs = sampled(group.mutants, sample or group.sample)
     cmd = [*mutmut, "run", "--max-children", str(children), *globs]
     print(f"[{name}] {' '.join(cmd)}\n[{name}] tests: {' '.join(tests)}", flush=True)
     subprocess.run(cmd, cwd=work, env=env, check=False)
     wall = time.time() - t0
+    return report(name, group, work, out, tests, globs, sample, wall, env)
+
+
+def report(
+    name: str,
+    group: Group,
+    work: Path,
+    out: Path,
+    tests: list[str],
+    globs: list[str],
+    sample: int | None,
+    wall: float | None,
+    env: dict[str, str],
+) -> dict:
+    """stats.json, results.txt and survivors.txt from mutmut's state in `work`."""
+    mutmut = [sys.executable, "-m", "mutmut"]
     subprocess.run([*mutmut, "export-cicd-stats"], cwd=work, env=env, check=True)
     stats = json.loads((work / "mutants" / "mutmut-cicd-stats.json").read_text())
     res = subprocess.run(
@@ -440,7 +626,11 @@ def run_group(
         counts[status] = counts.get(status, 0) + 1
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
     bad = counts.get("survived", 0) + counts.get("no tests", 0)
+    info = work / "mutation-run.json"
     summary = {
+        **(json.loads(info.read_text()) if info.is_file() else {}),
+        "ended_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "loadavg_1_5_15_at_end": [round(x, 2) for x in os.getloadavg()],
         "group": name,
         "files": group.files,
         "mutants": globs,
@@ -449,7 +639,8 @@ def run_group(
         "counts": counts,
         "score": round(100.0 * killed / max(killed + bad, 1), 1),
         "mutmut_cicd_stats": stats,
-        "wall_s": round(wall, 1),
+        "wall_s": None if wall is None else round(wall, 1),
+        "complete": not counts.get("not checked", 0),
         "mutmut": subprocess.run(
             [sys.executable, "-m", "pip", "show", "mutmut"], capture_output=True, text=True
         ).stdout.split("\n")[1],
@@ -479,11 +670,23 @@ def main() -> None:
         action="store_true",
         help="apply each mutation of issue 19 by hand and show the tests that catch it",
     )
+    ap.add_argument(
+        "--killed-survivors",
+        action="store_true",
+        help="apply each survivor of a run that a later test kills, by hand, as --issue-mutants",
+    )
     ap.add_argument("--without-new-tests", action="store_true", help="the 'before' baseline")
     ap.add_argument("--work", type=Path, default=Path("/tmp/orbit-mutation"))
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "mutation")
     ap.add_argument("--children", type=int, default=1, help="mutants run at once")
-    ap.add_argument("--sample", type=int, help="1 (every mutant), 2, 5 or 10; default per group")
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write the report of an interrupted run from its scratch copy (--work); runs nothing",
+    )
+    ap.add_argument(
+        "--sample", type=int, help="1 (every mutant), 2, 5, 10, 20 or 50; default per group"
+    )
     ap.add_argument(
         "--source",
         type=Path,
@@ -496,6 +699,15 @@ def main() -> None:
             raise SystemExit(f"unknown group {g!r}; expected some of {list(GROUPS)}")
     if args.issue_mutants:
         check_issue_mutants(args.source, args.work / "issue", args.out)
+        return
+    if args.killed_survivors:
+        check_issue_mutants(
+            args.source,
+            args.work / "survivors",
+            args.out,
+            KILLED_SURVIVORS,
+            "killed_survivors.txt",
+        )
         return
     if args.list:
         for g in args.groups:
@@ -513,6 +725,7 @@ def main() -> None:
             children=args.children,
             source=args.source,
             sample=args.sample,
+            report_only=args.report_only,
         )
 
 
