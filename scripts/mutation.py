@@ -58,6 +58,7 @@ ORBIT_FUNCTIONS = {
         "train_values",
         "policy_step_loss",
         "history_posteriors_prefix",
+        "prefix_policy_loss",
         "sample_steps_by_trajectory",
         "train_policy",
         "pretrain",
@@ -172,6 +173,9 @@ GROUPS: dict[str, Group] = {
             "tests/test_wiring_agent.py",
             "tests/test_wiring_data.py",
             "tests/test_wiring_encoder_vib.py",
+            "tests/test_finetune_work.py",
+            "tests/test_trust_region.py",
+            "tests/test_gru_time_major.py",
         ],
     ),
     "store": Group(
