@@ -101,12 +101,9 @@ def _push_out_of_walls(p: np.ndarray, prev: np.ndarray) -> np.ndarray:
     # distance computations from ever leaving a push out). Most sub-steps end clear of every
     # wall: one vectorised check, then ~60 small numpy calls fewer.
     near = distance_to_walls(p) < WALL_RADIUS + 1e-9
-    if not near.any():
-        return p
-    if not near.all():
+    if near.any():
         p[near] = _push_out_of_walls_loop(p[near], prev[near])
-        return p
-    return _push_out_of_walls_loop(p, prev)
+    return p
 
 
 def _push_out_of_walls_loop(p: np.ndarray, prev: np.ndarray) -> np.ndarray:

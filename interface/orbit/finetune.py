@@ -280,21 +280,16 @@ class FineTuner:
             for _ in range(m):
                 if cfg.policy_batch_trajectories > 0:
                     loss, pol_logs = self._policy_loss_by_trajectory(pool, k, weights)
-                    self.pi_opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    self.pi_opt.step()
-                    logs.update(pol_logs, policy_loss=loss.item())
-                    continue
-                half = cfg.batch_size // 2 if len(idx_off) else 0
-                sel = [
-                    idx_on[torch.randint(0, len(idx_on), (cfg.batch_size - half,), generator=gen)]
-                ]
-                if half:
-                    sel.append(idx_off[torch.randint(0, len(idx_off), (half,), generator=gen)])
-                i = torch.cat(sel)
-                loss, pol_logs = policy_step_loss(
-                    a, pool, pool.flat_b[i], pool.flat_t[i], weights[i], cfg
-                )
+                else:
+                    half = cfg.batch_size // 2 if len(idx_off) else 0
+                    n_on = cfg.batch_size - half
+                    sel = [idx_on[torch.randint(0, len(idx_on), (n_on,), generator=gen)]]
+                    if half:
+                        sel.append(idx_off[torch.randint(0, len(idx_off), (half,), generator=gen)])
+                    i = torch.cat(sel)
+                    loss, pol_logs = policy_step_loss(
+                        a, pool, pool.flat_b[i], pool.flat_t[i], weights[i], cfg
+                    )
                 self.pi_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 self.pi_opt.step()

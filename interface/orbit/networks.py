@@ -173,7 +173,7 @@ class _TimeMajorGRU(torch.autograd.Function):
         active, offs, H = ctx.active, ctx.offs, w_hh.shape[1]
         g = grad_out[perm]  # time-major
         d_gi, d_gh = g.new_empty(g.shape[0], 3 * H), g.new_empty(g.shape[0], 3 * H)
-        h_prev = g.new_zeros(g.shape[0], H)
+        h_prev = g.new_empty(g.shape[0], H)  # h_{t-1} of every row, for the W_hh gradient
         carry = None  # dL/dh_t flowing back from step t + 1, for its a_{t+1} sequences
         for t in range(len(active) - 1, -1, -1):
             a, sl = active[t], slice(offs[t], offs[t] + active[t])
@@ -181,11 +181,10 @@ class _TimeMajorGRU(torch.autograd.Function):
             if carry is not None:
                 dh[: carry.shape[0]] += carry
             r, z, nt = rz[sl, :H], rz[sl, H:], n[sl]
-            hp = out[offs[t - 1] : offs[t - 1] + a] if t else None
-            if hp is not None:
-                h_prev[sl] = hp
+            hp = out[offs[t - 1] : offs[t - 1] + a] if t else out.new_zeros(a, H)
+            h_prev[sl] = hp
             d_n = dh * (1 - z) * (1 - nt * nt)  # through tanh: d(gi_n + r * gh_n)
-            d_z = dh * ((hp if hp is not None else 0) - nt) * z * (1 - z)
+            d_z = dh * (hp - nt) * z * (1 - z)
             d_r = d_n * ghn[sl] * r * (1 - r)
             d_gi[sl, :H], d_gi[sl, H : 2 * H], d_gi[sl, 2 * H :] = d_r, d_z, d_n
             d_gh[sl, : 2 * H] = d_gi[sl, : 2 * H]
