@@ -1,12 +1,23 @@
 """Operating characteristics of the fine-tuning guard's rule (interface/orbit/guard.py).
 
-Episode outcomes are drawn as coin flips (no learning: the rule only sees outcomes), 200 online
-episodes a run, `--runs` runs per case:
+No learning is involved: the rule only sees outcomes, so each run is a coin flip per episode
+whose success rate is a function of how many gradient updates the acting weights have had
+(`curve(k)`). The guard's snapshot/restore act on that count exactly as on real weights: a swap
+back resets it to the champion's, an untuned episode (the start's record, a frozen guard, the
+episode of a swap) does not advance it. 200 online episodes a run, `--runs` runs a case:
 
-- false alarms: a constant success rate p, so no policy is worse than another; how often does
-  the rule swap back at least once, and freeze?
-- detection: p0 for 50 episodes, then p1 (a collapse at episode 50); how often is it caught
-  by episode 100 and by 150, and how many episodes after the collapse does the first swap come?
+- plateau: a constant rate, so no policy is worse than another: how often does the rule swap
+  back, and freeze (a false alarm costs progress, not success);
+- gain: fine-tuning helps (rate climbs over 60 updates): is the gain kept at the end?
+- collapse: the rate falls right after fine-tuning starts (the leave-one-out's shape,
+  results/recorded_loo_first_guard) or after 50 updates: is it caught, and where does it end?
+- slow decline: a few points over 100 updates.
+
+Every row's windows restart after each judgement (the record, a promotion, a swap), as the
+guard does now; the first rule's sliding window is not simulated. Per case: the share of runs
+with a swap back, frozen, the mean success rate of the weights acting at the end (episode 200)
+against the rate fine-tuning started from, and the share of runs that end more than 5 points
+below the start (issue 14's bar).
 
     python benchmarks/guard_rule.py --out results/diagnostics/guard/guard_rule.json
 """
@@ -17,6 +28,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -25,22 +37,58 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from interface.orbit.guard import GuardConfig, PolicyGuard  # noqa: E402
 
+Curve = Callable[[int], float]
 
-class Outcomes:
-    """Stands in for the FineTuner: the guard only snapshots and restores it."""
+
+class CountingTuner:
+    """Stands in for the FineTuner: its 'weights' are the number of updates they have had."""
+
+    def __init__(self) -> None:
+        self.updates = 0
 
     def snapshot(self) -> dict:
-        return {}
+        return {"updates": self.updates}
 
     def restore(self, snap: dict) -> None:
-        pass
+        self.updates = snap["updates"]
 
 
-def run(rates: list[float], cfg: GuardConfig, rng: np.random.Generator) -> PolicyGuard:
-    g, t = PolicyGuard(cfg), Outcomes()
-    for p in rates:
-        g.observe(bool(rng.random() < p), t)
-    return g
+def run(curve: Curve, cfg: GuardConfig | None, rng: np.random.Generator, episodes: int = 200):
+    """One run; returns (guard or None, success rate of the weights acting after the last
+    episode)."""
+    g, t = (PolicyGuard(cfg) if cfg is not None else None), CountingTuner()
+    for _ in range(episodes):
+        success = bool(rng.random() < curve(t.updates))
+        if g is None:
+            t.updates += 1
+            continue
+        event = g.observe(success, t)
+        if event is None and not g.frozen and not g.recording_start:
+            t.updates += 1  # FineTuner.update's gradient steps
+    return g, curve(t.updates)
+
+
+def ramp(p0: float, p1: float, start: int, length: int) -> Curve:
+    """p0 until `start` updates, then linearly to p1 over `length` updates, then p1."""
+    return lambda k: p0 + (p1 - p0) * min(max(k - start, 0) / max(length, 1), 1.0)
+
+
+CASES: dict[str, tuple[float, Curve]] = {
+    # name: (rate fine-tuning starts from, curve)
+    "plateau 0.2": (0.2, ramp(0.2, 0.2, 0, 1)),
+    "plateau 0.5": (0.5, ramp(0.5, 0.5, 0, 1)),
+    "plateau 0.8": (0.8, ramp(0.8, 0.8, 0, 1)),
+    "plateau 0.95": (0.95, ramp(0.95, 0.95, 0, 1)),
+    "gain 0.3->0.9": (0.3, ramp(0.3, 0.9, 0, 60)),
+    "gain 0.25->0.5": (0.25, ramp(0.25, 0.5, 0, 60)),
+    "collapse at once 0.35->0.15": (0.35, ramp(0.35, 0.15, 0, 5)),
+    "collapse at once 0.4->0.1": (0.4, ramp(0.4, 0.1, 0, 5)),
+    "collapse at once 0.8->0.4": (0.8, ramp(0.8, 0.4, 0, 5)),
+    "collapse after 50 0.95->0.6": (0.95, ramp(0.95, 0.6, 50, 1)),
+    "collapse after 50 0.6->0.2": (0.6, ramp(0.6, 0.2, 50, 1)),
+    "collapse after 50 0.25->0.03": (0.25, ramp(0.25, 0.03, 50, 1)),
+    "slow decline 0.31->0.21": (0.31, ramp(0.31, 0.21, 0, 100)),
+}
 
 
 def main() -> None:
@@ -48,30 +96,41 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--out", default="results/diagnostics/guard/guard_rule.json")
     args = ap.parse_args()
+
+    def rule(**kw) -> GuardConfig:  # every field spelled out, so a change of default shows
+        base = dict(window=40, alpha=0.05, max_swaps=1, start_record="pretrained")
+        return GuardConfig(**{**base, "compare": "stretch", **kw})
+
+    rules: dict[str, GuardConfig | None] = {
+        "unguarded": None,
+        "first rule: online record, window test, alpha 0.01, freeze at the 2nd swap": rule(
+            window=30, start_record="online", compare="window", alpha=0.01, max_swaps=2
+        ),
+        "pretrained record, window test, alpha 0.01, 2nd swap": rule(
+            window=30, compare="window", alpha=0.01, max_swaps=2
+        ),
+        "pretrained record, stretch test, alpha 0.01, 2nd swap": rule(
+            window=30, alpha=0.01, max_swaps=2
+        ),
+        "pretrained record, stretch test, alpha 0.05, 2nd swap": rule(window=30, max_swaps=2),
+        "pretrained record, stretch test, alpha 0.01, 1st swap": rule(window=30, alpha=0.01),
+        "default: pretrained record, stretch test, alpha 0.05, 1st swap, window 40": rule(),
+        "default with window 20": rule(window=20),
+        "default with window 30": rule(window=30),
+    }
     rng = np.random.default_rng(0)
-    configs = [
-        GuardConfig(),
-        GuardConfig(window=20, alpha=0.01),
-        GuardConfig(window=30, alpha=0.05),
-        GuardConfig(window=40, alpha=0.01),
-    ]
     rows = []
-    for cfg in configs:
-        row: dict = {"config": dataclasses.asdict(cfg), "false_alarm": {}, "detection": {}}
-        for p in (0.2, 0.5, 0.8, 0.95):
-            gs = [run([p] * 200, cfg, rng) for _ in range(args.runs)]
-            row["false_alarm"][str(p)] = {
-                "any_swap": float(np.mean([len(g.events) > 0 for g in gs])),
-                "frozen": float(np.mean([g.frozen for g in gs])),
-            }
-        for p0, p1 in ((0.95, 0.6), (0.8, 0.4), (0.6, 0.2), (0.25, 0.03)):
-            gs = [run([p0] * 50 + [p1] * 150, cfg, rng) for _ in range(args.runs)]
-            first = [next((e.episode for e in g.events if e.episode > 50), None) for g in gs]
-            late = [f - 50 for f in first if f is not None]
-            row["detection"][f"{p0}->{p1}"] = {
-                "caught_by_100": float(np.mean([f is not None and f <= 100 for f in first])),
-                "caught_by_150": float(np.mean([f is not None and f <= 150 for f in first])),
-                "median_episodes_after_collapse": float(np.median(late)) if late else None,
+    for name, cfg in rules.items():
+        row: dict = {"rule": name, "config": dataclasses.asdict(cfg) if cfg else None, "cases": {}}
+        for case, (p_start, curve) in CASES.items():
+            res = [run(curve, cfg, rng) for _ in range(args.runs)]
+            end = np.array([r[1] for r in res])
+            row["cases"][case] = {
+                "start": p_start,
+                "end_mean": round(float(end.mean()), 4),
+                "end_below_start_by_5": float(np.mean(end < p_start - 0.05)),
+                "any_swap": float(np.mean([g is not None and len(g.events) > 0 for g, _ in res])),
+                "frozen": float(np.mean([g is not None and g.frozen for g, _ in res])),
             }
         rows.append(row)
         print(json.dumps(row))

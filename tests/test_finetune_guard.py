@@ -113,9 +113,12 @@ def test_guard_swaps_back_on_a_scripted_collapse_and_keeps_the_better_policy(age
     # frozen: the champion keeps acting, unchanged, to the end (no gradient step any more)
     assert all(same_weights(p, champion_policy) for p in published[second.episode - 1 :])
     assert g.frozen
-    # the policy it keeps is the better one by the evidence: the champion kept from before the
-    # flip (its window nearly all successes) against the window that triggered the swap ...
-    assert first.window_successes <= 1 < first.champion_successes
+    # the policy it keeps is the better one by the evidence: the champion (the pretrained
+    # weights, whose record is nearly all successes) against the stretch that triggered the
+    # swap (the episodes since the record, most of them flipped) ...
+    assert first.window_episodes >= GUARD.window
+    assert first.window_successes / first.window_episodes < 0.5
+    assert first.champion_successes / first.champion_episodes > 0.8
     # ... and back to normal commands, it succeeds again
     assert sum(succ[28:]) >= 7, succ[28:]
 
@@ -147,8 +150,72 @@ def test_guard_state_round_trips_through_torch_save(agent_and_offline, tmp_path)
     assert [e.to_dict() for e in back.events] == [e.to_dict() for e in tuner.guard.events]
 
 
+def test_the_start_record_is_played_by_the_pretrained_weights_untuned(agent_and_offline):
+    agent, offline = agent_and_offline
+    tuner, succ, published = run_scripted_collapse(agent, offline, GUARD)
+    start = agent.policy_state_dict()
+    # the first `window` episodes publish the starting weights exactly (no gradient step) ...
+    assert all(same_weights(p, start) for p in published[: GUARD.window - 1])
+    # ... the update after the record is the first to change them
+    assert not same_weights(published[GUARD.window], start)
+    # their successes are the first record; the champion from the pretrained state
+    assert tuner.guard.events[0].champion_episode == 0
+    assert tuner.guard.events[0].champion_successes == sum(succ[: GUARD.window])
+
+
+class OutcomesOnly:
+    """The guard's rule alone: snapshot/restore of a tuner with no weights."""
+
+    def snapshot(self) -> dict:
+        return {}
+
+    def restore(self, snap: dict) -> None:
+        pass
+
+
+def feed(guard: PolicyGuard, outcomes: list[bool]) -> None:
+    t = OutcomesOnly()
+    for s in outcomes:
+        guard.observe(s, t)
+
+
+def test_the_stretch_catches_a_low_rate_drop_one_window_cannot():
+    # record 9/30 (pretrained); then 150 episodes at 4 in 30 (13 %), spread evenly so that no
+    # window reaches the record. One window: 4/30 vs 9/30, p = 0.10, never below 0.05. The
+    # stretch: 20/150 vs 9/30, p = 0.028.
+    record = [True] * 9 + [False] * 21
+    low = ([True] + [False] * 6 + [True] + [False] * 7) * 10  # 20 of 150, 4 per 30
+    assert fisher_one_sided_p(4, 30, 9, 30) > 0.05 > fisher_one_sided_p(20, 150, 9, 30)
+    by_window = PolicyGuard(GuardConfig(window=30, compare="window", max_swaps=5))
+    feed(by_window, record + low)
+    assert by_window.events == [] and by_window.champion_successes == 9
+    by_stretch = PolicyGuard(GuardConfig(window=30, compare="stretch"))
+    feed(by_stretch, record + low)
+    assert [e.kind for e in by_stretch.events] == ["freeze"], by_stretch.events
+    ev = by_stretch.events[0]
+    assert ev.p_value < 0.05 and ev.champion_successes == 9 and ev.champion_episode == 0
+    assert ev.window_episodes > 30 and ev.window_successes / ev.window_episodes < 9 / 30
+    assert by_stretch.frozen
+
+
+def test_a_promotion_is_judged_on_episodes_after_the_record_only():
+    # The first rule's sliding window promoted the first tuned state on the record's own
+    # episodes; now the window restarts after the record, so 30 failures after a 9/30 record
+    # promote nothing.
+    g = PolicyGuard(GuardConfig(window=30, max_swaps=5))
+    feed(g, [True] * 9 + [False] * 21 + [False] * 30)
+    assert g.promotions == 0 and g.champion_episode == 0 and g.swaps == 1
+
+
 def test_guard_config_is_checked():
-    for bad in (dict(window=1), dict(alpha=0.0), dict(alpha=1.0), dict(max_swaps=0)):
+    for bad in (
+        dict(window=1),
+        dict(alpha=0.0),
+        dict(alpha=1.0),
+        dict(max_swaps=0),
+        dict(start_record="best"),
+        dict(compare="all"),
+    ):
         with pytest.raises(ValueError):
             GuardConfig(**bad)
     assert not math.isnan(fisher_one_sided_p(0, 2, 0, 2))

@@ -5,6 +5,7 @@ checks and the calibration-did-not-carry-over mark on hand-made rows."""
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import pytest
 from typer.testing import CliRunner
@@ -14,6 +15,7 @@ from interface.orbit.experiments import (
     leave_one_out_markdown,
     leave_one_out_summary,
 )
+from interface.orbit.guard import GuardConfig
 from server.cli import app
 from studies.store import EpisodeStore
 
@@ -57,11 +59,11 @@ def test_leave_one_out_command_writes_one_table_and_resumes(tmp_path):
                 assert row[sess][f"{k}_steps"] > 0
         assert (out / "curves" / f"P{p}.png").stat().st_size > 1000
         run = json.loads((out / f"P{p}" / "recorded.json").read_text())
-        assert run["beta4"] == 1.0 and run["guard"]["config"]["window"] == 30
+        assert run["beta4"] == 1.0 and run["guard"]["config"] == asdict(GuardConfig())
         assert run["orbit_finetuned_target_eval"]["n_episodes"] == 6
         assert run["orbit_finetuned_target_eval"]["stream"] == "validation"
     s = res["settings"]
-    assert s["beta4"] == 1.0 and s["guard"]["alpha"] == 0.01 and s["scale"] == "tiny"
+    assert s["beta4"] == 1.0 and s["guard"] == asdict(GuardConfig()) and s["scale"] == "tiny"
     md = (out / "leave_one_out.md").read_text()
     assert md.count("| P") == 3 and "beta4 = 1.0" in md and "validation stream" in md
     assert "No one ends more than 5 points below" in md

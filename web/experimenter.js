@@ -288,10 +288,11 @@ async function loadLive() {
 
 // The fine-tuning guard (interface/orbit/guard.py): its record, and whether it swapped back.
 function guardText(g) {
+  if (g.recording_start) return `guard: pretrained policy's record, ${g.window_episodes}/${g.window} episodes played (no fine-tuning yet)`;
   const best = g.champion_successes === null ? "best: first window pending" : `best ${g.champion_successes}/${g.window} (kept at episode ${g.champion_episode})`;
-  const now = `last ${g.window_episodes}: ${g.window_successes}/${g.window_episodes}`;
+  const now = g.stretch_episodes ? `since then ${g.stretch_successes}/${g.stretch_episodes}` : `window ${g.window_successes}/${g.window_episodes}`;
   const swaps = g.swaps ? `, ${g.swaps} swap${g.swaps > 1 ? "s" : ""} back` : "";
-  return `guard: ${now}, ${best}${swaps}${g.frozen ? ", fine-tuning frozen" : ""}`;
+  return `guard: ${best}, ${now}${swaps}${g.frozen ? ", fine-tuning frozen" : ""}`;
 }
 
 async function loadGuardEvents() {

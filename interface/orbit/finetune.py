@@ -161,8 +161,10 @@ class FineTuner:
             event = None
             if self.guard is not None and (n or m):  # (n = m = 0 only rebuilds a buffer)
                 event = self.guard.observe(bool(episode.success), self)
-                if event is not None or self.guard.frozen:
-                    n = m = 0  # act with the champion exactly; no step from its state now
+                if event is not None or self.guard.frozen or self.guard.recording_start:
+                    # act with the champion exactly (while the start's record is played, the
+                    # pretrained weights); no step from its state now
+                    n = m = 0
             logs = self._steps(n, m)
             self._policy_sd = self.agent.policy_state_dict()
             self.n_updates += 1

@@ -1,34 +1,42 @@
 """A guard on online fine-tuning: keep the last policy that did well, swap back on a collapse.
 
 Fine-tuning (Alg. 1) publishes new acting weights after every episode, so no single policy
-acts more than one episode. The guard therefore judges a *stretch* of policies by the
-successes of the last `window` online episodes, and keeps one snapshot, the champion: the
-whole fine-tuning state (every network and optimiser moment) at the end of the best window so
-far. The rule, applied after every online episode, before that episode's update:
+acts more than one episode. The guard therefore judges *stretches* of policies by their online
+successes, and keeps one snapshot, the champion: the whole fine-tuning state (every network and
+optimiser moment) at the end of the best window so far. The rule, applied after every online
+episode, before that episode's update:
 
-1. The outcome joins a sliding window of the last `window` episodes (emptied after a swap).
-2. The first champion is the state fine-tuning starts from (the pretrained agent); its record
-   is the first full window.
+1. The outcome joins the current window (at most `window` episodes). The window is emptied
+   whenever a judgement is made on it (the start's record, a promotion, a swap), so every
+   window holds only episodes played after the last judgement.
+2. The first champion is the state fine-tuning starts from (the pretrained agent). Its record
+   (`start_record = "pretrained"`, the default) is the successes of the first `window`
+   episodes, played by those starting weights with no gradient step between them, so the bar
+   is the pretrained policy's own rate. (`"online"`: the first full window of fine-tuned
+   episodes sets it, the first rule; a collapse inside that window lowers the bar it sets,
+   which is what the leave-one-out of results/recorded_loo_first_guard showed.)
 3. Once the window is full: if its successes are at least the champion's record, the current
    state becomes the champion and the window's count its record ("promote").
-4. Otherwise, if a one-sided Fisher exact test says the window's success rate is below the
-   champion's (p < alpha, both counts out of `window` episodes), the guard restores the
-   champion ("swap back"): the next episode acts with the champion's weights exactly, and
-   fine-tuning goes on from the champion's state with every online episode kept in its buffer.
-   This episode's gradient steps are skipped (they would start from the collapsed state).
-5. After `max_swaps` swaps in a row with no promotion between them, fine-tuning has collapsed
-   again every time it was let go on: the guard restores the champion and stops fine-tuning
-   ("freeze"; episodes still join the buffer). A promotion resets the count.
+4. Otherwise a one-sided Fisher exact test compares the *stretch* (`compare = "stretch"`, the
+   default: every episode since the last promotion or swap) with the champion's record (out
+   of `window`); p < alpha restores the champion ("swap back"): the next episode acts with the
+   champion's weights exactly, and this episode's gradient steps are skipped (they would start
+   from the collapsed state). A long stretch resolves what one window cannot: against a record
+   of 9/30, 4/30 after is p = 0.10, 20/150 after p = 0.03. (`"window"`: the last full window
+   only, the first rule.)
+5. After `max_swaps` swaps in a row with no promotion between them the guard also stops
+   fine-tuning ("freeze"; episodes still join the buffer): the champion acts from then on. The
+   default, 1, freezes at the first swap: with the pretrained weights as the first champion,
+   a collapse that fine-tuning produced once it produces again from the same state.
 
 Why this form: a swap is a claim that the policy got worse, so it needs evidence against the
-noise of a `window`-episode success rate (Fisher's test is exact for small counts); freezing
-after repeated swaps stops the guard from resetting fine-tuning forever when every stretch
-collapses. What it cannot see: drops smaller than the test resolves (30 episodes a side, alpha
-0.01: a record of 24/30 is left for 14/30 but not for 15/30; one of 6/30 for nothing), and a
-change of the person's commands that makes the champion just as bad (then it swaps back, finds
-no better, freezes). Because the record is the best window so far, a swap also happens by chance
-on a plateau (the champion is then as good as the current policy, so it costs only progress):
-benchmarks/guard_rule.py measures how often, and how fast real drops are caught.
+noise of a few dozen episodes' success rate (Fisher's test is exact for small counts). What it
+cannot see: drops smaller than the test resolves (a record of 24/30 swaps for 17/30, not 18/30, at
+alpha 0.05 after one window; the stretch narrows this as it grows) and a slow decline of a
+few points. Because the record is the best window so far, a swap also happens by chance on a
+plateau (the champion is then as good as the current policy, so it costs progress, not
+success). benchmarks/guard_rule.py measures both on simulated outcomes; the defaults (window
+40, alpha 0.05, freeze at the first swap) were chosen there, results/diagnostics/guard.
 """
 
 from __future__ import annotations
@@ -43,12 +51,19 @@ from typing import Any
 class GuardConfig:
     """The guard's rule (module docstring)."""
 
-    window: int = 30
-    """Online episodes per judged stretch (the champion's record and the current window)."""
-    alpha: float = 0.01
+    window: int = 40
+    """Online episodes per judged window (the champion's record and the current window)."""
+    alpha: float = 0.05
     """Level of the one-sided Fisher exact test that triggers a swap back."""
-    max_swaps: int = 2
-    """Swaps back in a row (no promotion between) after which fine-tuning is frozen."""
+    max_swaps: int = 1
+    """Swaps back in a row (no promotion between) after which fine-tuning is frozen (1: the
+    first swap back freezes; chosen on benchmarks/guard_rule.py's simulations)."""
+    start_record: str = "pretrained"
+    """"pretrained": the first `window` episodes act with the starting weights, untuned, and
+    set the first record; "online": the first full window of fine-tuned episodes does."""
+    compare: str = "stretch"
+    """"stretch": test every episode since the last promotion or swap (at least the last
+    window) against the record; "window": the last window only."""
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -57,6 +72,12 @@ class GuardConfig:
             raise ValueError(f"guard alpha must lie in (0, 1), got {self.alpha}")
         if self.max_swaps < 1:
             raise ValueError(f"guard max_swaps must be >= 1, got {self.max_swaps}")
+        if self.start_record not in ("pretrained", "online"):
+            raise ValueError(
+                f"guard start_record must be 'pretrained' or 'online', got {self.start_record!r}"
+            )
+        if self.compare not in ("stretch", "window"):
+            raise ValueError(f"guard compare must be 'stretch' or 'window', got {self.compare!r}")
 
 
 def fisher_one_sided_p(k_now: int, n_now: int, k_ref: int, n_ref: int) -> float:
@@ -82,6 +103,7 @@ class GuardEvent:
     """Online episodes seen when it happened (1-based: the episode just finished)."""
     window_successes: int
     window_episodes: int
+    """The tested episodes: the last window, or the stretch since the last promotion / swap."""
     champion_successes: int
     champion_episodes: int
     p_value: float
@@ -107,12 +129,20 @@ class PolicyGuard:
     """Its record: successes in its window (None until the first window is full)."""
     champion_episode: int = 0
     window: deque = field(default_factory=deque)
+    stretch_successes: int = 0
+    stretch_episodes: int = 0
+    """Successes / episodes since the last promotion or swap (after the first record)."""
     seen: int = 0
     promotions: int = 0
     swaps: int = 0
     consecutive_swaps: int = 0
     frozen: bool = False
     events: list[GuardEvent] = field(default_factory=list)
+
+    @property
+    def recording_start(self) -> bool:
+        """True while the first record is played by the starting weights (no gradient step)."""
+        return self.cfg.start_record == "pretrained" and self.champion_successes is None
 
     def observe(self, success: bool, tuner: Any) -> GuardEvent | None:
         """Apply the rule to one outcome; restores the champion into `tuner` on a swap."""
@@ -122,19 +152,30 @@ class PolicyGuard:
         self.window.append(bool(success))
         while len(self.window) > self.cfg.window:
             self.window.popleft()
-        if self.frozen or len(self.window) < self.cfg.window:
+        if self.frozen:
+            return None
+        if self.champion_successes is not None:
+            self.stretch_successes += bool(success)
+            self.stretch_episodes += 1
+        if len(self.window) < self.cfg.window:
             return None
         k_now, n = sum(self.window), self.cfg.window
         if self.champion_successes is None:  # the first full window is the start's record
             self.champion_successes = k_now
+            self.window.clear()  # judge what follows on its own episodes only
             return None
         if k_now >= self.champion_successes:  # rule 3
             self.champion = tuner.snapshot()
             self.champion_successes, self.champion_episode = k_now, self.seen
             self.promotions += 1
             self.consecutive_swaps = 0
+            self.stretch_successes = self.stretch_episodes = 0
+            self.window.clear()
             return None
-        p = fisher_one_sided_p(k_now, n, self.champion_successes, n)
+        k_test, n_test = k_now, n  # rule 4: the stretch, or the last window while shorter
+        if self.cfg.compare == "stretch" and self.stretch_episodes > n:
+            k_test, n_test = self.stretch_successes, self.stretch_episodes
+        p = fisher_one_sided_p(k_test, n_test, self.champion_successes, n)
         if p >= self.cfg.alpha:
             return None
         self.swaps += 1  # rule 4 (and 5)
@@ -144,8 +185,8 @@ class PolicyGuard:
         event = GuardEvent(
             kind="freeze" if self.frozen else "swap_back",
             episode=self.seen,
-            window_successes=k_now,
-            window_episodes=n,
+            window_successes=k_test,
+            window_episodes=n_test,
             champion_successes=self.champion_successes,
             champion_episodes=n,
             p_value=p,
@@ -153,6 +194,7 @@ class PolicyGuard:
             consecutive_swaps=self.consecutive_swaps,
         )
         self.window.clear()
+        self.stretch_successes = self.stretch_episodes = 0
         self.events.append(event)
         return event
 
@@ -164,6 +206,8 @@ class PolicyGuard:
             "champion_successes": self.champion_successes,
             "champion_episode": self.champion_episode,
             "window": [bool(x) for x in self.window],
+            "stretch_successes": self.stretch_successes,
+            "stretch_episodes": self.stretch_episodes,
             "seen": self.seen,
             "promotions": self.promotions,
             "swaps": self.swaps,
@@ -187,6 +231,9 @@ class PolicyGuard:
         ):
             setattr(g, k, sd[k])
         g.window = deque(bool(x) for x in sd["window"])
+        # saved before the stretch existed: it starts empty (the last window is tested)
+        g.stretch_successes = int(sd.get("stretch_successes", 0))
+        g.stretch_episodes = int(sd.get("stretch_episodes", 0))
         g.events = [GuardEvent(**e) for e in sd["events"]]
         return g
 
@@ -199,6 +246,9 @@ class PolicyGuard:
             "episodes_seen": self.seen,
             "window_successes": sum(self.window),
             "window_episodes": n,
+            "recording_start": self.recording_start,
+            "stretch_successes": self.stretch_successes,
+            "stretch_episodes": self.stretch_episodes,
             "champion_successes": self.champion_successes,
             "champion_episode": self.champion_episode,
             "promotions": self.promotions,
