@@ -11,7 +11,9 @@ episode of a swap) does not advance it. 200 online episodes a run, `--runs` runs
 - gain: fine-tuning helps (rate climbs over 60 updates): is the gain kept at the end?
 - collapse: the rate falls right after fine-tuning starts (the leave-one-out's shape,
   results/recorded_loo_first_guard) or after 50 updates: is it caught, and where does it end?
-- slow decline: a few points over 100 updates.
+- slow decline: a few points over 100 updates;
+- random walk: every update moves the rate a little (one walk per run), so states differ and a
+  champion picked on a lucky window can be worse than its record.
 
 Every row's windows restart after each judgement (the record, a promotion, a swap), as the
 guard does now; the first rule's sliding window is not simulated. Per case: the share of runs
@@ -73,21 +75,38 @@ def ramp(p0: float, p1: float, start: int, length: int) -> Curve:
     return lambda k: p0 + (p1 - p0) * min(max(k - start, 0) / max(length, 1), 1.0)
 
 
-CASES: dict[str, tuple[float, Curve]] = {
-    # name: (rate fine-tuning starts from, curve)
-    "plateau 0.2": (0.2, ramp(0.2, 0.2, 0, 1)),
-    "plateau 0.5": (0.5, ramp(0.5, 0.5, 0, 1)),
-    "plateau 0.8": (0.8, ramp(0.8, 0.8, 0, 1)),
-    "plateau 0.95": (0.95, ramp(0.95, 0.95, 0, 1)),
-    "gain 0.3->0.9": (0.3, ramp(0.3, 0.9, 0, 60)),
-    "gain 0.25->0.5": (0.25, ramp(0.25, 0.5, 0, 60)),
-    "collapse at once 0.35->0.15": (0.35, ramp(0.35, 0.15, 0, 5)),
-    "collapse at once 0.4->0.1": (0.4, ramp(0.4, 0.1, 0, 5)),
-    "collapse at once 0.8->0.4": (0.8, ramp(0.8, 0.4, 0, 5)),
-    "collapse after 50 0.95->0.6": (0.95, ramp(0.95, 0.6, 50, 1)),
-    "collapse after 50 0.6->0.2": (0.6, ramp(0.6, 0.2, 50, 1)),
-    "collapse after 50 0.25->0.03": (0.25, ramp(0.25, 0.03, 50, 1)),
-    "slow decline 0.31->0.21": (0.31, ramp(0.31, 0.21, 0, 100)),
+def random_walk(p0: float, drift: float, sd: float, rng: np.random.Generator) -> Curve:
+    """Each update moves the rate by a normal step (mean `drift`, sd `sd`), clipped to
+    [0.01, 0.99]: states differ from their neighbours, so a champion picked on a lucky window
+    can be worse than its record said (one walk per run)."""
+    steps = np.clip(p0 + np.cumsum(rng.normal(drift, sd, 400)), 0.01, 0.99)
+    return lambda k: p0 if k == 0 else float(steps[min(k, 399) - 1])
+
+
+def fixed(curve: Curve) -> Callable[[np.random.Generator], Curve]:
+    return lambda rng: curve
+
+
+CASES: dict[str, tuple[float, Callable[[np.random.Generator], Curve]]] = {
+    # name: (rate fine-tuning starts from, curve for one run)
+    "plateau 0.2": (0.2, fixed(ramp(0.2, 0.2, 0, 1))),
+    "plateau 0.5": (0.5, fixed(ramp(0.5, 0.5, 0, 1))),
+    "plateau 0.8": (0.8, fixed(ramp(0.8, 0.8, 0, 1))),
+    "plateau 0.95": (0.95, fixed(ramp(0.95, 0.95, 0, 1))),
+    "gain 0.3->0.9": (0.3, fixed(ramp(0.3, 0.9, 0, 60))),
+    "gain 0.25->0.5": (0.25, fixed(ramp(0.25, 0.5, 0, 60))),
+    "collapse at once 0.35->0.15": (0.35, fixed(ramp(0.35, 0.15, 0, 5))),
+    "collapse at once 0.4->0.1": (0.4, fixed(ramp(0.4, 0.1, 0, 5))),
+    "collapse at once 0.8->0.4": (0.8, fixed(ramp(0.8, 0.4, 0, 5))),
+    "collapse after 50 0.95->0.6": (0.95, fixed(ramp(0.95, 0.6, 50, 1))),
+    "collapse after 50 0.6->0.2": (0.6, fixed(ramp(0.6, 0.2, 50, 1))),
+    "collapse after 50 0.25->0.03": (0.25, fixed(ramp(0.25, 0.03, 50, 1))),
+    "slow decline 0.31->0.21": (0.31, fixed(ramp(0.31, 0.21, 0, 100))),
+    "random walk from 0.3, drift -0.001, sd 0.02": (
+        0.3,
+        lambda rng: random_walk(0.3, -0.001, 0.02, rng),
+    ),
+    "random walk from 0.5, no drift, sd 0.02": (0.5, lambda rng: random_walk(0.5, 0.0, 0.02, rng)),
 }
 
 
@@ -99,7 +118,7 @@ def main() -> None:
 
     def rule(**kw) -> GuardConfig:  # every field spelled out, so a change of default shows
         base = dict(window=40, alpha=0.05, max_swaps=1, start_record="pretrained")
-        return GuardConfig(**{**base, "compare": "stretch", **kw})
+        return GuardConfig(**{**base, "compare": "stretch", "promote": "at_least", **kw})
 
     rules: dict[str, GuardConfig | None] = {
         "unguarded": None,
@@ -115,6 +134,7 @@ def main() -> None:
         "pretrained record, stretch test, alpha 0.05, 2nd swap": rule(window=30, max_swaps=2),
         "pretrained record, stretch test, alpha 0.01, 1st swap": rule(window=30, alpha=0.01),
         "default: pretrained record, stretch test, alpha 0.05, 1st swap, window 40": rule(),
+        "default, promoting only a window significantly above the record": rule(promote="better"),
         "default with window 20": rule(window=20),
         "default with window 30": rule(window=30),
     }
@@ -122,8 +142,8 @@ def main() -> None:
     rows = []
     for name, cfg in rules.items():
         row: dict = {"rule": name, "config": dataclasses.asdict(cfg) if cfg else None, "cases": {}}
-        for case, (p_start, curve) in CASES.items():
-            res = [run(curve, cfg, rng) for _ in range(args.runs)]
+        for case, (p_start, make_curve) in CASES.items():
+            res = [run(make_curve(rng), cfg, rng) for _ in range(args.runs)]
             end = np.array([r[1] for r in res])
             row["cases"][case] = {
                 "start": p_start,

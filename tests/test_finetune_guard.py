@@ -207,6 +207,24 @@ def test_a_promotion_is_judged_on_episodes_after_the_record_only():
     assert g.promotions == 0 and g.champion_episode == 0 and g.swaps == 1
 
 
+def test_promoting_on_evidence_needs_a_window_significantly_above_the_record():
+    record = [True] * 9 + [False] * 21  # 9/30
+    level = [True] * 9 + [False] * 21  # 9/30 again: "at_least" promotes, "better" does not
+    better = [True] * 20 + [False] * 10
+    assert fisher_one_sided_p(9, 30, 20, 30) < 0.05
+    at_least = PolicyGuard(GuardConfig(window=30))
+    feed(at_least, record + level)
+    assert at_least.promotions == 1 and at_least.champion_episode == 60
+    on_evidence = PolicyGuard(GuardConfig(window=30, promote="better"))
+    feed(on_evidence, record + level)
+    assert on_evidence.promotions == 0 and on_evidence.champion_successes == 9
+    feed(on_evidence, better)  # the window slides into it: promoted once it is significant
+    k = on_evidence.champion_successes
+    assert on_evidence.promotions == 1 and fisher_one_sided_p(9, 30, k, 30) < 0.05
+    assert fisher_one_sided_p(9, 30, k - 1, 30) >= 0.05  # ... and not a window earlier
+    assert on_evidence.events == []
+
+
 def test_guard_config_is_checked():
     for bad in (
         dict(window=1),
@@ -215,6 +233,7 @@ def test_guard_config_is_checked():
         dict(max_swaps=0),
         dict(start_record="best"),
         dict(compare="all"),
+        dict(promote="always"),
     ):
         with pytest.raises(ValueError):
             GuardConfig(**bad)

@@ -64,6 +64,9 @@ class GuardConfig:
     compare: str = "stretch"
     """"stretch": test every episode since the last promotion or swap (at least the last
     window) against the record; "window": the last window only."""
+    promote: str = "at_least"
+    """"at_least": a full window with at least the record's successes becomes the champion;
+    "better": only one significantly above the record (the same one-sided test at alpha)."""
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -78,6 +81,8 @@ class GuardConfig:
             )
         if self.compare not in ("stretch", "window"):
             raise ValueError(f"guard compare must be 'stretch' or 'window', got {self.compare!r}")
+        if self.promote not in ("at_least", "better"):
+            raise ValueError(f"guard promote must be 'at_least' or 'better', got {self.promote!r}")
 
 
 def fisher_one_sided_p(k_now: int, n_now: int, k_ref: int, n_ref: int) -> float:
@@ -164,7 +169,11 @@ class PolicyGuard:
             self.champion_successes = k_now
             self.window.clear()  # judge what follows on its own episodes only
             return None
-        if k_now >= self.champion_successes:  # rule 3
+        if (  # rule 3
+            fisher_one_sided_p(self.champion_successes, n, k_now, n) < self.cfg.alpha
+            if self.cfg.promote == "better"
+            else k_now >= self.champion_successes
+        ):
             self.champion = tuner.snapshot()
             self.champion_successes, self.champion_episode = k_now, self.seen
             self.promotions += 1
