@@ -328,7 +328,7 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
     ]
     for v, a in agg.items():
         p = paper.get(v)
-        ps = f"{p[0]:.1f} ± {p[1]:.1f}" if p else "-"
+        ps = (f"{p[0]:.1f} ± {p[1]:.1f}" if len(p) > 1 else f"{p[0]:.1f}") if p else "-"
         pl = f"{p[2]:.0f} ± {p[3]:.0f}" if p and len(p) > 2 else "-"
         one = a["n_seeds"] == 1  # a single seed has no spread to show
         sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")

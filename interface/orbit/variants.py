@@ -42,6 +42,9 @@ class Variant:
     """Table I (navigation): success rate mean, std (%), episode length mean, std."""
     paper_lander: tuple[float, float] | None = None
     """Table II, Lunar Lander column: success rate mean, std (%)."""
+    paper_pushing: tuple[float, ...] | None = None
+    """Table II, Sawyer pushing column (one person's webcam commands, 100 episodes, 1 seed):
+    success rate (%), with its std where the paper gives one."""
     learned: bool = True
     """False for the directional interface (calibrated on the user, not trained)."""
     greedy: bool | None = None
@@ -106,6 +109,7 @@ VARIANTS: Mapping[str, Variant] = MappingProxyType(
             "Directional Interface (Baseline)",
             paper=(79.9, 5.8, 98, 8),
             paper_lander=(66.9, 1.8),
+            paper_pushing=(57.9, 4.8),
             learned=False,
         ),
         Variant(
@@ -136,6 +140,7 @@ VARIANTS: Mapping[str, Variant] = MappingProxyType(
             "**ORBIT (Ours)**",
             paper=(95.2, 1.0, 66, 2),
             paper_lander=(85.5, 1.1),
+            paper_pushing=(73.0,),
         ),
         Variant("orbit_greedy", "ORBIT, greedy actions (same checkpoint)", greedy=True),
         Variant("orbit_sampled", "ORBIT, sampled actions (same checkpoint)", greedy=False),
@@ -230,12 +235,13 @@ def default_ablation(domain: str) -> list[str]:
 
 
 def paper_table(domain: str) -> dict[str, tuple[float, ...]]:
-    """The paper's numbers per row: Table I for navigation, Table II's column otherwise
-    (only Lunar Lander has one here)."""
+    """The paper's numbers per row: Table I for navigation, Table II's column otherwise."""
     if domain == "nav":
         return {name: v.paper for name, v in VARIANTS.items() if v.paper is not None}
     if domain == "lander":
         return {name: v.paper_lander for name, v in VARIANTS.items() if v.paper_lander}
+    if domain == "pushing":
+        return {name: v.paper_pushing for name, v in VARIANTS.items() if v.paper_pushing}
     return {}
 
 
