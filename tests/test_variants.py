@@ -54,7 +54,7 @@ def test_the_tables_read_the_registry():
     assert nav["orbit"] == (95.2, 1.0, 66, 2) and nav["no_pretraining"] == (17.9, 0.3, 176, 1)
     assert "orbit_greedy" not in nav and len(nav) == 13
     assert paper_table("lander") == {"directional": (66.9, 1.8), "orbit": (85.5, 1.1)}
-    assert paper_table("pushing") == {}
+    assert paper_table("pushing") == {"directional": (57.9, 4.8), "orbit": (73.0,)}
     assert default_ablation("lander") == ["directional", "orbit", "orbit_sampled"]
     nav_rows = default_ablation("nav")
     assert "orbit_sampled" not in nav_rows and set(nav_rows) | {"orbit_sampled"} == set(VARIANTS)
