@@ -251,7 +251,7 @@ def finetune_cmd(
 
 def ablate_cmd(
     domain: str = typer.Option(
-        "nav", help="nav (Table I) | lander (Table II: directional vs ORBIT)."
+        "nav", help="nav (Table I) | lander | pushing (Table II: directional vs ORBIT)."
     ),
     scale: str = typer.Option(
         "quick", help="quick | medium | cpu (the CPU reproduction of Table I) | paper | tiny."
