@@ -62,7 +62,10 @@ class Settings:
     finetune_guard: bool = True
     """Guard fine-tuning (interface/orbit/guard.py, GuardConfig's rule): keep the last policy
     that did well and swap back to it when online success falls clearly below it; each swap is
-    a `policy_events` row and shows on the experimenter page and the monitor."""
+    a `policy_events` row and shows on the experimenter page and the monitor. The live server
+    takes its record from the first online window (`start_record="online"`), so fine-tuning
+    starts at the first episode as in Alg. 1; offline runs (`orbit recorded --guard`) play the
+    record with the pretrained weights untuned."""
     stale_features_s: float = 1.0
     """The agent pauses (and the page says "face not found") when the newest usable features are
     older than this. The paper does not say what happens when tracking drops; pausing avoids

@@ -84,7 +84,9 @@ class PolicyLoader:
             online_history=online,
             worker=self.ctx.finetune_worker,
             key=f"study-{self.ref.study_id}/participant-{self.ref.code}",
-            guard=GuardConfig() if self.ctx.settings.finetune_guard else None,
+            # live: fine-tune from the first episode, as Alg. 1 (a study phase may be shorter
+            # than the 40 untuned episodes of the default record); the rest is the default rule
+            guard=GuardConfig(start_record="online") if self.ctx.settings.finetune_guard else None,
         )
         self.warm_up(policy.interface)
         return policy
