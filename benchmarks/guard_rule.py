@@ -65,7 +65,7 @@ def run(curve: Curve, cfg: GuardConfig | None, rng: np.random.Generator, episode
             t.updates += 1
             continue
         event = g.observe(success, t)
-        if event is None and not g.frozen and not g.recording_start:
+        if not g.skips_steps(event):
             t.updates += 1  # FineTuner.update's gradient steps
     return g, curve(t.updates)
 

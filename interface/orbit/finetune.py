@@ -161,7 +161,7 @@ class FineTuner:
             event = None
             if self.guard is not None and (n or m):  # (n = m = 0 only rebuilds a buffer)
                 event = self.guard.observe(bool(episode.success), self)
-                if event is not None or self.guard.frozen or self.guard.recording_start:
+                if self.guard.skips_steps(event):
                     # act with the champion exactly (while the start's record is played, the
                     # pretrained weights); no step from its state now
                     n = m = 0

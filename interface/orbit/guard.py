@@ -149,6 +149,12 @@ class PolicyGuard:
         """True while the first record is played by the starting weights (no gradient step)."""
         return self.cfg.start_record == "pretrained" and self.champion_successes is None
 
+    def skips_steps(self, event: GuardEvent | None) -> bool:
+        """Whether the episode just observed (whose `observe` returned `event`) takes no gradient
+        step: a swap back just happened, fine-tuning is frozen, or the start's record is still
+        being played by the starting weights."""
+        return event is not None or self.frozen or self.recording_start
+
     def observe(self, success: bool, tuner: Any) -> GuardEvent | None:
         """Apply the rule to one outcome; restores the champion into `tuner` on a swap."""
         if self.champion is None:  # rule 2: start from the state fine-tuning starts from
