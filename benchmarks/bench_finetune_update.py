@@ -7,10 +7,11 @@ turn on the same machine, so a change is measured against its parent in the same
 Each tree runs in its own subprocess (its own imports), in the order given, `--rounds` times:
 collect the domain's offline data (the scripted user, the paper's offline interfaces, 100
 episodes each), a paper-config ORBIT agent (untrained: the update's cost does not depend on the
-weights), a FineTuner with the paper's beta4 = 1, one warm-up update, then updates on offline
-episodes: full (n = m = 20), n only, m only; then 20 steps of pretraining's stage 1 (e_phi and
-d_psi, `train_trajectory_encoder`) on the same data. Prints the seconds of each update and the
-stage-1 steps per second, and writes JSON with the load average.
+weights), a FineTuner with the paper's beta4 = 1, its trust-region cache of e_phi_bar filled
+over every offline trajectory (timed apart: `frozen_cache_fill_s`), one warm-up update, then
+updates on offline episodes: full (n = m = 20), n only, m only; then 20 steps of pretraining's
+stage 1 (e_phi and d_psi, `train_trajectory_encoder`) on the same data. Prints the seconds of
+each update and the stage-1 steps per second, and writes JSON with the load average.
 """
 
 from __future__ import annotations
@@ -35,9 +36,15 @@ data = collect_offline(domain, [make_user(domain, "scripted")], OFFLINE_INTERFAC
 cfg = dataclasses.replace(make_config(domain, "orbit", "paper"), beta4=1.0)
 torch.manual_seed(0)
 ft = FineTuner(OrbitAgent(cfg).eval(), data, cfg, seed=0)
+# the trust region's e_phi_bar cache over every offline trajectory, filled before timing: the
+# updates below are steady state in every tree (a tree that fills it lazily pays it over its
+# first updates, one that fills it at once in its first); the fill's cost is reported apart
+t = time.perf_counter()
+for lo in range(0, ft.offline.n, 256):
+    ft._frozen_posteriors(torch.arange(lo, min(lo + 256, ft.offline.n)), ft.offline.t_max)
+out = {"frozen_cache_fill_s": round(time.perf_counter() - t, 3)}
 eps = [data.episode(i) for i in range(7)]
 ft.update(eps[0])
-out = {}
 for i, (name, n, m) in enumerate([("full", None, None), ("n_only", 20, 0), ("m_only", 0, 20)]):
     ts = []
     for ep in eps[1 + 2 * i : 3 + 2 * i]:

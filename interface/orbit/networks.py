@@ -135,9 +135,14 @@ class _TimeMajorGRU(torch.autograd.Function):
     """The same packed 1-layer GRU for large H, in torch ops: rows are reordered time-major
     (sequences sorted by length, so the sequences still running at step t are one contiguous
     prefix, as in torch's PackedSequence) and each step is one (a_t, H) x (H, 3H) matmul on
-    those a_t sequences only. Backward runs the recurrence for dh only and takes the weight
-    gradients as one matmul over every real step at the end (nn.GRU's CPU backward accumulates
-    them step by step at M = 16 rows). Work is proportional to the real steps."""
+    those a_t sequences only. Work is proportional to the real steps.
+
+    At H = 512 the per-step matmuls are bound by reading W_hh (3 MB), not by the a_t <= 16 rows,
+    so the loops keep everything else off the per-step path: the hidden biases of r and z are
+    folded into the input gates, the forward writes each step's gates in place, and backward
+    runs only dh's recurrence in the loop. Everything else in backward (the gate derivatives
+    per unit dh, the input-gate gradients, the weight gradients as one matmul over every real
+    step) is vectorised over all rows before or after it."""
 
     @staticmethod
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
@@ -149,19 +154,48 @@ class _TimeMajorGRU(torch.autograd.Function):
         perm = np.concatenate([start_sorted[:a] + t for t, a in enumerate(active)] or [[]])
         perm = torch.from_numpy(perm.astype(np.int64))
         offs = np.concatenate([[0], np.cumsum(active)]).astype(np.int64).tolist()
-        gi = torch.addmm(b_ih, x[perm], w_ih.t())  # (N, 3H), time-major
-        w_hh_t = w_hh.t().contiguous()
-        out, n, ghn = x.new_empty(N, H), x.new_empty(N, H), x.new_empty(N, H)
+        # r and z see gi + gh, so their hidden biases join the input gates'; b_hn stays inside
+        # r * (W_hn h + b_hn)
+        bias = torch.cat([b_ih[: 2 * H] + b_hh[: 2 * H], b_ih[2 * H :]])
+        gi = torch.addmm(bias, x[perm], w_ih.t())  # (N, 3H), time-major
+        w_hh_t, b_hn = w_hh.t().contiguous(), b_hh[2 * H :]
+        out, n = x.new_empty(N, H), x.new_empty(N, H)
+        gh = x.new_empty(N, 3 * H)  # W_hh h_{t-1} (+ b_hn in the n block), kept for backward
         rz = x.new_empty(N, 2 * H)  # reset and update gates, kept for backward
-        for t, a in enumerate(active):
-            sl = slice(offs[t], offs[t] + a)
-            hp = out[offs[t - 1] : offs[t - 1] + a] if t else x.new_zeros(a, H)
-            gh = torch.addmm(b_hh, hp, w_hh_t)
-            torch.sigmoid(gi[sl, : 2 * H] + gh[:, : 2 * H], out=rz[sl])
-            ghn[sl] = gh[:, 2 * H :]
-            torch.tanh(torch.addcmul(gi[sl, 2 * H :], rz[sl, :H], ghn[sl]), out=n[sl])
-            torch.lerp(n[sl], hp, rz[sl, H:], out=out[sl])  # (1 - z) n + z h
-        ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, ghn, perm)
+        # every step's views, made once (the loop is per-op overhead as much as matmul)
+        steps = zip(
+            out.split(active),
+            n.split(active),
+            gh.split(active),
+            gh[:, : 2 * H].split(active),
+            gh[:, 2 * H :].split(active),
+            rz.split(active),
+            rz[:, :H].split(active),
+            rz[:, H:].split(active),
+            gi[:, : 2 * H].split(active),
+            gi[:, 2 * H :].split(active),
+            strict=True,
+        )
+        hp = None
+        for out_t, n_t, gh_t, gh_rz, gh_n, rz_t, r_t, z_t, gi_rz, gi_n in steps:
+            if hp is not None:
+                hp = hp[: len(out_t)]
+                torch.mm(hp, w_hh_t, out=gh_t)
+                gh_n += b_hn
+                torch.add(gi_rz, gh_rz, out=rz_t)
+            else:  # h_0 = 0
+                gh_rz.zero_()
+                gh_n.copy_(b_hn.expand_as(gh_n))
+                rz_t.copy_(gi_rz)
+            rz_t.sigmoid_()
+            torch.addcmul(gi_n, r_t, gh_n, out=n_t)
+            n_t.tanh_()
+            if hp is not None:
+                torch.lerp(n_t, hp, z_t, out=out_t)  # (1 - z) n + z h
+            else:
+                torch.mul(n_t, 1 - z_t, out=out_t)
+            hp = out_t
+        ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, gh, perm)
         ctx.active, ctx.offs = active, offs
         inv = torch.empty_like(perm)
         inv[perm] = torch.arange(N)
@@ -169,31 +203,43 @@ class _TimeMajorGRU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, w_ih, w_hh, out, rz, n, ghn, perm = ctx.saved_tensors
-        active, offs, H = ctx.active, ctx.offs, w_hh.shape[1]
-        g = grad_out[perm]  # time-major
-        d_gi, d_gh = g.new_empty(g.shape[0], 3 * H), g.new_empty(g.shape[0], 3 * H)
-        h_prev = g.new_empty(g.shape[0], H)  # h_{t-1} of every row, for the W_hh gradient
+        x, w_ih, w_hh, out, rz, n, gh, perm = ctx.saved_tensors
+        active, offs, H, N = ctx.active, ctx.offs, w_hh.shape[1], out.shape[0]
+        # h_{t-1} of every time-major row (0 at t = 0): the rows of step t - 1's prefix
+        a0 = active[0] if active else 0
+        prev = torch.cat(
+            [torch.arange(offs[t - 1], offs[t - 1] + a) for t, a in enumerate(active) if t]
+            or [torch.zeros(0, dtype=torch.int64)]
+        )
+        h_prev = torch.cat([out.new_zeros(a0, H), out[prev]])
+        r, z = rz[:, :H], rz[:, H:]
+        d_npre = (1 - z) * (1 - n * n)  # d(gi_n + r gh_n) per unit dh, through tanh
+        # d_gh per unit dh: [d_r, d_z, d_npre * r]; d_gi's first two blocks are the same
+        k_gh = torch.cat([d_npre * gh[:, 2 * H :] * r * (1 - r), (h_prev - n) * z * (1 - z)], 1)
+        k_gh = torch.cat([k_gh, d_npre * r], 1)
+        dh_all = grad_out[perm]  # time-major copy; step t + 1's carry is added in place
+        d_gh = dh_all.new_empty(N, 3 * H)
+        steps = list(
+            zip(
+                dh_all.split(active),
+                d_gh.split(active),
+                k_gh.split(active),
+                z.split(active),
+                strict=True,
+            )
+        )
         carry = None  # dL/dh_t flowing back from step t + 1, for its a_{t+1} sequences
-        for t in range(len(active) - 1, -1, -1):
-            a, sl = active[t], slice(offs[t], offs[t] + active[t])
-            dh = g[sl].clone()
+        for t in range(len(steps) - 1, -1, -1):
+            dh, d_gh_t, k_t, z_t = steps[t]
             if carry is not None:
                 dh[: carry.shape[0]] += carry
-            r, z, nt = rz[sl, :H], rz[sl, H:], n[sl]
-            hp = out[offs[t - 1] : offs[t - 1] + a] if t else out.new_zeros(a, H)
-            h_prev[sl] = hp
-            d_n = dh * (1 - z) * (1 - nt * nt)  # through tanh: d(gi_n + r * gh_n)
-            d_z = dh * (hp - nt) * z * (1 - z)
-            d_r = d_n * ghn[sl] * r * (1 - r)
-            d_gi[sl, :H], d_gi[sl, H : 2 * H], d_gi[sl, 2 * H :] = d_r, d_z, d_n
-            d_gh[sl, : 2 * H] = d_gi[sl, : 2 * H]
-            torch.mul(d_n, r, out=d_gh[sl, 2 * H :])
-            carry = torch.addmm(dh * z, d_gh[sl], w_hh) if t else None
-        x_tm = x[perm]
+            a = dh.shape[0]
+            torch.mul(k_t.view(a, 3, H), dh.unsqueeze(1), out=d_gh_t.view(a, 3, H))
+            carry = torch.addmm(dh * z_t, d_gh_t, w_hh) if t else None
+        d_gi = torch.cat([d_gh[:, : 2 * H], dh_all * d_npre], 1)
         dx = torch.empty_like(x)
         dx[perm] = d_gi @ w_ih
-        return dx, None, d_gi.t() @ x_tm, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
+        return dx, None, d_gi.t() @ x[perm], d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
 
 
 COMPILED_GRU_MAX_HIDDEN = 128
