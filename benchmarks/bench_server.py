@@ -220,7 +220,7 @@ def main() -> None:
     from interface.rollout import rollout
     from interface.users.command_model import CommandModelConfig
     from interface.users.simulated import SimulatedUser
-    from server.app import create_app
+    from server.app import create_app, uvicorn_options
     from server.live.finetune import OfflineSource
     from server.settings import Settings
 
@@ -236,7 +236,11 @@ def main() -> None:
         finetune_priority=a.finetune_priority,
     )
     app = create_app(settings)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app, host="127.0.0.1", port=port, log_level="warning", **uvicorn_options(settings)
+        )
+    )
     loop_holder: dict = {}
 
     def serve():

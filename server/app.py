@@ -53,6 +53,19 @@ async def _keep_leases(ctx: LiveContext, ttl_s: float) -> None:
             log.exception("could not renew episode leases")
 
 
+def uvicorn_options(settings: Settings) -> dict[str, Any]:
+    """Keyword arguments for uvicorn.run / uvicorn.Config that every way of serving the app
+    shares (`orbit serve`, benchmarks/bench_server.py).
+
+    * ws_max_size: the WebSocket layer refuses a message above settings.max_message_bytes
+      before it is buffered whole (the session checks again, with a clear error).
+    * ws_per_message_deflate off: the heavy traffic is webcam frames, JPEG, which deflate
+      cannot shrink; negotiated, a browser deflates every frame it sends and the server
+      inflates it, for nothing (a yappi profile at 16 participants: ~1.5 % of server CPU).
+    """
+    return {"ws_max_size": settings.max_message_bytes, "ws_per_message_deflate": False}
+
+
 def create_app(settings: Settings, pipeline_factory: Callable[[], Any] | None = None) -> FastAPI:
     """The app. `pipeline_factory` builds one gaze pipeline per frame thread (default:
     gaze.GazePipeline(featurizer=settings.featurizer))."""

@@ -97,9 +97,11 @@ def test_transport_caps_messages_near_the_frame_limit(server):
             # just over the frame limit: an in-band ack, the connection stays open
             ack = await _answer(ws, b"\xff\xd8" + bytes(2_000_000 + 1000))
             assert ack["status"] == "invalid_frame" and "exceeds 2000000" in ack["reason"]
-            # far over it: the transport refuses the message and closes (1009)
-            await ws.send(b"\xff\xd8" + bytes(8_000_000))
+            # far over it: the transport refuses the message and closes (1009), from its
+            # header, before reading it all: the close can reach us while we are still sending
+            # (frames are not deflated, so all 8 MB go on the wire)
             with pytest.raises(websockets.ConnectionClosed) as closed:
+                await ws.send(b"\xff\xd8" + bytes(8_000_000))
                 for _ in range(100):
                     await asyncio.wait_for(ws.recv(), 10)
             assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009

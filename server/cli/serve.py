@@ -94,7 +94,7 @@ def register(app: typer.Typer) -> None:
         """Serve a study: open http://HOST:PORT/ (experimenter page, needs the token)."""
         import uvicorn
 
-        from server.app import create_app
+        from server.app import create_app, uvicorn_options
         from server.settings import Settings
 
         if ckpt is not None and not ckpt.is_file():
@@ -138,5 +138,5 @@ def register(app: typer.Typer) -> None:
             host=host,
             port=port,
             log_level=log_level,
-            ws_max_size=settings.max_message_bytes,
+            **uvicorn_options(settings),
         )

@@ -48,7 +48,7 @@ class ServerThread:
     def __init__(self, settings: Any, pipeline_factory: Any = None) -> None:
         import uvicorn
 
-        from server.app import create_app
+        from server.app import create_app, uvicorn_options
 
         if not settings.port:
             settings.port = free_port()
@@ -60,8 +60,8 @@ class ServerThread:
             port=settings.port,
             log_level="warning",
             lifespan="on",
-            ws_max_size=settings.max_message_bytes,
-        )  # as `orbit serve`
+            **uvicorn_options(settings),  # as `orbit serve`
+        )
         self.server = uvicorn.Server(cfg)
         self._thread = threading.Thread(target=self.server.run, name="orbit-server", daemon=True)
 

@@ -832,17 +832,25 @@ class EpisodeStore:
         return [int(i) for i in ids]
 
     def _open_header(self, conn: Connection, episode_id: int) -> Any:
-        head = (
-            conn.execute(
+        """The episode's status and dims, checked open. SQLite and psycopg read them with one
+        driver-level query: the live server calls this for every appended step, and Core's
+        statement compilation and cache-key work cost more than the query (a yappi profile of
+        16 participants: 55 % of `append_steps`)."""
+        mark = {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
+        if mark is None:
+            row = conn.execute(
                 select(EpisodeRow.status, EpisodeRow.state_dim, EpisodeRow.command_dim).where(
                     EpisodeRow.id == episode_id
                 )
-            )
-            .mappings()
-            .first()
-        )
-        if head is None:
+            ).first()
+        else:
+            row = conn.exec_driver_sql(
+                f"SELECT status, state_dim, command_dim FROM episodes WHERE id = {mark}",
+                (int(episode_id),),
+            ).first()
+        if row is None:
             raise StoreError(f"no episode with id {episode_id}")
+        head = {"status": row[0], "state_dim": int(row[1]), "command_dim": int(row[2])}
         if head["status"] != "open":
             raise StoreError(f"episode {episode_id} is {head['status']}, not open")
         return head
