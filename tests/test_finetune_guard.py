@@ -12,43 +12,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from flippable_user import GUARD_AGENT, flippable_user
 
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.experiments import collect_offline
 from interface.orbit.finetune import FineTuner
 from interface.orbit.guard import GuardConfig, PolicyGuard, fisher_one_sided_p
 from interface.rollout import rollout
-from interface.users.command_model import CommandModelConfig
-from interface.users.simulated import ScriptedIntent, SimulatedUser
 
-FIXTURE = Path(__file__).parent / "fixtures" / "guard_nav_agent.pt"
 GUARD = GuardConfig(window=8, alpha=0.01, max_swaps=2)
-
-
-class FlippableIntent(ScriptedIntent):
-    """The scripted intent, negated while `flipped`: the same commands now mean the opposite."""
-
-    flipped = False
-
-    def velocity(self, states, goals, rng):
-        v = super().velocity(states, goals, rng)
-        return -v if self.flipped else v
-
-
-def flippable_user() -> tuple[SimulatedUser, FlippableIntent]:
-    intent = FlippableIntent("nav")
-    cfg = CommandModelConfig(sigma=0.1, lag_prob=0.0, projection_seed=0)
-    return SimulatedUser("nav", cfg, intent), intent
 
 
 @pytest.fixture(scope="module")
 def agent_and_offline():
-    agent = OrbitAgent.load(FIXTURE)
+    agent = OrbitAgent.load(GUARD_AGENT)
     user, _ = flippable_user()
     return agent, collect_offline("nav", [user], 1, 16, 0)
 

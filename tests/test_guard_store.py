@@ -12,38 +12,18 @@ import pytest
 import sqlalchemy as sa
 import torch
 from fastapi.testclient import TestClient
+from flippable_user import GUARD_AGENT, flippable_user
 
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.experiments import collect_offline
 from interface.orbit.guard import GuardConfig, GuardEvent
 from interface.rollout import rollout
-from interface.users.command_model import CommandModelConfig
-from interface.users.simulated import ScriptedIntent, SimulatedUser
 from server.app import create_app
 from server.live.finetune import TrainerCore
 from server.live.records import StudyRecords
 from server.monitor.app import guard_markdown
 from server.settings import Settings
 from studies.store import EpisodeStore, StoreError
-
-FIXTURE = Path(__file__).parent / "fixtures" / "guard_nav_agent.pt"
-
-
-class FlippableIntent(ScriptedIntent):
-    """The scripted intent, negated while `flipped` (as in tests/test_finetune_guard.py)."""
-
-    flipped = False
-
-    def velocity(self, states, goals, rng):
-        v = super().velocity(states, goals, rng)
-        return -v if self.flipped else v
-
-
-def flippable_user() -> tuple[SimulatedUser, FlippableIntent]:
-    intent = FlippableIntent("nav")
-    cfg = CommandModelConfig(sigma=0.1, lag_prob=0.0, projection_seed=0)
-    return SimulatedUser("nav", cfg, intent), intent
-
 
 EVENT = GuardEvent(
     kind="swap_back",
@@ -109,8 +89,8 @@ def test_the_live_trainer_reports_a_real_swap_the_store_keeps_and_a_restart_keep
     offline = collect_offline("nav", [user], 1, 16, 0)
     guard = GuardConfig(window=6, alpha=0.01, max_swaps=2)
     part_ck = tmp_path / "participant-P1" / "orbit_latest.pt"
-    core = TrainerCore(FIXTURE, part_ck, offline, guard=guard)
-    live = OrbitAgent.load(FIXTURE).as_interface()
+    core = TrainerCore(GUARD_AGENT, part_ck, offline, guard=guard)
+    live = OrbitAgent.load(GUARD_AGENT).as_interface()
     rng = np.random.default_rng(7)
     db = f"sqlite:///{tmp_path / 'live.db'}"
     results = []
@@ -138,12 +118,12 @@ def test_the_live_trainer_reports_a_real_swap_the_store_keeps_and_a_restart_keep
         assert row["details"] == swap["guard_event"]
         assert swap["guard"]["swaps"] == 1 and row["online_episode"] == len(results)
     # a restart (a new trainer from the participant's checkpoint) keeps the guard's record
-    again = TrainerCore(FIXTURE, part_ck, offline, guard=guard)
+    again = TrainerCore(GUARD_AGENT, part_ck, offline, guard=guard)
     assert again.guard_status() == swap["guard"]
     g0, g1 = core.finetuner.guard, again.finetuner.guard
     assert all(torch.equal(v, g0.champion["agent"][k]) for k, v in g1.champion["agent"].items())
     # and without a guard nothing of it is reported
-    plain = TrainerCore(FIXTURE, tmp_path / "plain" / "orbit_latest.pt", offline)
+    plain = TrainerCore(GUARD_AGENT, tmp_path / "plain" / "orbit_latest.pt", offline)
     res = plain.update(rollout("nav", live, user, 1, rng)[0])
     assert res["guard"] is None and res["guard_event"] is None
 
