@@ -423,6 +423,16 @@ def recorded_cmd(
     _threads(threads)
     overrides = _pretrain_steps(pretrain_steps)
     guard_cfg = GuardConfig() if guard else None
+    # what fine-tuning and evaluation take alike, for one person or the leave-one-out
+    common = dict(
+        progress=sys.stderr.isatty(),
+        beta4=beta4,
+        trust_region_form=trust_region_form,
+        guard=guard_cfg,
+        stream=stream,
+        config_overrides=overrides or None,
+        eval_episodes=eval_episodes,
+    )
     if leave_one_out:
         group = [int(p) for p in participants.split(",") if p.strip()]
         if len(group) < 2 or len(set(group)) != len(group):
@@ -437,15 +447,9 @@ def recorded_cmd(
                 episodes,
                 seed,
                 _command_line(),
-                progress=sys.stderr.isatty(),
-                beta4=beta4,
-                trust_region_form=trust_region_form,
-                guard=guard_cfg,
-                stream=stream,
-                config_overrides=overrides or None,
                 interfaces=interfaces,
                 episodes_per=episodes_per,
-                eval_episodes=eval_episodes,
+                **common,
             )
         except (CheckpointError, ValueError) as e:
             typer.echo(f"orbit recorded: {e}", err=True)
@@ -495,15 +499,9 @@ def recorded_cmd(
             episodes,
             seed,
             _command_line(),
-            progress=sys.stderr.isatty(),
             pretrained=pretrained,
-            beta4=beta4,
             preset=preset,
-            stream=stream,
-            guard=guard_cfg,
-            config_overrides=overrides or None,
-            trust_region_form=trust_region_form,
-            eval_episodes=eval_episodes,
+            **common,
             **people_kw,
         )
     except (CheckpointError, ValueError) as e:
