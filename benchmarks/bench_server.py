@@ -33,7 +33,9 @@ The capacity curve (results/server/capacity.json and .png):
         --finetune-at all --out results/server/capacity.json --plot results/server/capacity.png
 
 adds `capacity`: the most participants whose receive-to-action p95 (and frame p95) stayed
-under 25 ms, with and without fine-tuning.
+under 25 ms, with and without fine-tuning. `--frame-processes N` serves with N gaze worker
+processes (settings.frame_processes); their CPU counts in the server's. `client_cores_busy` is
+the simulated participants' process, which shares the machine.
 """
 
 from __future__ import annotations
@@ -146,6 +148,26 @@ def run_participants(urls: list[str], seconds: float) -> None:
 
 
 # ---- server (this process) -----------------------------------------------------------------------
+def proc_cpu_s(pid: int | None) -> float:
+    """CPU seconds (user + system) of process `pid` so far, from /proc (0 if it is gone)."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
+def gaze_workers_cpu_s(app) -> float:
+    """CPU seconds of the server's gaze worker processes so far (0 without
+    settings.frame_processes): they do the frames' work, so the server's cost includes them."""
+    procs = app.state.ctx.pipelines.processes
+    if procs is None:
+        return 0.0
+    return sum(proc_cpu_s(w._proc.pid) for w in procs.workers if w._proc is not None)
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -173,6 +195,12 @@ class LoopLag:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0, help="length of one measurement window")
+    ap.add_argument(
+        "--frame-processes",
+        type=int,
+        default=0,
+        help="settings.frame_processes: gaze worker processes (0: the server's frame threads)",
+    )
     ap.add_argument(
         "--rounds",
         type=int,
@@ -234,6 +262,8 @@ def main() -> None:
         port=port,
         finetune_process=not a.finetune_in_thread,
         finetune_priority=a.finetune_priority,
+        frame_processes=a.frame_processes,
+        frame_workers=max(2, a.frame_processes),
     )
     app = create_app(settings)
     server = uvicorn.Server(
@@ -374,7 +404,9 @@ def main() -> None:
                 s.action_ms.clear()
             lag.lags.clear()
             received0 = sum(s.intake.stats.received for s in sessions)
-            cpu0 = time.process_time()  # CPU of every thread of this (the server's) process
+            # CPU of every thread of this (the server's) process, and of its gaze workers
+            cpu0 = time.process_time() + gaze_workers_cpu_s(app)
+            client_cpu0 = proc_cpu_s(child.pid)  # the simulated participants (same machine)
             t_end = time.time() + a.seconds
             while time.time() < t_end:  # how old are the newest features when a tick could use them
                 for s in sessions:
@@ -387,7 +419,9 @@ def main() -> None:
             P["r2a"] += [x for s in sessions for x in list(s.action_ms)]
             P["lag"] += list(lag.lags)
             P["received"] += sum(s.intake.stats.received for s in sessions) - received0
-            P["cpu_s"] = P.get("cpu_s", 0.0) + time.process_time() - cpu0
+            cpu1 = time.process_time() + gaze_workers_cpu_s(app)
+            P["cpu_s"] = P.get("cpu_s", 0.0) + cpu1 - cpu0
+            P["client_cpu_s"] = P.get("client_cpu_s", 0.0) + proc_cpu_s(child.pid) - client_cpu0
             stop.set()
             if ft_on:
                 ft_thread.join(60)
@@ -409,6 +443,7 @@ def main() -> None:
                 # event loop and the store), and how many cores it kept busy
                 "server_cpu_ms_per_frame": round(1000 * P["cpu_s"] / max(P["received"], 1), 3),
                 "server_cores_busy": round(P["cpu_s"] / window, 3),
+                "client_cores_busy": round(P["client_cpu_s"] / window, 3),
                 "frame_ms_p50": pct(P["frame"], 50),
                 "frame_ms_p95": pct(P["frame"], 95),
                 "tick_ms_p50": pct(P["tick"], 50),
@@ -464,6 +499,7 @@ def main() -> None:
         "settings": {
             "control_hz": settings.control_hz,
             "frame_workers": settings.frame_workers,
+            "frame_processes": settings.frame_processes,
             "finetune_process": settings.finetune_process,
             "finetune_priority": settings.finetune_priority,
             "inline_ticks": settings.inline_ticks,

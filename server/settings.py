@@ -45,7 +45,13 @@ class Settings:
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
     """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's
-    cores)."""
+    cores). With frame_processes > 0 they only wait on the gaze processes: use at least as
+    many threads as processes."""
+    frame_processes: int = 0
+    """0: featurise in the frame threads, in the server's process. N > 0: in N spawned gaze
+    worker processes (server/live/gaze_processes.py), each participant's pipeline pinned to
+    one, so frame work is not bound to one interpreter's GIL (results/server measures both).
+    Custom pipeline factories (tests) always run in-process."""
     inline_ticks: bool = True
     """Run each control tick (interface.act + env step, ~0.1-1 ms) on the event loop instead of
     the control thread (measured in benchmarks/bench_server.py)."""

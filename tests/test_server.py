@@ -340,8 +340,12 @@ def test_reconnect_resumes_and_keeps_interrupted_episode_as_aborted(tmp_path, jp
     assert n_cal == 1
 
 
-def test_malformed_messages_get_clear_errors_and_the_session_survives(tmp_path, jpegs):
-    client, p = calibrated_client(tmp_path, jpegs)
+@pytest.mark.parametrize("frame_processes", [0, 1], ids=["frame-threads", "gaze-process"])
+def test_malformed_messages_get_clear_errors_and_the_session_survives(
+    tmp_path, jpegs, frame_processes
+):
+    # frame_processes=1: the frames (bad, empty, the calibration's) go through a gaze worker
+    client, p = calibrated_client(tmp_path, jpegs, frame_processes=frame_processes)
     try:
         with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
             part = Participant(ws, jpegs)
@@ -370,6 +374,11 @@ def test_malformed_messages_get_clear_errors_and_the_session_survives(tmp_path, 
             assert part.until("pong")["t"] == 42  # still alive and answering
             done = part.calibrate()
             assert done["n_samples"] == 12
+        procs = client.app.state.ctx.pipelines.processes
+        if frame_processes:  # the frames went through a worker that was started for them
+            assert procs is not None and procs.workers[0]._proc is not None
+        else:
+            assert procs is None
     finally:
         client.__exit__(None, None, None)
 

@@ -84,6 +84,13 @@ def register(app: typer.Typer) -> None:
             help="Seconds without a lease renewal after which an open episode counts as its "
             "server's crash and any server sharing the database aborts it.",
         ),
+        frame_processes: int = typer.Option(
+            0,
+            "--frame-processes",
+            min=0,
+            help="Featurise frames in this many gaze worker processes (0: in the server's "
+            "threads); results/server/README.md measures both.",
+        ),
         protocols: list[Path] = typer.Option(
             [],
             "--protocols",
@@ -118,6 +125,8 @@ def register(app: typer.Typer) -> None:
                 lease_ttl_s=lease_ttl,
                 extra_protocol_dirs=list(protocols),
                 finetune_guard=finetune_guard,
+                frame_processes=frame_processes,
+                frame_workers=max(2, frame_processes),
                 **kw,
             )
         except ValueError as e:

@@ -61,6 +61,7 @@ class LiveContext:
             settings.featurizer,
             pipeline_factory,
             max_pixels=getattr(settings, "max_frame_pixels", None),
+            processes=getattr(settings, "frame_processes", 0),
         )
         self.finetune_worker = (
             ProcessWorker(settings.finetune_priority)
@@ -146,5 +147,6 @@ class LiveContext:
         pools = (self.frames_pool, self.control_pool, self.finetune_pool, self.export_pool)
         for pool in (*pools, self.db_pool):
             pool.shutdown(wait=True, cancel_futures=True)
+        self.pipelines.close()
         self.finetune_worker.close()
         self.store.close()

@@ -31,6 +31,7 @@ class PipelineFactory:
         featurizer: str = "appearance",
         make: Callable[[], Any] | None = None,
         max_pixels: int | None = None,
+        processes: int = 0,
     ) -> None:
         self._name = featurizer
         self._make = make
@@ -38,10 +39,18 @@ class PipelineFactory:
         """Frames over this many pixels are refused by the decoder (None: gaze's default)."""
         self._featurizer: Any = None
         self._lock = threading.Lock()
+        self.processes: Any = None
+        """GazeProcesses when pipelines live in worker processes (settings.frame_processes)."""
+        if processes > 0 and make is None:
+            from server.live.gaze_processes import GazeProcesses
+
+            self.processes = GazeProcesses(processes, featurizer, max_pixels)
 
     def new(self) -> Any:
         if self._make is not None:
             return self._make()
+        if self.processes is not None:
+            return self.processes.new()
         from gaze import GazePipeline, make_featurizer  # lazy: gaze pulls in OpenCV
         from gaze.frames import FrameLimits
         from gaze.pipeline import PipelineConfig
@@ -53,6 +62,11 @@ class PipelineFactory:
         if self._max_pixels is not None:
             config.limits = FrameLimits(max_pixels=self._max_pixels)
         return GazePipeline(featurizer=self._featurizer, config=config)
+
+    def close(self) -> None:
+        """Stop the gaze worker processes, if any."""
+        if self.processes is not None:
+            self.processes.close()
 
 
 @dataclass
