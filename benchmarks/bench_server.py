@@ -263,7 +263,7 @@ def main() -> None:
         finetune_process=not a.finetune_in_thread,
         finetune_priority=a.finetune_priority,
         frame_processes=a.frame_processes,
-        frame_workers=max(2, a.frame_processes),
+        frame_workers=max(2, 2 * a.frame_processes),
     )
     app = create_app(settings)
     server = uvicorn.Server(

@@ -45,8 +45,9 @@ class Settings:
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
     """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's
-    cores). With frame_processes > 0 they only wait on the gaze processes: use at least as
-    many threads as processes."""
+    cores). With frame_processes > 0 they only wait on the gaze processes: use twice as many
+    threads as processes (`orbit serve` does), so that a worker does not sit idle while every
+    thread waits on the other one (results/server/README.md)."""
     frame_processes: int = 0
     """0: featurise in the frame threads, in the server's process. N > 0: in N spawned gaze
     worker processes (server/live/gaze_processes.py), each participant's pipeline pinned to
