@@ -165,7 +165,7 @@ def gaze_workers_cpu_s(app) -> float:
     procs = app.state.ctx.pipelines.processes
     if procs is None:
         return 0.0
-    return sum(proc_cpu_s(w._proc.pid) for w in procs.workers if w._proc is not None)
+    return procs.cpu_s()
 
 
 def free_port() -> int:
@@ -263,7 +263,6 @@ def main() -> None:
         finetune_process=not a.finetune_in_thread,
         finetune_priority=a.finetune_priority,
         frame_processes=a.frame_processes,
-        frame_workers=max(2, 2 * a.frame_processes),
     )
     app = create_app(settings)
     server = uvicorn.Server(

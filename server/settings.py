@@ -45,9 +45,9 @@ class Settings:
     """gaze featurizer name (gaze.make_featurizer)."""
     frame_workers: int = 2
     """Threads that decode + featurise frames (OpenCV releases the GIL; 2 = this machine's
-    cores). With frame_processes > 0 they only wait on the gaze processes: use twice as many
-    threads as processes (`orbit serve` does), so that a worker does not sit idle while every
-    thread waits on the other one (results/server/README.md)."""
+    cores). With frame_processes > 0 they only wait on the gaze processes, and the server uses
+    at least two per process, so that a worker does not sit idle while every thread waits on
+    another (results/server/README.md)."""
     frame_processes: int = 0
     """0: featurise in the frame threads, in the server's process. N > 0: in N spawned gaze
     worker processes (server/live/gaze_processes.py), each participant's pipeline pinned to
@@ -141,6 +141,11 @@ class Settings:
             raise ValueError(f"control_hz must be in (0, 60], got {self.control_hz}")
         if not self.token or len(self.token) < 16:  # a guessable token guards every study
             raise ValueError("the experimenter token must have at least 16 characters")
+        if self.frame_processes < 0 or self.frame_workers < 1:
+            raise ValueError(
+                f"frame_processes must be >= 0 and frame_workers >= 1, got "
+                f"{self.frame_processes} and {self.frame_workers}"
+            )
         if self.control_clock not in ("wall", "client"):
             raise ValueError(
                 f"control_clock must be 'wall' or 'client', got {self.control_clock!r}"

@@ -68,6 +68,30 @@ def test_a_killed_worker_is_replaced_and_the_tracker_starts_again(pool, frames):
     )
 
 
+def test_a_hung_worker_is_killed_and_replaced_not_waited_on(frames, monkeypatch):
+    import server.live.gaze_processes as gp
+
+    monkeypatch.setattr(gp, "REPLY_TIMEOUT_S", 1.0)
+    procs = GazeProcesses(1, "appearance")
+    try:
+        pipe = procs.new()
+        assert pipe.process(frames[0]).ok
+        hung = procs.workers[0]._proc
+        os.kill(hung.pid, signal.SIGSTOP)  # alive, but never answers
+        with pytest.raises(RuntimeError, match="failed"):
+            pipe.process(frames[1])
+        hung.join(10)
+        assert not hung.is_alive() and procs.respawns == 1  # killed, not left behind
+        res = pipe.process(frames[2])  # a fresh worker, a fresh tracker
+        assert res.ok and res.event == "acquired"
+    finally:
+        procs.close()
+    # closed: frames are refused, and no worker is started for them
+    with pytest.raises(RuntimeError, match="shut down"):
+        pipe.process(frames[0])
+    assert procs.workers[0]._proc is None
+
+
 def test_the_factory_uses_processes_only_for_the_shipped_pipelines():
     custom = PipelineFactory("appearance", make=lambda: "mine", processes=2)
     assert custom.processes is None and custom.new() == "mine"

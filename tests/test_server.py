@@ -374,11 +374,11 @@ def test_malformed_messages_get_clear_errors_and_the_session_survives(
             assert part.until("pong")["t"] == 42  # still alive and answering
             done = part.calibrate()
             assert done["n_samples"] == 12
-        procs = client.app.state.ctx.pipelines.processes
-        if frame_processes:  # the frames went through a worker that was started for them
-            assert procs is not None and procs.workers[0]._proc is not None
-        else:
-            assert procs is None
+        # the participant's frames went through a gaze worker, or the server's own pipeline
+        session = client.app.state.registry.get(p["participant_id"])
+        pipeline = type(session.intake._pipeline).__name__
+        assert pipeline == ("RemotePipeline" if frame_processes else "GazePipeline")
+        assert (client.app.state.ctx.pipelines.processes is not None) == bool(frame_processes)
     finally:
         client.__exit__(None, None, None)
 

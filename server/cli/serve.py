@@ -126,7 +126,6 @@ def register(app: typer.Typer) -> None:
                 extra_protocol_dirs=list(protocols),
                 finetune_guard=finetune_guard,
                 frame_processes=frame_processes,
-                frame_workers=max(2, 2 * frame_processes),
                 **kw,
             )
         except ValueError as e:

@@ -44,9 +44,10 @@ class LiveContext:
         """Owner name of the episodes this server records (store.open_episode owner)."""
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
-        self.frames_pool = ThreadPoolExecutor(
-            settings.frame_workers, thread_name_prefix="orbit-frames"
-        )
+        # With gaze worker processes the frame threads only wait on them: two per worker, so
+        # that no worker idles while every thread waits on another (results/server/README.md)
+        frame_threads = max(settings.frame_workers, 2 * getattr(settings, "frame_processes", 0))
+        self.frames_pool = ThreadPoolExecutor(frame_threads, thread_name_prefix="orbit-frames")
         self.control_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-control")
         self.db_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-db")
         self.finetune_pool = ThreadPoolExecutor(
@@ -144,9 +145,11 @@ class LiveContext:
         return None
 
     def close(self) -> None:
+        # the gaze workers first: a frame thread waiting on one then fails at once (at most
+        # gaze_processes.REPLY_TIMEOUT_S for one hung) instead of holding the pool's shutdown
+        self.pipelines.close()
         pools = (self.frames_pool, self.control_pool, self.finetune_pool, self.export_pool)
         for pool in (*pools, self.db_pool):
             pool.shutdown(wait=True, cancel_futures=True)
-        self.pipelines.close()
         self.finetune_worker.close()
         self.store.close()

@@ -9,9 +9,11 @@ round-robin when the session starts; a frame thread sends the JPEG bytes down th
 pipe and blocks (without the GIL) until the GazeResult comes back.
 
 A worker that dies (killed, or a crash in native code) is replaced on the next frame sent to
-it; the pipelines it held are made afresh there, so those participants' trackers re-acquire
-their faces (one frame answers `invalid_frame`, saying so). Nothing recorded is affected:
-frames are never stored.
+it, and one that does not answer within `REPLY_TIMEOUT_S` is killed and replaced the same way:
+the pipelines it held are made afresh there, so those participants' trackers re-acquire their
+faces. The frame in work when a worker dies or hangs answers `invalid_frame` (the session
+says why); a worker killed between frames costs no frame. Nothing recorded is affected: frames
+are never stored.
 """
 
 from __future__ import annotations
@@ -19,15 +21,22 @@ from __future__ import annotations
 import itertools
 import logging
 import multiprocessing as mp
+import os
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 log = logging.getLogger("orbit.server")
 
+REPLY_TIMEOUT_S = 10.0
+"""A worker that takes longer than this over one frame (~2-5 ms normally; a first frame waits
+for the worker's imports, well under a second) is taken for hung: killed and replaced, so that
+it cannot hold the frame threads every participant shares."""
+
 
 def _worker_main(conn: Any, featurizer: str, max_pixels: int | None) -> None:
-    """Child: pipelines by id, made on first use; ("process", id, bytes) -> GazeResult."""
+    """Child: pipelines by id, made on first use; ("process", pipe_id, bytes) -> GazeResult."""
     from gaze import GazePipeline, make_featurizer
     from gaze.frames import FrameLimits
     from gaze.pipeline import PipelineConfig
@@ -47,19 +56,15 @@ def _worker_main(conn: Any, featurizer: str, max_pixels: int | None) -> None:
             msg = conn.recv()
         except (EOFError, OSError):
             return
-        op = msg[0]
-        if op == "stop":
+        if msg[0] == "stop":
             return
-        if op == "drop":
-            pipelines.pop(msg[1], None)
-            continue
-        _, pid, data = msg
-        pipe = pipelines.get(pid)
+        _, pipe_id, data = msg
+        pipe = pipelines.get(pipe_id)
         if pipe is None:
             config = PipelineConfig()
             if max_pixels is not None:
                 config.limits = FrameLimits(max_pixels=max_pixels)
-            pipe = pipelines[pid] = GazePipeline(featurizer=shared, config=config)
+            pipe = pipelines[pipe_id] = GazePipeline(featurizer=shared, config=config)
         conn.send(pipe.process(data))  # process() never raises (a bad frame is a result)
 
 
@@ -72,7 +77,14 @@ class _Worker:
         self._lock = threading.Lock()
         self._conn: Any = None
         self._proc: Any = None
+        self._closed = False
         self.respawns = 0
+
+    def start(self) -> None:
+        """Spawn the child now (it imports gaze while the server starts up)."""
+        with self._lock:
+            if self._proc is None and not self._closed:
+                self._spawn()
 
     def _spawn(self) -> None:
         ctx = mp.get_context("spawn")  # fork is unsafe in a threaded server
@@ -87,59 +99,81 @@ class _Worker:
         child.close()
         self._conn = parent
 
-    def request(self, msg: tuple) -> Any:
-        """Send `msg`, return the reply (None for drop); a dead worker is replaced first, and
-        one that dies on this request raises RuntimeError (after its replacement starts)."""
+    def _discard(self) -> None:
+        """Kill the child (dead, hung or unwanted) and forget it; the lock is held."""
+        if self._proc is not None:
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._proc.join(5.0)
+        if self._conn is not None:
+            self._conn.close()
+        self._proc = self._conn = None
+
+    def process(self, pipe_id: int, data: bytes) -> Any:
+        """The GazeResult of pipeline `pipe_id` on one frame. A worker found dead is replaced
+        first; one that dies or hangs on this frame is discarded (the next frame starts its
+        replacement) and this call raises RuntimeError (the frame intake answers
+        invalid_frame)."""
         with self._lock:
-            if self._proc is None or not self._proc.is_alive():
-                if self._proc is not None:
-                    self.respawns += 1
-                    log.warning("gaze worker %d died; starting a new one", self.index)
+            if self._closed:
+                raise RuntimeError("the gaze workers are shut down")
+            if self._proc is not None and not self._proc.is_alive():
+                self.respawns += 1
+                log.warning("gaze worker %d died; starting a new one", self.index)
+                self._discard()
+            if self._proc is None:
                 self._spawn()
             try:
-                self._conn.send(msg)
-                return self._conn.recv() if msg[0] == "process" else None
-            except (EOFError, OSError, BrokenPipeError) as e:
-                self._proc.join(1.0)
-                self._proc = None if not self._proc.is_alive() else self._proc
-                raise RuntimeError(f"gaze worker {self.index} died: {e}") from e
+                self._conn.send(("process", pipe_id, data))
+                if not self._conn.poll(REPLY_TIMEOUT_S):
+                    raise TimeoutError(f"no answer in {REPLY_TIMEOUT_S:.0f} s")
+                return self._conn.recv()
+            except (EOFError, OSError) as e:  # OSError: BrokenPipeError, TimeoutError, ...
+                log.warning("gaze worker %d failed on a frame (%s); discarding it", self.index, e)
+                self.respawns += 1
+                self._discard()
+                raise RuntimeError(f"gaze worker {self.index} failed: {e}") from e
+
+    def cpu_s(self) -> float:
+        """CPU seconds (user + system) of the current child so far (0 when none); Linux."""
+        with self._lock:
+            pid = self._proc.pid if self._proc is not None else None
+        if pid is None:
+            return 0.0
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return 0.0
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
     def stop(self) -> None:
+        """Stop the child (asked first, killed if it does not go) and refuse later frames. A
+        request in flight holds the lock for at most REPLY_TIMEOUT_S."""
         with self._lock:
+            self._closed = True
             if self._proc is None:
                 return
             try:
                 self._conn.send(("stop",))
-            except (OSError, BrokenPipeError):
-                pass
-            self._proc.join(5.0)
-            if self._proc.is_alive():
-                self._proc.kill()
                 self._proc.join(5.0)
-            self._conn.close()
-            self._proc = None
+            except OSError:
+                pass
+            self._discard()
 
 
 class RemotePipeline:
     """What a participant's FrameIntake holds instead of a GazePipeline: the same `process`."""
 
-    def __init__(self, worker: _Worker, pid: int) -> None:
+    def __init__(self, worker: _Worker, pipe_id: int) -> None:
         self._worker = worker
-        self._pid = pid
+        self.pipe_id = pipe_id
 
     def process(self, frame: bytes | bytearray | memoryview) -> Any:
-        return self._worker.request(("process", self._pid, bytes(frame)))
-
-    def close(self) -> None:
-        """Free this pipeline in its worker (the session ended)."""
-        try:
-            self._worker.request(("drop", self._pid))
-        except RuntimeError:
-            pass
+        return self._worker.process(self.pipe_id, bytes(frame))
 
 
 class GazeProcesses:
-    """N gaze worker processes (started on a participant's first frame) and their pipelines."""
+    """N gaze worker processes (spawned at construction) and the participants' pipelines."""
 
     def __init__(self, n: int, featurizer: str, max_pixels: int | None = None) -> None:
         if n < 1:
@@ -147,15 +181,23 @@ class GazeProcesses:
         self.workers = [_Worker(i, featurizer, max_pixels) for i in range(n)]
         self._ids = itertools.count()
         self._lock = threading.Lock()
+        for w in self.workers:
+            w.start()
 
     def new(self) -> RemotePipeline:
+        """A pipeline for one participant, in the next worker round-robin."""
         with self._lock:
-            pid = next(self._ids)
-        return RemotePipeline(self.workers[pid % len(self.workers)], pid)
+            pipe_id = next(self._ids)
+        return RemotePipeline(self.workers[pipe_id % len(self.workers)], pipe_id)
 
     @property
     def respawns(self) -> int:
+        """Workers replaced so far (dead, or hung on a frame)."""
         return sum(w.respawns for w in self.workers)
+
+    def cpu_s(self) -> float:
+        """CPU seconds of the current workers so far (benchmarks/bench_server.py)."""
+        return sum(w.cpu_s() for w in self.workers)
 
     def close(self) -> None:
         for w in self.workers:
