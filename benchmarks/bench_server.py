@@ -148,17 +148,6 @@ def run_participants(urls: list[str], seconds: float) -> None:
 
 
 # ---- server (this process) -----------------------------------------------------------------------
-def proc_cpu_s(pid: int | None) -> float:
-    """CPU seconds (user + system) of process `pid` so far, from /proc (0 if it is gone)."""
-    if pid is None:
-        return 0.0
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
-
-
 def gaze_workers_cpu_s(app) -> float:
     """CPU seconds of the server's gaze worker processes so far (0 without
     settings.frame_processes): they do the frames' work, so the server's cost includes them."""
@@ -250,6 +239,7 @@ def main() -> None:
     from interface.users.simulated import SimulatedUser
     from server.app import create_app, uvicorn_options
     from server.live.finetune import OfflineSource
+    from server.live.gaze_processes import process_cpu_s
     from server.settings import Settings
 
     torch.set_num_threads(1)
@@ -405,7 +395,7 @@ def main() -> None:
             received0 = sum(s.intake.stats.received for s in sessions)
             # CPU of every thread of this (the server's) process, and of its gaze workers
             cpu0 = time.process_time() + gaze_workers_cpu_s(app)
-            client_cpu0 = proc_cpu_s(child.pid)  # the simulated participants (same machine)
+            client_cpu0 = process_cpu_s(child.pid)  # the simulated participants (same machine)
             t_end = time.time() + a.seconds
             while time.time() < t_end:  # how old are the newest features when a tick could use them
                 for s in sessions:
@@ -420,7 +410,7 @@ def main() -> None:
             P["received"] += sum(s.intake.stats.received for s in sessions) - received0
             cpu1 = time.process_time() + gaze_workers_cpu_s(app)
             P["cpu_s"] = P.get("cpu_s", 0.0) + cpu1 - cpu0
-            P["client_cpu_s"] = P.get("client_cpu_s", 0.0) + proc_cpu_s(child.pid) - client_cpu0
+            P["client_cpu_s"] = P.get("client_cpu_s", 0.0) + process_cpu_s(child.pid) - client_cpu0
             stop.set()
             if ft_on:
                 ft_thread.join(60)

@@ -35,6 +35,17 @@ for the worker's imports, well under a second) is taken for hung: killed and rep
 it cannot hold the frame threads every participant shares."""
 
 
+def process_cpu_s(pid: int | None) -> float:
+    """CPU seconds (user + system) of process `pid` so far, from /proc (0 if none or gone)."""
+    if pid is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
 def _worker_main(conn: Any, featurizer: str, max_pixels: int | None) -> None:
     """Child: pipelines by id, made on first use; ("process", pipe_id, bytes) -> GazeResult."""
     from gaze import GazePipeline, make_featurizer
@@ -138,13 +149,7 @@ class _Worker:
         """CPU seconds (user + system) of the current child so far (0 when none); Linux."""
         with self._lock:
             pid = self._proc.pid if self._proc is not None else None
-        if pid is None:
-            return 0.0
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            return 0.0
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+        return process_cpu_s(pid)
 
     def stop(self) -> None:
         """Stop the child (asked first, killed if it does not go) and refuse later frames. A
