@@ -487,7 +487,7 @@ def main() -> None:
         },
         "settings": {
             "control_hz": settings.control_hz,
-            "frame_workers": settings.frame_workers,
+            "frame_workers": app.state.ctx.frame_threads,  # the frame threads actually used
             "frame_processes": settings.frame_processes,
             "finetune_process": settings.finetune_process,
             "finetune_priority": settings.finetune_priority,

@@ -46,8 +46,11 @@ class LiveContext:
         self.records = StudyRecords(self.store)
         # With gaze worker processes the frame threads only wait on them: two per worker, so
         # that no worker idles while every thread waits on another (results/server/README.md)
-        frame_threads = max(settings.frame_workers, 2 * getattr(settings, "frame_processes", 0))
-        self.frames_pool = ThreadPoolExecutor(frame_threads, thread_name_prefix="orbit-frames")
+        self.frame_threads = max(
+            settings.frame_workers, 2 * getattr(settings, "frame_processes", 0)
+        )
+        """Threads of `frames_pool` (settings.frame_workers, or two per gaze worker process)."""
+        self.frames_pool = ThreadPoolExecutor(self.frame_threads, thread_name_prefix="orbit-frames")
         self.control_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-control")
         self.db_pool = ThreadPoolExecutor(1, thread_name_prefix="orbit-db")
         self.finetune_pool = ThreadPoolExecutor(

@@ -593,6 +593,12 @@ class EpisodeStore:
 
     _STEP_COLUMNS = ("episode_id", "t", "state", "next_state", "command", "action", "reward")
 
+    @property
+    def _driver_mark(self) -> str | None:
+        """The DB-API placeholder of the drivers whose hot paths skip Core (SQLite's "?",
+        psycopg's "%s"); None: go through Core."""
+        return {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
+
     def _insert_steps(self, conn: Connection, episode_id: int, rows: Sequence[tuple]) -> None:
         """Bulk-insert (t, state, next_state, command, action, reward) rows of one episode.
 
@@ -603,7 +609,7 @@ class EpisodeStore:
         if not rows:
             return
         params = [(episode_id, *r) for r in rows]
-        mark = {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
+        mark = self._driver_mark
         if mark is None:
             conn.execute(
                 Step.__table__.insert(),
@@ -836,7 +842,7 @@ class EpisodeStore:
         driver-level query: the live server calls this for every appended step, and Core's
         statement compilation and cache-key work cost more than the query (a yappi profile of
         16 participants: 55 % of `append_steps`)."""
-        mark = {"sqlite": "?", "postgresql": "%s"}.get(self.engine.dialect.name)
+        mark = self._driver_mark
         if mark is None:
             row = conn.execute(
                 select(EpisodeRow.status, EpisodeRow.state_dim, EpisodeRow.command_dim).where(
