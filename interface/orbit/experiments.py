@@ -445,6 +445,16 @@ def sweep_settings(
     return settings
 
 
+def sweep_offline_data(settings: dict, seed: int):
+    """The offline data the cells of `seed` in a sweep folder trained on (before Q9's subset),
+    collected again from its settings.json: collection is deterministic in the seed, so the
+    diagnostics scripts need not store 1K episodes per seed."""
+    domain = settings["domain"]
+    per = settings.get("offline_episodes_per_interface", OFFLINE_EPISODES_PER_INTERFACE)
+    user = make_user(domain, settings["user"], 0)
+    return collect_offline(domain, [user], OFFLINE_INTERFACES[domain], per, seed)
+
+
 CellReport = Callable[[int, int, int, str, dict], None]
 """Progress callback: (cells finished, cells in this run, seed, variant, the cell's result)."""
 

@@ -1,0 +1,189 @@
+"""How well do a checkpoint's advantages tell good actions from bad ones? (offline data only).
+
+    python scripts/advantage_quality.py DIR --seed K [--variants orbit,partial_traj_embedding]
+        [--out FILE]
+
+ORBIT's policy is advantage-weighted BC: min(exp(A / beta2), clip) on each logged (s, a). Its
+quality is bounded by how well A(s, a; c) ranks the logged actions by how much they serve the
+user's goal. In simulation the goal is known, so that can be measured directly on the offline
+data the checkpoint was trained on (re-collected with the ablation's own seed: no evaluation
+stream is read, test or validation). For each logged step the oracle is the action whose
+direction is closest to the simulated user's intended velocity (interface/domains/navigation.py
+`intended_velocity`, the shortest path through the doors); the measures are
+
+- `auc`: P(A of an oracle-optimal logged step > A of a non-optimal one) (0.5 = no signal);
+- `weight_on_optimal`: the share of the AWR weight mass on oracle-optimal steps, beside
+  `data_optimal` (their share of the steps: what plain BC puts on them);
+- `weighted_alignment`: the AWR-weighted mean cosine between the logged action and the intended
+  direction, beside `data_alignment` (unweighted: plain BC's);
+- `ess`: the AWR weights' effective sample size as a fraction of the steps;
+- `at_clip`: the fraction of steps whose weight is clipped;
+- `q_argmax_optimal`: how often argmax_a Q(s, a; c) is the oracle action (does Q know the goal?);
+- the same AUC over the first and the second half of each episode (`auc_first_half`,
+  `auc_second_half`): a prefix embedding knows less of the goal early on.
+
+DIR is an `orbit ablate` output folder (its ckpt/<variant>_seed<K>.pt and settings.json).
+
+    python scripts/advantage_quality.py DIR --summarize OUTDIR
+
+joins every OUTDIR/seed*.json with DIR's cells (their test-stream success, read, never chosen
+on) into OUTDIR/summary.{json,md}: one table, and the rank correlation of each measure with
+success over the checkpoints whose policy is AWR on e_eta.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from interface.domains.navigation import action_directions, intended_velocity  # noqa: E402
+from interface.orbit.agent import OrbitAgent  # noqa: E402
+from interface.orbit.data import TrajectoryTensors  # noqa: E402
+from interface.orbit.experiments import sweep_offline_data  # noqa: E402
+from interface.orbit.losses import awr_weights  # noqa: E402
+from interface.orbit.pretrain import value_conditioning  # noqa: E402
+from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
+
+
+def auc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Mann-Whitney AUC of `scores` separating positive from negative (ties count half)."""
+    pos, neg = positive.sum(), (~positive).sum()
+    if pos == 0 or neg == 0:
+        return float("nan")
+    order = scores.argsort(kind="stable")
+    ranks = np.empty(len(scores))
+    ranks[order] = np.arange(1, len(scores) + 1)
+    # average ranks over ties
+    _, inv, counts = np.unique(scores, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, weights=ranks)
+    ranks = (sums / counts)[inv]
+    return float((ranks[positive].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+@torch.no_grad()
+def measure(agent: OrbitAgent, data, goals: np.ndarray) -> dict:
+    cfg = agent.cfg
+    tens = TrajectoryTensors.from_dataset(data, cfg)
+    cond = value_conditioning(agent, tens, cfg)
+    b, t = tens.flat_b, tens.flat_t
+    c, _ = cond(b, t)
+    s, a = tens.states[b, t], tens.actions[b, t]
+    q1, q2 = agent.q_target(s, c)
+    q = torch.minimum(q1, q2)
+    adv = (q.gather(1, a[:, None]).squeeze(1) - agent.v(s, c)).numpy()
+    w = awr_weights(torch.from_numpy(adv), cfg.beta2, cfg.awr_clip, cfg.beta2_convention).numpy()
+    intent = intended_velocity(s.numpy(), goals[b.numpy()])
+    align = intent @ action_directions(cfg.n_actions).T  # (M, n_actions) cosines
+    best = align.argmax(1)
+    optimal = a.numpy() == best
+    taken = align[np.arange(len(a)), a.numpy()]
+    lengths = tens.lengths[b].numpy()
+    first = t.numpy() < lengths / 2
+    return {
+        "variant": cfg.variant,
+        "values_on": variant_spec(cfg).values_on,
+        "steps": int(len(adv)),
+        "auc": round(auc(adv, optimal), 4),
+        "auc_first_half": round(auc(adv[first], optimal[first]), 4),
+        "auc_second_half": round(auc(adv[~first], optimal[~first]), 4),
+        "data_optimal": round(float(optimal.mean()), 4),
+        "weight_on_optimal": round(float(w[optimal].sum() / w.sum()), 4),
+        "data_alignment": round(float(taken.mean()), 4),
+        "weighted_alignment": round(float((w * taken).sum() / w.sum()), 4),
+        "ess": round(float(w.sum() ** 2 / (w**2).sum() / len(w)), 4),
+        "at_clip": round(float((w >= cfg.awr_clip * (1 - 1e-6)).mean()), 4),
+        "adv_mean_std": [round(float(adv.mean()), 4), round(float(adv.std()), 4)],
+        "q_argmax_optimal": round(float((q.argmax(1).numpy() == best).mean()), 4),
+    }
+
+
+AWR_ON_E_ETA = ("orbit", "no_nda", "no_vib", "partial_traj_embedding")
+"""Rows whose stage 3 is the same recipe (AWR on e_eta), so their weights are what differs."""
+COLUMNS = ("auc", "auc_first_half", "weight_on_optimal", "weighted_alignment", "ess", "at_clip")
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    """Rank correlation (no ties expected in these measures)."""
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def summarize(folder: Path, outdir: Path) -> dict:
+    rows = []
+    for f in sorted(outdir.glob("seed*.json")):
+        seed = json.loads(f.read_text())["seed"]
+        for r in json.loads(f.read_text())["rows"]:
+            cell = json.loads((folder / "cells" / f"{r['variant']}_seed{seed}.json").read_text())
+            rows.append({**r, "seed": seed, "test_success": cell["success_rate"]})
+    rows.sort(key=lambda r: (r["variant"], r["seed"]))
+    same = [r for r in rows if r["variant"] in AWR_ON_E_ETA]
+    success = np.array([r["test_success"] for r in same])
+    corr = {c: round(spearman(np.array([r[c] for r in same]), success), 2) for c in COLUMNS}
+    out = {"rows": rows, "spearman_with_test_success": corr, "over": list(AWR_ON_E_ETA)}
+    out["n_checkpoints"] = len(same)
+    head = "| row | seed | " + " | ".join(COLUMNS) + " | q_argmax_optimal | test success % |"
+    lines = [head, "|" + "---|" * (len(COLUMNS) + 4)]
+    for r in rows:
+        cols = " | ".join(f"{r[c]:.3f}" for c in COLUMNS)
+        lines.append(
+            f"| {r['variant']} | {r['seed']} | {cols} | {r['q_argmax_optimal']:.3f} "
+            f"| {100 * r['test_success']:.1f} |"
+        )
+    lines += [
+        "",
+        f"Spearman rank correlation with test success over the {len(same)} checkpoints of "
+        f"{', '.join(AWR_ON_E_ETA)}: " + ", ".join(f"{c} {v:+.2f}" for c, v in corr.items()),
+    ]
+    (outdir / "summary.json").write_text(json.dumps(out, indent=2) + "\n")
+    (outdir / "summary.md").write_text("\n".join(lines) + "\n")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("dir")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--variants", default="orbit,partial_traj_embedding")
+    ap.add_argument("--out")
+    ap.add_argument("--summarize", metavar="OUTDIR")
+    a = ap.parse_args(argv)
+    folder = Path(a.dir)
+    if a.summarize:
+        print(json.dumps(summarize(folder, Path(a.summarize))["spearman_with_test_success"]))
+        return 0
+    if a.seed is None:
+        ap.error("--seed is required (or --summarize)")
+    settings = json.loads((folder / "settings.json").read_text())
+    if settings["domain"] != "nav":
+        raise SystemExit("the oracle (intended_velocity) is navigation's")
+    data = sweep_offline_data(settings, a.seed)
+    rows = []
+    for name in a.variants.split(","):
+        agent = OrbitAgent.load(folder / "ckpt" / f"{name}_seed{a.seed}.pt")
+        if not variant_spec(agent.cfg).trajectory_encoder:
+            raise SystemExit(f"{name}: no trajectory embedding to condition the values on")
+        sub = offline_subset(data, variant_spec(agent.cfg), a.seed)
+        rows.append(measure(agent.eval(), sub, sub.goals))
+        print(json.dumps(rows[-1]), flush=True)
+    out = {
+        "command": "python scripts/advantage_quality.py " + " ".join(argv or sys.argv[1:]),
+        "data": f"the seed-{a.seed} offline data ({data.n_episodes} episodes, {settings['user']}"
+        " user), re-collected; no evaluation stream read",
+        "seed": a.seed,
+        "rows": rows,
+    }
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

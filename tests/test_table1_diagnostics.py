@@ -1,0 +1,95 @@
+"""The two Table I diagnostics (scripts/advantage_quality.py, scripts/policy_stage_variance.py)
+on a tiny sweep folder: the AUC against hand-counted pairs, the re-collected offline data is
+the data the cells trained on, and retraining the policy stage leaves stages 1-2 untouched."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from interface.orbit.agent import OrbitAgent
+from interface.orbit.data import TrajectoryTensors
+from interface.orbit.experiments import run_ablation, sweep_offline_data
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sweep")
+    torch.set_num_threads(1)
+    run_ablation(
+        "nav",
+        "tiny",
+        [0],
+        out,
+        ["orbit", "partial_traj_embedding"],
+        episodes=4,
+        progress=False,
+        offline_episodes=3,
+    )
+    return out
+
+
+def test_auc_counts_pairs_by_hand():
+    aq = load_script("advantage_quality")
+    scores = np.array([0.9, 0.1, 0.5, 0.5, 0.3])
+    positive = np.array([True, False, True, False, False])
+    # positive scores 0.9, 0.5 against negatives 0.1, 0.5, 0.3: 0.9 wins 3; 0.5 wins 2, ties 1
+    assert aq.auc(scores, positive) == pytest.approx((3 + 2 + 0.5) / 6)
+    assert aq.auc(-scores, positive) == pytest.approx(1 - (3 + 2 + 0.5) / 6)
+    assert np.isnan(aq.auc(scores, np.ones(5, bool)))
+
+
+def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_path: Path):
+    settings = json.loads((sweep / "settings.json").read_text())
+    data = sweep_offline_data(settings, 0)
+    orbit = OrbitAgent.load(sweep / "ckpt" / "orbit_seed0.pt")
+    assert orbit.meta["n_steps"] == data.n_steps and orbit.meta["n_episodes"] == data.n_episodes
+    aq = load_script("advantage_quality")
+    out = tmp_path / "seed0.json"
+    assert aq.main([str(sweep), "--seed", "0", "--out", str(out)]) == 0
+    rows = {r["variant"]: r for r in json.loads(out.read_text())["rows"]}
+    assert rows["orbit"]["values_on"] == "trajectory"
+    assert rows["partial_traj_embedding"]["values_on"] == "prefix"
+    for r in rows.values():
+        assert r["steps"] == data.n_steps
+        assert 0 <= r["auc"] <= 1 and 0 < r["ess"] <= 1
+        assert -1 <= r["weighted_alignment"] <= 1
+    assert aq.main([str(sweep), "--summarize", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    cells = {v: json.loads((sweep / "cells" / f"{v}_seed0.json").read_text()) for v in rows}
+    assert {r["variant"]: r["test_success"] for r in summary["rows"]} == {
+        v: c["success_rate"] for v, c in cells.items()
+    }
+    assert "| orbit | 0 |" in (tmp_path / "summary.md").read_text()
+
+
+def test_policy_retraining_keeps_stages_one_and_two(sweep: Path):
+    ps = load_script("policy_stage_variance")
+    ckpt = sweep / "ckpt" / "orbit_seed0.pt"
+    before = OrbitAgent.load(ckpt)
+    settings = json.loads((sweep / "settings.json").read_text())
+    tens = TrajectoryTensors.from_dataset(sweep_offline_data(settings, 0), before.cfg)
+    after = ps.retrain_policy(OrbitAgent.load(ckpt), tens, policy_seed=7)
+    sd0, sd1 = before.state_dict(), after.state_dict()
+    kept = [k for k in sd0 if k.split(".")[0] in ("traj_encoder", "decoder", "q", "q_target", "v")]
+    assert kept and all(torch.equal(sd0[k], sd1[k]) for k in kept)
+    retrained = [k for k in sd0 if k.split(".")[0] in ("policy", "hist_encoder")]
+    assert any(not torch.equal(sd0[k], sd1[k]) for k in retrained)
+    again = ps.retrain_policy(OrbitAgent.load(ckpt), tens, policy_seed=7)
+    assert all(torch.equal(again.state_dict()[k], sd1[k]) for k in retrained)  # seeded
