@@ -19,6 +19,8 @@ direction is closest to the simulated user's intended velocity (interface/domain
 - `ess`: the AWR weights' effective sample size as a fraction of the steps;
 - `at_clip`: the fraction of steps whose weight is clipped;
 - `q_argmax_optimal`: how often argmax_a Q(s, a; c) is the oracle action (does Q know the goal?);
+- with `--spot X,Y`: near that position (e.g. where where_orbit_fails.py says failures end),
+  the share of each action among the oracle's, the logged and the AWR-weighted steps;
 - the same AUC over the first and the second half of each episode (`auc_first_half`,
   `auc_second_half`): a prefix embedding knows less of the goal early on.
 
@@ -68,7 +70,9 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def measure(agent: OrbitAgent, data, goals: np.ndarray) -> dict:
+def measure(
+    agent: OrbitAgent, data, goals: np.ndarray, spot: tuple[float, float] | None = None
+) -> dict:
     cfg = agent.cfg
     tens = TrajectoryTensors.from_dataset(data, cfg)
     cond = value_conditioning(agent, tens, cfg)
@@ -86,6 +90,28 @@ def measure(agent: OrbitAgent, data, goals: np.ndarray) -> dict:
     taken = align[np.arange(len(a)), a.numpy()]
     lengths = tens.lengths[b].numpy()
     first = t.numpy() < lengths / 2
+    local = {}
+    if spot is not None:  # the logged steps within SPOT_RADIUS of one position
+        near = np.linalg.norm(s.numpy() - np.asarray(spot), axis=1) <= SPOT_RADIUS
+        n = cfg.n_actions
+
+        def share(x: np.ndarray, weights: np.ndarray | None = None) -> list[float]:
+            h = np.bincount(
+                x[near], weights=None if weights is None else weights[near], minlength=n
+            )
+            return np.round(h / max(h.sum(), 1e-12), 3).tolist()
+
+        local = {
+            "spot": {
+                "centre": list(spot),
+                "radius": SPOT_RADIUS,
+                "steps": int(near.sum()),
+                "oracle_action_share": share(best),
+                "logged_action_share": share(a.numpy()),
+                "awr_weighted_action_share": share(a.numpy(), w),
+                "weight_on_optimal": round(float(w[near & optimal].sum() / w[near].sum()), 4),
+            }
+        }
     return {
         "variant": cfg.variant,
         "values_on": variant_spec(cfg).values_on,
@@ -101,9 +127,12 @@ def measure(agent: OrbitAgent, data, goals: np.ndarray) -> dict:
         "at_clip": round(float((w >= cfg.awr_clip * (1 - 1e-6)).mean()), 4),
         "adv_mean_std": [round(float(adv.mean()), 4), round(float(adv.std()), 4)],
         "q_argmax_optimal": round(float((q.argmax(1).numpy() == best).mean()), 4),
+        **local,
     }
 
 
+SPOT_RADIUS = 0.12
+"""--spot: the logged steps this close to the position (two action lengths) are summarised."""
 AWR_ON_E_ETA = ("orbit", "no_nda", "no_vib", "partial_traj_embedding")
 """Rows whose stage 3 is the same recipe (AWR on e_eta), so their weights are what differs."""
 COLUMNS = ("auc", "auc_first_half", "weight_on_optimal", "weighted_alignment", "ess", "at_clip")
@@ -128,13 +157,17 @@ def summarize(folder: Path, outdir: Path) -> dict:
     corr = {c: round(spearman(np.array([r[c] for r in same]), success), 2) for c in COLUMNS}
     out = {"rows": rows, "spearman_with_test_success": corr, "over": list(AWR_ON_E_ETA)}
     out["n_checkpoints"] = len(same)
-    head = "| row | seed | " + " | ".join(COLUMNS) + " | q_argmax_optimal | test success % |"
-    lines = [head, "|" + "---|" * (len(COLUMNS) + 4)]
+    spots = {tuple(r["spot"]["centre"]) for r in rows if "spot" in r}
+    spot_col = f" weight_on_optimal near {spots.pop()} |" if len(spots) == 1 else ""
+    head = "| row | seed | " + " | ".join(COLUMNS) + " | q_argmax_optimal |"
+    lines = [head + spot_col + " test success % |", "|" + "---|" * (len(COLUMNS) + 4)]
+    lines[1] += "---|" if spot_col else ""
     for r in rows:
         cols = " | ".join(f"{r[c]:.3f}" for c in COLUMNS)
+        at_spot = f" {r['spot']['weight_on_optimal']:.3f} |" if spot_col else ""
         lines.append(
-            f"| {r['variant']} | {r['seed']} | {cols} | {r['q_argmax_optimal']:.3f} "
-            f"| {100 * r['test_success']:.1f} |"
+            f"| {r['variant']} | {r['seed']} | {cols} | {r['q_argmax_optimal']:.3f} |{at_spot}"
+            f" {100 * r['test_success']:.1f} |"
         )
     lines += [
         "",
@@ -153,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variants", default="orbit,partial_traj_embedding")
     ap.add_argument("--out")
     ap.add_argument("--summarize", metavar="OUTDIR")
+    ap.add_argument("--spot", help="X,Y: also the action shares near this position")
     a = ap.parse_args(argv)
     folder = Path(a.dir)
     if a.summarize:
@@ -170,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         if not variant_spec(agent.cfg).trajectory_encoder:
             raise SystemExit(f"{name}: no trajectory embedding to condition the values on")
         sub = offline_subset(data, variant_spec(agent.cfg), a.seed)
-        rows.append(measure(agent.eval(), sub, sub.goals))
+        spot = tuple(float(v) for v in a.spot.split(",")) if a.spot else None
+        rows.append(measure(agent.eval(), sub, sub.goals, spot))
         print(json.dumps(rows[-1]), flush=True)
     out = {
         "command": "python scripts/advantage_quality.py " + " ".join(argv or sys.argv[1:]),

@@ -62,7 +62,8 @@ def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_
     assert orbit.meta["n_steps"] == data.n_steps and orbit.meta["n_episodes"] == data.n_episodes
     aq = load_script("advantage_quality")
     out = tmp_path / "seed0.json"
-    assert aq.main([str(sweep), "--seed", "0", "--out", str(out)]) == 0
+    x, y = data.states[0, 0]
+    assert aq.main([str(sweep), "--seed", "0", f"--spot={x},{y}", "--out", str(out)]) == 0
     rows = {r["variant"]: r for r in json.loads(out.read_text())["rows"]}
     assert rows["orbit"]["values_on"] == "trajectory"
     assert rows["partial_traj_embedding"]["values_on"] == "prefix"
@@ -70,6 +71,10 @@ def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_
         assert r["steps"] == data.n_steps
         assert 0 <= r["auc"] <= 1 and 0 < r["ess"] <= 1
         assert -1 <= r["weighted_alignment"] <= 1
+        spot = r["spot"]
+        assert spot["steps"] >= 1  # at least the first logged step itself
+        for key in ("oracle_action_share", "logged_action_share", "awr_weighted_action_share"):
+            assert sum(spot[key]) == pytest.approx(1, abs=2e-3)
     assert aq.main([str(sweep), "--summarize", str(tmp_path)]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     cells = {v: json.loads((sweep / "cells" / f"{v}_seed0.json").read_text()) for v in rows}
