@@ -19,6 +19,8 @@ direction is closest to the simulated user's intended velocity (interface/domain
 - `ess`: the AWR weights' effective sample size as a fraction of the steps;
 - `at_clip`: the fraction of steps whose weight is clipped;
 - `q_argmax_optimal`: how often argmax_a Q(s, a; c) is the oracle action (does Q know the goal?);
+- `goal_probe_full_embedding`: held-out accuracy of a logistic regression from e_phi's
+  embedding of the whole trajectory to the goal (does e_phi encode the intent at all?);
 - with `--spot X,Y`: near that position (e.g. where where_orbit_fails.py says failures end),
   the share of each action among the oracle's, the logged and the AWR-weighted steps;
 - the same AUC over the first and the second half of each episode (`auc_first_half`,
@@ -50,7 +52,11 @@ from interface.orbit.agent import OrbitAgent  # noqa: E402
 from interface.orbit.data import TrajectoryTensors  # noqa: E402
 from interface.orbit.experiments import sweep_offline_data  # noqa: E402
 from interface.orbit.losses import awr_weights  # noqa: E402
-from interface.orbit.pretrain import value_conditioning  # noqa: E402
+from interface.orbit.pretrain import (  # noqa: E402
+    embed_trajectories,
+    full_embedding,
+    value_conditioning,
+)
 from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
 
 
@@ -67,6 +73,31 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
     sums = np.bincount(inv, weights=ranks)
     ranks = (sums / counts)[inv]
     return float((ranks[positive].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def goal_probe(z: torch.Tensor, goals: np.ndarray) -> float:
+    """Held-out accuracy of a multinomial logistic regression from e_phi's whole-trajectory
+    embedding to the goal (fit on the even episodes, scored on the odd ones)."""
+    y = torch.as_tensor(goals, dtype=torch.int64)
+    fit = torch.arange(len(y)) % 2 == 0
+    mu, sd = z[fit].mean(0), z[fit].std(0).clamp_min(1e-6)
+    x = (z - mu) / sd
+    lin = torch.nn.Linear(z.shape[1], int(y.max()) + 1)
+    opt = torch.optim.LBFGS(lin.parameters(), max_iter=200, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        loss = (
+            torch.nn.functional.cross_entropy(lin(x[fit]), y[fit])
+            + 1e-3 * lin.weight.square().sum()
+        )
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    with torch.no_grad():
+        return float((lin(x[~fit]).argmax(1) == y[~fit]).float().mean())
 
 
 @torch.no_grad()
@@ -90,6 +121,8 @@ def measure(
     taken = align[np.arange(len(a)), a.numpy()]
     lengths = tens.lengths[b].numpy()
     first = t.numpy() < lengths / 2
+    torch.manual_seed(0)
+    z_full = full_embedding(embed_trajectories(agent, tens), tens.lengths)
     local = {}
     if spot is not None:  # the logged steps within SPOT_RADIUS of one position
         near = np.linalg.norm(s.numpy() - np.asarray(spot), axis=1) <= SPOT_RADIUS
@@ -127,6 +160,7 @@ def measure(
         "at_clip": round(float((w >= cfg.awr_clip * (1 - 1e-6)).mean()), 4),
         "adv_mean_std": [round(float(adv.mean()), 4), round(float(adv.std()), 4)],
         "q_argmax_optimal": round(float((q.argmax(1).numpy() == best).mean()), 4),
+        "goal_probe_full_embedding": round(goal_probe(z_full, data.goals), 4),
         **local,
     }
 
@@ -135,7 +169,15 @@ SPOT_RADIUS = 0.12
 """--spot: the logged steps this close to the position (two action lengths) are summarised."""
 AWR_ON_E_ETA = ("orbit", "no_nda", "no_vib", "partial_traj_embedding")
 """Rows whose stage 3 is the same recipe (AWR on e_eta), so their weights are what differs."""
-COLUMNS = ("auc", "auc_first_half", "weight_on_optimal", "weighted_alignment", "ess", "at_clip")
+COLUMNS = (
+    "auc",
+    "auc_first_half",
+    "weight_on_optimal",
+    "weighted_alignment",
+    "ess",
+    "at_clip",
+    "goal_probe_full_embedding",
+)
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:

@@ -71,6 +71,7 @@ def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_
         assert r["steps"] == data.n_steps
         assert 0 <= r["auc"] <= 1 and 0 < r["ess"] <= 1
         assert -1 <= r["weighted_alignment"] <= 1
+        assert 0 <= r["goal_probe_full_embedding"] <= 1
         spot = r["spot"]
         assert spot["steps"] >= 1  # at least the first logged step itself
         for key in ("oracle_action_share", "logged_action_share", "awr_weighted_action_share"):
