@@ -6,10 +6,15 @@
 ORBIT's policy is advantage-weighted BC: min(exp(A / beta2), clip) on each logged (s, a). Its
 quality is bounded by how well A(s, a; c) ranks the logged actions by how much they serve the
 user's goal. In simulation the goal is known, so that can be measured directly on the offline
-data the checkpoint was trained on (re-collected with the ablation's own seed: no evaluation
-stream is read, test or validation). For each logged step the oracle is the action whose
-direction is closest to the simulated user's intended velocity (interface/domains/navigation.py
-`intended_velocity`, the shortest path through the doors); the measures are
+data the checkpoint was trained on (re-collected with the ablation's own seed and checked
+against the checkpoint's record of it: no evaluation stream is read, test or validation).
+
+For each logged step the *task oracle* is the action whose direction is closest to the
+shortest path to the goal through the doors (interface/domains/navigation.py
+`intended_velocity`, which the scripted user follows). It is an oracle of the task, not of
+the PPO user: the PPO user's own sampled velocity often differs from it (it pushes diagonally
+where a 4-action agent must go straight), so "optimal" below means "serves the goal on the
+shortest path", not "what the user meant". The measures are
 
 - `auc`: P(A of an oracle-optimal logged step > A of a non-optimal one) (0.5 = no signal);
 - `weight_on_optimal`: the share of the AWR weight mass on oracle-optimal steps, beside
@@ -20,7 +25,11 @@ direction is closest to the simulated user's intended velocity (interface/domain
 - `at_clip`: the fraction of steps whose weight is clipped;
 - `q_argmax_optimal`: how often argmax_a Q(s, a; c) is the oracle action (does Q know the goal?);
 - `goal_probe_full_embedding`: held-out accuracy of a logistic regression from e_phi's
-  embedding of the whole trajectory to the goal (does e_phi encode the intent at all?);
+  embedding of the whole trajectory to the goal. Caveat: that embedding has seen the last
+  step, which in a successful episode lies at the goal, so the probe cannot tell "encodes the
+  intent" from "encodes where the episode ended";
+- `ppo_user_agrees_with_oracle` (PPO user only): how often the action nearest the PPO user's
+  mean velocity is the task oracle's (the same for every row of a seed: it is the data's);
 - with `--spot X,Y`: near that position (e.g. where where_orbit_fails.py says failures end),
   the share of each action among the oracle's, the logged and the AWR-weighted steps;
 - the same AUC over the first and the second half of each episode (`auc_first_half`,
@@ -50,7 +59,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from interface.domains.navigation import action_directions, intended_velocity  # noqa: E402
 from interface.orbit.agent import OrbitAgent  # noqa: E402
 from interface.orbit.data import TrajectoryTensors  # noqa: E402
-from interface.orbit.experiments import sweep_offline_data  # noqa: E402
+from interface.orbit.experiments import check_trained_on, sweep_offline_data  # noqa: E402
 from interface.orbit.losses import awr_weights  # noqa: E402
 from interface.orbit.pretrain import (  # noqa: E402
     embed_trajectories,
@@ -58,6 +67,16 @@ from interface.orbit.pretrain import (  # noqa: E402
     value_conditioning,
 )
 from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
+from interface.users.ppo import load_policy, nav_observation  # noqa: E402
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n, tied values sharing the mean of their ranks."""
+    order = x.argsort(kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return (np.bincount(inv, weights=ranks) / counts)[inv]
 
 
 def auc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -65,14 +84,34 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
     pos, neg = positive.sum(), (~positive).sum()
     if pos == 0 or neg == 0:
         return float("nan")
-    order = scores.argsort(kind="stable")
-    ranks = np.empty(len(scores))
-    ranks[order] = np.arange(1, len(scores) + 1)
-    # average ranks over ties
-    _, inv, counts = np.unique(scores, return_inverse=True, return_counts=True)
-    sums = np.bincount(inv, weights=ranks)
-    ranks = (sums / counts)[inv]
+    ranks = average_ranks(scores)
     return float((ranks[positive].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def ppo_user_directions(states: np.ndarray, goals: np.ndarray, n_actions: int) -> np.ndarray:
+    """(M,) the action nearest the committed PPO navigation user's mean velocity (before its
+    sampling noise and the command model): what the PPO user means, where the task oracle
+    says what the task needs."""
+    mean = np.clip(load_policy("nav").head(nav_observation(states, goals)), -1.0, 1.0)
+    return (mean @ action_directions(n_actions).T).argmax(1)
+
+
+def task_oracle(states: np.ndarray, goals: np.ndarray, n_actions: int) -> np.ndarray:
+    """(M, n_actions) cosine of each action's direction with the shortest path to the goal."""
+    return intended_velocity(states, goals) @ action_directions(n_actions).T
+
+
+@torch.no_grad()
+def step_values(agent: OrbitAgent, tens: TrajectoryTensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """On every real step (flat_b/flat_t order): the advantage A(s, a; c) = min(Q1, Q2)_target
+    - V that pretrain.advantage_weights turns into the AWR weights, and min(Q1, Q2)_target(s, .)
+    over all actions, (M,) and (M, n_actions)."""
+    cond = value_conditioning(agent, tens, agent.cfg)
+    b, t = tens.flat_b, tens.flat_t
+    c, _ = cond(b, t)
+    s, a = tens.states[b, t], tens.actions[b, t]
+    q = torch.minimum(*agent.q_target(s, c))
+    return q.gather(1, a[:, None]).squeeze(1) - agent.v(s, c), q
 
 
 def goal_probe(z: torch.Tensor, goals: np.ndarray) -> float:
@@ -102,22 +141,23 @@ def goal_probe(z: torch.Tensor, goals: np.ndarray) -> float:
 
 @torch.no_grad()
 def measure(
-    agent: OrbitAgent, data, goals: np.ndarray, spot: tuple[float, float] | None = None
+    agent: OrbitAgent,
+    data,
+    goals: np.ndarray,
+    spot: tuple[float, float] | None = None,
+    ppo_user: bool = False,
 ) -> dict:
     cfg = agent.cfg
     tens = TrajectoryTensors.from_dataset(data, cfg)
-    cond = value_conditioning(agent, tens, cfg)
     b, t = tens.flat_b, tens.flat_t
-    c, _ = cond(b, t)
     s, a = tens.states[b, t], tens.actions[b, t]
-    q1, q2 = agent.q_target(s, c)
-    q = torch.minimum(q1, q2)
-    adv = (q.gather(1, a[:, None]).squeeze(1) - agent.v(s, c)).numpy()
-    w = awr_weights(torch.from_numpy(adv), cfg.beta2, cfg.awr_clip, cfg.beta2_convention).numpy()
-    intent = intended_velocity(s.numpy(), goals[b.numpy()])
-    align = intent @ action_directions(cfg.n_actions).T  # (M, n_actions) cosines
+    adv_t, q = step_values(agent, tens)
+    adv = adv_t.numpy()
+    w = awr_weights(adv_t, cfg.beta2, cfg.awr_clip, cfg.beta2_convention).numpy()
+    align = task_oracle(s.numpy(), goals[b.numpy()], cfg.n_actions)  # (M, n_actions) cosines
     best = align.argmax(1)
     optimal = a.numpy() == best
+    user = ppo_user_directions(s.numpy(), goals[b.numpy()], cfg.n_actions) if ppo_user else None
     taken = align[np.arange(len(a)), a.numpy()]
     lengths = tens.lengths[b].numpy()
     first = t.numpy() < lengths / 2
@@ -126,6 +166,8 @@ def measure(
     local = {}
     if spot is not None:  # the logged steps within SPOT_RADIUS of one position
         near = np.linalg.norm(s.numpy() - np.asarray(spot), axis=1) <= SPOT_RADIUS
+        if not near.any():
+            raise SystemExit(f"no logged step within {SPOT_RADIUS} of {spot}")
         n = cfg.n_actions
 
         def share(x: np.ndarray, weights: np.ndarray | None = None) -> list[float]:
@@ -143,6 +185,11 @@ def measure(
                 "logged_action_share": share(a.numpy()),
                 "awr_weighted_action_share": share(a.numpy(), w),
                 "weight_on_optimal": round(float(w[near & optimal].sum() / w[near].sum()), 4),
+                **(
+                    {"ppo_user_agrees_with_oracle": round(float((user == best)[near].mean()), 4)}
+                    if ppo_user
+                    else {}
+                ),
             }
         }
     return {
@@ -161,6 +208,11 @@ def measure(
         "adv_mean_std": [round(float(adv.mean()), 4), round(float(adv.std()), 4)],
         "q_argmax_optimal": round(float((q.argmax(1).numpy() == best).mean()), 4),
         "goal_probe_full_embedding": round(goal_probe(z_full, data.goals), 4),
+        **(
+            {"ppo_user_agrees_with_oracle": round(float((user == best).mean()), 4)}
+            if ppo_user
+            else {}
+        ),
         **local,
     }
 
@@ -176,13 +228,17 @@ COLUMNS = (
     "weighted_alignment",
     "ess",
     "at_clip",
+    "q_argmax_optimal",
     "goal_probe_full_embedding",
 )
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Rank correlation (no ties expected in these measures)."""
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    """Spearman's rank correlation (ties get average ranks: checkpoints sharing e_phi share
+    its goal probe)."""
+    rx, ry = average_ranks(x), average_ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")  # a constant measure has no rank order
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
@@ -201,15 +257,14 @@ def summarize(folder: Path, outdir: Path) -> dict:
     out["n_checkpoints"] = len(same)
     spots = {tuple(r["spot"]["centre"]) for r in rows if "spot" in r}
     spot_col = f" weight_on_optimal near {spots.pop()} |" if len(spots) == 1 else ""
-    head = "| row | seed | " + " | ".join(COLUMNS) + " | q_argmax_optimal |"
-    lines = [head + spot_col + " test success % |", "|" + "---|" * (len(COLUMNS) + 4)]
+    head = "| row | seed | " + " | ".join(COLUMNS) + " |"
+    lines = [head + spot_col + " test success % |", "|" + "---|" * (len(COLUMNS) + 3)]
     lines[1] += "---|" if spot_col else ""
     for r in rows:
         cols = " | ".join(f"{r[c]:.3f}" for c in COLUMNS)
         at_spot = f" {r['spot']['weight_on_optimal']:.3f} |" if spot_col else ""
         lines.append(
-            f"| {r['variant']} | {r['seed']} | {cols} | {r['q_argmax_optimal']:.3f} |{at_spot}"
-            f" {100 * r['test_success']:.1f} |"
+            f"| {r['variant']} | {r['seed']} | {cols} |{at_spot} {100 * r['test_success']:.1f} |"
         )
     lines += [
         "",
@@ -246,8 +301,10 @@ def main(argv: list[str] | None = None) -> int:
         if not variant_spec(agent.cfg).trajectory_encoder:
             raise SystemExit(f"{name}: no trajectory embedding to condition the values on")
         sub = offline_subset(data, variant_spec(agent.cfg), a.seed)
+        check_trained_on(agent, sub)
         spot = tuple(float(v) for v in a.spot.split(",")) if a.spot else None
-        rows.append(measure(agent.eval(), sub, sub.goals, spot))
+        ppo = settings["user"] == "ppo"
+        rows.append(measure(agent.eval(), sub, sub.goals, spot, ppo_user=ppo))
         print(json.dumps(rows[-1]), flush=True)
     out = {
         "command": "python scripts/advantage_quality.py " + " ".join(argv or sys.argv[1:]),

@@ -14,6 +14,7 @@ as large as the gap between two rows says that gap is not evidence about stages 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -26,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from interface.orbit.agent import OrbitAgent  # noqa: E402
 from interface.orbit.data import TrajectoryTensors  # noqa: E402
 from interface.orbit.experiments import (  # noqa: E402
+    check_trained_on,
     evaluate_interface,
     make_user,
     sweep_offline_data,
@@ -40,9 +42,12 @@ from interface.orbit.pretrain import (  # noqa: E402
 from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
 
 
-def retrain_policy(agent: OrbitAgent, data: TrajectoryTensors, policy_seed: int) -> OrbitAgent:
-    """`agent` with pi and e_eta re-initialised and trained again under `policy_seed`."""
-    cfg = agent.cfg
+def retrain_policy(
+    agent: OrbitAgent, data: TrajectoryTensors, policy_seed: int, steps: int | None = None
+) -> OrbitAgent:
+    """`agent` with pi and e_eta re-initialised and trained again under `policy_seed` (for
+    `steps` policy steps; default the config's)."""
+    cfg = agent.cfg if steps is None else dataclasses.replace(agent.cfg, policy_steps=steps)
     spec = variant_spec(cfg)
     if spec.acts_on != "history":
         raise SystemExit(f"{cfg.variant}: only variants whose policy uses e_eta")
@@ -72,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = folder / "ckpt" / f"{a.variant}_seed{a.seed}.pt"
     agent = OrbitAgent.load(ckpt)
     data = offline_subset(sweep_offline_data(settings, a.seed), variant_spec(agent.cfg), a.seed)
+    check_trained_on(agent, data)
     tens = TrajectoryTensors.from_dataset(data, agent.cfg)
 
     def score(ag: OrbitAgent) -> dict:

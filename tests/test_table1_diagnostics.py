@@ -55,6 +55,44 @@ def test_auc_counts_pairs_by_hand():
     assert np.isnan(aq.auc(scores, np.ones(5, bool)))
 
 
+def test_task_oracle_points_along_the_shortest_path():
+    aq = load_script("advantage_quality")
+    goals = np.array([0, 0])  # the top-right room's goal, at (0.5, 0.5)
+    in_goal_room = np.array([[0.2, 0.5], [0.5, 0.2]])  # left of it / below it, same room
+    assert aq.task_oracle(in_goal_room, goals, 4).argmax(1).tolist() == [0, 1]  # right, up
+    below_door = np.array([[0.3, -0.4]])  # bottom-right room, under the door at (0.3, 0)
+    assert aq.task_oracle(below_door, np.array([0]), 4).argmax(1).tolist() == [1]  # up
+    left_of_door = np.array([[-0.5, -0.05]])  # bottom-left room, left of its door to the right
+    assert aq.task_oracle(left_of_door, np.array([3]), 4).argmax(1).tolist() == [0]  # right
+
+
+def test_the_scored_advantages_are_the_ones_pretraining_weighted_with(sweep: Path):
+    aq = load_script("advantage_quality")
+    from interface.orbit.losses import awr_weights
+    from interface.orbit.pretrain import advantage_weights, value_conditioning
+
+    settings = json.loads((sweep / "settings.json").read_text())
+    for name in ("orbit", "partial_traj_embedding"):
+        agent = OrbitAgent.load(sweep / "ckpt" / f"{name}_seed0.pt")
+        tens = TrajectoryTensors.from_dataset(sweep_offline_data(settings, 0), agent.cfg)
+        adv, q = aq.step_values(agent, tens)
+        cfg = agent.cfg
+        expected = advantage_weights(agent, tens, value_conditioning(agent, tens, cfg), cfg)
+        got = awr_weights(adv, cfg.beta2, cfg.awr_clip, cfg.beta2_convention)
+        assert torch.allclose(got, expected) and q.shape == (tens.n_steps, cfg.n_actions)
+
+
+def test_the_diagnostics_refuse_data_the_checkpoint_did_not_see(sweep: Path):
+    from interface.orbit.experiments import check_trained_on
+
+    settings = json.loads((sweep / "settings.json").read_text())
+    data = sweep_offline_data(settings, 0)
+    agent = OrbitAgent.load(sweep / "ckpt" / "orbit_seed0.pt")
+    check_trained_on(agent, data)
+    with pytest.raises(ValueError, match="trained on"):
+        check_trained_on(agent, data.subset(np.arange(data.n_episodes - 1)))
+
+
 def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_path: Path):
     settings = json.loads((sweep / "settings.json").read_text())
     data = sweep_offline_data(settings, 0)
@@ -72,6 +110,7 @@ def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_
         assert 0 <= r["auc"] <= 1 and 0 < r["ess"] <= 1
         assert -1 <= r["weighted_alignment"] <= 1
         assert 0 <= r["goal_probe_full_embedding"] <= 1
+        assert 0 <= r["ppo_user_agrees_with_oracle"] <= 1  # the tiny sweep's user is PPO
         spot = r["spot"]
         assert spot["steps"] >= 1  # at least the first logged step itself
         for key in ("oracle_action_share", "logged_action_share", "awr_weighted_action_share"):
@@ -99,3 +138,15 @@ def test_policy_retraining_keeps_stages_one_and_two(sweep: Path):
     assert any(not torch.equal(sd0[k], sd1[k]) for k in retrained)
     again = ps.retrain_policy(OrbitAgent.load(ckpt), tens, policy_seed=7)
     assert all(torch.equal(again.state_dict()[k], sd1[k]) for k in retrained)  # seeded
+    # zero steps: pi and e_eta are a fresh seeded initialisation, not the checkpoint's
+    from interface.orbit.networks import HistoryEncoder, Policy, value_cond_dim
+
+    untrained = ps.retrain_policy(OrbitAgent.load(ckpt), tens, policy_seed=7, steps=0)
+    torch.manual_seed(7)
+    fresh_pi, fresh_eta = Policy(before.cfg, value_cond_dim(before.cfg)), HistoryEncoder(before.cfg)
+    for mine, fresh in ((untrained.policy, fresh_pi), (untrained.hist_encoder, fresh_eta)):
+        theirs = fresh.state_dict()
+        assert mine.state_dict().keys() == theirs.keys()
+        for k, v in mine.state_dict().items():
+            assert torch.equal(v, theirs[k]), k
+    assert not torch.equal(untrained.policy.net[0].weight, before.policy.net[0].weight)

@@ -455,6 +455,18 @@ def sweep_offline_data(settings: dict, seed: int):
     return collect_offline(domain, [user], OFFLINE_INTERFACES[domain], per, seed)
 
 
+def check_trained_on(agent: OrbitAgent, data) -> None:
+    """Refuse `data` unless it has the episode and step counts `agent` recorded of its
+    training data (pretrain's meta): re-collected data that drifted from what a checkpoint
+    saw (a changed collector or user) would make a diagnostic silently wrong."""
+    seen = (agent.meta.get("n_episodes"), agent.meta.get("n_steps"))
+    if seen != (data.n_episodes, data.n_steps):
+        raise ValueError(
+            f"data has {data.n_episodes} episodes / {data.n_steps} steps; the checkpoint was "
+            f"trained on {seen[0]} / {seen[1]}"
+        )
+
+
 CellReport = Callable[[int, int, int, str, dict], None]
 """Progress callback: (cells finished, cells in this run, seed, variant, the cell's result)."""
 
