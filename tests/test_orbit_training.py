@@ -326,8 +326,11 @@ def test_ablation_table_shows_spread_only_with_several_seeds():
         "no_nda": [{"success_rate": 0.5, "mean_length": 120.0}],
     }
     md = table_markdown(aggregate(cells), {"orbit": (95.2, 1.0, 66, 2)}, "t", "n")
-    assert "| 85.0 ± 5.0 | 75 ± 5 | 2 | 95.2 ± 1.0 | 66 ± 2 |" in md
-    assert "| 50.0 | 120 | 1 | - | - |" in md
+    assert "| 85.0 ± 5.0 | 75 ± 5 | 2 | 95.2 ± 1.0 | 66 ± 2 | 90.0, 80.0 | no |" in md
+    assert "| 50.0 | 120 | 1 | - | - | 50.0 | - |" in md
+    # "reproduces" = our mean inside the paper's mean ± std
+    near = table_markdown(aggregate(cells), {"orbit": (84.5, 1.0, 66, 2)}, "t", "n")
+    assert "| 90.0, 80.0 | **yes** |" in near
 
 
 def test_ablation_reuses_checkpoints_and_evaluates_action_selection(tmp_path):

@@ -323,8 +323,9 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         header_note,
         "",
         "| | Success rate (ours) | Episode length (ours) | seeds "
-        "| Success rate (paper) | Episode length (paper) |",
-        "|---|---|---|---|---|---|",
+        "| Success rate (paper) | Episode length (paper) | success per seed (ours) "
+        "| ours inside the paper's mean ± std |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for v, a in agg.items():
         p = paper.get(v)
@@ -334,7 +335,16 @@ def table_markdown(agg: dict[str, dict], paper: dict, title: str, header_note: s
         sr = f"{a['success_mean']:.1f}" + ("" if one else f" ± {a['success_std']:.1f}")
         ln = f"{a['length_mean']:.0f}" + ("" if one else f" ± {a['length_std']:.0f}")
         row = VARIANTS[v].row if v in VARIANTS else v
-        lines.append(f"| {row} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} |")
+        per_seed = ", ".join(f"{100 * c['success_rate']:.1f}" for c in a["per_seed"])
+        # the word "reproduces": our mean lies within the paper's reported spread
+        inside = (
+            "-"
+            if not p or len(p) < 2
+            else ("**yes**" if abs(a["success_mean"] - p[0]) <= p[1] else "no")
+        )
+        lines.append(
+            f"| {row} | {sr} | {ln} | {a['n_seeds']} | {ps} | {pl} | {per_seed} | {inside} |"
+        )
     return "\n".join(lines) + "\n"
 
 
