@@ -84,25 +84,26 @@ def main(argv: list[str] | None = None) -> int:
         r = evaluate_interface(domain, ag.as_interface(), user, a.episodes, a.seed, "validation")
         return {"success_rate": r["success_rate"], "mean_length": round(r["mean_length"], 1)}
 
-    rows = [{"policy_seed": "checkpoint", **score(agent)}]
-    print(json.dumps(rows[-1]), flush=True)
-    for ps in [int(x) for x in a.policy_seeds.split(",")]:
-        t0 = time.perf_counter()
-        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps)
-        rows.append(
-            {"policy_seed": ps, **score(retrained), "train_s": round(time.perf_counter() - t0)}
-        )
-        print(json.dumps(rows[-1]), flush=True)
     out = {
         "command": "python scripts/policy_stage_variance.py " + " ".join(argv or sys.argv[1:]),
         "checkpoint": str(ckpt),
         "stream": "validation",
         "episodes": a.episodes,
-        "rows": rows,
+        "rows": [],
     }
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
+
+    def record(row: dict) -> None:  # written after every policy: a long run keeps what it did
+        out["rows"].append(row)
+        print(json.dumps(row), flush=True)
+        if a.out:
+            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.out).write_text(json.dumps(out, indent=2) + "\n")
+
+    record({"policy_seed": "checkpoint", **score(agent)})
+    for ps in [int(x) for x in a.policy_seeds.split(",")]:
+        t0 = time.perf_counter()
+        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps)
+        record({"policy_seed": ps, **score(retrained), "train_s": round(time.perf_counter() - t0)})
     return 0
 
 

@@ -150,3 +150,14 @@ def test_policy_retraining_keeps_stages_one_and_two(sweep: Path):
         for k, v in mine.state_dict().items():
             assert torch.equal(v, theirs[k]), k
     assert not torch.equal(untrained.policy.net[0].weight, before.policy.net[0].weight)
+
+
+def test_policy_stage_variance_writes_a_row_per_policy(sweep: Path, tmp_path: Path):
+    ps = load_script("policy_stage_variance")
+    out = tmp_path / "ps.json"
+    argv = [str(sweep), "--seed", "0", "--policy-seeds", "3", "--episodes", "4", "--out", str(out)]
+    assert ps.main(argv) == 0
+    result = json.loads(out.read_text())
+    assert result["stream"] == "validation"
+    assert [r["policy_seed"] for r in result["rows"]] == ["checkpoint", 3]
+    assert all(0 <= r["success_rate"] <= 1 for r in result["rows"])
