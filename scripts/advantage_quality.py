@@ -56,13 +56,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from interface.dataset import TrajectoryDataset  # noqa: E402
 from interface.domains.navigation import action_directions, intended_velocity  # noqa: E402
 from interface.orbit.agent import OrbitAgent  # noqa: E402
 from interface.orbit.data import TrajectoryTensors  # noqa: E402
 from interface.orbit.experiments import check_trained_on, sweep_offline_data  # noqa: E402
 from interface.orbit.losses import awr_weights  # noqa: E402
 from interface.orbit.pretrain import (  # noqa: E402
-    embed_trajectories,
+    ValueConditioning,
     full_embedding,
     value_conditioning,
 )
@@ -102,11 +103,15 @@ def task_oracle(states: np.ndarray, goals: np.ndarray, n_actions: int) -> np.nda
 
 
 @torch.no_grad()
-def step_values(agent: OrbitAgent, tens: TrajectoryTensors) -> tuple[torch.Tensor, torch.Tensor]:
+def step_values(
+    agent: OrbitAgent, tens: TrajectoryTensors, cond: ValueConditioning | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """On every real step (flat_b/flat_t order): the advantage A(s, a; c) = min(Q1, Q2)_target
     - V that pretrain.advantage_weights turns into the AWR weights, and min(Q1, Q2)_target(s, .)
-    over all actions, (M,) and (M, n_actions)."""
-    cond = value_conditioning(agent, tens, agent.cfg)
+    over all actions, (M,) and (M, n_actions). cond: the values' conditioning, when the caller
+    already has it (value_conditioning runs e_phi over the whole data)."""
+    if cond is None:
+        cond = value_conditioning(agent, tens, agent.cfg)
     b, t = tens.flat_b, tens.flat_t
     c, _ = cond(b, t)
     s, a = tens.states[b, t], tens.actions[b, t]
@@ -142,8 +147,7 @@ def goal_probe(z: torch.Tensor, goals: np.ndarray) -> float:
 @torch.no_grad()
 def measure(
     agent: OrbitAgent,
-    data,
-    goals: np.ndarray,
+    data: TrajectoryDataset,
     spot: tuple[float, float] | None = None,
     ppo_user: bool = False,
 ) -> dict:
@@ -151,18 +155,22 @@ def measure(
     tens = TrajectoryTensors.from_dataset(data, cfg)
     b, t = tens.flat_b, tens.flat_t
     s, a = tens.states[b, t], tens.actions[b, t]
-    adv_t, q = step_values(agent, tens)
+    cond = value_conditioning(agent, tens, cfg)
+    adv_t, q = step_values(agent, tens, cond)
     adv = adv_t.numpy()
     w = awr_weights(adv_t, cfg.beta2, cfg.awr_clip, cfg.beta2_convention).numpy()
-    align = task_oracle(s.numpy(), goals[b.numpy()], cfg.n_actions)  # (M, n_actions) cosines
+    step_goals = data.goals[b.numpy()]
+    align = task_oracle(s.numpy(), step_goals, cfg.n_actions)  # (M, n_actions) cosines
     best = align.argmax(1)
     optimal = a.numpy() == best
-    user = ppo_user_directions(s.numpy(), goals[b.numpy()], cfg.n_actions) if ppo_user else None
+    user = ppo_user_directions(s.numpy(), step_goals, cfg.n_actions) if ppo_user else None
     taken = align[np.arange(len(a)), a.numpy()]
     lengths = tens.lengths[b].numpy()
     first = t.numpy() < lengths / 2
-    torch.manual_seed(0)
-    z_full = full_embedding(embed_trajectories(agent, tens), tens.lengths)
+    # e_phi's embedding after each trajectory's last step: the conditioning's own table when the
+    # values see the whole trajectory, else the last row of its per-step (prefix) table
+    z_full = cond.table if cond.kind == "full" else full_embedding(cond.table, tens.lengths)
+    torch.manual_seed(0)  # the goal probe's initialisation
     local = {}
     if spot is not None:  # the logged steps within SPOT_RADIUS of one position
         near = np.linalg.norm(s.numpy() - np.asarray(spot), axis=1) <= SPOT_RADIUS
@@ -295,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     if settings["domain"] != "nav":
         raise SystemExit("the oracle (intended_velocity) is navigation's")
     data = sweep_offline_data(settings, a.seed)
+    spot = tuple(float(v) for v in a.spot.split(",")) if a.spot else None
+    ppo = settings["user"] == "ppo"
     rows = []
     for name in a.variants.split(","):
         agent = OrbitAgent.load(folder / "ckpt" / f"{name}_seed{a.seed}.pt")
@@ -302,9 +312,7 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"{name}: no trajectory embedding to condition the values on")
         sub = offline_subset(data, variant_spec(agent.cfg), a.seed)
         check_trained_on(agent, sub)
-        spot = tuple(float(v) for v in a.spot.split(",")) if a.spot else None
-        ppo = settings["user"] == "ppo"
-        rows.append(measure(agent.eval(), sub, sub.goals, spot, ppo_user=ppo))
+        rows.append(measure(agent.eval(), sub, spot, ppo_user=ppo))
         print(json.dumps(rows[-1]), flush=True)
     out = {
         "command": "python scripts/advantage_quality.py " + " ".join(argv or sys.argv[1:]),

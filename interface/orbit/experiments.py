@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from interface.collection import collect_offline  # re-exported: scripts import it from here
+from interface.dataset import TrajectoryDataset
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.config import OrbitConfig, make_config
 from interface.orbit.finetune import FineTuner
@@ -455,7 +456,7 @@ def sweep_settings(
     return settings
 
 
-def sweep_offline_data(settings: dict, seed: int):
+def sweep_offline_data(settings: dict, seed: int) -> TrajectoryDataset:
     """The offline data the cells of `seed` in a sweep folder trained on (before Q9's subset),
     collected again from its settings.json: collection is deterministic in the seed, so the
     diagnostics scripts need not store 1K episodes per seed."""
@@ -465,7 +466,7 @@ def sweep_offline_data(settings: dict, seed: int):
     return collect_offline(domain, [user], OFFLINE_INTERFACES[domain], per, seed)
 
 
-def check_trained_on(agent: OrbitAgent, data) -> None:
+def check_trained_on(agent: OrbitAgent, data: TrajectoryDataset) -> None:
     """Refuse `data` unless it has the episode and step counts `agent` recorded of its
     training data (pretrain's meta): re-collected data that drifted from what a checkpoint
     saw (a changed collector or user) would make a diagnostic silently wrong."""
