@@ -33,7 +33,12 @@ shortest path", not "what the user meant". The measures are
 - with `--spot X,Y`: near that position (e.g. where where_orbit_fails.py says failures end),
   the share of each action among the oracle's, the logged and the AWR-weighted steps;
 - the same AUC over the first and the second half of each episode (`auc_first_half`,
-  `auc_second_half`): a prefix embedding knows less of the goal early on.
+  `auc_second_half`): a prefix embedding knows less of the goal early on;
+- the same AUC within the successful and within the failed episodes
+  (`auc_successful_episodes`, `auc_failed_episodes`), the failed episodes' share of the steps
+  and of the AWR weight mass (`data_failed_episodes`, `weight_on_failed_episodes`: plain BC
+  puts the first on them, filtered BC none) and the mean advantage in each
+  (`adv_mean_successful_failed`): a whole-trajectory embedding has seen how its episode ended.
 
 DIR is an `orbit ablate` output folder (its ckpt/<variant>_seed<K>.pt and settings.json).
 
@@ -167,6 +172,7 @@ def measure(
     taken = align[np.arange(len(a)), a.numpy()]
     lengths = tens.lengths[b].numpy()
     first = t.numpy() < lengths / 2
+    won = data.success[b.numpy()]  # the step's episode reached its goal
     # e_phi's embedding after each trajectory's last step: the conditioning's own table when the
     # values see the whole trajectory, else the last row of its per-step (prefix) table
     z_full = cond.table if cond.kind == "full" else full_embedding(cond.table, tens.lengths)
@@ -207,6 +213,14 @@ def measure(
         "auc": round(auc(adv, optimal), 4),
         "auc_first_half": round(auc(adv[first], optimal[first]), 4),
         "auc_second_half": round(auc(adv[~first], optimal[~first]), 4),
+        "auc_successful_episodes": round(auc(adv[won], optimal[won]), 4),
+        "auc_failed_episodes": round(auc(adv[~won], optimal[~won]), 4),
+        "data_failed_episodes": round(float((~won).mean()), 4),
+        "weight_on_failed_episodes": round(float(w[~won].sum() / w.sum()), 4),
+        "adv_mean_successful_failed": [
+            round(float(adv[won].mean()), 4),
+            round(float(adv[~won].mean()), 4),
+        ],
         "data_optimal": round(float(optimal.mean()), 4),
         "weight_on_optimal": round(float(w[optimal].sum() / w.sum()), 4),
         "data_alignment": round(float(taken.mean()), 4),
@@ -232,6 +246,9 @@ AWR_ON_E_ETA = ("orbit", "no_nda", "no_vib", "partial_traj_embedding")
 COLUMNS = (
     "auc",
     "auc_first_half",
+    "auc_successful_episodes",
+    "auc_failed_episodes",
+    "weight_on_failed_episodes",
     "weight_on_optimal",
     "weighted_alignment",
     "ess",

@@ -111,6 +111,11 @@ def test_advantage_quality_reads_the_data_the_cells_trained_on(sweep: Path, tmp_
         assert -1 <= r["weighted_alignment"] <= 1
         assert 0 <= r["goal_probe_full_embedding"] <= 1
         assert 0 <= r["ppo_user_agrees_with_oracle"] <= 1  # the tiny sweep's user is PPO
+        # the outcome split counts the steps of the failed episodes, as the data records them
+        failed_steps = data.lengths[~data.success].sum() / data.lengths.sum()
+        assert r["data_failed_episodes"] == pytest.approx(failed_steps, abs=1e-4)
+        assert 0 <= r["weight_on_failed_episodes"] <= 1
+        assert (r["weight_on_failed_episodes"] == 0) == (failed_steps == 0)
         spot = r["spot"]
         assert spot["steps"] >= 1  # at least the first logged step itself
         for key in ("oracle_action_share", "logged_action_share", "awr_weighted_action_share"):
