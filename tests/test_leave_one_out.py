@@ -80,6 +80,33 @@ def test_leave_one_out_command_writes_one_table_and_resumes(tmp_path):
     assert r.exit_code == 2 and "another setting" in r.output
 
 
+def test_processes_holding_out_different_people_share_one_folder(tmp_path):
+    """--only-participant splits the people between processes (each person is still pretrained
+    on all the others); the table merges every person finished in the folder."""
+    out = tmp_path / "loo"
+    two = [*TINY, "--out", str(out)]
+    two[two.index("--participants") + 1] = "0,3"
+    runner = CliRunner()
+    r = runner.invoke(app, [*two, "--only-participant", "3"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "leave_one_out.json").read_text())
+    assert [row["participant"] for row in res["rows"]] == [3]
+    assert res["rows"][0]["train"] == [0]
+    assert not (out / "P0").exists()
+    stamp = (out / "P3" / "recorded.json").stat().st_mtime_ns
+    r = runner.invoke(app, [*two, "--only-participant", "0"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "leave_one_out.json").read_text())
+    assert [row["participant"] for row in res["rows"]] == [0, 3]  # --participants' order
+    assert res["rows"][0]["train"] == [3]
+    assert (out / "P3" / "recorded.json").stat().st_mtime_ns == stamp  # not redone
+    runs = [json.loads((out / f"P{p}" / "recorded.json").read_text()) for p in (0, 3)]
+    assert res["commands"] == sorted({run["command"] for run in runs})  # each process's own
+    assert all(f"`{c}`" in (out / "leave_one_out.md").read_text() for c in res["commands"])
+    r = runner.invoke(app, [*two, "--only-participant", "5"])
+    assert r.exit_code == 2 and "not one of --participants" in r.output
+
+
 def row(p: int, tuned: tuple[float, float, float], other: tuple[float, float, float]) -> dict:
     def sess(v):
         d, pre, ft = v
@@ -138,5 +165,7 @@ def test_the_tables_checks_and_the_calibration_mark():
         eval_episodes=6,
         stream="test",
     )
-    md = leave_one_out_markdown({"command": "x", "settings": settings, "rows": rows, "summary": sm})
+    md = leave_one_out_markdown(
+        {"commands": ["x"], "settings": settings, "rows": rows, "summary": sm}
+    )
     assert "| P5 ⚑ |" in md and "| P0 |" in md and "worst -6.0 points" in md

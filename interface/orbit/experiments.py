@@ -827,7 +827,8 @@ def leave_one_out_markdown(result: dict) -> str:
     lines = [
         "# Leave-one-out over the recorded X2T participants",
         "",
-        f"Command: `{result['command']}`  ",
+        "Commands (one process per line, sharing this folder):  ",
+        *[f"`{c}`  " for c in result["commands"]],
         f"Pretraining: scale {s['scale']} with {s['config_overrides'] or 'no overrides'}, preset "
         f'{s["preset"]}, seed {s["seed"]}, on the other people\'s "offline" recording session '
         f"({s['interfaces']} directional interfaces x {s['episodes_per_interface']} episodes). "
@@ -908,13 +909,17 @@ def run_leave_one_out(
     interfaces: int = 12,
     episodes_per: int = 100,
     eval_episodes: int = 500,
+    only: list[int] | None = None,
 ) -> dict:
     """For each person: pretrain on the other people (run_recorded), fine-tune on them, and one
     table of directional / pretrained / fine-tuned on both their sessions.
 
     Each person's run lives in out/P<k>/ (recorded.json, learning_curve.png, pretrained.pt):
     a finished person is skipped on a rerun, and a pretrained checkpoint trained under the same
-    config is reused, so an interrupted run resumes. The table is rewritten after each person."""
+    config is reused, so an interrupted run resumes. `only`: run just these of `participants`
+    (each still trained on all the others), so that several processes or machines can share
+    `out`, as `orbit ablate --only-seed` does. The table is rewritten after each person from
+    every person finished in `out`, whoever ran them."""
     import shutil
 
     out.mkdir(parents=True, exist_ok=True)
@@ -935,10 +940,15 @@ def run_leave_one_out(
         "episodes_per_interface": episodes_per,
         "eval_episodes": eval_episodes,
     }
+    if only is not None and not set(only) <= set(participants):
+        raise ValueError(
+            f"--only-participant {sorted(set(only) - set(participants))} is not "
+            f"one of --participants {participants}"
+        )
     check_settings(out, settings)
     _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
-    rows = []
-    for p in participants:
+    result: dict = {}
+    for p in participants if only is None else [q for q in participants if q in only]:
         cell = out / f"P{p}"
         done = cell / "recorded.json"
         if not done.is_file():
@@ -966,15 +976,26 @@ def run_leave_one_out(
                 trust_region_form=trust_region_form,
                 eval_episodes=eval_episodes,
             )
-        res = json.loads(done.read_text())
         shutil.copyfile(cell / "learning_curve.png", out / "curves" / f"P{p}.png")
-        rows.append(leave_one_out_row(res))
-        result = {
-            "command": command,
-            "settings": settings,
-            "rows": rows,
-            "summary": leave_one_out_summary(rows),
-        }
-        _write_atomic(out / "leave_one_out.json", json.dumps(result, indent=2) + "\n")
-        _write_atomic(out / "leave_one_out.md", leave_one_out_markdown(result))
+        result = leave_one_out_table(out, participants, settings)
+    return result
+
+
+def leave_one_out_table(out: Path, participants: list[int], settings: dict) -> dict:
+    """Rewrite out/leave_one_out.{json,md} from every person of `participants` finished in
+    `out` (in that order); the commands are each finished person's own."""
+    runs = [
+        json.loads((out / f"P{p}" / "recorded.json").read_text())
+        for p in participants
+        if (out / f"P{p}" / "recorded.json").is_file()
+    ]
+    rows = [leave_one_out_row(res) for res in runs]
+    result = {
+        "commands": sorted({res["command"] for res in runs}),
+        "settings": settings,
+        "rows": rows,
+        "summary": leave_one_out_summary(rows),
+    }
+    _write_atomic(out / "leave_one_out.json", json.dumps(result, indent=2) + "\n")
+    _write_atomic(out / "leave_one_out.md", leave_one_out_markdown(result))
     return result

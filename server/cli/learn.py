@@ -401,6 +401,12 @@ def recorded_cmd(
     participants: str = typer.Option(
         "0,1,2,3,4,5,6,7", help="--leave-one-out: the participants (each held out once)."
     ),
+    only_participant: list[int] = typer.Option(
+        None,
+        help="--leave-one-out, repeatable: hold out just these of --participants (each still "
+        "pretrained on all the others), so parallel processes can share --out; the table "
+        "merges every finished person.",
+    ),
     episodes_per: int = typer.Option(100, help="Offline episodes per directional interface."),
     user: str = typer.Option(
         None,
@@ -449,6 +455,7 @@ def recorded_cmd(
                 _command_line(),
                 interfaces=interfaces,
                 episodes_per=episodes_per,
+                only=only_participant or None,
                 **common,
             )
         except (CheckpointError, ValueError) as e:
@@ -456,12 +463,15 @@ def recorded_cmd(
             raise typer.Exit(2) from e
         if store:
             n = 0
+            mine = set(only_participant or group)  # another process logs its own people
             for r in res["rows"]:
                 k = r["participant"]
+                if k not in mine:
+                    continue
                 run = json.loads((out / f"P{k}" / "recorded.json").read_text())
                 events = (run.get("guard") or {}).get("events", [])
                 n += _log_guard_events(
-                    store, "recorded", f"x2t-P{k}", events, {"command": res["command"]}
+                    store, "recorded", f"x2t-P{k}", events, {"command": run["command"]}
                 )
             typer.echo(f"guard: {n} swap(s) back logged to {store}")
         typer.echo((out / "leave_one_out.md").read_text())
