@@ -918,8 +918,8 @@ def run_leave_one_out(
     a finished person is skipped on a rerun, and a pretrained checkpoint trained under the same
     config is reused, so an interrupted run resumes. `only`: run just these of `participants`
     (each still trained on all the others), so that several processes or machines can share
-    `out`, as `orbit ablate --only-seed` does. The table is rewritten after each person from
-    every person finished in `out`, whoever ran them."""
+    `out`, as `orbit ablate --only-seed` does. The table is rewritten after each person run
+    here, and once at the end, from every person finished in `out`, whoever ran them."""
     import shutil
 
     out.mkdir(parents=True, exist_ok=True)
@@ -947,7 +947,6 @@ def run_leave_one_out(
         )
     check_settings(out, settings)
     _write_atomic(out / "settings.json", json.dumps(settings, indent=2) + "\n")
-    result: dict = {}
     for p in participants if only is None else [q for q in participants if q in only]:
         cell = out / f"P{p}"
         done = cell / "recorded.json"
@@ -976,9 +975,9 @@ def run_leave_one_out(
                 trust_region_form=trust_region_form,
                 eval_episodes=eval_episodes,
             )
+            leave_one_out_table(out, participants, settings)  # a finished person shows at once
         shutil.copyfile(cell / "learning_curve.png", out / "curves" / f"P{p}.png")
-        result = leave_one_out_table(out, participants, settings)
-    return result
+    return leave_one_out_table(out, participants, settings)
 
 
 def leave_one_out_table(out: Path, participants: list[int], settings: dict) -> dict:
