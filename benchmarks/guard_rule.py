@@ -15,11 +15,13 @@ episode of a swap) does not advance it. 200 online episodes a run, `--runs` runs
 - random walk: every update moves the rate a little (one walk per run), so states differ and a
   champion picked on a lucky window can be worse than its record.
 
-Every row's windows restart after each judgement (the record, a promotion, a swap), as the
-guard does now; the first rule's sliding window is not simulated. Per case: the share of runs
-with a swap back, frozen, the mean success rate of the weights acting at the end (episode 200)
-against the rate fine-tuning started from, and the share of runs that end more than 5 points
-below the start (issue 14's bar).
+Windows restart after each judgement (the record, a promotion, a swap); with `windows =
+"sliding"` a full window is otherwise judged again after every episode, with `"blocks"` (the
+third rule) each block of `window` episodes once. Every rule sees the same random draws
+(numpy seed 0, reset per rule), so the rules are compared on the same runs. Per case: the
+share of runs with a swap back, frozen, the mean success rate of the weights acting at the end
+(episode 200) against the rate fine-tuning started from, and the share of runs that end more
+than 5 points below the start (issue 14's bar).
 
     python benchmarks/guard_rule.py --out results/diagnostics/guard/guard_rule.json
 """
@@ -107,6 +109,15 @@ CASES: dict[str, tuple[float, Callable[[np.random.Generator], Curve]]] = {
         lambda rng: random_walk(0.3, -0.001, 0.02, rng),
     ),
     "random walk from 0.5, no drift, sd 0.02": (0.5, lambda rng: random_walk(0.5, 0.0, 0.02, rng)),
+    # gradual declines over the whole run: the shape of the leave-one-outs' unswapped drops
+    # (results/recorded_loo: 0.46 -> 0.32 online; results/recorded_loo_cpu_second_rule, P5:
+    # 0.42 -> 0.32 online, 46 -> 19 % evaluated)
+    "gradual decline 0.45->0.2 over 150": (0.45, fixed(ramp(0.45, 0.2, 0, 150))),
+    "gradual decline 0.95->0.75 over 150": (0.95, fixed(ramp(0.95, 0.75, 0, 150))),
+    "random walk from 0.45, drift -0.002, sd 0.02": (
+        0.45,
+        lambda rng: random_walk(0.45, -0.002, 0.02, rng),
+    ),
 }
 
 
@@ -114,11 +125,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--out", default="results/diagnostics/guard/guard_rule.json")
+    ap.add_argument("--only", action="append", help="run only rules whose name contains this")
     args = ap.parse_args()
 
     def rule(**kw) -> GuardConfig:  # every field spelled out, so a change of default shows
         base = dict(window=40, alpha=0.05, max_swaps=1, start_record="pretrained")
-        return GuardConfig(**{**base, "compare": "stretch", "promote": "at_least", **kw})
+        base.update(compare="stretch", promote="at_least", windows="sliding")
+        return GuardConfig(**{**base, **kw})
 
     rules: dict[str, GuardConfig | None] = {
         "unguarded": None,
@@ -133,14 +146,24 @@ def main() -> None:
         ),
         "pretrained record, stretch test, alpha 0.05, 2nd swap": rule(window=30, max_swaps=2),
         "pretrained record, stretch test, alpha 0.01, 1st swap": rule(window=30, alpha=0.01),
-        "default: pretrained record, stretch test, alpha 0.05, 1st swap, window 40": rule(),
-        "default, promoting only a window significantly above the record": rule(promote="better"),
-        "default with window 20": rule(window=20),
-        "default with window 30": rule(window=30),
+        "second rule: pretrained record, stretch test, alpha 0.05, 1st swap, window 40": rule(),
+        "second rule, promoting only a window significantly above the record": rule(
+            promote="better"
+        ),
+        "second rule with window 20": rule(window=20),
+        "second rule with window 30": rule(window=30),
+        "second rule, windows judged in blocks": rule(windows="blocks"),
+        "second rule, testing the last window and the stretch": rule(compare="both"),
+        "second rule, blocks and both tests": rule(windows="blocks", compare="both"),
+        "third rule (default): blocks, both tests, promoting only a significant gain": rule(
+            windows="blocks", compare="both", promote="better"
+        ),
     }
-    rng = np.random.default_rng(0)
+    if args.only:
+        rules = {k: v for k, v in rules.items() if any(o in k for o in args.only)}
     rows = []
     for name, cfg in rules.items():
+        rng = np.random.default_rng(0)  # the same draws for every rule: paired comparisons
         row: dict = {"rule": name, "config": dataclasses.asdict(cfg) if cfg else None, "cases": {}}
         for case, (p_start, make_curve) in CASES.items():
             res = [run(make_curve(rng), cfg, rng) for _ in range(args.runs)]

@@ -24,7 +24,10 @@ from interface.orbit.finetune import FineTuner
 from interface.orbit.guard import GuardConfig, PolicyGuard, fisher_one_sided_p
 from interface.rollout import rollout
 
-GUARD = GuardConfig(window=8, alpha=0.01, max_swaps=2)
+SECOND = dict(windows="sliding", promote="at_least")
+"""The second rule's windows and promotion (sliding, at least the record), which the tests of
+the stretch, of promotion and of the two-swap collapse were written for."""
+GUARD = GuardConfig(window=8, alpha=0.01, max_swaps=2, compare="stretch", **SECOND)
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +107,33 @@ def test_guard_swaps_back_on_a_scripted_collapse_and_keeps_the_better_policy(age
     assert sum(succ[28:]) >= 7, succ[28:]
 
 
+def test_the_default_rule_freezes_on_the_pretrained_policy_through_a_scripted_collapse(
+    agent_and_offline,
+):
+    # The rule as it ships (blocks, both tests, a promotion only on a significant gain, freeze
+    # at the first swap), with a window the test can afford. The flip starts inside the second
+    # block; the first block judged wholly on flipped episodes is far below the record.
+    agent, offline = agent_and_offline
+    rule = GuardConfig(window=8, alpha=0.01)
+    assert (rule.windows, rule.compare, rule.promote, rule.max_swaps) == (
+        "blocks",
+        "both",
+        "better",
+        1,
+    )
+    tuner, succ, published = run_scripted_collapse(agent, offline, rule)
+    g = tuner.guard
+    assert sum(succ[:12]) >= 9 and sum(succ[12:28]) <= 2, succ
+    assert [e.kind for e in g.events] == ["freeze"], g.events
+    ev = g.events[0]
+    assert 12 < ev.episode <= 12 + 2 * rule.window and ev.episode % rule.window == 0
+    assert ev.champion_episode == 0 and g.promotions == 0  # the pretrained weights are kept
+    assert ev.p_value < rule.alpha and ev.window_successes / ev.window_episodes < 0.5
+    pretrained = {k: v for k, v in agent.policy_state_dict().items()}
+    assert all(same_weights(p, pretrained) for p in published[ev.episode - 1 :])
+    assert sum(succ[28:]) >= 7, succ[28:]  # back to normal commands, it succeeds again
+
+
 def test_guard_does_not_swap_while_fine_tuning_holds(agent_and_offline):
     agent, offline = agent_and_offline
     user, _ = flippable_user()
@@ -167,10 +197,10 @@ def test_the_stretch_catches_a_low_rate_drop_one_window_cannot():
     record = [True] * 9 + [False] * 21
     low = ([True] + [False] * 6 + [True] + [False] * 7) * 10  # 20 of 150, 4 per 30
     assert fisher_one_sided_p(4, 30, 9, 30) > 0.05 > fisher_one_sided_p(20, 150, 9, 30)
-    by_window = PolicyGuard(GuardConfig(window=30, compare="window", max_swaps=5))
+    by_window = PolicyGuard(GuardConfig(window=30, compare="window", max_swaps=5, **SECOND))
     feed(by_window, record + low)
     assert by_window.events == [] and by_window.champion_successes == 9
-    by_stretch = PolicyGuard(GuardConfig(window=30, compare="stretch"))
+    by_stretch = PolicyGuard(GuardConfig(window=30, compare="stretch", **SECOND))
     feed(by_stretch, record + low)
     assert [e.kind for e in by_stretch.events] == ["freeze"], by_stretch.events
     ev = by_stretch.events[0]
@@ -183,7 +213,7 @@ def test_a_promotion_is_judged_on_episodes_after_the_record_only():
     # The first rule's sliding window promoted the first tuned state on the record's own
     # episodes; now the window restarts after the record, so 30 failures after a 9/30 record
     # promote nothing.
-    g = PolicyGuard(GuardConfig(window=30, max_swaps=5))
+    g = PolicyGuard(GuardConfig(window=30, max_swaps=5, **SECOND, compare="stretch"))
     feed(g, [True] * 9 + [False] * 21 + [False] * 30)
     assert g.promotions == 0 and g.champion_episode == 0 and g.swaps == 1
 
@@ -193,10 +223,12 @@ def test_promoting_on_evidence_needs_a_window_significantly_above_the_record():
     level = [True] * 9 + [False] * 21  # 9/30 again: "at_least" promotes, "better" does not
     better = [True] * 20 + [False] * 10
     assert fisher_one_sided_p(9, 30, 20, 30) < 0.05
-    at_least = PolicyGuard(GuardConfig(window=30))
+    at_least = PolicyGuard(GuardConfig(window=30, compare="stretch", **SECOND))
     feed(at_least, record + level)
     assert at_least.promotions == 1 and at_least.champion_episode == 60
-    on_evidence = PolicyGuard(GuardConfig(window=30, promote="better"))
+    on_evidence = PolicyGuard(
+        GuardConfig(window=30, compare="stretch", windows="sliding", promote="better")
+    )
     feed(on_evidence, record + level)
     assert on_evidence.promotions == 0 and on_evidence.champion_successes == 9
     feed(on_evidence, better)  # the window slides into it: promoted once it is significant
@@ -204,6 +236,39 @@ def test_promoting_on_evidence_needs_a_window_significantly_above_the_record():
     assert on_evidence.promotions == 1 and fisher_one_sided_p(9, 30, k, 30) < 0.05
     assert fisher_one_sided_p(9, 30, k - 1, 30) >= 0.05  # ... and not a window earlier
     assert on_evidence.events == []
+
+
+def test_blocks_judge_each_window_once_so_a_lucky_overlap_promotes_nothing():
+    # record 5/10; then two blocks of 4/10 and 1/10, whose successes sit at the seam: the
+    # sliding window over episodes 16-25 holds 5 and promotes; judged as blocks, neither does.
+    record = [True] * 5 + [False] * 5
+    blocks = [False] * 5 + [True] * 4 + [False] + [True] + [False] * 9
+    sliding = PolicyGuard(GuardConfig(window=10, compare="stretch", **SECOND))
+    feed(sliding, record + blocks)
+    assert sliding.promotions == 1 and sliding.champion_successes == 5
+    judged_once = PolicyGuard(
+        GuardConfig(window=10, compare="stretch", windows="blocks", promote="at_least")
+    )
+    feed(judged_once, record + blocks)
+    assert judged_once.promotions == 0 and judged_once.champion_episode == 0
+    assert judged_once.stretch_episodes == 20 and judged_once.stretch_successes == 5
+
+
+def test_testing_both_swaps_when_the_last_window_falls_though_the_stretch_is_diluted():
+    # The leave-one-out's shape (results/recorded_loo_cpu_second_rule, P5): record 17/40,
+    # then blocks of 16/40 and 8/40. The stretch, 24/80, is p = 0.12; the last block alone,
+    # 8/40, is p = 0.026.
+    assert fisher_one_sided_p(24, 80, 17, 40) > 0.05 > fisher_one_sided_p(8, 40, 17, 40)
+    outcomes = [True] * 17 + [False] * 23 + [True] * 16 + [False] * 24 + [True] * 8 + [False] * 32
+    cfg = dict(window=40, windows="blocks", promote="better")
+    stretch_only = PolicyGuard(GuardConfig(compare="stretch", **cfg))
+    feed(stretch_only, outcomes)
+    assert stretch_only.events == [] and stretch_only.stretch_episodes == 80
+    both = PolicyGuard(GuardConfig(compare="both", **cfg))
+    feed(both, outcomes)
+    assert [e.kind for e in both.events] == ["freeze"] and both.events[0].episode == 120
+    ev = both.events[0]
+    assert (ev.window_successes, ev.window_episodes) == (8, 40) and ev.champion_episode == 0
 
 
 def test_guard_config_is_checked():
@@ -215,6 +280,7 @@ def test_guard_config_is_checked():
         dict(start_record="best"),
         dict(compare="all"),
         dict(promote="always"),
+        dict(windows="tumbling"),
     ):
         with pytest.raises(ValueError):
             GuardConfig(**bad)

@@ -7,23 +7,33 @@ optimiser moment) at the end of the best window so far. The rule, applied after 
 episode, before that episode's update:
 
 1. The outcome joins the current window (at most `window` episodes). The window is emptied
-   whenever a judgement is made on it (the start's record, a promotion, a swap), so every
-   window holds only episodes played after the last judgement.
+   whenever a judgement is made on it (the start's record, a promotion, a swap and, with
+   `windows = "blocks"`, the default, every full window's test), so every window holds only
+   episodes played after the last judgement: the online episodes are judged in consecutive
+   blocks of `window`, each once. (`"sliding"`, the second rule: once full, the window is
+   judged after every episode, so a promotion could pick the luckiest of many overlapping
+   windows of a declining run: results/recorded_loo_cpu_second_rule, P5.)
 2. The first champion is the state fine-tuning starts from (the pretrained agent). Its record
    (`start_record = "pretrained"`, the default) is the successes of the first `window`
    episodes, played by those starting weights with no gradient step between them, so the bar
    is the pretrained policy's own rate. (`"online"`: the first full window of fine-tuned
    episodes sets it, the first rule; a collapse inside that window lowers the bar it sets,
    which is what the leave-one-out of results/recorded_loo_first_guard showed.)
-3. Once the window is full: if its successes are at least the champion's record, the current
-   state becomes the champion and the window's count its record ("promote").
-4. Otherwise a one-sided Fisher exact test compares the *stretch* (`compare = "stretch"`, the
-   default: every episode since the last promotion or swap) with the champion's record (out
-   of `window`); p < alpha restores the champion ("swap back"): the next episode acts with the
-   champion's weights exactly, and this episode's gradient steps are skipped (they would start
-   from the collapsed state). A long stretch resolves what one window cannot: against a record
-   of 9/30, 4/30 after is p = 0.10, 20/150 after p = 0.03. (`"window"`: the last full window
-   only, the first rule.)
+3. Once the window is full: if it is significantly above the champion's record (`promote =
+   "better"`, the default: the one-sided test below, mirrored, p < alpha), the current state
+   becomes the champion and the window's count its record ("promote"). (`"at_least"`, the
+   second rule: a window with at least the record's successes; on a plateau or a decline
+   that hands the champion to whichever state had a lucky window.)
+4. Otherwise one-sided Fisher exact tests compare what was played since the last promotion or
+   swap with the champion's record (out of `window`); p < alpha restores the champion ("swap
+   back"): the next episode acts with the champion's weights exactly, and this episode's
+   gradient steps are skipped (they would start from the collapsed state). `compare =
+   "both"`, the default, tests the *stretch* (every episode since then) and the last full
+   window, and takes the smaller p. A long stretch resolves what one window cannot (against a
+   record of 9/30, 4/30 after is p = 0.10, 20/150 after p = 0.03); the last window catches a
+   fall the stretch's earlier, better episodes dilute (record 17/40, then 16/40 and 8/40: the
+   stretch 24/80 is p = 0.12, the last window p = 0.026). (`"stretch"`: the stretch only, the
+   second rule; `"window"`: the last window only, the first.)
 5. After `max_swaps` swaps in a row with no promotion between them the guard also stops
    fine-tuning ("freeze"; episodes still join the buffer): the champion acts from then on. The
    default, 1, freezes at the first swap: with the pretrained weights as the first champion,
@@ -35,8 +45,11 @@ cannot see: drops smaller than the test resolves (a record of 24/30 swaps for 17
 alpha 0.05 after one window; the stretch narrows this as it grows) and a slow decline of a
 few points. Because the record is the best window so far, a swap also happens by chance on a
 plateau (the champion is then as good as the current policy, so it costs progress, not
-success). benchmarks/guard_rule.py measures both on simulated outcomes; the defaults (window
-40, alpha 0.05, freeze at the first swap) were chosen there, results/diagnostics/guard.
+success; testing two statistics swaps a little more often on a plateau than one, and
+promoting only a significant gain a little less). benchmarks/guard_rule.py measures both on
+simulated outcomes; the defaults (window 40, alpha 0.05, freeze at the first swap, blocks, both
+tests, promoting a significant gain) were chosen there and on the validation stream of recorded
+gaze (scripts/validate_guard_rule.py), results/diagnostics/guard.
 """
 
 from __future__ import annotations
@@ -61,12 +74,18 @@ class GuardConfig:
     start_record: str = "pretrained"
     """"pretrained": the first `window` episodes act with the starting weights, untuned, and
     set the first record; "online": the first full window of fine-tuned episodes does."""
-    compare: str = "stretch"
-    """"stretch": test every episode since the last promotion or swap (at least the last
-    window) against the record; "window": the last window only."""
-    promote: str = "at_least"
+    compare: str = "both"
+    """"both": test the stretch and the last full window against the record (the smaller p);
+    "stretch": every episode since the last promotion or swap (at least the last window);
+    "window": the last window only."""
+    promote: str = "better"
     """"at_least": a full window with at least the record's successes becomes the champion;
     "better": only one significantly above the record (the same one-sided test at alpha)."""
+    windows: str = "blocks"
+    """"sliding": once full, the window is judged after every episode (the last `window`
+    episodes), so a promotion can pick the luckiest of many overlapping windows; "blocks":
+    each run of `window` episodes is judged once and the window is then emptied (the stretch
+    goes on), so every promoted record is one block's count, not a maximum over many."""
 
     def __post_init__(self) -> None:
         if self.window < 2:
@@ -79,10 +98,14 @@ class GuardConfig:
             raise ValueError(
                 f"guard start_record must be 'pretrained' or 'online', got {self.start_record!r}"
             )
-        if self.compare not in ("stretch", "window"):
-            raise ValueError(f"guard compare must be 'stretch' or 'window', got {self.compare!r}")
+        if self.compare not in ("stretch", "window", "both"):
+            raise ValueError(
+                f"guard compare must be 'stretch', 'window' or 'both', got {self.compare!r}"
+            )
         if self.promote not in ("at_least", "better"):
             raise ValueError(f"guard promote must be 'at_least' or 'better', got {self.promote!r}")
+        if self.windows not in ("sliding", "blocks"):
+            raise ValueError(f"guard windows must be 'sliding' or 'blocks', got {self.windows!r}")
 
 
 def fisher_one_sided_p(k_now: int, n_now: int, k_ref: int, n_ref: int) -> float:
@@ -187,11 +210,17 @@ class PolicyGuard:
             self.stretch_successes = self.stretch_episodes = 0
             self.window.clear()
             return None
-        k_test, n_test = k_now, n  # rule 4: the stretch, or the last window while shorter
-        if self.cfg.compare == "stretch" and self.stretch_episodes > n:
-            k_test, n_test = self.stretch_successes, self.stretch_episodes
-        p = fisher_one_sided_p(k_test, n_test, self.champion_successes, n)
+        # rule 4: the last window, the stretch (the last window while no longer), or both
+        tests = [(k_now, n)]
+        if self.cfg.compare != "window" and self.stretch_episodes > n:
+            stretch = (self.stretch_successes, self.stretch_episodes)
+            tests = [stretch] if self.cfg.compare == "stretch" else [stretch, (k_now, n)]
+        p, k_test, n_test = min(
+            (fisher_one_sided_p(k, m, self.champion_successes, n), k, m) for k, m in tests
+        )
         if p >= self.cfg.alpha:
+            if self.cfg.windows == "blocks":
+                self.window.clear()  # this block is judged; the next one starts empty
             return None
         self.swaps += 1  # rule 4 (and 5)
         self.consecutive_swaps += 1
@@ -233,7 +262,8 @@ class PolicyGuard:
 
     @classmethod
     def from_state_dict(cls, sd: dict[str, Any]) -> PolicyGuard:
-        g = cls(GuardConfig(**sd["cfg"]))
+        # saved before `windows` existed: those guards judged sliding windows
+        g = cls(GuardConfig(**{"windows": "sliding", **sd["cfg"]}))
         for k in (
             "champion",
             "champion_successes",
