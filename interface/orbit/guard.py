@@ -48,8 +48,9 @@ plateau (the champion is then as good as the current policy, so it costs progres
 success; testing two statistics swaps a little more often on a plateau than one, and
 promoting only a significant gain a little less). benchmarks/guard_rule.py measures both on
 simulated outcomes; the defaults (window 40, alpha 0.05, freeze at the first swap, blocks, both
-tests, promoting a significant gain) were chosen there and on the validation stream of recorded
-gaze (scripts/validate_guard_rule.py), results/diagnostics/guard.
+tests, promoting a significant gain) were chosen there (results/diagnostics/guard; on the
+validation stream of recorded gaze, scripts/validate_guard_rule.py, three people do not separate
+the second and third rules).
 """
 
 from __future__ import annotations
