@@ -129,7 +129,7 @@ def test_the_default_rule_freezes_on_the_pretrained_policy_through_a_scripted_co
     assert 12 < ev.episode <= 12 + 2 * rule.window and ev.episode % rule.window == 0
     assert ev.champion_episode == 0 and g.promotions == 0  # the pretrained weights are kept
     assert ev.p_value < rule.alpha and ev.window_successes / ev.window_episodes < 0.5
-    pretrained = {k: v for k, v in agent.policy_state_dict().items()}
+    pretrained = agent.policy_state_dict()
     assert all(same_weights(p, pretrained) for p in published[ev.episode - 1 :])
     assert sum(succ[28:]) >= 7, succ[28:]  # back to normal commands, it succeeds again
 
