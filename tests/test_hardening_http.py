@@ -163,18 +163,39 @@ def test_serve_prints_no_password_and_no_given_token(tmp_path, postgres_url):
     assert TOKEN not in out
 
 
-def test_pretraining_child_gets_the_url_from_the_environment(tmp_path):
+def test_pretraining_child_gets_the_url_from_the_environment(tmp_path, monkeypatch):
     from server.live.jobs import JobRunner
 
+    # The child fails fast (no such study), and a process that has exited shows an empty
+    # /proc/<pid>/cmdline and environ. So the child's interpreter is held at start-up, by a
+    # sitecustomize on its PYTHONPATH, until this test has read /proc and says go.
+    gate = tmp_path / "gate"
+    gate.mkdir()
+    go = tmp_path / "go"
+    (gate / "sitecustomize.py").write_text(
+        "import pathlib, time\n"
+        f"_go = pathlib.Path({str(go)!r})\n"
+        "_t = time.monotonic()\n"
+        "while not _go.exists() and time.monotonic() - _t < 120:\n"
+        "    time.sleep(0.02)\n"
+    )
+    monkeypatch.setenv("PYTHONPATH", str(gate))
     url = "sqlite:///" + str(tmp_path / "p.db")
     secret_url = url + "?x-password=pw-Secret-77"  # a query no SQLite driver minds
     runner = JobRunner(tmp_path)
     job = runner.start_pretrain(1, secret_url, "nosuchstudy", tmp_path / "ck.pt", "tiny")
     try:
-        cmdline = Path(f"/proc/{job.proc.pid}/cmdline").read_bytes()
+        deadline = time.monotonic() + 60
+        cmdline = b""
+        while b"server.live.pretrain_job" not in cmdline and time.monotonic() < deadline:
+            time.sleep(0.02)  # `nice` execs the interpreter under the same pid
+            cmdline = Path(f"/proc/{job.proc.pid}/cmdline").read_bytes()
         environ = Path(f"/proc/{job.proc.pid}/environ").read_bytes()
+        assert job.proc.poll() is None  # still alive, so /proc was the child's own
     finally:
+        go.touch()
         job.proc.wait(300)
+    assert b"server.live.pretrain_job" in cmdline
     assert all("pw-Secret-77" not in a for a in job.args)
     assert b"pw-Secret-77" not in cmdline and b"pw-Secret-77" in environ
     assert job.status == "failed"  # no such study: the child said so ...
