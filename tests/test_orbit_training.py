@@ -102,7 +102,8 @@ def test_finetune_without_trust_region_skips_it(tiny_agent, nav_data):
 
 
 def test_value_stage_single_backward_equals_two_optimisers(nav_data):
-    """train_values' one Adam over Q and V gives IQL's two-optimiser update exactly."""
+    """train_values' one Adam over Q and V (torch path) gives IQL's two-optimiser update
+    exactly."""
     import copy
 
     from interface.orbit.data import TrajectoryTensors
@@ -116,7 +117,15 @@ def test_value_stage_single_backward_equals_two_optimisers(nav_data):
     cond = P.ValueConditioning("full", torch.randn(tt.n, cfg.latent_dim), tt.lengths)
     torch.manual_seed(1)  # the same dropout masks for both
     P.train_values(
-        a, tt, cond, cfg, torch.Generator().manual_seed(3), P.JsonlLogger(None), 5, progress=False
+        a,
+        tt,
+        cond,
+        cfg,
+        torch.Generator().manual_seed(3),
+        P.JsonlLogger(None),
+        5,
+        progress=False,
+        fused=False,  # the torch path (tests/test_iql_kernel.py checks the fused one against it)
     )
     torch.manual_seed(1)
     gen = torch.Generator().manual_seed(3)

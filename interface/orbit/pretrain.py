@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from interface.dataset import TrajectoryDataset
+from interface.orbit import iql_kernel
 from interface.orbit import losses as L
 from interface.orbit.agent import OrbitAgent, uses_history_encoder
 from interface.orbit.config import OrbitConfig
@@ -235,24 +236,50 @@ def train_values(
     steps: int,
     progress: bool = True,
     start_step: int = 0,
+    fused: bool | None = None,
 ) -> None:
-    # One Adam and one backward for both losses: L_V reaches only V's weights and L_Q only Q's
-    # (each sees the other network through no_grad targets), and Adam is per-parameter, so this
-    # is the same update as IQL's two optimisers with half the autograd/optimiser calls.
-    opt = torch.optim.Adam(
-        [*agent.v.parameters(), *agent.q.parameters()], lr=cfg.lr, fused=True
-    )  # constant lr
+    """Stage 2: `steps` IQL steps on Q and V (constant lr), Q' following Q by Polyak averaging.
+
+    fused: run each step as one compiled call (interface/orbit/iql_kernel.py: the same losses,
+    gradients and Adam, ~4x faster on the CPU) instead of torch autograd. None: fused on the
+    CPU, torch elsewhere. The two draw their dropout masks from different generators, so they
+    are not the same run for a seed."""
+    if fused is None:
+        fused = data.states.device.type == "cpu" and data.states.dtype == torch.float32
     agent.train()
+    if fused:
+        step_fn = iql_kernel.FusedValueStep(
+            agent.q,
+            agent.q_target,
+            agent.v,
+            data,
+            cond.table,
+            cond.kind != "full",
+            cfg,
+            dropout_seed=int(torch.randint(0, 2**31 - 1, (1,)).item()),
+        )
+    else:
+        # One Adam and one backward for both losses: L_V reaches only V's weights and L_Q only
+        # Q's (each sees the other network through no_grad targets), and Adam is per-parameter,
+        # so this is the same update as IQL's two optimisers with half the autograd calls.
+        opt = torch.optim.Adam(
+            [*agent.v.parameters(), *agent.q.parameters()], lr=cfg.lr, fused=True
+        )
+
+        def step_fn(b: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            c, cn = cond(b, t)
+            lv, lq = iql_losses(agent, data, b, t, c, cn, cfg)
+            opt.zero_grad(set_to_none=True)
+            (lv + lq).backward()
+            opt.step()
+            soft_update(agent.q_target, agent.q, cfg.target_tau)
+            return lv.detach(), lq.detach()
+
     for step in tqdm(range(steps), desc="IQL Q/V", disable=not progress, mininterval=2):
         b, t = data.sample_steps(cfg.batch_size, gen)
-        c, cn = cond(b, t)
-        lv, lq = iql_losses(agent, data, b, t, c, cn, cfg)
-        opt.zero_grad(set_to_none=True)
-        (lv + lq).backward()
-        opt.step()
-        soft_update(agent.q_target, agent.q, cfg.target_tau)
+        lv, lq = step_fn(b, t)
         if step % cfg.log_every == 0 or step == steps - 1:
-            log.log("values", start_step + step, loss_v=lv.item(), loss_q=lq.item())
+            log.log("values", start_step + step, loss_v=float(lv), loss_q=float(lq))
 
 
 def train_encoder_end_to_end(
@@ -452,11 +479,15 @@ def train_policy(
     log: JsonlLogger,
     progress: bool = True,
     zero_reward_cond: torch.Tensor | None = None,
+    fused: bool | None = None,
 ) -> None:
     """pi (and e_eta for its first `encoder_steps` steps) on advantage-weighted BC.
 
     `weights` is (M,) over data's real steps. zero_reward_cond (M,k): Q6's frozen e_phi
     embeddings of the history with rewards zeroed, instead of e_eta.
+    fused: once pi trains alone on a frozen cache, run each step as one compiled call
+    (interface/orbit/iql_kernel.py: the same loss, gradients and Adam); None: on the CPU. Its
+    dropout masks come from another generator, so the two paths are not the same run.
     """
     use_hist = uses_history_encoder(cfg)
     groups = [{"params": list(agent.policy.parameters())}]
@@ -469,11 +500,30 @@ def train_policy(
     opt = torch.optim.Adam(groups, lr=cfg.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambdas)
     cache = zero_reward_cond
+    if fused is None:
+        fused = data.states.device.type == "cpu" and data.states.dtype == torch.float32
+    fused_step = None
     agent.train()
     for step in tqdm(range(cfg.policy_steps), desc="pi/e_eta", disable=not progress, mininterval=2):
         if use_hist and step == hist_steps:  # e_eta is done: freeze it and cache its embeddings
             agent.hist_encoder.requires_grad_(False)
             cache = history_embeddings(agent, data, cfg)
+        if fused and cache is not None and fused_step is None:
+            fused_step = iql_kernel.FusedPolicyStep(
+                agent.policy,
+                data,
+                cache,
+                weights,
+                cfg,
+                dropout_seed=int(torch.randint(0, 2**31 - 1, (1,)).item()),
+                optimizer=opt,  # Adam's moments carry on from the joint phase
+            )
+        if fused_step is not None:  # pi alone on a frozen cache: one compiled call a step
+            i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
+            loss = fused_step(i, cfg.lr * lambdas[0](step))  # LambdaLR's lr at this step
+            if step % cfg.log_every == 0 or step == cfg.policy_steps - 1:
+                log.log("policy", step, loss=loss, awr=loss)
+            continue
         if cache is None and use_hist and cfg.policy_batch_trajectories > 0:
             traj, row, t = sample_steps_by_trajectory(
                 data, cfg.policy_batch_trajectories, cfg.batch_size, gen
