@@ -292,23 +292,29 @@ def test_pushing_pretrain_uses_discriminator(tmp_path):
     assert hasattr(agent, "discriminator")
 
 
-@pytest.mark.parametrize("hidden,steps", [(5, 11), (64, 60), (130, 9)])
-def test_packed_gru_matches_nn_gru(hidden, steps):
+@pytest.mark.parametrize("hidden,steps,n_seq", [(5, 11, 4), (64, 60, 4), (64, 40, 15), (130, 9, 4)])
+def test_packed_gru_matches_nn_gru(hidden, steps, n_seq):
     """The trajectory encoder's GRU over packed real steps (compiled loops; nn.GRU above
     COMPILED_GRU_MAX_HIDDEN) gives nn.GRU's outputs and gradients (nn.GRU in float64 as the
-    reference) on every real step."""
+    reference) on every real step. 15 sequences of falling lengths run the recurrent product
+    through BLAS (>= SMALL_MM_ROWS still running), then the blocked loop and its remainder."""
+    from interface.orbit.gru_kernels import SMALL_MM_ROWS
     from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, packed_gru
 
     assert (hidden <= COMPILED_GRU_MAX_HIDDEN) == (hidden < 100)  # both paths are covered
+    assert n_seq == 4 or n_seq > SMALL_MM_ROWS
 
     torch.manual_seed(0)
     gru = torch.nn.GRU(7, hidden, batch_first=True)
     ref_gru = torch.nn.GRU(7, hidden, batch_first=True).double()
     ref_gru.load_state_dict(gru.state_dict())
-    lengths = torch.tensor([steps, 1, steps // 2, steps - 1])
+    if n_seq == 4:
+        lengths = torch.tensor([steps, 1, steps // 2, steps - 1])
+    else:
+        lengths = torch.linspace(steps, 1, n_seq).round().long()
     valid = torch.arange(steps)[None, :] < lengths[:, None]
-    x = torch.randn(4, steps, 7)
-    w = torch.randn(4, steps, hidden)
+    x = torch.randn(n_seq, steps, 7)
+    w = torch.randn(n_seq, steps, hidden)
     x64 = x.double().requires_grad_(True)
     out_ref, _ = ref_gru(x64)
     (out_ref * w.double() * valid[..., None]).sum().backward()

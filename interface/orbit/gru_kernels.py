@@ -57,6 +57,54 @@ def tanh32(x):
     return p / q
 
 
+# Below this many rows the recurrent product is a register-blocked loop, not BLAS: at 1-9 rows
+# of a 64-unit GRU, np.dot's sgemm call costs 2-3x the loop (its packing and dispatch are sized
+# for large matrices); at 16 rows the two are even. Half of a navigation batch's steps have
+# fewer than 9 sequences still running.
+SMALL_MM_ROWS = 12
+
+
+@_jit
+def _mm_rows(a, w, out, na, accumulate):
+    """out[:na] (+)= a[:na] @ w for a small number of rows na, four rows at a time."""
+    K, J = w.shape
+    if na >= SMALL_MM_ROWS:
+        if accumulate:
+            out[:na] += np.dot(a[:na], w)
+        else:
+            out[:na] = np.dot(a[:na], w)
+        return
+    i = 0
+    while i + 4 <= na:
+        o0, o1, o2, o3 = out[i], out[i + 1], out[i + 2], out[i + 3]
+        if not accumulate:
+            for j in range(J):
+                o0[j] = _F(0.0)
+                o1[j] = _F(0.0)
+                o2[j] = _F(0.0)
+                o3[j] = _F(0.0)
+        for k in range(K):
+            a0, a1, a2, a3 = a[i, k], a[i + 1, k], a[i + 2, k], a[i + 3, k]
+            wk = w[k]
+            for j in range(J):
+                wj = wk[j]
+                o0[j] += a0 * wj
+                o1[j] += a1 * wj
+                o2[j] += a2 * wj
+                o3[j] += a3 * wj
+        i += 4
+    while i < na:
+        o = out[i]
+        if not accumulate:
+            for j in range(J):
+                o[j] = _F(0.0)
+        for k in range(K):
+            aik, wk = a[i, k], w[k]
+            for j in range(J):
+                o[j] += aik * wk[j]
+        i += 1
+
+
 @_jit
 def _n_running(order, lengths, t):
     """How many rows (in `order`) are still inside their sequence at step t."""
@@ -80,7 +128,7 @@ def gru_forward(gi, w_hh_t, b_hh, order, lengths, start):
     gh = np.zeros((B, H3), _F)
     for t in range(lengths[order[0]] if B else 0):
         na = _n_running(order, lengths, t)
-        gh[:na] = np.dot(h[:na], w_hh_t)
+        _mm_rows(h, w_hh_t, gh, na, False)
         for i in range(na):
             row = start[order[i]] + t
             gib, ghi, hi, rz = gi[row], gh[i], h[i], rz_s[row]
@@ -127,5 +175,5 @@ def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start):
                 dgh_row[j] = dgh_i[j]
             for j in range(2 * H):  # r and z: W_ih x and W_hh h enter the same pre-activation
                 dgi_row[j] = dgh_i[j]
-        dh[:na] += np.dot(dgh_now[:na], w_hh)
+        _mm_rows(dgh_now, w_hh, dh, na, True)
     return d_gh, d_gi
