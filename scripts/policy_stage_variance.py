@@ -1,7 +1,7 @@
 """How much of a checkpoint's success is its policy stage's luck? (validation stream only).
 
     python scripts/policy_stage_variance.py DIR --seed K [--variant orbit]
-        [--policy-seeds 101,102] [--episodes 500] [--out FILE]
+        [--policy-seeds 101,102] [--episodes 500] [--policy-batch-trajectories N] [--out FILE]
 
 Keeps everything stage 1 and 2 of DIR/ckpt/<variant>_seed<K>.pt learned (e_phi, Q, V, hence
 the same AWR weights on the same offline data, re-collected with seed K) and trains stage 3
@@ -9,6 +9,10 @@ the same AWR weights on the same offline data, re-collected with seed K) and tra
 initialisation and minibatch order change. Each policy, and the checkpoint's own, is scored on
 the validation stream (never the test stream the tables report). A spread across policy seeds
 as large as the gap between two rows says that gap is not evidence about stages 1-2.
+
+--policy-batch-trajectories N retrains stage 3 with OrbitConfig.policy_batch_trajectories = N
+(how its minibatches are drawn), so two runs with the same policy seeds compare two batch
+schemes on the same stages 1-2.
 """
 
 from __future__ import annotations
@@ -43,11 +47,16 @@ from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
 
 
 def retrain_policy(
-    agent: OrbitAgent, data: TrajectoryTensors, policy_seed: int, steps: int | None = None
+    agent: OrbitAgent,
+    data: TrajectoryTensors,
+    policy_seed: int,
+    steps: int | None = None,
+    **overrides: object,
 ) -> OrbitAgent:
     """`agent` with pi and e_eta re-initialised and trained again under `policy_seed` (for
-    `steps` policy steps; default the config's)."""
+    `steps` policy steps; default the config's), with OrbitConfig `overrides` for stage 3."""
     cfg = agent.cfg if steps is None else dataclasses.replace(agent.cfg, policy_steps=steps)
+    cfg = dataclasses.replace(cfg, **overrides)
     spec = variant_spec(cfg)
     if spec.acts_on != "history":
         raise SystemExit(f"{cfg.variant}: only variants whose policy uses e_eta")
@@ -68,8 +77,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variant", default="orbit")
     ap.add_argument("--policy-seeds", default="101,102")
     ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--policy-batch-trajectories", type=int, default=None)
     ap.add_argument("--out")
     a = ap.parse_args(argv)
+    over = (
+        {}
+        if a.policy_batch_trajectories is None
+        else {"policy_batch_trajectories": a.policy_batch_trajectories}
+    )
     folder = Path(a.dir)
     settings = json.loads((folder / "settings.json").read_text())
     domain = settings["domain"]
@@ -89,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint": str(ckpt),
         "stream": "validation",
         "episodes": a.episodes,
+        "stage_3_overrides": over,
         "rows": [],
     }
 
@@ -102,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     record({"policy_seed": "checkpoint", **score(agent)})
     for ps in [int(x) for x in a.policy_seeds.split(",")]:
         t0 = time.perf_counter()
-        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps)
+        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps, **over)
         record({"policy_seed": ps, **score(retrained), "train_s": round(time.perf_counter() - t0)})
     return 0
 

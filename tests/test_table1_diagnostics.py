@@ -155,6 +155,12 @@ def test_policy_retraining_keeps_stages_one_and_two(sweep: Path):
         for k, v in mine.state_dict().items():
             assert torch.equal(v, theirs[k]), k
     assert not torch.equal(untrained.policy.net[0].weight, before.policy.net[0].weight)
+    # another batch scheme for stage 3 only: same seed, other minibatches, other policy
+    other = ps.retrain_policy(
+        OrbitAgent.load(ckpt), tens, policy_seed=7, policy_batch_trajectories=4
+    )
+    assert all(torch.equal(other.state_dict()[k], sd0[k]) for k in kept)
+    assert any(not torch.equal(other.state_dict()[k], sd1[k]) for k in retrained)
 
 
 def test_policy_stage_variance_writes_a_row_per_policy(sweep: Path, tmp_path: Path):
