@@ -402,7 +402,7 @@ class FusedValueStep:
             _np(data.value_rewards),
             _np(data.terminals),
             _np(data.lengths),
-            np.ascontiguousarray(_np(table.contiguous()).astype(_F)),
+            np.ascontiguousarray(_np(table.contiguous()), dtype=_F),  # no copy if float32
             bool(cond_per_step),
         )
         self.hyper = np.array(
