@@ -1,5 +1,6 @@
-"""Compiled (numba) IQL value step for the CPU: gather, forward, backward, Adam and the target
-update of twin Q + V in one call per gradient step.
+"""Compiled (numba) IQL steps for the CPU, one call per gradient step: the value step (gather,
+forward, backward, Adam and the target update of twin Q + V) and the policy step once e_eta is
+frozen (AWR on the cached embeddings, then Adam).
 
 Why: stage 2's networks are tiny (4 -> 64 -> 64 -> 4 in navigation), so a torch step is ~250
 small ops (gathers, dropout, baddbmm, autograd, fused Adam, lerp) whose dispatch costs several
@@ -19,6 +20,9 @@ with the same dropout masks.
 What differs: the dropout masks come from numba's generator (seeded once per stage from
 torch's global generator, where SparseDropout draws from), so a run is deterministic for its
 seed but not the torch path's numbers; and float32 sums run in another order.
+
+`policy_step` is `pretrain.policy_step_loss` on a cached conditioning plus the policy's Adam,
+whose moments and step count it takes over from the torch optimiser of the joint phase.
 
 Parameters are numpy views of the torch tensors (`Tensor.numpy()` shares memory), so the
 modules hold the trained weights when the stage ends; nothing is copied back.
