@@ -277,7 +277,8 @@ def iql_step(
     gvb = (np.empty_like(vb[0]), np.empty_like(vb[1]), np.empty_like(vb[2]))
     _mlp_backward(dv, xs, vh1[:B], vh2[:B], vw, gvw, gvb, scale)
 
-    # backward: Q, member by member
+    # backward: Q, member by member, as an mlp() whose weights (out, in) are the transposed
+    # views of EnsembleLinear's (in, out)
     gq = (
         np.empty_like(q[0]),
         np.empty_like(q[1]),
@@ -287,16 +288,16 @@ def iql_step(
         np.empty_like(q[5]),
     )
     for e in range(2):
-        gq[4][e] = np.dot(qh2[e].T, dq[e])
-        _col_sum(dq[e], gq[5][e, 0])
-        dh = np.dot(dq[e], q[4][e].T)
-        _keep_grad_(dh, qh2[e], scale)
-        gq[2][e] = np.dot(qh1[e].T, dh)
-        _col_sum(dh, gq[3][e, 0])
-        dh1 = np.dot(dh, q[2][e].T)
-        _keep_grad_(dh1, qh1[e], scale)
-        gq[0][e] = np.dot(xs.T, dh1)
-        _col_sum(dh1, gq[1][e, 0])
+        _mlp_backward(
+            dq[e],
+            xs,
+            qh1[e],
+            qh2[e],
+            (q[0][e].T, q[2][e].T, q[4][e].T),
+            (gq[0][e].T, gq[2][e].T, gq[4][e].T),
+            (gq[1][e, 0], gq[3][e, 0], gq[5][e, 0]),
+            scale,
+        )
 
     # Adam (one step counter over V and Q, as the one torch optimiser), then the target update
     bc1 = _F(1.0) - ab1**step
