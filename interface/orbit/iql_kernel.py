@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+import torch
 
 _F = np.float32
 _jit = numba.njit(cache=True, fastmath=True, error_model="numpy", nogil=True)
@@ -362,11 +363,42 @@ def policy_step(
     return loss * inv_b
 
 
+def supports(data) -> bool:
+    """Whether the kernels can train on `data` (TrajectoryTensors): they read CPU float32
+    tensors through numpy views."""
+    return data.states.device.type == "cpu" and data.states.dtype == torch.float32
+
+
 def _np(t):
     """A numpy view of a CPU float32/int64 tensor (shares memory), contiguous."""
     if not t.is_contiguous():
         raise ValueError("the fused IQL step needs contiguous tensors")
     return t.detach().numpy()
+
+
+def _adam_state(params, optimizer=None) -> tuple[tuple, tuple, int]:
+    """Adam's first and second moments for `params`, and its step count: numpy views of a
+    torch Adam's own state where `optimizer` has one for a parameter (so it carries on), else
+    zeros (a fresh Adam)."""
+    first, second, step = [], [], 0
+    for p in params:
+        st = optimizer.state.get(p, {}) if optimizer is not None else {}
+        if st:
+            first.append(_np(st["exp_avg"]))
+            second.append(_np(st["exp_avg_sq"]))
+            step = int(st["step"])
+        else:
+            first.append(np.zeros_like(_np(p)))
+            second.append(np.zeros_like(_np(p)))
+    return tuple(first), tuple(second), step
+
+
+def _seed_from_torch(dropout_seed: int | None) -> None:
+    """Seed the kernels' dropout draws: dropout_seed, or one draw from torch's global generator
+    (where SparseDropout takes its masks from) when None."""
+    if dropout_seed is None:
+        dropout_seed = int(torch.randint(0, 2**31 - 1, (1,)).item())
+    seed(int(dropout_seed))
 
 
 class FusedValueStep:
@@ -384,21 +416,21 @@ class FusedValueStep:
         cond_table,
         cond_per_step: bool,
         cfg,
-        dropout_seed: int,
+        dropout_seed: int | None = None,
         adam_betas: tuple[float, float] = (0.9, 0.999),
         adam_eps: float = 1e-8,
     ):
         layers = [m for m in q.net if hasattr(m, "weight")]
         t_layers = [m for m in q_target.net if hasattr(m, "weight")]
         v_layers = [m for m in v.v if hasattr(m, "weight")]
-        self.q = tuple(_np(p) for m in layers for p in (m.weight, m.bias))
+        q_params = [p for m in layers for p in (m.weight, m.bias)]
+        self.q = tuple(_np(p) for p in q_params)
         self.qt = tuple(_np(p) for m in t_layers for p in (m.weight, m.bias))
         self.vw = tuple(_np(m.weight) for m in v_layers)
         self.vb = tuple(_np(m.bias) for m in v_layers)
-        zeros = lambda arrs: tuple(np.zeros_like(a) for a in arrs)  # noqa: E731
-        self.q_m, self.q_v = zeros(self.q), zeros(self.q)
-        self.vw_m, self.vw_v = zeros(self.vw), zeros(self.vw)
-        self.vb_m, self.vb_v = zeros(self.vb), zeros(self.vb)
+        self.q_m, self.q_v, _ = _adam_state(q_params)
+        self.vw_m, self.vw_v, _ = _adam_state([m.weight for m in v_layers])
+        self.vb_m, self.vb_v, _ = _adam_state([m.bias for m in v_layers])
         table = cond_table if cond_per_step else cond_table[:, None, :]
         self.data = (
             _np(data.states),
@@ -425,7 +457,7 @@ class FusedValueStep:
         )
         self.sigmoid = bool(cfg.value_sigmoid)
         self.steps = 0
-        seed(int(dropout_seed))
+        _seed_from_torch(dropout_seed)
 
     def __call__(self, b, t) -> tuple[float, float]:
         """One gradient step on the steps (b, t) (int64 tensors): -> (L_V, L_Q)."""
@@ -463,7 +495,7 @@ class FusedPolicyStep:
         cache,
         weights,
         cfg,
-        dropout_seed: int,
+        dropout_seed: int | None = None,
         optimizer=None,
         adam_betas: tuple[float, float] = (0.9, 0.999),
         adam_eps: float = 1e-8,
@@ -471,20 +503,9 @@ class FusedPolicyStep:
         layers = [m for m in policy.net if hasattr(m, "weight")]
         self.ws = tuple(_np(m.weight) for m in layers)
         self.bs = tuple(_np(m.bias) for m in layers)
-        self.steps = 0
-        moments = []
-        for m in layers:
-            for prm in (m.weight, m.bias):
-                st = optimizer.state.get(prm, {}) if optimizer is not None else {}
-                if st:
-                    moments.append((_np(st["exp_avg"]), _np(st["exp_avg_sq"])))
-                    self.steps = int(st["step"])
-                else:
-                    moments.append((np.zeros_like(_np(prm)), np.zeros_like(_np(prm))))
-        self.w_m = tuple(moments[2 * j][0] for j in range(3))
-        self.w_v = tuple(moments[2 * j][1] for j in range(3))
-        self.b_m = tuple(moments[2 * j + 1][0] for j in range(3))
-        self.b_v = tuple(moments[2 * j + 1][1] for j in range(3))
+        self.w_m, self.w_v, w_step = _adam_state([m.weight for m in layers], optimizer)
+        self.b_m, self.b_v, b_step = _adam_state([m.bias for m in layers], optimizer)
+        self.steps = max(w_step, b_step)
         self.data = (
             _np(data.flat_b),
             _np(data.flat_t),
@@ -494,7 +515,7 @@ class FusedPolicyStep:
             np.ascontiguousarray(_np(weights.detach().contiguous())),
         )
         self.hyper = np.array([adam_betas[0], adam_betas[1], adam_eps, cfg.policy_dropout], _F)
-        seed(int(dropout_seed))
+        _seed_from_torch(dropout_seed)
 
     def __call__(self, i, lr: float) -> float:
         """One step on the real steps i (int64 tensor) at learning rate lr: -> the AWR loss."""

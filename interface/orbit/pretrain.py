@@ -245,18 +245,11 @@ def train_values(
     CPU, torch elsewhere. The two draw their dropout masks from different generators, so they
     are not the same run for a seed."""
     if fused is None:
-        fused = data.states.device.type == "cpu" and data.states.dtype == torch.float32
+        fused = iql_kernel.supports(data)
     agent.train()
-    if fused:
+    if fused:  # its dropout seed is one draw from torch's global generator
         step_fn = iql_kernel.FusedValueStep(
-            agent.q,
-            agent.q_target,
-            agent.v,
-            data,
-            cond.table,
-            cond.kind != "full",
-            cfg,
-            dropout_seed=int(torch.randint(0, 2**31 - 1, (1,)).item()),
+            agent.q, agent.q_target, agent.v, data, cond.table, cond.kind != "full", cfg
         )
     else:
         # One Adam and one backward for both losses: L_V reaches only V's weights and L_Q only
@@ -501,7 +494,7 @@ def train_policy(
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambdas)
     cache = zero_reward_cond
     if fused is None:
-        fused = data.states.device.type == "cpu" and data.states.dtype == torch.float32
+        fused = iql_kernel.supports(data)
     fused_step = None
     agent.train()
     for step in tqdm(range(cfg.policy_steps), desc="pi/e_eta", disable=not progress, mininterval=2):
@@ -510,14 +503,8 @@ def train_policy(
             cache = history_embeddings(agent, data, cfg)
         if fused and cache is not None and fused_step is None:
             fused_step = iql_kernel.FusedPolicyStep(
-                agent.policy,
-                data,
-                cache,
-                weights,
-                cfg,
-                dropout_seed=int(torch.randint(0, 2**31 - 1, (1,)).item()),
-                optimizer=opt,  # Adam's moments carry on from the joint phase
-            )
+                agent.policy, data, cache, weights, cfg, optimizer=opt
+            )  # Adam's moments carry on from the joint phase
         if fused_step is not None:  # pi alone on a frozen cache: one compiled call a step
             i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
             loss = fused_step(i, cfg.lr * lambdas[0](step))  # LambdaLR's lr at this step
