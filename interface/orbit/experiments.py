@@ -569,7 +569,8 @@ def check_settings(out: Path, settings: dict) -> None:
     first cell)."""
     old = read_settings(out)
     if old is not None and old != settings:
-        diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+        keys = [*settings, *(k for k in old if k not in settings)]
+        diff = {k: (old.get(k), settings.get(k)) for k in keys if old.get(k) != settings.get(k)}
         raise ValueError(f"{out} holds cells of another setting (was, now): {diff}")
     if old is None and (out / "cells").is_dir() and any((out / "cells").iterdir()):
         raise ValueError(f"{out} holds cells with no settings.json (made by older code)")
@@ -598,6 +599,7 @@ def run_recorded(
     heldout_user: Any | None = None,
     target_name: str | None = None,
     eval_episodes: int = 500,
+    center: bool = False,
 ) -> dict:
     """Pretrain on recorded gaze of `train_participants` (their "offline" X2T session), then
     fine-tune online for `online_episodes` with participant `target` (its "default" session),
@@ -613,7 +615,10 @@ def run_recorded(
     target_user: the person fine-tuned with instead of X2T participant `target` (e.g. a stored
     study participant, studies/store/replay.py), named `target_name` in the result; then
     heldout_user is that person's other recording (None: no held-out evaluation).
-    eval_episodes: evaluation episodes of each score (directional, pretrained, fine-tuned)."""
+    eval_episodes: evaluation episodes of each score (directional, pretrained, fine-tuned).
+    center: every X2T session's features centred on its own calibration
+    (interface/users/recorded.py, CENTERING), for pretraining, fine-tuning and evaluation alike;
+    the checkpoint's config says so (extra["centered_commands"])."""
     from interface.directional import DirectionalInterface
 
     out.mkdir(parents=True, exist_ok=True)
@@ -624,12 +629,23 @@ def run_recorded(
             raise ValueError(
                 f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav"
             )
-    train_users = [make_user("nav", "recorded", p, session="offline") for p in train_participants]
+        was = bool(agent.cfg.extra.get("centered_commands"))
+        if was != center:
+            raise ValueError(
+                f"{pretrained} was pretrained {'with' if was else 'without'} centred commands; "
+                f"pass {'--center' if was else '--no-center'}"
+            )
+    train_users = [
+        make_user("nav", "recorded", p, session="offline", center=center)
+        for p in train_participants
+    ]
     data = collect_offline("nav", train_users, interfaces, episodes_per, seed)
     if pretrained is None:
         agent = pretrain(
             data,
-            make_config("nav", "orbit", scale, preset, **(config_overrides or {})),
+            make_config(
+                "nav", "orbit", scale, preset, **recorded_overrides(config_overrides, center)
+            ),
             seed,
             log_path=out / "pretrain.jsonl",
             progress=progress,
@@ -647,8 +663,8 @@ def run_recorded(
         return score(DirectionalInterface.calibrate("nav", u, rng, 20), u)
 
     if target_user is None:
-        user = make_user("nav", "recorded", target, session="default")
-        heldout_user = make_user("nav", "recorded", target, session="offline")
+        user = make_user("nav", "recorded", target, session="default", center=center)
+        heldout_user = make_user("nav", "recorded", target, session="offline", center=center)
     else:
         user = target_user
     directional = directional_of(user)
@@ -682,6 +698,7 @@ def run_recorded(
         "pretrained_from": str(pretrained) if pretrained is not None else None,
         "beta4": ft_cfg.beta4,
         "trust_region_form": ft_cfg.trust_region_form,
+        "centered_commands": center,
         "train_participants": train_participants,
         "offline_episodes": data.n_episodes,
         "offline_success_rate": float(data.success.mean()),
@@ -701,6 +718,15 @@ def run_recorded(
     (out / "recorded.json").write_text(json.dumps(res, indent=2) + "\n")
     plot_curve(res, out / "learning_curve.png")
     return res
+
+
+def recorded_overrides(config_overrides: dict | None, center: bool) -> dict:
+    """Pretraining's config overrides for recorded people: centred commands are marked in the
+    config's extra (so a checkpoint says what it expects and is reused only for the same)."""
+    over = dict(config_overrides or {})
+    if center:
+        over["extra"] = {**over.get("extra", {}), "centered_commands": True}
+    return over
 
 
 def plot_curve(res: dict, path: Path) -> None:
@@ -910,6 +936,7 @@ def run_leave_one_out(
     episodes_per: int = 100,
     eval_episodes: int = 500,
     only: list[int] | None = None,
+    center: bool = False,
 ) -> dict:
     """For each person: pretrain on the other people (run_recorded), fine-tune on them, and one
     table of directional / pretrained / fine-tuned on both their sessions.
@@ -940,6 +967,8 @@ def run_leave_one_out(
         "episodes_per_interface": episodes_per,
         "eval_episodes": eval_episodes,
     }
+    if center:  # only when set, so folders made before the option resume as they were
+        settings["centered_commands"] = True
     if only is not None and not set(only) <= set(participants):
         raise ValueError(
             f"--only-participant {sorted(set(only) - set(participants))} is not "
@@ -953,7 +982,9 @@ def run_leave_one_out(
         if not done.is_file():
             train = [q for q in participants if q != p]
             ck = cell / "pretrained.pt"
-            want = make_config("nav", "orbit", scale, preset, **overrides)
+            want = make_config(
+                "nav", "orbit", scale, preset, **recorded_overrides(overrides, center)
+            )
             reuse = ck if reusable_checkpoint(ck, want) is not None else None
             run_recorded(
                 p,
@@ -974,6 +1005,7 @@ def run_leave_one_out(
                 config_overrides=overrides,
                 trust_region_form=trust_region_form,
                 eval_episodes=eval_episodes,
+                center=center,
             )
             leave_one_out_table(out, participants, settings)  # a finished person shows at once
         shutil.copyfile(cell / "learning_curve.png", out / "curves" / f"P{p}.png")

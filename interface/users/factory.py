@@ -42,13 +42,15 @@ def make_user(
     seed: int = 0,
     session: str = "default",
     root: Path | str | None = None,
+    center: bool = False,
 ) -> User:
     """The user of kind `kind` (None: `default_user(domain)`).
 
     Simulated ("ppo", "scripted"): the paper's command model; its fixed random projection is
     seeded with `participant`, or with the experiment `seed` when no participant is given
     (one seed = one simulated person). "recorded": X2T participant `participant` (default 0)
-    replaying its `session` recording from `root` (default: the shipped data)."""
+    replaying its `session` recording from `root` (default: the shipped data); center: its
+    features minus the session's calibration centre (interface/users/recorded.py, CENTERING)."""
     kind = default_user(domain) if kind is None else kind
     intent = simulated_intent(kind)
     if intent is not None:
@@ -56,7 +58,7 @@ def make_user(
         return make_simulated_user(domain, intent, projection_seed=proj)
     if kind == "recorded":
         who = 0 if participant is None else participant
-        return RecordedGazeUser(domain, who, root=root, session=session)
+        return RecordedGazeUser(domain, who, root=root, session=session, center=center)
     raise ValueError(f"user must be 'ppo', 'scripted' or 'recorded', got {kind!r}")
 
 

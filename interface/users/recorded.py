@@ -29,6 +29,7 @@ calibration samples.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -138,6 +139,47 @@ class GazeRecording:
             raise ValueError("every group needs 1..L samples")
         if len(self.calibration) != len(self.calibration_targets):
             raise ValueError("calibration samples and their targets differ in number")
+
+    def calibration_center(self) -> np.ndarray:
+        """(D,) the person's gaze centre: the mean of the per-target means of the calibration
+        samples at the four cardinal targets (0, 2, 4, 6: the directions a live calibration
+        shows), each target weighted equally."""
+        return calibration_center(self.calibration, self.calibration_targets)
+
+    def centered(self) -> GazeRecording:
+        """The same recording with `calibration_center()` subtracted from every real sample
+        (commands and calibration), so that features are relative to where this person's
+        calibration put them (CENTERING says why)."""
+        c = self.calibration_center()
+        real = np.arange(self.groups.shape[1])[None, :] < self.lengths[:, None]
+        groups = np.where(real[..., None], self.groups - c, 0.0).astype(np.float32)
+        return dataclasses.replace(
+            self,
+            groups=groups,
+            calibration=(self.calibration - c).astype(np.float32),
+            source={**self.source, "centered": True},
+        )
+
+
+CENTERING = """Why a recorded person's features may be centred on their calibration (opt-in,
+`center=True`): the 128-D features of two people, or of one person on two days, differ by a
+large per-session offset (head position, lighting, camera). The project's ridge gaze decoder
+fitted on seven X2T people's offline sessions puts 38.3 / 43.0 % of the eighth person's raw
+samples nearest the right one of 8 targets (default / offline session, mean of the 8 people),
+and 47.3 / 51.8 % once every session is centred on its own calibration centre
+(scripts/gaze_centering_transfer.py, results/diagnostics/centering). A calibrated directional
+interface is unchanged by a shift (its decoder centres its inputs); an interface pretrained on
+other people is not."""
+
+
+def calibration_center(calibration: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Mean of the per-target means of `calibration` over the cardinal targets 0, 2, 4, 6
+    present (all present targets when none of them is)."""
+    calibration, targets = np.asarray(calibration, np.float64), np.asarray(targets)
+    present = [k for k in (0, 2, 4, 6) if np.any(targets == k)] or sorted(set(targets.tolist()))
+    if not present:
+        raise ValueError("no calibration samples to centre on")
+    return np.mean([calibration[targets == k].mean(0) for k in present], axis=0).astype(np.float32)
 
 
 def recording_from_episodes(
@@ -282,7 +324,10 @@ class RecordedGazeUser(ReplayedGazeUser):
         root: Path | str | None = None,
         session: str = "default",
         lag_prob: float = 0.0,
+        center: bool = False,
     ) -> None:
+        """center: replay features minus the session's calibration centre
+        (`GazeRecording.centered`, CENTERING)."""
         self.participant = int(participant)
         self.session = session
         self.root = Path(root) if root is not None else DEFAULT_GAZE_ROOT
@@ -301,4 +346,4 @@ class RecordedGazeUser(ReplayedGazeUser):
             raise ValueError(
                 f"participant {participant} ({session}) has no recordings for targets {missing}"
             )
-        super().__init__(domain, recording, lag_prob)
+        super().__init__(domain, recording.centered() if center else recording, lag_prob)

@@ -419,6 +419,12 @@ def recorded_cmd(
         "fine-tuned on (default: no held-out evaluation).",
     ),
     eval_episodes: int = typer.Option(500, help="Evaluation episodes of each score."),
+    center: bool = typer.Option(
+        False,
+        "--center/--no-center",
+        help="Centre every X2T session's gaze features on its own calibration "
+        "(interface/users/recorded.py, CENTERING).",
+    ),
 ) -> None:
     """Fig. 4a setting with recorded gaze: pretrain on some people, fine-tune on another."""
     from interface.orbit.agent import CheckpointError
@@ -438,6 +444,7 @@ def recorded_cmd(
         stream=stream,
         config_overrides=overrides or None,
         eval_episodes=eval_episodes,
+        center=center,
     )
     if leave_one_out:
         group = [int(p) for p in participants.split(",") if p.strip()]
