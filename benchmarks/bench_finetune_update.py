@@ -27,7 +27,9 @@ CHILD = r"""
 import dataclasses, json, sys, time, torch
 root, domain, threads = sys.argv[1], sys.argv[2], int(sys.argv[3])
 sys.path.insert(0, root)
-torch.set_num_threads(threads)
+from interface.threads import limit_threads
+
+limit_threads(threads)
 from interface.orbit import FineTuner, OrbitAgent, make_config
 from interface.orbit.experiments import OFFLINE_INTERFACES, collect_offline, make_user
 import interface.orbit.finetune as F

@@ -124,7 +124,9 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=300)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    from interface.threads import limit_threads
+
+    limit_threads(args.threads)
     load_start = [round(x, 2) for x in os.getloadavg()]
     result = {
         "command": "python " + " ".join(sys.argv),

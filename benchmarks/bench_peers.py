@@ -63,7 +63,7 @@ def d3rlpy_worker(npz: Path, steps: int, threads: int, seed: int) -> None:
     from d3rlpy.models.encoders import VectorEncoderFactory
     from d3rlpy.torch_utility import TorchMiniBatch
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads(threads)  # d3rlpy's own venv: torch is its one pool
     z = np.load(npz)
     hidden = [int(z["hidden"])] * 2
     d3rlpy.seed(seed)
@@ -305,8 +305,9 @@ def main() -> None:
     import torch
 
     from interface.orbit.experiments import OFFLINE_INTERFACES
+    from interface.threads import limit_threads
 
-    torch.set_num_threads(args.threads)
+    limit_threads(args.threads)
     py = ensure_peers_venv()
     result: dict = {
         "command": "python " + " ".join(sys.argv),

@@ -227,7 +227,6 @@ def main() -> None:
         return
 
     import httpx
-    import torch
     import uvicorn
 
     from interface.dataset import TrajectoryDataset
@@ -235,6 +234,7 @@ def main() -> None:
     from interface.orbit.config import make_config
     from interface.orbit.pretrain import pretrain
     from interface.rollout import rollout
+    from interface.threads import limit_threads
     from interface.users.command_model import CommandModelConfig
     from interface.users.simulated import SimulatedUser
     from server.app import create_app, uvicorn_options
@@ -242,7 +242,7 @@ def main() -> None:
     from server.live.gaze_processes import process_cpu_s
     from server.settings import Settings
 
-    torch.set_num_threads(1)
+    limit_threads(1)
     tmp = Path(tempfile.mkdtemp(prefix="orbit-bench-"))
     port = free_port()
     settings = Settings(

@@ -44,7 +44,9 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    from interface.threads import limit_threads
+
+    limit_threads(args.threads)
 
     from interface.orbit import FineTuner, OrbitAgent, make_config
     from interface.orbit.data import TrajectoryTensors

@@ -53,7 +53,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    from interface.threads import limit_threads
+
+    limit_threads(1)
     betas = args.beta2 or [1 / 3, 1.0]
     user = make_user("nav")
     data = collect_offline("nav", [user], OFFLINE_INTERFACES["nav"], 100, args.seed)

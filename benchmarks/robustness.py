@@ -52,9 +52,10 @@ def main() -> None:
         p.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
 
-    torch.set_num_threads(1)
+    from interface.threads import limit_threads
+
+    limit_threads(1)
     from server.recording import robustness as r
 
     log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731

@@ -326,7 +326,9 @@ def main() -> None:
     ap.add_argument("--stream", default="validation")
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    from interface.threads import limit_threads
+
+    limit_threads(1)
     if args.mode == "plot":
         plot(args)
         return

@@ -21,8 +21,6 @@ import shutil
 import sys
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from interface.orbit.experiments import run_recorded  # noqa: E402
@@ -71,7 +69,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("results/diagnostics/guard/validation"))
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    from interface.threads import limit_threads
+
+    limit_threads(args.threads)
     rules = {k: v for k, v in RULES.items() if not args.rule or any(o in k for o in args.rule)}
     for k in (int(x) for x in args.people.split(",")):
         ckpt = args.loo / f"P{k}" / "pretrained.pt"

@@ -103,6 +103,7 @@ def test_leave_one_out_settings_name_the_centring(tmp_path):
     r = CliRunner().invoke(app, [*args, "--center"])
     assert r.exit_code == 0, r.output
     assert json.loads((out / "settings.json").read_text())["centered_commands"] is True
+    assert "centred on its own calibration" in (out / "leave_one_out.md").read_text()
     # the same folder without --center is another setting
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 2

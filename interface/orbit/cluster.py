@@ -39,9 +39,10 @@ NO_OFFLINE_DATA = tuple(name for name, v in VARIANTS.items() if not v.trains)
 
 
 def _set_threads(threads: int) -> None:
-    import torch
 
-    torch.set_num_threads(max(1, threads))
+    from interface.threads import limit_threads
+
+    limit_threads(max(1, threads))
 
 
 def _collect_task(domain: str, user_kind: str, seed: int, episodes_per: int, threads: int):

@@ -861,7 +861,12 @@ def leave_one_out_markdown(result: dict) -> str:
         f'Fine-tuning: {s["online_episodes"]} online episodes on the person\'s "default" '
         f"session, beta4 = {s['beta4']}, trust-region form {s['trust_region_form']}, guard "
         f"{s['guard'] or 'off'}. Every success rate is over {s['eval_episodes']} evaluation "
-        f"episodes of the {s['stream']} stream; steps are mean episode lengths.",
+        f"episodes of the {s['stream']} stream; steps are mean episode lengths."
+        + (
+            " Every session's gaze features are centred on its own calibration (`--center`)."
+            if s.get("centered_commands")
+            else ""
+        ),
         "",
         "| person | session | directional | pretrained | fine-tuned | fine-tuned - pretrained "
         "| steps dir / pre / ft | online 1-50 -> 151-200 | guard swaps (episode) |",

@@ -122,11 +122,10 @@ def evaluate_cmd(
 
     opts: dict[str, Any] = {}
     if ckpt is not None:
-        import torch
-
         from interface.orbit import OrbitAgent
+        from interface.threads import limit_threads
 
-        torch.set_num_threads(1)
+        limit_threads(1)
         try:
             domain = OrbitAgent.load(ckpt).cfg.domain
         except CheckpointError as e:

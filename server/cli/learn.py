@@ -35,9 +35,10 @@ DEVICE_HELP = "auto (cuda when torch sees a GPU) | cpu | cuda: where the offline
 
 
 def _threads(n: int) -> None:
-    import torch
 
-    torch.set_num_threads(max(1, n))
+    from interface.threads import limit_threads
+
+    limit_threads(max(1, n))
 
 
 GUARD_HELP = (

@@ -162,12 +162,12 @@ def simulate_study(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Run a simulated user study (recorded-gaze users, simulated survey answers) into a store."""
-    import torch
 
+    from interface.threads import limit_threads
     from studies.simulate import SimulationConfig
     from studies.simulate import simulate_study as run
 
-    torch.set_num_threads(1)
+    limit_threads(1)
     overrides = {
         k: v
         for k, v in (

@@ -353,9 +353,10 @@ def _lower_priority(policy: str) -> None:
 def _worker_main(conn: Any, priority: str) -> None:
     """The fine-tuning process: serve init/update requests until 'close' or EOF."""
     _lower_priority(priority)
-    import torch
 
-    torch.set_num_threads(1)
+    from interface.threads import limit_threads
+
+    limit_threads(1)
     worker = ThreadWorker()
     while True:
         try:

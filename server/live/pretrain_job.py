@@ -60,12 +60,12 @@ def main(argv: list[str] | None = None) -> int:
         ]
         data = store.load_dataset("nav", session_ids=sids)
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
-    import torch
 
     from interface.orbit.config import make_config
     from interface.orbit.pretrain import pretrain
+    from interface.threads import limit_threads
 
-    torch.set_num_threads(1)
+    limit_threads(1)
     cfg = make_config("nav", "orbit", a.scale, a.preset)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
