@@ -182,8 +182,9 @@ def policy_stage(nav_data, agent, cfg, fused: bool):
 
 
 def test_fused_policy_stage_equals_torch_without_dropout(nav_data):
-    """e_eta trains jointly for 5 steps (torch), then pi alone on the cache for 20: fused, the
-    cached steps carry on torch's Adam moments and the cosine schedule."""
+    """e_eta trains jointly for 5 steps, then pi alone on the cache for 20: fused, both phases
+    equal torch's, and the cached steps carry on the joint phase's Adam moments (kept in the
+    torch optimiser's state) and the cosine schedules."""
     cfg = make_config("nav", "orbit", "tiny", log_every=1, policy_dropout=0.0, policy_steps=25)
     cfg = dataclasses.replace(cfg, history_encoder_steps=5)
     torch.manual_seed(0)
@@ -197,8 +198,14 @@ def test_fused_policy_stage_equals_torch_without_dropout(nav_data):
     ):
         assert torch.allclose(pa, pb, atol=2e-6), name
         assert (pa - p0).abs().max() > 2e-4  # pi did train
-    for pa, pb in zip(a.hist_encoder.parameters(), b.hist_encoder.parameters(), strict=True):
-        assert torch.equal(pa, pb)  # e_eta's joint phase is torch's in both
+    for (name, pa), pb, p0 in zip(
+        a.hist_encoder.named_parameters(),
+        b.hist_encoder.parameters(),
+        start.hist_encoder.parameters(),
+        strict=True,
+    ):
+        assert torch.allclose(pa, pb, atol=2e-6), name
+        assert (pa - p0).abs().max() > 2e-4  # e_eta did train
 
 
 def test_fused_policy_step_with_dropout_equals_torch_with_the_same_masks(nav_data):
@@ -233,3 +240,61 @@ def test_fused_policy_step_with_dropout_equals_torch_with_the_same_masks(nav_dat
     assert loss == pytest.approx(loss_ref.item(), rel=1e-5)
     for (name, pa), pb in zip(a.policy.named_parameters(), ref.policy.parameters(), strict=True):
         assert torch.allclose(pa, pb, atol=1e-6), name
+
+
+def test_fused_joint_step_with_dropout_equals_torch_with_the_same_masks(nav_data):
+    """One joint pi + e_eta step: pi's dropout masks re-drawn from the kernel's seed, e_eta on
+    the torch path's padded windows (the kernel skips the padded rows), AWR + beta3 VIB, and
+    Adam with a learning rate per group. Its Adam state lands in the torch optimiser."""
+    cfg = make_config("nav", "orbit", "tiny", policy_dropout=0.3, beta3=0.5)
+    tt = TrajectoryTensors.from_dataset(nav_data, cfg)
+    torch.manual_seed(0)
+    a = OrbitAgent(cfg)
+    ref = copy.deepcopy(a)
+    weights = torch.rand(tt.n_steps, generator=torch.Generator().manual_seed(2)) * 3
+    i = torch.randint(0, tt.n_steps, (cfg.batch_size,), generator=torch.Generator().manual_seed(4))
+    assert (tt.flat_t[i] < cfg.history_window - 1).any()  # some windows are padded
+    B, H, p = cfg.batch_size, cfg.policy_hidden, cfg.policy_dropout
+    K.seed(11)
+    masks = []
+    for _ in range(2):
+        m = np.ones((B, H), np.float32)
+        K._dropout_(m, p, np.float32(1 / (1 - p)))
+        masks.append(torch.from_numpy(m))
+    b, t = tt.flat_b[i], tt.flat_t[i]
+    ws, wx, mask = tt.windows(b, t, cfg.history_window)
+    cond, std = ref.hist_encoder(ws, wx, mask)
+    vib = (0.5 * (std.pow(2) + cond.pow(2) - 1 - std.pow(2).log()).sum(-1)).mean()
+    lin = [m for m in ref.policy.net if hasattr(m, "weight")]
+    x = torch.cat([tt.states[b, t], cond], -1)
+    h = torch.relu(F.linear(x, lin[0].weight, lin[0].bias)) * masks[0]
+    h = torch.relu(F.linear(h, lin[1].weight, lin[1].bias)) * masks[1]
+    logits = F.linear(h, lin[2].weight, lin[2].bias)
+    a_t = tt.actions[b, t]
+    awr = -(torch.log_softmax(logits, -1).gather(1, a_t[:, None]).squeeze(1) * weights[i]).mean()
+    lr_pi, lr_hist = 1e-3, 4e-4
+    groups = [
+        {"params": list(ref.policy.parameters()), "lr": lr_pi},
+        {"params": list(ref.hist_encoder.parameters()), "lr": lr_hist},
+    ]
+    opt = torch.optim.Adam(groups, eps=0.01)  # eps: see the value step's dropout test
+    (awr + cfg.beta3 * vib).backward()
+    opt.step()
+    mine = torch.optim.Adam(
+        [{"params": list(a.policy.parameters())}, {"params": list(a.hist_encoder.parameters())}],
+        fused=True,
+    )
+    step = K.FusedJointStep(
+        a.policy, a.hist_encoder, tt, weights, cfg, mine, dropout_seed=11, adam_eps=0.01
+    )
+    loss, awr_k, vib_k = step(i, lr_pi, lr_hist)
+    assert awr_k == pytest.approx(awr.item(), rel=1e-5)
+    assert vib_k == pytest.approx(vib.item(), rel=1e-5)
+    assert loss == pytest.approx((awr + cfg.beta3 * vib).item(), rel=1e-5)
+    for net in ("policy", "hist_encoder"):
+        mods = getattr(a, net), getattr(ref, net)
+        for (name, pa), pb in zip(mods[0].named_parameters(), mods[1].parameters(), strict=True):
+            assert torch.allclose(pa, pb, atol=1e-6), (net, name)
+            st, st_ref = mine.state[pa], opt.state[pb]
+            assert int(st["step"]) == 1
+            assert torch.allclose(st["exp_avg_sq"], st_ref["exp_avg_sq"], rtol=1e-4, atol=1e-12)

@@ -21,8 +21,12 @@ What differs: the dropout masks come from numba's generator (seeded once per sta
 torch's global generator, where SparseDropout draws from), so a run is deterministic for its
 seed but not the torch path's numbers; and float32 sums run in another order.
 
-`policy_step` is `pretrain.policy_step_loss` on a cached conditioning plus the policy's Adam,
-whose moments and step count it takes over from the torch optimiser of the joint phase.
+`joint_policy_step` is `pretrain.policy_step_loss` without a cache (pi and e_eta together on
+each sampled step's window of (s, x): e_eta's factor MLP, the product of the window's Gaussians,
+beta3's VIB, AWR) plus Adam with each group's learning rate. It runs the factor MLP on the
+window rows that exist only (the torch path evaluates the padding before t = 0 and masks it
+out), and keeps its Adam moments in the torch optimiser's state. `policy_step` is the same loss
+on a cached conditioning once e_eta is frozen, carrying on those moments and the step count.
 
 Parameters are numpy views of the torch tensors (`Tensor.numpy()` shares memory), so the
 modules hold the trained weights when the stage ends; nothing is copied back.
@@ -48,12 +52,12 @@ def seed(s):
 def _dropout_(h, p, scale):
     """In place: zero each element with probability p (positions by geometric gaps, as
     SparseDropout), scale the rest by 1 / (1 - p)."""
+    if p <= 0.0:  # (scale is 1)
+        return
     flat = h.reshape(-1)
     n = flat.shape[0]
     for i in range(n):
         flat[i] *= scale
-    if p <= 0.0:
-        return
     pos = np.random.geometric(p) - 1
     while pos < n:
         flat[pos] = _F(0.0)
@@ -145,7 +149,8 @@ def _mlp_forward(x, ws, bs, p, scale):
 
 @_jit
 def _mlp_backward(dout, x, h1, h2, ws, gw, gb, scale):
-    """Weight gradients of _mlp_forward's rows for output gradients dout, into gw, gb."""
+    """Weight gradients of _mlp_forward's rows for output gradients dout, into gw, gb.
+    -> the gradient wrt the first layer's pre-activation (dx = that @ ws[0])."""
     gw[2][:] = np.dot(dout.T, h2)
     _col_sum(dout, gb[2])
     dh = np.dot(dout, ws[2])
@@ -156,6 +161,7 @@ def _mlp_backward(dout, x, h1, h2, ws, gw, gb, scale):
     _keep_grad_(dh1, h1, scale)
     gw[0][:] = np.dot(dh1.T, x)
     _col_sum(dh1, gb[0])
+    return dh1
 
 
 @_jit
@@ -363,6 +369,153 @@ def policy_step(
     return loss * inv_b
 
 
+@_jit
+def _softplus(x):
+    """torch's F.softplus (beta 1, threshold 20)."""
+    return x if x > _F(20.0) else np.log1p(np.exp(x))
+
+
+@_jit
+def joint_policy_step(
+    i,
+    flat_b,
+    flat_t,
+    states,
+    commands,
+    actions,
+    weights,
+    window,
+    pws,
+    pbs,
+    hws,
+    hbs,
+    w_m,
+    w_v,
+    b_m,
+    b_v,
+    step,
+    lr_pi,
+    lr_hist,
+    hyper,
+):
+    """One joint step of pi and e_eta (the policy stage's first `history_encoder_steps`):
+    `pretrain.policy_step_loss` without a cache, then Adam with each group's learning rate.
+
+    e_eta's factor MLP runs on the window rows that are real (t - W < i <= t, i >= 0) only:
+    the padded ones the torch path evaluates and then masks out of the product change nothing.
+    i (B,): indices of real steps; flat_b/flat_t (M,); states (N, T, sd), commands (N, T, cd),
+    actions (N, T); weights (M,) AWR weights; pws/pbs, hws/hbs: pi's and e_eta's factor mlp
+    (nn.Linear layout); w_m .. b_v: Adam's moments of (pi's then e_eta's) weights and biases;
+    step: Adam's step number after this one; hyper: float32 [adam beta1, adam beta2, adam eps,
+    pi's dropout p, beta3, MIN_STD]. -> (loss, AWR term, VIB term)."""
+    ab1, ab2, eps, p, beta3, min_std = hyper[0], hyper[1], hyper[2], hyper[3], hyper[4], hyper[5]
+    scale = _F(1.0) / (_F(1.0) - p)
+    B, sd, cd, W = i.shape[0], states.shape[2], commands.shape[2], window
+    k = hws[2].shape[0] // 2
+    # the real window rows, sample by sample in window order
+    first = np.empty(B + 1, np.int64)
+    first[0] = 0
+    for r in range(B):
+        first[r + 1] = first[r] + min(W, flat_t[i[r]] + 1)
+    R = first[B]
+    x = np.empty((R, sd + cd), _F)
+    for r in range(B):
+        b, t = flat_b[i[r]], flat_t[i[r]]
+        for q in range(first[r + 1] - first[r]):
+            u = t - (first[r + 1] - first[r]) + 1 + q
+            row = x[first[r] + q]
+            for j in range(sd):
+                row[j] = states[b, u, j]
+            for j in range(cd):
+                row[sd + j] = commands[b, u, j]
+    fo, fh1, fh2 = _mlp_forward(x, hws, hbs, _F(0.0), _F(1.0))  # (R, 2k): [mu, pre-std]
+    # product of the window's Gaussians, VIB, the policy's input
+    mean = np.empty((B, k), _F)
+    std = np.empty((B, k), _F)
+    tot = np.empty((B, k), _F)
+    clamped = np.zeros((B, k), np.bool_)
+    xp = np.empty((B, sd + k), _F)
+    vib = 0.0
+    for r in range(B):
+        b, t = flat_b[i[r]], flat_t[i[r]]
+        for j in range(sd):
+            xp[r, j] = states[b, t, j]
+        for c in range(k):
+            sp, sm = _F(0.0), _F(0.0)
+            for q in range(first[r], first[r + 1]):
+                sw = _softplus(fo[q, k + c]) + min_std
+                prec = _F(1.0) / (sw * sw)
+                sp += prec
+                sm += prec * fo[q, c]
+            if sp < _F(1e-8):
+                sp = _F(1e-8)
+                clamped[r, c] = True
+            tot[r, c] = sp
+            mean[r, c] = sm / sp
+            std[r, c] = _F(1.0) / np.sqrt(sp)
+            xp[r, sd + c] = mean[r, c]
+            var = std[r, c] * std[r, c]
+            vib += _F(0.5) * (var + mean[r, c] * mean[r, c] - _F(1.0) - np.log(var))
+    inv_b = _F(1.0) / _F(B)
+    vib *= inv_b
+    # AWR on pi(a | s, mean)
+    logits, h1, h2 = _mlp_forward(xp, pws, pbs, p, scale)
+    A = logits.shape[1]
+    dlogits = np.empty_like(logits)
+    awr = 0.0
+    for r in range(B):
+        a = actions[flat_b[i[r]], flat_t[i[r]]]
+        w = weights[i[r]]
+        mx = logits[r, 0]
+        for j in range(1, A):
+            mx = max(mx, logits[r, j])
+        z = _F(0.0)
+        for j in range(A):
+            dlogits[r, j] = np.exp(logits[r, j] - mx)
+            z += dlogits[r, j]
+        awr -= w * (logits[r, a] - mx - np.log(z))
+        for j in range(A):
+            dlogits[r, j] = w * inv_b * dlogits[r, j] / z
+        dlogits[r, a] -= w * inv_b
+    awr *= inv_b
+    gpw = (np.empty_like(pws[0]), np.empty_like(pws[1]), np.empty_like(pws[2]))
+    gpb = (np.empty_like(pbs[0]), np.empty_like(pbs[1]), np.empty_like(pbs[2]))
+    dh = _mlp_backward(dlogits, xp, h1, h2, pws, gpw, gpb, scale)
+    d_mean = np.dot(dh, np.ascontiguousarray(pws[0][:, sd:]))  # (B, k): wrt pi's conditioning
+    # back through the product of Gaussians to each factor's [mu, pre-std]
+    dfo = np.zeros_like(fo)
+    c3 = beta3 * inv_b
+    for r in range(B):
+        for c in range(k):
+            dm = d_mean[r, c] + c3 * mean[r, c]
+            ds = c3 * (std[r, c] - _F(1.0) / std[r, c])
+            sp = tot[r, c]
+            d_tot = (
+                _F(0.0)
+                if clamped[r, c]
+                else -dm * mean[r, c] / sp - _F(0.5) * ds / (sp * np.sqrt(sp))
+            )
+            for q in range(first[r], first[r + 1]):
+                pre = fo[q, k + c]
+                sw = _softplus(pre) + min_std
+                prec = _F(1.0) / (sw * sw)
+                dfo[q, c] = dm * prec / sp
+                d_prec = dm * fo[q, c] / sp + d_tot
+                sig = _F(1.0) if pre > _F(20.0) else _F(1.0) / (_F(1.0) + np.exp(-pre))
+                dfo[q, k + c] = d_prec * _F(-2.0) * prec / sw * sig
+    ghw = (np.empty_like(hws[0]), np.empty_like(hws[1]), np.empty_like(hws[2]))
+    ghb = (np.empty_like(hbs[0]), np.empty_like(hbs[1]), np.empty_like(hbs[2]))
+    _mlp_backward(dfo, x, fh1, fh2, hws, ghw, ghb, _F(1.0))
+    bc1 = _F(1.0) - ab1**step
+    bc2_sqrt = np.sqrt(_F(1.0) - ab2**step)
+    for j in range(3):
+        _adam_(pws[j], gpw[j], w_m[j], w_v[j], lr_pi, ab1, ab2, eps, bc1, bc2_sqrt)
+        _adam_(pbs[j], gpb[j], b_m[j], b_v[j], lr_pi, ab1, ab2, eps, bc1, bc2_sqrt)
+        _adam_(hws[j], ghw[j], w_m[3 + j], w_v[3 + j], lr_hist, ab1, ab2, eps, bc1, bc2_sqrt)
+        _adam_(hbs[j], ghb[j], b_m[3 + j], b_v[3 + j], lr_hist, ab1, ab2, eps, bc1, bc2_sqrt)
+    return awr + beta3 * vib, awr, vib
+
+
 def supports(data) -> bool:
     """Whether the kernels can train on `data` (TrajectoryTensors): they read CPU float32
     tensors through numpy views."""
@@ -533,3 +686,94 @@ class FusedPolicyStep:
             _F(lr),
             self.hyper,
         )
+
+
+def _torch_adam_state(optimizer, params) -> None:
+    """Give `optimizer` (a torch Adam) its state for `params` where it has none yet, as its
+    first step would (zero moments, step 0), so that a kernel can step it in place."""
+    for p in params:
+        if not optimizer.state.get(p):
+            fused = bool(optimizer.defaults.get("fused"))
+            optimizer.state[p] = {
+                "step": torch.zeros((), dtype=torch.float32)
+                if fused
+                else torch.tensor(0.0, dtype=torch.float32),
+                "exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+            }
+
+
+class FusedJointStep:
+    """`joint_policy_step` bound to pi, e_eta, the dataset and the AWR weights.
+
+    Its Adam moments are the torch optimiser's own state tensors (created here if it has none,
+    shared memory) and their step counts are kept up to date, so `FusedPolicyStep` (or torch)
+    carries on from them when the joint phase ends, as it would from torch's joint steps."""
+
+    def __init__(
+        self,
+        policy,
+        hist_encoder,
+        data,
+        weights,
+        cfg,
+        optimizer,
+        dropout_seed: int | None = None,
+        adam_betas: tuple[float, float] = (0.9, 0.999),
+        adam_eps: float = 1e-8,
+    ):
+        from interface.orbit.networks import MIN_STD
+
+        p_layers = [m for m in policy.net if hasattr(m, "weight")]
+        h_layers = [m for m in hist_encoder.factor if hasattr(m, "weight")]
+        if len(p_layers) != 3 or len(h_layers) != 3:
+            raise ValueError("the fused joint step is written for 2-hidden-layer MLPs")
+        weights_ = [m.weight for m in p_layers + h_layers]
+        biases = [m.bias for m in p_layers + h_layers]
+        self._params = weights_ + biases
+        _torch_adam_state(optimizer, self._params)
+        self._steps = [optimizer.state[p]["step"] for p in self._params]
+        self.pws = tuple(_np(m.weight) for m in p_layers)
+        self.pbs = tuple(_np(m.bias) for m in p_layers)
+        self.hws = tuple(_np(m.weight) for m in h_layers)
+        self.hbs = tuple(_np(m.bias) for m in h_layers)
+        self.w_m, self.w_v, w_step = _adam_state(weights_, optimizer)
+        self.b_m, self.b_v, b_step = _adam_state(biases, optimizer)
+        self.steps = max(w_step, b_step)
+        self.data = (
+            _np(data.flat_b),
+            _np(data.flat_t),
+            _np(data.states),
+            _np(data.commands),
+            _np(data.actions),
+            np.ascontiguousarray(_np(weights.detach().contiguous())),
+            int(cfg.history_window),
+        )
+        self.hyper = np.array(
+            [adam_betas[0], adam_betas[1], adam_eps, cfg.policy_dropout, cfg.beta3, MIN_STD], _F
+        )
+        _seed_from_torch(dropout_seed)
+
+    def __call__(self, i, lr_pi: float, lr_hist: float) -> tuple[float, float, float]:
+        """One step on the real steps i (int64 tensor) at each group's learning rate:
+        -> (loss, AWR term, e_eta's VIB term)."""
+        self.steps += 1
+        out = joint_policy_step(
+            _np(i),
+            *self.data,
+            self.pws,
+            self.pbs,
+            self.hws,
+            self.hbs,
+            self.w_m,
+            self.w_v,
+            self.b_m,
+            self.b_v,
+            self.steps,
+            _F(lr_pi),
+            _F(lr_hist),
+            self.hyper,
+        )
+        for st in self._steps:
+            st.fill_(self.steps)
+        return out

@@ -478,9 +478,10 @@ def train_policy(
 
     `weights` is (M,) over data's real steps. zero_reward_cond (M,k): Q6's frozen e_phi
     embeddings of the history with rewards zeroed, instead of e_eta.
-    fused: once pi trains alone on a frozen cache, run each step as one compiled call
-    (interface/orbit/iql_kernel.py: the same loss, gradients and Adam); None: on the CPU. Its
-    dropout masks come from another generator, so the two paths are not the same run.
+    fused: run each step as one compiled call (interface/orbit/iql_kernel.py: the same loss,
+    gradients and Adam), for the joint pi + e_eta steps on per-step windows and for pi alone on
+    a frozen cache; None: on the CPU. Its dropout masks come from another generator, so the two
+    paths are not the same run.
     """
     use_hist = uses_history_encoder(cfg)
     groups = [{"params": list(agent.policy.parameters())}]
@@ -495,7 +496,7 @@ def train_policy(
     cache = zero_reward_cond
     if fused is None:
         fused = iql_kernel.supports(data)
-    fused_step = None
+    fused_step = fused_joint = None
     agent.train()
     for step in tqdm(range(cfg.policy_steps), desc="pi/e_eta", disable=not progress, mininterval=2):
         if use_hist and step == hist_steps:  # e_eta is done: freeze it and cache its embeddings
@@ -510,6 +511,16 @@ def train_policy(
             loss = fused_step(i, cfg.lr * lambdas[0](step))  # LambdaLR's lr at this step
             if step % cfg.log_every == 0 or step == cfg.policy_steps - 1:
                 log.log("policy", step, loss=loss, awr=loss)
+            continue
+        if fused and cache is None and use_hist and cfg.policy_batch_trajectories == 0:
+            if fused_joint is None:  # pi + e_eta on every step's window: one compiled call
+                fused_joint = iql_kernel.FusedJointStep(
+                    agent.policy, agent.hist_encoder, data, weights, cfg, optimizer=opt
+                )
+            i = torch.randint(0, data.n_steps, (cfg.batch_size,), generator=gen, device=gen.device)
+            loss, awr, vib = fused_joint(i, cfg.lr * lambdas[0](step), cfg.lr * lambdas[1](step))
+            if step % cfg.log_every == 0 or step == cfg.policy_steps - 1:
+                log.log("policy", step, loss=loss, vib_eta=vib, awr=awr)
             continue
         if cache is None and use_hist and cfg.policy_batch_trajectories > 0:
             traj, row, t = sample_steps_by_trajectory(
