@@ -90,6 +90,18 @@ def test_unreadable_participant_checkpoint_falls_back_to_base(tiny, tmp_path, ca
     assert "unreadable" in caplog.text and "base checkpoint" in caplog.text
 
 
+def test_a_checkpoint_trained_on_centred_gaze_is_refused_live(tiny, tmp_path):
+    """`orbit recorded --center` trains on calibration-centred features; the live server sends
+    raw ones, so acting with such a checkpoint would be silently wrong: refused, saying why."""
+    agent = OrbitAgent.load(tiny[0])
+    agent.cfg.extra["centered_commands"] = True
+    centred = tmp_path / "centred.pt"
+    agent.save(centred)
+    assert OrbitAgent.load(centred).cfg.extra["centered_commands"] is True
+    with ThreadPoolExecutor(1) as pool, pytest.raises(ValueError, match="centred on each"):
+        ParticipantPolicy(centred, tmp_path / "p" / "orbit_latest.pt", None, False, executor=pool)
+
+
 def test_respawned_worker_reinitialises_its_trainers(tiny, tmp_path):
     """SIGKILL the fine-tuning process (the OOM killer would): the next update still works,
     on a fresh process that re-initialised the participant's trainer. Old code answered the

@@ -106,10 +106,18 @@ class OfflineSource:
 
 def load_resumable(participant_checkpoint: Path, base_checkpoint: str | Path) -> tuple[Any, bool]:
     """(agent, resumed): the participant's own checkpoint if it is there and readable, else
-    the base one. An unreadable participant checkpoint (a torn write on an old version, a
-    disk error) is logged and skipped, not raised: it would block every later start."""
+    the base one. A base checkpoint trained on centred gaze is refused (ValueError). An
+    unreadable participant checkpoint (a torn write on an old version, a disk error) is logged
+    and skipped, not raised: it would block every later start."""
     from interface.orbit.agent import OrbitAgent
 
+    base = OrbitAgent.load(base_checkpoint)
+    if base.cfg.extra.get("centered_commands"):
+        raise ValueError(
+            f"{base_checkpoint} was pretrained on gaze features centred on each session's "
+            "calibration (orbit recorded --center); the live server sends raw features, so it "
+            "cannot act with it. Pretrain without --center for a live study."
+        )
     if participant_checkpoint.is_file():
         try:
             return OrbitAgent.load(participant_checkpoint), True
@@ -121,7 +129,7 @@ def load_resumable(participant_checkpoint: Path, base_checkpoint: str | Path) ->
                 e,
                 base_checkpoint,
             )
-    return OrbitAgent.load(base_checkpoint), False
+    return base, False
 
 
 def _finite_losses(losses: dict[str, Any]) -> dict[str, float]:
