@@ -1,7 +1,8 @@
 """How much of a checkpoint's success is its policy stage's luck? (validation stream only).
 
     python scripts/policy_stage_variance.py DIR --seed K [--variant orbit]
-        [--policy-seeds 101,102] [--episodes 500] [--policy-batch-trajectories N] [--out FILE]
+        [--policy-seeds 101,102] [--episodes 500] [--policy-batch-trajectories N]
+        [--fused/--no-fused] [--threads 1] [--out FILE]
 
 Keeps everything stage 1 and 2 of DIR/ckpt/<variant>_seed<K>.pt learned (e_phi, Q, V, hence
 the same AWR weights on the same offline data, re-collected with seed K) and trains stage 3
@@ -44,6 +45,7 @@ from interface.orbit.pretrain import (  # noqa: E402
     value_conditioning,
 )
 from interface.orbit.variants import offline_subset, variant_spec  # noqa: E402
+from interface.threads import limit_threads  # noqa: E402
 
 
 def retrain_policy(
@@ -51,10 +53,12 @@ def retrain_policy(
     data: TrajectoryTensors,
     policy_seed: int,
     steps: int | None = None,
+    fused: bool | None = None,
     **overrides: object,
 ) -> OrbitAgent:
     """`agent` with pi and e_eta re-initialised and trained again under `policy_seed` (for
-    `steps` policy steps; default the config's), with OrbitConfig `overrides` for stage 3."""
+    `steps` policy steps; default the config's), with OrbitConfig `overrides` for stage 3.
+    fused: train_policy's compiled steps (None: its default, on for CPU float32)."""
     cfg = agent.cfg if steps is None else dataclasses.replace(agent.cfg, policy_steps=steps)
     cfg = dataclasses.replace(cfg, **overrides)
     spec = variant_spec(cfg)
@@ -66,7 +70,7 @@ def retrain_policy(
     agent.policy = Policy(cfg, value_cond_dim(cfg))
     agent.hist_encoder = HistoryEncoder(cfg)
     gen = torch.Generator().manual_seed(policy_seed)
-    train_policy(agent, data, weights, cfg, gen, JsonlLogger(None), progress=False)
+    train_policy(agent, data, weights, cfg, gen, JsonlLogger(None), progress=False, fused=fused)
     return agent.eval()
 
 
@@ -78,8 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy-seeds", default="101,102")
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--policy-batch-trajectories", type=int, default=None)
+    ap.add_argument(
+        "--fused",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="stage 3 with the compiled steps (--fused) or torch's (--no-fused); default: "
+        "train_policy's (compiled on the CPU)",
+    )
     ap.add_argument("--out")
+    ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
+    limit_threads(a.threads)
     over = (
         {}
         if a.policy_batch_trajectories is None
@@ -105,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         "stream": "validation",
         "episodes": a.episodes,
         "stage_3_overrides": over,
+        "fused": a.fused,
         "rows": [],
     }
 
@@ -118,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     record({"policy_seed": "checkpoint", **score(agent)})
     for ps in [int(x) for x in a.policy_seeds.split(",")]:
         t0 = time.perf_counter()
-        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps, **over)
+        retrained = retrain_policy(OrbitAgent.load(ckpt), tens, ps, fused=a.fused, **over)
         record({"policy_seed": ps, **score(retrained), "train_s": round(time.perf_counter() - t0)})
     return 0
 
