@@ -90,16 +90,24 @@ def test_unreadable_participant_checkpoint_falls_back_to_base(tiny, tmp_path, ca
     assert "unreadable" in caplog.text and "base checkpoint" in caplog.text
 
 
-def test_a_checkpoint_trained_on_centred_gaze_is_refused_live(tiny, tmp_path):
-    """`orbit recorded --center` trains on calibration-centred features; the live server sends
-    raw ones, so acting with such a checkpoint would be silently wrong: refused, saying why."""
+def test_a_participant_checkpoint_that_disagrees_with_the_base_on_centring_is_refused(
+    tiny, tmp_path
+):
+    """The study's base checkpoint replaced by one pretrained on centred gaze (or back): the
+    participant's fine-tuned weights read the other input, so resuming them is refused, saying
+    what to do; their file is left where it is."""
     agent = OrbitAgent.load(tiny[0])
     agent.cfg.extra["centered_commands"] = True
     centred = tmp_path / "centred.pt"
     agent.save(centred)
-    assert OrbitAgent.load(centred).cfg.extra["centered_commands"] is True
-    with ThreadPoolExecutor(1) as pool, pytest.raises(ValueError, match="centred on each"):
-        ParticipantPolicy(centred, tmp_path / "p" / "orbit_latest.pt", None, False, executor=pool)
+    own = tmp_path / "p" / "orbit_latest.pt"
+    own.parent.mkdir()
+    OrbitAgent.load(tiny[0]).save(own)  # fine-tuned earlier from the raw-gaze base
+    with ThreadPoolExecutor(1) as pool, pytest.raises(ValueError, match="move the participant"):
+        ParticipantPolicy(centred, own, None, False, executor=pool)
+    assert own.is_file()
+    with ThreadPoolExecutor(1) as pool:  # the same base it came from: resumed
+        assert ParticipantPolicy(tiny[0], own, None, False, executor=pool).resumed_from
 
 
 def test_respawned_worker_reinitialises_its_trainers(tiny, tmp_path):

@@ -159,7 +159,7 @@ function describePretraining() {
   if (!needed) { info.textContent = `“${target.name}” has no ORBIT phase: nothing to pretrain.`; return; }
   if (!src) { info.textContent = "Pretraining needs a study with offline episodes (e.g. one on the offline_collection protocol)."; return; }
   info.textContent = src.complete_episodes
-    ? `Pretrains ORBIT for “${target.name}” on the ${src.complete_episodes} complete episodes (${src.complete_steps} steps) of “${src.name}”, at the ${$("pretrainScale").value} scale; fine-tuning then mixes in the same episodes.`
+    ? `Pretrains ORBIT for “${target.name}” on the ${src.complete_episodes} complete episodes (${src.complete_steps} steps) of “${src.name}”, at the ${$("pretrainScale").value} scale${$("pretrainCenter").checked ? ", each episode's gaze centred on its calibration (participants then need a calibration before ORBIT episodes)" : ""}; fine-tuning then mixes in the same episodes.`
     : `“${src.name}” has no complete episodes yet: collect offline episodes first.`;
 }
 
@@ -231,7 +231,7 @@ function showPolicy(policy) {
     const pt = policy.pretraining;
     el.className = "small notice ok";
     el.textContent = pt
-      ? `ORBIT policy ready: pretrained on ${pt.episodes} episodes of “${pt.source_study}” (${pt.scale} scale).`
+      ? `ORBIT policy ready: pretrained on ${pt.episodes} episodes of “${pt.source_study}” (${pt.scale} scale${pt.centered_commands ? ", gaze centred on each calibration" : ""}).`
       : "ORBIT policy ready (checkpoint given at server start).";
   } else {
     el.className = "small notice warn";
@@ -358,6 +358,7 @@ $("tokenForm").onsubmit = async (ev) => {
 $("protocolSelect").onchange = describeProtocol;
 $("pretrainSource").onchange = describePretraining;
 $("pretrainScale").onchange = describePretraining;
+$("pretrainCenter").onchange = describePretraining;
 $("btnCheckProtocol").onclick = checkProtocol;
 $("protocolFile").onchange = async (ev) => {
   const f = ev.target.files[0];
@@ -406,7 +407,7 @@ $("btnCopyLink").onclick = async () => {
 $("btnPretrain").onclick = async () => {
   if (selectedStudy === null) return showError("open a study first");
   try {
-    await api(`/api/studies/${selectedStudy}/pretrain`, { method: "POST", body: JSON.stringify({ source_study: $("pretrainSource").value, scale: $("pretrainScale").value }) });
+    await api(`/api/studies/${selectedStudy}/pretrain`, { method: "POST", body: JSON.stringify({ source_study: $("pretrainSource").value, scale: $("pretrainScale").value, center: $("pretrainCenter").checked }) });
     await loadJobs();
   } catch (e) { showError(e); }
 };

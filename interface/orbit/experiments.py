@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from interface.centering import CENTERED_KEY, is_centered
 from interface.collection import collect_offline  # re-exported: scripts import it from here
 from interface.dataset import TrajectoryDataset
 from interface.orbit.agent import OrbitAgent
@@ -629,7 +630,7 @@ def run_recorded(
             raise ValueError(
                 f"{pretrained} is a {agent.cfg.domain!r} checkpoint; recorded gaze drives nav"
             )
-        was = bool(agent.cfg.extra.get("centered_commands"))
+        was = is_centered(agent.cfg)
         if was != center:
             raise ValueError(
                 f"{pretrained} was pretrained {'with' if was else 'without'} centred commands; "
@@ -725,7 +726,7 @@ def recorded_overrides(config_overrides: dict | None, center: bool) -> dict:
     config's extra (so a checkpoint says what it expects and is reused only for the same)."""
     over = dict(config_overrides or {})
     if center:
-        over["extra"] = {**over.get("extra", {}), "centered_commands": True}
+        over["extra"] = {**over.get("extra", {}), CENTERED_KEY: True}
     return over
 
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from interface.centering import center_of
 from interface.dataset import Episode
 from interface.users.base import User, check_direction, domain_name
 from interface.users.intent import intended_velocity
@@ -175,11 +176,10 @@ other people is not."""
 def calibration_center(calibration: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Mean of the per-target means of `calibration` over the cardinal targets 0, 2, 4, 6
     present (all present targets when none of them is)."""
-    calibration, targets = np.asarray(calibration, np.float64), np.asarray(targets)
-    present = [k for k in (0, 2, 4, 6) if np.any(targets == k)] or sorted(set(targets.tolist()))
-    if not present:
-        raise ValueError("no calibration samples to centre on")
-    return np.mean([calibration[targets == k].mean(0) for k in present], axis=0).astype(np.float32)
+    targets = np.asarray(targets)
+    cardinal = np.isin(targets, (0, 2, 4, 6))
+    keep = cardinal if cardinal.any() else np.ones(len(targets), bool)
+    return center_of(np.asarray(calibration)[keep], targets[keep])
 
 
 def recording_from_episodes(

@@ -35,12 +35,14 @@ checkpoint (`<name>_guard.pt`) after every update, so a restart keeps it.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import multiprocessing as mp
 import os
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +50,7 @@ from typing import Any
 
 import numpy as np
 
+from interface.centering import is_centered
 from interface.dataset import Episode, TrajectoryDataset
 from interface.orbit.guard import GuardConfig, PolicyGuard
 
@@ -78,8 +81,17 @@ class OfflineSource:
     db_url: str | None = None
     study: str | None = None
     npz: str | None = None
+    centered: bool = False
+    """Centre every episode's commands on its own calibration (a centred policy's offline data,
+    interface/centering.py); only a study in the store carries the calibrations to do it."""
 
     def load(self) -> TrajectoryDataset:
+        if self.centered and not (self.db_url and self.study):
+            raise ValueError(
+                "the policy acts on centred gaze, so its offline data must be a study in the "
+                "store (protocol.offline_study): an .npz or in-memory dataset carries no "
+                "calibrations to centre on"
+            )
         if self.dataset is not None:
             return self.dataset
         if self.npz:
@@ -98,7 +110,8 @@ class OfflineSource:
                     for p in rec.participants(study["id"])
                     for s in rec.session_summaries(p.participant_id)
                 ]
-                return store.load_dataset("nav", session_ids=sids)
+                data = store.load_dataset("nav", session_ids=sids)
+                return rec.centered_dataset(data) if self.centered else data
         raise ValueError(
             "fine-tuning needs the offline dataset (protocol.offline_study or --offline-npz)"
         )
@@ -106,21 +119,16 @@ class OfflineSource:
 
 def load_resumable(participant_checkpoint: Path, base_checkpoint: str | Path) -> tuple[Any, bool]:
     """(agent, resumed): the participant's own checkpoint if it is there and readable, else
-    the base one. A base checkpoint trained on centred gaze is refused (ValueError). An
-    unreadable participant checkpoint (a torn write on an old version, a disk error) is logged
-    and skipped, not raised: it would block every later start."""
+    the base one. An unreadable participant checkpoint (a torn write on an old version, a disk
+    error) is logged and skipped, not raised: it would block every later start. One that
+    disagrees with the base on centred commands (the base was replaced by one pretrained the
+    other way) is refused (ValueError): its weights read a different input."""
     from interface.orbit.agent import OrbitAgent
 
     base = OrbitAgent.load(base_checkpoint)
-    if base.cfg.extra.get("centered_commands"):
-        raise ValueError(
-            f"{base_checkpoint} was pretrained on gaze features centred on each session's "
-            "calibration (orbit recorded --center); the live server sends raw features, so it "
-            "cannot act with it. Pretrain without --center for a live study."
-        )
     if participant_checkpoint.is_file():
         try:
-            return OrbitAgent.load(participant_checkpoint), True
+            own = OrbitAgent.load(participant_checkpoint)
         except Exception as e:
             log.warning(
                 "participant checkpoint %s is unreadable (%s); starting from the base "
@@ -129,6 +137,16 @@ def load_resumable(participant_checkpoint: Path, base_checkpoint: str | Path) ->
                 e,
                 base_checkpoint,
             )
+        else:
+            if is_centered(own.cfg) != is_centered(base.cfg):
+                raise ValueError(
+                    f"{participant_checkpoint} was fine-tuned on "
+                    f"{'centred' if is_centered(own.cfg) else 'raw'} gaze, but the base "
+                    f"checkpoint {base_checkpoint} acts on "
+                    f"{'centred' if is_centered(base.cfg) else 'raw'} gaze; move the "
+                    "participant's checkpoint aside to start them from the new base"
+                )
+            return own, True
     return base, False
 
 
@@ -309,7 +327,7 @@ class TrainerCore:
 
 def _init_trainer(spec: dict[str, Any], offline_cache: dict) -> TrainerCore:
     source: OfflineSource = spec["offline"]
-    key = (source.db_url, source.study, source.npz, id(source.dataset))
+    key = (source.db_url, source.study, source.npz, id(source.dataset), source.centered)
     if key not in offline_cache:
         offline_cache[key] = source.load()
     return TrainerCore(
@@ -498,10 +516,16 @@ class ParticipantPolicy:
         worker: ThreadWorker | ProcessWorker | None = None,
         key: str | None = None,
         guard: GuardConfig | None = None,
+        centering: Callable[[list[Episode]], list[Episode]] | None = None,
     ) -> None:
-        """guard: the fine-tuning guard's rule (None: fine-tune unguarded)."""
+        """guard: the fine-tuning guard's rule (None: fine-tune unguarded). centering: centres
+        stored episodes on their calibrations (StudyRecords.centered_episodes), needed to
+        fine-tune a policy pretrained on centred gaze."""
         self.participant_checkpoint = Path(participant_checkpoint)
         self.acting, resumed = load_resumable(self.participant_checkpoint, base_checkpoint)
+        self.centered = is_centered(self.acting.cfg)
+        """The policy acts on gaze centred on the participant's calibration (the session wraps
+        its interface in a CenteredInterface and gives the fine-tuner centred episodes)."""
         self.resumed_from = str(self.participant_checkpoint) if resumed else None
         self.interface = self.acting.as_interface()
         self.updates_done = int(self.acting.meta.get("finetune_updates", 0)) if resumed else 0
@@ -521,6 +545,14 @@ class ParticipantPolicy:
                 )
             if isinstance(offline, TrajectoryDataset):
                 offline = OfflineSource(dataset=offline)
+            if self.centered:
+                if centering is None:
+                    raise ValueError(
+                        f"{base_checkpoint} acts on centred gaze, and nothing was given to "
+                        "centre the participant's stored episodes with"
+                    )
+                online_history = centering(list(online_history or []))
+                offline = dataclasses.replace(offline, centered=True)
             self.worker = worker or ThreadWorker()
             info = self.worker.init(
                 self.key,

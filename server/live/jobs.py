@@ -80,6 +80,7 @@ class JobRunner:
         out_path: Path,
         scale: str = "paper",
         seed: int = 0,
+        center: bool = False,
     ) -> Job:
         for j in self.jobs.values():
             if j.study_id == study_id and j.kind == "pretrain" and j.status == "running":
@@ -103,6 +104,7 @@ class JobRunner:
             scale,
             "--seed",
             str(seed),
+            *(["--center"] if center else []),
         ]
         if os.name == "posix" and Path("/usr/bin/nice").exists():
             args = ["/usr/bin/nice", "-n", "10", *args]

@@ -87,6 +87,7 @@ class PolicyLoader:
             # live: fine-tune from the first episode, as Alg. 1 (a study phase may be shorter
             # than the 40 untuned episodes of the default record); the rest is the default rule
             guard=GuardConfig(start_record="online") if self.ctx.settings.finetune_guard else None,
+            centering=self.ctx.records.centered_episodes,
         )
         self.warm_up(policy.interface)
         return policy

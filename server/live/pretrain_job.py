@@ -4,7 +4,8 @@ checkpoint.
     ORBIT_PRETRAIN_DB_URL=sqlite:///orbit.db \
         python -m server.live.pretrain_job --study offline_collection --out ck.pt
 
-Reads the named study's complete episodes straight from the live database. The URL comes
+Reads the named study's complete episodes straight from the live database (with --center,
+each centred on the calibration it was recorded with). The URL comes
 from the environment (a password on the command line is visible to every user in `ps`);
 `--db` still works for a URL without one. Logs and checkpoint metadata get the redacted URL.
 """
@@ -37,6 +38,12 @@ def main(argv: list[str] | None = None) -> int:
     # with the paper's beta4 = 1 fine-tuning did not adapt to new people (issue 14,
     # results/diagnostics/finetune). This is what the server ran before presets existed.
     ap.add_argument("--preset", default="tuned", help="interface.orbit.config preset")
+    ap.add_argument(
+        "--center",
+        action="store_true",
+        help="centre every episode's gaze on the calibration it was recorded with "
+        "(interface/centering.py); live sessions then centre theirs on the participant's",
+    )
     a = ap.parse_args(argv)
     db_url = a.db or os.environ.get(DB_URL_ENV)
     if not db_url:
@@ -59,14 +66,22 @@ def main(argv: list[str] | None = None) -> int:
             for s in records.session_summaries(p.participant_id)
         ]
         data = store.load_dataset("nav", session_ids=sids)
+        if a.center:
+            try:
+                data = records.centered_dataset(data)
+            except ValueError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
 
+    from interface.centering import CENTERED_KEY
     from interface.orbit.config import make_config
     from interface.orbit.pretrain import pretrain
     from interface.threads import limit_threads
 
     limit_threads(1)
-    cfg = make_config("nav", "orbit", a.scale, a.preset)
+    extra = {CENTERED_KEY: True} if a.center else {}
+    cfg = make_config("nav", "orbit", a.scale, a.preset, extra=extra)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
     agent.save(a.out)
@@ -78,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps": data.n_steps,
         "scale": a.scale,
         "seed": a.seed,
+        "centered_commands": a.center,
     }
     Path(a.out).with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(json.dumps({"checkpoint": a.out}), flush=True)

@@ -17,10 +17,14 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from interface.dataset import Episode
+import numpy as np
+
+from interface.centering import center_of, centered_dataset, centered_episode
+from interface.dataset import Episode, TrajectoryDataset
 from studies.protocol import Block, Protocol, parse_protocol
 from studies.store import EpisodeStore
 from studies.store.listing import list_participants, list_sessions, list_studies
@@ -243,6 +247,43 @@ class StudyRecords:
             "n_samples": cal["n_samples"],
             "validation": params.get("validation"),
         }
+
+    # ---- centring commands on calibrations (interface/centering.py) ---------------------------
+    def calibration_center(self, calibration_id: int) -> np.ndarray:
+        """(D,) the centre of a stored calibration's samples (mean of the per-direction means)."""
+        rec = self.store.get_calibration(calibration_id)
+        if rec.target_labels is None:
+            raise ValueError(f"calibration {calibration_id} has no target labels to centre on")
+        return center_of(rec.features, rec.target_labels)
+
+    def episode_centers(self, metas: Sequence[dict]) -> np.ndarray:
+        """(N, D) the centre of each episode's calibration (its meta's `calibration_id`, the
+        calibration in effect when it was recorded). ValueError when one has none: such an
+        episode (imported, or recorded before calibrations were linked) cannot be centred."""
+        missing = [m.get("episode_id") for m in metas if m.get("calibration_id") is None]
+        if missing:
+            raise ValueError(
+                f"{len(missing)} episode(s) carry no calibration_id (e.g. episode ids "
+                f"{missing[:5]}), so their gaze cannot be centred on a calibration; pretrain "
+                "without centring, or on a study whose episodes were all recorded live"
+            )
+        cache: dict[int, np.ndarray] = {}
+        for m in metas:
+            cid = int(m["calibration_id"])
+            if cid not in cache:
+                cache[cid] = self.calibration_center(cid)
+        return np.stack([cache[int(m["calibration_id"])] for m in metas])
+
+    def centered_dataset(self, data: TrajectoryDataset) -> TrajectoryDataset:
+        """`data` (from this store) with every episode centred on its own calibration."""
+        return centered_dataset(data, self.episode_centers(data.meta))
+
+    def centered_episodes(self, episodes: Sequence[Episode]) -> list[Episode]:
+        """Each episode (from this store) centred on its own calibration."""
+        if not episodes:
+            return []
+        centers = self.episode_centers([e.meta for e in episodes])
+        return [centered_episode(e, c) for e, c in zip(episodes, centers, strict=True)]
 
     def complete_episode_counts(self) -> dict[int, dict[str, int]]:
         """study id -> complete episodes and their steps (what pretraining on it would read)."""

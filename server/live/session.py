@@ -33,6 +33,8 @@ import numpy as np
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from gaze.featurizers import FEATURE_DIM
+from interface.centering import CenteredInterface, centered_episode
+from interface.dataset import Episode
 from interface.directional import DirectionalInterface, GazeEstimator
 from server.live.calibration import TARGET_LABELS, CalibrationRun
 from server.live.context import LiveContext
@@ -144,6 +146,8 @@ class LiveSession:
         self.policies = PolicyLoader(ctx, ref, protocol, self.plan)
         self.writer = EpisodeWriter(ctx.store, ctx.db_pool, ctx.instance_id, ref.code)
         self._directional: tuple[int, DirectionalInterface] | None = None
+        self._centering: tuple[int, np.ndarray] | None = None
+        """(calibration id, centre) that a centred ORBIT policy's commands are taken relative to."""
         self._ws: WebSocket | None = None
         self._outbox: asyncio.Queue | None = None
         self._conn_done: asyncio.Event | None = None
@@ -629,7 +633,36 @@ class LiveSession:
                 log.exception("participant %s: the ORBIT policy could not be loaded", self.ref.code)
                 self.policies.failed(str(e), await self.ctx.db(self.policies.checkpoint_stamp))
                 raise BadMessage("policy_unavailable", str(e)) from None
-        return self.policy.interface_for_next_episode()
+        iface = self.policy.interface_for_next_episode()
+        if not self.policy.centered:
+            return iface
+        # Pretrained on gaze centred on each episode's calibration (interface/centering.py):
+        # the commands are taken relative to this participant's newest accepted calibration.
+        cal_id = await self.ctx.db(self.ctx.records.latest_calibration_id, self.ref.participant_id)
+        if cal_id is None:
+            raise BadMessage(
+                "needs_calibration",
+                "calibrate first: this study's ORBIT policy reads gaze relative to the "
+                "participant's calibration",
+            )
+        if self._centering is None or self._centering[0] != cal_id:
+            center = await self.ctx.db(self.ctx.records.calibration_center, cal_id)
+            self._centering = (cal_id, center)
+        return CenteredInterface(iface, self._centering[1])
+
+    def _calibration_of(self, iface: Any) -> int | None:
+        """The calibration an episode driven by `iface` depends on (stored in its meta)."""
+        if isinstance(iface, CenteredInterface) and self._centering is not None:
+            return self._centering[0]
+        return self._directional[0] if self._directional else None
+
+    @staticmethod
+    def _for_learning(run: EpisodeRun, episode: Episode) -> Episode:
+        """The episode as the fine-tuner must see it: the commands its interface acted on
+        (centred when the policy is; the store keeps them raw)."""
+        if isinstance(run.interface, CenteredInterface):
+            return centered_episode(episode, run.interface.center)
+        return episode
 
     async def _start_episode(self) -> None:
         if self._starting:
@@ -681,7 +714,7 @@ class LiveSession:
                     "attempt": attempt,
                     "control_hz": self.ctx.settings.control_hz,
                     "reward_mode": self.protocol.rewards.mode,
-                    "calibration_id": self._directional[0] if self._directional else None,
+                    "calibration_id": self._calibration_of(iface),
                 },
             )
             latest = self.intake.latest
@@ -751,7 +784,7 @@ class LiveSession:
                 and self.policy is not None
                 and run.length
             ):
-                fut = self.policy.submit(episode)
+                fut = self.policy.submit(self._for_learning(run, episode))
                 if fut is not None:
                     fut.add_done_callback(lambda f, sid=sid: self._update_done(f, sid))
             self.send_progress()

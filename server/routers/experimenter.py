@@ -49,6 +49,10 @@ class PretrainRequest(BaseModel):
     """Study whose episodes are the offline data (default: the protocol's offline_study)."""
     scale: str = Field("paper", pattern=r"^(tiny|quick|cpu|paper)$")
     seed: int = 0
+    center: bool = False
+    """Centre each offline episode's gaze on the calibration it was recorded with; the live
+    sessions of a study using the checkpoint then centre each participant's gaze on their own
+    newest accepted calibration (interface/centering.py says why)."""
 
 
 # ---- protocols -----------------------------------------------------------------------------------
@@ -292,7 +296,7 @@ async def start_pretraining(
     out = ctx.settings.runs_dir / f"study-{study_id}" / "pretrained.pt"
     try:
         job = request.app.state.jobs.start_pretrain(
-            study_id, ctx.store.url, source, Path(out), body.scale, body.seed
+            study_id, ctx.store.url, source, Path(out), body.scale, body.seed, body.center
         )
     except RuntimeError as e:
         raise HTTPException(409, detail=str(e)) from None

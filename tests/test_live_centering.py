@@ -1,0 +1,311 @@
+"""Centred gaze in the live study (interface/centering.py): the centre of a calibration, the
+store's episodes centred on the calibration each was recorded with, a pretraining job that
+centres and marks its checkpoint, fine-tuning that is given centred episodes, and a live ORBIT
+episode over the WebSocket that acts on the participant's gaze minus their calibration's centre
+while the store keeps the raw features. Real tiny ORBIT agents, a real SQLite file, real JPEG
+frames through the gaze pipeline."""
+
+from __future__ import annotations
+
+import json
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_server import AUTH, Participant, jpegs, make_client, register, tiny_protocol
+
+from interface.centering import CenteredInterface, center_of, is_centered
+from interface.dataset import TrajectoryDataset
+from interface.orbit.agent import OrbitAgent
+from interface.users.recorded import calibration_center
+from server.live.finetune import OfflineSource, ParticipantPolicy, ThreadWorker
+from server.live.records import StudyRecords
+from studies.store import EpisodeStore
+
+torch.set_num_threads(1)
+__all__ = ["jpegs"]  # the module fixture, used by name below
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory) -> tuple[Path, Path, list]:
+    """(raw checkpoint, centred checkpoint, offline episodes): tiny ORBIT agents."""
+    from interface.directional import DirectionalInterface
+    from interface.orbit.config import make_config
+    from interface.orbit.pretrain import pretrain
+    from interface.rollout import rollout
+    from interface.users.command_model import CommandModelConfig
+    from interface.users.simulated import SimulatedUser
+
+    rng = np.random.default_rng(0)
+    user = SimulatedUser("nav", CommandModelConfig(sigma=1.0, lag_prob=0.75, projection_seed=3))
+    iface = DirectionalInterface.calibrate("nav", user, rng, samples_per_direction=10)
+    episodes = rollout("nav", iface, user, 6, rng)
+    data = TrajectoryDataset.from_episodes(episodes)
+    steps = dict(encoder_steps=2, value_steps=2, policy_steps=2, finetune_n=1, finetune_m=1)
+    d = tmp_path_factory.mktemp("ck")
+    raw = pretrain(data, make_config("nav", "orbit", "tiny", **steps), seed=0, progress=False)
+    raw.save(d / "raw.pt")
+    cfg = make_config("nav", "orbit", "tiny", extra={"centered_commands": True}, **steps)
+    centred = pretrain(data, cfg, seed=0, progress=False)
+    # Sharpen the tiny policy (2 training steps leave its logits nearly flat): every linear
+    # weight of pi and e_eta x 4, so that its actions depend on the gaze it is given and a test
+    # below can tell centred from raw gaze by them.
+    with torch.no_grad():
+        for m in [*centred.policy.modules(), *centred.hist_encoder.modules()]:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.mul_(4.0)
+    centred.save(d / "centred.pt")
+    return d / "raw.pt", d / "centred.pt", episodes
+
+
+def seed_calibrated_study(db: Path, episodes: list, name: str = "offline") -> list[np.ndarray]:
+    """An offline study of two sessions, each with its own calibration (unequal samples per
+    direction, different offsets) and episodes linked to it as the live server links them.
+    Returns each session's centre, computed here by hand."""
+    from studies.protocol import load_protocol
+
+    centers = []
+    with EpisodeStore(f"sqlite:///{db}") as store:
+        rec = StudyRecords(store)
+        proto = load_protocol("offline_collection")
+        study = store.add_study(name, proto.model_dump(mode="json"))
+        ref, _ = rec.register_participant(study, "expert", proto)
+        for k, half in enumerate((episodes[:3], episodes[3:])):
+            sid = store.start_session(
+                ref.participant_id, "offline", "directional", study_id=study, meta={"k": k}
+            )
+            rng = np.random.default_rng(k)
+            labels = np.repeat([0, 1, 2, 3], [2, 5, 3, 4])
+            feats = rng.normal(3.0 * (k + 1), 1.0, (len(labels), 128)).astype(np.float32)
+            cal = store.add_calibration(sid, "directional", {}, feats, None, labels)
+            by_hand = np.mean([feats[labels == j].astype(np.float64).mean(0) for j in range(4)], 0)
+            centers.append(by_hand)
+            linked = [replace(e, meta={**e.meta, "calibration_id": cal}) for e in half]
+            store.add_episodes(linked, sid)
+    return centers
+
+
+def test_the_centre_weighs_each_direction_equally():
+    rng = np.random.default_rng(1)
+    labels = np.repeat([0, 1, 2, 3], [1, 9, 2, 5])
+    x = rng.normal(size=(len(labels), 4)) + labels[:, None] * 10.0
+    by_hand = np.mean([x[labels == k].mean(0) for k in range(4)], axis=0)
+    np.testing.assert_allclose(center_of(x, labels), by_hand, rtol=1e-6)
+    assert not np.allclose(center_of(x, labels), x.mean(0), atol=0.5)  # not the sample mean
+    # recorded X2T sessions keep their rule: the cardinal targets 0, 2, 4, 6 of 8
+    t8 = np.repeat(np.arange(8), 3)
+    x8 = rng.normal(size=(24, 4)) + t8[:, None]
+    want = np.mean([x8[t8 == k].mean(0) for k in (0, 2, 4, 6)], axis=0)
+    np.testing.assert_allclose(calibration_center(x8, t8), want, rtol=1e-6)
+    with pytest.raises(ValueError, match="labels"):
+        center_of(x, labels[:-1])
+
+
+def test_a_centred_interface_acts_on_the_commands_minus_the_centre(assets):
+    agent = OrbitAgent.load(assets[1])
+    wrapped, plain = agent.as_interface(seed=3), agent.as_interface(seed=3)
+    center = np.linspace(-2.0, 2.0, 128).astype(np.float32)
+    wrapped_c = CenteredInterface(wrapped, center)
+    wrapped_c.reset(2)
+    plain.reset(2)
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        s = rng.normal(size=(2, agent.cfg.state_dim)).astype(np.float32)
+        x = rng.normal(2.0, 1.0, (2, 128)).astype(np.float32)
+        np.testing.assert_array_equal(wrapped_c.act(s, x), plain.act(s, x - center))
+    assert wrapped_c.kind == plain.kind and wrapped_c.version == plain.version
+    with pytest.raises(ValueError, match="dim"):
+        wrapped_c.act(s, x[:, :64])
+
+
+def test_stored_episodes_are_centred_on_their_own_calibration(assets, tmp_path):
+    episodes = assets[2]
+    centers = seed_calibrated_study(tmp_path / "s.db", episodes)
+    with EpisodeStore(f"sqlite:///{tmp_path / 's.db'}") as store:
+        rec = StudyRecords(store)
+        data = store.load_dataset("nav")
+        centred = rec.centered_dataset(data)
+        for i in range(data.n_episodes):
+            n = int(data.lengths[i])
+            c = centers[0] if i < 3 else centers[1]
+            np.testing.assert_allclose(centred.commands[i, :n], data.commands[i, :n] - c, atol=1e-4)
+            assert not centred.commands[i, n:].any(), "padding stays zero"
+        eps = rec.centered_episodes(list(store.iter_episodes("nav")))
+        np.testing.assert_allclose(
+            eps[4].commands, data.commands[4, : eps[4].length] - centers[1], atol=1e-4
+        )
+        # an episode that names no calibration cannot be centred: said, not guessed
+        pid = data.meta[0]["participant_id"]
+        store.add_episode(episodes[0], store.start_session(pid, "imported", "directional"))
+        with pytest.raises(ValueError, match="no calibration_id"):
+            rec.centered_dataset(store.load_dataset("nav"))
+
+
+def test_the_pretraining_job_centres_and_marks_its_checkpoint(
+    assets, tmp_path, monkeypatch, capsys
+):
+    from server.live import pretrain_job
+
+    db = tmp_path / "s.db"
+    seed_calibrated_study(db, assets[2])
+    monkeypatch.setenv(pretrain_job.DB_URL_ENV, f"sqlite:///{db}")
+    out = tmp_path / "ck.pt"
+    args = ["--study", "offline", "--out", str(out), "--scale", "tiny", "--center"]
+    assert pretrain_job.main(args) == 0
+    assert is_centered(OrbitAgent.load(out).cfg)
+    assert json.loads(out.with_suffix(".json").read_text())["centered_commands"] is True
+    assert pretrain_job.main([*args[:3], str(tmp_path / "raw.pt"), "--scale", "tiny"]) == 0
+    assert not is_centered(OrbitAgent.load(tmp_path / "raw.pt").cfg)
+    # a study whose episodes carry no calibration: a clear error, no checkpoint
+    from test_server import seed_offline_study
+
+    db2 = tmp_path / "bare.db"
+    seed_offline_study(db2, assets[2])  # episodes as simulated: no calibration linked
+    monkeypatch.setenv(pretrain_job.DB_URL_ENV, f"sqlite:///{db2}")
+    capsys.readouterr()
+    assert pretrain_job.main([*args[:3], str(tmp_path / "no.pt"), "--center"]) == 2
+    assert "no calibration_id" in capsys.readouterr().err
+    assert not (tmp_path / "no.pt").exists()
+
+
+def test_fine_tuning_a_centred_policy_is_given_centred_episodes(assets, tmp_path):
+    raw_ck, centred_ck, episodes = assets
+    db = tmp_path / "s.db"
+    centers = seed_calibrated_study(db, episodes)
+    url = f"sqlite:///{db}"
+    with EpisodeStore(url) as store:
+        rec = StudyRecords(store)
+        history = list(store.iter_episodes("nav"))[3:5]  # recorded with the second calibration
+        raw_offline = store.load_dataset("nav")
+        worker = ThreadWorker()
+        with ThreadPoolExecutor(1) as pool:
+            policy = ParticipantPolicy(
+                centred_ck,
+                tmp_path / "p" / "orbit_latest.pt",
+                OfflineSource(db_url=url, study="offline"),
+                finetune=True,
+                executor=pool,
+                online_history=history,
+                worker=worker,
+                key="p",
+                centering=rec.centered_episodes,
+            )
+            assert policy.centered
+            core = worker._trainers["p"]
+            np.testing.assert_allclose(
+                core._online[0].commands, history[0].commands - centers[1], atol=1e-4
+            )
+            n0 = int(raw_offline.lengths[0])
+            np.testing.assert_allclose(
+                core._offline.commands[0, :n0],
+                raw_offline.commands[0, :n0] - centers[0],
+                atol=1e-4,
+            )
+            with pytest.raises(ValueError, match="centre"):
+                ParticipantPolicy(
+                    centred_ck,
+                    tmp_path / "q" / "orbit_latest.pt",
+                    OfflineSource(db_url=url, study="offline"),
+                    finetune=True,
+                    executor=pool,
+                    worker=worker,
+                    key="q",
+                )
+            with pytest.raises(ValueError, match="study in the store"):
+                ParticipantPolicy(
+                    centred_ck,
+                    tmp_path / "r" / "orbit_latest.pt",
+                    raw_offline,
+                    finetune=True,
+                    executor=pool,
+                    worker=worker,
+                    key="r",
+                    centering=rec.centered_episodes,
+                )
+            # a raw policy is handed the stored features as they are
+            plain = ParticipantPolicy(
+                raw_ck,
+                tmp_path / "s" / "orbit_latest.pt",
+                OfflineSource(db_url=url, study="offline"),
+                finetune=True,
+                executor=pool,
+                online_history=history,
+                worker=worker,
+                key="s",
+                centering=rec.centered_episodes,
+            )
+            assert not plain.centered
+            np.testing.assert_array_equal(
+                worker._trainers["s"]._online[0].commands, history[0].commands
+            )
+
+
+def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibration(
+    tmp_path, jpegs, assets
+):
+    """Calibrate over the WebSocket, then one fine-tuned ORBIT episode with a centred policy.
+    The store keeps the raw features and links the episode to the calibration; replaying the
+    stored raw commands minus that calibration's centre through a fresh copy of the policy gives
+    the episode's actions, and the fine-tuning update succeeds."""
+    _, centred_ck, episodes = assets
+    seed_calibrated_study(tmp_path / "study.db", episodes)
+    proto = tiny_protocol(
+        max_steps=10,
+        phases=[
+            {"id": "B", "interface": "orbit", "episodes": 1, "finetune": True, "survey": False}
+        ],
+    )
+    # the fine-tuner in a thread of this process, so that the test can see what it trained on
+    with make_client(tmp_path, centred_ck, finetune_process=False) as client:
+        p = register(client, proto)
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            part = Participant(ws, jpegs)
+            assert part.until("progress")["stage"] == "calibrate"
+            cal_id = part.calibrate()["calibration_id"]
+            part.frame("top")
+            ws.send_json({"type": "start"})
+            assert part.until("episode_start")["interface"] == "orbit"
+            assert part.stream_until("episode_end", lambda: "top")["status"] == "complete"
+            upd = part.stream_until("policy", lambda: "top", limit=1500, fps=15)
+            assert upd["ok"] is True, upd
+        core = client.app.state.ctx.finetune_worker._trainers["study-2/participant-P01"]
+        (trained_on,) = core._online
+    with EpisodeStore(f"sqlite:///{tmp_path / 'study.db'}") as store:
+        rec = StudyRecords(store)
+        (ep,) = [e for e in store.iter_episodes("nav") if e.meta.get("participant") == "P01"]
+        assert ep.meta["calibration_id"] == cal_id
+        center = rec.calibration_center(cal_id)
+        assert np.abs(center).max() > 0.1
+
+        def replay(iface) -> list[int]:
+            iface.reset(1)
+            steps = zip(ep.states, ep.commands, strict=True)
+            return [int(iface.act(s[None], x[None])[0]) for s, x in steps]
+
+        agent = OrbitAgent.load(centred_ck)
+        assert replay(CenteredInterface(agent.as_interface(), center)) == ep.actions.tolist()
+        assert replay(agent.as_interface()) != ep.actions.tolist(), "raw gaze acts otherwise"
+    tuned = OrbitAgent.load(tmp_path / "runs" / "study-2" / "participant-P01" / "orbit_latest.pt")
+    assert is_centered(tuned.cfg) and tuned.meta["finetune_updates"] == 1
+    # what the fine-tuner trained on: the episode centred on that calibration
+    np.testing.assert_allclose(trained_on.commands, ep.commands - center, atol=1e-5)
+
+
+def test_pretraining_from_the_api_passes_center(tmp_path, assets):
+    """The experimenter page's checkbox reaches the job's command line."""
+    seed_calibrated_study(tmp_path / "study.db", assets[2])
+    with make_client(tmp_path, None) as client:
+        sid = client.post(
+            "/api/studies", json={"name": "us", "protocol": tiny_protocol()}, headers=AUTH
+        ).json()["id"]
+        r = client.post(
+            f"/api/studies/{sid}/pretrain", json={"scale": "tiny", "center": True}, headers=AUTH
+        )
+        assert r.status_code == 202, r.text
+        job = client.app.state.jobs.jobs[r.json()["id"]]
+        assert "--center" in job.args
+        job.proc.wait(timeout=240)
+        assert is_centered(OrbitAgent.load(job.out_path).cfg), job.tail()
