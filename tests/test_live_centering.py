@@ -180,20 +180,17 @@ def test_fine_tuning_a_centred_policy_is_given_centred_episodes(assets, tmp_path
         rec = StudyRecords(store)
         history = list(store.iter_episodes("nav"))[3:5]  # recorded with the second calibration
         raw_offline = store.load_dataset("nav")
+        centre = rec.centered_episodes
         worker = ThreadWorker()
         with ThreadPoolExecutor(1) as pool:
-            policy = ParticipantPolicy(
-                centred_ck,
-                tmp_path / "p" / "orbit_latest.pt",
-                OfflineSource(db_url=url, study="offline"),
-                finetune=True,
-                executor=pool,
-                online_history=history,
-                worker=worker,
-                key="p",
-                centering=rec.centered_episodes,
-            )
-            assert policy.centered
+
+            def policy(ck: Path, key: str, offline, **kw) -> ParticipantPolicy:
+                own = tmp_path / key / "orbit_latest.pt"
+                return ParticipantPolicy(ck, own, offline, True, pool, worker=worker, key=key, **kw)
+
+            from_store = OfflineSource(db_url=url, study="offline")
+            p = policy(centred_ck, "p", from_store, online_history=history, centering=centre)
+            assert p.centered
             core = worker._trainers["p"]
             np.testing.assert_allclose(
                 core._online[0].commands, history[0].commands - centers[1], atol=1e-4
@@ -205,42 +202,19 @@ def test_fine_tuning_a_centred_policy_is_given_centred_episodes(assets, tmp_path
                 atol=1e-4,
             )
             with pytest.raises(ValueError, match="centre"):
-                ParticipantPolicy(
-                    centred_ck,
-                    tmp_path / "q" / "orbit_latest.pt",
-                    OfflineSource(db_url=url, study="offline"),
-                    finetune=True,
-                    executor=pool,
-                    worker=worker,
-                    key="q",
-                )
+                policy(centred_ck, "q", from_store)  # nothing to centre the history with
             with pytest.raises(ValueError, match="study in the store"):
-                ParticipantPolicy(
-                    centred_ck,
-                    tmp_path / "r" / "orbit_latest.pt",
-                    raw_offline,
-                    finetune=True,
-                    executor=pool,
-                    worker=worker,
-                    key="r",
-                    centering=rec.centered_episodes,
-                )
+                policy(centred_ck, "r", raw_offline, centering=centre)
             # a raw policy is handed the stored features as they are
-            plain = ParticipantPolicy(
-                raw_ck,
-                tmp_path / "s" / "orbit_latest.pt",
-                OfflineSource(db_url=url, study="offline"),
-                finetune=True,
-                executor=pool,
-                online_history=history,
-                worker=worker,
-                key="s",
-                centering=rec.centered_episodes,
-            )
+            plain = policy(raw_ck, "s", from_store, online_history=history, centering=centre)
             assert not plain.centered
             np.testing.assert_array_equal(
                 worker._trainers["s"]._online[0].commands, history[0].commands
             )
+            # an earlier episode with no calibration linked is left out, not a blocker
+            unlinked = replace(history[0], meta={"episode_id": 99})
+            kept = centre([unlinked, history[1]])
+            assert [e.meta["episode_id"] for e in kept] == [history[1].meta["episode_id"]]
 
 
 def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibration(
@@ -252,10 +226,19 @@ def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibrati
     the episode's actions, and the fine-tuning update succeeds."""
     _, centred_ck, episodes = assets
     seed_calibrated_study(tmp_path / "study.db", episodes)
+    # no calibration in the protocol: the centred policy asks for one itself
     proto = tiny_protocol(
         max_steps=10,
+        calibrate_at_start=False,
         phases=[
-            {"id": "B", "interface": "orbit", "episodes": 1, "finetune": True, "survey": False}
+            {
+                "id": "B",
+                "interface": "orbit",
+                "episodes": 1,
+                "finetune": True,
+                "survey": False,
+                "calibrate": "never",
+            }
         ],
     )
     # the fine-tuner in a thread of this process, so that the test can see what it trained on
@@ -263,6 +246,10 @@ def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibrati
         p = register(client, proto)
         with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
             part = Participant(ws, jpegs)
+            assert part.until("progress")["stage"] == "ready"
+            ws.send_json({"type": "start"})
+            assert part.until("error")["code"] == "needs_calibration"
+            ws.send_json({"type": "hello"})  # what the page does after that error
             assert part.until("progress")["stage"] == "calibrate"
             cal_id = part.calibrate()["calibration_id"]
             part.frame("top")
@@ -309,3 +296,23 @@ def test_pretraining_from_the_api_passes_center(tmp_path, assets):
         assert "--center" in job.args
         job.proc.wait(timeout=240)
         assert is_centered(OrbitAgent.load(job.out_path).cfg), job.tail()
+
+
+def test_a_centred_checkpoint_with_npz_offline_data_is_flagged_to_the_experimenter(
+    tmp_path, assets
+):
+    """Fine-tuning a centred policy needs calibrations for its offline data, which an .npz
+    lacks: the study's policy problem says so before any participant reaches an ORBIT phase."""
+    raw_ck, centred_ck, episodes = assets
+    npz = tmp_path / "offline.npz"
+    TrajectoryDataset.from_episodes(episodes).save_npz(npz)
+    proto = tiny_protocol(offline_study=None)
+    for ck, problem in ((centred_ck, "carries no calibrations"), (raw_ck, None)):
+        (tmp_path / ck.stem).mkdir()
+        with make_client(tmp_path / ck.stem, ck, offline_npz=npz) as client:
+            sid = client.post(
+                "/api/studies", json={"name": "us", "protocol": proto}, headers=AUTH
+            ).json()["id"]
+            ctx = client.app.state.ctx
+            got = ctx.policy_problem(sid, ctx.records.study_protocol(sid))
+            assert (got is None) if problem is None else (problem in got), got

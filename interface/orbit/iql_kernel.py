@@ -319,6 +319,31 @@ def iql_step(
 
 
 @_jit
+def _awr_loss_grad(logits, actions, flat_b, flat_t, i, weights, inv_b):
+    """AWR's weighted log-likelihood on a batch of logits (B, A) for the real steps i:
+    (sum_r -w_r log softmax(logits_r)[a_r], its gradient wrt the logits times inv_b).
+    d(-w log softmax_a) / d logits = w (softmax - onehot(a))."""
+    B, A = logits.shape
+    dlogits = np.empty_like(logits)
+    loss = 0.0
+    for r in range(B):
+        a = actions[flat_b[i[r]], flat_t[i[r]]]
+        w = weights[i[r]]
+        mx = logits[r, 0]
+        for j in range(1, A):
+            mx = max(mx, logits[r, j])
+        tot = _F(0.0)
+        for j in range(A):
+            dlogits[r, j] = np.exp(logits[r, j] - mx)
+            tot += dlogits[r, j]
+        loss -= w * (logits[r, a] - mx - np.log(tot))
+        for j in range(A):
+            dlogits[r, j] = w * inv_b * dlogits[r, j] / tot
+        dlogits[r, a] -= w * inv_b
+    return loss, dlogits
+
+
+@_jit
 def policy_step(
     i, flat_b, flat_t, states, actions, cond, weights, ws, bs, w_m, w_v, b_m, b_v, step, lr, hyper
 ):
@@ -340,24 +365,8 @@ def policy_step(
         for j in range(k):
             x[r, sd + j] = cond[i[r], j]
     logits, h1, h2 = _mlp_forward(x, ws, bs, p, scale)
-    A = logits.shape[1]
-    dlogits = np.empty_like(logits)
-    loss = 0.0
     inv_b = _F(1.0) / _F(B)
-    for r in range(B):
-        a = actions[flat_b[i[r]], flat_t[i[r]]]
-        w = weights[i[r]]
-        mx = logits[r, 0]
-        for j in range(1, A):
-            mx = max(mx, logits[r, j])
-        tot = _F(0.0)
-        for j in range(A):
-            dlogits[r, j] = np.exp(logits[r, j] - mx)
-            tot += dlogits[r, j]
-        loss -= w * (logits[r, a] - mx - np.log(tot))
-        for j in range(A):  # d(-w log softmax_a) / d logits = w (softmax - onehot(a))
-            dlogits[r, j] = w * inv_b * dlogits[r, j] / tot
-        dlogits[r, a] -= w * inv_b
+    loss, dlogits = _awr_loss_grad(logits, actions, flat_b, flat_t, i, weights, inv_b)
     gw = (np.empty_like(ws[0]), np.empty_like(ws[1]), np.empty_like(ws[2]))
     gb = (np.empty_like(bs[0]), np.empty_like(bs[1]), np.empty_like(bs[2]))
     _mlp_backward(dlogits, x, h1, h2, ws, gw, gb, scale)
@@ -460,23 +469,7 @@ def joint_policy_step(
     vib *= inv_b
     # AWR on pi(a | s, mean)
     logits, h1, h2 = _mlp_forward(xp, pws, pbs, p, scale)
-    A = logits.shape[1]
-    dlogits = np.empty_like(logits)
-    awr = 0.0
-    for r in range(B):
-        a = actions[flat_b[i[r]], flat_t[i[r]]]
-        w = weights[i[r]]
-        mx = logits[r, 0]
-        for j in range(1, A):
-            mx = max(mx, logits[r, j])
-        z = _F(0.0)
-        for j in range(A):
-            dlogits[r, j] = np.exp(logits[r, j] - mx)
-            z += dlogits[r, j]
-        awr -= w * (logits[r, a] - mx - np.log(z))
-        for j in range(A):
-            dlogits[r, j] = w * inv_b * dlogits[r, j] / z
-        dlogits[r, a] -= w * inv_b
+    awr, dlogits = _awr_loss_grad(logits, actions, flat_b, flat_t, i, weights, inv_b)
     awr *= inv_b
     gpw = (np.empty_like(pws[0]), np.empty_like(pws[1]), np.empty_like(pws[2]))
     gpb = (np.empty_like(pbs[0]), np.empty_like(pbs[1]), np.empty_like(pbs[2]))

@@ -44,6 +44,7 @@ class LiveContext:
         """Owner name of the episodes this server records (store.open_episode owner)."""
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
+        self._centered_cache: dict[tuple[str, int], bool] = {}
         # With gaze worker processes the frame threads only wait on them: two per worker, so
         # that no worker idles while every thread waits on another (results/server/README.md)
         self.frame_threads = max(
@@ -131,12 +132,31 @@ class LiveContext:
             )
         finetune = any(p.interface == "orbit" and p.finetune for p in protocol.phases)
         offline = self.offline_study(study_id, protocol.offline_study)
-        if finetune and self.offline_source(offline) is None:
+        source = self.offline_source(offline) if finetune else None
+        if finetune and source is None:
             return (
                 "fine-tuning needs offline data: pretrain from a study in this database, "
                 "or start the server with --offline-npz PATH"
             )
+        if source is not None and source.npz and self.checkpoint_centered(study_id):
+            return (
+                "the study's ORBIT checkpoint acts on gaze centred on each calibration, and "
+                "its fine-tuning data is an .npz, which carries no calibrations: fine-tune from "
+                "a study in this database (protocol.offline_study)"
+            )
         return None
+
+    def checkpoint_centered(self, study_id: int) -> bool:
+        """Blocking: whether the study's base checkpoint acts on centred gaze (read once per
+        version of the file)."""
+        path = self.base_checkpoint(study_id)
+        key = (str(path), path.stat().st_mtime_ns)
+        if key not in self._centered_cache:
+            from interface.centering import is_centered
+            from interface.orbit.agent import OrbitAgent
+
+            self._centered_cache[key] = is_centered(OrbitAgent.load(path).cfg)
+        return self._centered_cache[key]
 
     def offline_source(self, study_name: str | None) -> OfflineSource | None:
         """Where the fine-tuning worker finds the offline data for 50/50 batches: the named

@@ -16,6 +16,7 @@ A participant's block sessions carry ``{"block": i, "phase_session": s}`` in
 from __future__ import annotations
 
 import hashlib
+import logging
 import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,6 +29,8 @@ from interface.dataset import Episode, TrajectoryDataset
 from studies.protocol import Block, Protocol, parse_protocol
 from studies.store import EpisodeStore
 from studies.store.listing import list_participants, list_sessions, list_studies
+
+log = logging.getLogger("orbit.server.records")
 
 REJECTED_CALIBRATION = "directional_rejected"
 """`Calibration.interface_kind` of a calibration whose validation accuracy was below the
@@ -279,11 +282,27 @@ class StudyRecords:
         return centered_dataset(data, self.episode_centers(data.meta))
 
     def centered_episodes(self, episodes: Sequence[Episode]) -> list[Episode]:
-        """Each episode (from this store) centred on its own calibration."""
-        if not episodes:
+        """Each episode (from this store) centred on its own calibration. Used for a
+        participant's earlier ORBIT episodes, replayed into a centred policy's fine-tuning
+        buffer: one recorded with no calibration linked (a raw-gaze policy's, started before any
+        directional block of that connection) cannot be centred and is left out, with a
+        warning, rather than block the participant."""
+        linked = [e for e in episodes if e.meta.get("calibration_id") is not None]
+        if len(linked) < len(episodes):
+            log.warning(
+                "%d stored episode(s) carry no calibration_id and are left out of a centred "
+                "policy's fine-tuning buffer (episode ids %s)",
+                len(episodes) - len(linked),
+                [
+                    e.meta.get("episode_id")
+                    for e in episodes
+                    if e.meta.get("calibration_id") is None
+                ][:5],
+            )
+        if not linked:
             return []
-        centers = self.episode_centers([e.meta for e in episodes])
-        return [centered_episode(e, c) for e, c in zip(episodes, centers, strict=True)]
+        centers = self.episode_centers([e.meta for e in linked])
+        return [centered_episode(e, c) for e, c in zip(linked, centers, strict=True)]
 
     def complete_episode_counts(self) -> dict[int, dict[str, int]]:
         """study id -> complete episodes and their steps (what pretraining on it would read)."""

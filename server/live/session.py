@@ -367,7 +367,13 @@ class LiveSession:
                 has_cal = (
                     prog.has_calibration if block.fresh_calibration else latest_cal is not None
                 )
-                stage = "calibrate" if block.needs_calibration and not has_cal else "ready"
+                needs_cal = block.needs_calibration or (
+                    # a policy on centred gaze needs a calibration to centre on
+                    block.phase.interface == "orbit"
+                    and self.policy is not None
+                    and self.policy.centered
+                )
+                stage = "calibrate" if needs_cal and not has_cal else "ready"
                 pos = Position(stage, block, prog)
                 break
             if block.survey_after and not prog.has_survey:
