@@ -130,7 +130,7 @@ def main() -> None:
 
     def rule(**kw) -> GuardConfig:  # every field spelled out, so a change of default shows
         base = dict(window=40, alpha=0.05, max_swaps=1, start_record="pretrained")
-        base.update(compare="stretch", promote="at_least", windows="sliding")
+        base.update(compare="stretch", promote="at_least", windows="sliding", trend=False)
         return GuardConfig(**{**base, **kw})
 
     rules: dict[str, GuardConfig | None] = {
@@ -155,8 +155,11 @@ def main() -> None:
         "second rule, windows judged in blocks": rule(windows="blocks"),
         "second rule, testing the last window and the stretch": rule(compare="both"),
         "second rule, blocks and both tests": rule(windows="blocks", compare="both"),
-        "third rule (default): blocks, both tests, promoting only a significant gain": rule(
+        "third rule: blocks, both tests, promoting only a significant gain": rule(
             windows="blocks", compare="both", promote="better"
+        ),
+        "fourth rule (default): the third plus a falling-trend test over the blocks": rule(
+            windows="blocks", compare="both", promote="better", trend=True
         ),
     }
     if args.only:

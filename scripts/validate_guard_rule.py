@@ -33,6 +33,9 @@ RULES: dict[str, GuardConfig] = {
     "third rule (blocks, last window and stretch, promoting a significant gain)": GuardConfig(
         windows="blocks", compare="both", promote="better"
     ),
+    "third rule plus a falling-trend test over the blocks (candidate)": GuardConfig(
+        windows="blocks", compare="both", promote="better", trend=True
+    ),
 }
 PARTICIPANTS = [0, 1, 2, 3, 4, 5, 6, 7]
 

@@ -21,7 +21,12 @@ from flippable_user import GUARD_AGENT, flippable_user
 from interface.orbit.agent import OrbitAgent
 from interface.orbit.experiments import collect_offline
 from interface.orbit.finetune import FineTuner
-from interface.orbit.guard import GuardConfig, PolicyGuard, fisher_one_sided_p
+from interface.orbit.guard import (
+    GuardConfig,
+    PolicyGuard,
+    fisher_one_sided_p,
+    trend_one_sided_p,
+)
 from interface.rollout import rollout
 
 SECOND = dict(windows="sliding", promote="at_least")
@@ -246,8 +251,8 @@ def test_blocks_judge_each_window_once_so_a_lucky_overlap_promotes_nothing():
     sliding = PolicyGuard(GuardConfig(window=10, compare="stretch", **SECOND))
     feed(sliding, record + blocks)
     assert sliding.promotions == 1 and sliding.champion_successes == 5
-    judged_once = PolicyGuard(
-        GuardConfig(window=10, compare="stretch", windows="blocks", promote="at_least")
+    judged_once = PolicyGuard(  # no trend test: 5, 4, 1 of 10 is a falling trend (p = 0.03)
+        GuardConfig(window=10, compare="stretch", windows="blocks", promote="at_least", trend=False)
     )
     feed(judged_once, record + blocks)
     assert judged_once.promotions == 0 and judged_once.champion_episode == 0
@@ -260,7 +265,7 @@ def test_testing_both_swaps_when_the_last_window_falls_though_the_stretch_is_dil
     # 8/40, is p = 0.026.
     assert fisher_one_sided_p(24, 80, 17, 40) > 0.05 > fisher_one_sided_p(8, 40, 17, 40)
     outcomes = [True] * 17 + [False] * 23 + [True] * 16 + [False] * 24 + [True] * 8 + [False] * 32
-    cfg = dict(window=40, windows="blocks", promote="better")
+    cfg = dict(window=40, windows="blocks", promote="better", trend=False)  # the third rule
     stretch_only = PolicyGuard(GuardConfig(compare="stretch", **cfg))
     feed(stretch_only, outcomes)
     assert stretch_only.events == [] and stretch_only.stretch_episodes == 80
@@ -269,6 +274,44 @@ def test_testing_both_swaps_when_the_last_window_falls_though_the_stretch_is_dil
     assert [e.kind for e in both.events] == ["freeze"] and both.events[0].episode == 120
     ev = both.events[0]
     assert (ev.window_successes, ev.window_episodes) == (8, 40) and ev.champion_episode == 0
+
+
+def test_the_trend_test_by_hand():
+    # Cochran-Armitage, scores 0, 1, 2 for blocks 6/10, 5/10, 1/10: pooled p = 12/30 = 0.4;
+    # T = sum (t - 1) s_t = -6 + 0 + 1 = -5; Var = p (1 - p) n sum (t - 1)^2 = 0.24 * 10 * 2
+    # = 4.8; z = -5 / sqrt(4.8) = -2.282, P(Z <= z) = 0.01124
+    assert trend_one_sided_p([6, 5, 1], 10) == pytest.approx(0.011243, abs=1e-5)
+    assert trend_one_sided_p([1, 5, 6], 10) == pytest.approx(1 - 0.011243, abs=1e-5)
+    assert trend_one_sided_p([4, 4, 4], 10) == pytest.approx(0.5)
+    assert trend_one_sided_p([0, 0, 0], 10) == 1.0  # no variance: no evidence
+    # the centred leave-one-out's P5 (test stream, so it chose nothing): record 14/40, then
+    # blocks of 11, 11, 9, 7; neither the last block (p = 0.063) nor the stretch (38/160,
+    # p = 0.107) is below 0.05, the trend over all five is
+    assert trend_one_sided_p([14, 11, 11, 9, 7], 40) < 0.05 < trend_one_sided_p([14, 11, 11, 9], 40)
+
+
+def test_the_trend_test_swaps_on_a_slow_decline_the_other_tests_do_not_resolve():
+    def block(k: int) -> list[bool]:
+        return [True] * k + [False] * (40 - k)
+
+    outcomes = block(14) + block(11) + block(11) + block(9) + block(7)
+    cfg = dict(window=40, windows="blocks", promote="better", compare="both")
+    third = PolicyGuard(GuardConfig(trend=False, **cfg))
+    feed(third, outcomes)
+    assert third.events == [] and third.stretch_episodes == 160
+    trend = PolicyGuard(GuardConfig(trend=True, **cfg))
+    feed(trend, outcomes)
+    assert [e.kind for e in trend.events] == ["freeze"] and trend.events[0].episode == 200
+    ev = trend.events[0]
+    assert (ev.window_successes, ev.window_episodes) == (38, 160) and ev.p_value < 0.05
+    assert trend.blocks == []  # emptied by the swap
+    # the blocks since the last judgement survive a restart
+    half = PolicyGuard(GuardConfig(trend=True, **cfg))
+    feed(half, outcomes[:120])
+    again = PolicyGuard.from_state_dict(half.state_dict())
+    assert again.blocks == half.blocks == [11, 11]
+    feed(again, outcomes[120:])
+    assert [e.episode for e in again.events] == [200]
 
 
 def test_guard_config_is_checked():

@@ -34,6 +34,11 @@ episode, before that episode's update:
    fall the stretch's earlier, better episodes dilute (record 17/40, then 16/40 and 8/40: the
    stretch 24/80 is p = 0.12, the last window p = 0.026). (`"stretch"`: the stretch only, the
    second rule; `"window"`: the last window only, the first.)
+   With `trend`, the default (the fourth rule), a one-sided Cochran-Armitage test for a
+   falling rate over the record's block and the blocks judged since joins them, once two
+   blocks follow the record: a slow decline of a few points a block, which neither of the
+   other tests resolves (record 14/40, then 11, 11, 9, 7: the last block p = 0.063, the
+   stretch p = 0.107, the trend p = 0.034). (`trend = False`: the third rule.)
 5. After `max_swaps` swaps in a row with no promotion between them the guard also stops
    fine-tuning ("freeze"; episodes still join the buffer): the champion acts from then on. The
    default, 1, freezes at the first swap: with the pretrained weights as the first champion,
@@ -41,16 +46,18 @@ episode, before that episode's update:
 
 Why this form: a swap is a claim that the policy got worse, so it needs evidence against the
 noise of a few dozen episodes' success rate (Fisher's test is exact for small counts). What it
-cannot see: drops smaller than the test resolves (a record of 24/30 swaps for 17/30, not 18/30, at
-alpha 0.05 after one window; the stretch narrows this as it grows) and a slow decline of a
-few points. Because the record is the best window so far, a swap also happens by chance on a
-plateau (the champion is then as good as the current policy, so it costs progress, not
-success; testing two statistics swaps a little more often on a plateau than one, and
-promoting only a significant gain a little less). benchmarks/guard_rule.py measures both on
-simulated outcomes; the defaults (window 40, alpha 0.05, freeze at the first swap, blocks, both
-tests, promoting a significant gain) were chosen there (results/diagnostics/guard; on the
-validation stream of recorded gaze, scripts/validate_guard_rule.py, three people do not separate
-the second and third rules).
+cannot see: drops smaller than the test resolves (a record of 24/30 swaps for 17/30, not 18/30,
+at alpha 0.05 after one window; the stretch narrows this as it grows) and a decline of a few
+points spread over too few blocks for the trend test. Because the record is the best window so
+far, a swap also happens by chance on a plateau (the champion is then as good as the current
+policy, so it costs progress, not success; testing two statistics swaps a little more often on
+a plateau than one, and promoting only a significant gain a little less).
+benchmarks/guard_rule.py measures both on simulated outcomes; the defaults (window 40, alpha
+0.05, freeze at the first swap, blocks, both tests, promoting a significant gain, the trend
+test) were chosen there (results/diagnostics/guard; on the validation stream of recorded gaze,
+scripts/validate_guard_rule.py, three people do not separate the second and third rules; the
+fourth differs from the third on one of them, P4, whose slow decline it swaps back at episode
+200).
 """
 
 from __future__ import annotations
@@ -88,6 +95,12 @@ class GuardConfig:
     each run of `window` episodes is judged once and the window is then emptied (the stretch
     goes on), so every promoted record is one block's count, not a maximum over many."""
 
+    trend: bool = True
+    """Also test for a falling trend over the blocks judged since the last promotion or swap,
+    the record's block first (`trend_one_sided_p`; with `windows = "blocks"` only, once two
+    blocks follow the record); its p joins rule 4's minimum (the fourth rule; False: the
+    third)."""
+
     def __post_init__(self) -> None:
         if self.window < 2:
             raise ValueError(f"guard window must be >= 2 episodes, got {self.window}")
@@ -120,6 +133,21 @@ def fisher_one_sided_p(k_now: int, n_now: int, k_ref: int, n_ref: int) -> float:
         sum(math.comb(succ, x) * math.comb(total - succ, n_now - x) for x in range(lo, k_now + 1))
         / denom
     )
+
+
+def trend_one_sided_p(successes: list[int], n: int) -> float:
+    """Cochran-Armitage test for a trend in proportions over equally sized blocks (n episodes
+    each, scores 0, 1, 2, ... in order), one-sided for a *falling* rate: the normal
+    approximation's P(Z <= z). 1.0 when every block has the same pooled rate of 0 or 1."""
+    k = len(successes)
+    p = sum(successes) / (n * k)
+    mean_t = (k - 1) / 2.0
+    stat = sum((t - mean_t) * s for t, s in enumerate(successes))
+    var = p * (1.0 - p) * n * sum((t - mean_t) ** 2 for t in range(k))
+    if var <= 0.0:
+        return 1.0
+    z = stat / math.sqrt(var)
+    return 0.5 * (1.0 + math.erf(z / math.sqrt(2.0)))
 
 
 @dataclass
@@ -161,6 +189,8 @@ class PolicyGuard:
     stretch_successes: int = 0
     stretch_episodes: int = 0
     """Successes / episodes since the last promotion or swap (after the first record)."""
+    blocks: list[int] = field(default_factory=list)
+    """Successes of each block judged since the last promotion or swap (for `cfg.trend`)."""
     seen: int = 0
     promotions: int = 0
     swaps: int = 0
@@ -209,6 +239,7 @@ class PolicyGuard:
             self.promotions += 1
             self.consecutive_swaps = 0
             self.stretch_successes = self.stretch_episodes = 0
+            self.blocks = []
             self.window.clear()
             return None
         # rule 4: the last window, the stretch (the last window while no longer), or both
@@ -219,6 +250,12 @@ class PolicyGuard:
         p, k_test, n_test = min(
             (fisher_one_sided_p(k, m, self.champion_successes, n), k, m) for k, m in tests
         )
+        if self.cfg.trend and self.cfg.windows == "blocks":
+            self.blocks.append(k_now)
+            if len(self.blocks) >= 2:  # the record's block, then these
+                p_trend = trend_one_sided_p([self.champion_successes, *self.blocks], n)
+                if p_trend < p:
+                    p, k_test, n_test = p_trend, sum(self.blocks), n * len(self.blocks)
         if p >= self.cfg.alpha:
             if self.cfg.windows == "blocks":
                 self.window.clear()  # this block is judged; the next one starts empty
@@ -240,6 +277,7 @@ class PolicyGuard:
         )
         self.window.clear()
         self.stretch_successes = self.stretch_episodes = 0
+        self.blocks = []
         self.events.append(event)
         return event
 
@@ -253,6 +291,7 @@ class PolicyGuard:
             "window": [bool(x) for x in self.window],
             "stretch_successes": self.stretch_successes,
             "stretch_episodes": self.stretch_episodes,
+            "blocks": list(self.blocks),
             "seen": self.seen,
             "promotions": self.promotions,
             "swaps": self.swaps,
@@ -263,8 +302,10 @@ class PolicyGuard:
 
     @classmethod
     def from_state_dict(cls, sd: dict[str, Any]) -> PolicyGuard:
-        # saved before `windows` existed: those guards judged sliding windows
-        g = cls(GuardConfig(**{"windows": "sliding", **sd["cfg"]}))
+        # saved before `windows` existed: those guards judged sliding windows; before `trend`:
+        # they tested no trend
+        old = {"windows": "sliding"} if "windows" not in sd["cfg"] else {"trend": False}
+        g = cls(GuardConfig(**{**old, **sd["cfg"]}))
         for k in (
             "champion",
             "champion_successes",
@@ -280,6 +321,7 @@ class PolicyGuard:
         # saved before the stretch existed: it starts empty (the last window is tested)
         g.stretch_successes = int(sd.get("stretch_successes", 0))
         g.stretch_episodes = int(sd.get("stretch_episodes", 0))
+        g.blocks = [int(x) for x in sd.get("blocks", [])]  # saved before the trend test: none
         g.events = [GuardEvent(**e) for e in sd["events"]]
         return g
 
