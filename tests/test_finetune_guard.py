@@ -11,6 +11,7 @@ the flip and keep it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -328,3 +329,31 @@ def test_guard_config_is_checked():
         with pytest.raises(ValueError):
             GuardConfig(**bad)
     assert not math.isnan(fisher_one_sided_p(0, 2, 0, 2))
+
+
+def test_replaying_a_rule_on_a_finished_leave_one_out(tmp_path):
+    """scripts/replay_guard_rule.py on the committed centred leave-one-out: the third rule,
+    replayed on the recorded outcomes, reproduces the events the run logged (P4 at 80, P7 at
+    160, nobody else), and the fourth freezes P5 at episode 200, so P5 ends on the pretrained
+    weights, whose scores the run measured."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "replay_guard_rule", root / "scripts" / "replay_guard_rule.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "replay"
+    loo = root / "results" / "recorded_loo_cpu_centered"
+    assert mod.main(["--loo", str(loo), "--out", str(out)]) == 0
+    rows = {r["person"]: r for r in json.loads(out.with_suffix(".json").read_text())["rows"]}
+    ran = {k: (r["ran_first_event"] or {}).get("episode") for k, r in rows.items()}
+    assert ran == {0: None, 1: None, 2: None, 3: None, 4: 80, 5: None, 6: None, 7: 160}
+    p5 = rows[5]
+    assert p5["rule_first_event"]["episode"] == 200 and p5["rule_first_event"]["kind"] == "freeze"
+    for s in ("fine-tuned on", "other"):
+        assert p5[s]["rule_finetuned"] == p5[s]["pretrained"]
+        assert p5[s]["how"] == "frozen on the pretrained weights"
+    assert all(rows[k]["fine-tuned on"]["how"] == "as recorded" for k in rows if k != 5)
