@@ -288,16 +288,15 @@ class StudyRecords:
         directional block of that connection) cannot be centred and is left out, with a
         warning, rather than block the participant."""
         linked = [e for e in episodes if e.meta.get("calibration_id") is not None]
-        if len(linked) < len(episodes):
+        unlinked = [
+            e.meta.get("episode_id") for e in episodes if e.meta.get("calibration_id") is None
+        ]
+        if unlinked:
             log.warning(
                 "%d stored episode(s) carry no calibration_id and are left out of a centred "
                 "policy's fine-tuning buffer (episode ids %s)",
-                len(episodes) - len(linked),
-                [
-                    e.meta.get("episode_id")
-                    for e in episodes
-                    if e.meta.get("calibration_id") is None
-                ][:5],
+                len(unlinked),
+                unlinked[:5],
             )
         if not linked:
             return []
