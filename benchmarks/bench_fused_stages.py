@@ -4,10 +4,11 @@
 
 On this shared host two processes running the same code differ by up to ~25 % in speed, which
 hides a stage's change when bench_train.py runs once per tree. Here each stage of
-interface/orbit/pretrain.py that has a compiled path (IQL values, the joint pi + e_eta steps,
-pi on the cached e_eta) runs `--rounds` times with `fused=False` and `fused=True` in turn, on the
-paper's navigation data and network sizes, and the ratio is of the medians. Prints one JSON
-object (and writes it to --out).
+interface/orbit/pretrain.py that has a compiled path (e_phi + d_psi, IQL values, the joint
+pi + e_eta steps, pi on the cached e_eta) runs `--rounds` times with `fused=False` and
+`fused=True` in turn, on the paper's navigation data and network sizes, and the ratio is of the
+medians. `--stages encoder,values` runs some of them only. Prints one JSON object (and writes
+it to --out).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument(
+        "--stages", type=lambda s: s.split(","), default=None, help="comma list; default all"
+    )
     args = ap.parse_args()
     from interface.threads import limit_threads
 
@@ -47,9 +51,14 @@ def main() -> None:
     log = P.JsonlLogger(None)
     cond = P.ValueConditioning("full", torch.randn(tt.n, cfg.latent_dim), tt.lengths)
     weights = torch.rand(tt.n_steps, generator=gen) * 3
-    steps = {"values": 1000, "policy_joint": 200, "policy_cached": 2000}
+    steps = {"encoder": 200, "values": 1000, "policy_joint": 200, "policy_cached": 2000}
 
     def run(stage: str, fused: bool, n: int) -> float:
+        if stage == "encoder":
+            c = dataclasses.replace(cfg, encoder_steps=n)
+            t0 = time.perf_counter()
+            P.train_trajectory_encoder(agent, tt, c, gen, log, False, fused=fused)
+            return n / (time.perf_counter() - t0)
         if stage == "values":
             t0 = time.perf_counter()
             P.train_values(agent, tt, cond, cfg, gen, log, n, False, fused=fused)
@@ -63,13 +72,16 @@ def main() -> None:
 
     result: dict = {
         "command": "python benchmarks/bench_fused_stages.py "
-        f"--rounds {args.rounds} --threads {args.threads}",
+        f"--rounds {args.rounds} --threads {args.threads}"
+        + (f" --stages {','.join(args.stages)}" if args.stages else ""),
         "threads": args.threads,
         "load_average_1_5_15_before": [round(x, 2) for x in os.getloadavg()],
         "steps_per_round": steps,
         "steps_per_s": {},
     }
     for stage, n in steps.items():
+        if args.stages and stage not in args.stages:
+            continue
         for fused in (False, True):
             run(stage, fused, 5)  # compile / warm up
         rates: dict[str, list[float]] = {"torch": [], "fused": []}

@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 from interface.dataset import TrajectoryDataset
-from interface.orbit import iql_kernel
+from interface.orbit import encoder_kernel, iql_kernel
 from interface.orbit import losses as L
 from interface.orbit.agent import OrbitAgent, uses_history_encoder
 from interface.orbit.config import OrbitConfig
@@ -114,13 +114,31 @@ def train_trajectory_encoder(
     gen: torch.Generator,
     log: JsonlLogger,
     progress: bool = True,
+    fused: bool | None = None,
 ) -> None:
+    """Stage 1: e_phi and d_psi on RPE (+ NDA) + beta1 VIB, cosine learning rate.
+
+    fused: run each step as one compiled call (interface/orbit/encoder_kernel.py: the same
+    loss, gradients, Adam and random draws, so the same run for a seed up to float32 rounding)
+    instead of torch autograd. None: fused where encoder_kernel.supports the configuration."""
+    if fused is None:
+        fused = encoder_kernel.supports(cfg, data)
+    agent.train()
+    if fused:
+        step_fn = encoder_kernel.FusedEncoderStep(agent.traj_encoder, agent.decoder, data, cfg)
+        lr_at = cosine(cfg.encoder_steps)
+        for step in tqdm(
+            range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
+        ):
+            logs = step_fn(gen, cfg.lr * lr_at(step))  # LambdaLR's lr at this step
+            if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+                log.log("encoder", step, **logs)
+        return
     params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(cfg.encoder_steps))
     if cfg.use_discriminator:
         d_opt = torch.optim.Adam(agent.discriminator.parameters(), lr=cfg.lr, fused=True)
-    agent.train()
     for step in tqdm(
         range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
     ):
