@@ -108,6 +108,9 @@ def main() -> None:
                 str(args.out),
             ]
         ),
+        "commit": subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+        ).stdout.strip(),
         "scale": args.scale,
         "threads": args.threads,
         "cpu_count": os.cpu_count(),
