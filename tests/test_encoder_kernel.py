@@ -90,3 +90,23 @@ def test_kernel_refuses_what_it_does_not_compute(nav_data):
     for over in (dict(traj_dropout=0.1), dict(rpe_pairs_per_step=0), dict(traj_gru_hidden=256)):
         assert not EK.supports(make_config("nav", "orbit", "paper", **over), tt), over
     assert not EK.supports(nav, copy.copy(tt).to("meta"))
+
+
+def test_gru_halves_on_two_threads_give_the_same_step(nav_data):
+    """With 2+ threads the GRU's sequences run in two halves at once; each half's rows are its
+    own, so the step is the same as running the whole batch in one thread."""
+    cfg = make_config("nav", "orbit", "tiny", encoder_steps=12)
+    tt = TrajectoryTensors.from_dataset(nav_data, cfg)
+    agents = []
+    for threads in (1, 2):
+        torch.manual_seed(0)
+        agent = OrbitAgent(cfg)
+        step = EK.FusedEncoderStep(agent.traj_encoder, agent.decoder, tt, cfg, threads=threads)
+        assert (step.pool is None) == (threads == 1)
+        gen = torch.Generator().manual_seed(3)
+        logs = [step(gen, 1e-3) for _ in range(cfg.encoder_steps)]
+        agents.append((agent, logs))
+    (a, logs_a), (b, logs_b) = agents
+    assert logs_a == logs_b
+    for pa, pb in zip(a.traj_encoder.parameters(), b.traj_encoder.parameters(), strict=True):
+        assert torch.equal(pa, pb)

@@ -24,14 +24,23 @@ a seed the two paths compute the same step up to float32 rounding (tests/test_en
 checks losses and weights over several steps). Decoder pairs are formed only where their
 weight is non-zero (torch evaluates the padding and weights it by 0).
 
+With two or more threads the GRU's sequences run in two halves at once, on the calling thread
+and one worker (the loops hold no GIL, and each half writes only its own rows), and so do the
+recurrent and the input-side weight gradients; BLAS is held to one thread meanwhile
+(`FusedEncoderStep.blas_limit`). The result is the same as in one thread.
+
 Parameters are numpy views of the torch tensors, so the modules hold the trained weights when
 the stage ends.
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
+
 import numba
 import numpy as np
+import threadpoolctl
 import torch
 
 from interface.orbit import gru_kernels
@@ -141,49 +150,13 @@ def _pairs(idx, lens, start, lab, neg_t, neg_start, neg_n, rank_neg, perm, rank_
 
 
 @_jit
-def encoder_step(
-    idx,
-    states,
-    commands,
-    labels,
-    next_states,
-    lengths,
-    neg_t,
-    neg_start,
-    neg_n,
-    eps,
-    rank_neg,
-    perm,
-    rank_nda,
-    use_nda,
-    ws,
-    bs,
-    w_m,
-    w_v,
-    b_m,
-    b_v,
-    step,
-    lr,
-    hyper,
-):
-    """One stage-1 step on trajectories idx, in place on every parameter and moment.
-
-    Data (numpy views of TrajectoryTensors): states/next_states (N, T, sd), commands (N, T, cd),
-    labels (N, T), lengths (N,); neg_t, neg_start, neg_n: every trajectory's failure steps
-    (label <= 0.5) listed one trajectory after another, where each starts and how many.
-    Draws: eps (B, T_b, k), rank_neg (R, K) uniforms for the negatives' rows, perm (B,) the
-    derangement, rank_nda (R', K) for NDA's rows. ws: (W_e, W_ih, W_hh, W_head, W_1, W_2, W_3)
-    in nn.Linear/nn.GRU layout, bs the biases alike; *_m, *_v Adam's moments alike. step: Adam's
-    step number after this one (1-based). hyper: float32 [adam beta1, adam beta2, adam eps,
-    beta1 (VIB), MIN_STD, c_pos, c_neg, c_nda, c_nda_pos].
-    -> (loss, pos, neg, nda, nda_pos, vib)."""
-    ab1, ab2, aeps, beta1, min_std = hyper[0], hyper[1], hyper[2], hyper[3], hyper[4]
-    W_e, W_ih, W_hh, W_h, W_1, W_2, W_3 = ws[0], ws[1], ws[2], ws[3], ws[4], ws[5], ws[6]
-    b_e, b_ih, b_hh, b_h, b_1, b_2, b_3 = bs[0], bs[1], bs[2], bs[3], bs[4], bs[5], bs[6]
+def _forward_to_gru(idx, states, commands, labels, next_states, lengths, eps, ws, bs):
+    """Pack the batch's real steps (sequence b is rows start[b] .. start[b] + lens[b] - 1) and
+    run e_phi up to the GRU's input gates. -> lens, start, order, x [s, x], xg [relu(e), r],
+    s', labels, eps per row, gi = W_ih xg + b_ih."""
+    W_e, W_ih, b_e, b_ih = ws[0], ws[1], bs[0], bs[1]
     B, sd, cd, k = idx.shape[0], states.shape[2], commands.shape[2], eps.shape[2]
-    E, H, K = W_e.shape[0], W_hh.shape[1], rank_neg.shape[1]
-
-    # pack the batch's real steps: sequence b is rows start[b] .. start[b] + lens[b] - 1
+    E = W_e.shape[0]
     lens = np.empty(B, np.int64)
     start = np.empty(B, np.int64)
     N = 0
@@ -192,7 +165,7 @@ def encoder_step(
         start[b] = N
         N += lens[b]
     x = np.empty((N, sd + cd), _F)
-    xg = np.empty((N, E + 1), _F)  # GRU input [e, r]
+    xg = np.empty((N, E + 1), _F)
     sn = np.empty((N, sd), _F)
     lab = np.empty(N, _F)
     ep = np.empty((N, k), _F)
@@ -206,8 +179,6 @@ def encoder_step(
             xg[row, E] = labels[idx[b], t]
             ep[row] = eps[b, t]
     order = np.argsort(-lens, kind="mergesort")  # longest first, stable (as networks.py)
-
-    # e_phi forward
     e = np.dot(x, W_e.T)
     _add_bias(e, b_e)
     for i in range(N):
@@ -215,9 +186,38 @@ def encoder_step(
             xg[i, j] = max(e[i, j], _F(0.0))
     gi = np.dot(xg, W_ih.T)
     _add_bias(gi, b_ih)
-    out, rz, nn_, ghn = gru_kernels.gru_forward(
-        gi, np.ascontiguousarray(W_hh.T), b_hh, order, lens, start
-    )
+    return lens, start, order, x, xg, sn, lab, ep, gi
+
+
+@_jit
+def _loss_and_head_grads(
+    idx,
+    lens,
+    start,
+    sn,
+    lab,
+    ep,
+    out,
+    neg_t,
+    neg_start,
+    neg_n,
+    rank_neg,
+    perm,
+    rank_nda,
+    use_nda,
+    ws,
+    bs,
+    gw,
+    gb,
+    hyper,
+):
+    """From the GRU's outputs: the head, the sample z, the VIB, d_psi over the pairs and the
+    loss; the gradients of d_psi and the head into gw[3:], gb[3:]. -> the loss, its terms
+    (pos, neg, nda, nda_pos, vib) and d loss / d GRU output."""
+    beta1, min_std = hyper[3], hyper[4]
+    W_h, W_1, W_2, W_3 = ws[3], ws[4], ws[5], ws[6]
+    b_h, b_1, b_2, b_3 = bs[3], bs[4], bs[5], bs[6]
+    N, k, K = out.shape[0], ep.shape[1], rank_neg.shape[1]
     head = np.dot(out, W_h.T)
     _add_bias(head, b_h)
     mu = np.ascontiguousarray(head[:, :k])
@@ -276,24 +276,6 @@ def encoder_step(
     loss = rpe + beta1 * vib
 
     # backward: d_psi
-    gw = (
-        np.empty_like(W_e),
-        np.empty_like(W_ih),
-        np.empty_like(W_hh),
-        np.empty_like(W_h),
-        np.empty_like(W_1),
-        np.empty_like(W_2),
-        np.empty_like(W_3),
-    )
-    gb = (
-        np.empty_like(b_e),
-        np.empty_like(b_ih),
-        np.empty_like(b_hh),
-        np.empty_like(b_h),
-        np.empty_like(b_1),
-        np.empty_like(b_2),
-        np.empty_like(b_3),
-    )
     Mb = M  # the pairs with a gradient: NDA-positive pairs come last, and "thirds" drops them
     if coef[3] == 0:
         while Mb > 0 and term[Mb - 1] == 3:
@@ -335,13 +317,15 @@ def encoder_step(
     gw[3][:] = np.dot(dhead.T, out)
     _col_sum(dhead, gb[3])
     dout = np.dot(dhead, W_h)
+    return loss, terms[0], terms[1], terms[2], terms[3], vib, dout
 
-    # backward: the GRU and the embedding
-    d_gh, d_gi = gru_kernels.gru_backward(dout, out, rz, nn_, ghn, W_hh, order, lens, start)
-    gw[1][:] = np.dot(d_gi.T, xg)
-    _col_sum(d_gi, gb[1])
+
+@_jit
+def _recurrent_grads(lens, start, out, d_gh, gw, gb):
+    """W_hh's and b_hh's gradients into gw[2], gb[2] (h_{t-1} is 0 at each sequence's start)."""
+    N, H = out.shape
     h_prev = np.empty((N, H), _F)
-    for b in range(B):
+    for b in range(lens.shape[0]):
         for t in range(lens[b]):
             row = start[b] + t
             if t == 0:
@@ -350,7 +334,15 @@ def encoder_step(
                 h_prev[row] = out[row - 1]
     gw[2][:] = np.dot(d_gh.T, h_prev)
     _col_sum(d_gh, gb[2])
-    dxg = np.dot(d_gi, np.ascontiguousarray(W_ih[:, :E]))
+
+
+@_jit
+def _input_grads(x, xg, d_gi, ws, gw, gb):
+    """W_ih's, b_ih's and the embedding's gradients into gw[0:2], gb[0:2]."""
+    N, E = x.shape[0], ws[0].shape[0]
+    gw[1][:] = np.dot(d_gi.T, xg)
+    _col_sum(d_gi, gb[1])
+    dxg = np.dot(d_gi, np.ascontiguousarray(ws[1][:, :E]))
     for i in range(N):
         for j in range(E):
             if xg[i, j] <= 0:
@@ -358,22 +350,136 @@ def encoder_step(
     gw[0][:] = np.dot(dxg.T, x)
     _col_sum(dxg, gb[0])
 
-    # Adam (one step counter over e_phi and d_psi, as the one torch optimiser)
+
+@_jit
+def _adam_all(ws, bs, gw, gb, w_m, w_v, b_m, b_v, step, lr, hyper):
+    """Adam over e_phi and d_psi (one step counter, as the one torch optimiser)."""
+    ab1, ab2, aeps = hyper[0], hyper[1], hyper[2]
     bc1 = _F(1.0) - ab1**step
     bc2_sqrt = np.sqrt(_F(1.0) - ab2**step)
     for j in range(7):
         _adam_(ws[j], gw[j], w_m[j], w_v[j], lr, ab1, ab2, aeps, bc1, bc2_sqrt)
         _adam_(bs[j], gb[j], b_m[j], b_v[j], lr, ab1, ab2, aeps, bc1, bc2_sqrt)
-    return loss, terms[0], terms[1], terms[2], terms[3], vib
+
+
+def _over_halves(pool, halves, fn, args, at) -> None:
+    """fn(*args) with args[at] set to each set of sequences in `halves`, all but the first on
+    the pool, at the same time as the first."""
+
+    def call(h):
+        return fn(*args[:at], h, *args[at + 1 :])
+
+    later = [pool.submit(call, h) for h in halves[1:]]
+    call(halves[0])
+    for f in later:
+        f.result()
+
+
+def encoder_step(
+    idx,
+    states,
+    commands,
+    labels,
+    next_states,
+    lengths,
+    neg_t,
+    neg_start,
+    neg_n,
+    eps,
+    rank_neg,
+    perm,
+    rank_nda,
+    use_nda,
+    ws,
+    bs,
+    gw,
+    gb,
+    w_m,
+    w_v,
+    b_m,
+    b_v,
+    step,
+    lr,
+    hyper,
+    pool=None,
+):
+    """One stage-1 step on trajectories idx, in place on every parameter and moment.
+
+    Data (numpy views of TrajectoryTensors): states/next_states (N, T, sd), commands (N, T, cd),
+    labels (N, T), lengths (N,); neg_t, neg_start, neg_n: every trajectory's failure steps
+    (label <= 0.5) listed one trajectory after another, where each starts and how many.
+    Draws: eps (B, T_b, k), rank_neg (R, K) uniforms for the negatives' rows, perm (B,) the
+    derangement, rank_nda (R', K) for NDA's rows. ws: (W_e, W_ih, W_hh, W_head, W_1, W_2, W_3)
+    in nn.Linear/nn.GRU layout, bs the biases alike; gw, gb: arrays alike for the gradients;
+    *_m, *_v Adam's moments alike. step: Adam's step number after this one (1-based). hyper:
+    float32 [adam beta1, adam beta2, adam eps, beta1 (VIB), MIN_STD, c_pos, c_neg, c_nda,
+    c_nda_pos]. pool: a one-worker ThreadPoolExecutor, to run the GRU's sequences in two halves
+    at once (the GRU is ~40 % of a navigation step and its loops hold no GIL); None: in turn.
+    -> (loss, pos, neg, nda, nda_pos, vib)."""
+    lens, start, order, x, xg, sn, lab, ep, gi = _forward_to_gru(
+        idx, states, commands, labels, next_states, lengths, eps, ws, bs
+    )
+    N, H = gi.shape[0], ws[2].shape[1]
+    w_hh, b_hh = ws[2], bs[2]
+    out = np.empty((N, H), _F)
+    rz, n_, ghn = np.empty((N, 2 * H), _F), np.empty((N, H), _F), np.empty((N, H), _F)
+    # halves alternate along the longest-first order, so each has about half of the steps
+    halves = (order[0::2].copy(), order[1::2].copy()) if pool is not None else (order,)
+    f_args = (gi, np.ascontiguousarray(w_hh.T), b_hh, None, lens, start, out, rz, n_, ghn)
+    _over_halves(pool, halves, gru_kernels.gru_forward_into, f_args, 3)
+    *result, dout = _loss_and_head_grads(
+        idx,
+        lens,
+        start,
+        sn,
+        lab,
+        ep,
+        out,
+        neg_t,
+        neg_start,
+        neg_n,
+        rank_neg,
+        perm,
+        rank_nda,
+        use_nda,
+        ws,
+        bs,
+        gw,
+        gb,
+        hyper,
+    )
+    d_gh, d_gi = np.empty((N, 3 * H), _F), np.empty((N, 3 * H), _F)
+    b_args = (dout, out, rz, n_, ghn, w_hh, None, lens, start, d_gh, d_gi)
+    _over_halves(pool, halves, gru_kernels.gru_backward_into, b_args, 6)
+    # the recurrent and the input-side weight gradients are independent: both at once
+    later = pool.submit(_recurrent_grads, lens, start, out, d_gh, gw, gb) if pool else None
+    if later is None:
+        _recurrent_grads(lens, start, out, d_gh, gw, gb)
+    _input_grads(x, xg, d_gi, ws, gw, gb)
+    if later is not None:
+        later.result()
+    _adam_all(ws, bs, gw, gb, w_m, w_v, b_m, b_v, step, lr, hyper)
+    return tuple(result)
 
 
 class FusedEncoderStep:
     """`encoder_step` bound to e_phi, d_psi and a dataset, with a fresh Adam's state.
 
     Each call draws from `gen` what `pretrain.encoder_loss` draws, in the same order, so the
-    fused and the torch stage 1 are the same run for a seed (up to float32 rounding)."""
+    fused and the torch stage 1 are the same run for a seed (up to float32 rounding).
+    threads: 2 or more runs the GRU's two halves of sequences at once (default: torch's thread
+    count, which `--threads` sets)."""
 
-    def __init__(self, traj_encoder, decoder, data, cfg, adam_betas=(0.9, 0.999), adam_eps=1e-8):
+    def __init__(
+        self,
+        traj_encoder,
+        decoder,
+        data,
+        cfg,
+        adam_betas=(0.9, 0.999),
+        adam_eps=1e-8,
+        threads: int | None = None,
+    ):
         from interface.orbit.networks import MIN_STD
 
         gru = traj_encoder.gru
@@ -386,6 +492,8 @@ class FusedEncoderStep:
         biases += [traj_encoder.head.bias] + [m.bias for m in dec]
         self.ws = tuple(_np(p) for p in weights)
         self.bs = tuple(_np(p) for p in biases)
+        self.gw = tuple(np.empty_like(w) for w in self.ws)
+        self.gb = tuple(np.empty_like(b) for b in self.bs)
         self.w_m = tuple(np.zeros_like(w) for w in self.ws)
         self.w_v = tuple(np.zeros_like(w) for w in self.ws)
         self.b_m = tuple(np.zeros_like(b) for b in self.bs)
@@ -414,6 +522,17 @@ class FusedEncoderStep:
         c = RPE_COEFS[cfg.rpe_weighting]
         self.hyper = np.array([adam_betas[0], adam_betas[1], adam_eps, cfg.beta1, MIN_STD, *c], _F)
         self.n = data.n
+        # with 2+ threads, the GRU's sequences run in two halves at once (encoder_step)
+        self.pool = ThreadPoolExecutor(1) if (threads or torch.get_num_threads()) > 1 else None
+
+    def blas_limit(self):
+        """A context to run the stage in: with the GRU's halves on two threads, BLAS on one.
+        OpenBLAS's idle workers spin for a while after each call and took the core the second
+        half needed (a step measured 10.5 ms so, 9.3 ms with BLAS on one thread, 10.3 ms with
+        neither: /tmp A/B in one process; the matmuls here are too small to gain from two)."""
+        if self.pool is None:
+            return nullcontext()
+        return threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
     def draws(self, gen: torch.Generator) -> tuple:
         """The step's random numbers, from gen in the torch path's order."""
@@ -447,6 +566,8 @@ class FusedEncoderStep:
             self.use_nda,
             self.ws,
             self.bs,
+            self.gw,
+            self.gb,
             self.w_m,
             self.w_v,
             self.b_m,
@@ -454,6 +575,7 @@ class FusedEncoderStep:
             self.steps,
             _F(lr),
             self.hyper,
+            self.pool,
         )
         logs = {"loss": loss, "rpe_pos": pos, "rpe_neg": neg}
         if self.use_nda:

@@ -119,11 +119,21 @@ def gru_forward(gi, w_hh_t, b_hh, order, lengths, start):
     """-> out (N,H) hidden states, and what the backward needs: rz (N,2H) gate values r|z,
     n (N,H), ghn (N,H) = W_hn h + b_hn."""
     N, H3 = gi.shape
-    B, H = order.shape[0], H3 // 3
+    H = H3 // 3
     out = np.zeros((N, H), _F)
     rz_s = np.zeros((N, 2 * H), _F)
     n_s = np.zeros((N, H), _F)
     ghn_s = np.zeros((N, H), _F)
+    gru_forward_into(gi, w_hh_t, b_hh, order, lengths, start, out, rz_s, n_s, ghn_s)
+    return out, rz_s, n_s, ghn_s
+
+
+@_jit
+def gru_forward_into(gi, w_hh_t, b_hh, order, lengths, start, out, rz_s, n_s, ghn_s):
+    """gru_forward writing the rows of the sequences in `order` only, into given arrays: two
+    threads can run disjoint sets of sequences into the same arrays (the loops hold no GIL)."""
+    H3 = gi.shape[1]
+    B, H = order.shape[0], H3 // 3
     h = np.zeros((B, H), _F)  # row i is sequence order[i]
     gh = np.zeros((B, H3), _F)
     for t in range(lengths[order[0]] if B else 0):
@@ -142,16 +152,23 @@ def gru_forward(gi, w_hh_t, b_hh, order, lengths, start):
                 ob[j] = hi[j]
                 nb[j] = n
                 gb[j] = ghn
-    return out, rz_s, n_s, ghn_s
 
 
 @_jit
 def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start):
     """BPTT. -> d_gh (N,3H) gradient wrt W_hh h_{t-1} + b_hh, d_gi (N,3H) wrt W_ih x_t + b_ih."""
     N, H = grad_out.shape
-    B = order.shape[0]
     d_gh = np.zeros((N, 3 * H), _F)
     d_gi = np.zeros((N, 3 * H), _F)
+    gru_backward_into(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start, d_gh, d_gi)
+    return d_gh, d_gi
+
+
+@_jit
+def gru_backward_into(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start, d_gh, d_gi):
+    """gru_backward for the sequences in `order` only, into given arrays (as gru_forward_into)."""
+    H = grad_out.shape[1]
+    B = order.shape[0]
     dh = np.zeros((B, H), _F)  # dL/dh_t carried back, row i is sequence order[i]
     dgh_now = np.zeros((B, 3 * H), _F)  # step t's d_gh rows, in `order`, for one matmul
     h0 = np.zeros(H, _F)
@@ -176,4 +193,3 @@ def gru_backward(grad_out, out, rz_s, n_s, ghn_s, w_hh, order, lengths, start):
             for j in range(2 * H):  # r and z: W_ih x and W_hh h enter the same pre-activation
                 dgi_row[j] = dgh_i[j]
         _mm_rows(dgh_now, w_hh, dh, na, True)
-    return d_gh, d_gi
