@@ -106,6 +106,8 @@ def test_gru_halves_on_two_threads_give_the_same_step(nav_data):
         gen = torch.Generator().manual_seed(3)
         logs = [step(gen, 1e-3) for _ in range(cfg.encoder_steps)]
         agents.append((agent, logs))
+        step.close()
+        assert step.pool is None
     (a, logs_a), (b, logs_b) = agents
     assert logs_a == logs_b
     for pa, pb in zip(a.traj_encoder.parameters(), b.traj_encoder.parameters(), strict=True):

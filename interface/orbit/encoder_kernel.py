@@ -534,6 +534,12 @@ class FusedEncoderStep:
             return nullcontext()
         return threadpoolctl.threadpool_limits(limits=1, user_api="blas")
 
+    def close(self) -> None:
+        """Stop the GRU's worker thread (if any); the step is not to be called after."""
+        if self.pool is not None:
+            self.pool.shutdown()
+            self.pool = None
+
     def draws(self, gen: torch.Generator) -> tuple:
         """The step's random numbers, from gen in the torch path's order."""
         idx = torch.randint(0, self.n, (self.batch,), generator=gen).numpy()

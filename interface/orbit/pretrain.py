@@ -127,13 +127,19 @@ def train_trajectory_encoder(
     if fused:
         step_fn = encoder_kernel.FusedEncoderStep(agent.traj_encoder, agent.decoder, data, cfg)
         lr_at = cosine(cfg.encoder_steps)
-        with step_fn.blas_limit():
-            for step in tqdm(
-                range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
-            ):
-                logs = step_fn(gen, cfg.lr * lr_at(step))  # LambdaLR's lr at this step
-                if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
-                    log.log("encoder", step, **logs)
+        try:
+            with step_fn.blas_limit():
+                for step in tqdm(
+                    range(cfg.encoder_steps),
+                    desc="e_phi/d_psi",
+                    disable=not progress,
+                    mininterval=2,
+                ):
+                    logs = step_fn(gen, cfg.lr * lr_at(step))  # LambdaLR's lr at this step
+                    if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+                        log.log("encoder", step, **logs)
+        finally:
+            step_fn.close()
         return
     params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
