@@ -27,11 +27,13 @@ from interface.orbit.experiments import run_recorded  # noqa: E402
 from interface.orbit.guard import GuardConfig  # noqa: E402
 
 RULES: dict[str, GuardConfig] = {
+    # trend spelled out: its default became True with the fourth rule, which the first two
+    # entries are not
     "second rule (sliding windows, stretch test)": GuardConfig(
-        windows="sliding", compare="stretch", promote="at_least"
+        windows="sliding", compare="stretch", promote="at_least", trend=False
     ),
     "third rule (blocks, last window and stretch, promoting a significant gain)": GuardConfig(
-        windows="blocks", compare="both", promote="better"
+        windows="blocks", compare="both", promote="better", trend=False
     ),
     "third rule plus a falling-trend test over the blocks (candidate)": GuardConfig(
         windows="blocks", compare="both", promote="better", trend=True
