@@ -45,7 +45,8 @@ import torch
 
 from interface.orbit import gru_kernels
 from interface.orbit import losses as L
-from interface.orbit.iql_kernel import _adam_, _add_bias, _col_sum, _np
+from interface.orbit.iql_kernel import _adam_, _add_bias, _col_sum, _np, _softplus
+from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, MIN_STD
 
 _F = np.float32
 _jit = numba.njit(cache=True, fastmath=True, error_model="numpy", nogil=True)
@@ -62,15 +63,9 @@ def supports(cfg, data) -> bool:
         and cfg.traj_dropout == 0.0
         and not cfg.use_discriminator
         and cfg.rpe_pairs_per_step > 0
-        and cfg.traj_gru_hidden <= 128  # the compiled GRU's range (networks.packed_gru)
+        and cfg.traj_gru_hidden <= COMPILED_GRU_MAX_HIDDEN  # where networks uses these loops
         and cfg.rpe_weighting in RPE_COEFS
     )
-
-
-@_jit
-def _softplus(x):
-    """torch's softplus (beta 1, threshold 20)."""
-    return x if x > _F(20.0) else np.log1p(np.exp(x))
 
 
 @_jit
@@ -480,8 +475,6 @@ class FusedEncoderStep:
         adam_eps=1e-8,
         threads: int | None = None,
     ):
-        from interface.orbit.networks import MIN_STD
-
         gru = traj_encoder.gru
         dec = [m for m in decoder.net if hasattr(m, "weight")]
         if len(dec) != 3:
@@ -500,19 +493,18 @@ class FusedEncoderStep:
         self.b_v = tuple(np.zeros_like(b) for b in self.bs)
         self.steps = 0
         # every trajectory's failure steps, for the negatives' sampled t'
-        lens = data.lengths.numpy()
+        self.lengths = lens = _np(data.lengths)
         valid = np.arange(data.t_max)[None, :] < lens[:, None]
         fail = valid & (data.labels.numpy() <= 0.5)
         self.neg_n = fail.sum(1).astype(np.int64)
         self.neg_start = (np.cumsum(self.neg_n) - self.neg_n).astype(np.int64)
         self.neg_t = np.nonzero(fail)[1].astype(np.int64)
-        self.lengths = lens
         self.data = (
             _np(data.states),
             _np(data.commands),
             _np(data.labels),
             _np(data.next_states),
-            _np(data.lengths),
+            lens,
             self.neg_t,
             self.neg_start,
             self.neg_n,
@@ -528,8 +520,8 @@ class FusedEncoderStep:
     def blas_limit(self):
         """A context to run the stage in: with the GRU's halves on two threads, BLAS on one.
         OpenBLAS's idle workers spin for a while after each call and took the core the second
-        half needed (a step measured 10.5 ms so, 9.3 ms with BLAS on one thread, 10.3 ms with
-        neither: /tmp A/B in one process; the matmuls here are too small to gain from two)."""
+        half needed (in an A/B within one process a step took 10.5 ms so, 9.3 ms with BLAS on
+        one thread, 10.3 ms with neither; the matmuls here are too small to gain from two)."""
         if self.pool is None:
             return nullcontext()
         return threadpoolctl.threadpool_limits(limits=1, user_api="blas")
