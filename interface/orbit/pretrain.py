@@ -14,6 +14,7 @@ import json
 import math
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -124,52 +125,53 @@ def train_trajectory_encoder(
     if fused is None:
         fused = encoder_kernel.supports(cfg, data)
     agent.train()
+    fused_step = None
     if fused:
-        step_fn = encoder_kernel.FusedEncoderStep(agent.traj_encoder, agent.decoder, data, cfg)
+        fused_step = encoder_kernel.FusedEncoderStep(agent.traj_encoder, agent.decoder, data, cfg)
         lr_at = cosine(cfg.encoder_steps)
-        try:
-            with step_fn.blas_limit():
-                for step in tqdm(
-                    range(cfg.encoder_steps),
-                    desc="e_phi/d_psi",
-                    disable=not progress,
-                    mininterval=2,
-                ):
-                    logs = step_fn(gen, cfg.lr * lr_at(step))  # LambdaLR's lr at this step
-                    if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
-                        log.log("encoder", step, **logs)
-        finally:
-            step_fn.close()
-        return
-    params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(cfg.encoder_steps))
-    if cfg.use_discriminator:
-        d_opt = torch.optim.Adam(agent.discriminator.parameters(), lr=cfg.lr, fused=True)
-    for step in tqdm(
-        range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
-    ):
-        batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
-        loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
-        for key in ("_mu", "_std", "_rpe", "_vib"):
-            del logs[key]
-        if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
-            succ = batch.success[:, None].expand_as(valid)[valid]
-            d_loss = cfg.discriminator_weight * L.discriminator_loss(
-                agent.discriminator(z.detach()[valid]), succ
-            )
-            d_opt.zero_grad(set_to_none=True)
-            d_loss.backward()
-            d_opt.step()
-            conf = L.encoder_confusion_loss(agent.discriminator(z[valid]), succ)
-            loss = loss + cfg.discriminator_weight * conf
-            logs.update(disc=d_loss.item(), confusion=conf.item())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
-            log.log("encoder", step, loss=loss.item(), **logs)
+
+        def step_fn(step: int) -> dict:
+            return fused_step(gen, cfg.lr * lr_at(step))  # LambdaLR's lr at this step
+    else:
+        params = list(agent.traj_encoder.parameters()) + list(agent.decoder.parameters())
+        opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine(cfg.encoder_steps))
+        if cfg.use_discriminator:
+            d_opt = torch.optim.Adam(agent.discriminator.parameters(), lr=cfg.lr, fused=True)
+
+        def step_fn(step: int) -> dict:
+            batch = data.subset(data.sample_trajectories(cfg.encoder_batch, gen))
+            loss, logs, z, valid = encoder_loss(agent, batch, cfg, gen, cfg.use_nda)
+            for key in ("_mu", "_std", "_rpe", "_vib"):
+                del logs[key]
+            if cfg.use_discriminator:  # App. C: alternate 1 discriminator step, 1 encoder step
+                succ = batch.success[:, None].expand_as(valid)[valid]
+                d_loss = cfg.discriminator_weight * L.discriminator_loss(
+                    agent.discriminator(z.detach()[valid]), succ
+                )
+                d_opt.zero_grad(set_to_none=True)
+                d_loss.backward()
+                d_opt.step()
+                conf = L.encoder_confusion_loss(agent.discriminator(z[valid]), succ)
+                loss = loss + cfg.discriminator_weight * conf
+                logs.update(disc=d_loss.item(), confusion=conf.item())
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            return {"loss": loss.detach(), **logs}
+
+    try:
+        with fused_step.blas_limit() if fused_step is not None else nullcontext():
+            for step in tqdm(
+                range(cfg.encoder_steps), desc="e_phi/d_psi", disable=not progress, mininterval=2
+            ):
+                logs = step_fn(step)
+                if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+                    log.log("encoder", step, **{k: float(v) for k, v in logs.items()})
+    finally:
+        if fused_step is not None:
+            fused_step.close()
 
 
 @torch.no_grad()
