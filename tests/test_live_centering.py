@@ -15,8 +15,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_server import AUTH, Participant, jpegs, make_client, register, tiny_protocol
+from test_server import (
+    AUTH,
+    GAZE_FOR,
+    Participant,
+    jpegs,
+    make_client,
+    register,
+    tiny_protocol,
+)
 
+from gaze import testing as frames
 from interface.centering import CenteredInterface, center_of, is_centered
 from interface.dataset import TrajectoryDataset
 from interface.orbit.agent import OrbitAgent
@@ -316,3 +325,81 @@ def test_a_centred_checkpoint_with_npz_offline_data_is_flagged_to_the_experiment
             ctx = client.app.state.ctx
             got = ctx.policy_problem(sid, ctx.records.study_protocol(sid))
             assert (got is None) if problem is None else (problem in got), got
+
+
+def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, jpegs, assets):
+    """Two sessions of a centred ORBIT phase with a fresh calibration before each, the second
+    with the head elsewhere (another centre). Each episode is linked to the calibration in
+    effect and acted on gaze minus that calibration's centre, not the earlier one's; fine-tuning
+    runs in the default worker process and leaves a centred checkpoint."""
+    _, centred_ck, episodes = assets
+    seed_calibrated_study(tmp_path / "study.db", episodes)
+    moved = {  # the same gaze targets with the head moved and turned: other features
+        d: frames.jpeg(dx=-30, dy=14, gaze=g, noise=2.0, seed=10 + i)
+        for i, (d, g) in enumerate(GAZE_FOR.items())
+    }
+    proto = tiny_protocol(
+        max_steps=10,
+        calibrate_at_start=False,
+        phases=[
+            {
+                "id": "B",
+                "interface": "orbit",
+                "episodes": 1,
+                "sessions": 2,
+                "finetune": True,
+                "survey": False,
+                "calibrate": "each_session",
+            }
+        ],
+    )
+    cal_ids, run_dir = [], tmp_path / "runs" / "study-2" / "participant-P01"
+    once_tuned = tmp_path / "once_tuned.pt"  # what drove the second episode
+    with make_client(tmp_path, centred_ck) as client:
+        p = register(client, proto)
+        with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
+            for looks in (jpegs, moved):
+                part = Participant(ws, looks)
+                assert part.until("progress")["stage"] == "calibrate"
+                cal_ids.append(part.calibrate()["calibration_id"])
+                part.frame("top")
+                ws.send_json({"type": "start"})
+                assert part.until("episode_start")["interface"] == "orbit"
+                assert part.stream_until("episode_end", lambda: "top")["status"] == "complete"
+                upd = part.stream_until("policy", lambda: "top", limit=3000, fps=15)
+                assert upd["ok"] is True, upd
+                if not once_tuned.exists():
+                    once_tuned.write_bytes((run_dir / "orbit_latest.pt").read_bytes())
+                ws.send_json({"type": "hello"})  # the page asks where it stands next
+    assert cal_ids[0] != cal_ids[1]
+    with EpisodeStore(f"sqlite:///{tmp_path / 'study.db'}") as store:
+        rec = StudyRecords(store)
+        eps = sorted(
+            (e for e in store.iter_episodes("nav") if e.meta.get("participant") == "P01"),
+            key=lambda e: e.meta["episode_id"],
+        )
+        assert [e.meta["calibration_id"] for e in eps] == cal_ids
+        centers = [rec.calibration_center(c) for c in cal_ids]
+        assert np.abs(centers[0] - centers[1]).max() > 0.1, "the second calibration moved"
+
+    def replay(ck: Path, ep, center, gen_state=None) -> tuple[list[int], torch.Tensor]:
+        """ep's actions from the policy in `ck` on its commands minus `center`, and the action
+        sampler's state after them. gen_state: the sampler's state to start from (the server's
+        interface samples on from one episode to the next)."""
+        inner = OrbitAgent.load(ck).as_interface()
+        if gen_state is not None:
+            inner.gen.set_state(gen_state)
+        iface = CenteredInterface(inner, center)
+        iface.reset(1)
+        steps = zip(ep.states, ep.commands, strict=True)
+        return [int(iface.act(s[None], x[None])[0]) for s, x in steps], inner.gen.get_state()
+
+    # the first episode ran on the pretrained policy, the second on the once-tuned one
+    first, after_first = replay(centred_ck, eps[0], centers[0])
+    assert first == eps[0].actions.tolist()
+    assert replay(centred_ck, eps[0], centers[1])[0] != first, "the other centre acts otherwise"
+    second = eps[1].actions.tolist()
+    assert replay(once_tuned, eps[1], centers[1], after_first)[0] == second
+    assert replay(once_tuned, eps[1], centers[0], after_first)[0] != second
+    tuned = OrbitAgent.load(run_dir / "orbit_latest.pt")
+    assert is_centered(tuned.cfg) and tuned.meta["finetune_updates"] == 2
