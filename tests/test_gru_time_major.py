@@ -1,11 +1,15 @@
 """The time-major packed GRU (hidden sizes above COMPILED_GRU_MAX_HIDDEN) is nn.GRU: same outputs
-and the same gradients for every input and weight, on sequences of mixed lengths."""
+and the same gradients for every input and weight, on sequences of mixed lengths. In float32 on
+a torch with MKL its step loops are compiled (interface/orbit/gru_blas.py); in float64, or
+without MKL, they are torch ops."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
+import interface.orbit.networks as networks
+from interface.orbit import gru_blas
 from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN, _TimeMajorGRU, packed_gru
 
 
@@ -44,3 +48,29 @@ def test_time_major_gru_passes_gradcheck_in_double():
     w = [p.detach().clone().requires_grad_(True) for p in gru.parameters()]
     lens = torch.tensor([4, 2])
     assert torch.autograd.gradcheck(lambda *a: _TimeMajorGRU.apply(a[0], lens, *a[1:]), (x, *w))
+
+
+@pytest.mark.skipif(not gru_blas.available(), reason="torch without MKL: the torch loop runs")
+def test_the_compiled_step_loops_match_the_torch_loop(monkeypatch):
+    """gru_blas's loops (MKL's sgemm and compiled gates) against the torch-op loop they
+    replace, at the lander's H = 512 on lander-like mixed lengths: outputs and every gradient
+    to float32 rounding."""
+    torch.manual_seed(2)
+    H, D = 512, 9
+    gru = torch.nn.GRU(D, H)
+    lens = torch.tensor([30, 7, 1, 19, 30, 2])
+    x = torch.randn(int(lens.sum()), D, requires_grad=True)
+    w = (gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0)
+    probe = torch.randn(int(lens.sum()), H)
+
+    def run() -> list[torch.Tensor]:
+        out = _TimeMajorGRU.apply(x, lens, *w)
+        return [out, *torch.autograd.grad((out * probe).sum(), [x, *w])]
+
+    assert networks._compiled_loops(x)
+    compiled = run()
+    monkeypatch.setattr(networks, "_compiled_loops", lambda t: False)
+    reference = run()
+    for got, want in zip(compiled, reference, strict=True):
+        scale = want.abs().max()
+        assert (got - want).abs().max() <= 1e-5 * scale, ((got - want).abs().max(), scale)

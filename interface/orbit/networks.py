@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from interface.orbit import gru_kernels
+from interface.orbit import gru_blas, gru_kernels
 from interface.orbit.config import OrbitConfig
 from interface.orbit.variants import variant_spec
 
@@ -131,6 +131,12 @@ class _PackedGRU(torch.autograd.Function):
         return d_gi @ w_ih, None, d_gi.t() @ x, d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
 
 
+def _compiled_loops(t: torch.Tensor) -> bool:
+    """Whether _TimeMajorGRU's step loops run compiled (interface/orbit/gru_blas.py): float32
+    on the CPU where torch links MKL."""
+    return t.dtype == torch.float32 and not t.is_cuda and gru_blas.available()
+
+
 class _TimeMajorGRU(torch.autograd.Function):
     """The same packed 1-layer GRU for large H, in torch ops: rows are reordered time-major
     (sequences sorted by length, so the sequences still running at step t are one contiguous
@@ -142,7 +148,12 @@ class _TimeMajorGRU(torch.autograd.Function):
     folded into the input gates, the forward writes each step's gates in place, and backward
     runs only dh's recurrence in the loop. Everything else in backward (the gate derivatives
     per unit dh, the input-gate gradients, the weight gradients as one matmul over every real
-    step) is vectorised over all rows before or after it."""
+    step) is vectorised over all rows before or after it.
+
+    The two step loops themselves run compiled where they can (`_compiled_loops`: one MKL
+    sgemm and one compiled pass over the gates per step, interface/orbit/gru_blas.py), and
+    otherwise in torch ops (`_forward_steps`, `_backward_steps`). They agree to float32
+    rounding (tests/test_gru_time_major.py)."""
 
     @staticmethod
     def forward(ctx, x, lengths, w_ih, w_hh, b_ih, b_hh):
@@ -162,6 +173,22 @@ class _TimeMajorGRU(torch.autograd.Function):
         out, n = x.new_empty(N, H), x.new_empty(N, H)
         gh = x.new_empty(N, 3 * H)  # W_hh h_{t-1} (+ b_hn in the n block), kept for backward
         rz = x.new_empty(N, 2 * H)  # reset and update gates, kept for backward
+        if _compiled_loops(x):
+            w = (w_hh.detach().numpy(), b_hn.detach().numpy())
+            steps = (np.asarray(active, np.int64), np.asarray(offs[:-1], np.int64))
+            gru_blas.forward(gi.numpy(), *w, *steps, out.numpy(), n.numpy(), gh.numpy(), rz.numpy())
+        else:
+            _TimeMajorGRU._forward_steps(gi, w_hh_t, b_hn, active, out, n, gh, rz)
+        ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, gh, perm)
+        ctx.active, ctx.offs = active, offs
+        inv = torch.empty_like(perm)
+        inv[perm] = torch.arange(N)
+        return out[inv]  # back to the caller's row order
+
+    @staticmethod
+    def _forward_steps(gi, w_hh_t, b_hn, active, out, n, gh, rz) -> None:
+        """The forward's step loop in torch ops (where gru_blas cannot run)."""
+        H = w_hh_t.shape[0]
         # every step's views, made once (the loop is per-op overhead as much as matmul)
         steps = zip(
             out.split(active),
@@ -195,11 +222,6 @@ class _TimeMajorGRU(torch.autograd.Function):
             else:
                 torch.mul(n_t, 1 - z_t, out=out_t)
             hp = out_t
-        ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, gh, perm)
-        ctx.active, ctx.offs = active, offs
-        inv = torch.empty_like(perm)
-        inv[perm] = torch.arange(N)
-        return out[inv]  # back to the caller's row order
 
     @staticmethod
     def backward(ctx, grad_out):
@@ -219,6 +241,28 @@ class _TimeMajorGRU(torch.autograd.Function):
         k_gh = torch.cat([k_gh, d_npre * r], 1)
         dh_all = grad_out[perm]  # time-major copy; step t + 1's carry is added in place
         d_gh = dh_all.new_empty(N, 3 * H)
+        if _compiled_loops(dh_all):
+            steps = (np.asarray(active, np.int64), np.asarray(offs[:-1], np.int64))
+            k_gh, rz = k_gh.contiguous(), rz.contiguous()
+            gru_blas.backward(
+                dh_all.numpy(),
+                k_gh.numpy(),
+                rz.numpy(),
+                w_hh.detach().numpy(),
+                *steps,
+                d_gh.numpy(),
+            )
+        else:
+            _TimeMajorGRU._backward_steps(dh_all, d_gh, k_gh, z, w_hh, active)
+        d_gi = torch.cat([d_gh[:, : 2 * H], dh_all * d_npre], 1)
+        dx = torch.empty_like(x)
+        dx[perm] = d_gi @ w_ih
+        return dx, None, d_gi.t() @ x[perm], d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
+
+    @staticmethod
+    def _backward_steps(dh_all, d_gh, k_gh, z, w_hh, active) -> None:
+        """The backward's dh recurrence in torch ops (where gru_blas cannot run)."""
+        H = w_hh.shape[1]
         steps = list(
             zip(
                 dh_all.split(active),
@@ -236,10 +280,6 @@ class _TimeMajorGRU(torch.autograd.Function):
             a = dh.shape[0]
             torch.mul(k_t.view(a, 3, H), dh.unsqueeze(1), out=d_gh_t.view(a, 3, H))
             carry = torch.addmm(dh * z_t, d_gh_t, w_hh) if t else None
-        d_gi = torch.cat([d_gh[:, : 2 * H], dh_all * d_npre], 1)
-        dx = torch.empty_like(x)
-        dx[perm] = d_gi @ w_ih
-        return dx, None, d_gi.t() @ x[perm], d_gh.t() @ h_prev, d_gi.sum(0), d_gh.sum(0)
 
 
 COMPILED_GRU_MAX_HIDDEN = 128
