@@ -25,9 +25,31 @@ CENTERED_KEY = "centered_commands"
 """The checkpoint config's `extra` key that says the interface acts on centred commands."""
 
 
+TARGETS_KEY = "center_targets"
+"""The checkpoint config's `extra` key listing the calibration targets (names of
+interface.users.base.CALIBRATION_TARGETS) whose per-target means made its centres. A centre
+over other targets is another point (the mean of left and right lies elsewhere than the mean
+of all four), so a live study must calibrate on the same targets. Absent: not recorded (older
+checkpoints, `orbit recorded --center`), and not checked."""
+
+
 def is_centered(cfg: Any) -> bool:
     """Whether an OrbitConfig (a checkpoint's) was trained on centred commands."""
     return bool(getattr(cfg, "extra", {}).get(CENTERED_KEY))
+
+
+def center_targets(cfg: Any) -> tuple[str, ...] | None:
+    """The calibration targets a centred checkpoint's centres were taken over, if recorded."""
+    names = getattr(cfg, "extra", {}).get(TARGETS_KEY)
+    return None if names is None else tuple(sorted(names))
+
+
+def target_names(labels: np.ndarray) -> tuple[str, ...]:
+    """The sorted names of the calibration targets present in `labels` (target indices)."""
+    from interface.users.base import CALIBRATION_TARGETS
+
+    name_of = {i: name for name, i in CALIBRATION_TARGETS.items()}
+    return tuple(sorted(name_of[int(k)] for k in np.unique(labels)))
 
 
 def center_of(features: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -26,7 +26,13 @@ from test_server import (
 )
 
 from gaze import testing as frames
-from interface.centering import CenteredInterface, center_of, is_centered
+from interface.centering import (
+    TARGETS_KEY,
+    CenteredInterface,
+    center_of,
+    center_targets,
+    is_centered,
+)
 from interface.dataset import TrajectoryDataset
 from interface.orbit.agent import OrbitAgent
 from interface.users.recorded import calibration_center
@@ -70,9 +76,12 @@ def assets(tmp_path_factory) -> tuple[Path, Path, list]:
     return d / "raw.pt", d / "centred.pt", episodes
 
 
-def seed_calibrated_study(db: Path, episodes: list, name: str = "offline") -> list[np.ndarray]:
+def seed_calibrated_study(
+    db: Path, episodes: list, name: str = "offline", second_targets: tuple[int, ...] = (0, 1, 2, 3)
+) -> list[np.ndarray]:
     """An offline study of two sessions, each with its own calibration (unequal samples per
     direction, different offsets) and episodes linked to it as the live server links them.
+    second_targets: the target indices the second session's calibration has samples of.
     Returns each session's centre, computed here by hand."""
     from studies.protocol import load_protocol
 
@@ -87,10 +96,11 @@ def seed_calibrated_study(db: Path, episodes: list, name: str = "offline") -> li
                 ref.participant_id, "offline", "directional", study_id=study, meta={"k": k}
             )
             rng = np.random.default_rng(k)
-            labels = np.repeat([0, 1, 2, 3], [2, 5, 3, 4])
+            targets = (0, 1, 2, 3) if k == 0 else second_targets
+            labels = np.repeat(targets, [2, 5, 3, 4][: len(targets)])
             feats = rng.normal(3.0 * (k + 1), 1.0, (len(labels), 128)).astype(np.float32)
             cal = store.add_calibration(sid, "directional", {}, feats, None, labels)
-            by_hand = np.mean([feats[labels == j].astype(np.float64).mean(0) for j in range(4)], 0)
+            by_hand = np.mean([feats[labels == j].astype(np.float64).mean(0) for j in targets], 0)
             centers.append(by_hand)
             linked = [replace(e, meta={**e.meta, "calibration_id": cal}) for e in half]
             store.add_episodes(linked, sid)
@@ -165,7 +175,12 @@ def test_the_pretraining_job_centres_and_marks_its_checkpoint(
     args = ["--study", "offline", "--out", str(out), "--scale", "tiny", "--center"]
     assert pretrain_job.main(args) == 0
     assert is_centered(OrbitAgent.load(out).cfg)
-    assert json.loads(out.with_suffix(".json").read_text())["centered_commands"] is True
+    info = json.loads(out.with_suffix(".json").read_text())
+    assert info["centered_commands"] is True
+    four = ("bottom", "left", "right", "top")  # what the seeded calibrations have samples of
+    assert (
+        center_targets(OrbitAgent.load(out).cfg) == four and tuple(info["center_targets"]) == four
+    )
     assert pretrain_job.main([*args[:3], str(tmp_path / "raw.pt"), "--scale", "tiny"]) == 0
     assert not is_centered(OrbitAgent.load(tmp_path / "raw.pt").cfg)
     # a study whose episodes carry no calibration: a clear error, no checkpoint
@@ -178,6 +193,48 @@ def test_the_pretraining_job_centres_and_marks_its_checkpoint(
     assert pretrain_job.main([*args[:3], str(tmp_path / "no.pt"), "--center"]) == 2
     assert "no calibration_id" in capsys.readouterr().err
     assert not (tmp_path / "no.pt").exists()
+    # calibrations over different targets (the second session's over left and right only):
+    # their centres are different points, so the job refuses to centre on them
+    db3 = tmp_path / "mixed.db"
+    seed_calibrated_study(db3, assets[2], second_targets=(0, 2))
+    monkeypatch.setenv(pretrain_job.DB_URL_ENV, f"sqlite:///{db3}")
+    assert pretrain_job.main([*args[:3], str(tmp_path / "mixed.pt"), "--center"]) == 2
+    assert "different targets" in capsys.readouterr().err
+    assert not (tmp_path / "mixed.pt").exists()
+
+
+def test_a_protocol_calibrating_on_other_targets_than_the_checkpoints_centres_is_flagged(
+    tmp_path, assets
+):
+    """A centred checkpoint whose centres were taken over the four targets, in a study that
+    calibrates on left and right only: the experimenter is told before any participant reaches
+    an ORBIT phase. The same protocol on four targets, and a checkpoint that recorded no
+    targets (older ones), are not flagged."""
+    _, centred_ck, episodes = assets
+    agent = OrbitAgent.load(centred_ck)
+    agent.cfg = replace(
+        agent.cfg, extra={**agent.cfg.extra, TARGETS_KEY: ["left", "right", "top", "bottom"]}
+    )
+    four_ck = tmp_path / "four.pt"
+    agent.save(four_ck)
+    cases = [
+        (four_ck, ["left", "right"], "calibrates on left, right"),
+        (four_ck, ["left", "right", "top", "bottom"], None),
+        (centred_ck, ["left", "right"], None),
+    ]
+    for k, (ck, directions, problem) in enumerate(cases):
+        (tmp_path / str(k)).mkdir()
+        seed_calibrated_study(tmp_path / str(k) / "study.db", episodes)
+        proto = tiny_protocol(
+            calibration={"frames_per_target": 3, "settle_s": 0.0, "directions": directions}
+        )
+        with make_client(tmp_path / str(k), ck) as client:
+            sid = client.post(
+                "/api/studies", json={"name": "us", "protocol": proto}, headers=AUTH
+            ).json()["id"]
+            ctx = client.app.state.ctx
+            got = ctx.policy_problem(sid, ctx.records.study_protocol(sid))
+            assert (got is None) if problem is None else (problem in got), (k, got)
 
 
 def test_fine_tuning_a_centred_policy_is_given_centred_episodes(assets, tmp_path):
@@ -330,8 +387,8 @@ def test_a_centred_checkpoint_with_npz_offline_data_is_flagged_to_the_experiment
 def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, jpegs, assets):
     """Two sessions of a centred ORBIT phase with a fresh calibration before each, the second
     with the head elsewhere (another centre). Each episode is linked to the calibration in
-    effect and acted on gaze minus that calibration's centre, not the earlier one's; fine-tuning
-    runs in the default worker process and leaves a centred checkpoint."""
+    effect, its actions replay from the stored raw gaze minus that calibration's centre, and the
+    fine-tuner is given it centred on that calibration, not on the earlier one."""
     _, centred_ck, episodes = assets
     seed_calibrated_study(tmp_path / "study.db", episodes)
     moved = {  # the same gaze targets with the head moved and turned: other features
@@ -355,7 +412,8 @@ def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, j
     )
     cal_ids, run_dir = [], tmp_path / "runs" / "study-2" / "participant-P01"
     once_tuned = tmp_path / "once_tuned.pt"  # what drove the second episode
-    with make_client(tmp_path, centred_ck) as client:
+    # the fine-tuner in a thread of this process, so that the test can see what it trained on
+    with make_client(tmp_path, centred_ck, finetune_process=False) as client:
         p = register(client, proto)
         with client.websocket_connect(f"/ws/participant/{p['secret']}") as ws:
             for looks in (jpegs, moved):
@@ -371,6 +429,9 @@ def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, j
                 if not once_tuned.exists():
                     once_tuned.write_bytes((run_dir / "orbit_latest.pt").read_bytes())
                 ws.send_json({"type": "hello"})  # the page asks where it stands next
+        trained_on = client.app.state.ctx.finetune_worker._trainers[
+            "study-2/participant-P01"
+        ]._online
     assert cal_ids[0] != cal_ids[1]
     with EpisodeStore(f"sqlite:///{tmp_path / 'study.db'}") as store:
         rec = StudyRecords(store)
@@ -397,9 +458,12 @@ def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, j
     # the first episode ran on the pretrained policy, the second on the once-tuned one
     first, after_first = replay(centred_ck, eps[0], centers[0])
     assert first == eps[0].actions.tolist()
-    assert replay(centred_ck, eps[0], centers[1])[0] != first, "the other centre acts otherwise"
-    second = eps[1].actions.tolist()
-    assert replay(once_tuned, eps[1], centers[1], after_first)[0] == second
-    assert replay(once_tuned, eps[1], centers[0], after_first)[0] != second
+    assert replay(once_tuned, eps[1], centers[1], after_first)[0] == eps[1].actions.tolist()
+    # what the fine-tuner was given: each episode minus its own calibration's centre (the
+    # sampled actions above cannot tell the centres apart reliably; these commands can)
+    assert len(trained_on) == 2
+    for k, (ep, learnt) in enumerate(zip(eps, trained_on, strict=True)):
+        np.testing.assert_allclose(learnt.commands, ep.commands - centers[k], atol=1e-5)
+        assert np.abs(learnt.commands - (ep.commands - centers[1 - k])).max() > 0.1
     tuned = OrbitAgent.load(run_dir / "orbit_latest.pt")
     assert is_centered(tuned.cfg) and tuned.meta["finetune_updates"] == 2

@@ -144,19 +144,38 @@ class LiveContext:
                 "its fine-tuning data is an .npz, which carries no calibrations: fine-tune from "
                 "a study in this database (protocol.offline_study)"
             )
+        targets = self.checkpoint_center_targets(study_id)
+        if targets is not None and set(targets) != set(protocol.calibration.directions):
+            return (
+                "the study's ORBIT checkpoint reads gaze relative to calibrations over the "
+                f"targets {', '.join(targets)}, and this protocol calibrates on "
+                f"{', '.join(protocol.calibration.directions)}: a centre over other targets is "
+                "another point. Calibrate on the same targets, or pretrain from a study that did"
+            )
         return None
 
-    def checkpoint_centered(self, study_id: int) -> bool:
-        """Blocking: whether the study's base checkpoint acts on centred gaze (read once per
-        version of the file)."""
+    def _checkpoint_centering(self, study_id: int) -> tuple[bool, tuple[str, ...] | None]:
+        """Blocking: (centred?, the targets its centres were taken over) of the study's base
+        checkpoint, read once per version of the file."""
         path = self.base_checkpoint(study_id)
         key = (str(path), path.stat().st_mtime_ns)
         if key not in self._centered_cache:
-            from interface.centering import is_centered
+            from interface.centering import center_targets, is_centered
             from interface.orbit.agent import OrbitAgent
 
-            self._centered_cache[key] = is_centered(OrbitAgent.load(path).cfg)
+            cfg = OrbitAgent.load(path).cfg
+            self._centered_cache[key] = (is_centered(cfg), center_targets(cfg))
         return self._centered_cache[key]
+
+    def checkpoint_centered(self, study_id: int) -> bool:
+        """Blocking: whether the study's base checkpoint acts on centred gaze."""
+        return self._checkpoint_centering(study_id)[0]
+
+    def checkpoint_center_targets(self, study_id: int) -> tuple[str, ...] | None:
+        """Blocking: the calibration targets a centred base checkpoint's centres were taken
+        over; None when it is not centred or did not record them."""
+        centred, targets = self._checkpoint_centering(study_id)
+        return targets if centred else None
 
     def offline_source(self, study_name: str | None) -> OfflineSource | None:
         """Where the fine-tuning worker finds the offline data for 50/50 batches: the named

@@ -66,21 +66,32 @@ def main(argv: list[str] | None = None) -> int:
             for s in records.session_summaries(p.participant_id)
         ]
         data = store.load_dataset("nav", session_ids=sids)
+        targets: tuple[str, ...] = ()
         if a.center:
             try:
                 data = records.centered_dataset(data)
+                target_sets = records.episode_center_targets(data.meta)
             except ValueError as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 2
+            if len(target_sets) > 1:  # their centres are not the same point of the screen
+                print(
+                    f"error: the study's calibrations were taken over different targets "
+                    f"({sorted(target_sets)}), so their centres are not comparable; centre "
+                    "only a study calibrated on one set of targets, or pretrain without --center",
+                    file=sys.stderr,
+                )
+                return 2
+            (targets,) = target_sets
     print(json.dumps({"episodes": data.n_episodes, "steps": data.n_steps}), flush=True)
 
-    from interface.centering import CENTERED_KEY
+    from interface.centering import CENTERED_KEY, TARGETS_KEY
     from interface.orbit.config import make_config
     from interface.orbit.pretrain import pretrain
     from interface.threads import limit_threads
 
     limit_threads(1)
-    extra = {CENTERED_KEY: True} if a.center else {}
+    extra = {CENTERED_KEY: True, TARGETS_KEY: list(targets)} if a.center else {}
     cfg = make_config("nav", "orbit", a.scale, a.preset, extra=extra)
     agent = pretrain(data, cfg, seed=a.seed, progress=False)
     agent.meta = {**agent.meta, "source_study": a.study, "db": shown}
@@ -94,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         "scale": a.scale,
         "seed": a.seed,
         "centered_commands": a.center,
+        "center_targets": list(targets) if a.center else None,
     }
     Path(a.out).with_suffix(".json").write_text(json.dumps(info, indent=2))
     print(json.dumps({"checkpoint": a.out}), flush=True)

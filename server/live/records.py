@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from interface.centering import center_of, centered_dataset, centered_episode
+from interface.centering import center_of, centered_dataset, centered_episode, target_names
 from interface.dataset import Episode, TrajectoryDataset
 from studies.protocol import Block, Protocol, parse_protocol
 from studies.store import EpisodeStore
@@ -258,6 +258,18 @@ class StudyRecords:
         if rec.target_labels is None:
             raise ValueError(f"calibration {calibration_id} has no target labels to centre on")
         return center_of(rec.features, rec.target_labels)
+
+    def calibration_targets(self, calibration_id: int) -> tuple[str, ...]:
+        """The sorted names of the targets a stored calibration has samples of."""
+        rec = self.store.get_calibration(calibration_id)
+        if rec.target_labels is None:
+            raise ValueError(f"calibration {calibration_id} has no target labels")
+        return target_names(rec.target_labels)
+
+    def episode_center_targets(self, metas: Sequence[dict]) -> set[tuple[str, ...]]:
+        """The distinct target sets of the calibrations these episodes are centred on."""
+        ids = {int(m["calibration_id"]) for m in metas if m.get("calibration_id") is not None}
+        return {self.calibration_targets(c) for c in ids}
 
     def episode_centers(self, metas: Sequence[dict]) -> np.ndarray:
         """(N, D) the centre of each episode's calibration (its meta's `calibration_id`, the
