@@ -156,15 +156,20 @@ class LiveContext:
 
     def _checkpoint_centering(self, study_id: int) -> tuple[bool, tuple[str, ...] | None]:
         """Blocking: (centred?, the targets its centres were taken over) of the study's base
-        checkpoint, read once per version of the file."""
+        checkpoint, read once per version of the file. An unreadable one reads as (False,
+        None): loading the policy reports it to the experimenter (PolicyLoader)."""
         path = self.base_checkpoint(study_id)
         key = (str(path), path.stat().st_mtime_ns)
         if key not in self._centered_cache:
             from interface.centering import center_targets, is_centered
-            from interface.orbit.agent import OrbitAgent
+            from interface.orbit.agent import CheckpointError, OrbitAgent
 
-            cfg = OrbitAgent.load(path).cfg
-            self._centered_cache[key] = (is_centered(cfg), center_targets(cfg))
+            try:
+                cfg = OrbitAgent.load(path).cfg
+            except (CheckpointError, OSError):
+                self._centered_cache[key] = (False, None)
+            else:
+                self._centered_cache[key] = (is_centered(cfg), center_targets(cfg))
         return self._centered_cache[key]
 
     def checkpoint_centered(self, study_id: int) -> bool:
