@@ -107,6 +107,13 @@ def seed_calibrated_study(
     return centers
 
 
+def centred_orbit_protocol(**phase) -> dict:
+    """A tiny protocol of one fine-tuned ORBIT phase of 1-episode sessions (`phase` overrides
+    its fields), with no calibration at the start."""
+    spec = {"id": "B", "interface": "orbit", "episodes": 1, "finetune": True, "survey": False}
+    return tiny_protocol(max_steps=10, calibrate_at_start=False, phases=[{**spec, **phase}])
+
+
 def test_the_centre_weighs_each_direction_equally():
     rng = np.random.default_rng(1)
     labels = np.repeat([0, 1, 2, 3], [1, 9, 2, 5])
@@ -293,20 +300,7 @@ def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibrati
     _, centred_ck, episodes = assets
     seed_calibrated_study(tmp_path / "study.db", episodes)
     # no calibration in the protocol: the centred policy asks for one itself
-    proto = tiny_protocol(
-        max_steps=10,
-        calibrate_at_start=False,
-        phases=[
-            {
-                "id": "B",
-                "interface": "orbit",
-                "episodes": 1,
-                "finetune": True,
-                "survey": False,
-                "calibrate": "never",
-            }
-        ],
-    )
+    proto = centred_orbit_protocol(calibrate="never")
     # the fine-tuner in a thread of this process, so that the test can see what it trained on
     with make_client(tmp_path, centred_ck, finetune_process=False) as client:
         p = register(client, proto)
@@ -395,21 +389,7 @@ def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, j
         d: frames.jpeg(dx=-30, dy=14, gaze=g, noise=2.0, seed=10 + i)
         for i, (d, g) in enumerate(GAZE_FOR.items())
     }
-    proto = tiny_protocol(
-        max_steps=10,
-        calibrate_at_start=False,
-        phases=[
-            {
-                "id": "B",
-                "interface": "orbit",
-                "episodes": 1,
-                "sessions": 2,
-                "finetune": True,
-                "survey": False,
-                "calibrate": "each_session",
-            }
-        ],
-    )
+    proto = centred_orbit_protocol(sessions=2, calibrate="each_session")
     cal_ids, run_dir = [], tmp_path / "runs" / "study-2" / "participant-P01"
     once_tuned = tmp_path / "once_tuned.pt"  # what drove the second episode
     # the fine-tuner in a thread of this process, so that the test can see what it trained on
