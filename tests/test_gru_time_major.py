@@ -74,3 +74,27 @@ def test_the_compiled_step_loops_match_the_torch_loop(monkeypatch):
     for got, want in zip(compiled, reference, strict=True):
         scale = want.abs().max()
         assert (got - want).abs().max() <= 1e-5 * scale, ((got - want).abs().max(), scale)
+
+
+@pytest.mark.skipif(not gru_blas.available(), reason="torch without MKL: the torch loop runs")
+def test_the_compiled_loops_refuse_arrays_they_cannot_walk_by_row():
+    """They do pointer arithmetic on rows: a transposed view or float64 is an error, not a
+    silent misread."""
+    import numpy as np
+
+    H, N = 4, 3
+    ok = {
+        "gi": np.zeros((N, 3 * H), np.float32),
+        "w_hh": np.zeros((3 * H, H), np.float32),
+        "b_hn": np.zeros(H, np.float32),
+        "active": np.array([2, 1], np.int64),
+        "offs": np.array([0, 2], np.int64),
+        "out": np.zeros((N, H), np.float32),
+        "n": np.zeros((N, H), np.float32),
+        "gh": np.zeros((N, 3 * H), np.float32),
+        "rz": np.zeros((N, 2 * H), np.float32),
+    }
+    gru_blas.forward(**ok)
+    for bad in ({"w_hh": np.zeros((H, 3 * H), np.float32).T}, {"gi": ok["gi"].astype(np.float64)}):
+        with pytest.raises(ValueError, match="C-contiguous float32"):
+            gru_blas.forward(**{**ok, **bad})

@@ -3,11 +3,12 @@ COMPILED_GRU_MAX_HIDDEN: the lander's and pushing's H = 512) in numba, calling t
 sgemm for each step's recurrent matmul.
 
 Why: at H = 512 each step's matmul on the few sequences still running is the arithmetic, but
-in torch ops every step also pays ~10 small elementwise ops and the Python between them, which
-made up ~40 % of the GRU's time (results/train/README.md, "How far the lander can go"). Here a
-step is one sgemm plus one compiled pass over its gates. The matmuls go to the same MKL torch
-uses (its exported Fortran `sgemm_`) so that no second BLAS with its own spinning thread pool
-shares the process (OpenBLAS's idle workers slow MKL's 2-thread calls: the same README).
+in torch ops every step also pays ~10 small elementwise ops and the Python between them. Here
+a step is one sgemm plus one compiled pass over its gates: the lander's between-episode update
+1.13-1.14x faster (benchmarks/bench_gru_loops.py, results/train/README.md). The matmuls go to
+the same MKL torch uses (its exported Fortran `sgemm_`) so that no second BLAS with its own
+spinning thread pool shares the process (OpenBLAS's idle workers slowed MKL's 2-thread calls
+in a probe: the same README).
 
 `available()` is False where torch has no MKL (other platforms, other builds): the caller then
 keeps the torch loop. Float32 only. Same maths as the torch loop, in the same order of
@@ -117,7 +118,7 @@ if _sgemm is not None:
                 for g in range(3):
                     for j in range(H):
                         d[g * H + j] = k[g * H + j] * dh[j]
-            if t > 0:  # carry = dh z + d_gh_t W_hh: column-major (H, a) = W_hh^T (H, 3H) ...
+            if t > 0:  # carry = dh z + d_gh_t W_hh, column-major: W_hh^T (H, 3H) d_gh_t^T (3H, a)
                 for i in range(a):
                     dh, zz, c = dh_all[o + i], rz[o + i], carry[i]
                     for j in range(H):
@@ -125,6 +126,13 @@ if _sgemm is not None:
                 d_ptr = d_gh.ctypes.data + o * H3 * 4
                 _gemm(0, 0, H, a, H3, w_hh.ctypes.data, H, d_ptr, H3, 1.0, carry.ctypes.data,
                       H, ints, flts, chars)  # fmt: skip
+
+
+def _check(**arrays: np.ndarray) -> None:
+    """The loops do pointer arithmetic on rows: refuse anything but C-contiguous float32."""
+    for name, a in arrays.items():
+        if a.dtype != np.float32 or not a.flags.c_contiguous:
+            raise ValueError(f"{name}: need a C-contiguous float32 array, got {a.dtype}")
 
 
 def _scratch() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,6 +153,7 @@ def forward(
 ) -> None:
     """The forward loop over time-major rows (all float32, C-contiguous; w_hh is nn.GRU's
     (3H, H) weight_hh_l0)."""
+    _check(gi=gi, w_hh=w_hh, b_hn=b_hn, out=out, n=n, gh=gh, rz=rz)
     _forward(gi, w_hh, b_hn, active, offs, out, n, gh, rz, *_scratch())
 
 
@@ -159,5 +168,6 @@ def backward(
 ) -> None:
     """dh's recurrence over time-major rows: dh_all gets each step's carry added in place,
     d_gh = k_gh * dh per gate block; rz (N, 2H) are the forward's r and z gates."""
+    _check(dh_all=dh_all, k_gh=k_gh, rz=rz, w_hh=w_hh, d_gh=d_gh)
     carry = np.empty((int(active[0]) if len(active) else 0, w_hh.shape[1]), np.float32)
     _backward(dh_all, k_gh, rz, w_hh, active, offs, d_gh, carry, *_scratch())
