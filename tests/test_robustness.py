@@ -128,11 +128,12 @@ def tiny_ckpt(tmp_path_factory) -> Path:
 
 # An unreadable *participant* checkpoint is no error any more: the session falls back to the
 # base checkpoint with a warning (issue 15 item 13, tests/test_hardening_finetune.py).
-@pytest.mark.parametrize("case", ["missing", "corrupt_base"])
+@pytest.mark.parametrize("case", ["missing", "corrupt_base", "absent_file"])
 def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case):
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"\x80\x02 not a torch file" + bytes(300))
-    ckpt = {"missing": None, "corrupt_base": garbage}[case]
+    absent = tmp_path / "absent.pt"  # --ckpt naming a file that is not there
+    ckpt = {"missing": None, "corrupt_base": garbage, "absent_file": absent}[case]
     token = secrets.token_urlsafe(18)
     settings = Settings(
         db_url=f"sqlite:///{tmp_path / 's.db'}",
@@ -166,6 +167,8 @@ def test_bad_checkpoint_clear_error_others_unaffected(tmp_path, tiny_ckpt, case)
     msg = out["error"]["message"]
     if case == "missing":
         assert "no ORBIT checkpoint" in msg and "--ckpt" in msg
+    elif case == "absent_file":
+        assert str(absent) in msg, msg
     else:
         assert str(garbage) in msg and "not a readable torch checkpoint" in msg
     assert out["progress"]["stage"] == "ready"

@@ -44,7 +44,7 @@ class LiveContext:
         """Owner name of the episodes this server records (store.open_episode owner)."""
         self.store = EpisodeStore(settings.db_url)
         self.records = StudyRecords(self.store)
-        self._centered_cache: dict[tuple[str, int], bool] = {}
+        self._centered_cache: dict[tuple[str, int], tuple[bool, tuple[str, ...] | None]] = {}
         # With gaze worker processes the frame threads only wait on them: two per worker, so
         # that no worker idles while every thread waits on another (results/server/README.md)
         self.frame_threads = max(
@@ -156,20 +156,21 @@ class LiveContext:
 
     def _checkpoint_centering(self, study_id: int) -> tuple[bool, tuple[str, ...] | None]:
         """Blocking: (centred?, the targets its centres were taken over) of the study's base
-        checkpoint, read once per version of the file. An unreadable one reads as (False,
-        None): loading the policy reports it to the experimenter (PolicyLoader)."""
-        path = self.base_checkpoint(study_id)
-        key = (str(path), path.stat().st_mtime_ns)
-        if key not in self._centered_cache:
-            from interface.centering import center_targets, is_centered
-            from interface.orbit.agent import CheckpointError, OrbitAgent
+        checkpoint, read once per version of the file. A missing or unreadable one reads as
+        (False, None), not cached: loading the policy reports it to the experimenter
+        (PolicyLoader)."""
+        from interface.orbit.agent import CheckpointError, OrbitAgent
 
-            try:
+        path = self.base_checkpoint(study_id)
+        try:
+            key = (str(path), path.stat().st_mtime_ns)
+            if key not in self._centered_cache:
+                from interface.centering import center_targets, is_centered
+
                 cfg = OrbitAgent.load(path).cfg
-            except (CheckpointError, OSError):
-                self._centered_cache[key] = (False, None)
-            else:
                 self._centered_cache[key] = (is_centered(cfg), center_targets(cfg))
+        except (CheckpointError, OSError):
+            return False, None
         return self._centered_cache[key]
 
     def checkpoint_centered(self, study_id: int) -> bool:
