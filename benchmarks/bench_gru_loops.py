@@ -8,8 +8,9 @@ shared host.
 On the lander's paper config and offline data (the scripted user, 20 x 100 episodes, as
 bench_finetune_update.py): one between-episode update (FineTuner.update, n = m = 20,
 beta4 = 1, the trust region's cache filled first), and pretraining's stage 1 (e_phi + d_psi,
-10 steps a timing). Each round times both modes in turn, two updates each; prints medians and
-the ratio, and writes JSON with every timing and the load average.
+the same 10 batches in every timing). Each round times both modes, two updates each, in
+alternating order (ABBA); prints medians and the ratio, and writes JSON with every timing and
+the load average.
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ def main() -> None:
     ft = FineTuner(agent.eval(), data, cfg, seed=0)
     for lo in range(0, ft.offline.n, 256):
         ft._frozen_posteriors(torch.arange(lo, min(lo + 256, ft.offline.n)), ft.offline.t_max)
-    episodes = iter([data.episode(i) for i in range(1 + 4 * args.rounds)])
+    episodes = iter([data.episode(i) for i in range(2 + 4 * args.rounds)])
     tt = TrajectoryTensors.from_dataset(data, cfg)
     gen = torch.Generator().manual_seed(0)
     log = P.JsonlLogger(None)
@@ -66,17 +67,22 @@ def main() -> None:
 
     def stage_1_steps_per_s() -> float:
         c = dataclasses.replace(cfg, encoder_steps=10)
+        gen.manual_seed(0)  # the same 10 batches in both modes
         t = time.perf_counter()
         P.train_trajectory_encoder(agent, tt, c, gen, log, progress=False)
         return 10 / (time.perf_counter() - t)
 
-    ft.update(next(episodes))  # warm-up, compiles the loops
-    stage_1_steps_per_s()
+    for fn in modes.values():  # warm-up in each mode (the first compiles the loops)
+        networks._compiled_loops = fn
+        ft.update(next(episodes))
+        stage_1_steps_per_s()
+    networks._compiled_loops = compiled
     update_s: dict[str, list[float]] = {m: [] for m in modes}
     stage_1: dict[str, list[float]] = {m: [] for m in modes}
     try:
-        for _ in range(args.rounds):
-            for mode, fn in modes.items():
+        for r in range(args.rounds):
+            order = list(modes.items()) if r % 2 == 0 else list(modes.items())[::-1]  # ABBA
+            for mode, fn in order:
                 networks._compiled_loops = fn
                 for _ in range(2):
                     t = time.perf_counter()

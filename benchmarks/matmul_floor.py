@@ -10,11 +10,12 @@ needs on this host, whatever the code:
 
 * **work**: the floating-point operations of the matmuls (aten::mm / addmm / bmm / baddbmm)
   of one step of each stage, counted by torch's profiler (`with_flops`) on the torch path of
-  each stage (`fused=False`: the compiled kernels do the same matmuls, but the profiler cannot
-  see inside them), on the paper's offline data recipe and network sizes (bench_train.py's).
-  A stage's per-step count is the difference between a run of 2K and one of K steps, over K,
-  so one-off work (caches, the first batch) drops out. Elementwise work, Adam and the data
-  gathering are left out: the floor is lower than any real run.
+  each stage (`fused=False`, and the H = 512 GRU's torch step loop instead of gru_blas's: the
+  compiled code does the same matmuls, but the profiler cannot see inside it), on the
+  paper's offline data recipe and network sizes (bench_train.py's). A stage's per-step count
+  is the difference between a run of 2K and one of K steps, over K, so one-off work (caches,
+  the first batch) drops out. Elementwise work, Adam and the data gathering are left out:
+  the floor is lower than any real run.
 * **throughput**: the best of several timed repeats of torch.mm and numpy's matmul (each at
   `--threads`) on large shapes, including the GRU's weight-gradient shape. Small-row matmuls
   (a recurrent step on the few sequences still running) run slower than this, so again the
@@ -151,12 +152,16 @@ def main() -> None:
     from interface.threads import limit_threads
 
     limit_threads(args.threads)
+    import interface.orbit.networks as networks
     from interface.orbit import FineTuner, OrbitAgent, make_config
     from interface.orbit.data import TrajectoryTensors
     from interface.orbit.experiments import OFFLINE_INTERFACES, collect_offline, make_user
     from interface.orbit.networks import COMPILED_GRU_MAX_HIDDEN
 
     P = importlib.import_module("interface.orbit.pretrain")  # the package re-exports `pretrain`
+    # the GRU's step loops in torch ops, where the profiler sees their matmuls (gru_blas calls
+    # MKL through ctypes, out of its sight)
+    networks._compiled_loops = lambda t: False
     cfg = make_config(args.domain, "orbit", "paper")
     if cfg.traj_gru_hidden <= COMPILED_GRU_MAX_HIDDEN:
         raise SystemExit(

@@ -78,8 +78,8 @@ def test_the_compiled_step_loops_match_the_torch_loop(monkeypatch):
 
 @pytest.mark.skipif(not gru_blas.available(), reason="torch without MKL: the torch loop runs")
 def test_the_compiled_loops_refuse_arrays_they_cannot_walk_by_row():
-    """They do pointer arithmetic on rows: a transposed view or float64 is an error, not a
-    silent misread."""
+    """They do pointer arithmetic on rows: a transposed view, float64, a wrong shape or a
+    step layout that does not add up is an error, not a write out of bounds."""
     import numpy as np
 
     H, N = 4, 3
@@ -95,6 +95,16 @@ def test_the_compiled_loops_refuse_arrays_they_cannot_walk_by_row():
         "rz": np.zeros((N, 2 * H), np.float32),
     }
     gru_blas.forward(**ok)
-    for bad in ({"w_hh": np.zeros((H, 3 * H), np.float32).T}, {"gi": ok["gi"].astype(np.float64)}):
-        with pytest.raises(ValueError, match="C-contiguous float32"):
+    for bad, message in [
+        ({"w_hh": np.zeros((H, 3 * H), np.float32).T}, "C-contiguous float32"),
+        ({"gi": ok["gi"].astype(np.float64)}, "C-contiguous float32"),
+        ({"out": np.zeros((N + 1, H), np.float32)}, "does not fit"),
+        ({"offs": np.array([0, 1], np.int64)}, "running sums"),
+    ]:
+        with pytest.raises(ValueError, match=message):
             gru_blas.forward(**{**ok, **bad})
+    back = {k: ok[k] for k in ("rz", "w_hh", "active", "offs")}
+    back.update(dh_all=np.zeros((N, H), np.float32), k_gh=np.zeros((N, 3 * H), np.float32))
+    gru_blas.backward(**back, d_gh=np.zeros((N, 3 * H), np.float32))
+    with pytest.raises(ValueError, match="does not fit"):
+        gru_blas.backward(**back, d_gh=np.zeros((N, 2 * H), np.float32))

@@ -32,14 +32,26 @@ from interface.orbit.gru_kernels import _HALF, tanh32
 
 
 def _load_sgemm():
-    """torch's MKL sgemm_ (Fortran interface, 32-bit ints) as a ctypes function, or None."""
+    """torch's MKL sgemm_ (Fortran interface, 32-bit ints) as a ctypes function, or None
+    where torch has no MKL or its sgemm_ does not compute a small product right (e.g. a build
+    with 64-bit integers, which would misread these arguments)."""
     if not torch.backends.mkl.is_available():
         return None
     try:
         lib = ctypes.CDLL(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.so"))
-        return ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 13)(("sgemm_", lib))
+        fn = ctypes.CFUNCTYPE(None, *[ctypes.c_void_p] * 13)(("sgemm_", lib))
     except (OSError, AttributeError):
         return None
+    # probe: column-major C (3 x 2) = A (3 x 4) B (4 x 2), against numpy
+    rng = np.random.default_rng(0)
+    a, b = rng.standard_normal((4, 3), np.float32), rng.standard_normal((2, 4), np.float32)
+    c = np.zeros((2, 3), np.float32)  # row-major (2, 3) is column-major (3, 2)
+    ints = np.array([3, 2, 4, 3, 4, 3], np.int32)  # m, n, k, lda, ldb, ldc
+    flts, chars = np.array([1.0, 0.0], np.float32), np.frombuffer(b"NN", np.uint8).copy()
+    ip, fp, cp = ints.ctypes.data, flts.ctypes.data, chars.ctypes.data
+    fn(cp, cp, ip, ip + 4, ip + 8, fp, a.ctypes.data, ip + 12, b.ctypes.data, ip + 16,
+       fp + 4, c.ctypes.data, ip + 20)  # fmt: skip
+    return fn if np.allclose(c, b @ a, atol=1e-5) else None
 
 
 _sgemm = _load_sgemm()
@@ -128,11 +140,21 @@ if _sgemm is not None:
                       H, ints, flts, chars)  # fmt: skip
 
 
-def _check(**arrays: np.ndarray) -> None:
-    """The loops do pointer arithmetic on rows: refuse anything but C-contiguous float32."""
+def _check(active: np.ndarray, offs: np.ndarray, hidden: int, **arrays: np.ndarray) -> None:
+    """The loops do pointer arithmetic on rows: refuse anything but C-contiguous float32 of
+    the shapes the time-major layout implies (N rows, (3H, H) weights)."""
     for name, a in arrays.items():
         if a.dtype != np.float32 or not a.flags.c_contiguous:
-            raise ValueError(f"{name}: need a C-contiguous float32 array, got {a.dtype}")
+            got = f"{a.dtype}, {'C-contiguous' if a.flags.c_contiguous else 'strided'}"
+            raise ValueError(f"{name}: need a C-contiguous float32 array, got {got}")
+    if not np.array_equal(offs, np.cumsum(active) - active):
+        raise ValueError("offs must be the running sums of active (each step's first row)")
+    H, N = hidden, int(active.sum())
+    shapes = {"w_hh": (3 * H, H), "b_hn": (H,), "out": (N, H), "n": (N, H), "dh_all": (N, H)}
+    shapes.update(rz=(N, 2 * H), gi=(N, 3 * H), gh=(N, 3 * H), k_gh=(N, 3 * H), d_gh=(N, 3 * H))
+    for name, a in arrays.items():
+        if a.shape != shapes[name]:
+            raise ValueError(f"{name}: shape {a.shape} does not fit N = {N}, H = {H}")
 
 
 def _scratch() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -153,7 +175,7 @@ def forward(
 ) -> None:
     """The forward loop over time-major rows (all float32, C-contiguous; w_hh is nn.GRU's
     (3H, H) weight_hh_l0)."""
-    _check(gi=gi, w_hh=w_hh, b_hn=b_hn, out=out, n=n, gh=gh, rz=rz)
+    _check(active, offs, w_hh.shape[1], gi=gi, w_hh=w_hh, b_hn=b_hn, out=out, n=n, gh=gh, rz=rz)
     _forward(gi, w_hh, b_hn, active, offs, out, n, gh, rz, *_scratch())
 
 
@@ -168,6 +190,6 @@ def backward(
 ) -> None:
     """dh's recurrence over time-major rows: dh_all gets each step's carry added in place,
     d_gh = k_gh * dh per gate block; rz (N, 2H) are the forward's r and z gates."""
-    _check(dh_all=dh_all, k_gh=k_gh, rz=rz, w_hh=w_hh, d_gh=d_gh)
+    _check(active, offs, w_hh.shape[1], dh_all=dh_all, k_gh=k_gh, rz=rz, w_hh=w_hh, d_gh=d_gh)
     carry = np.empty((int(active[0]) if len(active) else 0, w_hh.shape[1]), np.float32)
     _backward(dh_all, k_gh, rz, w_hh, active, offs, d_gh, carry, *_scratch())

@@ -133,12 +133,12 @@ class _PackedGRU(torch.autograd.Function):
 
 def _compiled_loops(t: torch.Tensor) -> bool:
     """Whether _TimeMajorGRU's step loops run compiled (interface/orbit/gru_blas.py): float32
-    on the CPU where torch links MKL."""
+    on the CPU where torch links MKL (the weights are made contiguous for them)."""
     return t.dtype == torch.float32 and not t.is_cuda and gru_blas.available()
 
 
 class _TimeMajorGRU(torch.autograd.Function):
-    """The same packed 1-layer GRU for large H, in torch ops: rows are reordered time-major
+    """The same packed 1-layer GRU for large H: rows are reordered time-major
     (sequences sorted by length, so the sequences still running at step t are one contiguous
     prefix, as in torch's PackedSequence) and each step is one (a_t, H) x (H, 3H) matmul on
     those a_t sequences only. Work is proportional to the real steps.
@@ -169,16 +169,16 @@ class _TimeMajorGRU(torch.autograd.Function):
         # r * (W_hn h + b_hn)
         bias = torch.cat([b_ih[: 2 * H] + b_hh[: 2 * H], b_ih[2 * H :]])
         gi = torch.addmm(bias, x[perm], w_ih.t())  # (N, 3H), time-major
-        w_hh_t, b_hn = w_hh.t().contiguous(), b_hh[2 * H :]
+        b_hn = b_hh[2 * H :]
         out, n = x.new_empty(N, H), x.new_empty(N, H)
         gh = x.new_empty(N, 3 * H)  # W_hh h_{t-1} (+ b_hn in the n block), kept for backward
         rz = x.new_empty(N, 2 * H)  # reset and update gates, kept for backward
         if _compiled_loops(x):
-            w = (w_hh.detach().numpy(), b_hn.detach().numpy())
+            w = (w_hh.detach().contiguous().numpy(), b_hn.detach().contiguous().numpy())
             steps = (np.asarray(active, np.int64), np.asarray(offs[:-1], np.int64))
             gru_blas.forward(gi.numpy(), *w, *steps, out.numpy(), n.numpy(), gh.numpy(), rz.numpy())
         else:
-            _TimeMajorGRU._forward_steps(gi, w_hh_t, b_hn, active, out, n, gh, rz)
+            _TimeMajorGRU._forward_steps(gi, w_hh.t().contiguous(), b_hn, active, out, n, gh, rz)
         ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, gh, perm)
         ctx.active, ctx.offs = active, offs
         inv = torch.empty_like(perm)
@@ -248,7 +248,7 @@ class _TimeMajorGRU(torch.autograd.Function):
                 dh_all.numpy(),
                 k_gh.numpy(),
                 rz.numpy(),
-                w_hh.detach().numpy(),
+                w_hh.detach().contiguous().numpy(),
                 *steps,
                 d_gh.numpy(),
             )
