@@ -208,6 +208,11 @@ def test_the_pretraining_job_centres_and_marks_its_checkpoint(
     assert pretrain_job.main([*args[:3], str(tmp_path / "mixed.pt"), "--center"]) == 2
     assert "different targets" in capsys.readouterr().err
     assert not (tmp_path / "mixed.pt").exists()
+    # a study with no episodes at all: said so, not a numpy error
+    with EpisodeStore(f"sqlite:///{db3}") as store:
+        store.add_study("empty", {})
+    assert pretrain_job.main(["--study", "empty", "--out", str(tmp_path / "e.pt"), "--center"]) == 2
+    assert "no complete episodes" in capsys.readouterr().err
 
 
 def test_a_protocol_calibrating_on_other_targets_than_the_checkpoints_centres_is_flagged(

@@ -65,7 +65,12 @@ def main(argv: list[str] | None = None) -> int:
             for p in records.participants(study["id"])
             for s in records.session_summaries(p.participant_id)
         ]
-        data = store.load_dataset("nav", session_ids=sids)
+        data = store.load_dataset("nav", session_ids=sids) if sids else None
+        if data is None or data.n_episodes == 0:
+            print(
+                f"error: study {a.study!r} has no complete episodes to pretrain on", file=sys.stderr
+            )
+            return 2
         targets: tuple[str, ...] = ()
         if a.center:
             try:
