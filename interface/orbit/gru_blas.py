@@ -84,6 +84,7 @@ if _sgemm is not None:
         every row; gi (N, 3H) holds W_ih x + b_ih with r's and z's hidden biases folded in."""
         H = w_hh.shape[1]
         H3 = 3 * H
+        h0 = np.zeros(H, np.float32)  # h_{t-1} of step 0
         for t in range(len(active)):
             a, o = active[t], offs[t]
             if t > 0:  # gh_t = h_{t-1} W_hh^T: row-major (a, 3H) is column-major (3H, a)
@@ -101,17 +102,11 @@ if _sgemm is not None:
                 for j in range(2 * H):  # sigmoid(x) = (1 + tanh(x / 2)) / 2
                     y[j] = _HALF + _HALF * tanh32(_HALF * (x[j] + g[j]))
                 hn, hout = n[o + i], out[o + i]
-                if t > 0:
-                    hp = out[offs[t - 1] + i]
-                    for j in range(H):
-                        v = tanh32(x[2 * H + j] + y[j] * g[2 * H + j])
-                        hn[j] = v
-                        hout[j] = v + y[H + j] * (hp[j] - v)  # (1 - z) n + z h_{t-1}
-                else:
-                    for j in range(H):
-                        v = tanh32(x[2 * H + j] + y[j] * g[2 * H + j])
-                        hn[j] = v
-                        hout[j] = v - y[H + j] * v
+                hp = out[offs[t - 1] + i] if t > 0 else h0
+                for j in range(H):
+                    v = tanh32(x[2 * H + j] + y[j] * g[2 * H + j])
+                    hn[j] = v
+                    hout[j] = v + y[H + j] * (hp[j] - v)  # (1 - z) n + z h_{t-1}
 
     @_jit
     def _backward(dh_all, k_gh, rz, w_hh, active, offs, d_gh, carry, ints, flts, chars):

@@ -173,6 +173,8 @@ class _TimeMajorGRU(torch.autograd.Function):
         out, n = x.new_empty(N, H), x.new_empty(N, H)
         gh = x.new_empty(N, 3 * H)  # W_hh h_{t-1} (+ b_hn in the n block), kept for backward
         rz = x.new_empty(N, 2 * H)  # reset and update gates, kept for backward
+        # the step layout as gru_blas takes it, kept for backward; None: the torch loops
+        steps = None
         if _compiled_loops(x):
             w = (w_hh.detach().contiguous().numpy(), b_hn.detach().contiguous().numpy())
             steps = (np.asarray(active, np.int64), np.asarray(offs[:-1], np.int64))
@@ -180,7 +182,7 @@ class _TimeMajorGRU(torch.autograd.Function):
         else:
             _TimeMajorGRU._forward_steps(gi, w_hh.t().contiguous(), b_hn, active, out, n, gh, rz)
         ctx.save_for_backward(x, w_ih, w_hh, out, rz, n, gh, perm)
-        ctx.active, ctx.offs = active, offs
+        ctx.active, ctx.offs, ctx.steps = active, offs, steps
         inv = torch.empty_like(perm)
         inv[perm] = torch.arange(N)
         return out[inv]  # back to the caller's row order
@@ -241,15 +243,14 @@ class _TimeMajorGRU(torch.autograd.Function):
         k_gh = torch.cat([k_gh, d_npre * r], 1)
         dh_all = grad_out[perm]  # time-major copy; step t + 1's carry is added in place
         d_gh = dh_all.new_empty(N, 3 * H)
-        if _compiled_loops(dh_all):
-            steps = (np.asarray(active, np.int64), np.asarray(offs[:-1], np.int64))
+        if ctx.steps is not None:  # the forward ran compiled: so does this
             k_gh, rz = k_gh.contiguous(), rz.contiguous()
             gru_blas.backward(
                 dh_all.numpy(),
                 k_gh.numpy(),
                 rz.numpy(),
                 w_hh.detach().contiguous().numpy(),
-                *steps,
+                *ctx.steps,
                 d_gh.numpy(),
             )
         else:
