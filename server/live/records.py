@@ -252,19 +252,21 @@ class StudyRecords:
         }
 
     # ---- centring commands on calibrations (interface/centering.py) ---------------------------
-    def calibration_center(self, calibration_id: int) -> np.ndarray:
-        """(D,) the centre of a stored calibration's samples (mean of the per-direction means)."""
+    def _labelled_calibration(self, calibration_id: int) -> Any:
+        """A stored calibration whose samples carry their targets (what centring needs)."""
         rec = self.store.get_calibration(calibration_id)
         if rec.target_labels is None:
             raise ValueError(f"calibration {calibration_id} has no target labels to centre on")
+        return rec
+
+    def calibration_center(self, calibration_id: int) -> np.ndarray:
+        """(D,) the centre of a stored calibration's samples (mean of the per-direction means)."""
+        rec = self._labelled_calibration(calibration_id)
         return center_of(rec.features, rec.target_labels)
 
     def calibration_targets(self, calibration_id: int) -> tuple[str, ...]:
         """The sorted names of the targets a stored calibration has samples of."""
-        rec = self.store.get_calibration(calibration_id)
-        if rec.target_labels is None:
-            raise ValueError(f"calibration {calibration_id} has no target labels")
-        return target_names(rec.target_labels)
+        return target_names(self._labelled_calibration(calibration_id).target_labels)
 
     def episode_center_targets(self, metas: Sequence[dict]) -> set[tuple[str, ...]]:
         """The distinct target sets of the calibrations these episodes are centred on."""
