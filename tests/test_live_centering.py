@@ -114,6 +114,19 @@ def centred_orbit_protocol(**phase) -> dict:
     return tiny_protocol(max_steps=10, calibrate_at_start=False, phases=[{**spec, **phase}])
 
 
+def calibrate_and_play_orbit_episode(part: Participant, ws, update_frames: int) -> int:
+    """Calibrate, play one ORBIT episode looking at the top, and stream frames until its
+    fine-tuning update is in (at most `update_frames`); returns the calibration's id."""
+    cal_id = part.calibrate()["calibration_id"]
+    part.frame("top")
+    ws.send_json({"type": "start"})
+    assert part.until("episode_start")["interface"] == "orbit"
+    assert part.stream_until("episode_end", lambda: "top")["status"] == "complete"
+    upd = part.stream_until("policy", lambda: "top", limit=update_frames, fps=15)
+    assert upd["ok"] is True, upd
+    return cal_id
+
+
 def test_the_centre_weighs_each_direction_equally():
     rng = np.random.default_rng(1)
     labels = np.repeat([0, 1, 2, 3], [1, 9, 2, 5])
@@ -316,13 +329,7 @@ def test_a_live_orbit_episode_acts_on_gaze_centred_on_the_participants_calibrati
             assert part.until("error")["code"] == "needs_calibration"
             ws.send_json({"type": "hello"})  # what the page does after that error
             assert part.until("progress")["stage"] == "calibrate"
-            cal_id = part.calibrate()["calibration_id"]
-            part.frame("top")
-            ws.send_json({"type": "start"})
-            assert part.until("episode_start")["interface"] == "orbit"
-            assert part.stream_until("episode_end", lambda: "top")["status"] == "complete"
-            upd = part.stream_until("policy", lambda: "top", limit=1500, fps=15)
-            assert upd["ok"] is True, upd
+            cal_id = calibrate_and_play_orbit_episode(part, ws, update_frames=1500)
         core = client.app.state.ctx.finetune_worker._trainers["study-2/participant-P01"]
         (trained_on,) = core._online
     with EpisodeStore(f"sqlite:///{tmp_path / 'study.db'}") as store:
@@ -404,13 +411,7 @@ def test_a_recalibration_between_sessions_recentres_the_next_episode(tmp_path, j
             for looks in (jpegs, moved):
                 part = Participant(ws, looks)
                 assert part.until("progress")["stage"] == "calibrate"
-                cal_ids.append(part.calibrate()["calibration_id"])
-                part.frame("top")
-                ws.send_json({"type": "start"})
-                assert part.until("episode_start")["interface"] == "orbit"
-                assert part.stream_until("episode_end", lambda: "top")["status"] == "complete"
-                upd = part.stream_until("policy", lambda: "top", limit=3000, fps=15)
-                assert upd["ok"] is True, upd
+                cal_ids.append(calibrate_and_play_orbit_episode(part, ws, update_frames=3000))
                 if not once_tuned.exists():
                     once_tuned.write_bytes((run_dir / "orbit_latest.pt").read_bytes())
                 ws.send_json({"type": "hello"})  # the page asks where it stands next
