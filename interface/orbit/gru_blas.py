@@ -5,7 +5,7 @@ sgemm for each step's recurrent matmul.
 Why: at H = 512 each step's matmul on the few sequences still running is the arithmetic, but
 in torch ops every step also pays ~10 small elementwise ops and the Python between them. Here
 a step is one sgemm plus one compiled pass over its gates: the lander's between-episode update
-1.13-1.14x faster (benchmarks/bench_gru_loops.py, results/train/README.md). The matmuls go to
+1.10-1.14x faster (benchmarks/bench_gru_loops.py, results/train/README.md). The matmuls go to
 the same MKL torch uses (its exported Fortran `sgemm_`) so that no second BLAS with its own
 spinning thread pool shares the process (OpenBLAS's idle workers slowed MKL's 2-thread calls
 in a probe: the same README).
